@@ -1,0 +1,77 @@
+//! `must bench`: control steps per second of the cell without cameras, and the time to
+//! render both cameras. Figures for the README come from here.
+
+use std::process::ExitCode;
+use std::time::Instant;
+
+use skill_api::{Action, Corner, Pose};
+
+use crate::cell::{self, Catalogue, Cell};
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Control steps to time.
+    #[arg(long, default_value_t = 3000)]
+    pub steps: u32,
+    /// Camera renders (of both cameras) to time.
+    #[arg(long, default_value_t = 200)]
+    pub renders: u32,
+    /// Object in the cell.
+    #[arg(long, default_value = "long-box")]
+    pub object: String,
+}
+
+pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    let catalogue = Catalogue::builtin();
+    let object = catalogue.get(&args.object)?.spec.clone();
+    let g = cell::geometry();
+    let (rot, h) = skill_api::geom::flat_rotation(&object, 0.3);
+    let scene = skill_api::SceneSpec {
+        object_pose: Pose {
+            pos: [g.pick_tote.center[0], 0.0, h + 0.002],
+            rot: rot.0,
+        },
+        tool_pose: Pose::at([g.pick_tote.center[0], 0.0, 0.3]),
+        object_in_cup: false,
+        goal: Corner::TopLeft,
+    };
+    let mut c = Cell::new(&object, &scene);
+    // The tool sweeps back and forth over both totes, touching nothing: the cost of a step
+    // with one resting object and a moving kinematic tool.
+    let targets = [[-0.3, 0.1, 0.3], [0.3, -0.1, 0.3]];
+    let start = Instant::now();
+    for i in 0..args.steps {
+        let target = targets[(i / 150) as usize % 2];
+        c.step(&Action {
+            target: Pose::at(target),
+            suction: 0,
+        });
+    }
+    let step_secs = start.elapsed().as_secs_f64();
+    let start = Instant::now();
+    let mut checksum = 0u64;
+    for _ in 0..args.renders {
+        let a = cell::render(&c, &g.pick_tote);
+        let b = cell::render(&c, &g.pack_tote);
+        checksum += a
+            .data
+            .iter()
+            .chain(b.data.iter())
+            .map(|&v| v as u64)
+            .sum::<u64>();
+    }
+    let render_secs = start.elapsed().as_secs_f64();
+    println!(
+        "cell: {:.0} control steps/s without cameras ({} steps)",
+        args.steps as f64 / step_secs,
+        args.steps
+    );
+    println!(
+        "cameras: {:.3} ms to render both ({}x{} px each, {} renders, checksum {checksum})",
+        render_secs * 1e3 / args.renders as f64,
+        cell::WIDTH,
+        cell::HEIGHT,
+        args.renders
+    );
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,114 @@
+//! `must eval`: closed-loop episodes, the paper's table, `report.json` and `report.md`.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::PluginArgs;
+use crate::cell::{Catalogue, ObjectKind};
+use crate::eval::{Report, plan, run_experts, segment_names};
+use crate::fsutil::{create_dir, write_atomic};
+use crate::task::Task;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Policy {
+    /// The plugins' scripted experts, skills switched by their success tests.
+    Expert,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Task file (TOML), e.g. tasks/pick-n-pack.toml.
+    #[arg(long, value_name = "FILE")]
+    pub task: PathBuf,
+    /// Who acts.
+    #[arg(long, value_enum, default_value_t = Policy::Expert)]
+    pub policy: Policy,
+    /// Episodes for each goal corner (and each object).
+    #[arg(long, default_value_t = 10)]
+    pub episodes_per_goal: u64,
+    /// Seed of the run; each episode's seed is derived from it.
+    #[arg(long, default_value_t = 1000)]
+    pub seed: u64,
+    /// Comma-separated object names (default: the task's objects).
+    #[arg(long, value_delimiter = ',', value_name = "NAMES")]
+    pub objects: Vec<String>,
+    /// Output folder for report.json and report.md.
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub plugins: PluginArgs,
+}
+
+/// Objects named on the command line, or the task's own.
+pub fn resolve_objects(
+    names: &[String],
+    task: &Task,
+    catalogue: &Catalogue,
+) -> anyhow::Result<Vec<ObjectKind>> {
+    let names = if names.is_empty() {
+        &task.objects
+    } else {
+        names
+    };
+    if names.is_empty() {
+        anyhow::bail!(
+            "no objects: give --objects or list `objects` in {}",
+            task.path.display()
+        );
+    }
+    names
+        .iter()
+        .map(|n| {
+            catalogue
+                .get(n)
+                .map(|o| o.clone())
+                .map_err(|e| anyhow::anyhow!("--objects: {e}"))
+        })
+        .collect()
+}
+
+pub fn progress_bar(len: u64, what: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    bar.set_style(
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_message(what.to_string());
+    bar
+}
+
+pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    let catalogue = Catalogue::builtin();
+    let task = Task::load(&args.task, &catalogue)?;
+    let objects = resolve_objects(&args.objects, &task, &catalogue)?;
+    let (_reg, sequence) = args.plugins.load_for_task(&task)?;
+    let sequence: Vec<&_> = sequence.iter().collect();
+    create_dir(&args.out)?;
+
+    let episodes = plan(&task, &objects, args.episodes_per_goal, args.seed);
+    let bar = progress_bar(episodes.len() as u64, "eval");
+    let outcomes = match args.policy {
+        Policy::Expert => run_experts(&sequence, &task, &episodes, || bar.inc(1)),
+    };
+    bar.finish_and_clear();
+
+    let names = segment_names(&sequence);
+    let report = Report::new("expert", &task.name, args.seed, &outcomes, &names);
+    print!("{}", report.table(&names));
+    println!(
+        "task completion {:.1}% over {} episodes",
+        report.task_completion * 100.0,
+        report.episodes
+    );
+    let json = serde_json::to_string_pretty(&report)?;
+    write_atomic(&args.out.join("report.json"), json.as_bytes())?;
+    write_atomic(
+        &args.out.join("report.md"),
+        report.markdown(&names).as_bytes(),
+    )?;
+    println!("wrote {}", args.out.join("report.json").display());
+    Ok(ExitCode::SUCCESS)
+}

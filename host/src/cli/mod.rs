@@ -1,0 +1,44 @@
+//! The command line: one file per command, each turning raw arguments into a run.
+
+mod bench;
+mod collect;
+mod eval;
+mod plugin_args;
+mod skills;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+pub use self::plugin_args::PluginArgs;
+
+/// MuST: chains of skill plugins over one shared backbone, in a rapier3d cell.
+#[derive(Debug, Parser)]
+#[command(name = "must", version, about, long_about = None, propagate_version = true)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// List the discovered skill plugins.
+    Skills(skills::Args),
+    /// Record expert demonstrations of a task into a dataset.
+    Collect(collect::Args),
+    /// Run closed-loop episodes and report per-skill and task completion.
+    Eval(eval::Args),
+    /// Measure the cell: control steps per second and camera render time.
+    Bench(bench::Args),
+}
+
+/// Parse the arguments and run the command. Usage errors come back as `Err` (exit 2).
+pub fn run() -> anyhow::Result<ExitCode> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Skills(a) => skills::run(a),
+        Command::Collect(a) => collect::run(a),
+        Command::Eval(a) => eval::run(a),
+        Command::Bench(a) => bench::run(a),
+    }
+}

@@ -1,0 +1,9 @@
+//! Episodes in the cell: running the experts through a task, and what gets recorded.
+
+mod record;
+mod runner;
+
+pub use self::record::{
+    ACTION_DIM, Outcome, PROPRIO_DIM, Recording, SkillOutcome, StepRecord, action_vector, proprio,
+};
+pub use self::runner::{EpisodeSpec, run_expert};

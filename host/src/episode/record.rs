@@ -1,0 +1,89 @@
+//! What an episode leaves behind: the outcome, and optionally every step for a dataset.
+
+use skill_api::{Action, CellView, Corner};
+
+use crate::cell::Image;
+
+/// Proprio features: tool position (3), tool rotation vector (3), suction on, attached.
+pub const PROPRIO_DIM: usize = 8;
+/// Action features: target position (3), target rotation vector (3), suction command.
+pub const ACTION_DIM: usize = 7;
+
+pub fn proprio(view: &CellView) -> [f32; PROPRIO_DIM] {
+    let t = &view.tool;
+    let r = skill_api::geom::Quat(t.pose.rot).to_rotvec();
+    [
+        t.pose.pos[0],
+        t.pose.pos[1],
+        t.pose.pos[2],
+        r[0],
+        r[1],
+        r[2],
+        t.suction_on as u8 as f32,
+        t.attached as u8 as f32,
+    ]
+}
+
+pub fn action_vector(a: &Action) -> [f32; ACTION_DIM] {
+    let r = skill_api::geom::Quat(a.target.rot).normalized().to_rotvec();
+    [
+        a.target.pos[0],
+        a.target.pos[1],
+        a.target.pos[2],
+        r[0],
+        r[1],
+        r[2],
+        a.suction as f32,
+    ]
+}
+
+/// One control step as recorded for a dataset. `proprio` is what was observed before
+/// `action` was applied; `contact` is whether the tool touched the object during the step.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StepRecord {
+    pub proprio: [f32; PROPRIO_DIM],
+    pub action: [f32; ACTION_DIM],
+    /// Index into the task's sequence of the skill acting.
+    pub skill: u16,
+    pub segment: u16,
+    pub contact: bool,
+    /// Privileged object pose (position, quaternion), for debugging and state baselines.
+    pub object_pose: [f32; 7],
+}
+
+/// The full recording of one episode.
+#[derive(Clone, Debug, Default)]
+pub struct Recording {
+    pub steps: Vec<StepRecord>,
+    /// Camera images every `obs_stride` steps, taken before that step's action.
+    pub pick_images: Vec<Image>,
+    pub pack_images: Vec<Image>,
+    pub goal_image: Option<Image>,
+}
+
+/// How one skill of the sequence went.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SkillOutcome {
+    pub name: String,
+    pub completed: bool,
+    /// Steps the skill was active.
+    pub steps: u64,
+    /// Per segment: whether its test held while the skill was active.
+    pub segments: Vec<bool>,
+}
+
+/// How an episode went.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Outcome {
+    pub seed: u64,
+    pub object: String,
+    pub goal: Corner,
+    pub skills: Vec<SkillOutcome>,
+    /// Every skill completed and the object then stayed at the goal for the hold window.
+    pub completed: bool,
+    /// Steps until the object had stayed at the goal for the hold window.
+    pub execution_steps: Option<u64>,
+    pub total_steps: u64,
+    /// Why the episode failed, when it did.
+    pub failure: Option<String>,
+}

@@ -1,0 +1,189 @@
+//! Closed-loop episodes with the plugins' scripted experts, skills switched by their
+//! success tests (paper §V): a failed skill fails all later ones; the task is done when every
+//! skill is and the object then stays at the goal for the hold window.
+
+use skill_api::{Corner, ObjectSpec};
+
+use super::record::{Outcome, Recording, SkillOutcome, StepRecord, action_vector, proprio};
+use crate::cell::{self, Cell};
+use crate::plugins::{Plugin, PluginFault, SkillHandle};
+
+/// What fixes an episode.
+#[derive(Clone, Debug)]
+pub struct EpisodeSpec<'a> {
+    pub seed: u64,
+    pub object: &'a ObjectSpec,
+    pub goal: Corner,
+    /// Control steps the whole episode may take.
+    pub step_limit: u64,
+    /// Steps the final skill's success must hold.
+    pub hold_steps: u64,
+    /// Render the cameras every this many steps when recording.
+    pub obs_stride: u64,
+}
+
+fn record_step(
+    rec: &mut Recording,
+    cell: &Cell,
+    spec: &EpisodeSpec,
+    view: &skill_api::CellView,
+    step: StepRecord,
+) {
+    if view.step % spec.obs_stride == 0 {
+        let g = cell.geometry();
+        rec.pick_images.push(cell::render(cell, &g.pick_tote));
+        rec.pack_images.push(cell::render(cell, &g.pack_tote));
+    }
+    rec.steps.push(step);
+}
+
+/// Run one expert episode over `sequence` (plugins in task order).
+pub fn run_expert(
+    sequence: &[&Plugin],
+    spec: &EpisodeSpec,
+    mut rec: Option<&mut Recording>,
+) -> Outcome {
+    let mut outcome = Outcome {
+        seed: spec.seed,
+        object: spec.object.name.to_string(),
+        goal: spec.goal,
+        skills: sequence
+            .iter()
+            .map(|p| SkillOutcome {
+                name: p.name().to_string(),
+                completed: false,
+                steps: 0,
+                segments: vec![false; p.descriptor.segments.len()],
+            })
+            .collect(),
+        completed: false,
+        execution_steps: None,
+        total_steps: 0,
+        failure: None,
+    };
+    match drive(sequence, spec, &mut outcome, rec.as_deref_mut()) {
+        Ok(()) => {}
+        Err(reason) => outcome.failure = Some(reason),
+    }
+    outcome
+}
+
+fn drive(
+    sequence: &[&Plugin],
+    spec: &EpisodeSpec,
+    out: &mut Outcome,
+    mut rec: Option<&mut Recording>,
+) -> Result<(), String> {
+    let fault = |f: PluginFault| f.to_string();
+    let mut skills: Vec<SkillHandle> = sequence
+        .iter()
+        .map(|p| p.instantiate())
+        .collect::<Result<_, _>>()
+        .map_err(fault)?;
+    let geometry = cell::geometry();
+    let scene = skills[0]
+        .sample_scene(spec.seed, spec.object, &geometry, spec.goal)
+        .map_err(fault)?;
+    let mut cell = Cell::new(spec.object, &scene);
+    if let Some(r) = rec.as_deref_mut() {
+        r.goal_image = Some(cell::goal_image(&cell, spec.goal));
+    }
+    let last = skills.len() - 1;
+    for k in 0..skills.len() {
+        let limit = sequence[k].descriptor.step_limit as u64;
+        let skill = &mut skills[k];
+        skill.reset(&cell.view()).map_err(fault)?;
+        let mut taken = 0u64;
+        loop {
+            let view = cell.view();
+            for (j, done) in out.skills[k].segments.iter_mut().enumerate() {
+                *done |= skill.segment_success(&view, j as u32).map_err(fault)?;
+            }
+            if skill.success(&view).map_err(fault)? {
+                out.skills[k].completed = true;
+                out.skills[k].segments.iter_mut().for_each(|d| *d = true);
+                break;
+            }
+            if taken >= limit {
+                return Err(format!(
+                    "skill `{}` did not succeed within its {limit} steps",
+                    out.skills[k].name
+                ));
+            }
+            if cell.steps() >= spec.step_limit {
+                return Err(format!(
+                    "the episode ran out of its {} steps in `{}`",
+                    spec.step_limit, out.skills[k].name
+                ));
+            }
+            let step = skill.act(&view).map_err(fault)?;
+            cell.step(&step.action);
+            taken += 1;
+            out.skills[k].steps = taken;
+            out.total_steps = cell.steps();
+            if let Some(r) = rec.as_deref_mut() {
+                let pose = view.object.pose;
+                let record = StepRecord {
+                    proprio: proprio(&view),
+                    action: action_vector(&step.action),
+                    skill: k as u16,
+                    segment: step.segment as u16,
+                    contact: cell.in_contact(),
+                    object_pose: [
+                        pose.pos[0],
+                        pose.pos[1],
+                        pose.pos[2],
+                        pose.rot[0],
+                        pose.rot[1],
+                        pose.rot[2],
+                        pose.rot[3],
+                    ],
+                };
+                record_step(r, &cell, spec, &view, record);
+            }
+            if let Some(f) = cell.fault() {
+                return Err(format!("{} during `{}`", f, out.skills[k].name));
+            }
+        }
+        if k == last {
+            hold(&mut cell, &mut skills[k], spec, out)?;
+        }
+    }
+    Ok(())
+}
+
+/// After the last skill: keep its expert acting (it backs away) and count how long the
+/// success test holds without a break.
+fn hold(
+    cell: &mut Cell,
+    skill: &mut SkillHandle,
+    spec: &EpisodeSpec,
+    out: &mut Outcome,
+) -> Result<(), String> {
+    let mut held = 0u64;
+    loop {
+        let view = cell.view();
+        if skill.success(&view).map_err(|f| f.to_string())? {
+            held += 1;
+            if held >= spec.hold_steps {
+                out.completed = true;
+                out.execution_steps = Some(cell.steps());
+                return Ok(());
+            }
+        } else {
+            held = 0;
+        }
+        if cell.steps() >= spec.step_limit {
+            return Err(format!(
+                "the object did not stay at the goal for {} steps",
+                spec.hold_steps
+            ));
+        }
+        let step = skill.act(&view).map_err(|f| f.to_string())?;
+        cell.step(&step.action);
+        out.total_steps = cell.steps();
+        if let Some(f) = cell.fault() {
+            return Err(f.to_string());
+        }
+    }
+}

@@ -1,0 +1,83 @@
+//! Closed-loop evaluation over goals × objects × episodes, and its reports.
+
+mod report;
+
+pub use self::report::{EpisodeEntry, Report, SegmentNames, Summary, summarize};
+
+use skill_api::Corner;
+
+use crate::cell::ObjectKind;
+use crate::episode::{EpisodeSpec, Outcome, run_expert};
+use crate::plugins::Plugin;
+use crate::task::Task;
+
+/// One planned episode.
+#[derive(Clone, Debug)]
+pub struct PlannedEpisode {
+    pub seed: u64,
+    pub object: ObjectKind,
+    pub goal: Corner,
+}
+
+/// A seed for episode `index` of `(object, goal)` derived from the run's seed, so that
+/// adding objects or goals does not change the other episodes.
+pub fn episode_seed(seed: u64, object: &str, goal: Corner, index: u64) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in object.bytes().chain(goal.name().bytes()) {
+        h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);
+    }
+    let mut z = seed ^ h ^ index.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Every episode of an evaluation: per object, per goal, `per_goal` episodes.
+pub fn plan(task: &Task, objects: &[ObjectKind], per_goal: u64, seed: u64) -> Vec<PlannedEpisode> {
+    let mut out = Vec::new();
+    for object in objects {
+        for &goal in &task.goals {
+            for i in 0..per_goal {
+                out.push(PlannedEpisode {
+                    seed: episode_seed(seed, object.name(), goal, i),
+                    object: object.clone(),
+                    goal,
+                });
+            }
+        }
+    }
+    out
+}
+
+/// Segment names of the sequence's skills, for reports.
+pub fn segment_names(sequence: &[&Plugin]) -> SegmentNames {
+    sequence
+        .iter()
+        .map(|p| (p.name().to_string(), p.segments()))
+        .collect()
+}
+
+/// Run the experts on every planned episode, on all cores.
+pub fn run_experts(
+    sequence: &[&Plugin],
+    task: &Task,
+    episodes: &[PlannedEpisode],
+    progress: impl Fn() + Sync,
+) -> Vec<Outcome> {
+    crate::parallel::map(
+        episodes,
+        crate::parallel::cores(),
+        |e| {
+            let spec = EpisodeSpec {
+                seed: e.seed,
+                object: &e.object.spec,
+                goal: e.goal,
+                step_limit: task.step_limit,
+                hold_steps: task.hold_steps,
+                obs_stride: 1,
+            };
+            run_expert(sequence, &spec, None)
+        },
+        progress,
+    )
+}

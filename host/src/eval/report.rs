@@ -1,0 +1,234 @@
+//! Evaluation reports: the paper's table in the terminal, `report.json` and `report.md`.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+
+use serde::Serialize;
+
+use crate::episode::Outcome;
+
+/// Rates over a group of episodes.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct Summary {
+    pub episodes: usize,
+    pub task_completion: f64,
+    /// Skill name → completion rate.
+    pub skills: BTreeMap<String, f64>,
+    /// "skill/segment" → completion rate, for skills with more than one segment.
+    pub segments: BTreeMap<String, f64>,
+    /// Mean execution steps over the completed episodes (None when none completed).
+    pub mean_execution_steps: Option<f64>,
+}
+
+/// One episode in the report.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct EpisodeEntry {
+    pub seed: u64,
+    pub object: String,
+    pub goal: String,
+    pub completed: bool,
+    pub execution_steps: Option<u64>,
+    pub total_steps: u64,
+    pub skills_completed: Vec<String>,
+    pub failure: Option<String>,
+}
+
+/// The whole report.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct Report {
+    pub policy: String,
+    pub task: String,
+    pub seed: u64,
+    pub episodes: usize,
+    pub task_completion: f64,
+    pub skills: BTreeMap<String, f64>,
+    pub segments: BTreeMap<String, f64>,
+    pub mean_execution_steps: Option<f64>,
+    pub per_goal: BTreeMap<String, Summary>,
+    pub per_object: BTreeMap<String, Summary>,
+    pub episode_results: Vec<EpisodeEntry>,
+}
+
+/// Multi-segment skills' segment names, "skill/segment", in order.
+pub type SegmentNames = Vec<(String, Vec<String>)>;
+
+pub fn summarize(outcomes: &[&Outcome], segment_names: &SegmentNames) -> Summary {
+    let n = outcomes.len().max(1) as f64;
+    let rate = |f: &dyn Fn(&Outcome) -> bool| outcomes.iter().filter(|o| f(o)).count() as f64 / n;
+    let mut skills = BTreeMap::new();
+    let mut segments = BTreeMap::new();
+    for (k, (name, segs)) in segment_names.iter().enumerate() {
+        skills.insert(name.clone(), rate(&|o| o.skills[k].completed));
+        if segs.len() > 1 {
+            for (j, s) in segs.iter().enumerate() {
+                segments.insert(format!("{name}/{s}"), rate(&|o| o.skills[k].segments[j]));
+            }
+        }
+    }
+    let done: Vec<f64> = outcomes
+        .iter()
+        .filter_map(|o| o.execution_steps)
+        .map(|s| s as f64)
+        .collect();
+    Summary {
+        episodes: outcomes.len(),
+        task_completion: rate(&|o| o.completed),
+        skills,
+        segments,
+        mean_execution_steps: (!done.is_empty())
+            .then(|| done.iter().sum::<f64>() / done.len() as f64),
+    }
+}
+
+impl Report {
+    pub fn new(
+        policy: &str,
+        task: &str,
+        seed: u64,
+        outcomes: &[Outcome],
+        names: &SegmentNames,
+    ) -> Report {
+        let all: Vec<&Outcome> = outcomes.iter().collect();
+        let total = summarize(&all, names);
+        let group = |key: &dyn Fn(&Outcome) -> String| {
+            let mut groups: BTreeMap<String, Vec<&Outcome>> = BTreeMap::new();
+            for o in outcomes {
+                groups.entry(key(o)).or_default().push(o);
+            }
+            groups
+                .into_iter()
+                .map(|(k, v)| (k, summarize(&v, names)))
+                .collect::<BTreeMap<_, _>>()
+        };
+        Report {
+            policy: policy.to_string(),
+            task: task.to_string(),
+            seed,
+            episodes: outcomes.len(),
+            task_completion: total.task_completion,
+            skills: total.skills,
+            segments: total.segments,
+            mean_execution_steps: total.mean_execution_steps,
+            per_goal: group(&|o| o.goal.name().to_string()),
+            per_object: group(&|o| o.object.clone()),
+            episode_results: outcomes
+                .iter()
+                .map(|o| EpisodeEntry {
+                    seed: o.seed,
+                    object: o.object.clone(),
+                    goal: o.goal.name().to_string(),
+                    completed: o.completed,
+                    execution_steps: o.execution_steps,
+                    total_steps: o.total_steps,
+                    skills_completed: o
+                        .skills
+                        .iter()
+                        .filter(|s| s.completed)
+                        .map(|s| s.name.clone())
+                        .collect(),
+                    failure: o.failure.clone(),
+                })
+                .collect(),
+        }
+    }
+
+    /// The paper-style table: one row per group, completion per skill (and segment), then
+    /// task completion and execution time.
+    pub fn table(&self, names: &SegmentNames) -> String {
+        let mut cols: Vec<(String, Box<dyn Fn(&Summary) -> f64>)> = Vec::new();
+        for (name, segs) in names {
+            if segs.len() > 1 {
+                for s in segs {
+                    let key = format!("{name}/{s}");
+                    let k2 = key.clone();
+                    cols.push((key, Box::new(move |m: &Summary| m.segments[&k2])));
+                }
+            } else {
+                let n2 = name.clone();
+                cols.push((name.clone(), Box::new(move |m: &Summary| m.skills[&n2])));
+            }
+        }
+        let mut out = String::new();
+        let width = cols.iter().map(|c| c.0.len()).max().unwrap_or(8).max(8);
+        let _ = write!(out, "{:<14}", "");
+        for (c, _) in &cols {
+            let _ = write!(out, " {c:>width$}");
+        }
+        let _ = writeln!(out, " {:>width$} {:>10}", "task", "exec steps");
+        let row = |label: &str, m: &Summary, out: &mut String| {
+            let _ = write!(out, "{label:<14}");
+            for (_, f) in &cols {
+                let _ = write!(
+                    out,
+                    " {:>width$}",
+                    format!("{}/{}", (f(m) * m.episodes as f64).round(), m.episodes)
+                );
+            }
+            let exec = m
+                .mean_execution_steps
+                .map(|s| format!("{s:.0}"))
+                .unwrap_or_else(|| "-".into());
+            let _ = writeln!(
+                out,
+                " {:>width$} {:>10}",
+                format!(
+                    "{}/{}",
+                    (m.task_completion * m.episodes as f64).round(),
+                    m.episodes
+                ),
+                exec
+            );
+        };
+        for (goal, m) in &self.per_goal {
+            row(goal, m, &mut out);
+        }
+        if self.per_object.len() > 1 {
+            let _ = writeln!(out);
+            for (obj, m) in &self.per_object {
+                row(obj, m, &mut out);
+            }
+        }
+        let total = Summary {
+            episodes: self.episodes,
+            task_completion: self.task_completion,
+            skills: self.skills.clone(),
+            segments: self.segments.clone(),
+            mean_execution_steps: self.mean_execution_steps,
+        };
+        row("all", &total, &mut out);
+        out
+    }
+
+    /// The report for people: the table and the failures.
+    pub fn markdown(&self, names: &SegmentNames) -> String {
+        let mut md = format!(
+            "# Evaluation: {} on {}\n\npolicy `{}`, {} episodes, seed {}; task completion {:.1}%\n\n```\n{}```\n",
+            self.policy,
+            self.task,
+            self.policy,
+            self.episodes,
+            self.seed,
+            self.task_completion * 100.0,
+            self.table(names)
+        );
+        let failures: Vec<&EpisodeEntry> = self
+            .episode_results
+            .iter()
+            .filter(|e| !e.completed)
+            .collect();
+        if !failures.is_empty() {
+            md.push_str("\n## Failed episodes\n\n");
+            for e in failures {
+                let _ = writeln!(
+                    md,
+                    "- seed {} ({}, {}): {}",
+                    e.seed,
+                    e.object,
+                    e.goal,
+                    e.failure.as_deref().unwrap_or("did not finish")
+                );
+            }
+        }
+        md
+    }
+}

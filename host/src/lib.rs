@@ -1,0 +1,10 @@
+//! The `must` host: plugin registry, the rapier cell, datasets, evaluation and reports.
+
+pub mod cell;
+pub mod cli;
+pub mod episode;
+pub mod eval;
+pub mod fsutil;
+pub mod parallel;
+pub mod plugins;
+pub mod task;

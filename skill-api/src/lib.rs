@@ -1,0 +1,271 @@
+//! The ABI-stable contract between the `must` host and its skill plugins.
+//!
+//! A skill is a shared library (`cdylib`) that exports one root module, [`SkillMod`].
+//! The host loads it at run time, checks its API version and layout, and then talks to the
+//! skill only through [`SkillBox`], a trait object of [`Skill`]. Everything that crosses the
+//! boundary is plain `#[repr(C)]` data from [`view`] or an `abi_stable` type.
+//!
+//! A skill author does not touch `abi_stable` directly:
+//!
+//! 1. implement [`SkillLogic`] (ordinary Rust: a descriptor, a scene sampler, a scripted
+//!    expert and a success test) for your type;
+//! 2. call [`export_skill!`] with a constructor.
+//!
+//! The macro exports the root module, the API version symbol, and wraps every call in
+//! `catch_unwind`, so a panic in your skill comes back to the host as a [`SkillError`]
+//! instead of aborting it.
+//!
+//! ```ignore
+//! use skill_api::prelude::*;
+//!
+//! #[derive(Default)]
+//! struct Wave;
+//!
+//! impl SkillLogic for Wave { /* … */ }
+//!
+//! skill_api::export_skill!(Wave::default);
+//! ```
+
+// `#[sabi_trait]` expands to impls outside its item; that is abi_stable's design.
+#![allow(non_local_definitions)]
+
+pub mod geom;
+mod guard;
+pub mod rng;
+pub mod view;
+
+use abi_stable::{
+    StableAbi, declare_root_module_statics,
+    library::RootModule,
+    package_version_strings, sabi_trait,
+    sabi_types::VersionStrings,
+    std_types::{RBox, RResult, RString, RVec},
+};
+
+pub use crate::guard::{Guarded, guard_call};
+pub use crate::view::{
+    Action, CellGeometry, CellView, Corner, ExpertStep, ObjectShape, ObjectSpec, ObjectView, Pose,
+    SceneSpec, ToolLimits, ToolView, ToteView,
+};
+
+/// Everything a skill crate needs, in one import.
+pub mod prelude {
+    pub use crate::geom::{self, Quat, Vec3};
+    pub use crate::rng::SplitMix;
+    pub use crate::view::*;
+    pub use crate::{Descriptor, HeadSpec, RegressionFloor, SkillLogic};
+}
+
+/// Version of this contract. The host accepts a plugin whose `major` equals its own;
+/// a plugin with a greater `minor` is fine (new prefix fields are only ever appended).
+pub const API_VERSION: ApiVersion = ApiVersion { major: 1, minor: 0 };
+
+/// Name of the plain symbol every plugin exports with its [`ApiVersion`], read by the host
+/// before it checks the root module's layout, so that a mismatch can name both versions.
+pub const API_VERSION_SYMBOL: &[u8] = b"MUST_SKILL_API_VERSION\0";
+
+/// A `major.minor` API version.
+#[repr(C)]
+#[derive(StableAbi, Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ApiVersion {
+    pub major: u32,
+    pub minor: u32,
+}
+
+impl std::fmt::Display for ApiVersion {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}.{}", self.major, self.minor)
+    }
+}
+
+impl ApiVersion {
+    /// Whether a host of version `self` can load a plugin built against `plugin`.
+    pub fn accepts(self, plugin: ApiVersion) -> bool {
+        self.major == plugin.major
+    }
+}
+
+/// The error that crosses the plugin boundary.
+#[repr(u8)]
+#[derive(StableAbi, Clone, Debug, PartialEq)]
+pub enum SkillError {
+    /// The skill panicked; the message and location of the panic.
+    Panicked(RString),
+    /// The skill refused its input (for example an object it cannot handle).
+    Invalid(RString),
+}
+
+impl std::fmt::Display for SkillError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            SkillError::Panicked(m) => write!(f, "panicked: {m}"),
+            SkillError::Invalid(m) => write!(f, "{m}"),
+        }
+    }
+}
+
+impl std::error::Error for SkillError {}
+
+/// Shape of a skill's action head: a chunk of `chunk_len` actions of `action_dim` numbers.
+#[repr(C)]
+#[derive(StableAbi, Clone, Copy, Debug, PartialEq)]
+pub struct HeadSpec {
+    pub chunk_len: u32,
+    pub action_dim: u32,
+}
+
+/// The per-skill regression floor: over `episodes` seeded episodes of the skill's own
+/// scenes, at least `min_success` (0–1) must succeed.
+#[repr(C)]
+#[derive(StableAbi, Clone, Copy, Debug, PartialEq)]
+pub struct RegressionFloor {
+    pub episodes: u32,
+    pub min_success: f32,
+}
+
+/// What a skill says about itself, as it crosses the boundary.
+#[repr(C)]
+#[derive(StableAbi, Clone, Debug, PartialEq)]
+pub struct SkillDescriptor {
+    pub name: RString,
+    pub version: RString,
+    pub summary: RString,
+    /// Segment names in execution order; a one-segment skill has one entry.
+    pub segments: RVec<RString>,
+    /// ProGSS termination threshold θ on this skill's progress.
+    pub threshold: f32,
+    pub head: HeadSpec,
+    pub regression: RegressionFloor,
+    /// Control steps this skill may take in one episode before it counts as failed.
+    pub step_limit: u32,
+}
+
+/// The plain-Rust form of [`SkillDescriptor`] that a skill author fills in.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Descriptor {
+    pub name: &'static str,
+    pub version: &'static str,
+    pub summary: &'static str,
+    pub segments: &'static [&'static str],
+    pub threshold: f32,
+    pub head: HeadSpec,
+    pub regression: RegressionFloor,
+    pub step_limit: u32,
+}
+
+impl From<Descriptor> for SkillDescriptor {
+    fn from(d: Descriptor) -> Self {
+        SkillDescriptor {
+            name: d.name.into(),
+            version: d.version.into(),
+            summary: d.summary.into(),
+            segments: d.segments.iter().map(|s| RString::from(*s)).collect(),
+            threshold: d.threshold,
+            head: d.head,
+            regression: d.regression,
+            step_limit: d.step_limit,
+        }
+    }
+}
+
+/// What a skill author implements: ordinary Rust, no `abi_stable` in sight.
+///
+/// The host calls [`reset`](SkillLogic::reset) when the skill becomes active in an episode,
+/// then [`act`](SkillLogic::act) once per control step until [`success`](SkillLogic::success)
+/// holds or the skill's step limit runs out.
+pub trait SkillLogic: Send + 'static {
+    fn descriptor(&self) -> Descriptor;
+    /// A seeded initial state for an episode of this skill alone.
+    fn sample_scene(
+        &self,
+        seed: u64,
+        object: &ObjectSpec,
+        cell: &CellGeometry,
+        goal: Corner,
+    ) -> Result<SceneSpec, String>;
+    /// Forget any state from a previous activation.
+    fn reset(&mut self, view: &CellView);
+    /// The scripted expert: the next action, and which segment it is in.
+    fn act(&mut self, view: &CellView) -> ExpertStep;
+    /// Whether the skill is done.
+    fn success(&self, view: &CellView) -> bool;
+    /// Whether segment `segment` (index into `descriptor().segments`) is done. For a
+    /// one-segment skill this is [`success`](SkillLogic::success).
+    fn segment_success(&self, view: &CellView, segment: u32) -> bool {
+        let _ = segment;
+        self.success(view)
+    }
+}
+
+/// The skill trait object that crosses the boundary. Implemented for you by [`Guarded`].
+#[sabi_trait]
+pub trait Skill: Send {
+    fn descriptor(&self) -> RResult<SkillDescriptor, SkillError>;
+    fn sample_scene(
+        &self,
+        seed: u64,
+        object: &ObjectSpec,
+        cell: &CellGeometry,
+        goal: Corner,
+    ) -> RResult<SceneSpec, SkillError>;
+    fn reset(&mut self, view: &CellView) -> RResult<(), SkillError>;
+    fn act(&mut self, view: &CellView) -> RResult<ExpertStep, SkillError>;
+    fn success(&self, view: &CellView) -> RResult<bool, SkillError>;
+    #[sabi(last_prefix_field)]
+    fn segment_success(&self, view: &CellView, segment: u32) -> RResult<bool, SkillError>;
+    // New methods go below `last_prefix_field` only.
+}
+
+/// An owned, boxed [`Skill`] trait object.
+pub type SkillBox = Skill_TO<'static, RBox<()>>;
+
+/// The root module every skill plugin exports.
+#[repr(C)]
+#[derive(StableAbi)]
+#[sabi(kind(Prefix(prefix_ref = SkillModRef)))]
+#[sabi(missing_field(panic))]
+pub struct SkillMod {
+    /// The API version this plugin was built against.
+    pub api_version: ApiVersion,
+    /// Make a fresh instance of the skill.
+    #[sabi(last_prefix_field)]
+    pub new: extern "C" fn() -> RResult<SkillBox, SkillError>,
+    // New fields go below `last_prefix_field` only.
+}
+
+impl RootModule for SkillModRef {
+    declare_root_module_statics! {SkillModRef}
+    const BASE_NAME: &'static str = "must_skill";
+    const NAME: &'static str = "must_skill";
+    const VERSION_STRINGS: VersionStrings = package_version_strings!();
+}
+
+/// Export a [`SkillLogic`] implementation as a plugin.
+///
+/// `$ctor` is any expression callable with no arguments that returns the skill, e.g.
+/// `MySkill::default`. Generates the root module, the API version symbol and the
+/// panic-catching constructor.
+#[macro_export]
+macro_rules! export_skill {
+    ($ctor:expr) => {
+        /// The API version this plugin was built against, read by the host before loading.
+        #[unsafe(no_mangle)]
+        pub static MUST_SKILL_API_VERSION: $crate::ApiVersion = $crate::API_VERSION;
+
+        #[::abi_stable::export_root_module]
+        pub fn get_skill_module() -> $crate::SkillModRef {
+            use ::abi_stable::prefix_type::PrefixTypeTrait;
+            $crate::SkillMod {
+                api_version: $crate::API_VERSION,
+                new: __must_new_skill,
+            }
+            .leak_into_prefix()
+        }
+
+        #[::abi_stable::sabi_extern_fn]
+        fn __must_new_skill()
+        -> ::abi_stable::std_types::RResult<$crate::SkillBox, $crate::SkillError> {
+            $crate::guard_call(|| $crate::Guarded::boxed($ctor()))
+        }
+    };
+}

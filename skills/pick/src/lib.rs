@@ -1,0 +1,129 @@
+//! Pick: grasp a flat-lying object in the picking tote by suction and lift it clear.
+//!
+//! The expert hovers over the object's top, descends with suction on until the cup holds
+//! it, and lifts straight up above the tote walls.
+
+use skill_api::prelude::*;
+
+/// Height of the cup when carrying an object.
+const CARRY_HEIGHT: f32 = 0.34;
+/// The object counts as lifted when its lowest point clears the walls by this much.
+const CLEARANCE: f32 = 0.03;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Phase {
+    Hover,
+    Descend,
+    Lift,
+}
+
+/// The pick skill.
+pub struct Pick {
+    phase: Phase,
+    target: Pose,
+}
+
+impl Default for Pick {
+    fn default() -> Self {
+        Pick {
+            phase: Phase::Hover,
+            target: Pose::IDENTITY,
+        }
+    }
+}
+
+/// The cup rotation for grasping from above: facing down, turned with the long axis.
+fn grasp_rotation(obj: &ObjectView) -> Quat {
+    Quat::from_yaw(geom::long_axis_yaw(obj))
+}
+
+impl SkillLogic for Pick {
+    fn descriptor(&self) -> Descriptor {
+        Descriptor {
+            name: "pick",
+            version: env!("CARGO_PKG_VERSION"),
+            summary: "grasp a flat-lying object by suction and lift it out of reach of the walls",
+            segments: &["pick"],
+            threshold: 0.9,
+            head: HeadSpec {
+                chunk_len: 50,
+                action_dim: 7,
+            },
+            regression: RegressionFloor {
+                episodes: 8,
+                min_success: 0.95,
+            },
+            step_limit: 600,
+        }
+    }
+
+    fn sample_scene(
+        &self,
+        seed: u64,
+        object: &ObjectSpec,
+        cell: &CellGeometry,
+        goal: Corner,
+    ) -> Result<SceneSpec, String> {
+        let mut rng = SplitMix::new(seed ^ 0x91C4);
+        let tote = &cell.pick_tote;
+        let (rot, half_height) = geom::flat_rotation(object, rng.range(-3.1, 3.1));
+        let x = tote.center[0] + rng.range(-0.08, 0.08);
+        let y = tote.center[1] + rng.range(-0.06, 0.06);
+        Ok(SceneSpec {
+            object_pose: Pose {
+                pos: [x, y, tote.center[2] + half_height + 0.002],
+                rot: rot.0,
+            },
+            tool_pose: Pose::at([tote.center[0], tote.center[1], CARRY_HEIGHT]),
+            object_in_cup: false,
+            goal,
+        })
+    }
+
+    fn reset(&mut self, view: &CellView) {
+        let obj = &view.object;
+        self.phase = Phase::Hover;
+        self.target = Pose {
+            pos: geom::add(geom::top_point(obj), [0.0, 0.0, 0.06]),
+            rot: grasp_rotation(obj).0,
+        };
+    }
+
+    fn act(&mut self, view: &CellView) -> ExpertStep {
+        let tool = view.tool.pose;
+        let obj = &view.object;
+        match self.phase {
+            Phase::Hover if geom::reached(&tool, &self.target, 0.004, 0.03) => {
+                self.phase = Phase::Descend;
+                self.target.pos = geom::sub(geom::top_point(obj), [0.0, 0.0, 0.01]);
+            }
+            Phase::Hover => {
+                // Follow the object if it still moves.
+                self.target.pos = geom::add(geom::top_point(obj), [0.0, 0.0, 0.06]);
+            }
+            Phase::Descend if view.tool.attached => {
+                self.phase = Phase::Lift;
+                self.target = Pose {
+                    pos: [tool.pos[0], tool.pos[1], CARRY_HEIGHT],
+                    rot: tool.rot,
+                };
+            }
+            _ => {}
+        }
+        let suction = if self.phase == Phase::Hover { 0 } else { 1 };
+        ExpertStep {
+            action: Action {
+                target: self.target,
+                suction,
+            },
+            segment: 0,
+        }
+    }
+
+    fn success(&self, view: &CellView) -> bool {
+        let walls = view.geometry.pick_tote.center[2] + view.geometry.pick_tote.wall_height;
+        view.tool.attached && geom::lowest_z(&view.object) > walls + CLEARANCE
+    }
+}
+
+skill_api::export_skill!(Pick::default);

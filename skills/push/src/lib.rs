@@ -1,0 +1,249 @@
+//! Push: fit an object lying in the packing tote tightly into the goal corner.
+//!
+//! Two segments. *Orientation*: the cup presses on the object's top and holds it by suction,
+//! draws it where it can turn freely and turns it square to the walls. *Position*: slides it
+//! along the floor into the corner. Success: square within 5° and each side within 2 cm of
+//! its corner wall, released.
+
+use skill_api::prelude::*;
+
+const SAFE_HEIGHT: f32 = 0.34;
+/// Largest misalignment with the walls that counts as square (radians, 5°).
+const SQUARE_TOL: f32 = 0.087;
+/// Largest gap between a side and its corner wall (metres).
+const CORNER_GAP: f32 = 0.02;
+/// Gap the expert aims for.
+const AIM_GAP: f32 = 0.006;
+const FLAT_TILT: f32 = 0.14;
+const REST_SPEED: f32 = 0.05;
+
+pub const ORIENTATION: u32 = 0;
+pub const POSITION: u32 = 1;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Phase {
+    Hover,
+    Press,
+    Clear,
+    Turn,
+    Slide,
+    Release(u32),
+    Retreat,
+}
+
+/// The push skill.
+pub struct Push {
+    phase: Phase,
+    target: Pose,
+}
+
+impl Default for Push {
+    fn default() -> Self {
+        Push {
+            phase: Phase::Hover,
+            target: Pose::IDENTITY,
+        }
+    }
+}
+
+fn is_square(obj: &ObjectView) -> bool {
+    geom::yaw_to_square(geom::long_axis_yaw(obj)).abs() < SQUARE_TOL
+        && geom::rest(obj).tilt < FLAT_TILT
+}
+
+/// Gaps `(x, y)` between the object's sides and the goal corner's walls (negative when the
+/// object is on the wrong side of the corner's centre lines is not possible: then large).
+fn corner_gaps(view: &CellView) -> [f32; 2] {
+    let obj = &view.object;
+    let tote = &view.geometry.pack_tote;
+    let [cx, cy] = tote.corner(view.goal);
+    let [ex, ey] = geom::footprint(obj);
+    let (sx, sy) = view.goal.signs();
+    [
+        sx * (cx - obj.pose.pos[0]) - ex,
+        sy * (cy - obj.pose.pos[1]) - ey,
+    ]
+}
+
+/// Horizontal radius the object sweeps when turned about its centre.
+fn sweep_radius(obj: &ObjectView) -> f32 {
+    let [ex, ey] = geom::footprint(obj);
+    (ex * ex + ey * ey).sqrt()
+}
+
+impl Push {
+    fn segment(&self) -> u32 {
+        match self.phase {
+            Phase::Hover | Phase::Press | Phase::Clear | Phase::Turn => ORIENTATION,
+            _ => POSITION,
+        }
+    }
+
+    fn shift(tool: &Pose, by: [f32; 2]) -> Pose {
+        Pose {
+            pos: [tool.pos[0] + by[0], tool.pos[1] + by[1], tool.pos[2]],
+            rot: tool.rot,
+        }
+    }
+}
+
+impl SkillLogic for Push {
+    fn descriptor(&self) -> Descriptor {
+        Descriptor {
+            name: "push",
+            version: env!("CARGO_PKG_VERSION"),
+            summary: "turn an object square to the walls, then slide it into the goal corner",
+            segments: &["orientation", "position"],
+            threshold: 0.9,
+            head: HeadSpec {
+                chunk_len: 50,
+                action_dim: 7,
+            },
+            regression: RegressionFloor {
+                episodes: 8,
+                min_success: 0.95,
+            },
+            step_limit: 900,
+        }
+    }
+
+    fn sample_scene(
+        &self,
+        seed: u64,
+        object: &ObjectSpec,
+        cell: &CellGeometry,
+        goal: Corner,
+    ) -> Result<SceneSpec, String> {
+        let mut rng = SplitMix::new(seed ^ 0x9054);
+        let tote = &cell.pack_tote;
+        let square = (rng.index(2) as f32) * std::f32::consts::FRAC_PI_2;
+        let (rot, half_height) = geom::flat_rotation(object, square + rng.range(-0.6, 0.6));
+        let [qx, qy] = tote.quarter_center(goal);
+        let probe = ObjectView {
+            shape: object.shape,
+            half_extents: object.half_extents,
+            pose: Pose {
+                pos: [qx, qy, half_height],
+                rot: rot.0,
+            },
+            lin_vel: [0.0; 3],
+            ang_vel: [0.0; 3],
+        };
+        let [ex, ey] = geom::footprint(&probe);
+        let fit = |c: f32, q: f32, half: f32, e: f32, jitter: f32| {
+            let room = (half - e - 0.008).max(0.0);
+            (q + jitter).clamp(c - room, c + room)
+        };
+        let x = fit(
+            tote.center[0],
+            qx,
+            tote.inner_half[0],
+            ex,
+            rng.range(-0.03, 0.03),
+        );
+        let y = fit(
+            tote.center[1],
+            qy,
+            tote.inner_half[1],
+            ey,
+            rng.range(-0.02, 0.02),
+        );
+        Ok(SceneSpec {
+            object_pose: Pose {
+                pos: [x, y, tote.center[2] + half_height + 0.002],
+                rot: rot.0,
+            },
+            tool_pose: Pose::at([tote.center[0], tote.center[1], SAFE_HEIGHT]),
+            object_in_cup: false,
+            goal,
+        })
+    }
+
+    fn reset(&mut self, view: &CellView) {
+        let obj = &view.object;
+        self.phase = Phase::Hover;
+        self.target = Pose {
+            pos: geom::add(geom::top_point(obj), [0.0, 0.0, 0.05]),
+            rot: Quat::from_yaw(geom::long_axis_yaw(obj)).0,
+        };
+    }
+
+    fn act(&mut self, view: &CellView) -> ExpertStep {
+        let tool = view.tool.pose;
+        let obj = &view.object;
+        let tote = &view.geometry.pack_tote;
+        let reached = geom::reached(&tool, &self.target, 0.004, 0.02);
+        match self.phase {
+            Phase::Hover if reached => {
+                self.phase = Phase::Press;
+                self.target.pos = geom::sub(geom::top_point(obj), [0.0, 0.0, 0.01]);
+            }
+            Phase::Press if view.tool.attached => {
+                // Where the object can turn without touching a wall.
+                self.phase = Phase::Clear;
+                let r = sweep_radius(obj) + 0.012;
+                let room = |i: usize| (tote.inner_half[i] - r).max(0.0);
+                let c = tote.center;
+                let p = obj.pose.pos;
+                let free = [
+                    p[0].clamp(c[0] - room(0), c[0] + room(0)),
+                    p[1].clamp(c[1] - room(1), c[1] + room(1)),
+                ];
+                self.target = Push::shift(&tool, [free[0] - p[0], free[1] - p[1]]);
+                self.target.pos[2] = tool.pos[2];
+            }
+            Phase::Clear if reached => {
+                self.phase = Phase::Turn;
+                let turn = geom::yaw_to_square(geom::long_axis_yaw(obj));
+                self.target.rot = Quat::from_yaw(turn).mul(Quat(tool.rot)).normalized().0;
+            }
+            Phase::Turn if reached => {
+                self.phase = Phase::Slide;
+                let gaps = corner_gaps(view);
+                let (sx, sy) = view.goal.signs();
+                self.target = Push::shift(
+                    &self.target,
+                    [sx * (gaps[0] - AIM_GAP), sy * (gaps[1] - AIM_GAP)],
+                );
+            }
+            Phase::Slide if reached => self.phase = Phase::Release(0),
+            Phase::Release(n) if n >= 12 => {
+                self.phase = Phase::Retreat;
+                self.target.pos[2] = SAFE_HEIGHT;
+            }
+            Phase::Release(n) => self.phase = Phase::Release(n + 1),
+            _ => {}
+        }
+        let suction = match self.phase {
+            Phase::Hover => 0,
+            Phase::Release(_) | Phase::Retreat => -1,
+            _ => 1,
+        };
+        ExpertStep {
+            action: Action {
+                target: self.target,
+                suction,
+            },
+            segment: self.segment(),
+        }
+    }
+
+    fn success(&self, view: &CellView) -> bool {
+        let [gx, gy] = corner_gaps(view);
+        !view.tool.attached
+            && !view.tool.in_contact
+            && geom::speed(&view.object) < REST_SPEED
+            && is_square(&view.object)
+            && (-0.005..=CORNER_GAP).contains(&gx)
+            && (-0.005..=CORNER_GAP).contains(&gy)
+    }
+
+    fn segment_success(&self, view: &CellView, segment: u32) -> bool {
+        match segment {
+            ORIENTATION => is_square(&view.object),
+            _ => self.success(view),
+        }
+    }
+}
+
+skill_api::export_skill!(Push::default);
