@@ -8,3 +8,4 @@ pub mod fsutil;
 pub mod parallel;
 pub mod plugins;
 pub mod task;
+pub mod dataset;

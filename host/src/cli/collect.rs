@@ -3,21 +3,64 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use super::eval::{progress_bar, resolve_objects};
+use super::PluginArgs;
+use crate::cell::Catalogue;
+use crate::dataset::collect;
+use crate::task::Task;
+
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Task file (TOML).
+    /// Task file (TOML), e.g. tasks/pick-n-pack.toml.
     #[arg(long, value_name = "FILE")]
     pub task: PathBuf,
-    /// Episodes to record.
+    /// Episodes to run; they cycle through the objects, then the goals. Only episodes the
+    /// experts complete are kept.
     #[arg(long)]
     pub episodes: u64,
+    /// Seed of the run; each episode's seed is derived from it.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Output dataset folder.
+    /// Comma-separated object names (default: the task's objects).
+    #[arg(long, value_delimiter = ',', value_name = "NAMES")]
+    pub objects: Vec<String>,
+    /// Record camera images every this many steps.
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..))]
+    pub obs_stride: u64,
+    /// Output dataset folder (must not exist yet).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
+    #[command(flatten)]
+    pub plugins: PluginArgs,
 }
 
-pub fn run(_args: Args) -> anyhow::Result<ExitCode> {
-    anyhow::bail!("collect: not built yet")
+pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    let catalogue = Catalogue::builtin();
+    let task = Task::load(&args.task, &catalogue)?;
+    let objects = resolve_objects(&args.objects, &task, &catalogue)?;
+    let (_reg, sequence) = args.plugins.load_for_task(&task)?;
+    let sequence: Vec<&_> = sequence.iter().collect();
+    if args.episodes == 0 {
+        anyhow::bail!("--episodes must be at least 1");
+    }
+    let bar = progress_bar(args.episodes, "collect");
+    let done = collect(&sequence, &task, &objects, args.episodes, args.seed, args.obs_stride, &args.out, || bar.inc(1))?;
+    bar.finish_and_clear();
+    println!(
+        "kept {} of {} episodes ({} steps) in {}",
+        done.kept,
+        args.episodes,
+        done.steps,
+        args.out.display()
+    );
+    for f in &done.failed {
+        println!(
+            "  dropped seed {} ({}, {}): {}",
+            f.seed,
+            f.object,
+            f.goal.name(),
+            f.failure.as_deref().unwrap_or("did not finish")
+        );
+    }
+    Ok(ExitCode::SUCCESS)
 }

@@ -1,0 +1,155 @@
+//! Recording expert demonstrations into a dataset, with progress labels.
+//!
+//! Labels need `M`, the longest execution of each skill over all demonstrations, so the
+//! episodes are recorded first, then labelled and written. The dataset is built in a
+//! temporary sibling folder and renamed into place at the end: an interrupted run leaves
+//! no half-written dataset behind.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use skill_api::Corner;
+
+use super::format::{encode_episode, instruction, EpisodeEntry, Manifest, SkillEntry, MANIFEST};
+use super::labels::{execution_lengths, progress, EpisodeTrace};
+use crate::cell::{ObjectKind, CELL_VERSION};
+use crate::episode::{run_expert, EpisodeSpec, Outcome, Recording};
+use crate::eval::episode_seed;
+use crate::fsutil::{create_dir, write_atomic};
+use crate::plugins::Plugin;
+use crate::task::Task;
+
+/// What a collection run did.
+#[derive(Debug)]
+pub struct Collected {
+    pub kept: usize,
+    pub failed: Vec<Outcome>,
+    pub steps: usize,
+}
+
+struct Slot {
+    seed: u64,
+    object: ObjectKind,
+    goal: Corner,
+}
+
+/// Episode `i` cycles through objects, then goals.
+fn slots(task: &Task, objects: &[ObjectKind], episodes: u64, seed: u64) -> Vec<Slot> {
+    (0..episodes)
+        .map(|i| {
+            let object = objects[i as usize % objects.len()].clone();
+            let goal = task.goals[(i as usize / objects.len()) % task.goals.len()];
+            Slot { seed: episode_seed(seed, object.name(), goal, i), object, goal }
+        })
+        .collect()
+}
+
+#[allow(clippy::too_many_arguments)]
+pub fn collect(
+    sequence: &[&Plugin],
+    task: &Task,
+    objects: &[ObjectKind],
+    episodes: u64,
+    seed: u64,
+    obs_stride: u64,
+    out: &Path,
+    progress_tick: impl Fn() + Sync,
+) -> anyhow::Result<Collected> {
+    if out.exists() {
+        anyhow::bail!("{} already exists; choose another --out or remove it", out.display());
+    }
+    let plan = slots(task, objects, episodes, seed);
+    let runs: Vec<(Outcome, Recording)> = crate::parallel::map(
+        &plan,
+        crate::parallel::cores(),
+        |slot| {
+            let spec = EpisodeSpec {
+                seed: slot.seed,
+                object: &slot.object.spec,
+                goal: slot.goal,
+                step_limit: task.step_limit,
+                hold_steps: task.hold_steps,
+                obs_stride,
+            };
+            let mut rec = Recording::default();
+            let outcome = run_expert(sequence, &spec, Some(&mut rec));
+            (outcome, rec)
+        },
+        progress_tick,
+    );
+    let (good, bad): (Vec<_>, Vec<_>) = runs.into_iter().partition(|(o, _)| o.completed);
+    if good.is_empty() {
+        anyhow::bail!("no expert episode succeeded, so there is nothing to write to {}", out.display());
+    }
+
+    // Dataset skills are the task's sequence, in order.
+    let sequence_ids: Vec<u16> = (0..sequence.len() as u16).collect();
+    let traces: Vec<(Vec<u16>, Vec<u16>, Vec<bool>)> = good
+        .iter()
+        .map(|(_, r)| {
+            (
+                r.steps.iter().map(|s| s.skill).collect(),
+                r.steps.iter().map(|s| s.segment).collect(),
+                r.steps.iter().map(|s| s.contact).collect(),
+            )
+        })
+        .collect();
+    fn trace<'a>(t: &'a (Vec<u16>, Vec<u16>, Vec<bool>), sequence: &'a [u16]) -> EpisodeTrace<'a> {
+        EpisodeTrace { skill: &t.0, segment: &t.1, contact: &t.2, sequence }
+    }
+    let mut max_execution = vec![0usize; sequence.len()];
+    for t in &traces {
+        for (s, len) in execution_lengths(&trace(t, &sequence_ids)) {
+            max_execution[s as usize] = max_execution[s as usize].max(len);
+        }
+    }
+    let segments: Vec<usize> = sequence.iter().map(|p| p.descriptor.segments.len()).collect();
+    let skills = sequence
+        .iter()
+        .zip(&max_execution)
+        .map(|(p, &m)| SkillEntry {
+            name: p.name().to_string(),
+            version: p.version().to_string(),
+            segments: p.segments(),
+            max_execution: m,
+        })
+        .collect();
+    let mut manifest = Manifest::new(&task.name, seed, skills, sequence_ids.clone(), obs_stride);
+
+    let partial = out.with_file_name(format!(
+        ".{}.partial-{}",
+        out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        std::process::id()
+    ));
+    let _ = std::fs::remove_dir_all(&partial);
+    create_dir(&partial.join("episodes"))?;
+    let mut steps = 0;
+    for (i, ((outcome, rec), t)) in good.iter().zip(&traces).enumerate() {
+        let labels = progress(&trace(t, &sequence_ids), sequence.len(), &segments, &max_execution);
+        let file = format!("episodes/{i:06}.safetensors");
+        let meta = HashMap::from([
+            ("cell_version".to_string(), CELL_VERSION.to_string()),
+            ("task".to_string(), task.name.clone()),
+            ("object".to_string(), outcome.object.clone()),
+            ("goal".to_string(), outcome.goal.name().to_string()),
+            ("seed".to_string(), outcome.seed.to_string()),
+            ("instruction".to_string(), instruction(outcome.goal)),
+        ]);
+        write_atomic(&partial.join(&file), &encode_episode(rec, &labels, meta)?)?;
+        steps += rec.steps.len();
+        manifest.episodes.push(EpisodeEntry {
+            file,
+            seed: outcome.seed,
+            object: outcome.object.clone(),
+            goal: outcome.goal.name().to_string(),
+            steps: rec.steps.len(),
+            instruction: instruction(outcome.goal),
+        });
+    }
+    write_atomic(&partial.join(MANIFEST), serde_json::to_string_pretty(&manifest)?.as_bytes())?;
+    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        create_dir(parent)?;
+    }
+    std::fs::rename(&partial, out).map_err(|e| anyhow::anyhow!("moving the dataset into {}: {e}", out.display()))?;
+    Ok(Collected { kept: good.len(), failed: bad.into_iter().map(|(o, _)| o).collect(), steps })
+}

@@ -1,0 +1,270 @@
+//! The dataset on disk: a folder with `dataset.json` and one safetensors file per episode.
+//!
+//! ```text
+//! DIR/dataset.json             manifest: format, cell version, skills, episodes, shapes
+//! DIR/episodes/000000.safetensors
+//!     proprio      f32 [T, 8]    tool position, rotation vector, suction on, attached
+//!     actions      f32 [T, 7]    target position, target rotation vector, suction (-1/0/1)
+//!     skill        i32 [T]       index into the manifest's skills
+//!     segment      i32 [T]
+//!     contact      u8  [T]
+//!     progress     f32 [T, N]    labels of paper §IV-B, one column per skill
+//!     object_pose  f32 [T, 7]    privileged: position, quaternion xyzw (debugging only)
+//!     pick_images  u8  [K, 2, 48, 60]   every obs_stride steps: height, class mask
+//!     pack_images  u8  [K, 2, 48, 60]
+//!     goal_image   u8  [2, 48, 60]
+//! ```
+//! Python reads an episode with `safetensors.numpy.load_file(path)`.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use safetensors::{Dtype, SafeTensors, tensor::TensorView};
+use serde::{Deserialize, Serialize};
+
+use crate::cell::{CELL_VERSION, CHANNELS, HEIGHT, Image, WIDTH};
+use crate::episode::{ACTION_DIM, PROPRIO_DIM, Recording};
+
+pub const FORMAT: &str = "must-dataset";
+pub const FORMAT_VERSION: u32 = 1;
+pub const MANIFEST: &str = "dataset.json";
+
+/// A skill that made the dataset.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SkillEntry {
+    pub name: String,
+    pub version: String,
+    pub segments: Vec<String>,
+    /// Longest execution among this skill's demonstrations (`M` of the labels).
+    pub max_execution: usize,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct EpisodeEntry {
+    pub file: String,
+    pub seed: u64,
+    pub object: String,
+    pub goal: String,
+    pub steps: usize,
+    pub instruction: String,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    pub format: String,
+    pub format_version: u32,
+    pub cell_version: String,
+    pub task: String,
+    pub seed: u64,
+    pub skills: Vec<SkillEntry>,
+    /// The task's sequence as indices into `skills`.
+    pub sequence: Vec<u16>,
+    pub obs_stride: u64,
+    pub image_shape: [usize; 3],
+    pub proprio_dim: usize,
+    pub action_dim: usize,
+    pub episodes: Vec<EpisodeEntry>,
+}
+
+impl Manifest {
+    pub fn new(task: &str, seed: u64, skills: Vec<SkillEntry>, sequence: Vec<u16>, obs_stride: u64) -> Manifest {
+        Manifest {
+            format: FORMAT.into(),
+            format_version: FORMAT_VERSION,
+            cell_version: CELL_VERSION.into(),
+            task: task.into(),
+            seed,
+            skills,
+            sequence,
+            obs_stride,
+            image_shape: [CHANNELS, HEIGHT, WIDTH],
+            proprio_dim: PROPRIO_DIM,
+            action_dim: ACTION_DIM,
+            episodes: Vec::new(),
+        }
+    }
+}
+
+fn bytes_f32(v: impl Iterator<Item = f32>) -> Vec<u8> {
+    v.flat_map(|x| x.to_le_bytes()).collect()
+}
+
+fn bytes_i32(v: impl Iterator<Item = i32>) -> Vec<u8> {
+    v.flat_map(|x| x.to_le_bytes()).collect()
+}
+
+fn images(v: &[Image]) -> Vec<u8> {
+    v.iter().flat_map(|i| i.data.iter().copied()).collect()
+}
+
+/// The instruction for a goal corner, as a user would say it.
+pub fn instruction(goal: skill_api::Corner) -> String {
+    format!("pack the object into the {} corner", goal.name().replace('-', " "))
+}
+
+/// Serialise one episode (with its labels) to safetensors bytes.
+pub fn encode_episode(rec: &Recording, progress: &[Vec<f32>], meta: HashMap<String, String>) -> anyhow::Result<Vec<u8>> {
+    let t = rec.steps.len();
+    let n = progress.first().map_or(0, |r| r.len());
+    let goal = rec.goal_image.as_ref().ok_or_else(|| anyhow::anyhow!("episode has no goal image"))?;
+    let buffers: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = vec![
+        ("proprio", Dtype::F32, vec![t, PROPRIO_DIM], bytes_f32(rec.steps.iter().flat_map(|s| s.proprio))),
+        ("actions", Dtype::F32, vec![t, ACTION_DIM], bytes_f32(rec.steps.iter().flat_map(|s| s.action))),
+        ("skill", Dtype::I32, vec![t], bytes_i32(rec.steps.iter().map(|s| s.skill as i32))),
+        ("segment", Dtype::I32, vec![t], bytes_i32(rec.steps.iter().map(|s| s.segment as i32))),
+        ("contact", Dtype::U8, vec![t], rec.steps.iter().map(|s| s.contact as u8).collect()),
+        ("progress", Dtype::F32, vec![t, n], bytes_f32(progress.iter().flatten().copied())),
+        ("object_pose", Dtype::F32, vec![t, 7], bytes_f32(rec.steps.iter().flat_map(|s| s.object_pose))),
+        ("pick_images", Dtype::U8, vec![rec.pick_images.len(), CHANNELS, HEIGHT, WIDTH], images(&rec.pick_images)),
+        ("pack_images", Dtype::U8, vec![rec.pack_images.len(), CHANNELS, HEIGHT, WIDTH], images(&rec.pack_images)),
+        ("goal_image", Dtype::U8, vec![CHANNELS, HEIGHT, WIDTH], goal.data.clone()),
+    ];
+    let views = buffers
+        .iter()
+        .map(|(name, dtype, shape, data)| Ok((*name, TensorView::new(*dtype, shape.clone(), data)?)))
+        .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()?;
+    Ok(safetensors::serialize(views, Some(meta))?)
+}
+
+/// One episode read back.
+#[derive(Clone, Debug)]
+pub struct EpisodeData {
+    pub proprio: Vec<[f32; PROPRIO_DIM]>,
+    pub actions: Vec<[f32; ACTION_DIM]>,
+    pub skill: Vec<i32>,
+    pub segment: Vec<i32>,
+    pub contact: Vec<bool>,
+    /// `[T][N]`.
+    pub progress: Vec<Vec<f32>>,
+    pub pick_images: Vec<u8>,
+    pub pack_images: Vec<u8>,
+    pub goal_image: Vec<u8>,
+    pub metadata: HashMap<String, String>,
+}
+
+fn tensor<'a>(st: &'a SafeTensors, name: &str, dtype: Dtype, shape: &[usize], file: &Path) -> anyhow::Result<TensorView<'a>> {
+    let t = st.tensor(name).map_err(|_| anyhow::anyhow!("{}: missing tensor `{name}`", file.display()))?;
+    if t.dtype() != dtype || t.shape() != shape {
+        anyhow::bail!(
+            "{}: tensor `{name}` is {:?} {:?}, expected {:?} {:?}",
+            file.display(),
+            t.dtype(),
+            t.shape(),
+            dtype,
+            shape
+        );
+    }
+    Ok(t)
+}
+
+fn f32s(data: &[u8]) -> Vec<f32> {
+    data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+}
+
+fn i32s(data: &[u8]) -> Vec<i32> {
+    data.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+}
+
+/// Read and check one episode file against its manifest entry.
+pub fn decode_episode(file: &Path, entry: &EpisodeEntry, manifest: &Manifest) -> anyhow::Result<EpisodeData> {
+    let bytes = std::fs::read(file).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+    let st = SafeTensors::deserialize(&bytes)
+        .map_err(|e| anyhow::anyhow!("{}: truncated or corrupt safetensors file ({e})", file.display()))?;
+    let (_, header) = SafeTensors::read_metadata(&bytes)
+        .map_err(|e| anyhow::anyhow!("{}: truncated or corrupt safetensors file ({e})", file.display()))?;
+    let metadata = header.metadata().clone().unwrap_or_default();
+    let cell = metadata.get("cell_version").map(String::as_str).unwrap_or("none");
+    if cell != CELL_VERSION {
+        anyhow::bail!("{}: recorded by cell version `{cell}`, this host's cell is `{CELL_VERSION}`", file.display());
+    }
+    let t = entry.steps;
+    let n = manifest.skills.len();
+    let k = t.div_ceil(manifest.obs_stride as usize);
+    let [c, h, w] = manifest.image_shape;
+    let proprio = f32s(tensor(&st, "proprio", Dtype::F32, &[t, PROPRIO_DIM], file)?.data());
+    let actions = f32s(tensor(&st, "actions", Dtype::F32, &[t, ACTION_DIM], file)?.data());
+    let progress = f32s(tensor(&st, "progress", Dtype::F32, &[t, n], file)?.data());
+    Ok(EpisodeData {
+        proprio: proprio.chunks_exact(PROPRIO_DIM).map(|c| c.try_into().unwrap()).collect(),
+        actions: actions.chunks_exact(ACTION_DIM).map(|c| c.try_into().unwrap()).collect(),
+        skill: i32s(tensor(&st, "skill", Dtype::I32, &[t], file)?.data()),
+        segment: i32s(tensor(&st, "segment", Dtype::I32, &[t], file)?.data()),
+        contact: tensor(&st, "contact", Dtype::U8, &[t], file)?.data().iter().map(|&b| b != 0).collect(),
+        progress: progress.chunks_exact(n.max(1)).map(|c| c.to_vec()).collect(),
+        pick_images: tensor(&st, "pick_images", Dtype::U8, &[k, c, h, w], file)?.data().to_vec(),
+        pack_images: tensor(&st, "pack_images", Dtype::U8, &[k, c, h, w], file)?.data().to_vec(),
+        goal_image: tensor(&st, "goal_image", Dtype::U8, &[c, h, w], file)?.data().to_vec(),
+        metadata,
+    })
+}
+
+/// A dataset folder, opened and checked.
+#[derive(Clone, Debug)]
+pub struct Dataset {
+    pub dir: PathBuf,
+    pub manifest: Manifest,
+}
+
+impl Dataset {
+    /// Open a dataset: the manifest must parse, be of this format and cell version, and
+    /// every episode file it lists must be present with a readable header.
+    pub fn open(dir: &Path) -> anyhow::Result<Dataset> {
+        let path = dir.join(MANIFEST);
+        let text = std::fs::read_to_string(&path).map_err(|e| {
+            anyhow::anyhow!("{}: not a dataset or truncated (cannot read {MANIFEST}: {e})", dir.display())
+        })?;
+        let manifest: Manifest =
+            serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: malformed manifest ({e})", path.display()))?;
+        if manifest.format != FORMAT || manifest.format_version != FORMAT_VERSION {
+            anyhow::bail!(
+                "{}: format `{}` v{}, expected `{FORMAT}` v{FORMAT_VERSION}",
+                path.display(),
+                manifest.format,
+                manifest.format_version
+            );
+        }
+        if manifest.cell_version != CELL_VERSION {
+            anyhow::bail!(
+                "{}: made by cell version `{}`, this host's cell is `{CELL_VERSION}`",
+                dir.display(),
+                manifest.cell_version
+            );
+        }
+        if manifest.episodes.is_empty() {
+            anyhow::bail!("{}: the dataset has no episodes", dir.display());
+        }
+        for e in &manifest.episodes {
+            let file = dir.join(&e.file);
+            let bytes = std::fs::read(&file).map_err(|err| {
+                anyhow::anyhow!("{}: truncated dataset, episode {} is missing ({err})", dir.display(), e.file)
+            })?;
+            SafeTensors::deserialize(&bytes)
+                .map_err(|err| anyhow::anyhow!("{}: truncated or corrupt safetensors file ({err})", file.display()))?;
+        }
+        Ok(Dataset { dir: dir.to_path_buf(), manifest })
+    }
+
+    /// Refuse a dataset whose skills differ from `skills` (name, version) in order.
+    pub fn check_skills(&self, skills: &[(String, String)]) -> anyhow::Result<()> {
+        let have: Vec<(String, String)> =
+            self.manifest.skills.iter().map(|s| (s.name.clone(), s.version.clone())).collect();
+        if have != skills {
+            let fmt = |v: &[(String, String)]| v.iter().map(|(n, v)| format!("{n} {v}")).collect::<Vec<_>>().join(", ");
+            anyhow::bail!(
+                "{}: made by skills [{}], but the loaded plugins are [{}]",
+                self.dir.display(),
+                fmt(&have),
+                fmt(skills)
+            );
+        }
+        Ok(())
+    }
+
+    pub fn episode(&self, i: usize) -> anyhow::Result<EpisodeData> {
+        let e = &self.manifest.episodes[i];
+        decode_episode(&self.dir.join(&e.file), e, &self.manifest)
+    }
+}
