@@ -335,6 +335,13 @@ impl Cell {
     }
 
     fn check_health(&self) -> Option<Fault> {
+        // rapier neutralises a body whose state went non-finite (resets and disables it) and
+        // reports it in its quarantine; for an episode that is a failure all the same.
+        let q = self.world.quarantine();
+        if !q.bodies().is_empty() || !q.colliders().is_empty() {
+            let what = if q.bodies().contains(&self.handles.object_body) { "object" } else { "tool" };
+            return Some(Fault::NonFinite(what));
+        }
         let body = &self.world.bodies[self.handles.object_body];
         let p = body.position();
         if !p.translation.is_finite() || !p.rotation.is_finite() {

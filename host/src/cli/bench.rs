@@ -6,7 +6,9 @@ use std::time::Instant;
 
 use skill_api::{Action, Corner, Pose};
 
+use super::PluginArgs;
 use crate::cell::{self, Catalogue, Cell};
+use crate::episode::{run_expert, EpisodeSpec};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -19,6 +21,11 @@ pub struct Args {
     /// Object in the cell.
     #[arg(long, default_value = "long-box")]
     pub object: String,
+    /// Whole expert episodes to time.
+    #[arg(long, default_value_t = 8)]
+    pub episodes: u64,
+    #[command(flatten)]
+    pub plugins: PluginArgs,
 }
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
@@ -61,6 +68,31 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             .sum::<u64>();
     }
     let render_secs = start.elapsed().as_secs_f64();
+
+    // Whole expert episodes of the task, one thread: physics with contacts and the suction
+    // joint, plus the plugins' expert and success calls every step.
+    let episodes = match args.plugins.discover() {
+        Ok(reg) => {
+            let seq: Option<Vec<_>> = ["flip", "pick", "pack", "push"].iter().map(|n| reg.get(n)).collect();
+            seq.map(|seq| {
+                let start = Instant::now();
+                let mut steps = 0;
+                for i in 0..args.episodes {
+                    let spec = EpisodeSpec {
+                        seed: i,
+                        object: &object,
+                        goal: Corner::ALL[i as usize % 4],
+                        step_limit: 4000,
+                        hold_steps: 100,
+                        obs_stride: 1,
+                    };
+                    steps += run_expert(&seq, &spec, None).total_steps;
+                }
+                (steps, start.elapsed().as_secs_f64())
+            })
+        }
+        Err(_) => None,
+    };
     println!(
         "cell: {:.0} control steps/s without cameras ({} steps)",
         args.steps as f64 / step_secs,
@@ -73,5 +105,13 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         cell::HEIGHT,
         args.renders
     );
+    match episodes {
+        Some((steps, secs)) => println!(
+            "expert episodes: {:.0} control steps/s over {} pick-n-pack episodes ({steps} steps, one thread, no cameras)",
+            steps as f64 / secs,
+            args.episodes
+        ),
+        None => println!("expert episodes: skipped (flip, pick, pack and push plugins not all found)"),
+    }
     Ok(ExitCode::SUCCESS)
 }

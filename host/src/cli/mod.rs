@@ -3,6 +3,7 @@
 mod bench;
 mod collect;
 mod eval;
+mod inspect;
 mod plugin_args;
 mod skills;
 
@@ -28,6 +29,8 @@ pub enum Command {
     Collect(collect::Args),
     /// Run closed-loop episodes and report per-skill and task completion.
     Eval(eval::Args),
+    /// Check a dataset end to end and summarise it.
+    Inspect(inspect::Args),
     /// Measure the cell: control steps per second and camera render time.
     Bench(bench::Args),
 }
@@ -39,6 +42,7 @@ pub fn run() -> anyhow::Result<ExitCode> {
         Command::Skills(a) => skills::run(a),
         Command::Collect(a) => collect::run(a),
         Command::Eval(a) => eval::run(a),
+        Command::Inspect(a) => inspect::run(a),
         Command::Bench(a) => bench::run(a),
     }
 }

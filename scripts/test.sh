@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# Set up (libtorch, once) and run every test of the workspace, optimized.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source scripts/env.sh
+# The plugin tests load the built cdylibs and run the `must` binary: build them all first.
+cargo build --release --workspace --all-targets
+if cargo nextest --version >/dev/null 2>&1; then
+    cargo nextest run --release --workspace --no-fail-fast "$@"
+else
+    cargo test --release --workspace --no-fail-fast "$@"
+fi

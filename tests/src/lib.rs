@@ -1,0 +1,65 @@
+//! Helpers for the workspace tests: where the build put the `must` binary and the plugins,
+//! and a way to run the CLI as a user would.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// The build's output folder (`target/release` or `target/debug`), found from the test
+/// binary's own path (`<target>/<profile>/deps/<test>`).
+pub fn build_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("test binary path");
+    exe.parent().and_then(Path::parent).expect("<profile>/deps/<test>").to_path_buf()
+}
+
+/// The repository root.
+pub fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+}
+
+/// Path of a library the workspace built, e.g. `lib_path("must_skill_flip")`.
+pub fn lib_path(name: &str) -> PathBuf {
+    let p = build_dir().join(format!("lib{name}.{}", std::env::consts::DLL_EXTENSION));
+    assert!(p.exists(), "{} is missing: build the workspace first (scripts/test.sh does)", p.display());
+    p
+}
+
+/// The `must` binary.
+pub fn must_bin() -> PathBuf {
+    let p = build_dir().join("must");
+    assert!(p.exists(), "{} is missing: build the workspace first (scripts/test.sh does)", p.display());
+    p
+}
+
+/// Run `must` with `args` in the repository root.
+pub fn must(args: &[&str]) -> Output {
+    must_with_env(args, &[])
+}
+
+pub fn must_with_env(args: &[&str], env: &[(&str, &str)]) -> Output {
+    let mut cmd = Command::new(must_bin());
+    cmd.args(args).current_dir(repo_root());
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    cmd.output().expect("run must")
+}
+
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+pub fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// Copy a built library into `dir` under `file_name`.
+pub fn copy_lib(name: &str, dir: &Path, file_name: &str) -> PathBuf {
+    let to = dir.join(file_name);
+    std::fs::copy(lib_path(name), &to).expect("copy plugin");
+    to
+}
+
+/// The lines of `stderr` that report errors.
+pub fn error_lines(o: &Output) -> Vec<String> {
+    stderr(o).lines().filter(|l| l.starts_with("error:")).map(str::to_string).collect()
+}

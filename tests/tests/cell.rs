@@ -1,0 +1,108 @@
+//! The cell's physics contract: speed limits, suction, determinism, faults.
+
+use must::cell::{self, Catalogue, Cell, Fault};
+use skill_api::{geom, Action, Corner, Pose, SceneSpec};
+
+fn long_box() -> skill_api::ObjectSpec {
+    Catalogue::builtin().get("long-box").unwrap().spec.clone()
+}
+
+fn flat_scene() -> SceneSpec {
+    let g = cell::geometry();
+    let (rot, h) = geom::flat_rotation(&long_box(), 0.4);
+    SceneSpec {
+        object_pose: Pose { pos: [g.pick_tote.center[0], 0.0, h + 0.002], rot: rot.0 },
+        tool_pose: Pose::at([g.pick_tote.center[0], 0.0, 0.3]),
+        object_in_cup: false,
+        goal: Corner::TopRight,
+    }
+}
+
+#[test]
+fn the_tool_never_moves_faster_than_its_limit() {
+    let mut c = Cell::new(&long_box(), &flat_scene());
+    let g = *c.geometry();
+    let before = c.view().tool.pose.pos;
+    c.step(&Action { target: Pose::at([0.5, 0.2, 0.5]), suction: 0 });
+    let moved = geom::norm(geom::sub(c.view().tool.pose.pos, before));
+    assert!(moved <= g.limits.max_lin_speed * g.dt * 1.001, "moved {moved}");
+    assert!(moved > 0.0);
+}
+
+#[test]
+fn a_non_finite_action_leaves_the_tool_in_place() {
+    let mut c = Cell::new(&long_box(), &flat_scene());
+    let before = c.view().tool.pose;
+    c.step(&Action { target: Pose { pos: [f32::NAN, 0.0, 0.0], rot: [0.0, 0.0, 0.0, 1.0] }, suction: 0 });
+    assert_eq!(c.view().tool.pose.pos, before.pos);
+    assert!(c.fault().is_none());
+}
+
+#[test]
+fn suction_attaches_on_contact_and_releases_on_off() {
+    let mut c = Cell::new(&long_box(), &flat_scene());
+    let top = geom::top_point(&c.view().object);
+    let mut attached_at = None;
+    for i in 0..200 {
+        c.step(&Action { target: Pose::at(geom::sub(top, [0.0, 0.0, 0.01])), suction: 1 });
+        if c.view().tool.attached {
+            attached_at = Some(i);
+            break;
+        }
+    }
+    assert!(attached_at.is_some(), "the cup never held the object");
+    assert!(c.in_contact());
+    for _ in 0..60 {
+        c.step(&Action { target: Pose::at([top[0], top[1], 0.3]), suction: 0 });
+    }
+    assert!(c.view().object.pose.pos[2] > 0.2, "the held object rose with the tool");
+    for _ in 0..60 {
+        c.step(&Action { target: Pose::at([top[0], top[1], 0.3]), suction: -1 });
+    }
+    assert!(!c.view().tool.attached);
+    assert!(c.view().object.pose.pos[2] < 0.1, "released, it fell back into the tote");
+}
+
+#[test]
+fn the_same_actions_give_the_same_states() {
+    let run = || {
+        let mut c = Cell::new(&long_box(), &flat_scene());
+        let mut trace = Vec::new();
+        for i in 0..300 {
+            let x = -0.32 + 0.05 * ((i as f32) * 0.05).sin();
+            c.step(&Action { target: Pose::at([x, 0.02, 0.02]), suction: if i > 150 { 1 } else { 0 } });
+            trace.push(c.view());
+        }
+        trace
+    };
+    assert_eq!(run(), run());
+}
+
+#[test]
+fn a_non_finite_body_ends_the_episode_with_a_reason() {
+    let mut c = Cell::new(&long_box(), &flat_scene());
+    c.poison_object_for_test();
+    c.step(&Action { target: Pose::at([0.0, 0.0, 0.3]), suction: 0 });
+    let f = c.fault().cloned().expect("a fault");
+    assert!(matches!(f, Fault::NonFinite(_)), "{f}");
+    let steps = c.steps();
+    c.step(&Action { target: Pose::at([0.0, 0.0, 0.3]), suction: 0 });
+    assert_eq!(c.steps(), steps, "a faulted cell does not step");
+}
+
+#[test]
+fn cameras_see_the_object_and_the_goal_image_marks_the_corner() {
+    let c = Cell::new(&long_box(), &flat_scene());
+    let g = *c.geometry();
+    let img = cell::render(&c, &g.pick_tote);
+    let objects = (0..cell::HEIGHT)
+        .flat_map(|r| (0..cell::WIDTH).map(move |col| (r, col)))
+        .filter(|&(r, col)| img.class_at(r, col) == cell::class::OBJECT)
+        .count();
+    // The long box lies flat: 0.07 × 0.24 m ≈ 200 pixels of 9 mm.
+    assert!((120..320).contains(&objects), "{objects} object pixels");
+    let goal = cell::goal_image(&c, Corner::TopRight);
+    // Top-right is row 0 side, last column side.
+    assert_eq!(goal.class_at(8, cell::WIDTH - 8), cell::class::GOAL);
+    assert_ne!(goal.class_at(cell::HEIGHT - 8, 8), cell::class::GOAL);
+}

@@ -1,0 +1,68 @@
+//! Bad input on the command line and on disk: one line naming the file or value, exit 2.
+
+use must_tests::*;
+
+fn one_error(o: &std::process::Output) -> String {
+    assert_eq!(o.status.code(), Some(2), "stdout: {}\nstderr: {}", stdout(o), stderr(o));
+    let errs = error_lines(o);
+    assert_eq!(errs.len(), 1, "{errs:?}");
+    errs[0].clone()
+}
+
+fn eval_with_task(task: &std::path::Path, extra: &[&str]) -> std::process::Output {
+    let out = tempfile::tempdir().unwrap();
+    let mut args = vec!["eval", "--task", task.to_str().unwrap(), "--episodes-per-goal", "1", "--out"];
+    let out_s = out.path().join("r").to_str().unwrap().to_string();
+    args.push(&out_s);
+    args.extend_from_slice(extra);
+    must(&args)
+}
+
+#[test]
+fn a_missing_task_file_is_named() {
+    let e = one_error(&eval_with_task(std::path::Path::new("tasks/nope.toml"), &[]));
+    assert!(e.contains("tasks/nope.toml"), "{e}");
+}
+
+#[test]
+fn a_malformed_task_file_is_named() {
+    let d = tempfile::tempdir().unwrap();
+    let t = d.path().join("bad.toml");
+    std::fs::write(&t, "name = [\n").unwrap();
+    let e = one_error(&eval_with_task(&t, &[]));
+    assert!(e.contains("bad.toml"), "{e}");
+}
+
+#[test]
+fn an_unknown_field_or_skill_in_a_task_is_named() {
+    let d = tempfile::tempdir().unwrap();
+    let t = d.path().join("odd.toml");
+    let base = std::fs::read_to_string(repo_root().join("tasks/pick-n-pack.toml")).unwrap();
+    std::fs::write(&t, format!("{base}\ncolour = 'red'\n")).unwrap();
+    let e = one_error(&eval_with_task(&t, &[]));
+    assert!(e.contains("odd.toml") && e.contains("colour"), "{e}");
+    std::fs::write(&t, base.replace("\"push\"", "\"juggle\"")).unwrap();
+    let e = one_error(&eval_with_task(&t, &[]));
+    assert!(e.contains("odd.toml") && e.contains("juggle"), "{e}");
+}
+
+#[test]
+fn an_unknown_object_is_named() {
+    let e = one_error(&eval_with_task(&repo_root().join("tasks/pick-n-pack.toml"), &["--objects", "long-box,teapot"]));
+    assert!(e.contains("teapot") && e.contains("long-box"), "{e}");
+}
+
+#[test]
+fn an_unknown_flag_is_a_usage_error() {
+    let o = must(&["eval", "--frobnicate"]);
+    assert_eq!(o.status.code(), Some(2));
+}
+
+#[test]
+fn every_command_has_help() {
+    for cmd in ["skills", "collect", "eval", "inspect", "bench"] {
+        let o = must(&[cmd, "--help"]);
+        assert!(o.status.success(), "{cmd} --help");
+        assert!(stdout(&o).contains("Usage"), "{cmd}");
+    }
+}

@@ -1,0 +1,83 @@
+//! Per-skill regression: each built-in skill, from its own scene sampler, must meet the
+//! floor its descriptor declares; and the experts chain through the whole task. Seeds here
+//! are not the ones the README's measurements use.
+
+use must::cell::Catalogue;
+use must::episode::{run_expert, EpisodeSpec};
+use must::eval::episode_seed;
+use must::plugins::{default_plugin_dir, Registry};
+use skill_api::Corner;
+
+fn registry() -> Registry {
+    let reg = Registry::discover(&[], default_plugin_dir().as_deref()).unwrap();
+    assert!(reg.errors.is_empty(), "{:?}", reg.errors);
+    reg
+}
+
+fn regress(skill: &str) {
+    let reg = registry();
+    let plugin = reg.get(skill).unwrap_or_else(|| panic!("no plugin for {skill}"));
+    let floor = plugin.descriptor.regression;
+    let object = Catalogue::builtin().get("long-box").unwrap().spec.clone();
+    let mut ok = 0;
+    for i in 0..floor.episodes as u64 {
+        let goal = Corner::ALL[i as usize % 4];
+        let spec = EpisodeSpec {
+            seed: episode_seed(424242, skill, goal, i),
+            object: &object,
+            goal,
+            step_limit: 4000,
+            hold_steps: 20,
+            obs_stride: 1,
+        };
+        let out = run_expert(&[plugin], &spec, None);
+        if out.completed {
+            ok += 1;
+        } else {
+            eprintln!("{skill} seed {}: {:?}", spec.seed, out.failure);
+        }
+    }
+    let rate = ok as f32 / floor.episodes as f32;
+    assert!(rate >= floor.min_success, "{skill}: {ok}/{} below its floor {}", floor.episodes, floor.min_success);
+}
+
+#[test]
+fn flip_meets_its_floor() {
+    regress("flip");
+}
+
+#[test]
+fn pick_meets_its_floor() {
+    regress("pick");
+}
+
+#[test]
+fn pack_meets_its_floor() {
+    regress("pack");
+}
+
+#[test]
+fn push_meets_its_floor() {
+    regress("push");
+}
+
+#[test]
+fn the_experts_chain_through_pick_n_pack_for_every_training_box() {
+    let reg = registry();
+    let seq: Vec<_> = ["flip", "pick", "pack", "push"].iter().map(|n| reg.get(n).unwrap()).collect();
+    for object in Catalogue::builtin().all().iter().filter(|o| o.training) {
+        let goal = Corner::BottomRight;
+        let spec = EpisodeSpec {
+            seed: episode_seed(31337, object.name(), goal, 0),
+            object: &object.spec,
+            goal,
+            step_limit: 4000,
+            hold_steps: 100,
+            obs_stride: 1,
+        };
+        let out = run_expert(&seq, &spec, None);
+        assert!(out.completed, "{}: {:?}", object.name(), out.failure);
+        assert!(out.skills.iter().all(|s| s.completed));
+        assert!(out.execution_steps.unwrap() > 100);
+    }
+}
