@@ -1,16 +1,22 @@
-//! The MuST model in tch (libtorch): tokenizers, transformer, skill heads, progress head.
-//!
-//! Today this crate holds the pieces the rest of the workspace already relies on: the
-//! libtorch link itself and the device/thread set-up. The model follows (see DESIGN.md).
+//! The MuST model in tch (libtorch): tokenizers, a block-wise-masked transformer with
+//! readout tokens, one L1 action head per skill and a progress head (paper §IV-A), with a
+//! checkpoint folder whose parts load and freeze separately.
 
-use tch::{Device, Kind, Tensor};
+pub mod checkpoint;
+pub mod config;
+pub mod layers;
+pub mod model;
 
-/// Set libtorch's intra-op threads to the machine's cores (tch defaults to all of libtorch's
-/// own guess, which oversubscribes small machines).
+pub use crate::checkpoint::{fingerprint, load, save, CheckpointError, HeadEntry, ModelFile, Normalization, TrainingInfo};
+pub use crate::config::{tokenize, ModelConfig, VOCAB};
+pub use crate::model::{parameter_count, ActionHead, Backbone, Model, Observation, Outputs, PolicyKind, ProgressHead, SINGLE_HEAD};
+
+use tch::Device;
+
+/// Set libtorch's intra-op threads to the machine's cores (libtorch's own default can
+/// oversubscribe a small machine).
 pub fn init_threads() -> usize {
-    let n = std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1);
+    let n = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     tch::set_num_threads(n as i32);
     n
 }
@@ -20,20 +26,10 @@ pub fn default_device() -> Device {
     Device::cuda_if_available()
 }
 
-/// A one-line description of the linked libtorch, for `must --version`-style reports.
-pub fn libtorch_summary() -> String {
-    let t = Tensor::ones([2, 2], (Kind::Float, Device::Cpu));
-    let ok = t.matmul(&t).sum(Kind::Float).double_value(&[]) == 8.0;
-    format!(
-        "libtorch linked (cpu matmul {}), cuda available: {}",
-        if ok { "ok" } else { "WRONG" },
-        tch::Cuda::is_available()
-    )
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use tch::{Kind, Tensor};
 
     #[test]
     fn libtorch_runs_a_tensor_op() {
@@ -43,21 +39,93 @@ mod tests {
         assert_eq!(v, vec![5.0, 11.0, 11.0, 25.0]);
     }
 
-    #[test]
-    fn autograd_lowers_a_loss() {
-        let w = Tensor::zeros([1], (Kind::Float, Device::Cpu)).set_requires_grad(true);
-        let mut opt_w = w.shallow_clone();
-        let loss = |w: &Tensor| (w - 3.0).square().sum(Kind::Float);
-        let before = loss(&w).double_value(&[]);
-        for _ in 0..10 {
-            let l = loss(&opt_w);
-            l.backward();
-            tch::no_grad(|| {
-                let g = opt_w.grad();
-                let _ = opt_w.f_sub_(&(g * 0.1)).unwrap();
-                opt_w.grad().zero_();
-            });
+    fn batch(cfg: &ModelConfig, b: i64) -> Observation {
+        let img = || Tensor::randint(4, [b, 2, cfg.image_height, cfg.image_width], (Kind::Uint8, Device::Cpu));
+        Observation {
+            pick: img(),
+            pack: img(),
+            proprio: Tensor::randn([b, cfg.proprio_dim], (Kind::Float, Device::Cpu)),
+            goal: Tensor::from_slice(&tokenize("pack the object into the top left corner", cfg.goal_tokens as usize))
+                .unsqueeze(0)
+                .expand([b, cfg.goal_tokens], false)
+                .contiguous(),
         }
-        assert!(loss(&opt_w).double_value(&[]) < before);
+    }
+
+    #[test]
+    fn forward_shapes() {
+        tch::manual_seed(0);
+        let cfg = ModelConfig::small();
+        let skills: Vec<String> = ["flip", "pick"].iter().map(|s| s.to_string()).collect();
+        let m = Model::new(cfg.clone(), PolicyKind::Must, skills, Device::Cpu);
+        let out = tch::no_grad(|| m.forward_all(&batch(&cfg, 3)));
+        assert_eq!(out.progress.as_ref().unwrap().size(), [3, 2]);
+        assert_eq!(out.chunks.len(), 2);
+        assert_eq!(out.chunks[0].size(), [3, cfg.chunk_len, cfg.action_dim]);
+        let p = out.progress.unwrap();
+        assert!(p.min().double_value(&[]) >= 0.0 && p.max().double_value(&[]) <= 1.0);
+    }
+
+    #[test]
+    fn readouts_do_not_leak_into_observations() {
+        // Nothing attends to a readout: changing the readout embeddings must not change
+        // what the observation tokens compute — checked through the mask itself.
+        let m = crate::layers::blockwise_mask(2, 3, 1);
+        let v: Vec<f32> = m.flatten(0, -1).try_into().unwrap();
+        let at = |i: usize, j: usize| v[i * 6 + j];
+        assert_eq!(at(0, 2), f32::NEG_INFINITY, "task does not see observations");
+        assert_eq!(at(2, 0), 0.0, "observations see the task");
+        assert_eq!(at(4, 5), f32::NEG_INFINITY, "observations do not see the readout");
+        assert!((0..6).all(|j| at(5, j) == 0.0), "the readout sees everything");
+    }
+
+    #[test]
+    fn checkpoint_round_trip_and_fingerprint_check() {
+        tch::manual_seed(1);
+        let cfg = ModelConfig::small();
+        let skills: Vec<String> = ["flip", "pick"].iter().map(|s| s.to_string()).collect();
+        let m = Model::new(cfg.clone(), PolicyKind::Must, skills.clone(), Device::Cpu);
+        let fp = fingerprint(&m.backbone.vs);
+        let file = ModelFile {
+            format: checkpoint::FORMAT.into(),
+            format_version: checkpoint::FORMAT_VERSION,
+            policy: "must".into(),
+            skills: skills.clone(),
+            backbone_fingerprint: fp.clone(),
+            config: cfg.clone(),
+            normalization: Normalization { action_mean: vec![0.0; 7], action_std: vec![1.0; 7] },
+            training: TrainingInfo { dataset: "none".into(), seed: 1, step: 0, steps: 0, batch_size: 1, learning_rate: 0.0 },
+            heads: skills
+                .iter()
+                .map(|s| (s.clone(), HeadEntry { backbone_fingerprint: fp.clone(), skill_version: "0.1.0".into() }))
+                .collect(),
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m");
+        save(&m, &file, &path).unwrap();
+        let (back, _) = load(&path, Device::Cpu).unwrap();
+        let obs = batch(&cfg, 2);
+        let (a, b) = tch::no_grad(|| (m.forward_all(&obs), back.forward_all(&obs)));
+        assert!(a.chunks[1].allclose(&b.chunks[1], 0.0, 0.0, false));
+
+        // A head trained on another backbone is refused.
+        let mut other = file.clone();
+        other.heads.get_mut("pick").unwrap().backbone_fingerprint = "0123456789abcdef".into();
+        std::fs::write(path.join("model.toml"), toml::to_string(&other).unwrap()).unwrap();
+        let e = load(&path, Device::Cpu).err().unwrap().to_string();
+        assert!(e.contains("pick.safetensors") && e.contains("0123456789abcdef"), "{e}");
+
+        // An unknown field in model.toml is refused, naming the file.
+        std::fs::write(path.join("model.toml"), format!("{}\ncolour = 1\n", toml::to_string(&file).unwrap())).unwrap();
+        let e = load(&path, Device::Cpu).err().unwrap().to_string();
+        assert!(e.contains("model.toml") && e.contains("colour"), "{e}");
+
+        // A truncated weights file is refused, naming the file.
+        std::fs::write(path.join("model.toml"), toml::to_string(&file).unwrap()).unwrap();
+        let w = path.join("heads/flip.safetensors");
+        let bytes = std::fs::read(&w).unwrap();
+        std::fs::write(&w, &bytes[..bytes.len() / 3]).unwrap();
+        let e = load(&path, Device::Cpu).err().unwrap().to_string();
+        assert!(e.contains("flip.safetensors") && e.contains("corrupt"), "{e}");
     }
 }

@@ -278,10 +278,21 @@ pub fn rest(obj: &ObjectView) -> Rest {
     }
 }
 
-/// Heading on the floor of the object's long axis, in `(-π, π]`.
+/// Heading on the floor of the object's long axis. An axis has no sign, so the heading is
+/// taken in `[-π/4, 3π/4)`: objects square to either wall, and a few tens of degrees off,
+/// get headings far from the wrap-around, which keeps learned targets continuous.
 pub fn long_axis_yaw(obj: &ObjectView) -> f32 {
     let a = axis(Quat(obj.pose.rot), long_axis_index(obj.half_extents));
-    a[1].atan2(a[0])
+    let yaw = a[1].atan2(a[0]);
+    let quarter = std::f32::consts::FRAC_PI_4;
+    let pi = std::f32::consts::PI;
+    if yaw < -quarter {
+        yaw + pi
+    } else if yaw >= 3.0 * quarter {
+        yaw - pi
+    } else {
+        yaw
+    }
 }
 
 /// Half sizes along world x and y of the object's footprint.

@@ -1,0 +1,222 @@
+//! The checkpoint folder:
+//!
+//! ```text
+//! model.toml                 architecture, policy, skill order, normalisation, fingerprints
+//! backbone.safetensors
+//! progress.safetensors       (MuST only)
+//! heads/<skill>.safetensors  (`heads/all.safetensors` for a single-head model)
+//! ```
+//!
+//! A head records the fingerprint of the backbone it was trained on; loading refuses a head
+//! whose fingerprint differs from the backbone's. A checkpoint is written into a temporary
+//! sibling folder and renamed into place, so a reader never sees half of one.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor, nn};
+
+use crate::config::ModelConfig;
+use crate::model::{Model, PolicyKind};
+
+pub const FORMAT: &str = "must-model";
+pub const FORMAT_VERSION: u32 = 1;
+pub const MODEL_FILE: &str = "model.toml";
+
+/// Per-dimension statistics for normalising actions (and proprio).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Normalization {
+    pub action_mean: Vec<f32>,
+    pub action_std: Vec<f32>,
+}
+
+/// What `model.toml` records about one head.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HeadEntry {
+    /// Fingerprint of the backbone this head was trained on.
+    pub backbone_fingerprint: String,
+    /// Version of the skill plugin whose demonstrations trained it (empty for `all`).
+    pub skill_version: String,
+}
+
+/// How the model was made, for people and for `--resume`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainingInfo {
+    pub dataset: String,
+    pub seed: u64,
+    pub step: u64,
+    pub steps: u64,
+    pub batch_size: i64,
+    pub learning_rate: f64,
+}
+
+/// The contents of `model.toml`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelFile {
+    pub format: String,
+    pub format_version: u32,
+    pub policy: String,
+    /// Skill order of the progress head.
+    pub skills: Vec<String>,
+    pub backbone_fingerprint: String,
+    pub config: ModelConfig,
+    pub normalization: Normalization,
+    pub training: TrainingInfo,
+    pub heads: BTreeMap<String, HeadEntry>,
+}
+
+/// A checkpoint could not be used.
+#[derive(Debug, thiserror::Error)]
+#[error("{path}: {reason}")]
+pub struct CheckpointError {
+    pub path: PathBuf,
+    pub reason: String,
+}
+
+fn err(path: &Path, reason: impl Into<String>) -> CheckpointError {
+    CheckpointError { path: path.to_path_buf(), reason: reason.into() }
+}
+
+/// A 64-bit FNV-1a fingerprint of a store's variables: names, shapes and values.
+pub fn fingerprint(vs: &nn::VarStore) -> String {
+    let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut eat = |bytes: &[u8]| {
+        for &b in bytes {
+            h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);
+        }
+    };
+    for (name, t) in vars {
+        eat(name.as_bytes());
+        for s in t.size() {
+            eat(&s.to_le_bytes());
+        }
+        let flat = t.to_device(Device::Cpu).to_kind(Kind::Float).flatten(0, -1);
+        let values: Vec<f32> = Vec::<f32>::try_from(&flat).unwrap_or_default();
+        for v in values {
+            eat(&v.to_le_bytes());
+        }
+    }
+    format!("{h:016x}")
+}
+
+fn part_file(part: &str) -> String {
+    format!("{part}.safetensors")
+}
+
+/// Load a part's weights, checking that names and shapes match exactly.
+fn load_part(vs: &mut nn::VarStore, file: &Path) -> Result<(), CheckpointError> {
+    let tensors = Tensor::read_safetensors(file)
+        .map_err(|e| err(file, format!("truncated or corrupt safetensors file ({})", first_line(&e.to_string()))))?;
+    let mut vars = vs.variables();
+    let mut seen = 0;
+    for (name, src) in &tensors {
+        let Some(dst) = vars.get_mut(name) else {
+            return Err(err(file, format!("unexpected tensor `{name}` (not in this architecture)")));
+        };
+        if dst.size() != src.size() {
+            return Err(err(file, format!("tensor `{name}` has shape {:?}, the architecture needs {:?}", src.size(), dst.size())));
+        }
+        tch::no_grad(|| dst.copy_(src));
+        seen += 1;
+    }
+    if seen != vars.len() {
+        let missing: Vec<&String> = vars.keys().filter(|k| !tensors.iter().any(|(n, _)| n == *k)).collect();
+        return Err(err(file, format!("missing tensors: {missing:?}")));
+    }
+    Ok(())
+}
+
+fn first_line(s: &str) -> String {
+    s.lines().next().unwrap_or("").to_string()
+}
+
+/// Read `model.toml` alone.
+pub fn read_model_file(dir: &Path) -> Result<ModelFile, CheckpointError> {
+    let path = dir.join(MODEL_FILE);
+    let text = std::fs::read_to_string(&path).map_err(|e| err(&path, format!("cannot read ({e})")))?;
+    let file: ModelFile = toml::from_str(&text).map_err(|e| err(&path, e.message().replace('\n', " ")))?;
+    if file.format != FORMAT || file.format_version != FORMAT_VERSION {
+        return Err(err(&path, format!("format `{}` v{}, expected `{FORMAT}` v{FORMAT_VERSION}", file.format, file.format_version)));
+    }
+    file.config.validate().map_err(|e| err(&path, e))?;
+    let a = file.config.action_dim as usize;
+    if file.normalization.action_mean.len() != a || file.normalization.action_std.len() != a {
+        return Err(err(&path, format!("normalisation statistics must have {a} entries")));
+    }
+    Ok(file)
+}
+
+/// Load a whole checkpoint folder onto `device`.
+pub fn load(dir: &Path, device: Device) -> Result<(Model, ModelFile), CheckpointError> {
+    let file = read_model_file(dir)?;
+    let toml_path = dir.join(MODEL_FILE);
+    let kind = PolicyKind::from_name(&file.policy)
+        .ok_or_else(|| err(&toml_path, format!("unknown policy `{}` (expected must or single-head)", file.policy)))?;
+    let mut model = Model::new(file.config.clone(), kind, file.skills.clone(), device);
+    load_part(&mut model.backbone.vs, &dir.join(part_file("backbone")))?;
+    let fp = fingerprint(&model.backbone.vs);
+    if fp != file.backbone_fingerprint {
+        return Err(err(
+            &dir.join(part_file("backbone")),
+            format!("backbone fingerprint is {fp}, but model.toml records {}", file.backbone_fingerprint),
+        ));
+    }
+    if let Some(p) = model.progress.as_mut() {
+        load_part(&mut p.vs, &dir.join(part_file("progress")))?;
+    }
+    for (name, head) in model.heads.iter_mut() {
+        let entry = file
+            .heads
+            .get(name)
+            .ok_or_else(|| err(&toml_path, format!("no [heads.{name}] entry for head `{name}`")))?;
+        let path = dir.join("heads").join(part_file(name));
+        if entry.backbone_fingerprint != fp {
+            return Err(err(
+                &path,
+                format!("head `{name}` was trained on backbone {}, but this backbone is {fp}", entry.backbone_fingerprint),
+            ));
+        }
+        load_part(&mut head.vs, &path)?;
+    }
+    if let Some(extra) = file.heads.keys().find(|k| model.head_index(k).is_none()) {
+        return Err(err(&toml_path, format!("[heads.{extra}] names a head the model does not have")));
+    }
+    Ok((model, file))
+}
+
+/// Write a checkpoint folder atomically: into `DIR.tmp-<pid>`, then renamed onto `dir`.
+pub fn save(model: &Model, file: &ModelFile, dir: &Path) -> anyhow::Result<()> {
+    let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = dir.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
+    let old = dir.with_file_name(format!(".{name}.old-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(tmp.join("heads")).map_err(|e| anyhow::anyhow!("creating {}: {e}", tmp.display()))?;
+    let write = || -> anyhow::Result<()> {
+        model.backbone.vs.save(tmp.join(part_file("backbone")))?;
+        if let Some(p) = &model.progress {
+            p.vs.save(tmp.join(part_file("progress")))?;
+        }
+        for (n, h) in &model.heads {
+            h.vs.save(tmp.join("heads").join(part_file(n)))?;
+        }
+        std::fs::write(tmp.join(MODEL_FILE), toml::to_string_pretty(file)?)?;
+        Ok(())
+    };
+    if let Err(e) = write() {
+        let _ = std::fs::remove_dir_all(&tmp);
+        anyhow::bail!("writing checkpoint {}: {e}", dir.display());
+    }
+    if dir.exists() {
+        std::fs::rename(dir, &old).map_err(|e| anyhow::anyhow!("replacing {}: {e}", dir.display()))?;
+    }
+    std::fs::rename(&tmp, dir).map_err(|e| anyhow::anyhow!("moving checkpoint into {}: {e}", dir.display()))?;
+    let _ = std::fs::remove_dir_all(&old);
+    Ok(())
+}

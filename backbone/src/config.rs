@@ -1,0 +1,126 @@
+//! Architecture and observation settings, saved in `model.toml`.
+
+use serde::{Deserialize, Serialize};
+
+/// The fixed vocabulary of goal instructions. Index 0 pads.
+pub const VOCAB: &[&str] = &[
+    "<pad>", "<unk>", "pack", "the", "object", "into", "top", "bottom", "left", "right", "corner", "place", "put", "in",
+];
+
+/// What the model is built from.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// Token width.
+    pub dim: i64,
+    pub layers: i64,
+    pub heads: i64,
+    /// MLP hidden width as a multiple of `dim`.
+    pub mlp_ratio: i64,
+    pub readouts: i64,
+    /// Camera image size (height, width); each image has 2 raw channels (height, class).
+    pub image_height: i64,
+    pub image_width: i64,
+    /// Conv stem widths.
+    pub stem_channels: [i64; 2],
+    pub proprio_dim: i64,
+    /// Instruction length in tokens (padded).
+    pub goal_tokens: i64,
+    /// Actions per chunk and numbers per action.
+    pub chunk_len: i64,
+    pub action_dim: i64,
+}
+
+impl ModelConfig {
+    /// The default: small enough to train on two CPU cores in minutes.
+    pub fn small() -> ModelConfig {
+        ModelConfig {
+            dim: 64,
+            layers: 2,
+            heads: 4,
+            mlp_ratio: 2,
+            readouts: 4,
+            image_height: 48,
+            image_width: 60,
+            stem_channels: [24, 48],
+            proprio_dim: 8,
+            goal_tokens: 8,
+            chunk_len: 50,
+            action_dim: 7,
+        }
+    }
+
+    /// Patch grid `(rows, cols)` the stem turns one image into.
+    pub fn patch_grid(&self) -> (i64, i64) {
+        let conv = |n: i64, k: i64, s: i64, p: i64| (n + 2 * p - k) / s + 1;
+        let h = conv(conv(conv(self.image_height, 5, 2, 2), 3, 2, 1), 3, 3, 0);
+        let w = conv(conv(conv(self.image_width, 5, 2, 2), 3, 2, 1), 3, 3, 0);
+        (h, w)
+    }
+
+    pub fn patches(&self) -> i64 {
+        let (h, w) = self.patch_grid();
+        h * w
+    }
+
+    /// Token layout: `[goal | pick patches, pack patches, proprio | readouts]`.
+    pub fn task_tokens(&self) -> i64 {
+        self.goal_tokens
+    }
+
+    pub fn obs_tokens(&self) -> i64 {
+        2 * self.patches() + 1
+    }
+
+    pub fn total_tokens(&self) -> i64 {
+        self.task_tokens() + self.obs_tokens() + self.readouts
+    }
+
+    /// Check the numbers fit together.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.dim <= 0 || self.heads <= 0 || self.dim % self.heads != 0 {
+            return Err(format!("dim {} must be a positive multiple of heads {}", self.dim, self.heads));
+        }
+        if self.layers <= 0 || self.readouts <= 0 || self.chunk_len <= 0 || self.action_dim <= 0 {
+            return Err("layers, readouts, chunk_len and action_dim must be positive".into());
+        }
+        if self.patches() <= 0 {
+            return Err(format!("images of {}x{} are too small for the stem", self.image_height, self.image_width));
+        }
+        Ok(())
+    }
+}
+
+/// Turn an instruction into token ids, padded or cut to `len`.
+pub fn tokenize(instruction: &str, len: usize) -> Vec<i64> {
+    let mut ids: Vec<i64> = instruction
+        .split_whitespace()
+        .map(|w| {
+            let w = w.to_ascii_lowercase();
+            VOCAB.iter().position(|v| *v == w).unwrap_or(1) as i64
+        })
+        .collect();
+    ids.resize(len, 0);
+    ids
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn small_config_tokens() {
+        let c = ModelConfig::small();
+        assert_eq!(c.patch_grid(), (4, 5));
+        assert_eq!(c.total_tokens(), 8 + 41 + 4);
+        assert!(c.validate().is_ok());
+    }
+
+    #[test]
+    fn instructions_tokenize_with_padding_and_unknowns() {
+        let ids = tokenize("pack the object into the top left corner", 10);
+        assert_eq!(&ids[..8], &[2, 3, 4, 5, 3, 6, 8, 10]);
+        assert_eq!(&ids[8..], &[0, 0]);
+        assert_eq!(tokenize("juggle", 2), vec![1, 0]);
+    }
+}

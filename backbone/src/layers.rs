@@ -1,0 +1,170 @@
+//! The building blocks: image stem, attention, pre-LN transformer block, attention pooling.
+//!
+//! Every op here has a one-to-one twin in `backbone/reference/must_ref.py`, the PyTorch
+//! reference that the parity test runs; change both together.
+
+use tch::{Kind, Tensor, nn, nn::Module};
+
+use crate::config::ModelConfig;
+
+/// Raw camera images `[B, 2, H, W]` (height 0–255, class id) to stem input `[B, 6, H, W]`:
+/// height, object mask, tool mask, goal mask, x and y coordinates in [-1, 1].
+pub fn image_features(raw: &Tensor) -> Tensor {
+    let raw = raw.to_kind(Kind::Float);
+    let (b, h, w) = (raw.size()[0], raw.size()[2], raw.size()[3]);
+    let height = raw.narrow(1, 0, 1) / 255.0;
+    let class = raw.narrow(1, 1, 1);
+    let obj = class.eq(1.0).to_kind(Kind::Float);
+    let tool = class.eq(2.0).to_kind(Kind::Float);
+    let goal = class.eq(3.0).to_kind(Kind::Float);
+    let opts = (Kind::Float, raw.device());
+    let xs = Tensor::linspace(-1.0, 1.0, w, opts).view([1, 1, 1, w]).expand([b, 1, h, w], false);
+    let ys = Tensor::linspace(-1.0, 1.0, h, opts).view([1, 1, h, 1]).expand([b, 1, h, w], false);
+    Tensor::cat(&[height, obj, tool, goal, xs, ys], 1)
+}
+
+/// Conv stem: one camera image to patch tokens with a learned positional embedding.
+#[derive(Debug)]
+pub struct ImageStem {
+    conv1: nn::Conv2D,
+    conv2: nn::Conv2D,
+    conv3: nn::Conv2D,
+    pos: Tensor,
+}
+
+impl ImageStem {
+    pub fn new(p: nn::Path, cfg: &ModelConfig) -> ImageStem {
+        let [c1, c2] = cfg.stem_channels;
+        let conv = |s, pad| nn::ConvConfig { stride: s, padding: pad, ..Default::default() };
+        ImageStem {
+            conv1: nn::conv2d(&p / "conv1", 6, c1, 5, conv(2, 2)),
+            conv2: nn::conv2d(&p / "conv2", c1, c2, 3, conv(2, 1)),
+            conv3: nn::conv2d(&p / "conv3", c2, cfg.dim, 3, conv(3, 0)),
+            pos: p.var("pos", &[cfg.patches(), cfg.dim], nn::Init::Randn { mean: 0.0, stdev: 0.02 }),
+        }
+    }
+
+    /// `[B, 2, H, W]` raw image → `[B, P, D]`.
+    pub fn forward(&self, raw: &Tensor) -> Tensor {
+        let x = image_features(raw);
+        let x = self.conv1.forward(&x).relu();
+        let x = self.conv2.forward(&x).relu();
+        let x = self.conv3.forward(&x);
+        x.flatten(2, 3).transpose(1, 2) + &self.pos
+    }
+}
+
+/// Multi-head self-attention with an additive mask.
+#[derive(Debug)]
+pub struct Attention {
+    qkv: nn::Linear,
+    proj: nn::Linear,
+    heads: i64,
+}
+
+impl Attention {
+    pub fn new(p: nn::Path, dim: i64, heads: i64) -> Attention {
+        Attention {
+            qkv: nn::linear(&p / "qkv", dim, 3 * dim, Default::default()),
+            proj: nn::linear(&p / "proj", dim, dim, Default::default()),
+            heads,
+        }
+    }
+
+    /// `x` `[B, T, D]`, `mask` `[T, T]` (0 where allowed, −∞ where not).
+    pub fn forward(&self, x: &Tensor, mask: &Tensor) -> Tensor {
+        let (b, t, d) = x.size3().expect("[B, T, D]");
+        let dh = d / self.heads;
+        let qkv = self.qkv.forward(x).view([b, t, 3, self.heads, dh]).permute([2, 0, 3, 1, 4]);
+        let (q, k, v) = (qkv.get(0), qkv.get(1), qkv.get(2));
+        let att = q.matmul(&k.transpose(-2, -1)) * (1.0 / (dh as f64).sqrt()) + mask;
+        let out = att.softmax(-1, Kind::Float).matmul(&v);
+        self.proj.forward(&out.transpose(1, 2).reshape([b, t, d]))
+    }
+}
+
+/// Pre-LayerNorm transformer block.
+#[derive(Debug)]
+pub struct Block {
+    ln1: nn::LayerNorm,
+    attn: Attention,
+    ln2: nn::LayerNorm,
+    fc1: nn::Linear,
+    fc2: nn::Linear,
+}
+
+impl Block {
+    pub fn new(p: nn::Path, cfg: &ModelConfig) -> Block {
+        let (d, hidden) = (cfg.dim, cfg.dim * cfg.mlp_ratio);
+        Block {
+            ln1: nn::layer_norm(&p / "ln1", vec![d], Default::default()),
+            attn: Attention::new(&p / "attn", d, cfg.heads),
+            ln2: nn::layer_norm(&p / "ln2", vec![d], Default::default()),
+            fc1: nn::linear(&p / "fc1", d, hidden, Default::default()),
+            fc2: nn::linear(&p / "fc2", hidden, d, Default::default()),
+        }
+    }
+
+    pub fn forward(&self, x: &Tensor, mask: &Tensor) -> Tensor {
+        let x = x + self.attn.forward(&self.ln1.forward(x), mask);
+        let h = self.fc2.forward(&self.fc1.forward(&self.ln2.forward(&x)).gelu("none"));
+        x + h
+    }
+}
+
+/// The block-wise attention mask of the token layout `[task | observation | readout]`:
+/// task tokens see task tokens; observation tokens see task and observation tokens;
+/// readout tokens see everything; nothing but a readout sees a readout.
+pub fn blockwise_mask(task: i64, obs: i64, readout: i64) -> Tensor {
+    let t = task + obs + readout;
+    let mut m = vec![f32::NEG_INFINITY; (t * t) as usize];
+    for i in 0..t {
+        let visible = if i < task {
+            task
+        } else if i < task + obs {
+            task + obs
+        } else {
+            t
+        };
+        for j in 0..visible {
+            m[(i * t + j) as usize] = 0.0;
+        }
+    }
+    Tensor::from_slice(&m).view([t, t])
+}
+
+/// Multi-head attention pooling: a learned probe attends over the readout tokens.
+#[derive(Debug)]
+pub struct AttentionPool {
+    probe: Tensor,
+    q: nn::Linear,
+    kv: nn::Linear,
+    proj: nn::Linear,
+    ln: nn::LayerNorm,
+    heads: i64,
+}
+
+impl AttentionPool {
+    pub fn new(p: nn::Path, dim: i64, heads: i64) -> AttentionPool {
+        AttentionPool {
+            probe: p.var("probe", &[1, 1, dim], nn::Init::Randn { mean: 0.0, stdev: 0.02 }),
+            q: nn::linear(&p / "q", dim, dim, Default::default()),
+            kv: nn::linear(&p / "kv", dim, 2 * dim, Default::default()),
+            proj: nn::linear(&p / "proj", dim, dim, Default::default()),
+            ln: nn::layer_norm(&p / "ln", vec![dim], Default::default()),
+            heads,
+        }
+    }
+
+    /// `[B, R, D]` → `[B, D]`.
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        let (b, r, d) = x.size3().expect("[B, R, D]");
+        let dh = d / self.heads;
+        let q = self.q.forward(&self.probe.expand([b, 1, d], false)).view([b, 1, self.heads, dh]).transpose(1, 2);
+        let kv = self.kv.forward(x).view([b, r, 2, self.heads, dh]).permute([2, 0, 3, 1, 4]);
+        let (k, v) = (kv.get(0), kv.get(1));
+        let att = (q.matmul(&k.transpose(-2, -1)) * (1.0 / (dh as f64).sqrt())).softmax(-1, Kind::Float);
+        let out = att.matmul(&v).transpose(1, 2).reshape([b, d]);
+        self.ln.forward(&self.proj.forward(&out))
+    }
+}

@@ -1,0 +1,248 @@
+//! The MuST model: an Octo-style backbone shared by one L1 action head per skill, and a
+//! progress head (paper §IV-A). Each part has its own `VarStore`, so that it can be frozen,
+//! saved and loaded alone: `backbone`, `progress`, `heads/<skill>`.
+
+use tch::{Device, Kind, Tensor, nn, nn::Module};
+
+use crate::config::{ModelConfig, VOCAB};
+use crate::layers::{AttentionPool, Block, ImageStem, blockwise_mask};
+
+/// One batch of observations.
+#[derive(Debug)]
+pub struct Observation {
+    /// `[B, 2, H, W]` raw images of the picking and packing totes (u8 or float).
+    pub pick: Tensor,
+    pub pack: Tensor,
+    /// `[B, proprio_dim]`.
+    pub proprio: Tensor,
+    /// `[B, goal_tokens]` instruction token ids.
+    pub goal: Tensor,
+}
+
+impl Observation {
+    pub fn to_device(&self, device: Device) -> Observation {
+        Observation {
+            pick: self.pick.to_device(device),
+            pack: self.pack.to_device(device),
+            proprio: self.proprio.to_device(device),
+            goal: self.goal.to_device(device),
+        }
+    }
+}
+
+/// Tokenizers and transformer; outputs the readout tokens every head reads.
+#[derive(Debug)]
+pub struct Backbone {
+    pick_stem: ImageStem,
+    pack_stem: ImageStem,
+    proprio: nn::Linear,
+    proprio_pos: Tensor,
+    words: nn::Embedding,
+    words_pos: Tensor,
+    readouts: Tensor,
+    layers: Vec<Block>,
+    ln: nn::LayerNorm,
+    mask: Tensor,
+}
+
+impl Backbone {
+    pub fn new(p: nn::Path, cfg: &ModelConfig) -> Backbone {
+        let d = cfg.dim;
+        let init = nn::Init::Randn { mean: 0.0, stdev: 0.02 };
+        Backbone {
+            pick_stem: ImageStem::new(&p / "pick_stem", cfg),
+            pack_stem: ImageStem::new(&p / "pack_stem", cfg),
+            proprio: nn::linear(&p / "proprio", cfg.proprio_dim, d, Default::default()),
+            proprio_pos: p.var("proprio_pos", &[1, d], init),
+            words: nn::embedding(&p / "words", VOCAB.len() as i64, d, Default::default()),
+            words_pos: p.var("words_pos", &[cfg.goal_tokens, d], init),
+            readouts: p.var("readouts", &[cfg.readouts, d], init),
+            layers: (0..cfg.layers).map(|i| Block::new(&p / "layers" / i, cfg)).collect(),
+            ln: nn::layer_norm(&p / "ln", vec![d], Default::default()),
+            mask: blockwise_mask(cfg.task_tokens(), cfg.obs_tokens(), cfg.readouts).to_device(p.device()),
+        }
+    }
+
+    /// Observation → readout tokens `[B, R, D]`.
+    pub fn forward(&self, obs: &Observation) -> Tensor {
+        let b = obs.proprio.size()[0];
+        let task = self.words.forward(&obs.goal) + &self.words_pos;
+        let pick = self.pick_stem.forward(&obs.pick);
+        let pack = self.pack_stem.forward(&obs.pack);
+        let proprio = (self.proprio.forward(&obs.proprio.to_kind(Kind::Float)) + &self.proprio_pos).unsqueeze(1);
+        let readouts = self.readouts.unsqueeze(0).expand([b, -1, -1], false);
+        let mut x = Tensor::cat(&[task, pick, pack, proprio, readouts], 1);
+        for layer in &self.layers {
+            x = layer.forward(&x, &self.mask);
+        }
+        let x = self.ln.forward(&x);
+        let r = self.readouts.size()[0];
+        x.narrow(1, x.size()[1] - r, r)
+    }
+}
+
+/// An L1 action head: attention pooling, then a dense layer to a chunk `[B, H, A]`.
+#[derive(Debug)]
+pub struct ActionHead {
+    pool: AttentionPool,
+    out: nn::Linear,
+    chunk_len: i64,
+    action_dim: i64,
+}
+
+impl ActionHead {
+    pub fn new(p: nn::Path, cfg: &ModelConfig) -> ActionHead {
+        ActionHead {
+            pool: AttentionPool::new(&p / "pool", cfg.dim, cfg.heads),
+            out: nn::linear(&p / "out", cfg.dim, cfg.chunk_len * cfg.action_dim, Default::default()),
+            chunk_len: cfg.chunk_len,
+            action_dim: cfg.action_dim,
+        }
+    }
+
+    /// Readouts → normalised action chunk.
+    pub fn forward(&self, readouts: &Tensor) -> Tensor {
+        let b = readouts.size()[0];
+        self.out.forward(&self.pool.forward(readouts)).view([b, self.chunk_len, self.action_dim])
+    }
+}
+
+/// The progress head: attention pooling, then one output in [0, 1] per skill.
+#[derive(Debug)]
+pub struct ProgressHead {
+    pool: AttentionPool,
+    out: nn::Linear,
+}
+
+impl ProgressHead {
+    pub fn new(p: nn::Path, cfg: &ModelConfig, skills: i64) -> ProgressHead {
+        ProgressHead {
+            pool: AttentionPool::new(&p / "pool", cfg.dim, cfg.heads),
+            out: nn::linear(&p / "out", cfg.dim, skills, Default::default()),
+        }
+    }
+
+    /// Readouts → progress `[B, N]`.
+    pub fn forward(&self, readouts: &Tensor) -> Tensor {
+        self.out.forward(&self.pool.forward(readouts)).sigmoid()
+    }
+}
+
+/// Which policy a model is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PolicyKind {
+    /// One head per skill and a progress head (MuST).
+    Must,
+    /// One head for all steps, no progress head (the paper's Octo baseline).
+    SingleHead,
+}
+
+impl PolicyKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            PolicyKind::Must => "must",
+            PolicyKind::SingleHead => "single-head",
+        }
+    }
+
+    pub fn from_name(s: &str) -> Option<PolicyKind> {
+        match s {
+            "must" => Some(PolicyKind::Must),
+            "single-head" => Some(PolicyKind::SingleHead),
+            _ => None,
+        }
+    }
+}
+
+/// Name of the one head of a single-head model.
+pub const SINGLE_HEAD: &str = "all";
+
+/// A part of the model with its own parameters.
+pub struct Part<M> {
+    pub vs: nn::VarStore,
+    pub module: M,
+}
+
+impl<M> Part<M> {
+    fn new(device: Device, build: impl FnOnce(nn::Path) -> M) -> Part<M> {
+        let vs = nn::VarStore::new(device);
+        let module = build(vs.root());
+        Part { vs, module }
+    }
+}
+
+/// The whole model.
+pub struct Model {
+    pub config: ModelConfig,
+    pub kind: PolicyKind,
+    /// Skills in progress-head order (for a MuST model, also one head each).
+    pub skills: Vec<String>,
+    pub backbone: Part<Backbone>,
+    pub progress: Option<Part<ProgressHead>>,
+    /// Action heads by name, in `skills` order (`all` for a single-head model).
+    pub heads: Vec<(String, Part<ActionHead>)>,
+}
+
+/// Everything one forward pass gives.
+pub struct Outputs {
+    /// `[B, N]`, absent for a single-head model.
+    pub progress: Option<Tensor>,
+    /// One normalised chunk `[B, H, A]` per head, in head order.
+    pub chunks: Vec<Tensor>,
+}
+
+impl Model {
+    /// A freshly initialised model. `tch::manual_seed` before this fixes the weights.
+    pub fn new(config: ModelConfig, kind: PolicyKind, skills: Vec<String>, device: Device) -> Model {
+        let backbone = Part::new(device, |p| Backbone::new(p, &config));
+        let (progress, head_names) = match kind {
+            PolicyKind::Must => (
+                Some(Part::new(device, |p| ProgressHead::new(p, &config, skills.len() as i64))),
+                skills.clone(),
+            ),
+            PolicyKind::SingleHead => (None, vec![SINGLE_HEAD.to_string()]),
+        };
+        let heads = head_names
+            .into_iter()
+            .map(|n| {
+                let part = Part::new(device, |p| ActionHead::new(p, &config));
+                (n, part)
+            })
+            .collect();
+        Model { config, kind, skills, backbone, progress, heads }
+    }
+
+    pub fn device(&self) -> Device {
+        self.backbone.vs.device()
+    }
+
+    pub fn head_index(&self, name: &str) -> Option<usize> {
+        self.heads.iter().position(|(n, _)| n == name)
+    }
+
+    /// Backbone, progress head and every action head.
+    pub fn forward_all(&self, obs: &Observation) -> Outputs {
+        let r = self.backbone.module.forward(obs);
+        Outputs {
+            progress: self.progress.as_ref().map(|p| p.module.forward(&r)),
+            chunks: self.heads.iter().map(|(_, h)| h.module.forward(&r)).collect(),
+        }
+    }
+
+    /// Every variable of every part, with its part prefix, e.g. `heads/pick:out.weight`.
+    pub fn named_parts(&self) -> Vec<(String, &nn::VarStore)> {
+        let mut v = vec![("backbone".to_string(), &self.backbone.vs)];
+        if let Some(p) = &self.progress {
+            v.push(("progress".to_string(), &p.vs));
+        }
+        for (n, h) in &self.heads {
+            v.push((format!("heads/{n}"), &h.vs));
+        }
+        v
+    }
+}
+
+/// Number of parameters in a store.
+pub fn parameter_count(vs: &nn::VarStore) -> i64 {
+    vs.trainable_variables().iter().map(|t| t.numel() as i64).sum()
+}
