@@ -9,3 +9,6 @@ pub mod parallel;
 pub mod plugins;
 pub mod task;
 pub mod dataset;
+pub mod plot;
+pub mod train;
+pub mod progss;

@@ -7,7 +7,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use super::PluginArgs;
 use crate::cell::{Catalogue, ObjectKind};
-use crate::eval::{Report, plan, run_experts, segment_names};
+use crate::eval::model::{bind, progress_plot};
+use crate::eval::{Comparison, Report, plan, run_experts, segment_names};
 use crate::fsutil::{create_dir, write_atomic};
 use crate::task::Task;
 
@@ -15,6 +16,8 @@ use crate::task::Task;
 pub enum Policy {
     /// The plugins' scripted experts, skills switched by their success tests.
     Expert,
+    /// A trained model (`--model`): MuST with ProGSS, or a single-head baseline.
+    Model,
 }
 
 #[derive(Debug, clap::Args)]
@@ -34,6 +37,16 @@ pub struct Args {
     /// Comma-separated object names (default: the task's objects).
     #[arg(long, value_delimiter = ',', value_name = "NAMES")]
     pub objects: Vec<String>,
+    /// Model folder(s) for `--policy model`. With several, the first is reported and the
+    /// others are evaluated on the same episodes as its baselines.
+    #[arg(long = "model", value_name = "DIR")]
+    pub models: Vec<PathBuf>,
+    /// Control steps between inferences (each runs that many actions of the chunk).
+    #[arg(long, default_value_t = 50)]
+    pub infer_every: usize,
+    /// Progress plots to draw (for the first episodes), per model.
+    #[arg(long, default_value_t = 4)]
+    pub plots: usize,
     /// Output folder for report.json and report.md.
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
@@ -84,25 +97,65 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let catalogue = Catalogue::builtin();
     let task = Task::load(&args.task, &catalogue)?;
     let objects = resolve_objects(&args.objects, &task, &catalogue)?;
-    let (_reg, sequence) = args.plugins.load_for_task(&task)?;
+    let (reg, sequence) = args.plugins.load_for_task(&task)?;
     let sequence: Vec<&_> = sequence.iter().collect();
     create_dir(&args.out)?;
 
     let episodes = plan(&task, &objects, args.episodes_per_goal, args.seed);
-    let bar = progress_bar(episodes.len() as u64, "eval");
-    let outcomes = match args.policy {
-        Policy::Expert => run_experts(&sequence, &task, &episodes, || bar.inc(1)),
-    };
-    bar.finish_and_clear();
-
     let names = segment_names(&sequence);
-    let report = Report::new("expert", &task.name, args.seed, &outcomes, &names);
+    let report = match args.policy {
+        Policy::Expert => {
+            let bar = progress_bar(episodes.len() as u64, "eval");
+            let outcomes = run_experts(&sequence, &task, &episodes, || bar.inc(1));
+            bar.finish_and_clear();
+            Report::new("expert", &task.name, args.seed, &outcomes, &names)
+        }
+        Policy::Model => {
+            if args.models.is_empty() {
+                anyhow::bail!("--policy model needs --model DIR");
+            }
+            backbone::init_threads();
+            let mut reports = Vec::new();
+            for dir in &args.models {
+                let (model, file) = backbone::load(dir, backbone::default_device())?;
+                let policy = bind(&model, &file, dir, &sequence, &reg.plugins, args.infer_every)?;
+                let label = format!("{} ({})", model.kind.name(), dir.display());
+                let bar = progress_bar(episodes.len() as u64, &format!("eval {}", model.kind.name()));
+                let (outcomes, logs) = crate::eval::model::run(&sequence, &policy, &task, &episodes, || bar.inc(1));
+                bar.finish_and_clear();
+                if model.kind == backbone::PolicyKind::Must {
+                    let plots = args.out.join("plots");
+                    create_dir(&plots)?;
+                    let skills: Vec<String> = sequence.iter().map(|p| p.name().to_string()).collect();
+                    for (i, (o, log)) in outcomes.iter().zip(&logs).take(args.plots).enumerate() {
+                        let name = format!("{}-{i:02}-{}.png", model.kind.name(), o.goal.name());
+                        progress_plot(log, &skills, o.total_steps, &plots.join(name))?;
+                    }
+                }
+                reports.push(Report::with_inferences(&label, &task.name, args.seed, &outcomes, &logs, &names));
+            }
+            let mut main = reports.remove(0);
+            main.comparisons = reports.iter().map(|b| Comparison::new(&main, b)).collect();
+            main.baselines = reports;
+            main
+        }
+    };
+    println!("{}", report.policy);
     print!("{}", report.table(&names));
-    println!(
-        "task completion {:.1}% over {} episodes",
-        report.task_completion * 100.0,
-        report.episodes
-    );
+    println!("task completion {:.1}% over {} episodes", report.task_completion * 100.0, report.episodes);
+    for (b, c) in report.baselines.iter().zip(&report.comparisons) {
+        println!("\n{}", b.policy);
+        print!("{}", b.table(&names));
+        println!("task completion {:.1}% over {} episodes", b.task_completion * 100.0, b.episodes);
+        match (c.mean_execution_steps, c.baseline_mean_execution_steps, c.speedup) {
+            (Some(a), Some(bm), Some(s)) => println!(
+                "on the {} episodes both completed: {a:.0} vs {bm:.0} execution steps ({:+.1}% faster)",
+                c.both_completed,
+                s * 100.0
+            ),
+            _ => println!("no episode was completed by both"),
+        }
+    }
     let json = serde_json::to_string_pretty(&report)?;
     write_atomic(&args.out.join("report.json"), json.as_bytes())?;
     write_atomic(

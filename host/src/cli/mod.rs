@@ -6,6 +6,7 @@ mod eval;
 mod inspect;
 mod plugin_args;
 mod skills;
+mod train;
 
 use std::process::ExitCode;
 
@@ -27,6 +28,8 @@ pub enum Command {
     Skills(skills::Args),
     /// Record expert demonstrations of a task into a dataset.
     Collect(collect::Args),
+    /// Train MuST or the single-head baseline on a dataset.
+    Train(train::Args),
     /// Run closed-loop episodes and report per-skill and task completion.
     Eval(eval::Args),
     /// Check a dataset end to end and summarise it.
@@ -41,6 +44,7 @@ pub fn run() -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Skills(a) => skills::run(a),
         Command::Collect(a) => collect::run(a),
+        Command::Train(a) => train::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Inspect(a) => inspect::run(a),
         Command::Bench(a) => bench::run(a),

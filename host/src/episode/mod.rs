@@ -1,5 +1,6 @@
 //! Episodes in the cell: running the experts through a task, and what gets recorded.
 
+mod model_runner;
 mod record;
 mod runner;
 
@@ -7,3 +8,4 @@ pub use self::record::{
     ACTION_DIM, Outcome, PROPRIO_DIM, Recording, SkillOutcome, StepRecord, action_vector, proprio,
 };
 pub use self::runner::{EpisodeSpec, run_expert};
+pub use self::model_runner::{run_model, Inference, ModelPolicy};

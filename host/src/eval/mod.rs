@@ -1,8 +1,9 @@
 //! Closed-loop evaluation over goals × objects × episodes, and its reports.
 
+pub mod model;
 mod report;
 
-pub use self::report::{EpisodeEntry, Report, SegmentNames, Summary, summarize};
+pub use self::report::{Comparison, EpisodeEntry, Report, SegmentNames, Summary, summarize};
 
 use skill_api::Corner;
 

@@ -5,7 +5,7 @@ use std::fmt::Write as _;
 
 use serde::Serialize;
 
-use crate::episode::Outcome;
+use crate::episode::{Inference, Outcome};
 
 /// Rates over a group of episodes.
 #[derive(Clone, Debug, Serialize, PartialEq)]
@@ -31,6 +31,9 @@ pub struct EpisodeEntry {
     pub total_steps: u64,
     pub skills_completed: Vec<String>,
     pub failure: Option<String>,
+    /// Model policies: every inference's chosen skill and ρ.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub inferences: Vec<Inference>,
 }
 
 /// The whole report.
@@ -47,6 +50,44 @@ pub struct Report {
     pub per_goal: BTreeMap<String, Summary>,
     pub per_object: BTreeMap<String, Summary>,
     pub episode_results: Vec<EpisodeEntry>,
+    /// Other policies evaluated on the same episodes (e.g. the single-head baseline).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub baselines: Vec<Report>,
+    /// Against each baseline: mean execution steps over the episodes both completed.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub comparisons: Vec<Comparison>,
+}
+
+/// Execution time of two policies on the episodes both completed.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct Comparison {
+    pub baseline: String,
+    pub both_completed: usize,
+    pub mean_execution_steps: Option<f64>,
+    pub baseline_mean_execution_steps: Option<f64>,
+    /// 1 − ours/baseline: how much faster (positive) this policy is.
+    pub speedup: Option<f64>,
+}
+
+impl Comparison {
+    pub fn new(ours: &Report, base: &Report) -> Comparison {
+        let pairs: Vec<(f64, f64)> = ours
+            .episode_results
+            .iter()
+            .zip(&base.episode_results)
+            .filter_map(|(a, b)| Some((a.execution_steps? as f64, b.execution_steps? as f64)))
+            .collect();
+        let n = pairs.len();
+        let mean = |f: &dyn Fn(&(f64, f64)) -> f64| (n > 0).then(|| pairs.iter().map(f).sum::<f64>() / n as f64);
+        let (a, b) = (mean(&|p| p.0), mean(&|p| p.1));
+        Comparison {
+            baseline: base.policy.clone(),
+            both_completed: n,
+            mean_execution_steps: a,
+            baseline_mean_execution_steps: b,
+            speedup: a.zip(b).map(|(a, b)| 1.0 - a / b),
+        }
+    }
 }
 
 /// Multi-segment skills' segment names, "skill/segment", in order.
@@ -81,11 +122,17 @@ pub fn summarize(outcomes: &[&Outcome], segment_names: &SegmentNames) -> Summary
 }
 
 impl Report {
-    pub fn new(
+    pub fn new(policy: &str, task: &str, seed: u64, outcomes: &[Outcome], names: &SegmentNames) -> Report {
+        Report::with_inferences(policy, task, seed, outcomes, &[], names)
+    }
+
+    /// A report that also lists each episode's inferences (chosen skill and ρ).
+    pub fn with_inferences(
         policy: &str,
         task: &str,
         seed: u64,
         outcomes: &[Outcome],
+        inferences: &[Vec<Inference>],
         names: &SegmentNames,
     ) -> Report {
         let all: Vec<&Outcome> = outcomes.iter().collect();
@@ -113,7 +160,8 @@ impl Report {
             per_object: group(&|o| o.object.clone()),
             episode_results: outcomes
                 .iter()
-                .map(|o| EpisodeEntry {
+                .enumerate()
+                .map(|(i, o)| EpisodeEntry {
                     seed: o.seed,
                     object: o.object.clone(),
                     goal: o.goal.name().to_string(),
@@ -127,8 +175,11 @@ impl Report {
                         .map(|s| s.name.clone())
                         .collect(),
                     failure: o.failure.clone(),
+                    inferences: inferences.get(i).cloned().unwrap_or_default(),
                 })
                 .collect(),
+            baselines: Vec::new(),
+            comparisons: Vec::new(),
         }
     }
 

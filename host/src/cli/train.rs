@@ -1,0 +1,123 @@
+//! `must train`: train MuST (or the single-head baseline) on a dataset.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use backbone::{ModelConfig, PolicyKind};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::PluginArgs;
+use crate::dataset::Dataset;
+use crate::train::{load_samples, model_file, train, write_loss_curve, TrainOptions};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Policy {
+    /// One head per skill and a progress head (MuST).
+    Must,
+    /// One head for all steps and no progress head (the paper's Octo baseline).
+    SingleHead,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Dataset folder made by `must collect`.
+    #[arg(long, value_name = "DIR")]
+    pub data: PathBuf,
+    /// Output model folder; periodic checkpoints go to `<DIR>.ckpt/`.
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    #[arg(long, value_enum, default_value_t = Policy::Must)]
+    pub policy: Policy,
+    /// Optimiser steps.
+    #[arg(long, default_value_t = 3000)]
+    pub steps: u64,
+    #[arg(long, default_value_t = 64)]
+    pub batch_size: i64,
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    /// Seed of the weights and the batches.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Write a checkpoint every this many steps (0: never).
+    #[arg(long, default_value_t = 500)]
+    pub checkpoint_every: u64,
+    /// Continue from the newest complete checkpoint of this run (weights and step; the
+    /// optimiser's moments start afresh).
+    #[arg(long)]
+    pub resume: bool,
+    #[command(flatten)]
+    pub plugins: PluginArgs,
+}
+
+pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    let threads = backbone::init_threads();
+    let ds = Dataset::open(&args.data)?;
+    // The dataset must come from the skills that are loaded now, at the same versions.
+    let reg = args.plugins.discover()?;
+    let current: Vec<(String, String)> = ds
+        .manifest
+        .skills
+        .iter()
+        .map(|s| (s.name.clone(), reg.get(&s.name).map(|p| p.version().to_string()).unwrap_or_else(|| "missing".into())))
+        .collect();
+    ds.check_skills(&current)?;
+    if args.batch_size <= 0 || args.steps == 0 {
+        anyhow::bail!("--steps and --batch-size must be positive");
+    }
+    let policy = match args.policy {
+        Policy::Must => PolicyKind::Must,
+        Policy::SingleHead => PolicyKind::SingleHead,
+    };
+    let t0 = Instant::now();
+    let samples = load_samples(&ds, &ModelConfig::small())?;
+    if samples.is_empty() {
+        anyhow::bail!("{}: the dataset has no samples", args.data.display());
+    }
+    eprintln!("{} samples from {} episodes, loaded in {:.1}s; {threads} threads", samples.len(), ds.manifest.episodes.len(), t0.elapsed().as_secs_f64());
+    let opts = TrainOptions {
+        policy,
+        steps: args.steps,
+        batch_size: args.batch_size,
+        learning_rate: args.lr,
+        seed: args.seed,
+        checkpoint_every: args.checkpoint_every,
+        out: args.out.clone(),
+        resume: args.resume,
+    };
+    let bar = ProgressBar::new(args.steps);
+    bar.set_style(
+        ProgressStyle::with_template("train [{bar:30}] {pos}/{len} {msg} {elapsed_precise} eta {eta}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    let started = Instant::now();
+    let mut first = None;
+    let (model, losses) = train(&ds, &samples, &opts, |step, p| {
+        let first_step = *first.get_or_insert(step);
+        let done = (step + 1 - first_step) as f64;
+        bar.set_position(step + 1);
+        if step % 10 == 0 {
+            let rate = done * args.batch_size as f64 / started.elapsed().as_secs_f64();
+            bar.set_message(format!("action {:.4} progress {:.4} {rate:.0} samples/s", p.action, p.progress));
+        }
+    })?;
+    bar.finish_and_clear();
+    let secs = started.elapsed().as_secs_f64();
+    let file = model_file(&model, &ds, &samples, &opts, args.steps);
+    backbone::save(&model, &file, &args.out)?;
+    write_loss_curve(&args.out, &losses)?;
+    let tail = &losses[losses.len().saturating_sub(50)..];
+    let mean = |f: &dyn Fn(&crate::train::LossPoint) -> f64| tail.iter().map(f).sum::<f64>() / tail.len().max(1) as f64;
+    println!(
+        "trained {} for {} steps in {:.0}s ({:.0} samples/s): action L1 {:.4}, progress L1 {:.4} (last 50 steps)",
+        policy.name(),
+        losses.len(),
+        secs,
+        losses.len() as f64 * args.batch_size as f64 / secs,
+        mean(&|p| p.action),
+        mean(&|p| p.progress)
+    );
+    println!("wrote {} (loss curve in loss.png)", args.out.display());
+    Ok(ExitCode::SUCCESS)
+}

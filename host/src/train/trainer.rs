@@ -1,0 +1,208 @@
+//! Batch training (paper §IV-C): batches alternate between skills, and each step updates the
+//! backbone, that skill's head and the progress head. The single-head baseline trains one
+//! head on every step with no progress head. Checkpoints are written atomically; `--resume`
+//! continues from the newest complete one.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+
+use backbone::checkpoint::{FORMAT, FORMAT_VERSION};
+use backbone::{fingerprint, HeadEntry, Model, ModelConfig, ModelFile, Observation, PolicyKind, TrainingInfo};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
+
+use super::samples::Samples;
+use crate::dataset::Dataset;
+
+/// How to train.
+#[derive(Clone, Debug)]
+pub struct TrainOptions {
+    pub policy: PolicyKind,
+    pub steps: u64,
+    pub batch_size: i64,
+    pub learning_rate: f64,
+    pub seed: u64,
+    pub checkpoint_every: u64,
+    pub out: PathBuf,
+    pub resume: bool,
+}
+
+/// One logged step.
+#[derive(Clone, Copy, Debug)]
+pub struct LossPoint {
+    pub step: u64,
+    pub action: f64,
+    pub progress: f64,
+}
+
+/// Where periodic checkpoints of a run into `out` go: `<out>.ckpt/step-NNNNNNN`.
+pub fn checkpoint_root(out: &Path) -> PathBuf {
+    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    out.with_file_name(format!("{name}.ckpt"))
+}
+
+/// The newest complete checkpoint of a run, if any.
+pub fn latest_checkpoint(out: &Path) -> Option<PathBuf> {
+    let mut steps: Vec<PathBuf> = std::fs::read_dir(checkpoint_root(out))
+        .ok()?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("step-")))
+        .filter(|p| p.join(backbone::checkpoint::MODEL_FILE).exists())
+        .collect();
+    steps.sort();
+    steps.pop()
+}
+
+/// Learning rate: linear warm-up, then cosine decay to a tenth.
+fn learning_rate(base: f64, step: u64, steps: u64) -> f64 {
+    let warm = 100.min(steps / 10).max(1);
+    if step < warm {
+        return base * (step + 1) as f64 / warm as f64;
+    }
+    let t = (step - warm) as f64 / (steps - warm).max(1) as f64;
+    base * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * t).cos()))
+}
+
+/// A seeded batch of sample indices for one step (independent of earlier steps, so a resumed
+/// run draws the batches it would have drawn).
+fn batch_indices(pool: &[i64], batch: i64, seed: u64, step: u64) -> Tensor {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    let idx: Vec<i64> = (0..batch).map(|_| pool[rng.random_range(0..pool.len())]).collect();
+    Tensor::from_slice(&idx)
+}
+
+fn observation(samples: &Samples, idx: &Tensor, device: Device) -> Observation {
+    Observation {
+        pick: samples.pick.index_select(0, idx).to_device(device),
+        pack: samples.pack.index_select(0, idx).to_device(device),
+        proprio: samples.proprio.index_select(0, idx).to_device(device),
+        goal: samples.goal.index_select(0, idx).to_device(device),
+    }
+}
+
+/// The model file for `model` trained on `ds` so far.
+pub fn model_file(model: &Model, ds: &Dataset, samples: &Samples, opts: &TrainOptions, step: u64) -> ModelFile {
+    let fp = fingerprint(&model.backbone.vs);
+    let heads: BTreeMap<String, HeadEntry> = model
+        .heads
+        .iter()
+        .map(|(name, _)| {
+            let version = ds.manifest.skills.iter().find(|s| &s.name == name).map(|s| s.version.clone()).unwrap_or_default();
+            (name.clone(), HeadEntry { backbone_fingerprint: fp.clone(), skill_version: version })
+        })
+        .collect();
+    ModelFile {
+        format: FORMAT.into(),
+        format_version: FORMAT_VERSION,
+        policy: model.kind.name().into(),
+        skills: model.skills.clone(),
+        backbone_fingerprint: fp,
+        config: model.config.clone(),
+        normalization: samples.normalization.clone(),
+        training: TrainingInfo {
+            dataset: ds.dir.display().to_string(),
+            seed: opts.seed,
+            step,
+            steps: opts.steps,
+            batch_size: opts.batch_size,
+            learning_rate: opts.learning_rate,
+        },
+        heads,
+    }
+}
+
+/// Train a model on `samples` of `ds`; `tick(step, point)` is called after every step.
+pub fn train(ds: &Dataset, samples: &Samples, opts: &TrainOptions, mut tick: impl FnMut(u64, &LossPoint)) -> anyhow::Result<(Model, Vec<LossPoint>)> {
+    let device = backbone::default_device();
+    let skills: Vec<String> = ds.manifest.skills.iter().map(|s| s.name.clone()).collect();
+    tch::manual_seed(opts.seed as i64);
+    let (mut model, mut start) = (Model::new(ModelConfig::small(), opts.policy, skills, device), 0u64);
+    if opts.resume {
+        if let Some(dir) = latest_checkpoint(&opts.out) {
+            let (m, file) = backbone::load(&dir, device)?;
+            if m.kind != opts.policy {
+                anyhow::bail!("{}: a {} checkpoint cannot resume a {} run", dir.display(), m.kind.name(), opts.policy.name());
+            }
+            start = file.training.step;
+            model = m;
+            eprintln!("resuming from {} (step {start})", dir.display());
+        }
+    }
+    let mut backbone_opt = nn::Adam::default().build(&model.backbone.vs, opts.learning_rate)?;
+    let mut progress_opt = match &model.progress {
+        Some(p) => Some(nn::Adam::default().build(&p.vs, opts.learning_rate)?),
+        None => None,
+    };
+    let mut head_opts = model.heads.iter().map(|(_, h)| nn::Adam::default().build(&h.vs, opts.learning_rate)).collect::<Result<Vec<_>, _>>()?;
+    let all: Vec<i64> = samples.by_skill.iter().flatten().copied().collect();
+    let trained: Vec<usize> = (0..samples.by_skill.len()).filter(|&i| !samples.by_skill[i].is_empty()).collect();
+    let mut losses = Vec::new();
+
+    for step in start..opts.steps {
+        let lr = learning_rate(opts.learning_rate, step, opts.steps);
+        let (head, pool, chunks) = match opts.policy {
+            PolicyKind::Must => {
+                let skill = trained[step as usize % trained.len()];
+                (skill, &samples.by_skill[skill], &samples.skill_chunks)
+            }
+            PolicyKind::SingleHead => (0, &all, &samples.task_chunks),
+        };
+        let idx = batch_indices(pool, opts.batch_size, opts.seed, step);
+        let obs = observation(samples, &idx, device);
+        let target = chunks.index_select(0, &idx).to_device(device);
+        let readouts = model.backbone.module.forward(&obs);
+        let pred = model.heads[head].1.module.forward(&readouts);
+        let action_loss = (pred - target).abs().mean(Kind::Float);
+        let progress_loss = match &model.progress {
+            Some(p) => {
+                let labels = samples.progress.index_select(0, &idx).to_device(device);
+                (p.module.forward(&readouts) - labels).abs().mean(Kind::Float)
+            }
+            None => Tensor::zeros([], (Kind::Float, device)),
+        };
+        let loss = &action_loss + &progress_loss;
+        backbone_opt.zero_grad();
+        head_opts[head].zero_grad();
+        if let Some(o) = progress_opt.as_mut() {
+            o.zero_grad();
+        }
+        loss.backward();
+        backbone_opt.set_lr(lr);
+        backbone_opt.step();
+        head_opts[head].set_lr(lr);
+        head_opts[head].step();
+        if let Some(o) = progress_opt.as_mut() {
+            o.set_lr(lr);
+            o.step();
+        }
+        let point = LossPoint { step, action: action_loss.double_value(&[]), progress: progress_loss.double_value(&[]) };
+        if !point.action.is_finite() {
+            anyhow::bail!("training diverged at step {step} (loss {})", point.action);
+        }
+        losses.push(point);
+        tick(step, &point);
+        let done = step + 1;
+        if opts.checkpoint_every > 0 && done % opts.checkpoint_every == 0 && done < opts.steps {
+            let dir = checkpoint_root(&opts.out).join(format!("step-{done:07}"));
+            backbone::save(&model, &model_file(&model, ds, samples, opts, done), &dir)?;
+            prune_checkpoints(&opts.out, 2);
+        }
+    }
+    Ok((model, losses))
+}
+
+/// Keep the newest `keep` checkpoints of a run.
+fn prune_checkpoints(out: &Path, keep: usize) {
+    let Ok(entries) = std::fs::read_dir(checkpoint_root(out)) else { return };
+    let mut steps: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("step-")))
+        .collect();
+    steps.sort();
+    let n = steps.len().saturating_sub(keep);
+    for old in steps.into_iter().take(n) {
+        let _ = std::fs::remove_dir_all(old);
+    }
+}
