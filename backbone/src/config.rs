@@ -68,8 +68,9 @@ impl ModelConfig {
         self.goal_tokens
     }
 
+    /// Per camera its patches and one keypoint token, then one proprio token.
     pub fn obs_tokens(&self) -> i64 {
-        2 * self.patches() + 1
+        2 * (self.patches() + 1) + 1
     }
 
     pub fn total_tokens(&self) -> i64 {
@@ -112,7 +113,7 @@ mod tests {
     fn small_config_tokens() {
         let c = ModelConfig::small();
         assert_eq!(c.patch_grid(), (4, 5));
-        assert_eq!(c.total_tokens(), 8 + 41 + 4);
+        assert_eq!(c.total_tokens(), 8 + 43 + 4);
         assert!(c.validate().is_ok());
     }
 

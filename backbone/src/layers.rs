@@ -23,13 +23,28 @@ pub fn image_features(raw: &Tensor) -> Tensor {
     Tensor::cat(&[height, obj, tool, goal, xs, ys], 1)
 }
 
-/// Conv stem: one camera image to patch tokens with a learned positional embedding.
+/// Conv stem: one camera image to patch tokens with a learned positional embedding, plus
+/// one keypoint token: a spatial soft-argmax of every mid-level feature map (its expected
+/// image position), which hands the transformer where things are, not only what they are.
 #[derive(Debug)]
 pub struct ImageStem {
     conv1: nn::Conv2D,
     conv2: nn::Conv2D,
     conv3: nn::Conv2D,
     pos: Tensor,
+    keypoints: nn::Linear,
+}
+
+/// Spatial soft-argmax: `[B, C, H, W]` feature maps → `[B, 2C]` expected (x, y) in [-1, 1].
+pub fn spatial_soft_argmax(x: &Tensor) -> Tensor {
+    let (b, c, h, w) = x.size4().expect("[B, C, H, W]");
+    let opts = (Kind::Float, x.device());
+    let p = x.view([b, c, h * w]).softmax(-1, Kind::Float);
+    let xs = Tensor::linspace(-1.0, 1.0, w, opts).view([1, w]).expand([h, w], false).reshape([h * w]);
+    let ys = Tensor::linspace(-1.0, 1.0, h, opts).view([h, 1]).expand([h, w], false).reshape([h * w]);
+    let ex = (&p * xs).sum_dim_intlist(-1, false, Kind::Float);
+    let ey = (&p * ys).sum_dim_intlist(-1, false, Kind::Float);
+    Tensor::cat(&[ex, ey], 1)
 }
 
 impl ImageStem {
@@ -41,16 +56,18 @@ impl ImageStem {
             conv2: nn::conv2d(&p / "conv2", c1, c2, 3, conv(2, 1)),
             conv3: nn::conv2d(&p / "conv3", c2, cfg.dim, 3, conv(3, 0)),
             pos: p.var("pos", &[cfg.patches(), cfg.dim], nn::Init::Randn { mean: 0.0, stdev: 0.02 }),
+            keypoints: nn::linear(&p / "keypoints", 2 * c2, cfg.dim, Default::default()),
         }
     }
 
-    /// `[B, 2, H, W]` raw image → `[B, P, D]`.
+    /// `[B, 2, H, W]` raw image → `[B, P + 1, D]`: patch tokens, then the keypoint token.
     pub fn forward(&self, raw: &Tensor) -> Tensor {
         let x = image_features(raw);
         let x = self.conv1.forward(&x).relu();
-        let x = self.conv2.forward(&x).relu();
-        let x = self.conv3.forward(&x);
-        x.flatten(2, 3).transpose(1, 2) + &self.pos
+        let mid = self.conv2.forward(&x);
+        let keypoints = self.keypoints.forward(&spatial_soft_argmax(&mid)).unsqueeze(1);
+        let patches = self.conv3.forward(&mid.relu()).flatten(2, 3).transpose(1, 2) + &self.pos;
+        Tensor::cat(&[patches, keypoints], 1)
     }
 }
 

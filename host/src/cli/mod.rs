@@ -1,6 +1,7 @@
 //! The command line: one file per command, each turning raw arguments into a run.
 
 mod bench;
+mod bench_model;
 mod collect;
 mod eval;
 mod inspect;
@@ -34,6 +35,8 @@ pub enum Command {
     Eval(eval::Args),
     /// Check a dataset end to end and summarise it.
     Inspect(inspect::Args),
+    /// Measure the model: inference latency at batch 1 and training samples/s.
+    BenchModel(bench_model::Args),
     /// Measure the cell: control steps per second and camera render time.
     Bench(bench::Args),
 }
@@ -48,5 +51,6 @@ pub fn run() -> anyhow::Result<ExitCode> {
         Command::Eval(a) => eval::run(a),
         Command::Inspect(a) => inspect::run(a),
         Command::Bench(a) => bench::run(a),
+        Command::BenchModel(a) => bench_model::run(a),
     }
 }

@@ -13,6 +13,9 @@ pub struct Args {
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// A model folder: mark each skill trained (the model has its head) or untrained.
+    #[arg(long, value_name = "DIR")]
+    pub model: Option<std::path::PathBuf>,
 }
 
 #[derive(Serialize)]
@@ -24,6 +27,9 @@ struct Entry {
     segments: Vec<String>,
     threshold: f32,
     summary: String,
+    /// With `--model`: whether the model has a head for this skill.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    trained: Option<bool>,
 }
 
 #[derive(Serialize)]
@@ -40,6 +46,10 @@ struct ErrorEntry {
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let reg = args.plugins.discover()?;
+    let model = args.model.as_ref().map(|d| backbone::checkpoint::read_model_file(d)).transpose()?;
+    let trained = |name: &str| {
+        model.as_ref().map(|m| m.policy == "single-head" || m.heads.contains_key(name))
+    };
     let listing = Listing {
         skills: reg
             .plugins
@@ -52,6 +62,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 segments: p.segments(),
                 threshold: p.descriptor.threshold,
                 summary: p.descriptor.summary.to_string(),
+                trained: trained(p.name()),
             })
             .collect(),
         errors: reg
@@ -63,6 +74,14 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             })
             .collect(),
     };
+    let mut errors: Vec<String> = reg.errors.iter().map(|e| e.to_string()).collect();
+    if let (Some(m), Some(dir)) = (&model, &args.model) {
+        if m.policy == "must" {
+            for head in m.heads.keys().filter(|h| reg.get(h).is_none()) {
+                errors.push(format!("{}: the model has a head for skill `{head}`, but no plugin provides it", dir.display()));
+            }
+        }
+    }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&listing)?);
     } else {

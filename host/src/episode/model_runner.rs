@@ -34,6 +34,10 @@ pub struct Inference {
     pub chosen: Option<String>,
     /// ρ per skill of the sequence (empty for a single-head model).
     pub progress: Vec<f32>,
+    /// Tool position when the model looked, and the chunk's first target and suction.
+    pub tool: [f32; 3],
+    pub target: [f32; 3],
+    pub suction: i8,
 }
 
 fn image_tensor(img: &Image) -> Tensor {
@@ -76,8 +80,16 @@ impl ModelPolicy<'_> {
         let chunk = out.chunks[head].get(0).to_kind(Kind::Float);
         let rows: Vec<f32> = Vec::<f32>::try_from(&chunk.flatten(0, -1)).unwrap_or_default();
         let a = cfg.action_dim as usize;
-        let actions = rows.chunks(a).take(self.infer_every).map(|r| decode(r, self.normalization)).collect();
-        (actions, Inference { step: view.step, chosen, progress: rho })
+        let actions: Vec<Action> = rows.chunks(a).take(self.infer_every).map(|r| decode(r, self.normalization)).collect();
+        let inference = Inference {
+            step: view.step,
+            chosen,
+            progress: rho,
+            tool: view.tool.pose.pos,
+            target: actions[0].target.pos,
+            suction: actions[0].suction,
+        };
+        (actions, inference)
     }
 }
 

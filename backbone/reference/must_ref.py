@@ -1,0 +1,128 @@
+"""An independent PyTorch implementation of the MuST model in `backbone/src`.
+
+It reads a checkpoint folder (model.toml + safetensors) and computes the same outputs as the
+Rust model: readout tokens, progress (MuST) and every head's normalised action chunk. It is
+written from the architecture's description with torch.nn.functional only, so that the parity
+test checks the Rust model against something that shares none of its code.
+"""
+
+import math
+import tomllib
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from safetensors.torch import load_file
+
+
+def load(model_dir):
+    """Return (config dict, model.toml dict, weights dict with 'backbone.', 'progress.' and
+    'heads.<name>.' prefixes)."""
+    model_dir = Path(model_dir)
+    meta = tomllib.loads((model_dir / "model.toml").read_text())
+    w = {f"backbone.{k}": v for k, v in load_file(model_dir / "backbone.safetensors").items()}
+    if meta["policy"] == "must":
+        w.update({f"progress.{k}": v for k, v in load_file(model_dir / "progress.safetensors").items()})
+    for name in meta["heads"]:
+        w.update({f"heads.{name}.{k}": v for k, v in load_file(model_dir / "heads" / f"{name}.safetensors").items()})
+    return meta["config"], meta, w
+
+
+def image_features(raw):
+    raw = raw.float()
+    b, _, h, wd = raw.shape
+    height = raw[:, 0:1] / 255.0
+    cls = raw[:, 1:2]
+    feats = [height, (cls == 1).float(), (cls == 2).float(), (cls == 3).float()]
+    xs = torch.linspace(-1.0, 1.0, wd).view(1, 1, 1, wd).expand(b, 1, h, wd)
+    ys = torch.linspace(-1.0, 1.0, h).view(1, 1, h, 1).expand(b, 1, h, wd)
+    return torch.cat(feats + [xs, ys], 1)
+
+
+def spatial_soft_argmax(x):
+    b, c, h, wd = x.shape
+    p = torch.softmax(x.reshape(b, c, h * wd), dim=-1)
+    xs = torch.linspace(-1.0, 1.0, wd).view(1, wd).expand(h, wd).reshape(h * wd)
+    ys = torch.linspace(-1.0, 1.0, h).view(h, 1).expand(h, wd).reshape(h * wd)
+    return torch.cat([(p * xs).sum(-1), (p * ys).sum(-1)], 1)
+
+
+def stem(w, p, raw):
+    x = image_features(raw)
+    x = F.relu(F.conv2d(x, w[p + "conv1.weight"], w[p + "conv1.bias"], stride=2, padding=2))
+    mid = F.conv2d(x, w[p + "conv2.weight"], w[p + "conv2.bias"], stride=2, padding=1)
+    keypoints = linear(w, p + "keypoints.", spatial_soft_argmax(mid)).unsqueeze(1)
+    x = F.conv2d(F.relu(mid), w[p + "conv3.weight"], w[p + "conv3.bias"], stride=3, padding=0)
+    return torch.cat([x.flatten(2).transpose(1, 2) + w[p + "pos"], keypoints], 1)
+
+
+def linear(w, p, x):
+    return F.linear(x, w[p + "weight"], w[p + "bias"])
+
+
+def layer_norm(w, p, x):
+    return F.layer_norm(x, (x.shape[-1],), w[p + "weight"], w[p + "bias"], 1e-5)
+
+
+def blockwise_mask(task, obs, readout):
+    t = task + obs + readout
+    m = torch.full((t, t), float("-inf"))
+    m[:task, :task] = 0.0
+    m[task : task + obs, : task + obs] = 0.0
+    m[task + obs :, :] = 0.0
+    return m
+
+
+def attention(w, p, x, mask, heads):
+    b, t, d = x.shape
+    dh = d // heads
+    qkv = linear(w, p + "qkv.", x).view(b, t, 3, heads, dh).permute(2, 0, 3, 1, 4)
+    q, k, v = qkv[0], qkv[1], qkv[2]
+    att = torch.softmax(q @ k.transpose(-2, -1) / math.sqrt(dh) + mask, dim=-1)
+    return linear(w, p + "proj.", (att @ v).transpose(1, 2).reshape(b, t, d))
+
+
+def backbone(cfg, w, pick, pack, proprio, goal):
+    p = "backbone."
+    b = proprio.shape[0]
+    task = F.embedding(goal, w[p + "words.weight"]) + w[p + "words_pos"]
+    obs_pick = stem(w, p + "pick_stem.", pick)
+    obs_pack = stem(w, p + "pack_stem.", pack)
+    prop = (linear(w, p + "proprio.", proprio.float()) + w[p + "proprio_pos"]).unsqueeze(1)
+    readouts = w[p + "readouts"].unsqueeze(0).expand(b, -1, -1)
+    x = torch.cat([task, obs_pick, obs_pack, prop, readouts], 1)
+    n_obs = obs_pick.shape[1] + obs_pack.shape[1] + 1
+    mask = blockwise_mask(task.shape[1], n_obs, readouts.shape[1])
+    for i in range(cfg["layers"]):
+        lp = f"{p}layers.{i}."
+        x = x + attention(w, lp + "attn.", layer_norm(w, lp + "ln1.", x), mask, cfg["heads"])
+        h = F.gelu(linear(w, lp + "fc1.", layer_norm(w, lp + "ln2.", x)))
+        x = x + linear(w, lp + "fc2.", h)
+    x = layer_norm(w, p + "ln.", x)
+    r = readouts.shape[1]
+    return x[:, -r:]
+
+
+def pool(w, p, x, heads):
+    b, r, d = x.shape
+    dh = d // heads
+    q = linear(w, p + "q.", w[p + "probe"].expand(b, 1, d)).view(b, 1, heads, dh).transpose(1, 2)
+    kv = linear(w, p + "kv.", x).view(b, r, 2, heads, dh).permute(2, 0, 3, 1, 4)
+    k, v = kv[0], kv[1]
+    att = torch.softmax(q @ k.transpose(-2, -1) / math.sqrt(dh), dim=-1)
+    out = (att @ v).transpose(1, 2).reshape(b, d)
+    return layer_norm(w, p + "ln.", linear(w, p + "proj.", out))
+
+
+def forward(cfg, meta, w, pick, pack, proprio, goal):
+    """Return (readouts, progress or None, {head: chunk})."""
+    r = backbone(cfg, w, pick, pack, proprio, goal)
+    progress = None
+    if meta["policy"] == "must":
+        progress = torch.sigmoid(linear(w, "progress.out.", pool(w, "progress.pool.", r, cfg["heads"])))
+    chunks = {}
+    for name in meta["heads"]:
+        hp = f"heads.{name}."
+        out = linear(w, hp + "out.", pool(w, hp + "pool.", r, cfg["heads"]))
+        chunks[name] = out.view(out.shape[0], cfg["chunk_len"], cfg["action_dim"])
+    return r, progress, chunks

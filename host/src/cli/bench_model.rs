@@ -1,0 +1,114 @@
+//! `must bench-model`: inference latency at batch 1 (backbone + every head + progress) and
+//! training samples per second, on synthetic inputs of the model's shapes. The same
+//! measurement of the PyTorch reference is `backbone/reference/bench.py`;
+//! `scripts/bench-model.sh` runs both and prints the ratios.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use backbone::{Model, ModelConfig, Observation, PolicyKind};
+use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Model folder (default: a freshly initialised MuST model with four skills).
+    #[arg(long, value_name = "DIR")]
+    pub model: Option<PathBuf>,
+    /// Timed inferences.
+    #[arg(long, default_value_t = 300)]
+    pub iters: usize,
+    /// Timed training steps.
+    #[arg(long, default_value_t = 40)]
+    pub train_steps: usize,
+    #[arg(long, default_value_t = 64)]
+    pub batch_size: i64,
+    /// libtorch threads.
+    #[arg(long, default_value_t = 2)]
+    pub threads: i32,
+    /// Print one JSON line instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn synthetic(cfg: &ModelConfig, b: i64) -> Observation {
+    let img = || Tensor::randint(4, [b, 2, cfg.image_height, cfg.image_width], (Kind::Uint8, Device::Cpu));
+    Observation {
+        pick: img(),
+        pack: img(),
+        proprio: Tensor::randn([b, cfg.proprio_dim], (Kind::Float, Device::Cpu)),
+        goal: Tensor::randint(10, [b, cfg.goal_tokens], (Kind::Int64, Device::Cpu)),
+    }
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    tch::set_num_threads(args.threads);
+    tch::manual_seed(0);
+    let model = match &args.model {
+        Some(dir) => backbone::load(dir, Device::Cpu)?.0,
+        None => {
+            let skills = ["flip", "pick", "pack", "push"].iter().map(|s| s.to_string()).collect();
+            Model::new(ModelConfig::small(), PolicyKind::Must, skills, Device::Cpu)
+        }
+    };
+    let cfg = model.config.clone();
+    let one = synthetic(&cfg, 1);
+    for _ in 0..20 {
+        tch::no_grad(|| model.forward_all(&one));
+    }
+    let mut times = Vec::with_capacity(args.iters);
+    for _ in 0..args.iters {
+        let t = Instant::now();
+        let out = tch::no_grad(|| model.forward_all(&one));
+        // Read a value so the work is done before the clock stops.
+        let _ = out.chunks[0].double_value(&[0, 0, 0]);
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    times.sort_by(f64::total_cmp);
+    let (p50, p99) = (percentile(&times, 0.5), percentile(&times, 0.99));
+
+    // Training: what one MuST step does — backbone, one head, progress head; L1 losses;
+    // backward; Adam on each part.
+    let batch = synthetic(&cfg, args.batch_size);
+    let target = Tensor::randn([args.batch_size, cfg.chunk_len, cfg.action_dim], (Kind::Float, Device::Cpu));
+    let n = model.progress.as_ref().map_or(0, |_| model.skills.len() as i64);
+    let labels = Tensor::rand([args.batch_size, n.max(1)], (Kind::Float, Device::Cpu));
+    let mut opts = vec![nn::Adam::default().build(&model.backbone.vs, 1e-4)?];
+    if let Some(p) = &model.progress {
+        opts.push(nn::Adam::default().build(&p.vs, 1e-4)?);
+    }
+    opts.push(nn::Adam::default().build(&model.heads[0].1.vs, 1e-4)?);
+    let mut step = || {
+        let r = model.backbone.module.forward(&batch);
+        let mut loss = (model.heads[0].1.module.forward(&r) - &target).abs().mean(Kind::Float);
+        if let Some(p) = &model.progress {
+            loss = loss + (p.module.forward(&r) - &labels).abs().mean(Kind::Float);
+        }
+        opts.iter_mut().for_each(|o| o.zero_grad());
+        loss.backward();
+        opts.iter_mut().for_each(|o| o.step());
+        loss.double_value(&[])
+    };
+    for _ in 0..3 {
+        step();
+    }
+    let t = Instant::now();
+    for _ in 0..args.train_steps {
+        step();
+    }
+    let samples_per_sec = (args.train_steps as i64 * args.batch_size) as f64 / t.elapsed().as_secs_f64();
+    if args.json {
+        println!(
+            "{{\"impl\": \"rust-tch\", \"p50_ms\": {p50:.4}, \"p99_ms\": {p99:.4}, \"train_samples_per_sec\": {samples_per_sec:.1}, \"threads\": {}}}",
+            args.threads
+        );
+    } else {
+        println!("inference (batch 1, backbone + {} heads + progress): p50 {p50:.3} ms, p99 {p99:.3} ms", model.heads.len());
+        println!("training (batch {}): {samples_per_sec:.0} samples/s", args.batch_size);
+    }
+    Ok(ExitCode::SUCCESS)
+}
