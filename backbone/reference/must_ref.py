@@ -51,7 +51,7 @@ def stem(w, p, raw):
     x = image_features(raw)
     x = F.relu(F.conv2d(x, w[p + "conv1.weight"], w[p + "conv1.bias"], stride=2, padding=2))
     mid = F.conv2d(x, w[p + "conv2.weight"], w[p + "conv2.bias"], stride=2, padding=1)
-    keypoints = linear(w, p + "keypoints.", spatial_soft_argmax(mid)).unsqueeze(1)
+    keypoints = linear(w, p + "keypoints.", spatial_soft_argmax(mid * w[p + "keypoint_scale"])).unsqueeze(1)
     x = F.conv2d(F.relu(mid), w[p + "conv3.weight"], w[p + "conv3.bias"], stride=3, padding=0)
     return torch.cat([x.flatten(2).transpose(1, 2) + w[p + "pos"], keypoints], 1)
 

@@ -33,6 +33,9 @@ pub struct ImageStem {
     conv3: nn::Conv2D,
     pos: Tensor,
     keypoints: nn::Linear,
+    /// Per-channel sharpness of the soft-argmax; starts high so that positions carry signal
+    /// from the first step (a near-uniform softmax would put every keypoint at the centre).
+    keypoint_scale: Tensor,
 }
 
 /// Spatial soft-argmax: `[B, C, H, W]` feature maps → `[B, 2C]` expected (x, y) in [-1, 1].
@@ -57,6 +60,7 @@ impl ImageStem {
             conv3: nn::conv2d(&p / "conv3", c2, cfg.dim, 3, conv(3, 0)),
             pos: p.var("pos", &[cfg.patches(), cfg.dim], nn::Init::Randn { mean: 0.0, stdev: 0.02 }),
             keypoints: nn::linear(&p / "keypoints", 2 * c2, cfg.dim, Default::default()),
+            keypoint_scale: p.var("keypoint_scale", &[1, c2, 1, 1], nn::Init::Const(10.0)),
         }
     }
 
@@ -65,7 +69,7 @@ impl ImageStem {
         let x = image_features(raw);
         let x = self.conv1.forward(&x).relu();
         let mid = self.conv2.forward(&x);
-        let keypoints = self.keypoints.forward(&spatial_soft_argmax(&mid)).unsqueeze(1);
+        let keypoints = self.keypoints.forward(&spatial_soft_argmax(&(&mid * &self.keypoint_scale))).unsqueeze(1);
         let patches = self.conv3.forward(&mid.relu()).flatten(2, 3).transpose(1, 2) + &self.pos;
         Tensor::cat(&[patches, keypoints], 1)
     }

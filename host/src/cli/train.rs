@@ -34,7 +34,8 @@ pub struct Args {
     pub steps: u64,
     #[arg(long, default_value_t = 64)]
     pub batch_size: i64,
-    #[arg(long, default_value_t = 1e-3)]
+    /// Peak learning rate (linear warm-up, then cosine decay to a tenth).
+    #[arg(long, default_value_t = 3e-3)]
     pub lr: f64,
     /// Seed of the weights and the batches.
     #[arg(long, default_value_t = 0)]
