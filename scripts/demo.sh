@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
-# Set up (libtorch, once), build, and run the main job: the plugins' scripted experts do the
-# paper's pick-n-pack task in the cell, 4 goal corners x 10 episodes, and print the table.
+# Set up (libtorch, once), build, and run the main job: the shipped MuST model and the
+# single-head baseline do language-conditioned pick-n-pack with the long box in the cell,
+# 4 goal corners x 10 episodes on the same seeds, and the paper's table is printed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
 cargo build --release --workspace
-./target/release/must skills
-./target/release/must eval --task tasks/pick-n-pack.toml --policy expert \
-    --episodes-per-goal 10 --seed 1000 --out out/expert-eval "$@"
+./target/release/must skills --model models/default
+./target/release/must eval --task tasks/pick-n-pack.toml --policy model \
+    --model models/default --model models/single-head \
+    --episodes-per-goal 10 --seed 1000 --out out/model-eval "$@"

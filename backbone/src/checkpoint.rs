@@ -79,7 +79,10 @@ pub struct CheckpointError {
 }
 
 fn err(path: &Path, reason: impl Into<String>) -> CheckpointError {
-    CheckpointError { path: path.to_path_buf(), reason: reason.into() }
+    CheckpointError {
+        path: path.to_path_buf(),
+        reason: reason.into(),
+    }
 }
 
 /// A 64-bit FNV-1a fingerprint of a store's variables: names, shapes and values.
@@ -112,22 +115,42 @@ fn part_file(part: &str) -> String {
 
 /// Load a part's weights, checking that names and shapes match exactly.
 fn load_part(vs: &mut nn::VarStore, file: &Path) -> Result<(), CheckpointError> {
-    let tensors = Tensor::read_safetensors(file)
-        .map_err(|e| err(file, format!("truncated or corrupt safetensors file ({})", first_line(&e.to_string()))))?;
+    let tensors = Tensor::read_safetensors(file).map_err(|e| {
+        err(
+            file,
+            format!(
+                "truncated or corrupt safetensors file ({})",
+                first_line(&e.to_string())
+            ),
+        )
+    })?;
     let mut vars = vs.variables();
     let mut seen = 0;
     for (name, src) in &tensors {
         let Some(dst) = vars.get_mut(name) else {
-            return Err(err(file, format!("unexpected tensor `{name}` (not in this architecture)")));
+            return Err(err(
+                file,
+                format!("unexpected tensor `{name}` (not in this architecture)"),
+            ));
         };
         if dst.size() != src.size() {
-            return Err(err(file, format!("tensor `{name}` has shape {:?}, the architecture needs {:?}", src.size(), dst.size())));
+            return Err(err(
+                file,
+                format!(
+                    "tensor `{name}` has shape {:?}, the architecture needs {:?}",
+                    src.size(),
+                    dst.size()
+                ),
+            ));
         }
         tch::no_grad(|| dst.copy_(src));
         seen += 1;
     }
     if seen != vars.len() {
-        let missing: Vec<&String> = vars.keys().filter(|k| !tensors.iter().any(|(n, _)| n == *k)).collect();
+        let missing: Vec<&String> = vars
+            .keys()
+            .filter(|k| !tensors.iter().any(|(n, _)| n == *k))
+            .collect();
         return Err(err(file, format!("missing tensors: {missing:?}")));
     }
     Ok(())
@@ -140,15 +163,26 @@ fn first_line(s: &str) -> String {
 /// Read `model.toml` alone.
 pub fn read_model_file(dir: &Path) -> Result<ModelFile, CheckpointError> {
     let path = dir.join(MODEL_FILE);
-    let text = std::fs::read_to_string(&path).map_err(|e| err(&path, format!("cannot read ({e})")))?;
-    let file: ModelFile = toml::from_str(&text).map_err(|e| err(&path, e.message().replace('\n', " ")))?;
+    let text =
+        std::fs::read_to_string(&path).map_err(|e| err(&path, format!("cannot read ({e})")))?;
+    let file: ModelFile =
+        toml::from_str(&text).map_err(|e| err(&path, e.message().replace('\n', " ")))?;
     if file.format != FORMAT || file.format_version != FORMAT_VERSION {
-        return Err(err(&path, format!("format `{}` v{}, expected `{FORMAT}` v{FORMAT_VERSION}", file.format, file.format_version)));
+        return Err(err(
+            &path,
+            format!(
+                "format `{}` v{}, expected `{FORMAT}` v{FORMAT_VERSION}",
+                file.format, file.format_version
+            ),
+        ));
     }
     file.config.validate().map_err(|e| err(&path, e))?;
     let a = file.config.action_dim as usize;
     if file.normalization.action_mean.len() != a || file.normalization.action_std.len() != a {
-        return Err(err(&path, format!("normalisation statistics must have {a} entries")));
+        return Err(err(
+            &path,
+            format!("normalisation statistics must have {a} entries"),
+        ));
     }
     Ok(file)
 }
@@ -157,47 +191,69 @@ pub fn read_model_file(dir: &Path) -> Result<ModelFile, CheckpointError> {
 pub fn load(dir: &Path, device: Device) -> Result<(Model, ModelFile), CheckpointError> {
     let file = read_model_file(dir)?;
     let toml_path = dir.join(MODEL_FILE);
-    let kind = PolicyKind::from_name(&file.policy)
-        .ok_or_else(|| err(&toml_path, format!("unknown policy `{}` (expected must or single-head)", file.policy)))?;
+    let kind = PolicyKind::from_name(&file.policy).ok_or_else(|| {
+        err(
+            &toml_path,
+            format!(
+                "unknown policy `{}` (expected must or single-head)",
+                file.policy
+            ),
+        )
+    })?;
     let mut model = Model::new(file.config.clone(), kind, file.skills.clone(), device);
     load_part(&mut model.backbone.vs, &dir.join(part_file("backbone")))?;
     let fp = fingerprint(&model.backbone.vs);
     if fp != file.backbone_fingerprint {
         return Err(err(
             &dir.join(part_file("backbone")),
-            format!("backbone fingerprint is {fp}, but model.toml records {}", file.backbone_fingerprint),
+            format!(
+                "backbone fingerprint is {fp}, but model.toml records {}",
+                file.backbone_fingerprint
+            ),
         ));
     }
     if let Some(p) = model.progress.as_mut() {
         load_part(&mut p.vs, &dir.join(part_file("progress")))?;
     }
     for (name, head) in model.heads.iter_mut() {
-        let entry = file
-            .heads
-            .get(name)
-            .ok_or_else(|| err(&toml_path, format!("no [heads.{name}] entry for head `{name}`")))?;
+        let entry = file.heads.get(name).ok_or_else(|| {
+            err(
+                &toml_path,
+                format!("no [heads.{name}] entry for head `{name}`"),
+            )
+        })?;
         let path = dir.join("heads").join(part_file(name));
         if entry.backbone_fingerprint != fp {
             return Err(err(
                 &path,
-                format!("head `{name}` was trained on backbone {}, but this backbone is {fp}", entry.backbone_fingerprint),
+                format!(
+                    "head `{name}` was trained on backbone {}, but this backbone is {fp}",
+                    entry.backbone_fingerprint
+                ),
             ));
         }
         load_part(&mut head.vs, &path)?;
     }
     if let Some(extra) = file.heads.keys().find(|k| model.head_index(k).is_none()) {
-        return Err(err(&toml_path, format!("[heads.{extra}] names a head the model does not have")));
+        return Err(err(
+            &toml_path,
+            format!("[heads.{extra}] names a head the model does not have"),
+        ));
     }
     Ok((model, file))
 }
 
 /// Write a checkpoint folder atomically: into `DIR.tmp-<pid>`, then renamed onto `dir`.
 pub fn save(model: &Model, file: &ModelFile, dir: &Path) -> anyhow::Result<()> {
-    let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let tmp = dir.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
     let old = dir.with_file_name(format!(".{name}.old-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(tmp.join("heads")).map_err(|e| anyhow::anyhow!("creating {}: {e}", tmp.display()))?;
+    std::fs::create_dir_all(tmp.join("heads"))
+        .map_err(|e| anyhow::anyhow!("creating {}: {e}", tmp.display()))?;
     let write = || -> anyhow::Result<()> {
         model.backbone.vs.save(tmp.join(part_file("backbone")))?;
         if let Some(p) = &model.progress {
@@ -214,9 +270,11 @@ pub fn save(model: &Model, file: &ModelFile, dir: &Path) -> anyhow::Result<()> {
         anyhow::bail!("writing checkpoint {}: {e}", dir.display());
     }
     if dir.exists() {
-        std::fs::rename(dir, &old).map_err(|e| anyhow::anyhow!("replacing {}: {e}", dir.display()))?;
+        std::fs::rename(dir, &old)
+            .map_err(|e| anyhow::anyhow!("replacing {}: {e}", dir.display()))?;
     }
-    std::fs::rename(&tmp, dir).map_err(|e| anyhow::anyhow!("moving checkpoint into {}: {e}", dir.display()))?;
+    std::fs::rename(&tmp, dir)
+        .map_err(|e| anyhow::anyhow!("moving checkpoint into {}: {e}", dir.display()))?;
     let _ = std::fs::remove_dir_all(&old);
     Ok(())
 }

@@ -4,7 +4,8 @@ use serde::{Deserialize, Serialize};
 
 /// The fixed vocabulary of goal instructions. Index 0 pads.
 pub const VOCAB: &[&str] = &[
-    "<pad>", "<unk>", "pack", "the", "object", "into", "top", "bottom", "left", "right", "corner", "place", "put", "in",
+    "<pad>", "<unk>", "pack", "the", "object", "into", "top", "bottom", "left", "right", "corner",
+    "place", "put", "in",
 ];
 
 /// What the model is built from.
@@ -80,13 +81,19 @@ impl ModelConfig {
     /// Check the numbers fit together.
     pub fn validate(&self) -> Result<(), String> {
         if self.dim <= 0 || self.heads <= 0 || self.dim % self.heads != 0 {
-            return Err(format!("dim {} must be a positive multiple of heads {}", self.dim, self.heads));
+            return Err(format!(
+                "dim {} must be a positive multiple of heads {}",
+                self.dim, self.heads
+            ));
         }
         if self.layers <= 0 || self.readouts <= 0 || self.chunk_len <= 0 || self.action_dim <= 0 {
             return Err("layers, readouts, chunk_len and action_dim must be positive".into());
         }
         if self.patches() <= 0 {
-            return Err(format!("images of {}x{} are too small for the stem", self.image_height, self.image_width));
+            return Err(format!(
+                "images of {}x{} are too small for the stem",
+                self.image_height, self.image_width
+            ));
         }
         Ok(())
     }

@@ -18,8 +18,12 @@ pub fn image_features(raw: &Tensor) -> Tensor {
     let tool = class.eq(2.0).to_kind(Kind::Float);
     let goal = class.eq(3.0).to_kind(Kind::Float);
     let opts = (Kind::Float, raw.device());
-    let xs = Tensor::linspace(-1.0, 1.0, w, opts).view([1, 1, 1, w]).expand([b, 1, h, w], false);
-    let ys = Tensor::linspace(-1.0, 1.0, h, opts).view([1, 1, h, 1]).expand([b, 1, h, w], false);
+    let xs = Tensor::linspace(-1.0, 1.0, w, opts)
+        .view([1, 1, 1, w])
+        .expand([b, 1, h, w], false);
+    let ys = Tensor::linspace(-1.0, 1.0, h, opts)
+        .view([1, 1, h, 1])
+        .expand([b, 1, h, w], false);
     Tensor::cat(&[height, obj, tool, goal, xs, ys], 1)
 }
 
@@ -43,8 +47,14 @@ pub fn spatial_soft_argmax(x: &Tensor) -> Tensor {
     let (b, c, h, w) = x.size4().expect("[B, C, H, W]");
     let opts = (Kind::Float, x.device());
     let p = x.view([b, c, h * w]).softmax(-1, Kind::Float);
-    let xs = Tensor::linspace(-1.0, 1.0, w, opts).view([1, w]).expand([h, w], false).reshape([h * w]);
-    let ys = Tensor::linspace(-1.0, 1.0, h, opts).view([h, 1]).expand([h, w], false).reshape([h * w]);
+    let xs = Tensor::linspace(-1.0, 1.0, w, opts)
+        .view([1, w])
+        .expand([h, w], false)
+        .reshape([h * w]);
+    let ys = Tensor::linspace(-1.0, 1.0, h, opts)
+        .view([h, 1])
+        .expand([h, w], false)
+        .reshape([h * w]);
     let ex = (&p * xs).sum_dim_intlist(-1, false, Kind::Float);
     let ey = (&p * ys).sum_dim_intlist(-1, false, Kind::Float);
     Tensor::cat(&[ex, ey], 1)
@@ -53,12 +63,23 @@ pub fn spatial_soft_argmax(x: &Tensor) -> Tensor {
 impl ImageStem {
     pub fn new(p: nn::Path, cfg: &ModelConfig) -> ImageStem {
         let [c1, c2] = cfg.stem_channels;
-        let conv = |s, pad| nn::ConvConfig { stride: s, padding: pad, ..Default::default() };
+        let conv = |s, pad| nn::ConvConfig {
+            stride: s,
+            padding: pad,
+            ..Default::default()
+        };
         ImageStem {
             conv1: nn::conv2d(&p / "conv1", 6, c1, 5, conv(2, 2)),
             conv2: nn::conv2d(&p / "conv2", c1, c2, 3, conv(2, 1)),
             conv3: nn::conv2d(&p / "conv3", c2, cfg.dim, 3, conv(3, 0)),
-            pos: p.var("pos", &[cfg.patches(), cfg.dim], nn::Init::Randn { mean: 0.0, stdev: 0.02 }),
+            pos: p.var(
+                "pos",
+                &[cfg.patches(), cfg.dim],
+                nn::Init::Randn {
+                    mean: 0.0,
+                    stdev: 0.02,
+                },
+            ),
             keypoints: nn::linear(&p / "keypoints", 2 * c2, cfg.dim, Default::default()),
             keypoint_scale: p.var("keypoint_scale", &[1, c2, 1, 1], nn::Init::Const(10.0)),
         }
@@ -69,8 +90,16 @@ impl ImageStem {
         let x = image_features(raw);
         let x = self.conv1.forward(&x).relu();
         let mid = self.conv2.forward(&x);
-        let keypoints = self.keypoints.forward(&spatial_soft_argmax(&(&mid * &self.keypoint_scale))).unsqueeze(1);
-        let patches = self.conv3.forward(&mid.relu()).flatten(2, 3).transpose(1, 2) + &self.pos;
+        let keypoints = self
+            .keypoints
+            .forward(&spatial_soft_argmax(&(&mid * &self.keypoint_scale)))
+            .unsqueeze(1);
+        let patches = self
+            .conv3
+            .forward(&mid.relu())
+            .flatten(2, 3)
+            .transpose(1, 2)
+            + &self.pos;
         Tensor::cat(&[patches, keypoints], 1)
     }
 }
@@ -96,7 +125,11 @@ impl Attention {
     pub fn forward(&self, x: &Tensor, mask: &Tensor) -> Tensor {
         let (b, t, d) = x.size3().expect("[B, T, D]");
         let dh = d / self.heads;
-        let qkv = self.qkv.forward(x).view([b, t, 3, self.heads, dh]).permute([2, 0, 3, 1, 4]);
+        let qkv = self
+            .qkv
+            .forward(x)
+            .view([b, t, 3, self.heads, dh])
+            .permute([2, 0, 3, 1, 4]);
         let (q, k, v) = (qkv.get(0), qkv.get(1), qkv.get(2));
         let att = q.matmul(&k.transpose(-2, -1)) * (1.0 / (dh as f64).sqrt()) + mask;
         let out = att.softmax(-1, Kind::Float).matmul(&v);
@@ -128,7 +161,9 @@ impl Block {
 
     pub fn forward(&self, x: &Tensor, mask: &Tensor) -> Tensor {
         let x = x + self.attn.forward(&self.ln1.forward(x), mask);
-        let h = self.fc2.forward(&self.fc1.forward(&self.ln2.forward(&x)).gelu("none"));
+        let h = self
+            .fc2
+            .forward(&self.fc1.forward(&self.ln2.forward(&x)).gelu("none"));
         x + h
     }
 }
@@ -168,7 +203,14 @@ pub struct AttentionPool {
 impl AttentionPool {
     pub fn new(p: nn::Path, dim: i64, heads: i64) -> AttentionPool {
         AttentionPool {
-            probe: p.var("probe", &[1, 1, dim], nn::Init::Randn { mean: 0.0, stdev: 0.02 }),
+            probe: p.var(
+                "probe",
+                &[1, 1, dim],
+                nn::Init::Randn {
+                    mean: 0.0,
+                    stdev: 0.02,
+                },
+            ),
             q: nn::linear(&p / "q", dim, dim, Default::default()),
             kv: nn::linear(&p / "kv", dim, 2 * dim, Default::default()),
             proj: nn::linear(&p / "proj", dim, dim, Default::default()),
@@ -181,10 +223,19 @@ impl AttentionPool {
     pub fn forward(&self, x: &Tensor) -> Tensor {
         let (b, r, d) = x.size3().expect("[B, R, D]");
         let dh = d / self.heads;
-        let q = self.q.forward(&self.probe.expand([b, 1, d], false)).view([b, 1, self.heads, dh]).transpose(1, 2);
-        let kv = self.kv.forward(x).view([b, r, 2, self.heads, dh]).permute([2, 0, 3, 1, 4]);
+        let q = self
+            .q
+            .forward(&self.probe.expand([b, 1, d], false))
+            .view([b, 1, self.heads, dh])
+            .transpose(1, 2);
+        let kv = self
+            .kv
+            .forward(x)
+            .view([b, r, 2, self.heads, dh])
+            .permute([2, 0, 3, 1, 4]);
         let (k, v) = (kv.get(0), kv.get(1));
-        let att = (q.matmul(&k.transpose(-2, -1)) * (1.0 / (dh as f64).sqrt())).softmax(-1, Kind::Float);
+        let att =
+            (q.matmul(&k.transpose(-2, -1)) * (1.0 / (dh as f64).sqrt())).softmax(-1, Kind::Float);
         let out = att.matmul(&v).transpose(1, 2).reshape([b, d]);
         self.ln.forward(&self.proj.forward(&out))
     }

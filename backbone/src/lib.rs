@@ -7,16 +7,23 @@ pub mod config;
 pub mod layers;
 pub mod model;
 
-pub use crate::checkpoint::{fingerprint, load, save, CheckpointError, HeadEntry, ModelFile, Normalization, TrainingInfo};
-pub use crate::config::{tokenize, ModelConfig, VOCAB};
-pub use crate::model::{parameter_count, ActionHead, Backbone, Model, Observation, Outputs, PolicyKind, ProgressHead, SINGLE_HEAD};
+pub use crate::checkpoint::{
+    CheckpointError, HeadEntry, ModelFile, Normalization, TrainingInfo, fingerprint, load, save,
+};
+pub use crate::config::{ModelConfig, VOCAB, tokenize};
+pub use crate::model::{
+    ActionHead, Backbone, Model, Observation, Outputs, PolicyKind, ProgressHead, SINGLE_HEAD,
+    parameter_count,
+};
 
 use tch::Device;
 
 /// Set libtorch's intra-op threads to the machine's cores (libtorch's own default can
 /// oversubscribe a small machine).
 pub fn init_threads() -> usize {
-    let n = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let n = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
     tch::set_num_threads(n as i32);
     n
 }
@@ -40,15 +47,24 @@ mod tests {
     }
 
     fn batch(cfg: &ModelConfig, b: i64) -> Observation {
-        let img = || Tensor::randint(4, [b, 2, cfg.image_height, cfg.image_width], (Kind::Uint8, Device::Cpu));
+        let img = || {
+            Tensor::randint(
+                4,
+                [b, 2, cfg.image_height, cfg.image_width],
+                (Kind::Uint8, Device::Cpu),
+            )
+        };
         Observation {
             pick: img(),
             pack: img(),
             proprio: Tensor::randn([b, cfg.proprio_dim], (Kind::Float, Device::Cpu)),
-            goal: Tensor::from_slice(&tokenize("pack the object into the top left corner", cfg.goal_tokens as usize))
-                .unsqueeze(0)
-                .expand([b, cfg.goal_tokens], false)
-                .contiguous(),
+            goal: Tensor::from_slice(&tokenize(
+                "pack the object into the top left corner",
+                cfg.goal_tokens as usize,
+            ))
+            .unsqueeze(0)
+            .expand([b, cfg.goal_tokens], false)
+            .contiguous(),
         }
     }
 
@@ -73,10 +89,21 @@ mod tests {
         let m = crate::layers::blockwise_mask(2, 3, 1);
         let v: Vec<f32> = m.flatten(0, -1).try_into().unwrap();
         let at = |i: usize, j: usize| v[i * 6 + j];
-        assert_eq!(at(0, 2), f32::NEG_INFINITY, "task does not see observations");
+        assert_eq!(
+            at(0, 2),
+            f32::NEG_INFINITY,
+            "task does not see observations"
+        );
         assert_eq!(at(2, 0), 0.0, "observations see the task");
-        assert_eq!(at(4, 5), f32::NEG_INFINITY, "observations do not see the readout");
-        assert!((0..6).all(|j| at(5, j) == 0.0), "the readout sees everything");
+        assert_eq!(
+            at(4, 5),
+            f32::NEG_INFINITY,
+            "observations do not see the readout"
+        );
+        assert!(
+            (0..6).all(|j| at(5, j) == 0.0),
+            "the readout sees everything"
+        );
     }
 
     #[test]
@@ -93,11 +120,29 @@ mod tests {
             skills: skills.clone(),
             backbone_fingerprint: fp.clone(),
             config: cfg.clone(),
-            normalization: Normalization { action_mean: vec![0.0; 7], action_std: vec![1.0; 7] },
-            training: TrainingInfo { dataset: "none".into(), seed: 1, step: 0, steps: 0, batch_size: 1, learning_rate: 0.0 },
+            normalization: Normalization {
+                action_mean: vec![0.0; 7],
+                action_std: vec![1.0; 7],
+            },
+            training: TrainingInfo {
+                dataset: "none".into(),
+                seed: 1,
+                step: 0,
+                steps: 0,
+                batch_size: 1,
+                learning_rate: 0.0,
+            },
             heads: skills
                 .iter()
-                .map(|s| (s.clone(), HeadEntry { backbone_fingerprint: fp.clone(), skill_version: "0.1.0".into() }))
+                .map(|s| {
+                    (
+                        s.clone(),
+                        HeadEntry {
+                            backbone_fingerprint: fp.clone(),
+                            skill_version: "0.1.0".into(),
+                        },
+                    )
+                })
                 .collect(),
         };
         let dir = tempfile::tempdir().unwrap();
@@ -113,10 +158,17 @@ mod tests {
         other.heads.get_mut("pick").unwrap().backbone_fingerprint = "0123456789abcdef".into();
         std::fs::write(path.join("model.toml"), toml::to_string(&other).unwrap()).unwrap();
         let e = load(&path, Device::Cpu).err().unwrap().to_string();
-        assert!(e.contains("pick.safetensors") && e.contains("0123456789abcdef"), "{e}");
+        assert!(
+            e.contains("pick.safetensors") && e.contains("0123456789abcdef"),
+            "{e}"
+        );
 
         // An unknown field in model.toml is refused, naming the file.
-        std::fs::write(path.join("model.toml"), format!("{}\ncolour = 1\n", toml::to_string(&file).unwrap())).unwrap();
+        std::fs::write(
+            path.join("model.toml"),
+            format!("{}\ncolour = 1\n", toml::to_string(&file).unwrap()),
+        )
+        .unwrap();
         let e = load(&path, Device::Cpu).err().unwrap().to_string();
         assert!(e.contains("model.toml") && e.contains("colour"), "{e}");
 
@@ -126,6 +178,9 @@ mod tests {
         let bytes = std::fs::read(&w).unwrap();
         std::fs::write(&w, &bytes[..bytes.len() / 3]).unwrap();
         let e = load(&path, Device::Cpu).err().unwrap().to_string();
-        assert!(e.contains("flip.safetensors") && e.contains("corrupt"), "{e}");
+        assert!(
+            e.contains("flip.safetensors") && e.contains("corrupt"),
+            "{e}"
+        );
     }
 }

@@ -48,7 +48,10 @@ pub struct Backbone {
 impl Backbone {
     pub fn new(p: nn::Path, cfg: &ModelConfig) -> Backbone {
         let d = cfg.dim;
-        let init = nn::Init::Randn { mean: 0.0, stdev: 0.02 };
+        let init = nn::Init::Randn {
+            mean: 0.0,
+            stdev: 0.02,
+        };
         Backbone {
             pick_stem: ImageStem::new(&p / "pick_stem", cfg),
             pack_stem: ImageStem::new(&p / "pack_stem", cfg),
@@ -57,9 +60,12 @@ impl Backbone {
             words: nn::embedding(&p / "words", VOCAB.len() as i64, d, Default::default()),
             words_pos: p.var("words_pos", &[cfg.goal_tokens, d], init),
             readouts: p.var("readouts", &[cfg.readouts, d], init),
-            layers: (0..cfg.layers).map(|i| Block::new(&p / "layers" / i, cfg)).collect(),
+            layers: (0..cfg.layers)
+                .map(|i| Block::new(&p / "layers" / i, cfg))
+                .collect(),
             ln: nn::layer_norm(&p / "ln", vec![d], Default::default()),
-            mask: blockwise_mask(cfg.task_tokens(), cfg.obs_tokens(), cfg.readouts).to_device(p.device()),
+            mask: blockwise_mask(cfg.task_tokens(), cfg.obs_tokens(), cfg.readouts)
+                .to_device(p.device()),
         }
     }
 
@@ -69,7 +75,8 @@ impl Backbone {
         let task = self.words.forward(&obs.goal) + &self.words_pos;
         let pick = self.pick_stem.forward(&obs.pick);
         let pack = self.pack_stem.forward(&obs.pack);
-        let proprio = (self.proprio.forward(&obs.proprio.to_kind(Kind::Float)) + &self.proprio_pos).unsqueeze(1);
+        let proprio = (self.proprio.forward(&obs.proprio.to_kind(Kind::Float)) + &self.proprio_pos)
+            .unsqueeze(1);
         let readouts = self.readouts.unsqueeze(0).expand([b, -1, -1], false);
         let mut x = Tensor::cat(&[task, pick, pack, proprio, readouts], 1);
         for layer in &self.layers {
@@ -94,7 +101,12 @@ impl ActionHead {
     pub fn new(p: nn::Path, cfg: &ModelConfig) -> ActionHead {
         ActionHead {
             pool: AttentionPool::new(&p / "pool", cfg.dim, cfg.heads),
-            out: nn::linear(&p / "out", cfg.dim, cfg.chunk_len * cfg.action_dim, Default::default()),
+            out: nn::linear(
+                &p / "out",
+                cfg.dim,
+                cfg.chunk_len * cfg.action_dim,
+                Default::default(),
+            ),
             chunk_len: cfg.chunk_len,
             action_dim: cfg.action_dim,
         }
@@ -103,7 +115,9 @@ impl ActionHead {
     /// Readouts → normalised action chunk.
     pub fn forward(&self, readouts: &Tensor) -> Tensor {
         let b = readouts.size()[0];
-        self.out.forward(&self.pool.forward(readouts)).view([b, self.chunk_len, self.action_dim])
+        self.out
+            .forward(&self.pool.forward(readouts))
+            .view([b, self.chunk_len, self.action_dim])
     }
 }
 
@@ -193,11 +207,18 @@ pub struct Outputs {
 
 impl Model {
     /// A freshly initialised model. `tch::manual_seed` before this fixes the weights.
-    pub fn new(config: ModelConfig, kind: PolicyKind, skills: Vec<String>, device: Device) -> Model {
+    pub fn new(
+        config: ModelConfig,
+        kind: PolicyKind,
+        skills: Vec<String>,
+        device: Device,
+    ) -> Model {
         let backbone = Part::new(device, |p| Backbone::new(p, &config));
         let (progress, head_names) = match kind {
             PolicyKind::Must => (
-                Some(Part::new(device, |p| ProgressHead::new(p, &config, skills.len() as i64))),
+                Some(Part::new(device, |p| {
+                    ProgressHead::new(p, &config, skills.len() as i64)
+                })),
                 skills.clone(),
             ),
             PolicyKind::SingleHead => (None, vec![SINGLE_HEAD.to_string()]),
@@ -209,7 +230,14 @@ impl Model {
                 (n, part)
             })
             .collect();
-        Model { config, kind, skills, backbone, progress, heads }
+        Model {
+            config,
+            kind,
+            skills,
+            backbone,
+            progress,
+            heads,
+        }
     }
 
     pub fn device(&self) -> Device {
@@ -225,7 +253,11 @@ impl Model {
         let r = self.backbone.module.forward(obs);
         Outputs {
             progress: self.progress.as_ref().map(|p| p.module.forward(&r)),
-            chunks: self.heads.iter().map(|(_, h)| h.module.forward(&r)).collect(),
+            chunks: self
+                .heads
+                .iter()
+                .map(|(_, h)| h.module.forward(&r))
+                .collect(),
         }
     }
 
@@ -244,5 +276,8 @@ impl Model {
 
 /// Number of parameters in a store.
 pub fn parameter_count(vs: &nn::VarStore) -> i64 {
-    vs.trainable_variables().iter().map(|t| t.numel() as i64).sum()
+    vs.trainable_variables()
+        .iter()
+        .map(|t| t.numel() as i64)
+        .sum()
 }

@@ -1,7 +1,7 @@
 //! Print a model-driven episode: `trace_model MODEL_DIR SEED [INFER_EVERY]`. For debugging.
 
 use must::cell::{self, Catalogue, Cell};
-use must::plugins::{default_plugin_dir, Registry};
+use must::plugins::{Registry, default_plugin_dir};
 use skill_api::Corner;
 
 fn main() -> anyhow::Result<()> {
@@ -11,18 +11,47 @@ fn main() -> anyhow::Result<()> {
     let every: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(50);
     let plugin_dir = default_plugin_dir().map(|d| d.parent().unwrap().to_path_buf());
     let reg = Registry::discover(&[], plugin_dir.as_deref())?;
-    let seq: Vec<_> = ["flip", "pick", "pack", "push"].iter().map(|n| reg.get(n).unwrap()).collect();
+    let seq: Vec<_> = ["flip", "pick", "pack", "push"]
+        .iter()
+        .map(|n| reg.get(n).unwrap())
+        .collect();
     let (model, file) = backbone::load(&dir, tch::Device::Cpu)?;
     let policy = must::eval::model::bind(&model, &file, &dir, &seq, &reg.plugins, every)?;
     let object = Catalogue::builtin().get("long-box")?.spec.clone();
-    let spec = must::episode::EpisodeSpec { seed, object: &object, goal: Corner::TopLeft, step_limit: 1500, hold_steps: 100, obs_stride: 1 };
-    let scene = seq[0].instantiate().unwrap().sample_scene(seed, &object, &cell::geometry(), spec.goal).unwrap();
+    let spec = must::episode::EpisodeSpec {
+        seed,
+        object: &object,
+        goal: Corner::TopLeft,
+        step_limit: 1500,
+        hold_steps: 100,
+        obs_stride: 1,
+    };
+    let scene = seq[0]
+        .instantiate()
+        .unwrap()
+        .sample_scene(seed, &object, &cell::geometry(), spec.goal)
+        .unwrap();
     let c = Cell::new(&object, &scene);
-    println!("start obj {:?} tool {:?}", c.view().object.pose, c.view().tool.pose);
+    println!(
+        "start obj {:?} tool {:?}",
+        c.view().object.pose,
+        c.view().tool.pose
+    );
     let (out, log) = must::episode::run_model(&seq, &policy, &spec);
     for i in &log {
         let r = |v: [f32; 3]| v.map(|x| (x * 1000.0).round() / 1000.0);
-        println!("{:>5} {:?} {:?} tool {:?} -> {:?} suction {}", i.step, i.chosen, i.progress.iter().map(|x| (x * 100.0).round() / 100.0).collect::<Vec<_>>(), r(i.tool), r(i.target), i.suction);
+        println!(
+            "{:>5} {:?} {:?} tool {:?} -> {:?} suction {}",
+            i.step,
+            i.chosen,
+            i.progress
+                .iter()
+                .map(|x| (x * 100.0).round() / 100.0)
+                .collect::<Vec<_>>(),
+            r(i.tool),
+            r(i.target),
+            i.suction
+        );
     }
     println!("{:?}", out);
     Ok(())

@@ -2,13 +2,13 @@
 
 pub mod cell;
 pub mod cli;
+pub mod dataset;
 pub mod episode;
 pub mod eval;
 pub mod fsutil;
 pub mod parallel;
-pub mod plugins;
-pub mod task;
-pub mod dataset;
 pub mod plot;
-pub mod train;
+pub mod plugins;
 pub mod progss;
+pub mod task;
+pub mod train;

@@ -8,25 +8,39 @@ use std::process::{Command, Output};
 /// binary's own path (`<target>/<profile>/deps/<test>`).
 pub fn build_dir() -> PathBuf {
     let exe = std::env::current_exe().expect("test binary path");
-    exe.parent().and_then(Path::parent).expect("<profile>/deps/<test>").to_path_buf()
+    exe.parent()
+        .and_then(Path::parent)
+        .expect("<profile>/deps/<test>")
+        .to_path_buf()
 }
 
 /// The repository root.
 pub fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf()
 }
 
 /// Path of a library the workspace built, e.g. `lib_path("must_skill_flip")`.
 pub fn lib_path(name: &str) -> PathBuf {
     let p = build_dir().join(format!("lib{name}.{}", std::env::consts::DLL_EXTENSION));
-    assert!(p.exists(), "{} is missing: build the workspace first (scripts/test.sh does)", p.display());
+    assert!(
+        p.exists(),
+        "{} is missing: build the workspace first (scripts/test.sh does)",
+        p.display()
+    );
     p
 }
 
 /// The `must` binary.
 pub fn must_bin() -> PathBuf {
     let p = build_dir().join("must");
-    assert!(p.exists(), "{} is missing: build the workspace first (scripts/test.sh does)", p.display());
+    assert!(
+        p.exists(),
+        "{} is missing: build the workspace first (scripts/test.sh does)",
+        p.display()
+    );
     p
 }
 
@@ -61,5 +75,9 @@ pub fn copy_lib(name: &str, dir: &Path, file_name: &str) -> PathBuf {
 
 /// The lines of `stderr` that report errors.
 pub fn error_lines(o: &Output) -> Vec<String> {
-    stderr(o).lines().filter(|l| l.starts_with("error:")).map(str::to_string).collect()
+    stderr(o)
+        .lines()
+        .filter(|l| l.starts_with("error:"))
+        .map(str::to_string)
+        .collect()
 }

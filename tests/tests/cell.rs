@@ -1,7 +1,7 @@
 //! The cell's physics contract: speed limits, suction, determinism, faults.
 
 use must::cell::{self, Catalogue, Cell, Fault};
-use skill_api::{geom, Action, Corner, Pose, SceneSpec};
+use skill_api::{Action, Corner, Pose, SceneSpec, geom};
 
 fn long_box() -> skill_api::ObjectSpec {
     Catalogue::builtin().get("long-box").unwrap().spec.clone()
@@ -11,7 +11,10 @@ fn flat_scene() -> SceneSpec {
     let g = cell::geometry();
     let (rot, h) = geom::flat_rotation(&long_box(), 0.4);
     SceneSpec {
-        object_pose: Pose { pos: [g.pick_tote.center[0], 0.0, h + 0.002], rot: rot.0 },
+        object_pose: Pose {
+            pos: [g.pick_tote.center[0], 0.0, h + 0.002],
+            rot: rot.0,
+        },
         tool_pose: Pose::at([g.pick_tote.center[0], 0.0, 0.3]),
         object_in_cup: false,
         goal: Corner::TopRight,
@@ -23,9 +26,15 @@ fn the_tool_never_moves_faster_than_its_limit() {
     let mut c = Cell::new(&long_box(), &flat_scene());
     let g = *c.geometry();
     let before = c.view().tool.pose.pos;
-    c.step(&Action { target: Pose::at([0.5, 0.2, 0.5]), suction: 0 });
+    c.step(&Action {
+        target: Pose::at([0.5, 0.2, 0.5]),
+        suction: 0,
+    });
     let moved = geom::norm(geom::sub(c.view().tool.pose.pos, before));
-    assert!(moved <= g.limits.max_lin_speed * g.dt * 1.001, "moved {moved}");
+    assert!(
+        moved <= g.limits.max_lin_speed * g.dt * 1.001,
+        "moved {moved}"
+    );
     assert!(moved > 0.0);
 }
 
@@ -33,7 +42,13 @@ fn the_tool_never_moves_faster_than_its_limit() {
 fn a_non_finite_action_leaves_the_tool_in_place() {
     let mut c = Cell::new(&long_box(), &flat_scene());
     let before = c.view().tool.pose;
-    c.step(&Action { target: Pose { pos: [f32::NAN, 0.0, 0.0], rot: [0.0, 0.0, 0.0, 1.0] }, suction: 0 });
+    c.step(&Action {
+        target: Pose {
+            pos: [f32::NAN, 0.0, 0.0],
+            rot: [0.0, 0.0, 0.0, 1.0],
+        },
+        suction: 0,
+    });
     assert_eq!(c.view().tool.pose.pos, before.pos);
     assert!(c.fault().is_none());
 }
@@ -44,7 +59,10 @@ fn suction_attaches_on_contact_and_releases_on_off() {
     let top = geom::top_point(&c.view().object);
     let mut attached_at = None;
     for i in 0..200 {
-        c.step(&Action { target: Pose::at(geom::sub(top, [0.0, 0.0, 0.01])), suction: 1 });
+        c.step(&Action {
+            target: Pose::at(geom::sub(top, [0.0, 0.0, 0.01])),
+            suction: 1,
+        });
         if c.view().tool.attached {
             attached_at = Some(i);
             break;
@@ -53,14 +71,26 @@ fn suction_attaches_on_contact_and_releases_on_off() {
     assert!(attached_at.is_some(), "the cup never held the object");
     assert!(c.in_contact());
     for _ in 0..60 {
-        c.step(&Action { target: Pose::at([top[0], top[1], 0.3]), suction: 0 });
+        c.step(&Action {
+            target: Pose::at([top[0], top[1], 0.3]),
+            suction: 0,
+        });
     }
-    assert!(c.view().object.pose.pos[2] > 0.2, "the held object rose with the tool");
+    assert!(
+        c.view().object.pose.pos[2] > 0.2,
+        "the held object rose with the tool"
+    );
     for _ in 0..60 {
-        c.step(&Action { target: Pose::at([top[0], top[1], 0.3]), suction: -1 });
+        c.step(&Action {
+            target: Pose::at([top[0], top[1], 0.3]),
+            suction: -1,
+        });
     }
     assert!(!c.view().tool.attached);
-    assert!(c.view().object.pose.pos[2] < 0.1, "released, it fell back into the tote");
+    assert!(
+        c.view().object.pose.pos[2] < 0.1,
+        "released, it fell back into the tote"
+    );
 }
 
 #[test]
@@ -70,7 +100,10 @@ fn the_same_actions_give_the_same_states() {
         let mut trace = Vec::new();
         for i in 0..300 {
             let x = -0.32 + 0.05 * ((i as f32) * 0.05).sin();
-            c.step(&Action { target: Pose::at([x, 0.02, 0.02]), suction: if i > 150 { 1 } else { 0 } });
+            c.step(&Action {
+                target: Pose::at([x, 0.02, 0.02]),
+                suction: if i > 150 { 1 } else { 0 },
+            });
             trace.push(c.view());
         }
         trace
@@ -82,11 +115,17 @@ fn the_same_actions_give_the_same_states() {
 fn a_non_finite_body_ends_the_episode_with_a_reason() {
     let mut c = Cell::new(&long_box(), &flat_scene());
     c.poison_object_for_test();
-    c.step(&Action { target: Pose::at([0.0, 0.0, 0.3]), suction: 0 });
+    c.step(&Action {
+        target: Pose::at([0.0, 0.0, 0.3]),
+        suction: 0,
+    });
     let f = c.fault().cloned().expect("a fault");
     assert!(matches!(f, Fault::NonFinite(_)), "{f}");
     let steps = c.steps();
-    c.step(&Action { target: Pose::at([0.0, 0.0, 0.3]), suction: 0 });
+    c.step(&Action {
+        target: Pose::at([0.0, 0.0, 0.3]),
+        suction: 0,
+    });
     assert_eq!(c.steps(), steps, "a faulted cell does not step");
 }
 

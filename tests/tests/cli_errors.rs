@@ -3,7 +3,13 @@
 use must_tests::*;
 
 fn one_error(o: &std::process::Output) -> String {
-    assert_eq!(o.status.code(), Some(2), "stdout: {}\nstderr: {}", stdout(o), stderr(o));
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "stdout: {}\nstderr: {}",
+        stdout(o),
+        stderr(o)
+    );
     let errs = error_lines(o);
     assert_eq!(errs.len(), 1, "{errs:?}");
     errs[0].clone()
@@ -11,7 +17,14 @@ fn one_error(o: &std::process::Output) -> String {
 
 fn eval_with_task(task: &std::path::Path, extra: &[&str]) -> std::process::Output {
     let out = tempfile::tempdir().unwrap();
-    let mut args = vec!["eval", "--task", task.to_str().unwrap(), "--episodes-per-goal", "1", "--out"];
+    let mut args = vec![
+        "eval",
+        "--task",
+        task.to_str().unwrap(),
+        "--episodes-per-goal",
+        "1",
+        "--out",
+    ];
     let out_s = out.path().join("r").to_str().unwrap().to_string();
     args.push(&out_s);
     args.extend_from_slice(extra);
@@ -20,7 +33,10 @@ fn eval_with_task(task: &std::path::Path, extra: &[&str]) -> std::process::Outpu
 
 #[test]
 fn a_missing_task_file_is_named() {
-    let e = one_error(&eval_with_task(std::path::Path::new("tasks/nope.toml"), &[]));
+    let e = one_error(&eval_with_task(
+        std::path::Path::new("tasks/nope.toml"),
+        &[],
+    ));
     assert!(e.contains("tasks/nope.toml"), "{e}");
 }
 
@@ -48,7 +64,10 @@ fn an_unknown_field_or_skill_in_a_task_is_named() {
 
 #[test]
 fn an_unknown_object_is_named() {
-    let e = one_error(&eval_with_task(&repo_root().join("tasks/pick-n-pack.toml"), &["--objects", "long-box,teapot"]));
+    let e = one_error(&eval_with_task(
+        &repo_root().join("tasks/pick-n-pack.toml"),
+        &["--objects", "long-box,teapot"],
+    ));
     assert!(e.contains("teapot") && e.contains("long-box"), "{e}");
 }
 

@@ -7,8 +7,15 @@ use must_tests::*;
 fn collect(dir: &Path, episodes: &str, seed: &str) -> PathBuf {
     let out = dir.join("ds");
     let o = must(&[
-        "collect", "--task", "tasks/pick-n-pack.toml", "--episodes", episodes, "--seed", seed,
-        "--out", out.to_str().unwrap(),
+        "collect",
+        "--task",
+        "tasks/pick-n-pack.toml",
+        "--episodes",
+        episodes,
+        "--seed",
+        seed,
+        "--out",
+        out.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     out
@@ -20,36 +27,69 @@ fn collect_writes_a_checked_dataset_with_progress_labels() {
     let ds = collect(d.path(), "2", "5");
     let data = must::dataset::Dataset::open(&ds).unwrap();
     assert_eq!(data.manifest.episodes.len(), 2);
-    assert_eq!(data.manifest.skills.iter().map(|s| s.name.as_str()).collect::<Vec<_>>(), ["flip", "pick", "pack", "push"]);
+    assert_eq!(
+        data.manifest
+            .skills
+            .iter()
+            .map(|s| s.name.as_str())
+            .collect::<Vec<_>>(),
+        ["flip", "pick", "pack", "push"]
+    );
     let ep = data.episode(0).unwrap();
     let t = ep.actions.len();
     assert!(t > 100);
     // Labels start at or below α and end at 1 for every skill of the sequence.
-    assert!(ep.progress[0].iter().skip(1).all(|&r| r == 0.0), "later skills start at 0");
-    assert!(ep.progress[t - 1].iter().all(|&r| (r - 1.0).abs() < 1e-6), "all done at the end");
+    assert!(
+        ep.progress[0].iter().skip(1).all(|&r| r == 0.0),
+        "later skills start at 0"
+    );
+    assert!(
+        ep.progress[t - 1].iter().all(|&r| (r - 1.0).abs() < 1e-6),
+        "all done at the end"
+    );
     // Each skill's label never decreases.
     for i in 0..4 {
-        assert!(ep.progress.windows(2).all(|w| w[1][i] >= w[0][i] - 1e-6), "skill {i} is monotone");
+        assert!(
+            ep.progress.windows(2).all(|w| w[1][i] >= w[0][i] - 1e-6),
+            "skill {i} is monotone"
+        );
     }
     // The acting skill walks the sequence in order.
     assert!(ep.skill.windows(2).all(|w| w[1] >= w[0]));
-    assert_eq!(ep.metadata["instruction"], must::dataset::instruction(skill_api::Corner::TopLeft));
+    assert_eq!(
+        ep.metadata["instruction"],
+        must::dataset::instruction(skill_api::Corner::TopLeft)
+    );
     let o = must(&["inspect", ds.to_str().unwrap()]);
-    assert!(o.status.success() && stdout(&o).contains("episodes 2"), "{}", stdout(&o));
+    assert!(
+        o.status.success() && stdout(&o).contains("episodes 2"),
+        "{}",
+        stdout(&o)
+    );
 }
 
 #[test]
 fn collection_is_deterministic_for_a_seed() {
     let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     let (da, db) = (collect(a.path(), "2", "9"), collect(b.path(), "2", "9"));
-    let same = std::fs::read(da.join("dataset.json")).unwrap() == std::fs::read(db.join("dataset.json")).unwrap();
+    let same = std::fs::read(da.join("dataset.json")).unwrap()
+        == std::fs::read(db.join("dataset.json")).unwrap();
     assert!(same, "the manifests differ");
-    let (da, db) = (must::dataset::Dataset::open(&da).unwrap(), must::dataset::Dataset::open(&db).unwrap());
+    let (da, db) = (
+        must::dataset::Dataset::open(&da).unwrap(),
+        must::dataset::Dataset::open(&db).unwrap(),
+    );
     for i in 0..2 {
         let (ea, eb) = (da.episode(i).unwrap(), db.episode(i).unwrap());
         // Compare contents: the safetensors header's metadata map has no fixed order.
-        assert!(ea.actions == eb.actions && ea.proprio == eb.proprio, "episode {i}: trajectories differ");
-        assert!(ea.progress == eb.progress && ea.pick_images == eb.pick_images, "episode {i}: labels or images differ");
+        assert!(
+            ea.actions == eb.actions && ea.proprio == eb.proprio,
+            "episode {i}: trajectories differ"
+        );
+        assert!(
+            ea.progress == eb.progress && ea.pick_images == eb.pick_images,
+            "episode {i}: labels or images differ"
+        );
         assert_eq!(ea.metadata, eb.metadata);
     }
 }
@@ -65,7 +105,10 @@ fn a_truncated_episode_is_refused_with_its_path() {
     assert_eq!(o.status.code(), Some(2));
     let errs = error_lines(&o);
     assert_eq!(errs.len(), 1);
-    assert!(errs[0].contains("000000.safetensors") && errs[0].contains("truncated"), "{errs:?}");
+    assert!(
+        errs[0].contains("000000.safetensors") && errs[0].contains("truncated"),
+        "{errs:?}"
+    );
 }
 
 #[test]
@@ -74,10 +117,16 @@ fn a_dataset_without_manifest_or_missing_episode_is_refused() {
     let ds = collect(d.path(), "1", "4");
     std::fs::remove_file(ds.join("episodes/000000.safetensors")).unwrap();
     let err = must::dataset::Dataset::open(&ds).unwrap_err().to_string();
-    assert!(err.contains("truncated dataset") && err.contains(ds.to_str().unwrap()), "{err}");
+    assert!(
+        err.contains("truncated dataset") && err.contains(ds.to_str().unwrap()),
+        "{err}"
+    );
     std::fs::remove_file(ds.join("dataset.json")).unwrap();
     let err = must::dataset::Dataset::open(&ds).unwrap_err().to_string();
-    assert!(err.contains("dataset.json") && err.contains(ds.to_str().unwrap()), "{err}");
+    assert!(
+        err.contains("dataset.json") && err.contains(ds.to_str().unwrap()),
+        "{err}"
+    );
 }
 
 #[test]
@@ -85,20 +134,29 @@ fn a_dataset_from_another_cell_version_is_refused() {
     let d = tempfile::tempdir().unwrap();
     let ds = collect(d.path(), "1", "6");
     let m = ds.join("dataset.json");
-    let text = std::fs::read_to_string(&m).unwrap().replace(must::cell::CELL_VERSION, "must-cell/0");
+    let text = std::fs::read_to_string(&m)
+        .unwrap()
+        .replace(must::cell::CELL_VERSION, "must-cell/0");
     std::fs::write(&m, text).unwrap();
     let o = must(&["inspect", ds.to_str().unwrap()]);
     let errs = error_lines(&o);
     assert_eq!(o.status.code(), Some(2));
-    assert!(errs[0].contains("must-cell/0") && errs[0].contains(ds.to_str().unwrap()), "{errs:?}");
+    assert!(
+        errs[0].contains("must-cell/0") && errs[0].contains(ds.to_str().unwrap()),
+        "{errs:?}"
+    );
 }
 
 #[test]
 fn a_dataset_is_refused_when_its_skills_differ() {
     let d = tempfile::tempdir().unwrap();
     let ds = must::dataset::Dataset::open(&collect(d.path(), "1", "7")).unwrap();
-    let mut skills: Vec<(String, String)> =
-        ds.manifest.skills.iter().map(|s| (s.name.clone(), s.version.clone())).collect();
+    let mut skills: Vec<(String, String)> = ds
+        .manifest
+        .skills
+        .iter()
+        .map(|s| (s.name.clone(), s.version.clone()))
+        .collect();
     assert!(ds.check_skills(&skills).is_ok());
     skills[1].1 = "9.9.9".into();
     let err = ds.check_skills(&skills).unwrap_err().to_string();
@@ -109,7 +167,15 @@ fn a_dataset_is_refused_when_its_skills_differ() {
 fn collect_refuses_to_overwrite() {
     let d = tempfile::tempdir().unwrap();
     let ds = collect(d.path(), "1", "8");
-    let o = must(&["collect", "--task", "tasks/pick-n-pack.toml", "--episodes", "1", "--out", ds.to_str().unwrap()]);
+    let o = must(&[
+        "collect",
+        "--task",
+        "tasks/pick-n-pack.toml",
+        "--episodes",
+        "1",
+        "--out",
+        ds.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(error_lines(&o)[0].contains("already exists"));
 }
@@ -127,8 +193,14 @@ fn python_reads_an_episode_with_safetensors() {
         assert e['progress'].shape[1] == len(m['skills'])\n\
         assert e['pick_images'].shape[1:] == (2, 48, 60)\n\
         print(e['actions'].shape[0])\n";
-    let o = std::process::Command::new(python).args(["-c", script, ds.to_str().unwrap()]).output().unwrap();
+    let o = std::process::Command::new(python)
+        .args(["-c", script, ds.to_str().unwrap()])
+        .output()
+        .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let steps: usize = String::from_utf8_lossy(&o.stdout).trim().parse().unwrap();
-    assert_eq!(steps, must::dataset::Dataset::open(&ds).unwrap().manifest.episodes[0].steps);
+    assert_eq!(
+        steps,
+        must::dataset::Dataset::open(&ds).unwrap().manifest.episodes[0].steps
+    );
 }

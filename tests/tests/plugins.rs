@@ -12,10 +12,18 @@ fn builtin_skills_are_listed_with_api_version_and_segments() {
     let o = must(&["skills", "--json"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    let names: Vec<&str> = v["skills"].as_array().unwrap().iter().map(|s| s["name"].as_str().unwrap()).collect();
+    let names: Vec<&str> = v["skills"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["name"].as_str().unwrap())
+        .collect();
     assert_eq!(names, ["flip", "pack", "pick", "push"]);
     let push = &v["skills"][3];
-    assert_eq!(push["segments"], serde_json::json!(["orientation", "position"]));
+    assert_eq!(
+        push["segments"],
+        serde_json::json!(["orientation", "position"])
+    );
     assert_eq!(push["api_version"], "1.0");
     assert!(push["threshold"].as_f64().unwrap() > 0.0);
 }
@@ -24,7 +32,10 @@ fn builtin_skills_are_listed_with_api_version_and_segments() {
 fn a_dropped_in_plugin_is_discovered_from_its_folder() {
     let d = dir();
     copy_lib("fixture_panicky", d.path(), "libpanicky.so");
-    let o = must_with_env(&["skills", "--plugins", d.path().to_str().unwrap()], &[("MUST_PANICKY_AT", "never")]);
+    let o = must_with_env(
+        &["skills", "--plugins", d.path().to_str().unwrap()],
+        &[("MUST_PANICKY_AT", "never")],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stdout(&o).contains("panicky"), "{}", stdout(&o));
 }
@@ -33,12 +44,19 @@ fn a_dropped_in_plugin_is_discovered_from_its_folder() {
 fn a_file_that_is_not_a_plugin_is_named_and_skipped() {
     let d = dir();
     std::fs::write(d.path().join("libjunk.so"), b"this is not an ELF file").unwrap();
-    std::fs::write(d.path().join("README.txt"), b"ignored: not a shared library").unwrap();
+    std::fs::write(
+        d.path().join("README.txt"),
+        b"ignored: not a shared library",
+    )
+    .unwrap();
     let o = must(&["skills", "--plugins", d.path().to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
     let errs = error_lines(&o);
     assert_eq!(errs.len(), 1, "{errs:?}");
-    assert!(errs[0].contains("libjunk.so") && errs[0].contains("not a loadable shared library"), "{errs:?}");
+    assert!(
+        errs[0].contains("libjunk.so") && errs[0].contains("not a loadable shared library"),
+        "{errs:?}"
+    );
     assert!(stdout(&o).contains("flip"), "good plugins are still listed");
 }
 
@@ -50,7 +68,10 @@ fn a_plugin_of_another_api_major_is_refused_with_both_versions() {
     assert_eq!(o.status.code(), Some(2));
     let errs = error_lines(&o);
     assert_eq!(errs.len(), 1, "{errs:?}");
-    assert!(errs[0].contains("libfuture.so") && errs[0].contains("2.0") && errs[0].contains("1.0"), "{errs:?}");
+    assert!(
+        errs[0].contains("libfuture.so") && errs[0].contains("2.0") && errs[0].contains("1.0"),
+        "{errs:?}"
+    );
 }
 
 #[test]
@@ -59,15 +80,22 @@ fn a_shared_library_without_the_version_symbol_is_not_a_plugin() {
     // The panicky fixture without its version symbol is not available, but any
     // non-plugin shared library will do: the skill-api test build has none, so use the
     // host's own dependency on the C runtime via a copy of a system library.
-    let libm = ["/lib/x86_64-linux-gnu/libm.so.6", "/usr/lib/x86_64-linux-gnu/libm.so.6"]
-        .into_iter()
-        .find(|p| std::path::Path::new(p).exists());
+    let libm = [
+        "/lib/x86_64-linux-gnu/libm.so.6",
+        "/usr/lib/x86_64-linux-gnu/libm.so.6",
+    ]
+    .into_iter()
+    .find(|p| std::path::Path::new(p).exists());
     let Some(libm) = libm else { return };
     std::fs::copy(libm, d.path().join("libm-copy.so")).unwrap();
     let o = must(&["skills", "--plugins", d.path().to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
     let errs = error_lines(&o);
-    assert!(errs.iter().any(|e| e.contains("libm-copy.so") && e.contains("not a must skill plugin")), "{errs:?}");
+    assert!(
+        errs.iter()
+            .any(|e| e.contains("libm-copy.so") && e.contains("not a must skill plugin")),
+        "{errs:?}"
+    );
 }
 
 #[test]
@@ -78,7 +106,11 @@ fn two_plugins_with_one_skill_name_are_refused() {
     assert_eq!(o.status.code(), Some(2));
     let errs = error_lines(&o);
     assert_eq!(errs.len(), 1, "{errs:?}");
-    assert!(errs[0].contains("skill `flip` is already provided by") && errs[0].contains("libflip-copy.so"), "{errs:?}");
+    assert!(
+        errs[0].contains("skill `flip` is already provided by")
+            && errs[0].contains("libflip-copy.so"),
+        "{errs:?}"
+    );
 }
 
 #[test]
@@ -95,12 +127,21 @@ fn a_plugin_that_panics_while_loading_is_reported_not_fatal() {
     for call in ["new", "descriptor"] {
         let d = dir();
         copy_lib("fixture_panicky", d.path(), "libpanicky.so");
-        let o = must_with_env(&["skills", "--plugins", d.path().to_str().unwrap()], &[("MUST_PANICKY_AT", call)]);
+        let o = must_with_env(
+            &["skills", "--plugins", d.path().to_str().unwrap()],
+            &[("MUST_PANICKY_AT", call)],
+        );
         assert_eq!(o.status.code(), Some(2), "{call}: {}", stderr(&o));
         let errs = error_lines(&o);
         assert_eq!(errs.len(), 1, "{call}: {errs:?}");
-        assert!(errs[0].contains("libpanicky.so") && errs[0].contains(&format!("panics in {call}")), "{errs:?}");
-        assert!(stdout(&o).contains("flip"), "the host went on listing the other skills");
+        assert!(
+            errs[0].contains("libpanicky.so") && errs[0].contains(&format!("panics in {call}")),
+            "{errs:?}"
+        );
+        assert!(
+            stdout(&o).contains("flip"),
+            "the host went on listing the other skills"
+        );
     }
 }
 
@@ -118,16 +159,31 @@ fn a_plugin_that_panics_during_an_episode_fails_that_episode_only() {
         let out = d.path().join("eval");
         let o = must_with_env(
             &[
-                "eval", "--task", task.to_str().unwrap(), "--episodes-per-goal", "2",
-                "--plugins", d.path().to_str().unwrap(), "--out", out.to_str().unwrap(),
+                "eval",
+                "--task",
+                task.to_str().unwrap(),
+                "--episodes-per-goal",
+                "2",
+                "--plugins",
+                d.path().to_str().unwrap(),
+                "--out",
+                out.to_str().unwrap(),
             ],
             &[("MUST_PANICKY_AT", call)],
         );
-        assert!(o.status.success(), "{call}: the host must not abort: {}", stderr(&o));
+        assert!(
+            o.status.success(),
+            "{call}: the host must not abort: {}",
+            stderr(&o)
+        );
         let report: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+            serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap())
+                .unwrap();
         assert_eq!(report["task_completion"], 0.0);
         let failure = report["episode_results"][0]["failure"].as_str().unwrap();
-        assert!(failure.contains(&format!("panics in {call}")) && failure.contains("libpanicky.so"), "{failure}");
+        assert!(
+            failure.contains(&format!("panics in {call}")) && failure.contains("libpanicky.so"),
+            "{failure}"
+        );
     }
 }

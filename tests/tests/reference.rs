@@ -3,16 +3,32 @@
 
 use std::path::Path;
 
-use backbone::{fingerprint, Model, ModelConfig, Observation, PolicyKind};
+use backbone::{Model, ModelConfig, Observation, PolicyKind, fingerprint};
 use must_tests::repo_root;
 use tch::{Device, Kind, Tensor};
 
 fn inputs(cfg: &ModelConfig, b: i64, seed: i64) -> Observation {
     tch::manual_seed(seed);
-    let img = || Tensor::randint(4, [b, 2, cfg.image_height, cfg.image_width], (Kind::Uint8, Device::Cpu));
+    let img = || {
+        Tensor::randint(
+            4,
+            [b, 2, cfg.image_height, cfg.image_width],
+            (Kind::Uint8, Device::Cpu),
+        )
+    };
     let (pick, pack) = (img(), img());
     // Heights span 0..255 in the first channel, classes 0..3 in the second.
-    let pick = Tensor::cat(&[Tensor::randint(256, [b, 1, cfg.image_height, cfg.image_width], (Kind::Uint8, Device::Cpu)), pick.narrow(1, 1, 1)], 1);
+    let pick = Tensor::cat(
+        &[
+            Tensor::randint(
+                256,
+                [b, 1, cfg.image_height, cfg.image_width],
+                (Kind::Uint8, Device::Cpu),
+            ),
+            pick.narrow(1, 1, 1),
+        ],
+        1,
+    );
     Observation {
         pick,
         pack,
@@ -42,19 +58,35 @@ fn check(model_dir: &Path, seed: i64) {
     }
     let dir = tempfile::tempdir().unwrap();
     let io = dir.path().join("io.safetensors");
-    let tensors: Vec<(String, Tensor)> = tensors.into_iter().map(|(n, t)| (n, t.contiguous())).collect();
+    let tensors: Vec<(String, Tensor)> = tensors
+        .into_iter()
+        .map(|(n, t)| (n, t.contiguous()))
+        .collect();
     Tensor::write_safetensors(&tensors, &io).unwrap();
     let python = std::env::var("MUST_PYTHON").expect("MUST_PYTHON is set by scripts/test.sh");
     let script = repo_root().join("backbone/reference/parity.py");
-    let o = std::process::Command::new(python).arg(&script).arg(model_dir).arg(&io).arg("1e-4").output().unwrap();
-    let said = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    let o = std::process::Command::new(python)
+        .arg(&script)
+        .arg(model_dir)
+        .arg(&io)
+        .arg("1e-4")
+        .output()
+        .unwrap();
+    let said = format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
     assert!(o.status.success(), "{}: {said}", model_dir.display());
     eprintln!("{}: {said}", model_dir.display());
 }
 
 fn random_model(kind: PolicyKind, seed: i64) -> tempfile::TempDir {
     tch::manual_seed(seed);
-    let skills: Vec<String> = ["flip", "pick", "pack", "push"].iter().map(|s| s.to_string()).collect();
+    let skills: Vec<String> = ["flip", "pick", "pack", "push"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
     let model = Model::new(ModelConfig::small(), kind, skills.clone(), Device::Cpu);
     let fp = fingerprint(&model.backbone.vs);
     let file = backbone::ModelFile {
@@ -64,12 +96,30 @@ fn random_model(kind: PolicyKind, seed: i64) -> tempfile::TempDir {
         skills,
         backbone_fingerprint: fp.clone(),
         config: model.config.clone(),
-        normalization: backbone::Normalization { action_mean: vec![0.0; 7], action_std: vec![1.0; 7] },
-        training: backbone::TrainingInfo { dataset: "random".into(), seed: seed as u64, step: 0, steps: 0, batch_size: 0, learning_rate: 0.0 },
+        normalization: backbone::Normalization {
+            action_mean: vec![0.0; 7],
+            action_std: vec![1.0; 7],
+        },
+        training: backbone::TrainingInfo {
+            dataset: "random".into(),
+            seed: seed as u64,
+            step: 0,
+            steps: 0,
+            batch_size: 0,
+            learning_rate: 0.0,
+        },
         heads: model
             .heads
             .iter()
-            .map(|(n, _)| (n.clone(), backbone::HeadEntry { backbone_fingerprint: fp.clone(), skill_version: String::new() }))
+            .map(|(n, _)| {
+                (
+                    n.clone(),
+                    backbone::HeadEntry {
+                        backbone_fingerprint: fp.clone(),
+                        skill_version: String::new(),
+                    },
+                )
+            })
             .collect(),
     };
     let dir = tempfile::tempdir().unwrap();
@@ -93,7 +143,11 @@ fn a_random_single_head_model_matches_the_reference() {
 fn the_shipped_models_match_the_reference() {
     for name in ["default", "single-head"] {
         let dir = repo_root().join("models").join(name);
-        assert!(dir.join("model.toml").exists(), "{} is missing: the shipped models are part of the repo", dir.display());
+        assert!(
+            dir.join("model.toml").exists(),
+            "{} is missing: the shipped models are part of the repo",
+            dir.display()
+        );
         check(&dir, 7);
     }
 }

@@ -3,9 +3,9 @@
 //! are not the ones the README's measurements use.
 
 use must::cell::Catalogue;
-use must::episode::{run_expert, EpisodeSpec};
+use must::episode::{EpisodeSpec, run_expert};
 use must::eval::episode_seed;
-use must::plugins::{default_plugin_dir, Registry};
+use must::plugins::{Registry, default_plugin_dir};
 use skill_api::Corner;
 
 fn registry() -> Registry {
@@ -16,7 +16,9 @@ fn registry() -> Registry {
 
 fn regress(skill: &str) {
     let reg = registry();
-    let plugin = reg.get(skill).unwrap_or_else(|| panic!("no plugin for {skill}"));
+    let plugin = reg
+        .get(skill)
+        .unwrap_or_else(|| panic!("no plugin for {skill}"));
     let floor = plugin.descriptor.regression;
     let object = Catalogue::builtin().get("long-box").unwrap().spec.clone();
     let mut ok = 0;
@@ -38,7 +40,12 @@ fn regress(skill: &str) {
         }
     }
     let rate = ok as f32 / floor.episodes as f32;
-    assert!(rate >= floor.min_success, "{skill}: {ok}/{} below its floor {}", floor.episodes, floor.min_success);
+    assert!(
+        rate >= floor.min_success,
+        "{skill}: {ok}/{} below its floor {}",
+        floor.episodes,
+        floor.min_success
+    );
 }
 
 #[test]
@@ -64,7 +71,10 @@ fn push_meets_its_floor() {
 #[test]
 fn the_experts_chain_through_pick_n_pack_for_every_training_box() {
     let reg = registry();
-    let seq: Vec<_> = ["flip", "pick", "pack", "push"].iter().map(|n| reg.get(n).unwrap()).collect();
+    let seq: Vec<_> = ["flip", "pick", "pack", "push"]
+        .iter()
+        .map(|n| reg.get(n).unwrap())
+        .collect();
     for object in Catalogue::builtin().all().iter().filter(|o| o.training) {
         let goal = Corner::BottomRight;
         let spec = EpisodeSpec {

@@ -6,18 +6,37 @@ use std::time::{Duration, Instant};
 
 use backbone::{ModelConfig, PolicyKind};
 use must::dataset::Dataset;
-use must::train::{latest_checkpoint, load_samples, train, TrainOptions};
+use must::train::{TrainOptions, latest_checkpoint, load_samples, train};
 use must_tests::*;
 
 fn tiny_dataset(dir: &Path) -> PathBuf {
     let out = dir.join("ds");
-    let o = must(&["collect", "--task", "tasks/pick-n-pack.toml", "--episodes", "2", "--seed", "21", "--out", out.to_str().unwrap()]);
+    let o = must(&[
+        "collect",
+        "--task",
+        "tasks/pick-n-pack.toml",
+        "--episodes",
+        "2",
+        "--seed",
+        "21",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     out
 }
 
 fn opts(policy: PolicyKind, out: PathBuf, steps: u64) -> TrainOptions {
-    TrainOptions { policy, steps, batch_size: 16, learning_rate: 1e-3, seed: 3, checkpoint_every: 0, out, resume: false }
+    TrainOptions {
+        policy,
+        steps,
+        batch_size: 16,
+        learning_rate: 1e-3,
+        seed: 3,
+        checkpoint_every: 0,
+        out,
+        resume: false,
+    }
 }
 
 #[test]
@@ -27,10 +46,22 @@ fn a_few_steps_lower_the_loss_for_both_policies() {
     let ds = Dataset::open(&tiny_dataset(d.path())).unwrap();
     let samples = load_samples(&ds, &ModelConfig::small()).unwrap();
     for policy in [PolicyKind::Must, PolicyKind::SingleHead] {
-        let (_, losses) = train(&ds, &samples, &opts(policy, d.path().join("m"), 40), |_, _| {}).unwrap();
-        let mean = |s: &[must::train::LossPoint]| s.iter().map(|p| p.action + p.progress).sum::<f64>() / s.len() as f64;
+        let (_, losses) = train(
+            &ds,
+            &samples,
+            &opts(policy, d.path().join("m"), 40),
+            |_, _| {},
+        )
+        .unwrap();
+        let mean = |s: &[must::train::LossPoint]| {
+            s.iter().map(|p| p.action + p.progress).sum::<f64>() / s.len() as f64
+        };
         let (first, last) = (mean(&losses[..8]), mean(&losses[32..]));
-        assert!(last < first * 0.9, "{}: loss {first:.3} → {last:.3}", policy.name());
+        assert!(
+            last < first * 0.9,
+            "{}: loss {first:.3} → {last:.3}",
+            policy.name()
+        );
     }
 }
 
@@ -41,8 +72,17 @@ fn a_killed_run_keeps_its_last_checkpoint_and_resumes() {
     let out = d.path().join("model");
     let args = |resume: bool| {
         let mut a = vec![
-            "train".to_string(), "--data".into(), ds.to_str().unwrap().into(), "--out".into(), out.to_str().unwrap().into(),
-            "--steps".into(), "400".into(), "--batch-size".into(), "8".into(), "--checkpoint-every".into(), "3".into(),
+            "train".to_string(),
+            "--data".into(),
+            ds.to_str().unwrap().into(),
+            "--out".into(),
+            out.to_str().unwrap().into(),
+            "--steps".into(),
+            "400".into(),
+            "--batch-size".into(),
+            "8".into(),
+            "--checkpoint-every".into(),
+            "3".into(),
         ];
         if resume {
             a.push("--resume".into());
@@ -59,12 +99,17 @@ fn a_killed_run_keeps_its_last_checkpoint_and_resumes() {
     // Kill it as soon as it has written a couple of checkpoints, mid-way through others.
     let deadline = Instant::now() + Duration::from_secs(120);
     loop {
-        let ckpts = std::fs::read_dir(must::train::checkpoint_root(&out)).map(|r| r.count()).unwrap_or(0);
+        let ckpts = std::fs::read_dir(must::train::checkpoint_root(&out))
+            .map(|r| r.count())
+            .unwrap_or(0);
         if ckpts >= 2 {
             break;
         }
         assert!(Instant::now() < deadline, "no checkpoint appeared");
-        assert!(child.try_wait().unwrap().is_none(), "training ended before it could be killed");
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "training ended before it could be killed"
+        );
         std::thread::sleep(Duration::from_millis(20));
     }
     child.kill().unwrap();
@@ -72,7 +117,10 @@ fn a_killed_run_keeps_its_last_checkpoint_and_resumes() {
     let last = latest_checkpoint(&out).expect("a complete checkpoint survives the kill");
     let (_, file) = backbone::load(&last, tch::Device::Cpu).expect("the last checkpoint loads");
     assert!(file.training.step > 0 && file.training.step % 3 == 0);
-    assert!(!out.join("model.toml").exists(), "no final model from a killed run");
+    assert!(
+        !out.join("model.toml").exists(),
+        "no final model from a killed run"
+    );
 
     let o = must(&args(true).iter().map(String::as_str).collect::<Vec<_>>());
     assert!(o.status.success(), "{}", stderr(&o));
@@ -90,11 +138,34 @@ fn training_refuses_bad_datasets() {
     let mut empty: serde_json::Value = serde_json::from_str(&manifest).unwrap();
     empty["episodes"] = serde_json::json!([]);
     std::fs::write(&m, empty.to_string()).unwrap();
-    let o = must(&["train", "--data", ds.to_str().unwrap(), "--out", d.path().join("x").to_str().unwrap(), "--steps", "1"]);
+    let o = must(&[
+        "train",
+        "--data",
+        ds.to_str().unwrap(),
+        "--out",
+        d.path().join("x").to_str().unwrap(),
+        "--steps",
+        "1",
+    ]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(error_lines(&o)[0].contains("no episodes") && error_lines(&o)[0].contains(ds.to_str().unwrap()));
+    assert!(
+        error_lines(&o)[0].contains("no episodes")
+            && error_lines(&o)[0].contains(ds.to_str().unwrap())
+    );
     std::fs::write(&m, manifest.replace("\"0.1.0\"", "\"0.0.9\"")).unwrap();
-    let o = must(&["train", "--data", ds.to_str().unwrap(), "--out", d.path().join("x").to_str().unwrap(), "--steps", "1"]);
+    let o = must(&[
+        "train",
+        "--data",
+        ds.to_str().unwrap(),
+        "--out",
+        d.path().join("x").to_str().unwrap(),
+        "--steps",
+        "1",
+    ]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(error_lines(&o)[0].contains("0.0.9"), "{:?}", error_lines(&o));
+    assert!(
+        error_lines(&o)[0].contains("0.0.9"),
+        "{:?}",
+        error_lines(&o)
+    );
 }

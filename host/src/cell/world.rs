@@ -8,7 +8,7 @@ use skill_api::{
 
 /// Version of the cell's geometry and physics. Datasets record it; a dataset made by
 /// another cell version is refused, since its observations would not match.
-pub const CELL_VERSION: &str = "must-cell/1";
+pub const CELL_VERSION: &str = "must-cell/2";
 
 /// Control steps the object is left to settle before an episode starts.
 const SETTLE_STEPS: usize = 30;
@@ -91,6 +91,8 @@ pub struct Cell {
     in_contact: bool,
     step: u64,
     fault: Option<Fault>,
+    /// The pose the tool was commanded to in the last step (the target after limits).
+    last_command: Pose,
 }
 
 fn to_glam_pose(p: &skill_api::Pose) -> Pose {
@@ -198,6 +200,7 @@ impl Cell {
             in_contact: false,
             step: 0,
             fault: None,
+            last_command: to_glam_pose(&scene.tool_pose),
         };
         if scene.object_in_cup {
             cell.suction_on = true;
@@ -236,6 +239,13 @@ impl Cell {
         self.fault.as_ref()
     }
 
+    /// The pose the tool was actually commanded to in the last step: the action's target
+    /// after the workspace clip and the speed limits. This is what datasets record as the
+    /// action, as a robot logs its commanded poses at the control rate.
+    pub fn last_command(&self) -> skill_api::Pose {
+        to_api_pose(&self.last_command)
+    }
+
     /// Whether the tool touched the object in the last step (always while attached).
     pub fn in_contact(&self) -> bool {
         self.in_contact
@@ -254,6 +264,7 @@ impl Cell {
         let current = self.tool_pose();
         let next = self.limited_target(&current, action);
         self.world.bodies[self.handles.tool_body].set_next_kinematic_position(next);
+        self.last_command = next;
 
         match action.suction {
             s if s > 0 => self.suction_on = true,
@@ -339,7 +350,11 @@ impl Cell {
         // reports it in its quarantine; for an episode that is a failure all the same.
         let q = self.world.quarantine();
         if !q.bodies().is_empty() || !q.colliders().is_empty() {
-            let what = if q.bodies().contains(&self.handles.object_body) { "object" } else { "tool" };
+            let what = if q.bodies().contains(&self.handles.object_body) {
+                "object"
+            } else {
+                "tool"
+            };
             return Some(Fault::NonFinite(what));
         }
         let body = &self.world.bodies[self.handles.object_body];

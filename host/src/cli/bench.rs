@@ -8,7 +8,7 @@ use skill_api::{Action, Corner, Pose};
 
 use super::PluginArgs;
 use crate::cell::{self, Catalogue, Cell};
-use crate::episode::{run_expert, EpisodeSpec};
+use crate::episode::{EpisodeSpec, run_expert};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -73,7 +73,10 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     // joint, plus the plugins' expert and success calls every step.
     let episodes = match args.plugins.discover() {
         Ok(reg) => {
-            let seq: Option<Vec<_>> = ["flip", "pick", "pack", "push"].iter().map(|n| reg.get(n)).collect();
+            let seq: Option<Vec<_>> = ["flip", "pick", "pack", "push"]
+                .iter()
+                .map(|n| reg.get(n))
+                .collect();
             seq.map(|seq| {
                 let start = Instant::now();
                 let mut steps = 0;
@@ -111,7 +114,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             steps as f64 / secs,
             args.episodes
         ),
-        None => println!("expert episodes: skipped (flip, pick, pack and push plugins not all found)"),
+        None => {
+            println!("expert episodes: skipped (flip, pick, pack and push plugins not all found)")
+        }
     }
     Ok(ExitCode::SUCCESS)
 }

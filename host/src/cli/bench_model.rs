@@ -8,7 +8,7 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use backbone::{Model, ModelConfig, Observation, PolicyKind};
-use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
+use tch::{Device, Kind, Tensor, nn, nn::OptimizerConfig};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -32,7 +32,13 @@ pub struct Args {
 }
 
 fn synthetic(cfg: &ModelConfig, b: i64) -> Observation {
-    let img = || Tensor::randint(4, [b, 2, cfg.image_height, cfg.image_width], (Kind::Uint8, Device::Cpu));
+    let img = || {
+        Tensor::randint(
+            4,
+            [b, 2, cfg.image_height, cfg.image_width],
+            (Kind::Uint8, Device::Cpu),
+        )
+    };
     Observation {
         pick: img(),
         pack: img(),
@@ -51,7 +57,10 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let model = match &args.model {
         Some(dir) => backbone::load(dir, Device::Cpu)?.0,
         None => {
-            let skills = ["flip", "pick", "pack", "push"].iter().map(|s| s.to_string()).collect();
+            let skills = ["flip", "pick", "pack", "push"]
+                .iter()
+                .map(|s| s.to_string())
+                .collect();
             Model::new(ModelConfig::small(), PolicyKind::Must, skills, Device::Cpu)
         }
     };
@@ -74,8 +83,14 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     // Training: what one MuST step does — backbone, one head, progress head; L1 losses;
     // backward; Adam on each part.
     let batch = synthetic(&cfg, args.batch_size);
-    let target = Tensor::randn([args.batch_size, cfg.chunk_len, cfg.action_dim], (Kind::Float, Device::Cpu));
-    let n = model.progress.as_ref().map_or(0, |_| model.skills.len() as i64);
+    let target = Tensor::randn(
+        [args.batch_size, cfg.chunk_len, cfg.action_dim],
+        (Kind::Float, Device::Cpu),
+    );
+    let n = model
+        .progress
+        .as_ref()
+        .map_or(0, |_| model.skills.len() as i64);
     let labels = Tensor::rand([args.batch_size, n.max(1)], (Kind::Float, Device::Cpu));
     let mut opts = vec![nn::Adam::default().build(&model.backbone.vs, 1e-4)?];
     if let Some(p) = &model.progress {
@@ -84,7 +99,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     opts.push(nn::Adam::default().build(&model.heads[0].1.vs, 1e-4)?);
     let mut step = || {
         let r = model.backbone.module.forward(&batch);
-        let mut loss = (model.heads[0].1.module.forward(&r) - &target).abs().mean(Kind::Float);
+        let mut loss = (model.heads[0].1.module.forward(&r) - &target)
+            .abs()
+            .mean(Kind::Float);
         if let Some(p) = &model.progress {
             loss = loss + (p.module.forward(&r) - &labels).abs().mean(Kind::Float);
         }
@@ -100,15 +117,22 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     for _ in 0..args.train_steps {
         step();
     }
-    let samples_per_sec = (args.train_steps as i64 * args.batch_size) as f64 / t.elapsed().as_secs_f64();
+    let samples_per_sec =
+        (args.train_steps as i64 * args.batch_size) as f64 / t.elapsed().as_secs_f64();
     if args.json {
         println!(
             "{{\"impl\": \"rust-tch\", \"p50_ms\": {p50:.4}, \"p99_ms\": {p99:.4}, \"train_samples_per_sec\": {samples_per_sec:.1}, \"threads\": {}}}",
             args.threads
         );
     } else {
-        println!("inference (batch 1, backbone + {} heads + progress): p50 {p50:.3} ms, p99 {p99:.3} ms", model.heads.len());
-        println!("training (batch {}): {samples_per_sec:.0} samples/s", args.batch_size);
+        println!(
+            "inference (batch 1, backbone + {} heads + progress): p50 {p50:.3} ms, p99 {p99:.3} ms",
+            model.heads.len()
+        );
+        println!(
+            "training (batch {}): {samples_per_sec:.0} samples/s",
+            args.batch_size
+        );
     }
     Ok(ExitCode::SUCCESS)
 }

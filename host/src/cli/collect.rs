@@ -3,8 +3,8 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use super::eval::{progress_bar, resolve_objects};
 use super::PluginArgs;
+use super::eval::{progress_bar, resolve_objects};
 use crate::cell::Catalogue;
 use crate::dataset::collect;
 use crate::task::Task;
@@ -44,7 +44,16 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         anyhow::bail!("--episodes must be at least 1");
     }
     let bar = progress_bar(args.episodes, "collect");
-    let done = collect(&sequence, &task, &objects, args.episodes, args.seed, args.obs_stride, &args.out, || bar.inc(1))?;
+    let done = collect(
+        &sequence,
+        &task,
+        &objects,
+        args.episodes,
+        args.seed,
+        args.obs_stride,
+        &args.out,
+        || bar.inc(1),
+    )?;
     bar.finish_and_clear();
     println!(
         "kept {} of {} episodes ({} steps) in {}",

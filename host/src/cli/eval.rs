@@ -118,21 +118,35 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             let mut reports = Vec::new();
             for dir in &args.models {
                 let (model, file) = backbone::load(dir, backbone::default_device())?;
-                let policy = bind(&model, &file, dir, &sequence, &reg.plugins, args.infer_every)?;
+                let policy = bind(
+                    &model,
+                    &file,
+                    dir,
+                    &sequence,
+                    &reg.plugins,
+                    args.infer_every,
+                )?;
                 let label = format!("{} ({})", model.kind.name(), dir.display());
-                let bar = progress_bar(episodes.len() as u64, &format!("eval {}", model.kind.name()));
-                let (outcomes, logs) = crate::eval::model::run(&sequence, &policy, &task, &episodes, || bar.inc(1));
+                let bar = progress_bar(
+                    episodes.len() as u64,
+                    &format!("eval {}", model.kind.name()),
+                );
+                let (outcomes, logs) =
+                    crate::eval::model::run(&sequence, &policy, &task, &episodes, || bar.inc(1));
                 bar.finish_and_clear();
                 if model.kind == backbone::PolicyKind::Must {
                     let plots = args.out.join("plots");
                     create_dir(&plots)?;
-                    let skills: Vec<String> = sequence.iter().map(|p| p.name().to_string()).collect();
+                    let skills: Vec<String> =
+                        sequence.iter().map(|p| p.name().to_string()).collect();
                     for (i, (o, log)) in outcomes.iter().zip(&logs).take(args.plots).enumerate() {
                         let name = format!("{}-{i:02}-{}.png", model.kind.name(), o.goal.name());
                         progress_plot(log, &skills, o.total_steps, &plots.join(name))?;
                     }
                 }
-                reports.push(Report::with_inferences(&label, &task.name, args.seed, &outcomes, &logs, &names));
+                reports.push(Report::with_inferences(
+                    &label, &task.name, args.seed, &outcomes, &logs, &names,
+                ));
             }
             let mut main = reports.remove(0);
             main.comparisons = reports.iter().map(|b| Comparison::new(&main, b)).collect();
@@ -142,12 +156,24 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     };
     println!("{}", report.policy);
     print!("{}", report.table(&names));
-    println!("task completion {:.1}% over {} episodes", report.task_completion * 100.0, report.episodes);
+    println!(
+        "task completion {:.1}% over {} episodes",
+        report.task_completion * 100.0,
+        report.episodes
+    );
     for (b, c) in report.baselines.iter().zip(&report.comparisons) {
         println!("\n{}", b.policy);
         print!("{}", b.table(&names));
-        println!("task completion {:.1}% over {} episodes", b.task_completion * 100.0, b.episodes);
-        match (c.mean_execution_steps, c.baseline_mean_execution_steps, c.speedup) {
+        println!(
+            "task completion {:.1}% over {} episodes",
+            b.task_completion * 100.0,
+            b.episodes
+        );
+        match (
+            c.mean_execution_steps,
+            c.baseline_mean_execution_steps,
+            c.speedup,
+        ) {
             (Some(a), Some(bm), Some(s)) => println!(
                 "on the {} episodes both completed: {a:.0} vs {bm:.0} execution steps ({:+.1}% faster)",
                 c.both_completed,

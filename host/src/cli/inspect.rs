@@ -18,11 +18,24 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     for i in 0..m.episodes.len() {
         steps += ds.episode(i)?.actions.len();
     }
-    let skills: Vec<String> = m.skills.iter().map(|s| format!("{} {} (M={})", s.name, s.version, s.max_execution)).collect();
-    println!("dataset {} ({} v{})", args.dir.display(), m.format, m.format_version);
+    let skills: Vec<String> = m
+        .skills
+        .iter()
+        .map(|s| format!("{} {} (M={})", s.name, s.version, s.max_execution))
+        .collect();
+    println!(
+        "dataset {} ({} v{})",
+        args.dir.display(),
+        m.format,
+        m.format_version
+    );
     println!("  cell     {}", m.cell_version);
     println!("  task     {} (seed {})", m.task, m.seed);
     println!("  skills   {}", skills.join(", "));
-    println!("  episodes {} with {steps} steps, images every {} steps", m.episodes.len(), m.obs_stride);
+    println!(
+        "  episodes {} with {steps} steps, images every {} steps",
+        m.episodes.len(),
+        m.obs_stride
+    );
     Ok(ExitCode::SUCCESS)
 }

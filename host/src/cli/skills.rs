@@ -46,9 +46,15 @@ struct ErrorEntry {
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let reg = args.plugins.discover()?;
-    let model = args.model.as_ref().map(|d| backbone::checkpoint::read_model_file(d)).transpose()?;
+    let model = args
+        .model
+        .as_ref()
+        .map(|d| backbone::checkpoint::read_model_file(d))
+        .transpose()?;
     let trained = |name: &str| {
-        model.as_ref().map(|m| m.policy == "single-head" || m.heads.contains_key(name))
+        model
+            .as_ref()
+            .map(|m| m.policy == "single-head" || m.heads.contains_key(name))
     };
     let listing = Listing {
         skills: reg
@@ -78,7 +84,10 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     if let (Some(m), Some(dir)) = (&model, &args.model) {
         if m.policy == "must" {
             for head in m.heads.keys().filter(|h| reg.get(h).is_none()) {
-                errors.push(format!("{}: the model has a head for skill `{head}`, but no plugin provides it", dir.display()));
+                errors.push(format!(
+                    "{}: the model has a head for skill `{head}`, but no plugin provides it",
+                    dir.display()
+                ));
             }
         }
     }

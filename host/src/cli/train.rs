@@ -9,7 +9,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use super::PluginArgs;
 use crate::dataset::Dataset;
-use crate::train::{load_samples, model_file, train, write_loss_curve, TrainOptions};
+use crate::train::{TrainOptions, load_samples, model_file, train, write_loss_curve};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Policy {
@@ -60,7 +60,14 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         .manifest
         .skills
         .iter()
-        .map(|s| (s.name.clone(), reg.get(&s.name).map(|p| p.version().to_string()).unwrap_or_else(|| "missing".into())))
+        .map(|s| {
+            (
+                s.name.clone(),
+                reg.get(&s.name)
+                    .map(|p| p.version().to_string())
+                    .unwrap_or_else(|| "missing".into()),
+            )
+        })
         .collect();
     ds.check_skills(&current)?;
     if args.batch_size <= 0 || args.steps == 0 {
@@ -75,7 +82,12 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     if samples.is_empty() {
         anyhow::bail!("{}: the dataset has no samples", args.data.display());
     }
-    eprintln!("{} samples from {} episodes, loaded in {:.1}s; {threads} threads", samples.len(), ds.manifest.episodes.len(), t0.elapsed().as_secs_f64());
+    eprintln!(
+        "{} samples from {} episodes, loaded in {:.1}s; {threads} threads",
+        samples.len(),
+        ds.manifest.episodes.len(),
+        t0.elapsed().as_secs_f64()
+    );
     let opts = TrainOptions {
         policy,
         steps: args.steps,
@@ -88,9 +100,11 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     };
     let bar = ProgressBar::new(args.steps);
     bar.set_style(
-        ProgressStyle::with_template("train [{bar:30}] {pos}/{len} {msg} {elapsed_precise} eta {eta}")
-            .expect("valid template")
-            .progress_chars("=> "),
+        ProgressStyle::with_template(
+            "train [{bar:30}] {pos}/{len} {msg} {elapsed_precise} eta {eta}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
     );
     let started = Instant::now();
     let mut first = None;
@@ -100,7 +114,10 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         bar.set_position(step + 1);
         if step % 10 == 0 {
             let rate = done * args.batch_size as f64 / started.elapsed().as_secs_f64();
-            bar.set_message(format!("action {:.4} progress {:.4} {rate:.0} samples/s", p.action, p.progress));
+            bar.set_message(format!(
+                "action {:.4} progress {:.4} {rate:.0} samples/s",
+                p.action, p.progress
+            ));
         }
     })?;
     bar.finish_and_clear();
@@ -109,7 +126,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     backbone::save(&model, &file, &args.out)?;
     write_loss_curve(&args.out, &losses)?;
     let tail = &losses[losses.len().saturating_sub(50)..];
-    let mean = |f: &dyn Fn(&crate::train::LossPoint) -> f64| tail.iter().map(f).sum::<f64>() / tail.len().max(1) as f64;
+    let mean = |f: &dyn Fn(&crate::train::LossPoint) -> f64| {
+        tail.iter().map(f).sum::<f64>() / tail.len().max(1) as f64
+    };
     println!(
         "trained {} for {} steps in {:.0}s ({:.0} samples/s): action L1 {:.4}, progress L1 {:.4} (last 50 steps)",
         policy.name(),

@@ -10,10 +10,10 @@ use std::path::Path;
 
 use skill_api::Corner;
 
-use super::format::{encode_episode, instruction, EpisodeEntry, Manifest, SkillEntry, MANIFEST};
-use super::labels::{execution_lengths, progress, EpisodeTrace};
-use crate::cell::{ObjectKind, CELL_VERSION};
-use crate::episode::{run_expert, EpisodeSpec, Outcome, Recording};
+use super::format::{EpisodeEntry, MANIFEST, Manifest, SkillEntry, encode_episode, instruction};
+use super::labels::{EpisodeTrace, execution_lengths, progress};
+use crate::cell::{CELL_VERSION, ObjectKind};
+use crate::episode::{EpisodeSpec, Outcome, Recording, run_expert};
 use crate::eval::episode_seed;
 use crate::fsutil::{create_dir, write_atomic};
 use crate::plugins::Plugin;
@@ -39,7 +39,11 @@ fn slots(task: &Task, objects: &[ObjectKind], episodes: u64, seed: u64) -> Vec<S
         .map(|i| {
             let object = objects[i as usize % objects.len()].clone();
             let goal = task.goals[(i as usize / objects.len()) % task.goals.len()];
-            Slot { seed: episode_seed(seed, object.name(), goal, i), object, goal }
+            Slot {
+                seed: episode_seed(seed, object.name(), goal, i),
+                object,
+                goal,
+            }
         })
         .collect()
 }
@@ -56,7 +60,10 @@ pub fn collect(
     progress_tick: impl Fn() + Sync,
 ) -> anyhow::Result<Collected> {
     if out.exists() {
-        anyhow::bail!("{} already exists; choose another --out or remove it", out.display());
+        anyhow::bail!(
+            "{} already exists; choose another --out or remove it",
+            out.display()
+        );
     }
     let plan = slots(task, objects, episodes, seed);
     let runs: Vec<(Outcome, Recording)> = crate::parallel::map(
@@ -79,7 +86,10 @@ pub fn collect(
     );
     let (good, bad): (Vec<_>, Vec<_>) = runs.into_iter().partition(|(o, _)| o.completed);
     if good.is_empty() {
-        anyhow::bail!("no expert episode succeeded, so there is nothing to write to {}", out.display());
+        anyhow::bail!(
+            "no expert episode succeeded, so there is nothing to write to {}",
+            out.display()
+        );
     }
 
     // Dataset skills are the task's sequence, in order.
@@ -95,7 +105,12 @@ pub fn collect(
         })
         .collect();
     fn trace<'a>(t: &'a (Vec<u16>, Vec<u16>, Vec<bool>), sequence: &'a [u16]) -> EpisodeTrace<'a> {
-        EpisodeTrace { skill: &t.0, segment: &t.1, contact: &t.2, sequence }
+        EpisodeTrace {
+            skill: &t.0,
+            segment: &t.1,
+            contact: &t.2,
+            sequence,
+        }
     }
     let mut max_execution = vec![0usize; sequence.len()];
     for t in &traces {
@@ -103,7 +118,10 @@ pub fn collect(
             max_execution[s as usize] = max_execution[s as usize].max(len);
         }
     }
-    let segments: Vec<usize> = sequence.iter().map(|p| p.descriptor.segments.len()).collect();
+    let segments: Vec<usize> = sequence
+        .iter()
+        .map(|p| p.descriptor.segments.len())
+        .collect();
     let skills = sequence
         .iter()
         .zip(&max_execution)
@@ -118,14 +136,21 @@ pub fn collect(
 
     let partial = out.with_file_name(format!(
         ".{}.partial-{}",
-        out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        out.file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default(),
         std::process::id()
     ));
     let _ = std::fs::remove_dir_all(&partial);
     create_dir(&partial.join("episodes"))?;
     let mut steps = 0;
     for (i, ((outcome, rec), t)) in good.iter().zip(&traces).enumerate() {
-        let labels = progress(&trace(t, &sequence_ids), sequence.len(), &segments, &max_execution);
+        let labels = progress(
+            &trace(t, &sequence_ids),
+            sequence.len(),
+            &segments,
+            &max_execution,
+        );
         let file = format!("episodes/{i:06}.safetensors");
         let meta = HashMap::from([
             ("cell_version".to_string(), CELL_VERSION.to_string()),
@@ -146,10 +171,18 @@ pub fn collect(
             instruction: instruction(outcome.goal),
         });
     }
-    write_atomic(&partial.join(MANIFEST), serde_json::to_string_pretty(&manifest)?.as_bytes())?;
+    write_atomic(
+        &partial.join(MANIFEST),
+        serde_json::to_string_pretty(&manifest)?.as_bytes(),
+    )?;
     if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
         create_dir(parent)?;
     }
-    std::fs::rename(&partial, out).map_err(|e| anyhow::anyhow!("moving the dataset into {}: {e}", out.display()))?;
-    Ok(Collected { kept: good.len(), failed: bad.into_iter().map(|(o, _)| o).collect(), steps })
+    std::fs::rename(&partial, out)
+        .map_err(|e| anyhow::anyhow!("moving the dataset into {}: {e}", out.display()))?;
+    Ok(Collected {
+        kept: good.len(),
+        failed: bad.into_iter().map(|(o, _)| o).collect(),
+        steps,
+    })
 }

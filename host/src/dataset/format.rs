@@ -4,7 +4,7 @@
 //! DIR/dataset.json             manifest: format, cell version, skills, episodes, shapes
 //! DIR/episodes/000000.safetensors
 //!     proprio      f32 [T, 8]    tool position, rotation vector, suction on, attached
-//!     actions      f32 [T, 7]    target position, target rotation vector, suction (-1/0/1)
+//!     actions      f32 [T, 7]    commanded position, rotation vector (after the speed limits), suction (-1/0/1)
 //!     skill        i32 [T]       index into the manifest's skills
 //!     segment      i32 [T]
 //!     contact      u8  [T]
@@ -70,7 +70,13 @@ pub struct Manifest {
 }
 
 impl Manifest {
-    pub fn new(task: &str, seed: u64, skills: Vec<SkillEntry>, sequence: Vec<u16>, obs_stride: u64) -> Manifest {
+    pub fn new(
+        task: &str,
+        seed: u64,
+        skills: Vec<SkillEntry>,
+        sequence: Vec<u16>,
+        obs_stride: u64,
+    ) -> Manifest {
         Manifest {
             format: FORMAT.into(),
             format_version: FORMAT_VERSION,
@@ -102,29 +108,91 @@ fn images(v: &[Image]) -> Vec<u8> {
 
 /// The instruction for a goal corner, as a user would say it.
 pub fn instruction(goal: skill_api::Corner) -> String {
-    format!("pack the object into the {} corner", goal.name().replace('-', " "))
+    format!(
+        "pack the object into the {} corner",
+        goal.name().replace('-', " ")
+    )
 }
 
 /// Serialise one episode (with its labels) to safetensors bytes.
-pub fn encode_episode(rec: &Recording, progress: &[Vec<f32>], meta: HashMap<String, String>) -> anyhow::Result<Vec<u8>> {
+pub fn encode_episode(
+    rec: &Recording,
+    progress: &[Vec<f32>],
+    meta: HashMap<String, String>,
+) -> anyhow::Result<Vec<u8>> {
     let t = rec.steps.len();
     let n = progress.first().map_or(0, |r| r.len());
-    let goal = rec.goal_image.as_ref().ok_or_else(|| anyhow::anyhow!("episode has no goal image"))?;
+    let goal = rec
+        .goal_image
+        .as_ref()
+        .ok_or_else(|| anyhow::anyhow!("episode has no goal image"))?;
     let buffers: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = vec![
-        ("proprio", Dtype::F32, vec![t, PROPRIO_DIM], bytes_f32(rec.steps.iter().flat_map(|s| s.proprio))),
-        ("actions", Dtype::F32, vec![t, ACTION_DIM], bytes_f32(rec.steps.iter().flat_map(|s| s.action))),
-        ("skill", Dtype::I32, vec![t], bytes_i32(rec.steps.iter().map(|s| s.skill as i32))),
-        ("segment", Dtype::I32, vec![t], bytes_i32(rec.steps.iter().map(|s| s.segment as i32))),
-        ("contact", Dtype::U8, vec![t], rec.steps.iter().map(|s| s.contact as u8).collect()),
-        ("progress", Dtype::F32, vec![t, n], bytes_f32(progress.iter().flatten().copied())),
-        ("object_pose", Dtype::F32, vec![t, 7], bytes_f32(rec.steps.iter().flat_map(|s| s.object_pose))),
-        ("pick_images", Dtype::U8, vec![rec.pick_images.len(), CHANNELS, HEIGHT, WIDTH], images(&rec.pick_images)),
-        ("pack_images", Dtype::U8, vec![rec.pack_images.len(), CHANNELS, HEIGHT, WIDTH], images(&rec.pack_images)),
-        ("goal_image", Dtype::U8, vec![CHANNELS, HEIGHT, WIDTH], goal.data.clone()),
+        (
+            "proprio",
+            Dtype::F32,
+            vec![t, PROPRIO_DIM],
+            bytes_f32(rec.steps.iter().flat_map(|s| s.proprio)),
+        ),
+        (
+            "actions",
+            Dtype::F32,
+            vec![t, ACTION_DIM],
+            bytes_f32(rec.steps.iter().flat_map(|s| s.action)),
+        ),
+        (
+            "skill",
+            Dtype::I32,
+            vec![t],
+            bytes_i32(rec.steps.iter().map(|s| s.skill as i32)),
+        ),
+        (
+            "segment",
+            Dtype::I32,
+            vec![t],
+            bytes_i32(rec.steps.iter().map(|s| s.segment as i32)),
+        ),
+        (
+            "contact",
+            Dtype::U8,
+            vec![t],
+            rec.steps.iter().map(|s| s.contact as u8).collect(),
+        ),
+        (
+            "progress",
+            Dtype::F32,
+            vec![t, n],
+            bytes_f32(progress.iter().flatten().copied()),
+        ),
+        (
+            "object_pose",
+            Dtype::F32,
+            vec![t, 7],
+            bytes_f32(rec.steps.iter().flat_map(|s| s.object_pose)),
+        ),
+        (
+            "pick_images",
+            Dtype::U8,
+            vec![rec.pick_images.len(), CHANNELS, HEIGHT, WIDTH],
+            images(&rec.pick_images),
+        ),
+        (
+            "pack_images",
+            Dtype::U8,
+            vec![rec.pack_images.len(), CHANNELS, HEIGHT, WIDTH],
+            images(&rec.pack_images),
+        ),
+        (
+            "goal_image",
+            Dtype::U8,
+            vec![CHANNELS, HEIGHT, WIDTH],
+            goal.data.clone(),
+        ),
     ];
     let views = buffers
         .iter()
-        .map(|(name, dtype, shape, data)| Ok((*name, TensorView::new(*dtype, shape.clone(), data)?)))
+        .map(|(name, dtype, shape, data)| {
+            Ok((*name, TensorView::new(*dtype, shape.clone(), data)?))
+        })
         .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()?;
     Ok(safetensors::serialize(views, Some(meta))?)
 }
@@ -145,8 +213,16 @@ pub struct EpisodeData {
     pub metadata: HashMap<String, String>,
 }
 
-fn tensor<'a>(st: &'a SafeTensors, name: &str, dtype: Dtype, shape: &[usize], file: &Path) -> anyhow::Result<TensorView<'a>> {
-    let t = st.tensor(name).map_err(|_| anyhow::anyhow!("{}: missing tensor `{name}`", file.display()))?;
+fn tensor<'a>(
+    st: &'a SafeTensors,
+    name: &str,
+    dtype: Dtype,
+    shape: &[usize],
+    file: &Path,
+) -> anyhow::Result<TensorView<'a>> {
+    let t = st
+        .tensor(name)
+        .map_err(|_| anyhow::anyhow!("{}: missing tensor `{name}`", file.display()))?;
     if t.dtype() != dtype || t.shape() != shape {
         anyhow::bail!(
             "{}: tensor `{name}` is {:?} {:?}, expected {:?} {:?}",
@@ -161,24 +237,46 @@ fn tensor<'a>(st: &'a SafeTensors, name: &str, dtype: Dtype, shape: &[usize], fi
 }
 
 fn f32s(data: &[u8]) -> Vec<f32> {
-    data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+    data.chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
 }
 
 fn i32s(data: &[u8]) -> Vec<i32> {
-    data.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+    data.chunks_exact(4)
+        .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
 }
 
 /// Read and check one episode file against its manifest entry.
-pub fn decode_episode(file: &Path, entry: &EpisodeEntry, manifest: &Manifest) -> anyhow::Result<EpisodeData> {
+pub fn decode_episode(
+    file: &Path,
+    entry: &EpisodeEntry,
+    manifest: &Manifest,
+) -> anyhow::Result<EpisodeData> {
     let bytes = std::fs::read(file).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
-    let st = SafeTensors::deserialize(&bytes)
-        .map_err(|e| anyhow::anyhow!("{}: truncated or corrupt safetensors file ({e})", file.display()))?;
-    let (_, header) = SafeTensors::read_metadata(&bytes)
-        .map_err(|e| anyhow::anyhow!("{}: truncated or corrupt safetensors file ({e})", file.display()))?;
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| {
+        anyhow::anyhow!(
+            "{}: truncated or corrupt safetensors file ({e})",
+            file.display()
+        )
+    })?;
+    let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| {
+        anyhow::anyhow!(
+            "{}: truncated or corrupt safetensors file ({e})",
+            file.display()
+        )
+    })?;
     let metadata = header.metadata().clone().unwrap_or_default();
-    let cell = metadata.get("cell_version").map(String::as_str).unwrap_or("none");
+    let cell = metadata
+        .get("cell_version")
+        .map(String::as_str)
+        .unwrap_or("none");
     if cell != CELL_VERSION {
-        anyhow::bail!("{}: recorded by cell version `{cell}`, this host's cell is `{CELL_VERSION}`", file.display());
+        anyhow::bail!(
+            "{}: recorded by cell version `{cell}`, this host's cell is `{CELL_VERSION}`",
+            file.display()
+        );
     }
     let t = entry.steps;
     let n = manifest.skills.len();
@@ -188,15 +286,34 @@ pub fn decode_episode(file: &Path, entry: &EpisodeEntry, manifest: &Manifest) ->
     let actions = f32s(tensor(&st, "actions", Dtype::F32, &[t, ACTION_DIM], file)?.data());
     let progress = f32s(tensor(&st, "progress", Dtype::F32, &[t, n], file)?.data());
     Ok(EpisodeData {
-        proprio: proprio.chunks_exact(PROPRIO_DIM).map(|c| c.try_into().unwrap()).collect(),
-        actions: actions.chunks_exact(ACTION_DIM).map(|c| c.try_into().unwrap()).collect(),
+        proprio: proprio
+            .chunks_exact(PROPRIO_DIM)
+            .map(|c| c.try_into().unwrap())
+            .collect(),
+        actions: actions
+            .chunks_exact(ACTION_DIM)
+            .map(|c| c.try_into().unwrap())
+            .collect(),
         skill: i32s(tensor(&st, "skill", Dtype::I32, &[t], file)?.data()),
         segment: i32s(tensor(&st, "segment", Dtype::I32, &[t], file)?.data()),
-        contact: tensor(&st, "contact", Dtype::U8, &[t], file)?.data().iter().map(|&b| b != 0).collect(),
-        progress: progress.chunks_exact(n.max(1)).map(|c| c.to_vec()).collect(),
-        pick_images: tensor(&st, "pick_images", Dtype::U8, &[k, c, h, w], file)?.data().to_vec(),
-        pack_images: tensor(&st, "pack_images", Dtype::U8, &[k, c, h, w], file)?.data().to_vec(),
-        goal_image: tensor(&st, "goal_image", Dtype::U8, &[c, h, w], file)?.data().to_vec(),
+        contact: tensor(&st, "contact", Dtype::U8, &[t], file)?
+            .data()
+            .iter()
+            .map(|&b| b != 0)
+            .collect(),
+        progress: progress
+            .chunks_exact(n.max(1))
+            .map(|c| c.to_vec())
+            .collect(),
+        pick_images: tensor(&st, "pick_images", Dtype::U8, &[k, c, h, w], file)?
+            .data()
+            .to_vec(),
+        pack_images: tensor(&st, "pack_images", Dtype::U8, &[k, c, h, w], file)?
+            .data()
+            .to_vec(),
+        goal_image: tensor(&st, "goal_image", Dtype::U8, &[c, h, w], file)?
+            .data()
+            .to_vec(),
         metadata,
     })
 }
@@ -214,10 +331,13 @@ impl Dataset {
     pub fn open(dir: &Path) -> anyhow::Result<Dataset> {
         let path = dir.join(MANIFEST);
         let text = std::fs::read_to_string(&path).map_err(|e| {
-            anyhow::anyhow!("{}: not a dataset or truncated (cannot read {MANIFEST}: {e})", dir.display())
+            anyhow::anyhow!(
+                "{}: not a dataset or truncated (cannot read {MANIFEST}: {e})",
+                dir.display()
+            )
         })?;
-        let manifest: Manifest =
-            serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: malformed manifest ({e})", path.display()))?;
+        let manifest: Manifest = serde_json::from_str(&text)
+            .map_err(|e| anyhow::anyhow!("{}: malformed manifest ({e})", path.display()))?;
         if manifest.format != FORMAT || manifest.format_version != FORMAT_VERSION {
             anyhow::bail!(
                 "{}: format `{}` v{}, expected `{FORMAT}` v{FORMAT_VERSION}",
@@ -239,20 +359,40 @@ impl Dataset {
         for e in &manifest.episodes {
             let file = dir.join(&e.file);
             let bytes = std::fs::read(&file).map_err(|err| {
-                anyhow::anyhow!("{}: truncated dataset, episode {} is missing ({err})", dir.display(), e.file)
+                anyhow::anyhow!(
+                    "{}: truncated dataset, episode {} is missing ({err})",
+                    dir.display(),
+                    e.file
+                )
             })?;
-            SafeTensors::deserialize(&bytes)
-                .map_err(|err| anyhow::anyhow!("{}: truncated or corrupt safetensors file ({err})", file.display()))?;
+            SafeTensors::deserialize(&bytes).map_err(|err| {
+                anyhow::anyhow!(
+                    "{}: truncated or corrupt safetensors file ({err})",
+                    file.display()
+                )
+            })?;
         }
-        Ok(Dataset { dir: dir.to_path_buf(), manifest })
+        Ok(Dataset {
+            dir: dir.to_path_buf(),
+            manifest,
+        })
     }
 
     /// Refuse a dataset whose skills differ from `skills` (name, version) in order.
     pub fn check_skills(&self, skills: &[(String, String)]) -> anyhow::Result<()> {
-        let have: Vec<(String, String)> =
-            self.manifest.skills.iter().map(|s| (s.name.clone(), s.version.clone())).collect();
+        let have: Vec<(String, String)> = self
+            .manifest
+            .skills
+            .iter()
+            .map(|s| (s.name.clone(), s.version.clone()))
+            .collect();
         if have != skills {
-            let fmt = |v: &[(String, String)]| v.iter().map(|(n, v)| format!("{n} {v}")).collect::<Vec<_>>().join(", ");
+            let fmt = |v: &[(String, String)]| {
+                v.iter()
+                    .map(|(n, v)| format!("{n} {v}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            };
             anyhow::bail!(
                 "{}: made by skills [{}], but the loaded plugins are [{}]",
                 self.dir.display(),

@@ -31,14 +31,28 @@ struct Part {
 
 fn part(trace: &EpisodeTrace, position: usize) -> Part {
     let t = trace.skill.len();
-    let rank = |s: u16| trace.sequence.iter().position(|&q| q == s).unwrap_or(usize::MAX);
+    let rank = |s: u16| {
+        trace
+            .sequence
+            .iter()
+            .position(|&q| q == s)
+            .unwrap_or(usize::MAX)
+    };
     // Skills run in sequence order, so a skill's part starts at the first step of it or of
     // any later skill (a skill done before it acted has an empty part there).
-    let start = (0..t).find(|&i| rank(trace.skill[i]) >= position).unwrap_or(t);
-    let end = (start..t).find(|&i| rank(trace.skill[i]) > position).unwrap_or(t);
+    let start = (0..t)
+        .find(|&i| rank(trace.skill[i]) >= position)
+        .unwrap_or(t);
+    let end = (start..t)
+        .find(|&i| rank(trace.skill[i]) > position)
+        .unwrap_or(t);
     let c0 = (start..end).find(|&i| trace.contact[i]);
     let c1 = (start..end).rev().find(|&i| trace.contact[i]);
-    Part { start, end, execution: c0.zip(c1) }
+    Part {
+        start,
+        end,
+        execution: c0.zip(c1),
+    }
 }
 
 /// Execution length of each skill of the sequence in one episode (0 when it never touched).
@@ -53,7 +67,12 @@ pub fn execution_lengths(trace: &EpisodeTrace) -> Vec<(u16, usize)> {
 
 /// Progress labels `[T][N]` for one episode. `max_execution[i]` is `M` for skill `i`;
 /// `segments[i]` is the number of segments of skill `i`.
-pub fn progress(trace: &EpisodeTrace, num_skills: usize, segments: &[usize], max_execution: &[usize]) -> Vec<Vec<f32>> {
+pub fn progress(
+    trace: &EpisodeTrace,
+    num_skills: usize,
+    segments: &[usize],
+    max_execution: &[usize],
+) -> Vec<Vec<f32>> {
     let t = trace.skill.len();
     let mut rho = vec![vec![1.0f32; num_skills]; t];
     for (k, &s) in trace.sequence.iter().enumerate() {
@@ -87,7 +106,8 @@ pub fn progress(trace: &EpisodeTrace, num_skills: usize, segments: &[usize], max
         for step in c0..=c1 {
             let j = seg_of(step);
             seen[j] += 1;
-            rho[step][i] = bounds[j] + (bounds[j + 1] - bounds[j]) * seen[j] as f32 / per_seg[j] as f32;
+            rho[step][i] =
+                bounds[j] + (bounds[j + 1] - bounds[j]) * seen[j] as f32 / per_seg[j] as f32;
         }
         // Post-skill transit and after: done. (Rows start at 1.)
     }
@@ -98,8 +118,18 @@ pub fn progress(trace: &EpisodeTrace, num_skills: usize, segments: &[usize], max
 mod tests {
     use super::*;
 
-    fn trace<'a>(skill: &'a [u16], segment: &'a [u16], contact: &'a [bool], seq: &'a [u16]) -> EpisodeTrace<'a> {
-        EpisodeTrace { skill, segment, contact, sequence: seq }
+    fn trace<'a>(
+        skill: &'a [u16],
+        segment: &'a [u16],
+        contact: &'a [bool],
+        seq: &'a [u16],
+    ) -> EpisodeTrace<'a> {
+        EpisodeTrace {
+            skill,
+            segment,
+            contact,
+            sequence: seq,
+        }
     }
 
     #[test]
@@ -121,11 +151,19 @@ mod tests {
         let skill = [0u16, 0, 1, 1];
         let seg = [0u16; 4];
         let contact = [true, true, true, true];
-        let r = progress(&trace(&skill, &seg, &contact, &[0, 1]), 3, &[1, 1, 1], &[2, 2, 2]);
+        let r = progress(
+            &trace(&skill, &seg, &contact, &[0, 1]),
+            3,
+            &[1, 1, 1],
+            &[2, 2, 2],
+        );
         assert_eq!(r[0][1], 0.0);
         assert_eq!(r[1][1], 0.0);
         assert!(r[2][1] > 0.0 && r[3][1] == 1.0);
-        assert!(r.iter().all(|row| row[2] == 1.0), "a skill outside the sequence is 1");
+        assert!(
+            r.iter().all(|row| row[2] == 1.0),
+            "a skill outside the sequence is 1"
+        );
     }
 
     #[test]
@@ -155,6 +193,9 @@ mod tests {
         let skill = [0u16; 6];
         let seg = [0u16; 6];
         let contact = [false, true, false, true, false, false];
-        assert_eq!(execution_lengths(&trace(&skill, &seg, &contact, &[0])), vec![(0, 3)]);
+        assert_eq!(
+            execution_lengths(&trace(&skill, &seg, &contact, &[0])),
+            vec![(0, 3)]
+        );
     }
 }

@@ -4,9 +4,9 @@ mod collect;
 mod format;
 mod labels;
 
-pub use self::collect::{collect, Collected};
+pub use self::collect::{Collected, collect};
 pub use self::format::{
-    decode_episode, encode_episode, instruction, Dataset, EpisodeData, EpisodeEntry, Manifest, SkillEntry, FORMAT,
-    FORMAT_VERSION, MANIFEST,
+    Dataset, EpisodeData, EpisodeEntry, FORMAT, FORMAT_VERSION, MANIFEST, Manifest, SkillEntry,
+    decode_episode, encode_episode, instruction,
 };
-pub use self::labels::{execution_lengths, progress, EpisodeTrace};
+pub use self::labels::{EpisodeTrace, execution_lengths, progress};

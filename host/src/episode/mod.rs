@@ -4,8 +4,8 @@ mod model_runner;
 mod record;
 mod runner;
 
+pub use self::model_runner::{Inference, ModelPolicy, run_model};
 pub use self::record::{
     ACTION_DIM, Outcome, PROPRIO_DIM, Recording, SkillOutcome, StepRecord, action_vector, proprio,
 };
 pub use self::runner::{EpisodeSpec, run_expert};
-pub use self::model_runner::{run_model, Inference, ModelPolicy};

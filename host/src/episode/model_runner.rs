@@ -3,13 +3,13 @@
 //! ProGSS picks the skill and that skill's head gives the next chunk; a single-head model
 //! has no selector. The plugins' success tests only score the episode; they never steer it.
 
-use backbone::{tokenize, Model, Normalization, Observation, PolicyKind};
+use backbone::{Model, Normalization, Observation, PolicyKind, tokenize};
 use serde::Serialize;
 use skill_api::geom::Quat;
 use skill_api::{Action, Pose};
 use tch::{Kind, Tensor};
 
-use super::record::{proprio, Outcome, SkillOutcome};
+use super::record::{Outcome, proprio};
 use super::runner::EpisodeSpec;
 use crate::cell::{self, Cell, Image};
 use crate::dataset::instruction;
@@ -46,10 +46,26 @@ fn image_tensor(img: &Image) -> Tensor {
 
 /// The action of one normalised chunk row.
 fn decode(row: &[f32], norm: &Normalization) -> Action {
-    let a: Vec<f32> = row.iter().enumerate().map(|(d, v)| v * norm.action_std[d] + norm.action_mean[d]).collect();
+    let a: Vec<f32> = row
+        .iter()
+        .enumerate()
+        .map(|(d, v)| v * norm.action_std[d] + norm.action_mean[d])
+        .collect();
     let rot = Quat::from_rotvec([a[3], a[4], a[5]]).normalized().0;
-    let suction = if a[6] > 0.5 { 1 } else if a[6] < -0.5 { -1 } else { 0 };
-    Action { target: Pose { pos: [a[0], a[1], a[2]], rot }, suction }
+    let suction = if a[6] > 0.5 {
+        1
+    } else if a[6] < -0.5 {
+        -1
+    } else {
+        0
+    };
+    Action {
+        target: Pose {
+            pos: [a[0], a[1], a[2]],
+            rot,
+        },
+        suction,
+    }
 }
 
 impl ModelPolicy<'_> {
@@ -62,25 +78,39 @@ impl ModelPolicy<'_> {
             pick: image_tensor(&cell::render(cell, &g.pick_tote)),
             pack: image_tensor(&cell::render(cell, &g.pack_tote)),
             proprio: Tensor::from_slice(&proprio(&view)).view([1, cfg.proprio_dim]),
-            goal: Tensor::from_slice(&tokenize(&instruction(view.goal), cfg.goal_tokens as usize)).view([1, cfg.goal_tokens]),
+            goal: Tensor::from_slice(&tokenize(&instruction(view.goal), cfg.goal_tokens as usize))
+                .view([1, cfg.goal_tokens]),
         }
         .to_device(self.model.device());
         let out = tch::no_grad(|| self.model.forward_all(&obs));
         let (head, chosen, rho) = match (self.model.kind, &out.progress) {
             (PolicyKind::Must, Some(p)) => {
-                let all: Vec<f32> = Vec::<f32>::try_from(&p.get(0).to_kind(Kind::Float)).unwrap_or_default();
+                let all: Vec<f32> =
+                    Vec::<f32>::try_from(&p.get(0).to_kind(Kind::Float)).unwrap_or_default();
                 let rho: Vec<f32> = self.progress_columns.iter().map(|&c| all[c]).collect();
-                let k = crate::progss::select(&rho, &(0..rho.len()).collect::<Vec<_>>(), &self.thresholds);
+                let k = crate::progss::select(
+                    &rho,
+                    &(0..rho.len()).collect::<Vec<_>>(),
+                    &self.thresholds,
+                );
                 // All done: keep running the last skill's head, which backs away.
                 let k_run = k.unwrap_or(self.heads.len() - 1);
-                (self.heads[k_run], k.map(|k| sequence[k].name().to_string()), rho)
+                (
+                    self.heads[k_run],
+                    k.map(|k| sequence[k].name().to_string()),
+                    rho,
+                )
             }
             _ => (0, None, Vec::new()),
         };
         let chunk = out.chunks[head].get(0).to_kind(Kind::Float);
         let rows: Vec<f32> = Vec::<f32>::try_from(&chunk.flatten(0, -1)).unwrap_or_default();
         let a = cfg.action_dim as usize;
-        let actions: Vec<Action> = rows.chunks(a).take(self.infer_every).map(|r| decode(r, self.normalization)).collect();
+        let actions: Vec<Action> = rows
+            .chunks(a)
+            .take(self.infer_every)
+            .map(|r| decode(r, self.normalization))
+            .collect();
         let inference = Inference {
             step: view.step,
             chosen,
@@ -95,20 +125,12 @@ impl ModelPolicy<'_> {
 
 /// Run one episode under the model. Skills are scored in sequence order: a skill counts as
 /// completed the first time its success test holds after the previous one's did.
-pub fn run_model(sequence: &[&Plugin], policy: &ModelPolicy, spec: &EpisodeSpec) -> (Outcome, Vec<Inference>) {
-    let mut out = Outcome {
-        seed: spec.seed,
-        object: spec.object.name.to_string(),
-        goal: spec.goal,
-        skills: sequence
-            .iter()
-            .map(|p| SkillOutcome { name: p.name().into(), completed: false, steps: 0, segments: vec![false; p.descriptor.segments.len()] })
-            .collect(),
-        completed: false,
-        execution_steps: None,
-        total_steps: 0,
-        failure: None,
-    };
+pub fn run_model(
+    sequence: &[&Plugin],
+    policy: &ModelPolicy,
+    spec: &EpisodeSpec,
+) -> (Outcome, Vec<Inference>) {
+    let mut out = Outcome::start(spec.seed, &spec.object.name, spec.goal, sequence);
     let mut log = Vec::new();
     if let Err(reason) = drive(sequence, policy, spec, &mut out, &mut log) {
         out.failure = Some(reason);
@@ -116,10 +138,22 @@ pub fn run_model(sequence: &[&Plugin], policy: &ModelPolicy, spec: &EpisodeSpec)
     (out, log)
 }
 
-fn drive(sequence: &[&Plugin], policy: &ModelPolicy, spec: &EpisodeSpec, out: &mut Outcome, log: &mut Vec<Inference>) -> Result<(), String> {
+fn drive(
+    sequence: &[&Plugin],
+    policy: &ModelPolicy,
+    spec: &EpisodeSpec,
+    out: &mut Outcome,
+    log: &mut Vec<Inference>,
+) -> Result<(), String> {
     let fault = |f: crate::plugins::PluginFault| f.to_string();
-    let skills: Vec<SkillHandle> = sequence.iter().map(|p| p.instantiate()).collect::<Result<_, _>>().map_err(fault)?;
-    let scene = skills[0].sample_scene(spec.seed, spec.object, &cell::geometry(), spec.goal).map_err(fault)?;
+    let skills: Vec<SkillHandle> = sequence
+        .iter()
+        .map(|p| p.instantiate())
+        .collect::<Result<_, _>>()
+        .map_err(fault)?;
+    let scene = skills[0]
+        .sample_scene(spec.seed, spec.object, &cell::geometry(), spec.goal)
+        .map_err(fault)?;
     let mut cell = Cell::new(spec.object, &scene);
     let n = skills.len();
     let (mut stage, mut held, mut stage_start) = (0usize, 0u64, 0u64);
@@ -128,13 +162,18 @@ fn drive(sequence: &[&Plugin], policy: &ModelPolicy, spec: &EpisodeSpec, out: &m
         let view = cell.view();
         while stage < n {
             for (j, done) in out.skills[stage].segments.iter_mut().enumerate() {
-                *done |= skills[stage].segment_success(&view, j as u32).map_err(fault)?;
+                *done |= skills[stage]
+                    .segment_success(&view, j as u32)
+                    .map_err(fault)?;
             }
             if !skills[stage].success(&view).map_err(fault)? {
                 break;
             }
             out.skills[stage].completed = true;
-            out.skills[stage].segments.iter_mut().for_each(|d| *d = true);
+            out.skills[stage]
+                .segments
+                .iter_mut()
+                .for_each(|d| *d = true);
             out.skills[stage].steps = view.step - stage_start;
             stage_start = view.step;
             stage += 1;
@@ -152,8 +191,15 @@ fn drive(sequence: &[&Plugin], policy: &ModelPolicy, spec: &EpisodeSpec, out: &m
             }
         }
         if view.step >= spec.step_limit {
-            let at = if stage < n { format!("in `{}`", sequence[stage].name()) } else { "holding the goal".into() };
-            return Err(format!("the episode ran out of its {} steps {at}", spec.step_limit));
+            let at = if stage < n {
+                format!("in `{}`", sequence[stage].name())
+            } else {
+                "holding the goal".into()
+            };
+            return Err(format!(
+                "the episode ran out of its {} steps {at}",
+                spec.step_limit
+            ));
         }
         if queue.is_empty() {
             let (actions, inference) = policy.infer(&cell, sequence);

@@ -87,3 +87,32 @@ pub struct Outcome {
     /// Why the episode failed, when it did.
     pub failure: Option<String>,
 }
+
+impl Outcome {
+    /// An episode not yet run: nothing completed.
+    pub fn start(
+        seed: u64,
+        object: &str,
+        goal: Corner,
+        sequence: &[&crate::plugins::Plugin],
+    ) -> Outcome {
+        Outcome {
+            seed,
+            object: object.to_string(),
+            goal,
+            skills: sequence
+                .iter()
+                .map(|p| SkillOutcome {
+                    name: p.name().to_string(),
+                    completed: false,
+                    steps: 0,
+                    segments: vec![false; p.descriptor.segments.len()],
+                })
+                .collect(),
+            completed: false,
+            execution_steps: None,
+            total_steps: 0,
+            failure: None,
+        }
+    }
+}

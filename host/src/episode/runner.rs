@@ -4,7 +4,7 @@
 
 use skill_api::{Corner, ObjectSpec};
 
-use super::record::{Outcome, Recording, SkillOutcome, StepRecord, action_vector, proprio};
+use super::record::{Outcome, Recording, StepRecord, action_vector, proprio};
 use crate::cell::{self, Cell};
 use crate::plugins::{Plugin, PluginFault, SkillHandle};
 
@@ -43,24 +43,7 @@ pub fn run_expert(
     spec: &EpisodeSpec,
     mut rec: Option<&mut Recording>,
 ) -> Outcome {
-    let mut outcome = Outcome {
-        seed: spec.seed,
-        object: spec.object.name.to_string(),
-        goal: spec.goal,
-        skills: sequence
-            .iter()
-            .map(|p| SkillOutcome {
-                name: p.name().to_string(),
-                completed: false,
-                steps: 0,
-                segments: vec![false; p.descriptor.segments.len()],
-            })
-            .collect(),
-        completed: false,
-        execution_steps: None,
-        total_steps: 0,
-        failure: None,
-    };
+    let mut outcome = Outcome::start(spec.seed, &spec.object.name, spec.goal, sequence);
     match drive(sequence, spec, &mut outcome, rec.as_deref_mut()) {
         Ok(()) => {}
         Err(reason) => outcome.failure = Some(reason),
@@ -125,7 +108,12 @@ fn drive(
                 let pose = view.object.pose;
                 let record = StepRecord {
                     proprio: proprio(&view),
-                    action: action_vector(&step.action),
+                    // The commanded pose, not the expert's far waypoint: a chunk of these is
+                    // the tool's actual path, which a policy can replay open-loop.
+                    action: action_vector(&skill_api::Action {
+                        target: cell.last_command(),
+                        suction: step.action.suction,
+                    }),
                     skill: k as u16,
                     segment: step.segment as u16,
                     contact: cell.in_contact(),

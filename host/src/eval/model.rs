@@ -6,20 +6,33 @@ use std::path::Path;
 use backbone::{Model, ModelFile, PolicyKind};
 
 use super::PlannedEpisode;
-use crate::episode::{run_model, EpisodeSpec, Inference, ModelPolicy, Outcome};
+use crate::episode::{EpisodeSpec, Inference, ModelPolicy, Outcome, run_model};
 use crate::plot::{Canvas, PALETTE};
 use crate::plugins::Plugin;
 use crate::task::Task;
 
 /// Check that the model and the plugins fit the task, and bind them.
-pub fn bind<'a>(model: &'a Model, file: &'a ModelFile, dir: &Path, sequence: &[&Plugin], all_plugins: &[Plugin], infer_every: usize) -> anyhow::Result<ModelPolicy<'a>> {
+pub fn bind<'a>(
+    model: &'a Model,
+    file: &'a ModelFile,
+    dir: &Path,
+    sequence: &[&Plugin],
+    all_plugins: &[Plugin],
+    infer_every: usize,
+) -> anyhow::Result<ModelPolicy<'a>> {
     if infer_every == 0 || infer_every as i64 > model.config.chunk_len {
-        anyhow::bail!("--infer-every must be between 1 and the model's chunk length {}", model.config.chunk_len);
+        anyhow::bail!(
+            "--infer-every must be between 1 and the model's chunk length {}",
+            model.config.chunk_len
+        );
     }
     if model.kind == PolicyKind::Must {
         for (head, _) in &model.heads {
             if !all_plugins.iter().any(|p| p.name() == head) {
-                anyhow::bail!("{}: the model has a head for skill `{head}`, but no plugin provides it", dir.display());
+                anyhow::bail!(
+                    "{}: the model has a head for skill `{head}`, but no plugin provides it",
+                    dir.display()
+                );
             }
         }
     }
@@ -32,7 +45,13 @@ pub fn bind<'a>(model: &'a Model, file: &'a ModelFile, dir: &Path, sequence: &[&
                     anyhow::anyhow!("{}: skill `{}` is untrained in this model (no head); train or expand it first", dir.display(), p.name())
                 })?;
                 heads.push(h);
-                columns.push(model.skills.iter().position(|s| s == p.name()).expect("every MuST head has a progress row"));
+                columns.push(
+                    model
+                        .skills
+                        .iter()
+                        .position(|s| s == p.name())
+                        .expect("every MuST head has a progress row"),
+                );
             }
             PolicyKind::SingleHead => {
                 heads.push(0);
@@ -51,7 +70,13 @@ pub fn bind<'a>(model: &'a Model, file: &'a ModelFile, dir: &Path, sequence: &[&
 }
 
 /// Run every planned episode under `policy`, one after another (libtorch uses the cores).
-pub fn run(sequence: &[&Plugin], policy: &ModelPolicy, task: &Task, episodes: &[PlannedEpisode], progress: impl Fn()) -> (Vec<Outcome>, Vec<Vec<Inference>>) {
+pub fn run(
+    sequence: &[&Plugin],
+    policy: &ModelPolicy,
+    task: &Task,
+    episodes: &[PlannedEpisode],
+    progress: impl Fn(),
+) -> (Vec<Outcome>, Vec<Vec<Inference>>) {
     episodes
         .iter()
         .map(|e| {
@@ -72,15 +97,27 @@ pub fn run(sequence: &[&Plugin], policy: &ModelPolicy, task: &Task, episodes: &[
 
 /// One progress plot: each skill's ρ over the episode (a line per skill) and, below, which
 /// skill ProGSS chose at each inference (a band in that skill's colour).
-pub fn progress_plot(log: &[Inference], skills: &[String], total_steps: u64, path: &Path) -> anyhow::Result<()> {
+pub fn progress_plot(
+    log: &[Inference],
+    skills: &[String],
+    total_steps: u64,
+    path: &Path,
+) -> anyhow::Result<()> {
     let mut c = Canvas::new(800, 320, (0.0, total_steps.max(1) as f64), (0.0, 1.0));
     for (k, _) in skills.iter().enumerate() {
-        let pts: Vec<(f64, f64)> = log.iter().filter_map(|i| i.progress.get(k).map(|&r| (i.step as f64, r as f64))).collect();
+        let pts: Vec<(f64, f64)> = log
+            .iter()
+            .filter_map(|i| i.progress.get(k).map(|&r| (i.step as f64, r as f64)))
+            .collect();
         c.line(&pts, PALETTE[k % PALETTE.len()]);
     }
     for (i, inf) in log.iter().enumerate() {
         let end = log.get(i + 1).map_or(total_steps, |n| n.step) as f64;
-        if let Some(k) = inf.chosen.as_ref().and_then(|s| skills.iter().position(|n| n == s)) {
+        if let Some(k) = inf
+            .chosen
+            .as_ref()
+            .and_then(|s| skills.iter().position(|n| n == s))
+        {
             c.band(inf.step as f64, end, 0, PALETTE[k % PALETTE.len()]);
         }
     }

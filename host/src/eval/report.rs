@@ -78,7 +78,9 @@ impl Comparison {
             .filter_map(|(a, b)| Some((a.execution_steps? as f64, b.execution_steps? as f64)))
             .collect();
         let n = pairs.len();
-        let mean = |f: &dyn Fn(&(f64, f64)) -> f64| (n > 0).then(|| pairs.iter().map(f).sum::<f64>() / n as f64);
+        let mean = |f: &dyn Fn(&(f64, f64)) -> f64| {
+            (n > 0).then(|| pairs.iter().map(f).sum::<f64>() / n as f64)
+        };
         let (a, b) = (mean(&|p| p.0), mean(&|p| p.1));
         Comparison {
             baseline: base.policy.clone(),
@@ -122,7 +124,13 @@ pub fn summarize(outcomes: &[&Outcome], segment_names: &SegmentNames) -> Summary
 }
 
 impl Report {
-    pub fn new(policy: &str, task: &str, seed: u64, outcomes: &[Outcome], names: &SegmentNames) -> Report {
+    pub fn new(
+        policy: &str,
+        task: &str,
+        seed: u64,
+        outcomes: &[Outcome],
+        names: &SegmentNames,
+    ) -> Report {
         Report::with_inferences(policy, task, seed, outcomes, &[], names)
     }
 

@@ -60,7 +60,11 @@ impl Canvas {
                 let (px, py) = (a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t);
                 for d in [(0, 0), (0, 1), (1, 0)] {
                     let (x, y) = (px as i64 + d.0, py as i64 + d.1);
-                    if x >= 0 && y >= 0 && (x as u32) < self.img.width() && (y as u32) < self.img.height() {
+                    if x >= 0
+                        && y >= 0
+                        && (x as u32) < self.img.width()
+                        && (y as u32) < self.img.height()
+                    {
                         self.img.put_pixel(x as u32, y as u32, color);
                     }
                 }
@@ -83,7 +87,10 @@ impl Canvas {
     pub fn save(&self, path: &Path) -> anyhow::Result<()> {
         let mut bytes = Vec::new();
         self.img
-            .write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
+            .write_to(
+                &mut std::io::Cursor::new(&mut bytes),
+                image::ImageFormat::Png,
+            )
             .map_err(|e| anyhow::anyhow!("encoding {}: {e}", path.display()))?;
         crate::fsutil::write_atomic(path, &bytes)
     }

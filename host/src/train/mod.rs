@@ -3,12 +3,14 @@
 mod samples;
 mod trainer;
 
-pub use self::samples::{load as load_samples, Samples};
-pub use self::trainer::{checkpoint_root, latest_checkpoint, model_file, train, LossPoint, TrainOptions};
+pub use self::samples::{Samples, load as load_samples};
+pub use self::trainer::{
+    LossPoint, TrainOptions, checkpoint_root, latest_checkpoint, model_file, train,
+};
 
 use std::path::Path;
 
-use crate::plot::{Canvas, BLUE, ORANGE};
+use crate::plot::{BLUE, Canvas, ORANGE};
 
 /// Write `loss.csv` and `loss.png` (action loss blue, progress loss orange; log scale).
 pub fn write_loss_curve(dir: &Path, losses: &[LossPoint]) -> anyhow::Result<()> {
@@ -25,12 +27,23 @@ pub fn write_loss_curve(dir: &Path, losses: &[LossPoint]) -> anyhow::Result<()> 
         let w = (losses.len() / 100).max(1);
         losses
             .chunks(w)
-            .map(|c| (c[0].step as f64, (c.iter().map(f).sum::<f64>() / c.len() as f64).max(1e-6).log10()))
+            .map(|c| {
+                (
+                    c[0].step as f64,
+                    (c.iter().map(f).sum::<f64>() / c.len() as f64)
+                        .max(1e-6)
+                        .log10(),
+                )
+            })
             .collect()
     };
     let action = smooth(&|p| p.action);
     let progress = smooth(&|p| p.progress);
-    let ys = action.iter().chain(progress.iter()).map(|p| p.1).filter(|y| *y > -5.9);
+    let ys = action
+        .iter()
+        .chain(progress.iter())
+        .map(|p| p.1)
+        .filter(|y| *y > -5.9);
     let (lo, hi) = ys.fold((f64::MAX, f64::MIN), |(a, b), y| (a.min(y), b.max(y)));
     let x1 = losses.last().map_or(1.0, |p| p.step as f64).max(1.0);
     let mut c = Canvas::new(800, 400, (losses[0].step as f64, x1), (lo - 0.1, hi + 0.1));

@@ -1,6 +1,6 @@
 //! A dataset turned into training tensors: one sample per recorded camera frame.
 
-use backbone::{tokenize, ModelConfig, Normalization};
+use backbone::{ModelConfig, Normalization, tokenize};
 use tch::{Kind, Tensor};
 
 use crate::cell::Image;
@@ -51,8 +51,13 @@ fn action_stats(ds: &Dataset) -> anyhow::Result<Normalization> {
     }
     let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
     // A floor on the spread keeps a near-constant dimension from blowing up.
-    let std: Vec<f32> = (0..ACTION_DIM).map(|d| ((sq[d] / n - (sum[d] / n).powi(2)).max(0.0).sqrt() as f32).max(0.01)).collect();
-    Ok(Normalization { action_mean: mean, action_std: std })
+    let std: Vec<f32> = (0..ACTION_DIM)
+        .map(|d| ((sq[d] / n - (sum[d] / n).powi(2)).max(0.0).sqrt() as f32).max(0.01))
+        .collect();
+    Ok(Normalization {
+        action_mean: mean,
+        action_std: std,
+    })
 }
 
 /// Load every sample of `ds` for a model of `cfg`.
@@ -62,15 +67,23 @@ pub fn load(ds: &Dataset, cfg: &ModelConfig) -> anyhow::Result<Samples> {
     let stride = ds.manifest.obs_stride as usize;
     let n_skills = ds.manifest.skills.len();
     let img = Image::LEN;
-    let (mut pick, mut pack, mut proprio, mut goal, mut progress) = (vec![], vec![], vec![], vec![], vec![]);
+    let (mut pick, mut pack, mut proprio, mut goal, mut progress) =
+        (vec![], vec![], vec![], vec![], vec![]);
     let (mut skill_chunks, mut task_chunks) = (vec![], vec![]);
     let mut by_skill = vec![Vec::new(); n_skills];
     let mut s = 0i64;
-    let normalize = |a: &[f32; ACTION_DIM]| (0..ACTION_DIM).map(|d| (a[d] - norm.action_mean[d]) / norm.action_std[d]).collect::<Vec<_>>();
+    let normalize = |a: &[f32; ACTION_DIM]| {
+        (0..ACTION_DIM)
+            .map(|d| (a[d] - norm.action_mean[d]) / norm.action_std[d])
+            .collect::<Vec<_>>()
+    };
     for i in 0..ds.manifest.episodes.len() {
         let ep = ds.episode(i)?;
         let t = ep.actions.len();
-        let tokens = tokenize(&ds.manifest.episodes[i].instruction, cfg.goal_tokens as usize);
+        let tokens = tokenize(
+            &ds.manifest.episodes[i].instruction,
+            cfg.goal_tokens as usize,
+        );
         for (k, step) in (0..t).step_by(stride).enumerate() {
             pick.extend_from_slice(&ep.pick_images[k * img..(k + 1) * img]);
             pack.extend_from_slice(&ep.pack_images[k * img..(k + 1) * img]);
@@ -92,7 +105,9 @@ pub fn load(ds: &Dataset, cfg: &ModelConfig) -> anyhow::Result<Samples> {
         pick: Tensor::from_slice(&pick).view([s, 2, ih, iw]),
         pack: Tensor::from_slice(&pack).view([s, 2, ih, iw]),
         proprio: Tensor::from_slice(&proprio).view([s, cfg.proprio_dim]),
-        goal: Tensor::from_slice(&goal).view([s, cfg.goal_tokens]).to_kind(Kind::Int64),
+        goal: Tensor::from_slice(&goal)
+            .view([s, cfg.goal_tokens])
+            .to_kind(Kind::Int64),
         progress: Tensor::from_slice(&progress).view([s, n_skills as i64]),
         skill_chunks: Tensor::from_slice(&skill_chunks).view([s, cfg.chunk_len, cfg.action_dim]),
         task_chunks: Tensor::from_slice(&task_chunks).view([s, cfg.chunk_len, cfg.action_dim]),

@@ -6,12 +6,13 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-
 use backbone::checkpoint::{FORMAT, FORMAT_VERSION};
-use backbone::{fingerprint, HeadEntry, Model, ModelConfig, ModelFile, Observation, PolicyKind, TrainingInfo};
+use backbone::{
+    HeadEntry, Model, ModelConfig, ModelFile, Observation, PolicyKind, TrainingInfo, fingerprint,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
+use tch::{Device, Kind, Tensor, nn, nn::OptimizerConfig};
 
 use super::samples::Samples;
 use crate::dataset::Dataset;
@@ -39,7 +40,10 @@ pub struct LossPoint {
 
 /// Where periodic checkpoints of a run into `out` go: `<out>.ckpt/step-NNNNNNN`.
 pub fn checkpoint_root(out: &Path) -> PathBuf {
-    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     out.with_file_name(format!("{name}.ckpt"))
 }
 
@@ -48,7 +52,11 @@ pub fn latest_checkpoint(out: &Path) -> Option<PathBuf> {
     let mut steps: Vec<PathBuf> = std::fs::read_dir(checkpoint_root(out))
         .ok()?
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("step-")))
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("step-"))
+        })
         .filter(|p| p.join(backbone::checkpoint::MODEL_FILE).exists())
         .collect();
     steps.sort();
@@ -69,7 +77,9 @@ fn learning_rate(base: f64, step: u64, steps: u64) -> f64 {
 /// run draws the batches it would have drawn).
 fn batch_indices(pool: &[i64], batch: i64, seed: u64, step: u64) -> Tensor {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15));
-    let idx: Vec<i64> = (0..batch).map(|_| pool[rng.random_range(0..pool.len())]).collect();
+    let idx: Vec<i64> = (0..batch)
+        .map(|_| pool[rng.random_range(0..pool.len())])
+        .collect();
     Tensor::from_slice(&idx)
 }
 
@@ -83,14 +93,32 @@ fn observation(samples: &Samples, idx: &Tensor, device: Device) -> Observation {
 }
 
 /// The model file for `model` trained on `ds` so far.
-pub fn model_file(model: &Model, ds: &Dataset, samples: &Samples, opts: &TrainOptions, step: u64) -> ModelFile {
+pub fn model_file(
+    model: &Model,
+    ds: &Dataset,
+    samples: &Samples,
+    opts: &TrainOptions,
+    step: u64,
+) -> ModelFile {
     let fp = fingerprint(&model.backbone.vs);
     let heads: BTreeMap<String, HeadEntry> = model
         .heads
         .iter()
         .map(|(name, _)| {
-            let version = ds.manifest.skills.iter().find(|s| &s.name == name).map(|s| s.version.clone()).unwrap_or_default();
-            (name.clone(), HeadEntry { backbone_fingerprint: fp.clone(), skill_version: version })
+            let version = ds
+                .manifest
+                .skills
+                .iter()
+                .find(|s| &s.name == name)
+                .map(|s| s.version.clone())
+                .unwrap_or_default();
+            (
+                name.clone(),
+                HeadEntry {
+                    backbone_fingerprint: fp.clone(),
+                    skill_version: version,
+                },
+            )
         })
         .collect();
     ModelFile {
@@ -114,16 +142,29 @@ pub fn model_file(model: &Model, ds: &Dataset, samples: &Samples, opts: &TrainOp
 }
 
 /// Train a model on `samples` of `ds`; `tick(step, point)` is called after every step.
-pub fn train(ds: &Dataset, samples: &Samples, opts: &TrainOptions, mut tick: impl FnMut(u64, &LossPoint)) -> anyhow::Result<(Model, Vec<LossPoint>)> {
+pub fn train(
+    ds: &Dataset,
+    samples: &Samples,
+    opts: &TrainOptions,
+    mut tick: impl FnMut(u64, &LossPoint),
+) -> anyhow::Result<(Model, Vec<LossPoint>)> {
     let device = backbone::default_device();
     let skills: Vec<String> = ds.manifest.skills.iter().map(|s| s.name.clone()).collect();
     tch::manual_seed(opts.seed as i64);
-    let (mut model, mut start) = (Model::new(ModelConfig::small(), opts.policy, skills, device), 0u64);
+    let (mut model, mut start) = (
+        Model::new(ModelConfig::small(), opts.policy, skills, device),
+        0u64,
+    );
     if opts.resume {
         if let Some(dir) = latest_checkpoint(&opts.out) {
             let (m, file) = backbone::load(&dir, device)?;
             if m.kind != opts.policy {
-                anyhow::bail!("{}: a {} checkpoint cannot resume a {} run", dir.display(), m.kind.name(), opts.policy.name());
+                anyhow::bail!(
+                    "{}: a {} checkpoint cannot resume a {} run",
+                    dir.display(),
+                    m.kind.name(),
+                    opts.policy.name()
+                );
             }
             start = file.training.step;
             model = m;
@@ -135,9 +176,15 @@ pub fn train(ds: &Dataset, samples: &Samples, opts: &TrainOptions, mut tick: imp
         Some(p) => Some(nn::Adam::default().build(&p.vs, opts.learning_rate)?),
         None => None,
     };
-    let mut head_opts = model.heads.iter().map(|(_, h)| nn::Adam::default().build(&h.vs, opts.learning_rate)).collect::<Result<Vec<_>, _>>()?;
+    let mut head_opts = model
+        .heads
+        .iter()
+        .map(|(_, h)| nn::Adam::default().build(&h.vs, opts.learning_rate))
+        .collect::<Result<Vec<_>, _>>()?;
     let all: Vec<i64> = samples.by_skill.iter().flatten().copied().collect();
-    let trained: Vec<usize> = (0..samples.by_skill.len()).filter(|&i| !samples.by_skill[i].is_empty()).collect();
+    let trained: Vec<usize> = (0..samples.by_skill.len())
+        .filter(|&i| !samples.by_skill[i].is_empty())
+        .collect();
     let mut losses = Vec::new();
 
     for step in start..opts.steps {
@@ -158,7 +205,9 @@ pub fn train(ds: &Dataset, samples: &Samples, opts: &TrainOptions, mut tick: imp
         let progress_loss = match &model.progress {
             Some(p) => {
                 let labels = samples.progress.index_select(0, &idx).to_device(device);
-                (p.module.forward(&readouts) - labels).abs().mean(Kind::Float)
+                (p.module.forward(&readouts) - labels)
+                    .abs()
+                    .mean(Kind::Float)
             }
             None => Tensor::zeros([], (Kind::Float, device)),
         };
@@ -177,7 +226,11 @@ pub fn train(ds: &Dataset, samples: &Samples, opts: &TrainOptions, mut tick: imp
             o.set_lr(lr);
             o.step();
         }
-        let point = LossPoint { step, action: action_loss.double_value(&[]), progress: progress_loss.double_value(&[]) };
+        let point = LossPoint {
+            step,
+            action: action_loss.double_value(&[]),
+            progress: progress_loss.double_value(&[]),
+        };
         if !point.action.is_finite() {
             anyhow::bail!("training diverged at step {step} (loss {})", point.action);
         }
@@ -195,10 +248,16 @@ pub fn train(ds: &Dataset, samples: &Samples, opts: &TrainOptions, mut tick: imp
 
 /// Keep the newest `keep` checkpoints of a run.
 fn prune_checkpoints(out: &Path, keep: usize) {
-    let Ok(entries) = std::fs::read_dir(checkpoint_root(out)) else { return };
+    let Ok(entries) = std::fs::read_dir(checkpoint_root(out)) else {
+        return;
+    };
     let mut steps: Vec<PathBuf> = entries
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("step-")))
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("step-"))
+        })
         .collect();
     steps.sort();
     let n = steps.len().saturating_sub(keep);
