@@ -36,7 +36,7 @@ pub fn default_device() -> Device {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use tch::{Kind, Tensor};
+    use tch::Tensor;
 
     #[test]
     fn libtorch_runs_a_tensor_op() {
@@ -47,25 +47,7 @@ mod tests {
     }
 
     fn batch(cfg: &ModelConfig, b: i64) -> Observation {
-        let img = || {
-            Tensor::randint(
-                4,
-                [b, 2, cfg.image_height, cfg.image_width],
-                (Kind::Uint8, Device::Cpu),
-            )
-        };
-        Observation {
-            pick: img(),
-            pack: img(),
-            proprio: Tensor::randn([b, cfg.proprio_dim], (Kind::Float, Device::Cpu)),
-            goal: Tensor::from_slice(&tokenize(
-                "pack the object into the top left corner",
-                cfg.goal_tokens as usize,
-            ))
-            .unsqueeze(0)
-            .expand([b, cfg.goal_tokens], false)
-            .contiguous(),
-        }
+        Observation::synthetic(cfg, b)
     }
 
     #[test]

@@ -20,6 +20,18 @@ pub struct Observation {
 }
 
 impl Observation {
+    /// Random inputs of the model's shapes (for tests and benchmarks): image classes 0–3,
+    /// normal proprio, word ids below 10.
+    pub fn synthetic(cfg: &ModelConfig, b: i64) -> Observation {
+        let img = || Tensor::randint(4, [b, 2, cfg.image_height, cfg.image_width], (Kind::Uint8, Device::Cpu));
+        Observation {
+            pick: img(),
+            pack: img(),
+            proprio: Tensor::randn([b, cfg.proprio_dim], (Kind::Float, Device::Cpu)),
+            goal: Tensor::randint(10, [b, cfg.goal_tokens], (Kind::Int64, Device::Cpu)),
+        }
+    }
+
     pub fn to_device(&self, device: Device) -> Observation {
         Observation {
             pick: self.pick.to_device(device),

@@ -31,22 +31,6 @@ pub struct Args {
     pub json: bool,
 }
 
-fn synthetic(cfg: &ModelConfig, b: i64) -> Observation {
-    let img = || {
-        Tensor::randint(
-            4,
-            [b, 2, cfg.image_height, cfg.image_width],
-            (Kind::Uint8, Device::Cpu),
-        )
-    };
-    Observation {
-        pick: img(),
-        pack: img(),
-        proprio: Tensor::randn([b, cfg.proprio_dim], (Kind::Float, Device::Cpu)),
-        goal: Tensor::randint(10, [b, cfg.goal_tokens], (Kind::Int64, Device::Cpu)),
-    }
-}
-
 fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * p).round() as usize]
 }
@@ -65,7 +49,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         }
     };
     let cfg = model.config.clone();
-    let one = synthetic(&cfg, 1);
+    let one = Observation::synthetic(&cfg, 1);
     for _ in 0..20 {
         tch::no_grad(|| model.forward_all(&one));
     }
@@ -82,7 +66,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
 
     // Training: what one MuST step does — backbone, one head, progress head; L1 losses;
     // backward; Adam on each part.
-    let batch = synthetic(&cfg, args.batch_size);
+    let batch = Observation::synthetic(&cfg, args.batch_size);
     let target = Tensor::randn(
         [args.batch_size, cfg.chunk_len, cfg.action_dim],
         (Kind::Float, Device::Cpu),

@@ -43,6 +43,10 @@ pub struct Args {
     /// Write a checkpoint every this many steps (0: never).
     #[arg(long, default_value_t = 500)]
     pub checkpoint_every: u64,
+    /// libtorch threads (default: the machine's cores). Results are reproducible for a
+    /// given seed and thread count.
+    #[arg(long)]
+    pub threads: Option<i32>,
     /// Continue from the newest complete checkpoint of this run (weights and step; the
     /// optimiser's moments start afresh).
     #[arg(long)]
@@ -52,7 +56,14 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
-    let threads = backbone::init_threads();
+    let threads = match args.threads {
+        Some(n) if n >= 1 => {
+            tch::set_num_threads(n);
+            n as usize
+        }
+        Some(n) => anyhow::bail!("--threads must be at least 1, not {n}"),
+        None => backbone::init_threads(),
+    };
     let ds = Dataset::open(&args.data)?;
     // The dataset must come from the skills that are loaded now, at the same versions.
     let reg = args.plugins.discover()?;

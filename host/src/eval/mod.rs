@@ -20,6 +20,20 @@ pub struct PlannedEpisode {
     pub goal: Corner,
 }
 
+impl PlannedEpisode {
+    /// What fixes this episode under `task`'s limits.
+    pub fn spec<'a>(&'a self, task: &Task) -> EpisodeSpec<'a> {
+        EpisodeSpec {
+            seed: self.seed,
+            object: &self.object.spec,
+            goal: self.goal,
+            step_limit: task.step_limit,
+            hold_steps: task.hold_steps,
+            obs_stride: 1,
+        }
+    }
+}
+
 /// A seed for episode `index` of `(object, goal)` derived from the run's seed, so that
 /// adding objects or goals does not change the other episodes.
 pub fn episode_seed(seed: u64, object: &str, goal: Corner, index: u64) -> u64 {
@@ -68,17 +82,7 @@ pub fn run_experts(
     crate::parallel::map(
         episodes,
         crate::parallel::cores(),
-        |e| {
-            let spec = EpisodeSpec {
-                seed: e.seed,
-                object: &e.object.spec,
-                goal: e.goal,
-                step_limit: task.step_limit,
-                hold_steps: task.hold_steps,
-                obs_stride: 1,
-            };
-            run_expert(sequence, &spec, None)
-        },
+        |e| run_expert(sequence, &e.spec(task), None),
         progress,
     )
 }

@@ -6,7 +6,7 @@ use std::path::Path;
 use backbone::{Model, ModelFile, PolicyKind};
 
 use super::PlannedEpisode;
-use crate::episode::{EpisodeSpec, Inference, ModelPolicy, Outcome, run_model};
+use crate::episode::{Inference, ModelPolicy, Outcome, run_model};
 use crate::plot::{Canvas, PALETTE};
 use crate::plugins::Plugin;
 use crate::task::Task;
@@ -80,15 +80,7 @@ pub fn run(
     episodes
         .iter()
         .map(|e| {
-            let spec = EpisodeSpec {
-                seed: e.seed,
-                object: &e.object.spec,
-                goal: e.goal,
-                step_limit: task.step_limit,
-                hold_steps: task.hold_steps,
-                obs_stride: 1,
-            };
-            let r = run_model(sequence, policy, &spec);
+            let r = run_model(sequence, policy, &e.spec(task));
             progress();
             r
         })

@@ -150,11 +150,14 @@ impl Flip {
         let tool = view.tool.pose;
         let obj = &view.object;
         let reached = geom::reached(&tool, &self.target, 0.004, 0.03);
+        // Transit waypoints need no precision: moving on before a full stop keeps the path
+        // smooth, which is also what a learned policy can imitate without stalling there.
+        let near = geom::reached(&tool, &self.target, 0.015, 0.12);
         let next = match self.phase {
-            Phase::Approach if reached => Some(Phase::Grasp),
+            Phase::Approach if near => Some(Phase::Grasp),
             Phase::Grasp if view.tool.attached => Some(Phase::Lift),
-            Phase::Lift if reached => Some(Phase::BackOff),
-            Phase::BackOff if reached => Some(Phase::Turn),
+            Phase::Lift if near => Some(Phase::BackOff),
+            Phase::BackOff if near => Some(Phase::Turn),
             Phase::Turn if reached => Some(Phase::Lower),
             Phase::Lower if reached => Some(Phase::Release(0)),
             Phase::Release(n) if n >= 12 => Some(Phase::Retreat),

@@ -102,8 +102,10 @@ impl SkillLogic for Pack {
     fn act(&mut self, view: &CellView) -> ExpertStep {
         let tool = view.tool.pose;
         let reached = geom::reached(&tool, &self.target, 0.004, 0.03);
+        // The carry waypoint needs no precision; lowering does.
+        let near = geom::reached(&tool, &self.target, 0.015, 0.12);
         match self.phase {
-            Phase::Carry if reached => {
+            Phase::Carry if near => {
                 self.phase = Phase::Lower;
                 let floor = view.geometry.pack_tote.center[2];
                 let drop = geom::lowest_z(&view.object) - floor - 0.006;

@@ -93,7 +93,8 @@ impl SkillLogic for Pick {
         let tool = view.tool.pose;
         let obj = &view.object;
         match self.phase {
-            Phase::Hover if geom::reached(&tool, &self.target, 0.004, 0.03) => {
+            // Hovering needs no precision: descend before a full stop.
+            Phase::Hover if geom::reached(&tool, &self.target, 0.015, 0.12) => {
                 self.phase = Phase::Descend;
                 self.target.pos = geom::sub(geom::top_point(obj), [0.0, 0.0, 0.01]);
             }

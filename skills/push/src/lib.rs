@@ -173,8 +173,10 @@ impl SkillLogic for Push {
         let obj = &view.object;
         let tote = &view.geometry.pack_tote;
         let reached = geom::reached(&tool, &self.target, 0.004, 0.02);
+        // Hovering and drawing the object clear need no precision; turning and sliding do.
+        let near = geom::reached(&tool, &self.target, 0.012, 0.12);
         match self.phase {
-            Phase::Hover if reached => {
+            Phase::Hover if near => {
                 self.phase = Phase::Press;
                 self.target.pos = geom::sub(geom::top_point(obj), [0.0, 0.0, 0.01]);
             }
@@ -192,7 +194,7 @@ impl SkillLogic for Push {
                 self.target = Push::shift(&tool, [free[0] - p[0], free[1] - p[1]]);
                 self.target.pos[2] = tool.pos[2];
             }
-            Phase::Clear if reached => {
+            Phase::Clear if near => {
                 self.phase = Phase::Turn;
                 let turn = geom::yaw_to_square(geom::long_axis_yaw(obj));
                 self.target.rot = Quat::from_yaw(turn).mul(Quat(tool.rot)).normalized().0;
