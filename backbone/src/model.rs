@@ -23,7 +23,13 @@ impl Observation {
     /// Random inputs of the model's shapes (for tests and benchmarks): image classes 0–3,
     /// normal proprio, word ids below 10.
     pub fn synthetic(cfg: &ModelConfig, b: i64) -> Observation {
-        let img = || Tensor::randint(4, [b, 2, cfg.image_height, cfg.image_width], (Kind::Uint8, Device::Cpu));
+        let img = || {
+            Tensor::randint(
+                4,
+                [b, 2, cfg.image_height, cfg.image_width],
+                (Kind::Uint8, Device::Cpu),
+            )
+        };
         Observation {
             pick: img(),
             pack: img(),
