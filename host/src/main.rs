@@ -1,8 +1,15 @@
-//! `must`: train, expand and evaluate chains of skill plugins in a rapier cell.
+//! `must`: collect, train and evaluate chains of skill plugins in a rapier cell.
 
 use std::process::ExitCode;
 
 fn main() -> ExitCode {
+    // Stop quietly when the reader goes away (`must eval ... | head`), as Unix tools do,
+    // instead of panicking on the next write.
+    #[cfg(unix)]
+    // SAFETY: restoring the default disposition of one signal before any thread starts.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     match must::cli::run() {
         Ok(code) => code,
         Err(err) => {
