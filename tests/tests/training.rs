@@ -138,30 +138,26 @@ fn training_refuses_bad_datasets() {
     let mut empty: serde_json::Value = serde_json::from_str(&manifest).unwrap();
     empty["episodes"] = serde_json::json!([]);
     std::fs::write(&m, empty.to_string()).unwrap();
-    let o = must(&[
-        "train",
-        "--data",
-        ds.to_str().unwrap(),
-        "--out",
-        d.path().join("x").to_str().unwrap(),
-        "--steps",
-        "1",
-    ]);
+    let out = d.path().join("x");
+    let train = || {
+        must(&[
+            "train",
+            "--data",
+            ds.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--steps",
+            "1",
+        ])
+    };
+    let o = train();
     assert_eq!(o.status.code(), Some(2));
     assert!(
         error_lines(&o)[0].contains("no episodes")
             && error_lines(&o)[0].contains(ds.to_str().unwrap())
     );
     std::fs::write(&m, manifest.replace("\"0.1.0\"", "\"0.0.9\"")).unwrap();
-    let o = must(&[
-        "train",
-        "--data",
-        ds.to_str().unwrap(),
-        "--out",
-        d.path().join("x").to_str().unwrap(),
-        "--steps",
-        "1",
-    ]);
+    let o = train();
     assert_eq!(o.status.code(), Some(2));
     assert!(
         error_lines(&o)[0].contains("0.0.9"),
