@@ -81,3 +81,21 @@ pub fn error_lines(o: &Output) -> Vec<String> {
         .map(str::to_string)
         .collect()
 }
+
+/// Collect a pick-n-pack dataset of `episodes` episodes into `dir/ds` with `must collect`.
+pub fn collect_dataset(dir: &Path, episodes: &str, seed: &str) -> PathBuf {
+    let out = dir.join("ds");
+    let o = must(&[
+        "collect",
+        "--task",
+        "tasks/pick-n-pack.toml",
+        "--episodes",
+        episodes,
+        "--seed",
+        seed,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    out
+}

@@ -8,17 +8,7 @@ fn long_box() -> skill_api::ObjectSpec {
 }
 
 fn flat_scene() -> SceneSpec {
-    let g = cell::geometry();
-    let (rot, h) = geom::flat_rotation(&long_box(), 0.4);
-    SceneSpec {
-        object_pose: Pose {
-            pos: [g.pick_tote.center[0], 0.0, h + 0.002],
-            rot: rot.0,
-        },
-        tool_pose: Pose::at([g.pick_tote.center[0], 0.0, 0.3]),
-        object_in_cup: false,
-        goal: Corner::TopRight,
-    }
+    cell::flat_scene(&long_box(), 0.4, Corner::TopRight)
 }
 
 #[test]

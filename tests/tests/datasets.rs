@@ -1,30 +1,11 @@
 //! Datasets: collected from the experts, readable, and refused when truncated or foreign.
 
-use std::path::{Path, PathBuf};
-
 use must_tests::*;
-
-fn collect(dir: &Path, episodes: &str, seed: &str) -> PathBuf {
-    let out = dir.join("ds");
-    let o = must(&[
-        "collect",
-        "--task",
-        "tasks/pick-n-pack.toml",
-        "--episodes",
-        episodes,
-        "--seed",
-        seed,
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    out
-}
 
 #[test]
 fn collect_writes_a_checked_dataset_with_progress_labels() {
     let d = tempfile::tempdir().unwrap();
-    let ds = collect(d.path(), "2", "5");
+    let ds = collect_dataset(d.path(), "2", "5");
     let data = must::dataset::Dataset::open(&ds).unwrap();
     assert_eq!(data.manifest.episodes.len(), 2);
     assert_eq!(
@@ -71,7 +52,10 @@ fn collect_writes_a_checked_dataset_with_progress_labels() {
 #[test]
 fn collection_is_deterministic_for_a_seed() {
     let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
-    let (da, db) = (collect(a.path(), "2", "9"), collect(b.path(), "2", "9"));
+    let (da, db) = (
+        collect_dataset(a.path(), "2", "9"),
+        collect_dataset(b.path(), "2", "9"),
+    );
     let same = std::fs::read(da.join("dataset.json")).unwrap()
         == std::fs::read(db.join("dataset.json")).unwrap();
     assert!(same, "the manifests differ");
@@ -97,7 +81,7 @@ fn collection_is_deterministic_for_a_seed() {
 #[test]
 fn a_truncated_episode_is_refused_with_its_path() {
     let d = tempfile::tempdir().unwrap();
-    let ds = collect(d.path(), "1", "3");
+    let ds = collect_dataset(d.path(), "1", "3");
     let ep = ds.join("episodes/000000.safetensors");
     let bytes = std::fs::read(&ep).unwrap();
     std::fs::write(&ep, &bytes[..bytes.len() / 2]).unwrap();
@@ -114,7 +98,7 @@ fn a_truncated_episode_is_refused_with_its_path() {
 #[test]
 fn a_dataset_without_manifest_or_missing_episode_is_refused() {
     let d = tempfile::tempdir().unwrap();
-    let ds = collect(d.path(), "1", "4");
+    let ds = collect_dataset(d.path(), "1", "4");
     std::fs::remove_file(ds.join("episodes/000000.safetensors")).unwrap();
     let err = must::dataset::Dataset::open(&ds).unwrap_err().to_string();
     assert!(
@@ -132,7 +116,7 @@ fn a_dataset_without_manifest_or_missing_episode_is_refused() {
 #[test]
 fn a_dataset_from_another_cell_version_is_refused() {
     let d = tempfile::tempdir().unwrap();
-    let ds = collect(d.path(), "1", "6");
+    let ds = collect_dataset(d.path(), "1", "6");
     let m = ds.join("dataset.json");
     let text = std::fs::read_to_string(&m)
         .unwrap()
@@ -150,7 +134,7 @@ fn a_dataset_from_another_cell_version_is_refused() {
 #[test]
 fn a_dataset_is_refused_when_its_skills_differ() {
     let d = tempfile::tempdir().unwrap();
-    let ds = must::dataset::Dataset::open(&collect(d.path(), "1", "7")).unwrap();
+    let ds = must::dataset::Dataset::open(&collect_dataset(d.path(), "1", "7")).unwrap();
     let mut skills: Vec<(String, String)> = ds
         .manifest
         .skills
@@ -166,7 +150,7 @@ fn a_dataset_is_refused_when_its_skills_differ() {
 #[test]
 fn collect_refuses_to_overwrite() {
     let d = tempfile::tempdir().unwrap();
-    let ds = collect(d.path(), "1", "8");
+    let ds = collect_dataset(d.path(), "1", "8");
     let o = must(&[
         "collect",
         "--task",
@@ -186,7 +170,7 @@ fn python_reads_an_episode_with_safetensors() {
         panic!("MUST_PYTHON is not set: run the tests through scripts/test.sh");
     };
     let d = tempfile::tempdir().unwrap();
-    let ds = collect(d.path(), "1", "2");
+    let ds = collect_dataset(d.path(), "1", "2");
     let script = "import sys, json\nfrom safetensors.numpy import load_file\n\
         m = json.load(open(sys.argv[1] + '/dataset.json'))\n\
         e = load_file(sys.argv[1] + '/' + m['episodes'][0]['file'])\n\

@@ -10,20 +10,7 @@ use must::train::{TrainOptions, latest_checkpoint, load_samples, train};
 use must_tests::*;
 
 fn tiny_dataset(dir: &Path) -> PathBuf {
-    let out = dir.join("ds");
-    let o = must(&[
-        "collect",
-        "--task",
-        "tasks/pick-n-pack.toml",
-        "--episodes",
-        "2",
-        "--seed",
-        "21",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    out
+    collect_dataset(dir, "2", "21")
 }
 
 fn opts(policy: PolicyKind, out: PathBuf, steps: u64) -> TrainOptions {

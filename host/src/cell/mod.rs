@@ -8,4 +8,4 @@ pub use self::camera::{
     CHANNELS, HEIGHT, Image, MAX_HEIGHT, PIXEL, WIDTH, class, goal_image, pixel_center, render,
 };
 pub use self::objects::{BUILTIN_OBJECTS, Catalogue, ObjectKind};
-pub use self::world::{CELL_VERSION, Cell, Fault, geometry};
+pub use self::world::{CELL_VERSION, Cell, Fault, flat_scene, geometry};

@@ -48,6 +48,23 @@ pub fn geometry() -> CellGeometry {
     }
 }
 
+/// A plain start: `object` lying flat in the middle of the picking tote with its long axis at
+/// `yaw`, the tool 0.3 m up above it. For benchmarks and tests of the cell itself.
+pub fn flat_scene(object: &ObjectSpec, yaw: f32, goal: Corner) -> SceneSpec {
+    let g = geometry();
+    let (rot, h) = skill_api::geom::flat_rotation(object, yaw);
+    let [x, y, z] = g.pick_tote.center;
+    SceneSpec {
+        object_pose: skill_api::Pose {
+            pos: [x, y, z + h + 0.002],
+            rot: rot.0,
+        },
+        tool_pose: skill_api::Pose::at([x, y, z + 0.3]),
+        object_in_cup: false,
+        goal,
+    }
+}
+
 /// Why an episode ended early without the task done.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Fault {

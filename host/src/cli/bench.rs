@@ -32,17 +32,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let catalogue = Catalogue::builtin();
     let object = catalogue.get(&args.object)?.spec.clone();
     let g = cell::geometry();
-    let (rot, h) = skill_api::geom::flat_rotation(&object, 0.3);
-    let scene = skill_api::SceneSpec {
-        object_pose: Pose {
-            pos: [g.pick_tote.center[0], 0.0, h + 0.002],
-            rot: rot.0,
-        },
-        tool_pose: Pose::at([g.pick_tote.center[0], 0.0, 0.3]),
-        object_in_cup: false,
-        goal: Corner::TopLeft,
-    };
-    let mut c = Cell::new(&object, &scene);
+    let mut c = Cell::new(&object, &cell::flat_scene(&object, 0.3, Corner::TopLeft));
     // The tool sweeps back and forth over both totes, touching nothing: the cost of a step
     // with one resting object and a moving kinematic tool.
     let targets = [[-0.3, 0.1, 0.3], [0.3, -0.1, 0.3]];

@@ -93,6 +93,17 @@ pub fn progress_bar(len: u64, what: &str) -> ProgressBar {
     bar
 }
 
+/// A report's policy, its table and its task completion, for the terminal.
+fn print_summary(report: &Report, names: &crate::eval::SegmentNames) {
+    println!("{}", report.policy);
+    print!("{}", report.table(names));
+    println!(
+        "task completion {:.1}% over {} episodes",
+        report.task_completion * 100.0,
+        report.episodes
+    );
+}
+
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let catalogue = Catalogue::builtin();
     let task = Task::load(&args.task, &catalogue)?;
@@ -154,21 +165,10 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             main
         }
     };
-    println!("{}", report.policy);
-    print!("{}", report.table(&names));
-    println!(
-        "task completion {:.1}% over {} episodes",
-        report.task_completion * 100.0,
-        report.episodes
-    );
+    print_summary(&report, &names);
     for (b, c) in report.baselines.iter().zip(&report.comparisons) {
-        println!("\n{}", b.policy);
-        print!("{}", b.table(&names));
-        println!(
-            "task completion {:.1}% over {} episodes",
-            b.task_completion * 100.0,
-            b.episodes
-        );
+        println!();
+        print_summary(b, &names);
         match (
             c.mean_execution_steps,
             c.baseline_mean_execution_steps,

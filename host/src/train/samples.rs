@@ -4,7 +4,7 @@ use backbone::{ModelConfig, Normalization, tokenize};
 use tch::{Kind, Tensor};
 
 use crate::cell::Image;
-use crate::dataset::Dataset;
+use crate::dataset::{Dataset, EpisodeData};
 use crate::episode::ACTION_DIM;
 
 /// Every sample of a dataset, in memory.
@@ -36,12 +36,12 @@ impl Samples {
 }
 
 /// Per-dimension mean and standard deviation of every recorded action.
-fn action_stats(ds: &Dataset) -> anyhow::Result<Normalization> {
+fn action_stats(episodes: &[EpisodeData]) -> Normalization {
     let mut sum = [0f64; ACTION_DIM];
     let mut sq = [0f64; ACTION_DIM];
     let mut n = 0f64;
-    for i in 0..ds.manifest.episodes.len() {
-        for a in ds.episode(i)?.actions {
+    for ep in episodes {
+        for a in &ep.actions {
             for d in 0..ACTION_DIM {
                 sum[d] += a[d] as f64;
                 sq[d] += (a[d] as f64).powi(2);
@@ -54,15 +54,19 @@ fn action_stats(ds: &Dataset) -> anyhow::Result<Normalization> {
     let std: Vec<f32> = (0..ACTION_DIM)
         .map(|d| ((sq[d] / n - (sum[d] / n).powi(2)).max(0.0).sqrt() as f32).max(0.01))
         .collect();
-    Ok(Normalization {
+    Normalization {
         action_mean: mean,
         action_std: std,
-    })
+    }
 }
 
 /// Load every sample of `ds` for a model of `cfg`.
 pub fn load(ds: &Dataset, cfg: &ModelConfig) -> anyhow::Result<Samples> {
-    let norm = action_stats(ds)?;
+    // Decode every episode once: the statistics and the samples both need them.
+    let episodes = (0..ds.manifest.episodes.len())
+        .map(|i| ds.episode(i))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let norm = action_stats(&episodes);
     let h = cfg.chunk_len as usize;
     let stride = ds.manifest.obs_stride as usize;
     let n_skills = ds.manifest.skills.len();
@@ -77,8 +81,7 @@ pub fn load(ds: &Dataset, cfg: &ModelConfig) -> anyhow::Result<Samples> {
             .map(|d| (a[d] - norm.action_mean[d]) / norm.action_std[d])
             .collect::<Vec<_>>()
     };
-    for i in 0..ds.manifest.episodes.len() {
-        let ep = ds.episode(i)?;
+    for (i, ep) in episodes.iter().enumerate() {
         let t = ep.actions.len();
         let tokens = tokenize(
             &ds.manifest.episodes[i].instruction,
