@@ -47,13 +47,35 @@ def spatial_soft_argmax(x):
     return torch.cat([(p * xs).sum(-1), (p * ys).sum(-1)], 1)
 
 
+def object_cloud(raw):
+    """Mask area, mean (x, y, height), top height and the (x, y, height) covariance of the
+    object's pixels, second moments scaled by 10."""
+    raw = raw.float()
+    b, _, h, wd = raw.shape
+    height = raw[:, 0:1] / 255.0
+    mask = (raw[:, 1:2] == 1).float()
+    xs = torch.linspace(-1.0, 1.0, wd).view(1, 1, 1, wd).expand(b, 1, h, wd)
+    ys = torch.linspace(-1.0, 1.0, h).view(1, 1, h, 1).expand(b, 1, h, wd)
+    count = mask.sum((1, 2, 3))
+    n = count + 1e-6
+    mean = lambda t: (mask * t).sum((1, 2, 3)) / n
+    mx, my, mh = mean(xs), mean(ys), mean(height)
+    dx, dy, dh = xs - mx.view(b, 1, 1, 1), ys - my.view(b, 1, 1, 1), height - mh.view(b, 1, 1, 1)
+    cov = lambda a, c: mean(a * c) * 10.0
+    top = (mask * height).amax((1, 2, 3))
+    area = count * (10.0 / (h * wd))
+    return torch.stack([area, mx, my, mh, top, cov(dx, dx), cov(dx, dy), cov(dy, dy),
+                        cov(dx, dh), cov(dy, dh), cov(dh, dh)], 1)
+
+
 def stem(w, p, raw):
     x = image_features(raw)
     x = F.relu(F.conv2d(x, w[p + "conv1.weight"], w[p + "conv1.bias"], stride=2, padding=2))
     mid = F.conv2d(x, w[p + "conv2.weight"], w[p + "conv2.bias"], stride=2, padding=1)
     keypoints = linear(w, p + "keypoints.", spatial_soft_argmax(mid * w[p + "keypoint_scale"])).unsqueeze(1)
     x = F.conv2d(F.relu(mid), w[p + "conv3.weight"], w[p + "conv3.bias"], stride=3, padding=0)
-    return torch.cat([x.flatten(2).transpose(1, 2) + w[p + "pos"], keypoints], 1)
+    cloud = linear(w, p + "cloud.", object_cloud(raw)).unsqueeze(1)
+    return torch.cat([x.flatten(2).transpose(1, 2) + w[p + "pos"], keypoints, cloud], 1)
 
 
 def linear(w, p, x):
@@ -123,6 +145,7 @@ def forward(cfg, meta, w, pick, pack, proprio, goal):
     chunks = {}
     for name in meta["heads"]:
         hp = f"heads.{name}."
-        out = linear(w, hp + "out.", pool(w, hp + "pool.", r, cfg["heads"]))
+        hidden = F.gelu(linear(w, hp + "hidden.", pool(w, hp + "pool.", r, cfg["heads"])))
+        out = linear(w, hp + "out.", hidden)
         chunks[name] = out.view(out.shape[0], cfg["chunk_len"], cfg["action_dim"])
     return r, progress, chunks

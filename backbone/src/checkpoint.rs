@@ -21,15 +21,40 @@ use crate::config::ModelConfig;
 use crate::model::{Model, PolicyKind};
 
 pub const FORMAT: &str = "must-model";
-pub const FORMAT_VERSION: u32 = 1;
+/// v2: chunks are relative to the tool pose they were predicted at, suction a ±1 level.
+pub const FORMAT_VERSION: u32 = 2;
 pub const MODEL_FILE: &str = "model.toml";
 
-/// Per-dimension statistics for normalising actions (and proprio).
+/// Per-dimension statistics of the demonstrations: actions (chunk rows in the tool's frame)
+/// as the heads predict them, and proprio as the backbone reads it. Metre-scale proprio
+/// differences are small next to unit-scale features; standardised, a centimetre is visible.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Normalization {
     pub action_mean: Vec<f32>,
     pub action_std: Vec<f32>,
+    pub proprio_mean: Vec<f32>,
+    pub proprio_std: Vec<f32>,
+}
+
+impl Normalization {
+    /// Identity statistics for `action_dim` actions and `proprio_dim` proprio features.
+    pub fn identity(action_dim: usize, proprio_dim: usize) -> Normalization {
+        Normalization {
+            action_mean: vec![0.0; action_dim],
+            action_std: vec![1.0; action_dim],
+            proprio_mean: vec![0.0; proprio_dim],
+            proprio_std: vec![1.0; proprio_dim],
+        }
+    }
+
+    /// Raw proprio → what the backbone reads.
+    pub fn proprio(&self, raw: &[f32]) -> Vec<f32> {
+        raw.iter()
+            .enumerate()
+            .map(|(d, v)| (v - self.proprio_mean[d]) / self.proprio_std[d])
+            .collect()
+    }
 }
 
 /// What `model.toml` records about one head.
@@ -178,10 +203,18 @@ pub fn read_model_file(dir: &Path) -> Result<ModelFile, CheckpointError> {
     }
     file.config.validate().map_err(|e| err(&path, e))?;
     let a = file.config.action_dim as usize;
-    if file.normalization.action_mean.len() != a || file.normalization.action_std.len() != a {
+    let n = &file.normalization;
+    if n.action_mean.len() != a || n.action_std.len() != a {
         return Err(err(
             &path,
-            format!("normalisation statistics must have {a} entries"),
+            format!("action normalisation statistics must have {a} entries"),
+        ));
+    }
+    let pd = file.config.proprio_dim as usize;
+    if n.proprio_mean.len() != pd || n.proprio_std.len() != pd {
+        return Err(err(
+            &path,
+            format!("proprio normalisation statistics must have {pd} entries"),
         ));
     }
     Ok(file)

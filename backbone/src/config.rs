@@ -59,6 +59,11 @@ impl ModelConfig {
         (h, w)
     }
 
+    /// Width of an action head's hidden layer.
+    pub fn head_hidden(&self) -> i64 {
+        self.mlp_ratio * 2 * self.dim
+    }
+
     pub fn patches(&self) -> i64 {
         let (h, w) = self.patch_grid();
         h * w
@@ -69,9 +74,10 @@ impl ModelConfig {
         self.goal_tokens
     }
 
-    /// Per camera its patches and one keypoint token, then one proprio token.
+    /// Per camera its patches, a keypoint token and an object-cloud token, then one proprio
+    /// token.
     pub fn obs_tokens(&self) -> i64 {
-        2 * (self.patches() + 1) + 1
+        2 * (self.patches() + 2) + 1
     }
 
     pub fn total_tokens(&self) -> i64 {
@@ -120,7 +126,7 @@ mod tests {
     fn small_config_tokens() {
         let c = ModelConfig::small();
         assert_eq!(c.patch_grid(), (4, 5));
-        assert_eq!(c.total_tokens(), 8 + 43 + 4);
+        assert_eq!(c.total_tokens(), 8 + 45 + 4);
         assert!(c.validate().is_ok());
     }
 

@@ -27,6 +27,58 @@ pub fn image_features(raw: &Tensor) -> Tensor {
     Tensor::cat(&[height, obj, tool, goal, xs, ys], 1)
 }
 
+/// Features of [`object_cloud`].
+pub const CLOUD_FEATURES: i64 = 11;
+/// Second moments are small in image units; this brings them near the means' scale.
+const CLOUD_MOMENT_SCALE: f64 = 10.0;
+
+/// The object's points as the height camera sees them, summarised: `[B, 2, H, W]` raw image
+/// → `[B, 11]`: mask area, mean (x, y, height), top height, and the covariance of (x, y,
+/// height) over the object's pixels. The covariance carries the upward face's tilt and the
+/// footprint's orientation, which a from-scratch conv stem is slow to learn to measure. It
+/// is a fixed function of the image (no weights, no privileged state); zeros when no object
+/// is in view.
+pub fn object_cloud(raw: &Tensor) -> Tensor {
+    let raw = raw.to_kind(Kind::Float);
+    let (b, h, w) = (raw.size()[0], raw.size()[2], raw.size()[3]);
+    let height = raw.narrow(1, 0, 1) / 255.0;
+    let mask = raw.narrow(1, 1, 1).eq(1.0).to_kind(Kind::Float);
+    let opts = (Kind::Float, raw.device());
+    let xs = Tensor::linspace(-1.0, 1.0, w, opts)
+        .view([1, 1, 1, w])
+        .expand([b, 1, h, w], false);
+    let ys = Tensor::linspace(-1.0, 1.0, h, opts)
+        .view([1, 1, h, 1])
+        .expand([b, 1, h, w], false);
+    let sum = |t: &Tensor| t.sum_dim_intlist([1i64, 2, 3].as_slice(), false, Kind::Float);
+    let count = sum(&mask);
+    let n = &count + 1e-6;
+    let mean = |t: &Tensor| sum(&(&mask * t)) / &n;
+    let (mx, my, mh) = (mean(&xs), mean(&ys), mean(&height));
+    let dx = &xs - mx.view([b, 1, 1, 1]);
+    let dy = &ys - my.view([b, 1, 1, 1]);
+    let dh = &height - mh.view([b, 1, 1, 1]);
+    let cov = |a: &Tensor, c: &Tensor| mean(&(a * c)) * CLOUD_MOMENT_SCALE;
+    let top = (&mask * &height).amax([1i64, 2, 3].as_slice(), false);
+    let area = count * (CLOUD_MOMENT_SCALE / (h * w) as f64);
+    Tensor::stack(
+        &[
+            area,
+            mx,
+            my,
+            mh,
+            top,
+            cov(&dx, &dx),
+            cov(&dx, &dy),
+            cov(&dy, &dy),
+            cov(&dx, &dh),
+            cov(&dy, &dh),
+            cov(&dh, &dh),
+        ],
+        1,
+    )
+}
+
 /// Conv stem: one camera image to patch tokens with a learned positional embedding, plus
 /// one keypoint token: a spatial soft-argmax of every mid-level feature map (its expected
 /// image position), which hands the transformer where things are, not only what they are.
@@ -37,6 +89,7 @@ pub struct ImageStem {
     conv3: nn::Conv2D,
     pos: Tensor,
     keypoints: nn::Linear,
+    cloud: nn::Linear,
     /// Per-channel sharpness of the soft-argmax; starts high so that positions carry signal
     /// from the first step (a near-uniform softmax would put every keypoint at the centre).
     keypoint_scale: Tensor,
@@ -81,11 +134,13 @@ impl ImageStem {
                 },
             ),
             keypoints: nn::linear(&p / "keypoints", 2 * c2, cfg.dim, Default::default()),
+            cloud: nn::linear(&p / "cloud", CLOUD_FEATURES, cfg.dim, Default::default()),
             keypoint_scale: p.var("keypoint_scale", &[1, c2, 1, 1], nn::Init::Const(10.0)),
         }
     }
 
-    /// `[B, 2, H, W]` raw image → `[B, P + 1, D]`: patch tokens, then the keypoint token.
+    /// `[B, 2, H, W]` raw image → `[B, P + 2, D]`: patch tokens, the keypoint token, the
+    /// object-cloud token.
     pub fn forward(&self, raw: &Tensor) -> Tensor {
         let x = image_features(raw);
         let x = self.conv1.forward(&x).relu();
@@ -100,7 +155,8 @@ impl ImageStem {
             .flatten(2, 3)
             .transpose(1, 2)
             + &self.pos;
-        Tensor::cat(&[patches, keypoints], 1)
+        let cloud = self.cloud.forward(&object_cloud(raw)).unsqueeze(1);
+        Tensor::cat(&[patches, keypoints, cloud], 1)
     }
 }
 

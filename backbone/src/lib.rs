@@ -102,10 +102,7 @@ mod tests {
             skills: skills.clone(),
             backbone_fingerprint: fp.clone(),
             config: cfg.clone(),
-            normalization: Normalization {
-                action_mean: vec![0.0; 7],
-                action_std: vec![1.0; 7],
-            },
+            normalization: Normalization::identity(7, 8),
             training: TrainingInfo {
                 dataset: "none".into(),
                 seed: 1,

@@ -106,10 +106,13 @@ impl Backbone {
     }
 }
 
-/// An L1 action head: attention pooling, then a dense layer to a chunk `[B, H, A]`.
+/// An L1 action head: attention pooling, then a two-layer dense network to a chunk
+/// `[B, H, A]`. The hidden layer lets a head shape its chunk from the pooled token rather
+/// than read it off linearly.
 #[derive(Debug)]
 pub struct ActionHead {
     pool: AttentionPool,
+    hidden: nn::Linear,
     out: nn::Linear,
     chunk_len: i64,
     action_dim: i64,
@@ -119,9 +122,15 @@ impl ActionHead {
     pub fn new(p: nn::Path, cfg: &ModelConfig) -> ActionHead {
         ActionHead {
             pool: AttentionPool::new(&p / "pool", cfg.dim, cfg.heads),
+            hidden: nn::linear(
+                &p / "hidden",
+                cfg.dim,
+                cfg.head_hidden(),
+                Default::default(),
+            ),
             out: nn::linear(
                 &p / "out",
-                cfg.dim,
+                cfg.head_hidden(),
                 cfg.chunk_len * cfg.action_dim,
                 Default::default(),
             ),
@@ -133,8 +142,9 @@ impl ActionHead {
     /// Readouts → normalised action chunk.
     pub fn forward(&self, readouts: &Tensor) -> Tensor {
         let b = readouts.size()[0];
+        let h = self.hidden.forward(&self.pool.forward(readouts)).gelu("none");
         self.out
-            .forward(&self.pool.forward(readouts))
+            .forward(&h)
             .view([b, self.chunk_len, self.action_dim])
     }
 }

@@ -96,10 +96,7 @@ fn random_model(kind: PolicyKind, seed: i64) -> tempfile::TempDir {
         skills,
         backbone_fingerprint: fp.clone(),
         config: model.config.clone(),
-        normalization: backbone::Normalization {
-            action_mean: vec![0.0; 7],
-            action_std: vec![1.0; 7],
-        },
+        normalization: backbone::Normalization::identity(7, 8),
         training: backbone::TrainingInfo {
             dataset: "random".into(),
             seed: seed as u64,

@@ -8,7 +8,7 @@ use skill_api::{
 
 /// Version of the cell's geometry and physics. Datasets record it; a dataset made by
 /// another cell version is refused, since its observations would not match.
-pub const CELL_VERSION: &str = "must-cell/2";
+pub const CELL_VERSION: &str = "must-cell/3";
 
 /// Control steps the object is left to settle before an episode starts.
 const SETTLE_STEPS: usize = 30;
@@ -261,6 +261,13 @@ impl Cell {
     /// action, as a robot logs its commanded poses at the control rate.
     pub fn last_command(&self) -> skill_api::Pose {
         to_api_pose(&self.last_command)
+    }
+
+    /// Whether suction is on after the last step. Datasets record this level as the suction
+    /// action rather than the experts' on/off/keep commands: a level is what a policy can
+    /// imitate, where a one-step "switch on" pulse is averaged away.
+    pub fn suction_on(&self) -> bool {
+        self.suction_on
     }
 
     /// Whether the tool touched the object in the last step (always while attached).

@@ -5,11 +5,10 @@
 
 use backbone::{Model, Normalization, Observation, PolicyKind, tokenize};
 use serde::Serialize;
-use skill_api::geom::Quat;
 use skill_api::{Action, Pose};
 use tch::{Kind, Tensor};
 
-use super::record::{Outcome, proprio};
+use super::record::{Outcome, from_tool_frame, proprio};
 use super::runner::EpisodeSpec;
 use crate::cell::{self, Cell, Image};
 use crate::dataset::instruction;
@@ -44,28 +43,14 @@ fn image_tensor(img: &Image) -> Tensor {
     Tensor::from_slice(&img.data).view([1, 2, cell::HEIGHT as i64, cell::WIDTH as i64])
 }
 
-/// The action of one normalised chunk row.
-fn decode(row: &[f32], norm: &Normalization) -> Action {
-    let a: Vec<f32> = row
+/// The action of one normalised chunk row predicted with the tool at `tool`.
+fn decode(row: &[f32], norm: &Normalization, tool: &Pose) -> Action {
+    let rel: Vec<f32> = row
         .iter()
         .enumerate()
         .map(|(d, v)| v * norm.action_std[d] + norm.action_mean[d])
         .collect();
-    let rot = Quat::from_rotvec([a[3], a[4], a[5]]).normalized().0;
-    let suction = if a[6] > 0.5 {
-        1
-    } else if a[6] < -0.5 {
-        -1
-    } else {
-        0
-    };
-    Action {
-        target: Pose {
-            pos: [a[0], a[1], a[2]],
-            rot,
-        },
-        suction,
-    }
+    from_tool_frame(&rel, tool)
 }
 
 impl ModelPolicy<'_> {
@@ -77,7 +62,8 @@ impl ModelPolicy<'_> {
         let obs = Observation {
             pick: image_tensor(&cell::render(cell, &g.pick_tote)),
             pack: image_tensor(&cell::render(cell, &g.pack_tote)),
-            proprio: Tensor::from_slice(&proprio(&view)).view([1, cfg.proprio_dim]),
+            proprio: Tensor::from_slice(&self.normalization.proprio(&proprio(&view)))
+                .view([1, cfg.proprio_dim]),
             goal: Tensor::from_slice(&tokenize(&instruction(view.goal), cfg.goal_tokens as usize))
                 .view([1, cfg.goal_tokens]),
         }
@@ -109,7 +95,7 @@ impl ModelPolicy<'_> {
         let actions: Vec<Action> = rows
             .chunks(a)
             .take(self.infer_every)
-            .map(|r| decode(r, self.normalization))
+            .map(|r| decode(r, self.normalization, &view.tool.pose))
             .collect();
         let inference = Inference {
             step: view.step,

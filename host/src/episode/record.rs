@@ -1,6 +1,7 @@
 //! What an episode leaves behind: the outcome, and optionally every step for a dataset.
 
-use skill_api::{Action, CellView, Corner};
+use skill_api::geom::Quat;
+use skill_api::{Action, CellView, Corner, Pose};
 
 use crate::cell::Image;
 
@@ -22,6 +23,40 @@ pub fn proprio(view: &CellView) -> [f32; PROPRIO_DIM] {
         t.suction_on as u8 as f32,
         t.attached as u8 as f32,
     ]
+}
+
+/// An action as a policy predicts it: relative to the tool pose it was observed at (the
+/// first six proprio features). Position is the world-aligned offset from the tool,
+/// rotation the rotation vector of `target · tool⁻¹`; suction is unchanged. A chunk in this
+/// frame reads the same wherever the tool is, so a head learns motions, not coordinates.
+pub fn to_tool_frame(action: &[f32; ACTION_DIM], proprio: &[f32; PROPRIO_DIM]) -> [f32; ACTION_DIM] {
+    let tool = Quat::from_rotvec([proprio[3], proprio[4], proprio[5]]);
+    let target = Quat::from_rotvec([action[3], action[4], action[5]]);
+    let r = target.mul(tool.conj()).normalized().to_rotvec();
+    [
+        action[0] - proprio[0],
+        action[1] - proprio[1],
+        action[2] - proprio[2],
+        r[0],
+        r[1],
+        r[2],
+        action[6],
+    ]
+}
+
+/// The inverse of [`to_tool_frame`]: the world action of a relative one, for a tool at
+/// `tool`. Suction above zero switches on, otherwise off.
+pub fn from_tool_frame(rel: &[f32], tool: &Pose) -> Action {
+    let rot = Quat::from_rotvec([rel[3], rel[4], rel[5]])
+        .mul(Quat(tool.rot))
+        .normalized();
+    Action {
+        target: Pose {
+            pos: [tool.pos[0] + rel[0], tool.pos[1] + rel[1], tool.pos[2] + rel[2]],
+            rot: rot.0,
+        },
+        suction: if rel[6] > 0.0 { 1 } else { -1 },
+    }
 }
 
 pub fn action_vector(a: &Action) -> [f32; ACTION_DIM] {

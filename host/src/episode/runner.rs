@@ -109,10 +109,11 @@ fn drive(
                 let record = StepRecord {
                     proprio: proprio(&view),
                     // The commanded pose, not the expert's far waypoint: a chunk of these is
-                    // the tool's actual path, which a policy can replay open-loop.
+                    // the tool's actual path, which a policy can replay open-loop. Suction
+                    // likewise as the level it is at (+1 on, -1 off), not the command.
                     action: action_vector(&skill_api::Action {
                         target: cell.last_command(),
-                        suction: step.action.suction,
+                        suction: if cell.suction_on() { 1 } else { -1 },
                     }),
                     skill: k as u16,
                     segment: step.segment as u16,

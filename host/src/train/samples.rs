@@ -4,18 +4,19 @@ use backbone::{ModelConfig, Normalization, tokenize};
 use tch::{Kind, Tensor};
 
 use crate::cell::Image;
-use crate::dataset::{Dataset, EpisodeData};
-use crate::episode::ACTION_DIM;
+use crate::dataset::Dataset;
+use crate::episode::{ACTION_DIM, PROPRIO_DIM, to_tool_frame};
 
 /// Every sample of a dataset, in memory.
 pub struct Samples {
     pub pick: Tensor,
     pub pack: Tensor,
+    /// Standardised proprio (see [`Normalization::proprio`]).
     pub proprio: Tensor,
     pub goal: Tensor,
     /// `[S, N]` progress labels.
     pub progress: Tensor,
-    /// `[S, H, A]` normalised chunks that stop at the end of the acting skill (then repeat
+    /// `[S, H, A]` normalised chunks, in the tool's frame at the sample, that stop at the end of the acting skill (then repeat
     /// its last action): what that skill's head learns.
     pub skill_chunks: Tensor,
     /// `[S, H, A]` normalised chunks that run on across skills: what a single head learns.
@@ -35,28 +36,30 @@ impl Samples {
     }
 }
 
-/// Per-dimension mean and standard deviation of every recorded action.
-fn action_stats(episodes: &[EpisodeData]) -> Normalization {
-    let mut sum = [0f64; ACTION_DIM];
-    let mut sq = [0f64; ACTION_DIM];
-    let mut n = 0f64;
-    for ep in episodes {
-        for a in &ep.actions {
-            for d in 0..ACTION_DIM {
-                sum[d] += a[d] as f64;
-                sq[d] += (a[d] as f64).powi(2);
-            }
-            n += 1.0;
+/// Per-dimension mean and standard deviation of rows `dim` apart.
+fn stats(rows: &[f32], dim: usize) -> (Vec<f32>, Vec<f32>) {
+    let mut sum = vec![0f64; dim];
+    let mut sq = vec![0f64; dim];
+    for row in rows.chunks(dim) {
+        for d in 0..dim {
+            sum[d] += row[d] as f64;
+            sq[d] += (row[d] as f64).powi(2);
         }
     }
-    let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
+    let n = (rows.len() / dim).max(1) as f64;
+    let mean = sum.iter().map(|s| (s / n) as f32).collect();
     // A floor on the spread keeps a near-constant dimension from blowing up.
-    let std: Vec<f32> = (0..ACTION_DIM)
+    let std = (0..dim)
         .map(|d| ((sq[d] / n - (sum[d] / n).powi(2)).max(0.0).sqrt() as f32).max(0.01))
         .collect();
-    Normalization {
-        action_mean: mean,
-        action_std: std,
+    (mean, std)
+}
+
+fn normalize_rows(rows: &mut [f32], norm: &Normalization) {
+    for row in rows.chunks_mut(ACTION_DIM) {
+        for d in 0..ACTION_DIM {
+            row[d] = (row[d] - norm.action_mean[d]) / norm.action_std[d];
+        }
     }
 }
 
@@ -66,7 +69,6 @@ pub fn load(ds: &Dataset, cfg: &ModelConfig) -> anyhow::Result<Samples> {
     let episodes = (0..ds.manifest.episodes.len())
         .map(|i| ds.episode(i))
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let norm = action_stats(&episodes);
     let h = cfg.chunk_len as usize;
     let stride = ds.manifest.obs_stride as usize;
     let n_skills = ds.manifest.skills.len();
@@ -76,11 +78,6 @@ pub fn load(ds: &Dataset, cfg: &ModelConfig) -> anyhow::Result<Samples> {
     let (mut skill_chunks, mut task_chunks) = (vec![], vec![]);
     let mut by_skill = vec![Vec::new(); n_skills];
     let mut s = 0i64;
-    let normalize = |a: &[f32; ACTION_DIM]| {
-        (0..ACTION_DIM)
-            .map(|d| (a[d] - norm.action_mean[d]) / norm.action_std[d])
-            .collect::<Vec<_>>()
-    };
     for (i, ep) in episodes.iter().enumerate() {
         let t = ep.actions.len();
         let tokens = tokenize(
@@ -95,14 +92,33 @@ pub fn load(ds: &Dataset, cfg: &ModelConfig) -> anyhow::Result<Samples> {
             progress.extend_from_slice(&ep.progress[step]);
             let skill = ep.skill[step];
             let skill_end = (step..t).find(|&j| ep.skill[j] != skill).unwrap_or(t);
+            // Chunks in the frame of the tool as observed (see `to_tool_frame`).
+            let here = &ep.proprio[step];
             for j in 0..h {
-                skill_chunks.extend(normalize(&ep.actions[(step + j).min(skill_end - 1)]));
-                task_chunks.extend(normalize(&ep.actions[(step + j).min(t - 1)]));
+                let a = &ep.actions[(step + j).min(skill_end - 1)];
+                skill_chunks.extend(to_tool_frame(a, here));
+                let a = &ep.actions[(step + j).min(t - 1)];
+                task_chunks.extend(to_tool_frame(a, here));
             }
             by_skill[skill as usize].push(s);
             s += 1;
         }
     }
+    // Statistics of what the heads predict: the single head's chunks cover the skills'.
+    let (action_mean, action_std) = stats(&task_chunks, ACTION_DIM);
+    let (proprio_mean, proprio_std) = stats(&proprio, PROPRIO_DIM);
+    let norm = Normalization {
+        action_mean,
+        action_std,
+        proprio_mean,
+        proprio_std,
+    };
+    normalize_rows(&mut skill_chunks, &norm);
+    normalize_rows(&mut task_chunks, &norm);
+    let proprio: Vec<f32> = proprio
+        .chunks(PROPRIO_DIM)
+        .flat_map(|p| norm.proprio(p))
+        .collect();
     let (ih, iw) = (cfg.image_height, cfg.image_width);
     Ok(Samples {
         pick: Tensor::from_slice(&pick).view([s, 2, ih, iw]),
