@@ -1,22 +1,27 @@
 #!/usr/bin/env bash
-# Reproduce the shipped models from scratch: collect the demonstrations, then train MuST
-# (models/default) and the single-head baseline (models/single-head) on the same data, side
-# by side on one thread each. Fixed seeds; about 25 minutes on two CPU cores.
+# Reproduce the shipped models from scratch: collect the demonstrations (DART-style
+# perturbed, so that they show recoveries), train MuST (models/default) on both cores, then
+# the single-head baseline (models/single-head) on the same data for the same steps. Fixed
+# seeds. MuST alone, collection included, takes about 20-25 minutes on two CPU cores.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
 cargo build --release --workspace
-steps="${STEPS:-6000}"
-rm -rf data/pick-n-pack-160
-./target/release/must collect --task tasks/pick-n-pack.toml --episodes 160 --seed 1 --out data/pick-n-pack-160
+steps="${STEPS:-12000}"
+data=data/pick-n-pack-400p
+rm -rf "$data"
+start=$(date +%s)
+./target/release/must collect --task tasks/pick-n-pack.toml --episodes 400 --seed 1 \
+    --perturb 0.6 --perturb-offset 0.03 --out "$data"
 train() {
     rm -rf "$2" "$2.ckpt"
-    ./target/release/must train --data data/pick-n-pack-160 --out "$2" --policy "$1" \
-        --steps "$steps" --batch-size 64 --lr 3e-3 --seed 0 --threads 1 > "$2.log" 2>&1
+    ./target/release/must train --data "$data" --out "$2" --policy "$1" \
+        --steps "$steps" --batch-size 64 --lr 3e-3 --seed 0 --threads 2 > "$2.log" 2>&1
     rm -rf "$2.ckpt"
+    echo "$1: $(( $(date +%s) - start )) s since the collection began"
 }
 mkdir -p models
-train must models/default &
-train single-head models/single-head &
-wait
+train must models/default
+start=$(date +%s)
+train single-head models/single-head
 tail -n 2 models/default.log models/single-head.log

@@ -1,4 +1,4 @@
-//! Print a model-driven episode: `trace_model MODEL_DIR SEED [INFER_EVERY]`. For debugging.
+//! Print a model-driven episode: `trace_model MODEL_DIR SEED [INFER_EVERY [GOAL]]`. For debugging.
 
 use must::cell::{self, Catalogue, Cell};
 use must::plugins::{Registry, default_plugin_dir};
@@ -9,6 +9,12 @@ fn main() -> anyhow::Result<()> {
     let dir = std::path::PathBuf::from(&args[1]);
     let seed: u64 = args.get(2).map(|s| s.parse()).transpose()?.unwrap_or(0);
     let every: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(50);
+    let goal = match args.get(4).map(String::as_str) {
+        Some("top-right") => Corner::TopRight,
+        Some("bottom-left") => Corner::BottomLeft,
+        Some("bottom-right") => Corner::BottomRight,
+        _ => Corner::TopLeft,
+    };
     let plugin_dir = default_plugin_dir().map(|d| d.parent().unwrap().to_path_buf());
     let reg = Registry::discover(&[], plugin_dir.as_deref())?;
     let seq: Vec<_> = ["flip", "pick", "pack", "push"]
@@ -21,10 +27,11 @@ fn main() -> anyhow::Result<()> {
     let spec = must::episode::EpisodeSpec {
         seed,
         object: &object,
-        goal: Corner::TopLeft,
+        goal,
         step_limit: 1500,
         hold_steps: 100,
         obs_stride: 1,
+        perturbation: must::episode::Perturbation::NONE,
     };
     let scene = seq[0]
         .instantiate()

@@ -37,6 +37,10 @@ fn collect_writes_a_checked_dataset_with_progress_labels() {
     }
     // The acting skill walks the sequence in order.
     assert!(ep.skill.windows(2).all(|w| w[1] >= w[0]));
+    // Suction is recorded as a level, and a clean collection perturbs nothing.
+    assert!(ep.actions.iter().all(|a| a[6] == 1.0 || a[6] == -1.0));
+    assert!(ep.actions.iter().any(|a| a[6] == 1.0));
+    assert!(ep.perturbed.iter().all(|&p| !p));
     assert_eq!(
         ep.metadata["instruction"],
         must::dataset::instruction(skill_api::Corner::TopLeft)
@@ -47,6 +51,44 @@ fn collect_writes_a_checked_dataset_with_progress_labels() {
         "{}",
         stdout(&o)
     );
+}
+
+#[test]
+fn perturbed_steps_are_flagged_and_never_trained_on() {
+    let d = tempfile::tempdir().unwrap();
+    let ds = d.path().join("ds");
+    let o = must(&[
+        "collect",
+        "--task",
+        "tasks/pick-n-pack.toml",
+        "--episodes",
+        "2",
+        "--seed",
+        "5",
+        "--perturb",
+        "1.5",
+        "--out",
+        ds.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let data = must::dataset::Dataset::open(&ds).unwrap();
+    assert_eq!(data.manifest.perturbation.rate, 1.5);
+    let cfg = backbone::ModelConfig::small();
+    let samples = must::train::load_samples(&data, &cfg).unwrap();
+    let stride = data.manifest.obs_stride as usize;
+    let (mut frames, mut clean) = (0, 0);
+    for i in 0..data.manifest.episodes.len() {
+        let ep = data.episode(i).unwrap();
+        let t = ep.actions.len();
+        assert!(ep.perturbed.iter().any(|&p| p), "episode {i} was perturbed");
+        for step in (0..t).step_by(stride) {
+            frames += 1;
+            let h = (step + cfg.chunk_len as usize).min(t);
+            clean += ep.perturbed[step..h].iter().all(|&p| !p) as usize;
+        }
+    }
+    assert!(clean < frames);
+    assert_eq!(samples.len(), clean);
 }
 
 #[test]

@@ -31,6 +31,7 @@ fn regress(skill: &str) {
             step_limit: 4000,
             hold_steps: 20,
             obs_stride: 1,
+            perturbation: must::episode::Perturbation::NONE,
         };
         let out = run_expert(&[plugin], &spec, None);
         if out.completed {
@@ -84,6 +85,7 @@ fn the_experts_chain_through_pick_n_pack_for_every_training_box() {
             step_limit: 4000,
             hold_steps: 100,
             obs_stride: 1,
+            perturbation: must::episode::Perturbation::NONE,
         };
         let out = run_expert(&seq, &spec, None);
         assert!(out.completed, "{}: {:?}", object.name(), out.failure);

@@ -28,6 +28,11 @@ const WORKSPACE_MAX: [f32; 3] = [0.65, 0.32, 0.6];
 /// An object farther than this from the origin, or faster than the speed below, has exploded.
 const MAX_OBJECT_DISTANCE: f32 = 3.0;
 const MAX_OBJECT_SPEED: f32 = 30.0;
+/// How far the tool may press an object it touches or holds down into the tote under it,
+/// metres. The experts press a few millimetres to seat a cup or set an object down; beyond
+/// this the tool yields, as a force-limited arm with a compliant cup does, instead of
+/// crushing the object through the floor (which a kinematic tool would, explosively).
+const PRESS_LIMIT: f32 = 0.012;
 
 /// The cell's fixed geometry (both totes, the tool's limits, the control period).
 pub fn geometry() -> CellGeometry {
@@ -110,6 +115,8 @@ pub struct Cell {
     fault: Option<Fault>,
     /// The pose the tool was commanded to in the last step (the target after limits).
     last_command: Pose,
+    /// How far the tool has pressed down since it began pushing the object into the tote.
+    pressed: f32,
 }
 
 fn to_glam_pose(p: &skill_api::Pose) -> Pose {
@@ -218,6 +225,7 @@ impl Cell {
             step: 0,
             fault: None,
             last_command: to_glam_pose(&scene.tool_pose),
+            pressed: 0.0,
         };
         if scene.object_in_cup {
             cell.suction_on = true;
@@ -286,7 +294,20 @@ impl Cell {
             return;
         }
         let current = self.tool_pose();
-        let next = self.limited_target(&current, action);
+        let mut next = self.limited_target(&current, action);
+        // Force limit: while the tool bears on the object and the object on a tote, the tool
+        // goes down at most PRESS_LIMIT further.
+        let bearing = (self.joint.is_some() || self.touching(self.handles.cup)) && self.grounded();
+        if bearing {
+            let down = (current.translation.z - next.translation.z).max(0.0);
+            let allowed = (PRESS_LIMIT - self.pressed).max(0.0);
+            if down > allowed {
+                next.translation.z = current.translation.z - allowed;
+            }
+            self.pressed += down.min(allowed);
+        } else {
+            self.pressed = 0.0;
+        }
         self.world.bodies[self.handles.tool_body].set_next_kinematic_position(next);
         self.last_command = next;
 
@@ -340,6 +361,25 @@ impl Cell {
             target.rotation
         };
         Pose::from_parts(current.translation + delta, rotation.normalize())
+    }
+
+    /// Whether the object rests on a tote floor (or on anything else that bears it from below).
+    fn grounded(&self) -> bool {
+        let h = &self.handles;
+        self.world.contact_pairs_with(h.object).any(|p| {
+            let other = if p.collider1 == h.object {
+                p.collider2
+            } else {
+                p.collider1
+            };
+            // Touching (not merely within the solver's speculative distance) something that
+            // bears it from below: a wall it slides along does not stop the tool.
+            other != h.cup
+                && other != h.rod
+                && p.manifolds().iter().any(|m| {
+                    m.data.normal.z.abs() > 0.7 && m.points.iter().any(|c| c.dist < 0.001)
+                })
+        })
     }
 
     fn touching(&self, tool_part: ColliderHandle) -> bool {

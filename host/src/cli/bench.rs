@@ -78,6 +78,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                         step_limit: 4000,
                         hold_steps: 100,
                         obs_stride: 1,
+                        perturbation: crate::episode::Perturbation::NONE,
                     };
                     steps += run_expert(&seq, &spec, None).total_steps;
                 }

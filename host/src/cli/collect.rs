@@ -6,7 +6,8 @@ use std::process::ExitCode;
 use super::PluginArgs;
 use super::eval::{progress_bar, resolve_objects};
 use crate::cell::Catalogue;
-use crate::dataset::collect;
+use crate::dataset::{CollectPlan, collect};
+use crate::episode::Perturbation;
 use crate::task::Task;
 
 #[derive(Debug, clap::Args)]
@@ -27,6 +28,14 @@ pub struct Args {
     /// Record camera images every this many steps.
     #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..))]
     pub obs_stride: u64,
+    /// Perturb the experts DART-style: excursions off their path started per 100 steps on
+    /// average (0: clean demonstrations). Chunks that contain a perturbed step are never
+    /// trained on; the experts' recoveries are.
+    #[arg(long, default_value_t = 0.0, value_name = "RATE")]
+    pub perturb: f32,
+    /// Largest excursion offset along each axis, metres.
+    #[arg(long, default_value_t = 0.03, value_name = "METRES")]
+    pub perturb_offset: f32,
     /// Output dataset folder (must not exist yet).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
@@ -43,14 +52,27 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     if args.episodes == 0 {
         anyhow::bail!("--episodes must be at least 1");
     }
+    if !(0.0..=100.0).contains(&args.perturb) || !(0.0..=0.2).contains(&args.perturb_offset) {
+        anyhow::bail!(
+            "--perturb must be 0–100 excursions per 100 steps and --perturb-offset 0–0.2 m (got {} and {})",
+            args.perturb,
+            args.perturb_offset
+        );
+    }
     let bar = progress_bar(args.episodes, "collect");
     let done = collect(
         &sequence,
         &task,
         &objects,
-        args.episodes,
-        args.seed,
-        args.obs_stride,
+        CollectPlan {
+            episodes: args.episodes,
+            seed: args.seed,
+            obs_stride: args.obs_stride,
+            perturbation: Perturbation {
+                rate: args.perturb,
+                max_offset: args.perturb_offset,
+            },
+        },
         &args.out,
         || bar.inc(1),
     )?;

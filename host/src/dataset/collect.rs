@@ -13,7 +13,7 @@ use skill_api::Corner;
 use super::format::{EpisodeEntry, MANIFEST, Manifest, SkillEntry, encode_episode, instruction};
 use super::labels::{EpisodeTrace, execution_lengths, progress};
 use crate::cell::{CELL_VERSION, ObjectKind};
-use crate::episode::{EpisodeSpec, Outcome, Recording, run_expert};
+use crate::episode::{EpisodeSpec, Outcome, Perturbation, Recording, run_expert};
 use crate::eval::episode_seed;
 use crate::fsutil::{create_dir, write_atomic};
 use crate::plugins::Plugin;
@@ -48,26 +48,38 @@ fn slots(task: &Task, objects: &[ObjectKind], episodes: u64, seed: u64) -> Vec<S
         .collect()
 }
 
-#[allow(clippy::too_many_arguments)]
+/// What to record.
+#[derive(Clone, Copy, Debug)]
+pub struct CollectPlan {
+    pub episodes: u64,
+    pub seed: u64,
+    /// Render the cameras every this many steps.
+    pub obs_stride: u64,
+    pub perturbation: Perturbation,
+}
+
 pub fn collect(
     sequence: &[&Plugin],
     task: &Task,
     objects: &[ObjectKind],
-    episodes: u64,
-    seed: u64,
-    obs_stride: u64,
+    plan: CollectPlan,
     out: &Path,
     progress_tick: impl Fn() + Sync,
 ) -> anyhow::Result<Collected> {
+    let CollectPlan {
+        episodes,
+        seed,
+        obs_stride,
+        perturbation,
+    } = plan;
     if out.exists() {
         anyhow::bail!(
             "{} already exists; choose another --out or remove it",
             out.display()
         );
     }
-    let plan = slots(task, objects, episodes, seed);
     let runs: Vec<(Outcome, Recording)> = crate::parallel::map(
-        &plan,
+        &slots(task, objects, episodes, seed),
         crate::parallel::cores(),
         |slot| {
             let spec = EpisodeSpec {
@@ -77,6 +89,7 @@ pub fn collect(
                 step_limit: task.step_limit,
                 hold_steps: task.hold_steps,
                 obs_stride,
+                perturbation,
             };
             let mut rec = Recording::default();
             let outcome = run_expert(sequence, &spec, Some(&mut rec));
@@ -132,7 +145,14 @@ pub fn collect(
             max_execution: m,
         })
         .collect();
-    let mut manifest = Manifest::new(&task.name, seed, skills, sequence_ids.clone(), obs_stride);
+    let mut manifest = Manifest::new(
+        &task.name,
+        seed,
+        skills,
+        sequence_ids.clone(),
+        obs_stride,
+        perturbation,
+    );
 
     let partial = out.with_file_name(format!(
         ".{}.partial-{}",

@@ -4,10 +4,11 @@
 //! DIR/dataset.json             manifest: format, cell version, skills, episodes, shapes
 //! DIR/episodes/000000.safetensors
 //!     proprio      f32 [T, 8]    tool position, rotation vector, suction on, attached
-//!     actions      f32 [T, 7]    commanded position, rotation vector (after the speed limits), suction (-1/0/1)
+//!     actions      f32 [T, 7]    commanded position, rotation vector (after the speed limits), suction level (+1 on, -1 off)
 //!     skill        i32 [T]       index into the manifest's skills
 //!     segment      i32 [T]
 //!     contact      u8  [T]
+//!     perturbed    u8  [T]       the step ran a perturbed action (not the expert's)
 //!     progress     f32 [T, N]    labels of paper §IV-B, one column per skill
 //!     object_pose  f32 [T, 7]    privileged: position, quaternion xyzw (debugging only)
 //!     pick_images  u8  [K, 2, 48, 60]   every obs_stride steps: height, class mask
@@ -23,10 +24,11 @@ use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 use serde::{Deserialize, Serialize};
 
 use crate::cell::{CELL_VERSION, CHANNELS, HEIGHT, Image, WIDTH};
-use crate::episode::{ACTION_DIM, PROPRIO_DIM, Recording};
+use crate::episode::{ACTION_DIM, PROPRIO_DIM, Perturbation, Recording};
 
 pub const FORMAT: &str = "must-dataset";
-pub const FORMAT_VERSION: u32 = 1;
+/// v2: suction as a level, the `perturbed` flags and the manifest's `perturbation`.
+pub const FORMAT_VERSION: u32 = 2;
 pub const MANIFEST: &str = "dataset.json";
 
 /// A skill that made the dataset.
@@ -63,6 +65,8 @@ pub struct Manifest {
     /// The task's sequence as indices into `skills`.
     pub sequence: Vec<u16>,
     pub obs_stride: u64,
+    /// The perturbations the episodes were recorded under.
+    pub perturbation: Perturbation,
     pub image_shape: [usize; 3],
     pub proprio_dim: usize,
     pub action_dim: usize,
@@ -76,6 +80,7 @@ impl Manifest {
         skills: Vec<SkillEntry>,
         sequence: Vec<u16>,
         obs_stride: u64,
+        perturbation: Perturbation,
     ) -> Manifest {
         Manifest {
             format: FORMAT.into(),
@@ -86,6 +91,7 @@ impl Manifest {
             skills,
             sequence,
             obs_stride,
+            perturbation,
             image_shape: [CHANNELS, HEIGHT, WIDTH],
             proprio_dim: PROPRIO_DIM,
             action_dim: ACTION_DIM,
@@ -158,6 +164,12 @@ pub fn encode_episode(
             rec.steps.iter().map(|s| s.contact as u8).collect(),
         ),
         (
+            "perturbed",
+            Dtype::U8,
+            vec![t],
+            rec.steps.iter().map(|s| s.perturbed as u8).collect(),
+        ),
+        (
             "progress",
             Dtype::F32,
             vec![t, n],
@@ -205,6 +217,7 @@ pub struct EpisodeData {
     pub skill: Vec<i32>,
     pub segment: Vec<i32>,
     pub contact: Vec<bool>,
+    pub perturbed: Vec<bool>,
     /// `[T][N]`.
     pub progress: Vec<Vec<f32>>,
     pub pick_images: Vec<u8>,
@@ -297,6 +310,11 @@ pub fn decode_episode(
         skill: i32s(tensor(&st, "skill", Dtype::I32, &[t], file)?.data()),
         segment: i32s(tensor(&st, "segment", Dtype::I32, &[t], file)?.data()),
         contact: tensor(&st, "contact", Dtype::U8, &[t], file)?
+            .data()
+            .iter()
+            .map(|&b| b != 0)
+            .collect(),
+        perturbed: tensor(&st, "perturbed", Dtype::U8, &[t], file)?
             .data()
             .iter()
             .map(|&b| b != 0)

@@ -4,7 +4,7 @@ mod collect;
 mod format;
 mod labels;
 
-pub use self::collect::{Collected, collect};
+pub use self::collect::{CollectPlan, Collected, collect};
 pub use self::format::{
     Dataset, EpisodeData, EpisodeEntry, FORMAT, FORMAT_VERSION, MANIFEST, Manifest, SkillEntry,
     decode_episode, encode_episode, instruction,

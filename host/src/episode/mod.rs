@@ -1,6 +1,7 @@
 //! Episodes in the cell: running the experts through a task, and what gets recorded.
 
 mod model_runner;
+mod perturb;
 mod record;
 mod runner;
 
@@ -9,4 +10,5 @@ pub use self::record::{
     ACTION_DIM, Outcome, PROPRIO_DIM, Recording, SkillOutcome, StepRecord, action_vector,
     from_tool_frame, proprio, to_tool_frame,
 };
+pub use self::perturb::{Perturbation, Perturber};
 pub use self::runner::{EpisodeSpec, run_expert};

@@ -110,7 +110,9 @@ impl ModelPolicy<'_> {
 }
 
 /// Run one episode under the model. Skills are scored in sequence order: a skill counts as
-/// completed the first time its success test holds after the previous one's did.
+/// completed the first time its success test holds after an earlier one's did; when a later
+/// skill's test holds first, the ones between are passed uncounted. The task is complete
+/// when the last skill's test holds for the hold window.
 pub fn run_model(
     sequence: &[&Plugin],
     policy: &ModelPolicy,
@@ -152,17 +154,23 @@ fn drive(
                     .segment_success(&view, j as u32)
                     .map_err(fault)?;
             }
-            if !skills[stage].success(&view).map_err(fault)? {
-                break;
+            // This skill's test, or else the furthest later one's: a learned policy may carry
+            // the task past a skill's own end state (ProGSS hands a flipped object on to
+            // `pick` before it is set down), and that skill then stays uncounted.
+            let mut reached = None;
+            for k in std::iter::once(stage).chain((stage + 1..n).rev()) {
+                if skills[k].success(&view).map_err(fault)? {
+                    reached = Some(k);
+                    break;
+                }
             }
-            out.skills[stage].completed = true;
-            out.skills[stage]
-                .segments
-                .iter_mut()
-                .for_each(|d| *d = true);
-            out.skills[stage].steps = view.step - stage_start;
+            let Some(k) = reached else { break };
+            let s = &mut out.skills[k];
+            s.completed = true;
+            s.segments.iter_mut().for_each(|d| *d = true);
+            s.steps = view.step - stage_start;
             stage_start = view.step;
-            stage += 1;
+            stage = k + 1;
         }
         if stage == n {
             if skills[n - 1].success(&view).map_err(fault)? {

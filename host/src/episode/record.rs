@@ -82,6 +82,8 @@ pub struct StepRecord {
     pub skill: u16,
     pub segment: u16,
     pub contact: bool,
+    /// The step ran a perturbed action rather than the expert's (see `Perturbation`).
+    pub perturbed: bool,
     /// Privileged object pose (position, quaternion), for debugging and state baselines.
     pub object_pose: [f32; 7],
 }
@@ -149,5 +151,39 @@ impl Outcome {
             total_steps: 0,
             failure: None,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_tool_frame_round_trips() {
+        let tool = Pose {
+            pos: [0.1, -0.2, 0.3],
+            rot: Quat::from_rotvec([0.3, -0.5, 1.2]).0,
+        };
+        let r = Quat(tool.rot).to_rotvec();
+        let proprio = [tool.pos[0], tool.pos[1], tool.pos[2], r[0], r[1], r[2], 1.0, 0.0];
+        let target = Action {
+            target: Pose {
+                pos: [0.15, -0.1, 0.2],
+                rot: Quat::from_rotvec([-0.2, 0.4, 2.0]).0,
+            },
+            suction: 1,
+        };
+        let rel = to_tool_frame(&action_vector(&target), &proprio);
+        assert!((rel[0] - 0.05).abs() < 1e-6 && (rel[2] + 0.1).abs() < 1e-6);
+        let back = from_tool_frame(&rel, &tool);
+        for i in 0..3 {
+            assert!((back.target.pos[i] - target.target.pos[i]).abs() < 1e-5);
+        }
+        assert!(Quat(back.target.rot).angle_to(Quat(target.target.rot)) < 1e-4);
+        assert_eq!(back.suction, 1);
+        // The tool's own pose is the zero of the frame.
+        let here = to_tool_frame(&[proprio[0], proprio[1], proprio[2], r[0], r[1], r[2], -1.0], &proprio);
+        assert!(here[..6].iter().all(|v| v.abs() < 1e-5));
+        assert_eq!(from_tool_frame(&here, &tool).suction, -1);
     }
 }

@@ -4,6 +4,7 @@
 
 use skill_api::{Corner, ObjectSpec};
 
+use super::perturb::{Perturbation, Perturber};
 use super::record::{Outcome, Recording, StepRecord, action_vector, proprio};
 use crate::cell::{self, Cell};
 use crate::plugins::{Plugin, PluginFault, SkillHandle};
@@ -20,6 +21,8 @@ pub struct EpisodeSpec<'a> {
     pub hold_steps: u64,
     /// Render the cameras every this many steps when recording.
     pub obs_stride: u64,
+    /// Perturbations of the experts' actions (recorded episodes only).
+    pub perturbation: Perturbation,
 }
 
 fn record_step(
@@ -71,6 +74,7 @@ fn drive(
     if let Some(r) = rec.as_deref_mut() {
         r.goal_image = Some(cell::goal_image(&cell, spec.goal));
     }
+    let mut perturber = Perturber::new(spec.perturbation, spec.seed);
     let last = skills.len() - 1;
     for k in 0..skills.len() {
         let limit = sequence[k].descriptor.step_limit as u64;
@@ -100,7 +104,8 @@ fn drive(
                 ));
             }
             let step = skill.act(&view).map_err(fault)?;
-            cell.step(&step.action);
+            let (action, perturbed) = perturber.apply(&step.action);
+            cell.step(&action);
             taken += 1;
             out.skills[k].steps = taken;
             out.total_steps = cell.steps();
@@ -118,6 +123,7 @@ fn drive(
                     skill: k as u16,
                     segment: step.segment as u16,
                     contact: cell.in_contact(),
+                    perturbed,
                     object_pose: [
                         pose.pos[0],
                         pose.pos[1],

@@ -30,6 +30,7 @@ impl PlannedEpisode {
             step_limit: task.step_limit,
             hold_steps: task.hold_steps,
             obs_stride: 1,
+            perturbation: crate::episode::Perturbation::NONE,
         }
     }
 }

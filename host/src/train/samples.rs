@@ -85,6 +85,10 @@ pub fn load(ds: &Dataset, cfg: &ModelConfig) -> anyhow::Result<Samples> {
             cfg.goal_tokens as usize,
         );
         for (k, step) in (0..t).step_by(stride).enumerate() {
+            // A chunk that holds a perturbed step would teach the perturbation itself.
+            if ep.perturbed[step..(step + h).min(t)].iter().any(|&p| p) {
+                continue;
+            }
             pick.extend_from_slice(&ep.pick_images[k * img..(k + 1) * img]);
             pack.extend_from_slice(&ep.pack_images[k * img..(k + 1) * img]);
             proprio.extend_from_slice(&ep.proprio[step]);

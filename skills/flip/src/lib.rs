@@ -232,7 +232,7 @@ impl SkillLogic for Flip {
             version: env!("CARGO_PKG_VERSION"),
             summary: "topple an object leaning on a picking-tote wall so it lies flat",
             segments: &["flip"],
-            threshold: 0.9,
+            threshold: 0.97,
             head: HeadSpec {
                 chunk_len: 50,
                 action_dim: 7,

@@ -39,7 +39,7 @@ impl SkillLogic for Pack {
             version: env!("CARGO_PKG_VERSION"),
             summary: "set a held object down in the goal quarter of the packing tote",
             segments: &["pack"],
-            threshold: 0.9,
+            threshold: 0.97,
             head: HeadSpec {
                 chunk_len: 50,
                 action_dim: 7,

@@ -44,7 +44,7 @@ impl SkillLogic for Pick {
             version: env!("CARGO_PKG_VERSION"),
             summary: "grasp a flat-lying object by suction and lift it out of reach of the walls",
             segments: &["pick"],
-            threshold: 0.9,
+            threshold: 0.97,
             head: HeadSpec {
                 chunk_len: 50,
                 action_dim: 7,

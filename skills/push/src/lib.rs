@@ -94,7 +94,7 @@ impl SkillLogic for Push {
             version: env!("CARGO_PKG_VERSION"),
             summary: "turn an object square to the walls, then slide it into the goal corner",
             segments: &["orientation", "position"],
-            threshold: 0.9,
+            threshold: 0.97,
             head: HeadSpec {
                 chunk_len: 50,
                 action_dim: 7,
