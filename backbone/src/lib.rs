@@ -33,6 +33,23 @@ pub fn default_device() -> Device {
     Device::cuda_if_available()
 }
 
+/// Flush denormal floats to zero (FTZ and DAZ) on this thread and every thread it starts
+/// afterwards, libtorch's pool included (threads inherit the floating-point environment).
+/// Without it a training run slowed from 0.08 to 0.22 s a step over a few thousand steps on
+/// two cores (underflowing values, e.g. of a sharpening keypoint softmax, take x86's slow
+/// denormal path). Call it first thing in `main`. Values below 1.2e-38 become
+/// zero, which changes no result this model can tell apart.
+pub fn flush_denormals() {
+    #[cfg(target_arch = "x86_64")]
+    #[allow(deprecated)]
+    // SAFETY: MXCSR's FTZ (bit 15) and DAZ (bit 6) flags only change how denormals round;
+    // every x86_64 CPU has SSE2 and both flags.
+    unsafe {
+        use std::arch::x86_64::{_mm_getcsr, _mm_setcsr};
+        _mm_setcsr(_mm_getcsr() | (1 << 15) | (1 << 6));
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

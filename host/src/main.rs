@@ -10,6 +10,7 @@ fn main() -> ExitCode {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
+    backbone::flush_denormals();
     match must::cli::run() {
         Ok(code) => code,
         Err(err) => {

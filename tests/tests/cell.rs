@@ -84,6 +84,31 @@ fn suction_attaches_on_contact_and_releases_on_off() {
 }
 
 #[test]
+fn the_tool_yields_instead_of_crushing_the_object_into_the_floor() {
+    for suction in [1, 0] {
+        let mut c = Cell::new(&long_box(), &flat_scene());
+        let top = geom::top_point(&c.view().object);
+        // Drive the cup far below the floor, holding the object (suction on) or just
+        // pressing on it (off).
+        for _ in 0..200 {
+            c.step(&Action {
+                target: Pose::at([top[0], top[1], -0.2]),
+                suction,
+            });
+        }
+        assert!(c.fault().is_none(), "{:?}", c.fault());
+        let tool_z = c.view().tool.pose.pos[2];
+        assert!(
+            tool_z > top[2] - 0.02,
+            "suction {suction}: the tool stopped near the top ({tool_z} vs {})",
+            top[2]
+        );
+        let obj = c.view().object;
+        assert!(obj.pose.pos[2] > 0.0 && geom::speed(&obj) < 0.5, "{obj:?}");
+    }
+}
+
+#[test]
 fn the_same_actions_give_the_same_states() {
     let run = || {
         let mut c = Cell::new(&long_box(), &flat_scene());
