@@ -27,6 +27,8 @@ def main():
     ap.add_argument("--batch-size", type=int, default=64)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
+    # The Rust side flushes denormals to zero (backbone::flush_denormals); so does this one.
+    torch.set_flush_denormal(True)
     torch.manual_seed(0)
     cfg, meta, w = must_ref.load(a.model)
     one = synthetic(cfg, 1)
@@ -55,8 +57,8 @@ def main():
 
     def step():
         r = must_ref.backbone(cfg, ww, *batch)
-        out = must_ref.linear(ww, f"heads.{head}.out.", must_ref.pool(ww, f"heads.{head}.pool.", r, cfg["heads"]))
-        loss = (out.view(a.batch_size, cfg["chunk_len"], cfg["action_dim"]) - target).abs().mean()
+        out = must_ref.head_chunk(cfg, ww, head, r)
+        loss = (out - target).abs().mean()
         if meta["policy"] == "must":
             prog = torch.sigmoid(must_ref.linear(ww, "progress.out.", must_ref.pool(ww, "progress.pool.", r, cfg["heads"])))
             loss = loss + (prog - labels).abs().mean()

@@ -136,6 +136,14 @@ def pool(w, p, x, heads):
     return layer_norm(w, p + "ln.", linear(w, p + "proj.", out))
 
 
+def head_chunk(cfg, w, name, r):
+    """One action head: pooling, a GELU hidden layer, the normalised chunk [B, H, A]."""
+    hp = f"heads.{name}."
+    hidden = F.gelu(linear(w, hp + "hidden.", pool(w, hp + "pool.", r, cfg["heads"])))
+    out = linear(w, hp + "out.", hidden)
+    return out.view(out.shape[0], cfg["chunk_len"], cfg["action_dim"])
+
+
 def forward(cfg, meta, w, pick, pack, proprio, goal):
     """Return (readouts, progress or None, {head: chunk})."""
     r = backbone(cfg, w, pick, pack, proprio, goal)
@@ -144,8 +152,5 @@ def forward(cfg, meta, w, pick, pack, proprio, goal):
         progress = torch.sigmoid(linear(w, "progress.out.", pool(w, "progress.pool.", r, cfg["heads"])))
     chunks = {}
     for name in meta["heads"]:
-        hp = f"heads.{name}."
-        hidden = F.gelu(linear(w, hp + "hidden.", pool(w, hp + "pool.", r, cfg["heads"])))
-        out = linear(w, hp + "out.", hidden)
-        chunks[name] = out.view(out.shape[0], cfg["chunk_len"], cfg["action_dim"])
+        chunks[name] = head_chunk(cfg, w, name, r)
     return r, progress, chunks

@@ -363,23 +363,12 @@ impl Cell {
         Pose::from_parts(current.translation + delta, rotation.normalize())
     }
 
-    /// Whether the object rests on a tote floor (or on anything else that bears it from below).
+    /// Whether the object rests on a tote floor: its lowest point is within a few
+    /// millimetres of it. (Geometric, because a resting body's floor contact is not always
+    /// in the narrow phase's pairs once it sleeps.)
     fn grounded(&self) -> bool {
-        let h = &self.handles;
-        self.world.contact_pairs_with(h.object).any(|p| {
-            let other = if p.collider1 == h.object {
-                p.collider2
-            } else {
-                p.collider1
-            };
-            // Touching (not merely within the solver's speculative distance) something that
-            // bears it from below: a wall it slides along does not stop the tool.
-            other != h.cup
-                && other != h.rod
-                && p.manifolds().iter().any(|m| {
-                    m.data.normal.z.abs() > 0.7 && m.points.iter().any(|c| c.dist < 0.001)
-                })
-        })
+        let floor = self.geometry.pick_tote.center[2].max(self.geometry.pack_tote.center[2]);
+        skill_api::geom::lowest_z(&self.view().object) < floor + 0.004
     }
 
     fn touching(&self, tool_part: ColliderHandle) -> bool {
