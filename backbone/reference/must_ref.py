@@ -47,15 +47,11 @@ def spatial_soft_argmax(x):
     return torch.cat([(p * xs).sum(-1), (p * ys).sum(-1)], 1)
 
 
-def object_cloud(raw):
-    """Mask area, mean (x, y, height), top height and the (x, y, height) covariance of the
-    object's pixels, second moments scaled by 10."""
-    raw = raw.float()
-    b, _, h, wd = raw.shape
-    height = raw[:, 0:1] / 255.0
-    mask = (raw[:, 1:2] == 1).float()
-    xs = torch.linspace(-1.0, 1.0, wd).view(1, 1, 1, wd).expand(b, 1, h, wd)
-    ys = torch.linspace(-1.0, 1.0, h).view(1, 1, h, 1).expand(b, 1, h, wd)
+def object_cloud(x):
+    """From the stem input (image_features): mask area, mean (x, y, height), top height and
+    the (x, y, height) covariance of the object's pixels, second moments scaled by 10."""
+    b, _, h, wd = x.shape
+    height, mask, xs, ys = x[:, 0:1], x[:, 1:2], x[:, 4:5], x[:, 5:6]
     count = mask.sum((1, 2, 3))
     n = count + 1e-6
     mean = lambda t: (mask * t).sum((1, 2, 3)) / n
@@ -69,12 +65,12 @@ def object_cloud(raw):
 
 
 def stem(w, p, raw):
-    x = image_features(raw)
-    x = F.relu(F.conv2d(x, w[p + "conv1.weight"], w[p + "conv1.bias"], stride=2, padding=2))
+    features = image_features(raw)
+    x = F.relu(F.conv2d(features, w[p + "conv1.weight"], w[p + "conv1.bias"], stride=2, padding=2))
     mid = F.conv2d(x, w[p + "conv2.weight"], w[p + "conv2.bias"], stride=2, padding=1)
     keypoints = linear(w, p + "keypoints.", spatial_soft_argmax(mid * w[p + "keypoint_scale"])).unsqueeze(1)
     x = F.conv2d(F.relu(mid), w[p + "conv3.weight"], w[p + "conv3.bias"], stride=3, padding=0)
-    cloud = linear(w, p + "cloud.", object_cloud(raw)).unsqueeze(1)
+    cloud = linear(w, p + "cloud.", object_cloud(features)).unsqueeze(1)
     return torch.cat([x.flatten(2).transpose(1, 2) + w[p + "pos"], keypoints, cloud], 1)
 
 

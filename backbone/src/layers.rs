@@ -32,24 +32,16 @@ pub const CLOUD_FEATURES: i64 = 11;
 /// Second moments are small in image units; this brings them near the means' scale.
 const CLOUD_MOMENT_SCALE: f64 = 10.0;
 
-/// The object's points as the height camera sees them, summarised: `[B, 2, H, W]` raw image
-/// → `[B, 11]`: mask area, mean (x, y, height), top height, and the covariance of (x, y,
-/// height) over the object's pixels. The covariance carries the upward face's tilt and the
-/// footprint's orientation, which a from-scratch conv stem is slow to learn to measure. It
-/// is a fixed function of the image (no weights, no privileged state); zeros when no object
-/// is in view.
-pub fn object_cloud(raw: &Tensor) -> Tensor {
-    let raw = raw.to_kind(Kind::Float);
-    let (b, h, w) = (raw.size()[0], raw.size()[2], raw.size()[3]);
-    let height = raw.narrow(1, 0, 1) / 255.0;
-    let mask = raw.narrow(1, 1, 1).eq(1.0).to_kind(Kind::Float);
-    let opts = (Kind::Float, raw.device());
-    let xs = Tensor::linspace(-1.0, 1.0, w, opts)
-        .view([1, 1, 1, w])
-        .expand([b, 1, h, w], false);
-    let ys = Tensor::linspace(-1.0, 1.0, h, opts)
-        .view([1, 1, h, 1])
-        .expand([b, 1, h, w], false);
+/// The object's points as the height camera sees them, summarised: stem input `[B, 6, H, W]`
+/// (see [`image_features`]) → `[B, 11]`: mask area, mean (x, y, height), top height, and the
+/// covariance of (x, y, height) over the object's pixels. The covariance carries the upward
+/// face's tilt and the footprint's orientation, which a from-scratch conv stem is slow to
+/// learn to measure. It is a fixed function of the image (no weights, no privileged state);
+/// zeros when no object is in view.
+pub fn object_cloud(features: &Tensor) -> Tensor {
+    let (b, h, w) = (features.size()[0], features.size()[2], features.size()[3]);
+    let channel = |c: i64| features.narrow(1, c, 1);
+    let (height, mask, xs, ys) = (channel(0), channel(1), channel(4), channel(5));
     let sum = |t: &Tensor| t.sum_dim_intlist([1i64, 2, 3].as_slice(), false, Kind::Float);
     let count = sum(&mask);
     let n = &count + 1e-6;
@@ -142,8 +134,8 @@ impl ImageStem {
     /// `[B, 2, H, W]` raw image → `[B, P + 2, D]`: patch tokens, the keypoint token, the
     /// object-cloud token.
     pub fn forward(&self, raw: &Tensor) -> Tensor {
-        let x = image_features(raw);
-        let x = self.conv1.forward(&x).relu();
+        let features = image_features(raw);
+        let x = self.conv1.forward(&features).relu();
         let mid = self.conv2.forward(&x);
         let keypoints = self
             .keypoints
@@ -155,7 +147,7 @@ impl ImageStem {
             .flatten(2, 3)
             .transpose(1, 2)
             + &self.pos;
-        let cloud = self.cloud.forward(&object_cloud(raw)).unsqueeze(1);
+        let cloud = self.cloud.forward(&object_cloud(&features)).unsqueeze(1);
         Tensor::cat(&[patches, keypoints, cloud], 1)
     }
 }

@@ -142,7 +142,10 @@ impl ActionHead {
     /// Readouts → normalised action chunk.
     pub fn forward(&self, readouts: &Tensor) -> Tensor {
         let b = readouts.size()[0];
-        let h = self.hidden.forward(&self.pool.forward(readouts)).gelu("none");
+        let h = self
+            .hidden
+            .forward(&self.pool.forward(readouts))
+            .gelu("none");
         self.out
             .forward(&h)
             .view([b, self.chunk_len, self.action_dim])

@@ -30,10 +30,18 @@ fn main() -> anyhow::Result<()> {
         };
         let out = tch::no_grad(|| model.forward_all(&obs));
         let head = if out.chunks.len() > 1 { k } else { 0 };
-        let chunks = if out.chunks.len() > 1 { &s.skill_chunks } else { &s.task_chunks };
-        let l1 = (&out.chunks[head] - chunks.index_select(0, &idx_t)).abs().mean(Kind::Float).double_value(&[]);
-        let per_dim = (&out.chunks[head] - chunks.index_select(0, &idx_t)).abs().mean_dim([0i64, 1].as_slice(), false, Kind::Float);
-        println!("normalised L1 {l1:.4} per dim {:?}", Vec::<f32>::try_from(&per_dim).unwrap());
+        let chunks = if out.chunks.len() > 1 {
+            &s.skill_chunks
+        } else {
+            &s.task_chunks
+        };
+        let err = (&out.chunks[head] - chunks.index_select(0, &idx_t)).abs();
+        let l1 = err.mean(Kind::Float).double_value(&[]);
+        let per_dim = err.mean_dim([0i64, 1].as_slice(), false, Kind::Float);
+        println!(
+            "normalised L1 {l1:.4} per dim {:?}",
+            Vec::<f32>::try_from(&per_dim).unwrap()
+        );
         let pred = denorm(&out.chunks[head], mn);
         let truth = denorm(&chunks.index_select(0, &idx_t), dn);
         let pos_err = (pred.narrow(2, 0, 3) - truth.narrow(2, 0, 3))
@@ -45,7 +53,10 @@ fn main() -> anyhow::Result<()> {
         let sp = pred.narrow(2, 6, 1);
         let st = truth.narrow(2, 6, 1);
         let sign = |t: &Tensor| t.gt(0.5).to_kind(Kind::Int) - t.lt(-0.5).to_kind(Kind::Int);
-        let agree = sign(&sp).eq_tensor(&sign(&st)).to_kind(Kind::Float).mean(Kind::Float);
+        let agree = sign(&sp)
+            .eq_tensor(&sign(&st))
+            .to_kind(Kind::Float)
+            .mean(Kind::Float);
         println!(
             "{:>5}: {:>5} samples  pos err first10 {:.2} cm  all {:.2} cm  suction agree {:.1}%",
             ds.manifest.skills[k].name,

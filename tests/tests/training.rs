@@ -143,7 +143,11 @@ fn training_refuses_bad_datasets() {
         error_lines(&o)[0].contains("no episodes")
             && error_lines(&o)[0].contains(ds.to_str().unwrap())
     );
-    std::fs::write(&m, manifest.replace(&format!("\"{}\"", env!("CARGO_PKG_VERSION")), "\"0.0.9\"")).unwrap();
+    std::fs::write(
+        &m,
+        manifest.replace(&format!("\"{}\"", env!("CARGO_PKG_VERSION")), "\"0.0.9\""),
+    )
+    .unwrap();
     let o = train();
     assert_eq!(o.status.code(), Some(2));
     assert!(

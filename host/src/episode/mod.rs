@@ -6,9 +6,9 @@ mod record;
 mod runner;
 
 pub use self::model_runner::{Inference, ModelPolicy, run_model};
+pub use self::perturb::{Perturbation, Perturber};
 pub use self::record::{
     ACTION_DIM, Outcome, PROPRIO_DIM, Recording, SkillOutcome, StepRecord, action_vector,
     from_tool_frame, proprio, to_tool_frame,
 };
-pub use self::perturb::{Perturbation, Perturber};
 pub use self::runner::{EpisodeSpec, run_expert};

@@ -51,8 +51,7 @@ impl Perturber {
     /// The action to run this step in place of the expert's `action`, and whether it was
     /// perturbed.
     pub fn apply(&mut self, action: &Action) -> (Action, bool) {
-        if self.left == 0 && self.cfg.rate > 0.0 && self.rng.next_f32() < self.cfg.rate / 100.0
-        {
+        if self.left == 0 && self.cfg.rate > 0.0 && self.rng.next_f32() < self.cfg.rate / 100.0 {
             let (lo, hi) = EXCURSION_STEPS;
             self.left = lo + self.rng.index(hi - lo + 1);
             let m = self.cfg.max_offset;
@@ -109,7 +108,9 @@ mod tests {
         assert!(perturbed > 200 && perturbed < 3_000, "{perturbed}");
         for (act, p) in &a {
             assert_eq!(act.suction, 1);
-            let d: Vec<f32> = (0..3).map(|i| act.target.pos[i] - still().target.pos[i]).collect();
+            let d: Vec<f32> = (0..3)
+                .map(|i| act.target.pos[i] - still().target.pos[i])
+                .collect();
             assert_eq!(*p, d.iter().any(|x| *x != 0.0));
             assert!(d.iter().all(|x| x.abs() <= 0.03 + 1e-6));
         }

@@ -29,7 +29,10 @@ pub fn proprio(view: &CellView) -> [f32; PROPRIO_DIM] {
 /// first six proprio features). Position is the world-aligned offset from the tool,
 /// rotation the rotation vector of `target · tool⁻¹`; suction is unchanged. A chunk in this
 /// frame reads the same wherever the tool is, so a head learns motions, not coordinates.
-pub fn to_tool_frame(action: &[f32; ACTION_DIM], proprio: &[f32; PROPRIO_DIM]) -> [f32; ACTION_DIM] {
+pub fn to_tool_frame(
+    action: &[f32; ACTION_DIM],
+    proprio: &[f32; PROPRIO_DIM],
+) -> [f32; ACTION_DIM] {
     let tool = Quat::from_rotvec([proprio[3], proprio[4], proprio[5]]);
     let target = Quat::from_rotvec([action[3], action[4], action[5]]);
     let r = target.mul(tool.conj()).normalized().to_rotvec();
@@ -52,7 +55,11 @@ pub fn from_tool_frame(rel: &[f32], tool: &Pose) -> Action {
         .normalized();
     Action {
         target: Pose {
-            pos: [tool.pos[0] + rel[0], tool.pos[1] + rel[1], tool.pos[2] + rel[2]],
+            pos: [
+                tool.pos[0] + rel[0],
+                tool.pos[1] + rel[1],
+                tool.pos[2] + rel[2],
+            ],
             rot: rot.0,
         },
         suction: if rel[6] > 0.0 { 1 } else { -1 },
@@ -165,7 +172,16 @@ mod tests {
             rot: Quat::from_rotvec([0.3, -0.5, 1.2]).0,
         };
         let r = Quat(tool.rot).to_rotvec();
-        let proprio = [tool.pos[0], tool.pos[1], tool.pos[2], r[0], r[1], r[2], 1.0, 0.0];
+        let proprio = [
+            tool.pos[0],
+            tool.pos[1],
+            tool.pos[2],
+            r[0],
+            r[1],
+            r[2],
+            1.0,
+            0.0,
+        ];
         let target = Action {
             target: Pose {
                 pos: [0.15, -0.1, 0.2],
@@ -182,7 +198,10 @@ mod tests {
         assert!(Quat(back.target.rot).angle_to(Quat(target.target.rot)) < 1e-4);
         assert_eq!(back.suction, 1);
         // The tool's own pose is the zero of the frame.
-        let here = to_tool_frame(&[proprio[0], proprio[1], proprio[2], r[0], r[1], r[2], -1.0], &proprio);
+        let here = to_tool_frame(
+            &[proprio[0], proprio[1], proprio[2], r[0], r[1], r[2], -1.0],
+            &proprio,
+        );
         assert!(here[..6].iter().all(|v| v.abs() < 1e-5));
         assert_eq!(from_tool_frame(&here, &tool).suction, -1);
     }
