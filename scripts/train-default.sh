@@ -2,16 +2,18 @@
 # Reproduce the shipped models from scratch: collect the demonstrations (DART-style
 # perturbed, so that they show recoveries), train MuST (models/default) on both cores, then
 # the single-head baseline (models/single-head) on the same data for the same steps. Fixed
-# seeds. MuST alone, collection included, takes about 20-25 minutes on two CPU cores.
+# seeds. MuST alone, collection included, takes under 30 minutes on two CPU cores.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
 cargo build --release --workspace
-steps="${STEPS:-12000}"
-data=data/pick-n-pack-400p
+steps="${STEPS:-15000}"
+episodes="${EPISODES:-1000}"
+data=data/pick-n-pack-${episodes}p
+models="${MODELS:-models}"
 rm -rf "$data"
 start=$(date +%s)
-./target/release/must collect --task tasks/pick-n-pack.toml --episodes 400 --seed 1 \
+./target/release/must collect --task tasks/pick-n-pack.toml --episodes "$episodes" --seed 1 \
     --perturb 0.6 --perturb-offset 0.03 --out "$data"
 train() {
     rm -rf "$2" "$2.ckpt"
@@ -20,8 +22,8 @@ train() {
     rm -rf "$2.ckpt"
     echo "$1: $(( $(date +%s) - start )) s since the collection began"
 }
-mkdir -p models
-train must models/default
+mkdir -p "$models"
+train must "$models/default"
 start=$(date +%s)
-train single-head models/single-head
-tail -n 2 models/default.log models/single-head.log
+train single-head "$models/single-head"
+tail -n 2 "$models/default.log" "$models/single-head.log"

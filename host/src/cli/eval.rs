@@ -44,6 +44,10 @@ pub struct Args {
     /// Control steps between inferences (each runs that many actions of the chunk).
     #[arg(long, default_value_t = 50)]
     pub infer_every: usize,
+    /// Temporal ensembling: run the weighted mean of every overlapping chunk's action, an
+    /// older prediction weighted by exp(-DECAY · its age in steps). Off by default.
+    #[arg(long, value_name = "DECAY")]
+    pub ensemble: Option<f32>,
     /// Progress plots to draw (for the first episodes), per model.
     #[arg(long, default_value_t = 4)]
     pub plots: usize,
@@ -136,6 +140,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                     &sequence,
                     &reg.plugins,
                     args.infer_every,
+                    args.ensemble,
                 )?;
                 let label = format!("{} ({})", model.kind.name(), dir.display());
                 let bar = progress_bar(

@@ -1,10 +1,12 @@
 //! Episodes in the cell: running the experts through a task, and what gets recorded.
 
+mod ensemble;
 mod model_runner;
 mod perturb;
 mod record;
 mod runner;
 
+pub use self::ensemble::ChunkBuffer;
 pub use self::model_runner::{Inference, ModelPolicy, run_model};
 pub use self::perturb::{Perturbation, Perturber};
 pub use self::record::{

@@ -8,6 +8,7 @@ use serde::Serialize;
 use skill_api::{Action, Pose};
 use tch::{Kind, Tensor};
 
+use super::ensemble::ChunkBuffer;
 use super::record::{Outcome, from_tool_frame, proprio};
 use super::runner::EpisodeSpec;
 use crate::cell::{self, Cell, Image};
@@ -23,6 +24,9 @@ pub struct ModelPolicy<'a> {
     pub progress_columns: Vec<usize>,
     pub thresholds: Vec<f32>,
     pub infer_every: usize,
+    /// Temporal ensembling of overlapping chunks (see [`ChunkBuffer`]): the decay per step of
+    /// an older prediction's weight, or `None` to run the newest chunk alone.
+    pub ensemble: Option<f32>,
 }
 
 /// One inference of an episode, for the report and the progress plots.
@@ -54,8 +58,8 @@ fn decode(row: &[f32], norm: &Normalization, tool: &Pose) -> Action {
 }
 
 impl ModelPolicy<'_> {
-    /// Infer once: the chunk of actions to run and what was chosen.
-    fn infer(&self, cell: &Cell, sequence: &[&Plugin]) -> (Vec<Action>, Inference) {
+    /// Infer once: the head that ran, its whole chunk of actions, and what was chosen.
+    fn infer(&self, cell: &Cell, sequence: &[&Plugin]) -> (usize, Vec<Action>, Inference) {
         let view = cell.view();
         let g = cell.geometry();
         let cfg = &self.model.config;
@@ -94,7 +98,6 @@ impl ModelPolicy<'_> {
         let a = cfg.action_dim as usize;
         let actions: Vec<Action> = rows
             .chunks(a)
-            .take(self.infer_every)
             .map(|r| decode(r, self.normalization, &view.tool.pose))
             .collect();
         let inference = Inference {
@@ -105,7 +108,7 @@ impl ModelPolicy<'_> {
             target: actions[0].target.pos,
             suction: actions[0].suction,
         };
-        (actions, inference)
+        (head, actions, inference)
     }
 }
 
@@ -145,7 +148,8 @@ fn drive(
     let mut cell = Cell::new(spec.object, &scene);
     let n = skills.len();
     let (mut stage, mut held, mut stage_start) = (0usize, 0u64, 0u64);
-    let mut queue: std::collections::VecDeque<Action> = Default::default();
+    let mut chunks = ChunkBuffer::new(policy.ensemble);
+    let mut last_inference: Option<u64> = None;
     loop {
         let view = cell.view();
         while stage < n {
@@ -195,12 +199,16 @@ fn drive(
                 spec.step_limit
             ));
         }
-        if queue.is_empty() {
-            let (actions, inference) = policy.infer(&cell, sequence);
-            queue.extend(actions);
+        let step = view.step;
+        if last_inference.is_none_or(|t| step - t >= policy.infer_every as u64) {
+            let (head, actions, inference) = policy.infer(&cell, sequence);
+            chunks.push(step, head, actions);
             log.push(inference);
+            last_inference = Some(step);
         }
-        let action = queue.pop_front().expect("a chunk has at least one action");
+        let action = chunks
+            .action(step)
+            .expect("a chunk is at least `infer_every` long");
         cell.step(&action);
         out.total_steps = cell.steps();
         if let Some(f) = cell.fault() {

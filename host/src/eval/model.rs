@@ -19,12 +19,16 @@ pub fn bind<'a>(
     sequence: &[&Plugin],
     all_plugins: &[Plugin],
     infer_every: usize,
+    ensemble: Option<f32>,
 ) -> anyhow::Result<ModelPolicy<'a>> {
     if infer_every == 0 || infer_every as i64 > model.config.chunk_len {
         anyhow::bail!(
             "--infer-every must be between 1 and the model's chunk length {}",
             model.config.chunk_len
         );
+    }
+    if let Some(d) = ensemble.filter(|d| !d.is_finite() || *d < 0.0) {
+        anyhow::bail!("--ensemble {d}: the decay must be a finite number ≥ 0");
     }
     if model.kind == PolicyKind::Must {
         for (head, _) in &model.heads {
@@ -66,6 +70,7 @@ pub fn bind<'a>(
         progress_columns: columns,
         thresholds: sequence.iter().map(|p| p.descriptor.threshold).collect(),
         infer_every,
+        ensemble,
     })
 }
 
