@@ -77,6 +77,9 @@ pub struct TrainingInfo {
     pub steps: u64,
     pub batch_size: i64,
     pub learning_rate: f64,
+    /// MuST batches per round of the schedule, by skill, where not one (`--skill-weight`).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub skill_weights: BTreeMap<String, u32>,
 }
 
 /// The contents of `model.toml`.

@@ -127,6 +127,7 @@ mod tests {
                 steps: 0,
                 batch_size: 1,
                 learning_rate: 0.0,
+                skill_weights: Default::default(),
             },
             heads: skills
                 .iter()

@@ -2,7 +2,7 @@
 
 use must::cell::{self, Catalogue, Cell};
 use must::plugins::{Registry, default_plugin_dir};
-use skill_api::Corner;
+use skill_api::{Corner, geom};
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
@@ -45,11 +45,20 @@ fn main() -> anyhow::Result<()> {
         c.view().object.pose,
         c.view().tool.pose
     );
-    let (out, log) = must::episode::run_model(&seq, &policy, &spec);
-    for i in &log {
+    // What the model never sees: the object's pose, how far it is from square, and its gaps
+    // to the goal corner's walls (push succeeds within 5° and 2 cm).
+    let (out, _) = must::episode::run_model_observed(&seq, &policy, &spec, |view, i| {
         let r = |v: [f32; 3]| v.map(|x| (x * 1000.0).round() / 1000.0);
+        let obj = &view.object;
+        let [cx, cy] = view.geometry.pack_tote.corner(view.goal);
+        let [ex, ey] = geom::footprint(obj);
+        let (sx, sy) = view.goal.signs();
+        let gaps = [
+            sx * (cx - obj.pose.pos[0]) - ex,
+            sy * (cy - obj.pose.pos[1]) - ey,
+        ];
         println!(
-            "{:>5} {:?} {:?} tool {:?} -> {:?} suction {}",
+            "{:>5} {:?} {:?} tool {:?} -> {:?} suction {} | obj {:?} square {:+.1}° gaps {:?} cm",
             i.step,
             i.chosen,
             i.progress
@@ -58,9 +67,12 @@ fn main() -> anyhow::Result<()> {
                 .collect::<Vec<_>>(),
             r(i.tool),
             r(i.target),
-            i.suction
+            i.suction,
+            r(obj.pose.pos),
+            geom::yaw_to_square(geom::long_axis_yaw(obj)).to_degrees(),
+            gaps.map(|g| (g * 1000.0).round() / 10.0),
         );
-    }
+    });
     println!("{:?}", out);
     Ok(())
 }

@@ -104,6 +104,7 @@ fn random_model(kind: PolicyKind, seed: i64) -> tempfile::TempDir {
             steps: 0,
             batch_size: 0,
             learning_rate: 0.0,
+            skill_weights: Default::default(),
         },
         heads: model
             .heads

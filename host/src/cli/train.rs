@@ -51,6 +51,10 @@ pub struct Args {
     /// optimiser's moments start afresh).
     #[arg(long)]
     pub resume: bool,
+    /// `SKILL=W`: give a MuST skill W batches per round of the schedule instead of one
+    /// (repeatable), for a skill that needs more updates than the others.
+    #[arg(long = "skill-weight", value_name = "SKILL=W")]
+    pub skill_weights: Vec<String>,
     #[command(flatten)]
     pub plugins: PluginArgs,
 }
@@ -84,6 +88,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     if args.batch_size <= 0 || args.steps == 0 {
         anyhow::bail!("--steps and --batch-size must be positive");
     }
+    let skill_weights = parse_skill_weights(&args.skill_weights, &ds)?;
     let policy = match args.policy {
         Policy::Must => PolicyKind::Must,
         Policy::SingleHead => PolicyKind::SingleHead,
@@ -108,6 +113,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         checkpoint_every: args.checkpoint_every,
         out: args.out.clone(),
         resume: args.resume,
+        skill_weights,
     };
     let bar = ProgressBar::new(args.steps);
     bar.set_style(
@@ -151,4 +157,28 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     );
     println!("wrote {} (loss curve in loss.png)", args.out.display());
     Ok(ExitCode::SUCCESS)
+}
+
+/// `--skill-weight SKILL=W` values, checked against the dataset's skills.
+fn parse_skill_weights(
+    values: &[String],
+    ds: &Dataset,
+) -> anyhow::Result<std::collections::BTreeMap<String, u32>> {
+    let mut weights = std::collections::BTreeMap::new();
+    for v in values {
+        let parsed = v
+            .split_once('=')
+            .and_then(|(name, w)| Some((name, w.parse::<u32>().ok().filter(|&w| w >= 1)?)));
+        let Some((name, w)) = parsed else {
+            anyhow::bail!("--skill-weight {v}: expected SKILL=W with W a whole number ≥ 1");
+        };
+        if !ds.manifest.skills.iter().any(|s| s.name == name) {
+            anyhow::bail!(
+                "--skill-weight {v}: {} has no skill `{name}`",
+                ds.dir.display()
+            );
+        }
+        weights.insert(name.to_string(), w);
+    }
+    Ok(weights)
 }

@@ -7,7 +7,7 @@ mod record;
 mod runner;
 
 pub use self::ensemble::ChunkBuffer;
-pub use self::model_runner::{Inference, ModelPolicy, run_model};
+pub use self::model_runner::{Inference, ModelPolicy, run_model, run_model_observed};
 pub use self::perturb::{Perturbation, Perturber};
 pub use self::record::{
     ACTION_DIM, Outcome, PROPRIO_DIM, Recording, SkillOutcome, StepRecord, action_vector,

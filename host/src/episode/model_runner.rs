@@ -5,7 +5,7 @@
 
 use backbone::{Model, Normalization, Observation, PolicyKind, tokenize};
 use serde::Serialize;
-use skill_api::{Action, Pose};
+use skill_api::{Action, CellView, Pose};
 use tch::{Kind, Tensor};
 
 use super::ensemble::ChunkBuffer;
@@ -121,9 +121,20 @@ pub fn run_model(
     policy: &ModelPolicy,
     spec: &EpisodeSpec,
 ) -> (Outcome, Vec<Inference>) {
+    run_model_observed(sequence, policy, spec, |_, _| {})
+}
+
+/// [`run_model`], calling `observe` with the cell's state at every inference (for tracing a
+/// rollout; the model never sees it).
+pub fn run_model_observed(
+    sequence: &[&Plugin],
+    policy: &ModelPolicy,
+    spec: &EpisodeSpec,
+    mut observe: impl FnMut(&CellView, &Inference),
+) -> (Outcome, Vec<Inference>) {
     let mut out = Outcome::start(spec.seed, &spec.object.name, spec.goal, sequence);
     let mut log = Vec::new();
-    if let Err(reason) = drive(sequence, policy, spec, &mut out, &mut log) {
+    if let Err(reason) = drive(sequence, policy, spec, &mut out, &mut log, &mut observe) {
         out.failure = Some(reason);
     }
     (out, log)
@@ -135,6 +146,7 @@ fn drive(
     spec: &EpisodeSpec,
     out: &mut Outcome,
     log: &mut Vec<Inference>,
+    observe: &mut dyn FnMut(&CellView, &Inference),
 ) -> Result<(), String> {
     let fault = |f: crate::plugins::PluginFault| f.to_string();
     let skills: Vec<SkillHandle> = sequence
@@ -203,6 +215,7 @@ fn drive(
         if last_inference.is_none_or(|t| step - t >= policy.infer_every as u64) {
             let (head, actions, inference) = policy.infer(&cell, sequence);
             chunks.push(step, head, actions);
+            observe(&view, &inference);
             log.push(inference);
             last_inference = Some(step);
         }

@@ -28,6 +28,8 @@ pub struct TrainOptions {
     pub checkpoint_every: u64,
     pub out: PathBuf,
     pub resume: bool,
+    /// MuST batches per round of the schedule, by skill (absent: one).
+    pub skill_weights: BTreeMap<String, u32>,
 }
 
 /// One logged step.
@@ -71,6 +73,16 @@ fn learning_rate(base: f64, step: u64, steps: u64) -> f64 {
     }
     let t = (step - warm) as f64 / (steps - warm).max(1) as f64;
     base * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * t).cos()))
+}
+
+/// The order in which MuST's batches visit the skills, repeated: round `r` visits every
+/// skill whose weight is above `r`, so with no weights it is plain alternation.
+fn skill_schedule(trained: &[usize], names: &[String], weights: &BTreeMap<String, u32>) -> Vec<usize> {
+    let weight = |i: usize| weights.get(&names[i]).copied().unwrap_or(1);
+    let rounds = trained.iter().map(|&i| weight(i)).max().unwrap_or(1);
+    (0..rounds)
+        .flat_map(|r| trained.iter().copied().filter(move |&i| weight(i) > r))
+        .collect()
 }
 
 /// A seeded batch of sample indices for one step (independent of earlier steps, so a resumed
@@ -136,6 +148,7 @@ pub fn model_file(
             steps: opts.steps,
             batch_size: opts.batch_size,
             learning_rate: opts.learning_rate,
+            skill_weights: opts.skill_weights.clone(),
         },
         heads,
     }
@@ -185,13 +198,14 @@ pub fn train(
     let trained: Vec<usize> = (0..samples.by_skill.len())
         .filter(|&i| !samples.by_skill[i].is_empty())
         .collect();
+    let schedule = skill_schedule(&trained, &model.skills, &opts.skill_weights);
     let mut losses = Vec::new();
 
     for step in start..opts.steps {
         let lr = learning_rate(opts.learning_rate, step, opts.steps);
         let (head, pool, chunks) = match opts.policy {
             PolicyKind::Must => {
-                let skill = trained[step as usize % trained.len()];
+                let skill = schedule[step as usize % schedule.len()];
                 (skill, &samples.by_skill[skill], &samples.skill_chunks)
             }
             PolicyKind::SingleHead => (0, &all, &samples.task_chunks),
@@ -263,5 +277,21 @@ fn prune_checkpoints(out: &Path, keep: usize) {
     let n = steps.len().saturating_sub(keep);
     for old in steps.into_iter().take(n) {
         let _ = std::fs::remove_dir_all(old);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_schedule_alternates_and_repeats_weighted_skills() {
+        let names: Vec<String> = ["flip", "pick", "pack", "push"].map(String::from).into();
+        let none = BTreeMap::new();
+        assert_eq!(skill_schedule(&[0, 1, 2, 3], &names, &none), [0, 1, 2, 3]);
+        let push2 = BTreeMap::from([("push".to_string(), 2)]);
+        assert_eq!(skill_schedule(&[0, 1, 2, 3], &names, &push2), [0, 1, 2, 3, 3]);
+        // A skill with no samples stays out whatever its weight.
+        assert_eq!(skill_schedule(&[0, 1, 2], &names, &push2), [0, 1, 2]);
     }
 }
