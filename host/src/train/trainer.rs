@@ -77,7 +77,11 @@ fn learning_rate(base: f64, step: u64, steps: u64) -> f64 {
 
 /// The order in which MuST's batches visit the skills, repeated: round `r` visits every
 /// skill whose weight is above `r`, so with no weights it is plain alternation.
-fn skill_schedule(trained: &[usize], names: &[String], weights: &BTreeMap<String, u32>) -> Vec<usize> {
+fn skill_schedule(
+    trained: &[usize],
+    names: &[String],
+    weights: &BTreeMap<String, u32>,
+) -> Vec<usize> {
     let weight = |i: usize| weights.get(&names[i]).copied().unwrap_or(1);
     let rounds = trained.iter().map(|&i| weight(i)).max().unwrap_or(1);
     (0..rounds)
@@ -290,7 +294,10 @@ mod tests {
         let none = BTreeMap::new();
         assert_eq!(skill_schedule(&[0, 1, 2, 3], &names, &none), [0, 1, 2, 3]);
         let push2 = BTreeMap::from([("push".to_string(), 2)]);
-        assert_eq!(skill_schedule(&[0, 1, 2, 3], &names, &push2), [0, 1, 2, 3, 3]);
+        assert_eq!(
+            skill_schedule(&[0, 1, 2, 3], &names, &push2),
+            [0, 1, 2, 3, 3]
+        );
         // A skill with no samples stays out whatever its weight.
         assert_eq!(skill_schedule(&[0, 1, 2], &names, &push2), [0, 1, 2]);
     }
