@@ -23,6 +23,7 @@ fn opts(policy: PolicyKind, out: PathBuf, steps: u64) -> TrainOptions {
         checkpoint_every: 0,
         out,
         resume: false,
+        skill_weights: Default::default(),
     }
 }
 
@@ -155,4 +156,31 @@ fn training_refuses_bad_datasets() {
         "{:?}",
         error_lines(&o)
     );
+}
+
+#[test]
+fn training_refuses_a_bad_skill_weight() {
+    let d = tempfile::tempdir().unwrap();
+    let ds = tiny_dataset(d.path());
+    let out = d.path().join("x");
+    for (value, says) in [("nosuch=2", "no skill `nosuch`"), ("push=0", "SKILL=W")] {
+        let o = must(&[
+            "train",
+            "--data",
+            ds.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--steps",
+            "1",
+            "--skill-weight",
+            value,
+        ]);
+        assert_eq!(o.status.code(), Some(2));
+        let lines = error_lines(&o);
+        assert!(
+            lines.len() == 1 && lines[0].contains(value) && lines[0].contains(says),
+            "{lines:?}"
+        );
+        assert!(!out.exists(), "nothing is written for a refused run");
+    }
 }
