@@ -50,13 +50,7 @@ fn main() -> anyhow::Result<()> {
     let (out, _) = must::episode::run_model_observed(&seq, &policy, &spec, |view, i| {
         let r = |v: [f32; 3]| v.map(|x| (x * 1000.0).round() / 1000.0);
         let obj = &view.object;
-        let [cx, cy] = view.geometry.pack_tote.corner(view.goal);
-        let [ex, ey] = geom::footprint(obj);
-        let (sx, sy) = view.goal.signs();
-        let gaps = [
-            sx * (cx - obj.pose.pos[0]) - ex,
-            sy * (cy - obj.pose.pos[1]) - ey,
-        ];
+        let gaps = geom::corner_gaps(view);
         println!(
             "{:>5} {:?} {:?} tool {:?} -> {:?} suction {} | obj {:?} square {:+.1}° gaps {:?} cm",
             i.step,

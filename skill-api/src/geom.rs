@@ -3,7 +3,7 @@
 //! Skills see no physics engine and no linear-algebra crate; these few operations are
 //! all the built-in experts need.
 
-use crate::view::{ObjectShape, ObjectSpec, ObjectView, Pose};
+use crate::view::{CellView, ObjectShape, ObjectSpec, ObjectView, Pose};
 
 /// A 3-vector.
 pub type Vec3 = [f32; 3];
@@ -293,6 +293,19 @@ pub fn long_axis_yaw(obj: &ObjectView) -> f32 {
     } else {
         yaw
     }
+}
+
+/// Gaps `(x, y)` between the object's footprint and the walls of the goal corner of the
+/// packing tote, metres (negative when it overlaps a wall's line).
+pub fn corner_gaps(view: &CellView) -> [f32; 2] {
+    let obj = &view.object;
+    let [cx, cy] = view.geometry.pack_tote.corner(view.goal);
+    let [ex, ey] = footprint(obj);
+    let (sx, sy) = view.goal.signs();
+    [
+        sx * (cx - obj.pose.pos[0]) - ex,
+        sy * (cy - obj.pose.pos[1]) - ey,
+    ]
 }
 
 /// Half sizes along world x and y of the object's footprint.

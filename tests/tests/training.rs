@@ -13,6 +13,21 @@ fn tiny_dataset(dir: &Path) -> PathBuf {
     collect_dataset(dir, "2", "21")
 }
 
+/// `must train` for one step of `ds` into `out`, with `extra` arguments.
+fn train_one_step(ds: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "train",
+        "--data",
+        ds.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--steps",
+        "1",
+    ];
+    args.extend_from_slice(extra);
+    must(&args)
+}
+
 fn opts(policy: PolicyKind, out: PathBuf, steps: u64) -> TrainOptions {
     TrainOptions {
         policy,
@@ -127,17 +142,7 @@ fn training_refuses_bad_datasets() {
     empty["episodes"] = serde_json::json!([]);
     std::fs::write(&m, empty.to_string()).unwrap();
     let out = d.path().join("x");
-    let train = || {
-        must(&[
-            "train",
-            "--data",
-            ds.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--steps",
-            "1",
-        ])
-    };
+    let train = || train_one_step(&ds, &out, &[]);
     let o = train();
     assert_eq!(o.status.code(), Some(2));
     assert!(
@@ -164,17 +169,7 @@ fn training_refuses_a_bad_skill_weight() {
     let ds = tiny_dataset(d.path());
     let out = d.path().join("x");
     for (value, says) in [("nosuch=2", "no skill `nosuch`"), ("push=0", "SKILL=W")] {
-        let o = must(&[
-            "train",
-            "--data",
-            ds.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--steps",
-            "1",
-            "--skill-weight",
-            value,
-        ]);
+        let o = train_one_step(&ds, &out, &["--skill-weight", value]);
         assert_eq!(o.status.code(), Some(2));
         let lines = error_lines(&o);
         assert!(

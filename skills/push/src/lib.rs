@@ -51,20 +51,6 @@ fn is_square(obj: &ObjectView) -> bool {
         && geom::rest(obj).tilt < FLAT_TILT
 }
 
-/// Gaps `(x, y)` between the object's sides and the goal corner's walls (negative when the
-/// object is on the wrong side of the corner's centre lines is not possible: then large).
-fn corner_gaps(view: &CellView) -> [f32; 2] {
-    let obj = &view.object;
-    let tote = &view.geometry.pack_tote;
-    let [cx, cy] = tote.corner(view.goal);
-    let [ex, ey] = geom::footprint(obj);
-    let (sx, sy) = view.goal.signs();
-    [
-        sx * (cx - obj.pose.pos[0]) - ex,
-        sy * (cy - obj.pose.pos[1]) - ey,
-    ]
-}
-
 /// Horizontal radius the object sweeps when turned about its centre.
 fn sweep_radius(obj: &ObjectView) -> f32 {
     let [ex, ey] = geom::footprint(obj);
@@ -201,7 +187,7 @@ impl SkillLogic for Push {
             }
             Phase::Turn if reached => {
                 self.phase = Phase::Slide;
-                let gaps = corner_gaps(view);
+                let gaps = geom::corner_gaps(view);
                 let (sx, sy) = view.goal.signs();
                 self.target = Push::shift(
                     &self.target,
@@ -231,7 +217,7 @@ impl SkillLogic for Push {
     }
 
     fn success(&self, view: &CellView) -> bool {
-        let [gx, gy] = corner_gaps(view);
+        let [gx, gy] = geom::corner_gaps(view);
         !view.tool.attached
             && !view.tool.in_contact
             && geom::speed(&view.object) < REST_SPEED
