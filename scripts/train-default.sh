@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Reproduce the shipped models from scratch: collect the demonstrations (DART-style
-# perturbed, so that they show recoveries), train MuST (models/default) on both cores, then
+# perturbed, so that they show recoveries, and with world-change redos of push from near
+# misses), train MuST (models/default) on both cores, then
 # the single-head baseline (models/single-head) on the same data for the same steps. Fixed
 # seeds. MuST alone, collection included, takes under 30 minutes on two CPU cores.
 set -euo pipefail
@@ -9,12 +10,15 @@ source scripts/env.sh
 cargo build --release --workspace
 steps="${STEPS:-15000}"
 episodes="${EPISODES:-1000}"
+redo="${REDO:-0.5}"
+# POLICIES=must trains MuST alone (e.g. to try a recipe before the baseline).
+policies="${POLICIES:-must single-head}"
 data=data/pick-n-pack-${episodes}p
 models="${MODELS:-models}"
 rm -rf "$data"
 start=$(date +%s)
 ./target/release/must collect --task tasks/pick-n-pack.toml --episodes "$episodes" --seed 1 \
-    --perturb 0.6 --perturb-offset 0.03 --out "$data"
+    --perturb 0.6 --perturb-offset 0.03 --redo "$redo" --out "$data"
 train() {
     rm -rf "$2" "$2.ckpt"
     ./target/release/must train --data "$data" --out "$2" --policy "$1" \
@@ -23,7 +27,12 @@ train() {
     echo "$1: $(( $(date +%s) - start )) s since the collection began"
 }
 mkdir -p "$models"
-train must "$models/default"
-start=$(date +%s)
-train single-head "$models/single-head"
-tail -n 2 "$models/default.log" "$models/single-head.log"
+for policy in $policies; do
+    case "$policy" in
+        must) train must "$models/default" ;;
+        single-head) train single-head "$models/single-head" ;;
+        *) echo "unknown policy in POLICIES: $policy" >&2; exit 2 ;;
+    esac
+    tail -n 2 "$models/$( [ "$policy" = must ] && echo default || echo single-head ).log"
+    start=$(date +%s)
+done

@@ -33,6 +33,7 @@ fn main() -> anyhow::Result<()> {
         hold_steps: 100,
         obs_stride: 1,
         perturbation: must::episode::Perturbation::NONE,
+        redo: 0.0,
     };
     let scene = seq[0]
         .instantiate()

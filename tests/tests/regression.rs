@@ -32,6 +32,7 @@ fn regress(skill: &str) {
             hold_steps: 20,
             obs_stride: 1,
             perturbation: must::episode::Perturbation::NONE,
+            redo: 0.0,
         };
         let out = run_expert(&[plugin], &spec, None);
         if out.completed {
@@ -86,6 +87,7 @@ fn the_experts_chain_through_pick_n_pack_for_every_training_box() {
             hold_steps: 100,
             obs_stride: 1,
             perturbation: must::episode::Perturbation::NONE,
+            redo: 0.0,
         };
         let out = run_expert(&seq, &spec, None);
         assert!(out.completed, "{}: {:?}", object.name(), out.failure);

@@ -79,6 +79,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                         hold_steps: 100,
                         obs_stride: 1,
                         perturbation: crate::episode::Perturbation::NONE,
+                        redo: 0.0,
                     };
                     steps += run_expert(&seq, &spec, None).total_steps;
                 }

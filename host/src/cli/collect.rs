@@ -36,6 +36,12 @@ pub struct Args {
     /// Largest excursion offset along each axis, metres.
     #[arg(long, default_value_t = 0.03, value_name = "METRES")]
     pub perturb_offset: f32,
+    /// Chance (0–1) that a kept episode is followed by a world change: the object is knocked
+    /// a few centimetres off the goal and out of square, and the last skill's expert redoes
+    /// it from there, recorded as an episode of its own. It shows a policy how to recover a
+    /// near miss of its own, and its progress falling when the world undoes a skill.
+    #[arg(long, default_value_t = 0.0, value_name = "CHANCE")]
+    pub redo: f32,
     /// Output dataset folder (must not exist yet).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
@@ -59,6 +65,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             args.perturb_offset
         );
     }
+    if !(0.0..=1.0).contains(&args.redo) {
+        anyhow::bail!("--redo must be a chance from 0 to 1 (got {})", args.redo);
+    }
     let bar = progress_bar(args.episodes, "collect");
     let done = collect(
         &sequence,
@@ -72,15 +81,17 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 rate: args.perturb,
                 max_offset: args.perturb_offset,
             },
+            redo: args.redo,
         },
         &args.out,
         || bar.inc(1),
     )?;
     bar.finish_and_clear();
     println!(
-        "kept {} of {} episodes ({} steps) in {}",
+        "kept {} of {} episodes and {} redos ({} steps) in {}",
         done.kept,
         args.episodes,
+        done.redos,
         done.steps,
         args.out.display()
     );

@@ -23,6 +23,8 @@ use crate::task::Task;
 #[derive(Debug)]
 pub struct Collected {
     pub kept: usize,
+    /// World-change redos written besides the kept episodes.
+    pub redos: usize,
     pub failed: Vec<Outcome>,
     pub steps: usize,
 }
@@ -56,6 +58,9 @@ pub struct CollectPlan {
     /// Render the cameras every this many steps.
     pub obs_stride: u64,
     pub perturbation: Perturbation,
+    /// Chance that a kept episode is followed by a world-change redo of its last skill,
+    /// written as an episode of its own.
+    pub redo: f32,
 }
 
 pub fn collect(
@@ -71,6 +76,7 @@ pub fn collect(
         seed,
         obs_stride,
         perturbation,
+        redo,
     } = plan;
     if out.exists() {
         anyhow::bail!(
@@ -90,6 +96,7 @@ pub fn collect(
                 hold_steps: task.hold_steps,
                 obs_stride,
                 perturbation,
+                redo,
             };
             let mut rec = Recording::default();
             let outcome = run_expert(sequence, &spec, Some(&mut rec));
@@ -105,11 +112,18 @@ pub fn collect(
         );
     }
 
+    // Each kept episode, then the redo that followed it if any: (outcome, recording, redo).
+    let good: Vec<(&Outcome, &Recording, bool)> = good
+        .iter()
+        .flat_map(|(o, r)| {
+            std::iter::once((o, r, false)).chain(r.redo.as_deref().map(|d| (o, d, true)))
+        })
+        .collect();
     // Dataset skills are the task's sequence, in order.
     let sequence_ids: Vec<u16> = (0..sequence.len() as u16).collect();
     let traces: Vec<(Vec<u16>, Vec<u16>, Vec<bool>)> = good
         .iter()
-        .map(|(_, r)| {
+        .map(|(_, r, _)| {
             (
                 r.steps.iter().map(|s| s.skill).collect(),
                 r.steps.iter().map(|s| s.segment).collect(),
@@ -164,7 +178,7 @@ pub fn collect(
     let _ = std::fs::remove_dir_all(&partial);
     create_dir(&partial.join("episodes"))?;
     let mut steps = 0;
-    for (i, ((outcome, rec), t)) in good.iter().zip(&traces).enumerate() {
+    for (i, ((outcome, rec, is_redo), t)) in good.iter().zip(&traces).enumerate() {
         let labels = progress(
             &trace(t, &sequence_ids),
             sequence.len(),
@@ -179,6 +193,7 @@ pub fn collect(
             ("goal".to_string(), outcome.goal.name().to_string()),
             ("seed".to_string(), outcome.seed.to_string()),
             ("instruction".to_string(), instruction(outcome.goal)),
+            ("redo".to_string(), is_redo.to_string()),
         ]);
         write_atomic(&partial.join(&file), &encode_episode(rec, &labels, meta)?)?;
         steps += rec.steps.len();
@@ -189,6 +204,7 @@ pub fn collect(
             goal: outcome.goal.name().to_string(),
             steps: rec.steps.len(),
             instruction: instruction(outcome.goal),
+            redo: *is_redo,
         });
     }
     write_atomic(
@@ -201,7 +217,8 @@ pub fn collect(
     std::fs::rename(&partial, out)
         .map_err(|e| anyhow::anyhow!("moving the dataset into {}: {e}", out.display()))?;
     Ok(Collected {
-        kept: good.len(),
+        kept: good.iter().filter(|(_, _, redo)| !redo).count(),
+        redos: good.iter().filter(|(_, _, redo)| *redo).count(),
         failed: bad.into_iter().map(|(o, _)| o).collect(),
         steps,
     })

@@ -51,6 +51,10 @@ pub struct EpisodeEntry {
     pub goal: String,
     pub steps: usize,
     pub instruction: String,
+    /// A world-change redo of the last skill recorded after episode `seed` (see
+    /// `must collect --redo`); absent in datasets without redos.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub redo: bool,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]

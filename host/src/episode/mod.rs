@@ -4,6 +4,7 @@ mod ensemble;
 mod model_runner;
 mod perturb;
 mod record;
+mod redo;
 mod runner;
 
 pub use self::ensemble::ChunkBuffer;

@@ -103,6 +103,9 @@ pub struct Recording {
     pub pick_images: Vec<Image>,
     pub pack_images: Vec<Image>,
     pub goal_image: Option<Image>,
+    /// A world-change redo of the last skill that followed this episode, if one was drawn
+    /// and the expert completed it (see `EpisodeSpec::redo`).
+    pub redo: Option<Box<Recording>>,
 }
 
 /// How one skill of the sequence went.

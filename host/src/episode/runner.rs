@@ -5,6 +5,7 @@
 use skill_api::{Corner, ObjectSpec};
 
 use super::perturb::{Perturbation, Perturber};
+use super::redo;
 use super::record::{Outcome, Recording, StepRecord, action_vector, proprio};
 use crate::cell::{self, Cell};
 use crate::plugins::{Plugin, PluginFault, SkillHandle};
@@ -23,16 +24,19 @@ pub struct EpisodeSpec<'a> {
     pub obs_stride: u64,
     /// Perturbations of the experts' actions (recorded episodes only).
     pub perturbation: Perturbation,
+    /// Chance that a completed recorded episode is followed by a world change and a redo of
+    /// its last skill, recorded as [`Recording::redo`] (see `redo`).
+    pub redo: f32,
 }
 
 fn record_step(
     rec: &mut Recording,
     cell: &Cell,
     spec: &EpisodeSpec,
-    view: &skill_api::CellView,
     step: StepRecord,
 ) {
-    if view.step % spec.obs_stride == 0 {
+    // Counted from the recording's start, which is not the cell's for a redo.
+    if rec.steps.len() as u64 % spec.obs_stride == 0 {
         let g = cell.geometry();
         rec.pick_images.push(cell::render(cell, &g.pick_tote));
         rec.pack_images.push(cell::render(cell, &g.pack_tote));
@@ -78,7 +82,49 @@ fn drive(
     let last = skills.len() - 1;
     for k in 0..skills.len() {
         let limit = sequence[k].descriptor.step_limit as u64;
-        let skill = &mut skills[k];
+        let mut run = SkillRun {
+            k,
+            limit,
+            spec,
+            perturber: &mut perturber,
+            rec: rec.as_deref_mut(),
+        };
+        run.until_success(&mut cell, &mut skills[k], out)?;
+        if k == last {
+            hold(&mut cell, &mut skills[k], spec, out)?;
+        }
+    }
+    if let Some(r) = rec {
+        if spec.redo > 0.0 {
+            r.redo = redo::world_change(&mut cell, &mut skills[last], last, sequence, spec)
+                .map(Box::new);
+        }
+    }
+    Ok(())
+}
+
+/// One skill driven by its expert until its success test passes.
+pub(super) struct SkillRun<'a, 'r> {
+    /// Position of the skill in the task's sequence.
+    pub k: usize,
+    /// Steps the skill may take.
+    pub limit: u64,
+    pub spec: &'a EpisodeSpec<'a>,
+    pub perturber: &'a mut Perturber,
+    pub rec: Option<&'r mut Recording>,
+}
+
+impl SkillRun<'_, '_> {
+    /// Reset the skill's expert on the cell as it is, then act until it succeeds, recording
+    /// every step when recording. `out`'s entry for this skill tracks how it went.
+    pub fn until_success(
+        &mut self,
+        cell: &mut Cell,
+        skill: &mut SkillHandle,
+        out: &mut Outcome,
+    ) -> Result<(), String> {
+        let fault = |f: PluginFault| f.to_string();
+        let (k, limit, spec) = (self.k, self.limit, self.spec);
         skill.reset(&cell.view()).map_err(fault)?;
         let mut taken = 0u64;
         loop {
@@ -89,7 +135,7 @@ fn drive(
             if skill.success(&view).map_err(fault)? {
                 out.skills[k].completed = true;
                 out.skills[k].segments.iter_mut().for_each(|d| *d = true);
-                break;
+                return Ok(());
             }
             if taken >= limit {
                 return Err(format!(
@@ -104,12 +150,12 @@ fn drive(
                 ));
             }
             let step = skill.act(&view).map_err(fault)?;
-            let (action, perturbed) = perturber.apply(&step.action);
+            let (action, perturbed) = self.perturber.apply(&step.action);
             cell.step(&action);
             taken += 1;
             out.skills[k].steps = taken;
             out.total_steps = cell.steps();
-            if let Some(r) = rec.as_deref_mut() {
+            if let Some(r) = self.rec.as_deref_mut() {
                 let pose = view.object.pose;
                 let record = StepRecord {
                     proprio: proprio(&view),
@@ -134,22 +180,18 @@ fn drive(
                         pose.rot[3],
                     ],
                 };
-                record_step(r, &cell, spec, &view, record);
+                record_step(r, cell, spec, record);
             }
             if let Some(f) = cell.fault() {
                 return Err(format!("{} during `{}`", f, out.skills[k].name));
             }
         }
-        if k == last {
-            hold(&mut cell, &mut skills[k], spec, out)?;
-        }
     }
-    Ok(())
 }
 
 /// After the last skill: keep its expert acting (it backs away) and count how long the
 /// success test holds without a break.
-fn hold(
+pub(super) fn hold(
     cell: &mut Cell,
     skill: &mut SkillHandle,
     spec: &EpisodeSpec,

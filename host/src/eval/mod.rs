@@ -31,6 +31,7 @@ impl PlannedEpisode {
             hold_steps: task.hold_steps,
             obs_stride: 1,
             perturbation: crate::episode::Perturbation::NONE,
+            redo: 0.0,
         }
     }
 }

@@ -1,7 +1,8 @@
 //! Push: fit an object lying in the packing tote tightly into the goal corner.
 //!
 //! Two segments. *Orientation*: the cup presses on the object's top and holds it by suction,
-//! draws it where it can turn freely and turns it square to the walls. *Position*: slides it
+//! draws it where it can turn freely and turns it square to the walls (skipped when it is
+//! nearly square already). *Position*: slides it
 //! along the floor into the corner. Success: square within 5° and each side within 2 cm of
 //! its corner wall, released.
 
@@ -51,6 +52,13 @@ fn is_square(obj: &ObjectView) -> bool {
         && geom::rest(obj).tilt < FLAT_TILT
 }
 
+/// Square enough that the expert slides without turning first: half the success tolerance,
+/// so that what a slide adds still leaves it square.
+fn nearly_square(obj: &ObjectView) -> bool {
+    geom::yaw_to_square(geom::long_axis_yaw(obj)).abs() < 0.5 * SQUARE_TOL
+        && geom::rest(obj).tilt < FLAT_TILT
+}
+
 /// Horizontal radius the object sweeps when turned about its centre.
 fn sweep_radius(obj: &ObjectView) -> f32 {
     let [ex, ey] = geom::footprint(obj);
@@ -63,6 +71,13 @@ impl Push {
             Phase::Hover | Phase::Press | Phase::Clear | Phase::Turn => ORIENTATION,
             _ => POSITION,
         }
+    }
+
+    /// `from` moved so that the held object ends `AIM_GAP` from both corner walls.
+    fn slide_target(view: &CellView, from: &Pose) -> Pose {
+        let gaps = geom::corner_gaps(view);
+        let (sx, sy) = view.goal.signs();
+        Push::shift(from, [sx * (gaps[0] - AIM_GAP), sy * (gaps[1] - AIM_GAP)])
     }
 
     fn shift(tool: &Pose, by: [f32; 2]) -> Pose {
@@ -166,6 +181,12 @@ impl SkillLogic for Push {
                 self.phase = Phase::Press;
                 self.target.pos = geom::sub(geom::top_point(obj), [0.0, 0.0, 0.01]);
             }
+            Phase::Press if view.tool.attached && nearly_square(obj) => {
+                // Square already (a redo after a short slide, or a square drop): slide
+                // straight into the corner from where it lies.
+                self.phase = Phase::Slide;
+                self.target = Push::slide_target(view, &tool);
+            }
             Phase::Press if view.tool.attached => {
                 // Where the object can turn without touching a wall.
                 self.phase = Phase::Clear;
@@ -187,12 +208,7 @@ impl SkillLogic for Push {
             }
             Phase::Turn if reached => {
                 self.phase = Phase::Slide;
-                let gaps = geom::corner_gaps(view);
-                let (sx, sy) = view.goal.signs();
-                self.target = Push::shift(
-                    &self.target,
-                    [sx * (gaps[0] - AIM_GAP), sy * (gaps[1] - AIM_GAP)],
-                );
+                self.target = Push::slide_target(view, &self.target);
             }
             Phase::Slide if reached => self.phase = Phase::Release(0),
             Phase::Release(n) if n >= 12 => {
