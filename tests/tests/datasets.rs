@@ -230,3 +230,60 @@ fn python_reads_an_episode_with_safetensors() {
         must::dataset::Dataset::open(&ds).unwrap().manifest.episodes[0].steps
     );
 }
+
+#[test]
+fn world_change_redos_restart_push_from_a_near_miss() {
+    let d = tempfile::tempdir().unwrap();
+    let ds = d.path().join("ds");
+    let o = must(&[
+        "collect",
+        "--task",
+        "tasks/pick-n-pack.toml",
+        "--episodes",
+        "3",
+        "--seed",
+        "5",
+        "--redo",
+        "1",
+        "--out",
+        ds.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("redos"), "{}", stdout(&o));
+    let data = must::dataset::Dataset::open(&ds).unwrap();
+    let entries = &data.manifest.episodes;
+    let redos: Vec<usize> = (0..entries.len()).filter(|&i| entries[i].redo).collect();
+    assert!(!redos.is_empty(), "a chance of 1 draws a redo");
+    for &i in &redos {
+        // A redo follows the episode it redoes, from the same seed.
+        assert!(i > 0 && !entries[i - 1].redo && entries[i - 1].seed == entries[i].seed);
+        let ep = data.episode(i).unwrap();
+        let t = ep.actions.len();
+        assert_eq!(ep.metadata["redo"], "true");
+        assert!(ep.skill.iter().all(|&s| s == 3), "only push acts in a redo");
+        for row in &ep.progress {
+            assert!(row[..3].iter().all(|&r| r == 1.0), "earlier skills stay done");
+        }
+        assert!(ep.progress[0][3] < 0.97, "the knock undid push");
+        assert!((ep.progress[t - 1][3] - 1.0).abs() < 1e-6);
+        assert!(ep.progress.windows(2).all(|w| w[1][3] >= w[0][3] - 1e-6));
+        // Cameras every stride steps counted from the redo's own first step.
+        let stride = data.manifest.obs_stride as usize;
+        assert_eq!(
+            ep.pick_images.len(),
+            t.div_ceil(stride) * must::cell::Image::LEN
+        );
+    }
+    let bad = must(&[
+        "collect",
+        "--task",
+        "tasks/pick-n-pack.toml",
+        "--episodes",
+        "1",
+        "--redo",
+        "1.5",
+        "--out",
+        d.path().join("bad").to_str().unwrap(),
+    ]);
+    assert!(!bad.status.success() && stderr(&bad).contains("--redo"));
+}

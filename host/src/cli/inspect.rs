@@ -37,5 +37,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         m.episodes.len(),
         m.obs_stride
     );
+    let redos = m.episodes.iter().filter(|e| e.redo).count();
+    if redos > 0 {
+        println!("  redos    {redos} of them world-change redos of the last skill");
+    }
     Ok(ExitCode::SUCCESS)
 }

@@ -1,10 +1,13 @@
 //! Push: fit an object lying in the packing tote tightly into the goal corner.
 //!
 //! Two segments. *Orientation*: the cup presses on the object's top and holds it by suction,
-//! draws it where it can turn freely and turns it square to the walls (skipped when it is
-//! nearly square already). *Position*: slides it
+//! draws it where it can turn freely and turns it square to the walls. *Position*: slides it
 //! along the floor into the corner. Success: square within 5° and each side within 2 cm of
 //! its corner wall, released.
+//!
+//! The turn is never skipped, however small: a learned policy cannot see a threshold on 2°
+//! of yaw through 9 mm pixels, and an expert that switches strategy at one teaches it an
+//! average of both (a trial that slid nearly square objects straight in did exactly that).
 
 use skill_api::prelude::*;
 
@@ -49,13 +52,6 @@ impl Default for Push {
 
 fn is_square(obj: &ObjectView) -> bool {
     geom::yaw_to_square(geom::long_axis_yaw(obj)).abs() < SQUARE_TOL
-        && geom::rest(obj).tilt < FLAT_TILT
-}
-
-/// Square enough that the expert slides without turning first: half the success tolerance,
-/// so that what a slide adds still leaves it square.
-fn nearly_square(obj: &ObjectView) -> bool {
-    geom::yaw_to_square(geom::long_axis_yaw(obj)).abs() < 0.5 * SQUARE_TOL
         && geom::rest(obj).tilt < FLAT_TILT
 }
 
@@ -180,12 +176,6 @@ impl SkillLogic for Push {
             Phase::Hover if near => {
                 self.phase = Phase::Press;
                 self.target.pos = geom::sub(geom::top_point(obj), [0.0, 0.0, 0.01]);
-            }
-            Phase::Press if view.tool.attached && nearly_square(obj) => {
-                // Square already (a redo after a short slide, or a square drop): slide
-                // straight into the corner from where it lies.
-                self.phase = Phase::Slide;
-                self.target = Push::slide_target(view, &tool);
             }
             Phase::Press if view.tool.attached => {
                 // Where the object can turn without touching a wall.
