@@ -1,7 +1,6 @@
 #!/usr/bin/env bash
 # Reproduce the shipped models from scratch: collect the demonstrations (DART-style
-# perturbed, so that they show recoveries, and with world-change redos of push from near
-# misses), train MuST (models/default) on both cores, then
+# perturbed, so that they show recoveries), train MuST (models/default) on both cores, then
 # the single-head baseline (models/single-head) on the same data for the same steps. Fixed
 # seeds. MuST alone, collection included, takes under 30 minutes on two CPU cores.
 set -euo pipefail
@@ -10,7 +9,9 @@ source scripts/env.sh
 cargo build --release --workspace
 steps="${STEPS:-15000}"
 episodes="${EPISODES:-1000}"
-redo="${REDO:-0.5}"
+# World-change redos (collect --redo) are off for the shipped models: with 0.5 MuST did worse
+# (README, "Measured").
+redo="${REDO:-0}"
 # POLICIES=must trains MuST alone (e.g. to try a recipe before the baseline).
 policies="${POLICIES:-must single-head}"
 data=data/pick-n-pack-${episodes}p

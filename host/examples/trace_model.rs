@@ -1,4 +1,5 @@
-//! Print a model-driven episode: `trace_model MODEL_DIR SEED [INFER_EVERY [GOAL [ENSEMBLE_DECAY]]]`. For debugging.
+//! Print a model-driven episode:
+//! `trace_model MODEL_DIR SEED [INFER_EVERY [GOAL [HYSTERESIS [ENSEMBLE_DECAY]]]]`. For debugging.
 
 use must::cell::{self, Catalogue, Cell};
 use must::plugins::{Registry, default_plugin_dir};
@@ -15,7 +16,8 @@ fn main() -> anyhow::Result<()> {
         Some("bottom-right") => Corner::BottomRight,
         _ => Corner::TopLeft,
     };
-    let ensemble: Option<f32> = args.get(5).map(|s| s.parse()).transpose()?;
+    let hysteresis: f32 = args.get(5).map(|s| s.parse()).transpose()?.unwrap_or(0.0);
+    let ensemble: Option<f32> = args.get(6).map(|s| s.parse()).transpose()?;
     let plugin_dir = default_plugin_dir().map(|d| d.parent().unwrap().to_path_buf());
     let reg = Registry::discover(&[], plugin_dir.as_deref())?;
     let seq: Vec<_> = ["flip", "pick", "pack", "push"]
@@ -23,7 +25,7 @@ fn main() -> anyhow::Result<()> {
         .map(|n| reg.get(n).unwrap())
         .collect();
     let (model, file) = backbone::load(&dir, tch::Device::Cpu)?;
-    let policy = must::eval::model::bind(&model, &file, &dir, &seq, &reg.plugins, every, ensemble)?;
+    let policy = must::eval::model::bind(&model, &file, &dir, &seq, &reg.plugins, every, ensemble, hysteresis)?;
     let object = Catalogue::builtin().get("long-box")?.spec.clone();
     let spec = must::episode::EpisodeSpec {
         seed,

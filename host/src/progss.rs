@@ -1,6 +1,48 @@
 //! ProGSS, the progress-guided skill selector (paper §IV-B), for one skill sequence: run the
 //! first skill of the sequence whose progress is still below its threshold.
 
+/// ProGSS over one episode, with optional hysteresis: a skill before the one chosen last is
+/// taken up again only when its ρ falls below `θ − hysteresis`, while the one chosen last
+/// and those after it keep their θ. With `hysteresis = 0` this is the paper's rule exactly.
+///
+/// Why: an earlier skill's ρ can sit just under its θ in a later skill's states (pack reads
+/// 0.87–0.92 while push holds the packed object down), and the plain rule then hands control
+/// back and forth every inference. A world change that really undoes a skill (the object
+/// knocked off the wall, dropped out of the tote) drops its ρ far below θ, so it is still
+/// redone.
+#[derive(Clone, Debug)]
+pub struct Selector {
+    thresholds: Vec<f32>,
+    hysteresis: f32,
+    /// Position chosen at the last inference (`thresholds.len()` once all were done).
+    last: Option<usize>,
+}
+
+impl Selector {
+    pub fn new(thresholds: Vec<f32>, hysteresis: f32) -> Self {
+        Selector {
+            thresholds,
+            hysteresis,
+            last: None,
+        }
+    }
+
+    /// Choose from `progress` (ρ per position of the sequence): the position to run, or
+    /// `None` when every skill is done.
+    pub fn select(&mut self, progress: &[f32]) -> Option<usize> {
+        let last = self.last.unwrap_or(0);
+        let thresholds: Vec<f32> = self
+            .thresholds
+            .iter()
+            .enumerate()
+            .map(|(k, &theta)| if k < last { theta - self.hysteresis } else { theta })
+            .collect();
+        let chosen = select(progress, &(0..progress.len()).collect::<Vec<_>>(), &thresholds);
+        self.last = Some(chosen.unwrap_or(self.thresholds.len()));
+        chosen
+    }
+}
+
 /// Position in `sequence` of the skill to run, or `None` when every skill is done.
 /// `progress[sequence[k]]` is the estimate for the k-th skill; `thresholds[k]` its θ.
 pub fn select(progress: &[f32], sequence: &[usize], thresholds: &[f32]) -> Option<usize> {
@@ -35,6 +77,26 @@ mod tests {
             select(&[0.95, 0.0, 0.0, 0.0], &[0, 1, 2, 3], &[0.9; 4]),
             Some(1)
         );
+    }
+
+    #[test]
+    fn hysteresis_keeps_a_later_skill_until_an_earlier_one_really_falls_back() {
+        let mut plain = Selector::new(vec![0.97; 3], 0.0);
+        let mut sticky = Selector::new(vec![0.97; 3], 0.15);
+        // Skill 1 is done, skill 2 has begun; skill 1's estimate then wobbles just under θ.
+        for s in [&mut plain, &mut sticky] {
+            assert_eq!(s.select(&[1.0, 0.99, 0.1]), Some(2));
+        }
+        assert_eq!(plain.select(&[1.0, 0.9, 0.2]), Some(1));
+        assert_eq!(sticky.select(&[1.0, 0.9, 0.2]), Some(2));
+        // A real setback (ρ far below θ) is redone, and the redone skill runs to its full θ.
+        assert_eq!(sticky.select(&[1.0, 0.3, 0.2]), Some(1));
+        assert_eq!(sticky.select(&[1.0, 0.9, 0.2]), Some(1));
+        assert_eq!(sticky.select(&[1.0, 0.98, 0.2]), Some(2));
+        // Once all are done, a skill is taken up again only below θ − hysteresis.
+        assert_eq!(sticky.select(&[1.0, 1.0, 0.98]), None);
+        assert_eq!(sticky.select(&[1.0, 1.0, 0.9]), None);
+        assert_eq!(sticky.select(&[1.0, 1.0, 0.5]), Some(2));
     }
 
     #[test]

@@ -48,6 +48,10 @@ pub struct Args {
     /// older prediction weighted by exp(-DECAY · its age in steps). Off by default.
     #[arg(long, value_name = "DECAY")]
     pub ensemble: Option<f32>,
+    /// ProGSS hysteresis: a skill before the one running is taken up again only when its
+    /// progress falls below θ minus this (0: the paper's rule, back as soon as ρ < θ).
+    #[arg(long, default_value_t = 0.0, value_name = "MARGIN")]
+    pub hysteresis: f32,
     /// Progress plots to draw (for the first episodes), per model.
     #[arg(long, default_value_t = 4)]
     pub plots: usize,
@@ -141,6 +145,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                     &reg.plugins,
                     args.infer_every,
                     args.ensemble,
+                    args.hysteresis,
                 )?;
                 let label = format!("{} ({})", model.kind.name(), dir.display());
                 let bar = progress_bar(

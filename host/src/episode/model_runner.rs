@@ -13,6 +13,7 @@ use super::record::{Outcome, from_tool_frame, proprio};
 use super::runner::EpisodeSpec;
 use crate::cell::{self, Cell, Image};
 use crate::dataset::instruction;
+use crate::progss::Selector;
 use crate::plugins::{Plugin, SkillHandle};
 
 /// A model bound to a task's sequence.
@@ -23,6 +24,8 @@ pub struct ModelPolicy<'a> {
     pub heads: Vec<usize>,
     pub progress_columns: Vec<usize>,
     pub thresholds: Vec<f32>,
+    /// ProGSS hysteresis (see [`crate::progss::Selector`]); 0 is the paper's rule.
+    pub hysteresis: f32,
     pub infer_every: usize,
     /// Temporal ensembling of overlapping chunks (see [`ChunkBuffer`]): the decay per step of
     /// an older prediction's weight, or `None` to run the newest chunk alone.
@@ -58,8 +61,18 @@ fn decode(row: &[f32], norm: &Normalization, tool: &Pose) -> Action {
 }
 
 impl ModelPolicy<'_> {
+    /// A fresh selector for one episode.
+    fn selector(&self) -> Selector {
+        Selector::new(self.thresholds.clone(), self.hysteresis)
+    }
+
     /// Infer once: the head that ran, its whole chunk of actions, and what was chosen.
-    fn infer(&self, cell: &Cell, sequence: &[&Plugin]) -> (usize, Vec<Action>, Inference) {
+    fn infer(
+        &self,
+        cell: &Cell,
+        sequence: &[&Plugin],
+        selector: &mut Selector,
+    ) -> (usize, Vec<Action>, Inference) {
         let view = cell.view();
         let g = cell.geometry();
         let cfg = &self.model.config;
@@ -78,11 +91,7 @@ impl ModelPolicy<'_> {
                 let all: Vec<f32> =
                     Vec::<f32>::try_from(&p.get(0).to_kind(Kind::Float)).unwrap_or_default();
                 let rho: Vec<f32> = self.progress_columns.iter().map(|&c| all[c]).collect();
-                let k = crate::progss::select(
-                    &rho,
-                    &(0..rho.len()).collect::<Vec<_>>(),
-                    &self.thresholds,
-                );
+                let k = selector.select(&rho);
                 // All done: keep running the last skill's head, which backs away.
                 let k_run = k.unwrap_or(self.heads.len() - 1);
                 (
@@ -161,6 +170,7 @@ fn drive(
     let n = skills.len();
     let (mut stage, mut held, mut stage_start) = (0usize, 0u64, 0u64);
     let mut chunks = ChunkBuffer::new(policy.ensemble);
+    let mut selector = policy.selector();
     let mut last_inference: Option<u64> = None;
     loop {
         let view = cell.view();
@@ -213,7 +223,7 @@ fn drive(
         }
         let step = view.step;
         if last_inference.is_none_or(|t| step - t >= policy.infer_every as u64) {
-            let (head, actions, inference) = policy.infer(&cell, sequence);
+            let (head, actions, inference) = policy.infer(&cell, sequence, &mut selector);
             chunks.push(step, head, actions);
             observe(&view, &inference);
             log.push(inference);

@@ -20,6 +20,7 @@ pub fn bind<'a>(
     all_plugins: &[Plugin],
     infer_every: usize,
     ensemble: Option<f32>,
+    hysteresis: f32,
 ) -> anyhow::Result<ModelPolicy<'a>> {
     if infer_every == 0 || infer_every as i64 > model.config.chunk_len {
         anyhow::bail!(
@@ -29,6 +30,9 @@ pub fn bind<'a>(
     }
     if let Some(d) = ensemble.filter(|d| !d.is_finite() || *d < 0.0) {
         anyhow::bail!("--ensemble {d}: the decay must be a finite number ≥ 0");
+    }
+    if !(0.0..=1.0).contains(&hysteresis) {
+        anyhow::bail!("--hysteresis {hysteresis}: must be between 0 and 1");
     }
     if model.kind == PolicyKind::Must {
         for (head, _) in &model.heads {
@@ -69,6 +73,7 @@ pub fn bind<'a>(
         heads,
         progress_columns: columns,
         thresholds: sequence.iter().map(|p| p.descriptor.threshold).collect(),
+        hysteresis,
         infer_every,
         ensemble,
     })
