@@ -25,7 +25,18 @@ fn main() -> anyhow::Result<()> {
         .map(|n| reg.get(n).unwrap())
         .collect();
     let (model, file) = backbone::load(&dir, tch::Device::Cpu)?;
-    let policy = must::eval::model::bind(&model, &file, &dir, &seq, &reg.plugins, every, ensemble, hysteresis)?;
+    let policy = must::eval::model::bind(
+        &model,
+        &file,
+        &dir,
+        &seq,
+        &reg.plugins,
+        must::eval::model::LoopSettings {
+            infer_every: every,
+            ensemble,
+            hysteresis,
+        },
+    )?;
     let object = Catalogue::builtin().get("long-box")?.spec.clone();
     let spec = must::episode::EpisodeSpec {
         seed,

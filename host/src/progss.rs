@@ -35,9 +35,19 @@ impl Selector {
             .thresholds
             .iter()
             .enumerate()
-            .map(|(k, &theta)| if k < last { theta - self.hysteresis } else { theta })
+            .map(|(k, &theta)| {
+                if k < last {
+                    theta - self.hysteresis
+                } else {
+                    theta
+                }
+            })
             .collect();
-        let chosen = select(progress, &(0..progress.len()).collect::<Vec<_>>(), &thresholds);
+        let chosen = select(
+            progress,
+            &(0..progress.len()).collect::<Vec<_>>(),
+            &thresholds,
+        );
         self.last = Some(chosen.unwrap_or(self.thresholds.len()));
         chosen
     }

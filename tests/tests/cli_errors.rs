@@ -72,6 +72,25 @@ fn an_unknown_object_is_named() {
 }
 
 #[test]
+fn bad_closed_loop_settings_are_named() {
+    let task = repo_root().join("tasks/pick-n-pack.toml");
+    let model = repo_root().join("models/default");
+    let model = model.to_str().unwrap();
+    for (flag, value) in [
+        ("--hysteresis", "1.5"),
+        ("--infer-every", "0"),
+        ("--ensemble", "-1"),
+    ] {
+        let setting = format!("{flag}={value}");
+        let e = one_error(&eval_with_task(
+            &task,
+            &["--policy", "model", "--model", model, &setting],
+        ));
+        assert!(e.contains(flag), "{flag} {value}: {e}");
+    }
+}
+
+#[test]
 fn an_unknown_flag_is_a_usage_error() {
     let o = must(&["eval", "--frobnicate"]);
     assert_eq!(o.status.code(), Some(2));

@@ -262,7 +262,10 @@ fn world_change_redos_restart_push_from_a_near_miss() {
         assert_eq!(ep.metadata["redo"], "true");
         assert!(ep.skill.iter().all(|&s| s == 3), "only push acts in a redo");
         for row in &ep.progress {
-            assert!(row[..3].iter().all(|&r| r == 1.0), "earlier skills stay done");
+            assert!(
+                row[..3].iter().all(|&r| r == 1.0),
+                "earlier skills stay done"
+            );
         }
         assert!(ep.progress[0][3] < 0.97, "the knock undid push");
         assert!((ep.progress[t - 1][3] - 1.0).abs() < 1e-6);

@@ -7,7 +7,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use super::PluginArgs;
 use crate::cell::{Catalogue, ObjectKind};
-use crate::eval::model::{bind, progress_plot};
+use crate::eval::model::{LoopSettings, bind, progress_plot};
 use crate::eval::{Comparison, Report, plan, run_experts, segment_names};
 use crate::fsutil::{create_dir, write_atomic};
 use crate::task::Task;
@@ -143,9 +143,11 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                     dir,
                     &sequence,
                     &reg.plugins,
-                    args.infer_every,
-                    args.ensemble,
-                    args.hysteresis,
+                    LoopSettings {
+                        infer_every: args.infer_every,
+                        ensemble: args.ensemble,
+                        hysteresis: args.hysteresis,
+                    },
                 )?;
                 let label = format!("{} ({})", model.kind.name(), dir.display());
                 let bar = progress_bar(

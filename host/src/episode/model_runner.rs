@@ -13,8 +13,8 @@ use super::record::{Outcome, from_tool_frame, proprio};
 use super::runner::EpisodeSpec;
 use crate::cell::{self, Cell, Image};
 use crate::dataset::instruction;
-use crate::progss::Selector;
 use crate::plugins::{Plugin, SkillHandle};
+use crate::progss::Selector;
 
 /// A model bound to a task's sequence.
 pub struct ModelPolicy<'a> {

@@ -5,8 +5,8 @@
 use skill_api::{Corner, ObjectSpec};
 
 use super::perturb::{Perturbation, Perturber};
-use super::redo;
 use super::record::{Outcome, Recording, StepRecord, action_vector, proprio};
+use super::redo;
 use crate::cell::{self, Cell};
 use crate::plugins::{Plugin, PluginFault, SkillHandle};
 
@@ -29,12 +29,7 @@ pub struct EpisodeSpec<'a> {
     pub redo: f32,
 }
 
-fn record_step(
-    rec: &mut Recording,
-    cell: &Cell,
-    spec: &EpisodeSpec,
-    step: StepRecord,
-) {
+fn record_step(rec: &mut Recording, cell: &Cell, spec: &EpisodeSpec, step: StepRecord) {
     // Counted from the recording's start, which is not the cell's for a redo.
     if rec.steps.len() as u64 % spec.obs_stride == 0 {
         let g = cell.geometry();

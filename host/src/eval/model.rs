@@ -11,6 +11,17 @@ use crate::plot::{Canvas, PALETTE};
 use crate::plugins::Plugin;
 use crate::task::Task;
 
+/// How the closed loop runs a model (the `eval` flags of the same names).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LoopSettings {
+    /// Control steps between inferences.
+    pub infer_every: usize,
+    /// Temporal ensembling's decay, or `None` for plain chunks.
+    pub ensemble: Option<f32>,
+    /// ProGSS hysteresis; 0 is the paper's rule.
+    pub hysteresis: f32,
+}
+
 /// Check that the model and the plugins fit the task, and bind them.
 pub fn bind<'a>(
     model: &'a Model,
@@ -18,10 +29,13 @@ pub fn bind<'a>(
     dir: &Path,
     sequence: &[&Plugin],
     all_plugins: &[Plugin],
-    infer_every: usize,
-    ensemble: Option<f32>,
-    hysteresis: f32,
+    settings: LoopSettings,
 ) -> anyhow::Result<ModelPolicy<'a>> {
+    let LoopSettings {
+        infer_every,
+        ensemble,
+        hysteresis,
+    } = settings;
     if infer_every == 0 || infer_every as i64 > model.config.chunk_len {
         anyhow::bail!(
             "--infer-every must be between 1 and the model's chunk length {}",
