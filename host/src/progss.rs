@@ -14,8 +14,9 @@
 pub struct Selector {
     thresholds: Vec<f32>,
     hysteresis: f32,
-    /// Position chosen at the last inference (`thresholds.len()` once all were done).
-    last: Option<usize>,
+    /// Position chosen at the last inference (`thresholds.len()` once all were done; 0
+    /// before the first, where every skill keeps its θ).
+    last: usize,
 }
 
 impl Selector {
@@ -23,14 +24,14 @@ impl Selector {
         Selector {
             thresholds,
             hysteresis,
-            last: None,
+            last: 0,
         }
     }
 
     /// Choose from `progress` (ρ per position of the sequence): the position to run, or
     /// `None` when every skill is done.
     pub fn select(&mut self, progress: &[f32]) -> Option<usize> {
-        let last = self.last.unwrap_or(0);
+        let last = self.last;
         let thresholds: Vec<f32> = self
             .thresholds
             .iter()
@@ -48,7 +49,7 @@ impl Selector {
             &(0..progress.len()).collect::<Vec<_>>(),
             &thresholds,
         );
-        self.last = Some(chosen.unwrap_or(self.thresholds.len()));
+        self.last = chosen.unwrap_or(self.thresholds.len());
         chosen
     }
 }

@@ -23,9 +23,9 @@ pub struct ModelPolicy<'a> {
     /// Per sequence position: the head to run (MuST) and the progress column.
     pub heads: Vec<usize>,
     pub progress_columns: Vec<usize>,
-    pub thresholds: Vec<f32>,
-    /// ProGSS hysteresis (see [`crate::progss::Selector`]); 0 is the paper's rule.
-    pub hysteresis: f32,
+    /// ProGSS with the task's thresholds, as it stands before an episode (each episode runs
+    /// a fresh copy).
+    pub selector: Selector,
     pub infer_every: usize,
     /// Temporal ensembling of overlapping chunks (see [`ChunkBuffer`]): the decay per step of
     /// an older prediction's weight, or `None` to run the newest chunk alone.
@@ -61,11 +61,6 @@ fn decode(row: &[f32], norm: &Normalization, tool: &Pose) -> Action {
 }
 
 impl ModelPolicy<'_> {
-    /// A fresh selector for one episode.
-    fn selector(&self) -> Selector {
-        Selector::new(self.thresholds.clone(), self.hysteresis)
-    }
-
     /// Infer once: the head that ran, its whole chunk of actions, and what was chosen.
     fn infer(
         &self,
@@ -170,7 +165,7 @@ fn drive(
     let n = skills.len();
     let (mut stage, mut held, mut stage_start) = (0usize, 0u64, 0u64);
     let mut chunks = ChunkBuffer::new(policy.ensemble);
-    let mut selector = policy.selector();
+    let mut selector = policy.selector.clone();
     let mut last_inference: Option<u64> = None;
     loop {
         let view = cell.view();

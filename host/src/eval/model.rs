@@ -9,6 +9,7 @@ use super::PlannedEpisode;
 use crate::episode::{Inference, ModelPolicy, Outcome, run_model};
 use crate::plot::{Canvas, PALETTE};
 use crate::plugins::Plugin;
+use crate::progss::Selector;
 use crate::task::Task;
 
 /// How the closed loop runs a model (the `eval` flags of the same names).
@@ -86,8 +87,10 @@ pub fn bind<'a>(
         normalization: &file.normalization,
         heads,
         progress_columns: columns,
-        thresholds: sequence.iter().map(|p| p.descriptor.threshold).collect(),
-        hysteresis,
+        selector: Selector::new(
+            sequence.iter().map(|p| p.descriptor.threshold).collect(),
+            hysteresis,
+        ),
         infer_every,
         ensemble,
     })
