@@ -80,6 +80,9 @@ pub struct TrainingInfo {
     /// MuST batches per round of the schedule, by skill, where not one (`--skill-weight`).
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub skill_weights: BTreeMap<String, u32>,
+    /// Decay of the weight average these weights are (`--ema`); absent: the last weights.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ema: Option<f64>,
 }
 
 /// The contents of `model.toml`.
@@ -95,6 +98,11 @@ pub struct ModelFile {
     pub config: ModelConfig,
     pub normalization: Normalization,
     pub training: TrainingInfo,
+    /// For each skill of several segments: the upper progress bound `α_j` of each segment,
+    /// averaged over the demonstrations (the last is 1). ProGSS reads the running segment
+    /// off them; a model without them reports skills only.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub segment_bounds: BTreeMap<String, Vec<f32>>,
     pub heads: BTreeMap<String, HeadEntry>,
 }
 
@@ -219,6 +227,17 @@ pub fn read_model_file(dir: &Path) -> Result<ModelFile, CheckpointError> {
             &path,
             format!("proprio normalisation statistics must have {pd} entries"),
         ));
+    }
+    for (skill, bounds) in &file.segment_bounds {
+        let ordered = bounds.windows(2).all(|w| w[0] <= w[1]);
+        if bounds.len() < 2 || !ordered || bounds.iter().any(|b| !(0.0..=1.0).contains(b)) {
+            return Err(err(
+                &path,
+                format!(
+                    "segment_bounds.{skill}: expected two or more rising bounds in [0, 1], got {bounds:?}"
+                ),
+            ));
+        }
     }
     Ok(file)
 }

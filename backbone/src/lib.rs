@@ -128,7 +128,9 @@ mod tests {
                 batch_size: 1,
                 learning_rate: 0.0,
                 skill_weights: Default::default(),
+                ema: None,
             },
+            segment_bounds: Default::default(),
             heads: skills
                 .iter()
                 .map(|s| {
@@ -168,6 +170,19 @@ mod tests {
         .unwrap();
         let e = load(&path, Device::Cpu).err().unwrap().to_string();
         assert!(e.contains("model.toml") && e.contains("colour"), "{e}");
+
+        // Segment bounds round-trip; falling ones are refused, naming the skill.
+        let mut staged = file.clone();
+        staged.segment_bounds.insert("pick".into(), vec![0.6, 1.0]);
+        std::fs::write(path.join("model.toml"), toml::to_string(&staged).unwrap()).unwrap();
+        assert_eq!(load(&path, Device::Cpu).unwrap().1, staged);
+        staged.segment_bounds.insert("pick".into(), vec![0.6, 0.4]);
+        std::fs::write(path.join("model.toml"), toml::to_string(&staged).unwrap()).unwrap();
+        let e = load(&path, Device::Cpu).err().unwrap().to_string();
+        assert!(
+            e.contains("model.toml") && e.contains("segment_bounds.pick"),
+            "{e}"
+        );
 
         // A truncated weights file is refused, naming the file.
         std::fs::write(path.join("model.toml"), toml::to_string(&file).unwrap()).unwrap();

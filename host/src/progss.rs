@@ -1,5 +1,6 @@
 //! ProGSS, the progress-guided skill selector (paper §IV-B), for one skill sequence: run the
-//! first skill of the sequence whose progress is still below its threshold.
+//! first skill of the sequence whose progress is still below its threshold, and within a
+//! skill of several segments, the first segment whose upper bound ρ has not reached.
 
 /// ProGSS over one episode, with optional hysteresis: a skill before the one chosen last is
 /// taken up again only when its ρ falls below `θ − hysteresis`, while the one chosen last
@@ -14,6 +15,8 @@
 pub struct Selector {
     thresholds: Vec<f32>,
     hysteresis: f32,
+    /// Per position: the upper progress bound `α_j` of each segment (empty: one segment).
+    segment_bounds: Vec<Vec<f32>>,
     /// Position chosen at the last inference (`thresholds.len()` once all were done; 0
     /// before the first, where every skill keeps its θ).
     last: usize,
@@ -21,11 +24,38 @@ pub struct Selector {
 
 impl Selector {
     pub fn new(thresholds: Vec<f32>, hysteresis: f32) -> Self {
+        let n = thresholds.len();
         Selector {
             thresholds,
             hysteresis,
+            segment_bounds: vec![Vec::new(); n],
             last: 0,
         }
+    }
+
+    /// The same, telling segments apart with `bounds[k]`, the segment bounds of the skill
+    /// at position `k` (empty for a skill of one segment).
+    pub fn with_segments(mut self, bounds: Vec<Vec<f32>>) -> Self {
+        assert_eq!(
+            bounds.len(),
+            self.thresholds.len(),
+            "one entry per position"
+        );
+        self.segment_bounds = bounds;
+        self
+    }
+
+    /// Segment of the skill at position `k` that runs at progress `rho`: the first `j` with
+    /// `ρ < min(θ, α_j)` (the paper's rule), or `None` for a skill of one segment.
+    pub fn segment(&self, k: usize, rho: f32) -> Option<usize> {
+        let bounds = &self.segment_bounds[k];
+        if bounds.is_empty() {
+            return None;
+        }
+        let theta = self.thresholds[k];
+        let j = bounds.iter().position(|&a| rho < theta.min(a));
+        // Past every bound below θ (a skill taken up again near its end): its last segment.
+        Some(j.unwrap_or(bounds.len() - 1))
     }
 
     /// Choose from `progress` (ρ per position of the sequence): the position to run, or
@@ -108,6 +138,17 @@ mod tests {
         assert_eq!(sticky.select(&[1.0, 1.0, 0.98]), None);
         assert_eq!(sticky.select(&[1.0, 1.0, 0.9]), None);
         assert_eq!(sticky.select(&[1.0, 1.0, 0.5]), Some(2));
+    }
+
+    #[test]
+    fn segments_run_in_order_of_their_bounds() {
+        // Push's orientation ends at ρ = 0.6, its position at 1; θ = 0.97.
+        let s = Selector::new(vec![0.9, 0.97], 0.0).with_segments(vec![vec![], vec![0.6, 1.0]]);
+        assert_eq!(s.segment(0, 0.5), None, "a skill of one segment");
+        assert_eq!(s.segment(1, 0.0), Some(0));
+        assert_eq!(s.segment(1, 0.59), Some(0));
+        assert_eq!(s.segment(1, 0.6), Some(1));
+        assert_eq!(s.segment(1, 0.96), Some(1));
     }
 
     #[test]

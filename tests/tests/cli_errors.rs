@@ -91,6 +91,38 @@ fn bad_closed_loop_settings_are_named() {
 }
 
 #[test]
+fn segment_bounds_that_do_not_fit_the_plugin_are_named() {
+    let d = tempfile::tempdir().unwrap();
+    let model = d.path().join("model");
+    let shipped = repo_root().join("models/default");
+    std::fs::create_dir_all(model.join("heads")).unwrap();
+    for f in ["model.toml", "backbone.safetensors", "progress.safetensors"] {
+        std::fs::copy(shipped.join(f), model.join(f)).unwrap();
+    }
+    for e in std::fs::read_dir(shipped.join("heads")).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), model.join("heads").join(e.file_name())).unwrap();
+    }
+    // Push has two segments; three bounds cannot be its.
+    let toml = model.join("model.toml");
+    let text = std::fs::read_to_string(&toml).unwrap();
+    std::fs::write(
+        &toml,
+        format!("{text}\n[segment_bounds]\npush = [0.5, 0.7, 1.0]\n"),
+    )
+    .unwrap();
+    let task = repo_root().join("tasks/pick-n-pack.toml");
+    let e = one_error(&eval_with_task(
+        &task,
+        &["--policy", "model", "--model", model.to_str().unwrap()],
+    ));
+    assert!(
+        e.contains("segment_bounds.push") && e.contains("2 segments") && e.contains("model.toml"),
+        "{e}"
+    );
+}
+
+#[test]
 fn an_unknown_flag_is_a_usage_error() {
     let o = must(&["eval", "--frobnicate"]);
     assert_eq!(o.status.code(), Some(2));

@@ -105,7 +105,9 @@ fn random_model(kind: PolicyKind, seed: i64) -> tempfile::TempDir {
             batch_size: 0,
             learning_rate: 0.0,
             skill_weights: Default::default(),
+            ema: None,
         },
+        segment_bounds: Default::default(),
         heads: model
             .heads
             .iter()

@@ -39,6 +39,7 @@ fn opts(policy: PolicyKind, out: PathBuf, steps: u64) -> TrainOptions {
         out,
         resume: false,
         skill_weights: Default::default(),
+        ema: None,
     }
 }
 
@@ -48,6 +49,14 @@ fn a_few_steps_lower_the_loss_for_both_policies() {
     let d = tempfile::tempdir().unwrap();
     let ds = Dataset::open(&tiny_dataset(d.path())).unwrap();
     let samples = load_samples(&ds, &ModelConfig::small()).unwrap();
+    // Push's two segments get rising bounds from the labels, the last one 1; ProGSS reads
+    // the running segment off them.
+    let push = &samples.segment_bounds["push"];
+    assert!(
+        push.len() == 2 && 0.0 < push[0] && push[0] < push[1] && push[1] == 1.0,
+        "{push:?}"
+    );
+    assert_eq!(samples.segment_bounds.len(), 1, "only push has segments");
     for policy in [PolicyKind::Must, PolicyKind::SingleHead] {
         let (_, losses) = train(
             &ds,
@@ -86,6 +95,9 @@ fn a_killed_run_keeps_its_last_checkpoint_and_resumes() {
             "8".into(),
             "--checkpoint-every".into(),
             "3".into(),
+            // With a weight average, whose checkpoints carry it beside the raw weights.
+            "--ema".into(),
+            "0.99".into(),
         ];
         if resume {
             a.push("--resume".into());
@@ -128,8 +140,22 @@ fn a_killed_run_keeps_its_last_checkpoint_and_resumes() {
     let o = must(&args(true).iter().map(String::as_str).collect::<Vec<_>>());
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stderr(&o).contains("resuming from"), "{}", stderr(&o));
-    let (_, done) = backbone::load(&out, tch::Device::Cpu).unwrap();
+    let (shipped, done) = backbone::load(&out, tch::Device::Cpu).unwrap();
     assert_eq!(done.training.step, 400);
+    assert_eq!(done.training.ema, Some(0.99));
+    // The output is the average; the last raw weights stay beside it, and differ.
+    let raw_dir = must::train::checkpoint_root(&out).join("step-0000400");
+    let (raw, raw_file) = backbone::load(&raw_dir, tch::Device::Cpu).unwrap();
+    assert!(
+        raw_dir
+            .join(must::train::EMA_DIR)
+            .join("model.toml")
+            .exists()
+    );
+    assert_ne!(raw_file.backbone_fingerprint, done.backbone_fingerprint);
+    let obs = backbone::Observation::synthetic(&shipped.config, 1);
+    let (a, b) = tch::no_grad(|| (shipped.forward_all(&obs), raw.forward_all(&obs)));
+    assert!(!a.chunks[0].allclose(&b.chunks[0], 1e-6, 1e-6, false));
 }
 
 #[test]

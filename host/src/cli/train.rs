@@ -55,6 +55,10 @@ pub struct Args {
     /// (repeatable), for a skill that needs more updates than the others.
     #[arg(long = "skill-weight", value_name = "SKILL=W")]
     pub skill_weights: Vec<String>,
+    /// Ship an exponential moving average of the weights with this decay per step
+    /// (0: the last weights). The last raw weights stay in `<DIR>.ckpt/` beside it.
+    #[arg(long, value_name = "DECAY", default_value_t = 0.0)]
+    pub ema: f64,
     #[command(flatten)]
     pub plugins: PluginArgs,
 }
@@ -89,6 +93,12 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         anyhow::bail!("--steps and --batch-size must be positive");
     }
     let skill_weights = parse_skill_weights(&args.skill_weights, &ds)?;
+    if !(0.0..1.0).contains(&args.ema) {
+        anyhow::bail!(
+            "--ema {}: the decay must be at least 0 and below 1",
+            args.ema
+        );
+    }
     let policy = match args.policy {
         Policy::Must => PolicyKind::Must,
         Policy::SingleHead => PolicyKind::SingleHead,
@@ -114,6 +124,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         out: args.out.clone(),
         resume: args.resume,
         skill_weights,
+        ema: (args.ema > 0.0).then_some(args.ema),
     };
     let bar = ProgressBar::new(args.steps);
     bar.set_style(

@@ -114,6 +114,40 @@ pub fn progress(
     rho
 }
 
+/// Upper progress bounds `α_1 … α_k` of skill `skill`'s `k` segments in one episode, read
+/// back from its labels (the last is 1), or `None` where the skill did not act. ProGSS
+/// needs them to tell which segment runs, and only the labels know them: the bound of
+/// segment `j` is the highest ρ the skill reaches while in it.
+pub fn segment_bounds(
+    skill_of_step: &[i32],
+    segment_of_step: &[i32],
+    rho: &[Vec<f32>],
+    skill: usize,
+    segments: usize,
+) -> Option<Vec<f32>> {
+    let mut bounds = vec![f32::NEG_INFINITY; segments];
+    let mut acted = false;
+    for ((&s, &j), row) in skill_of_step.iter().zip(segment_of_step).zip(rho) {
+        if s as usize != skill {
+            continue;
+        }
+        acted = true;
+        let j = (j.max(0) as usize).min(segments - 1);
+        bounds[j] = bounds[j].max(row[skill]);
+    }
+    if !acted {
+        return None;
+    }
+    // A segment the skill never entered ends where the one before it did.
+    let mut floor = 0.0f32;
+    for b in bounds.iter_mut() {
+        *b = b.max(floor);
+        floor = *b;
+    }
+    *bounds.last_mut()? = 1.0;
+    Some(bounds)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -176,6 +210,19 @@ mod tests {
         assert!((r[0][0] - 0.25).abs() < 1e-6, "segment 0 ends at α₁ = 0.25");
         assert!((r[3][0] - 1.0).abs() < 1e-6);
         assert!(r.windows(2).all(|w| w[1][0] >= w[0][0]), "monotone");
+    }
+
+    #[test]
+    fn segment_bounds_come_back_from_the_labels() {
+        // As in `segments_rise_in_stages`, with a transit step first: α₁ = 0.25, α₂ = 1.
+        let skill = [0u16; 5];
+        let seg = [0u16, 0, 1, 1, 1];
+        let contact = [false, true, true, true, true];
+        let r = progress(&trace(&skill, &seg, &contact, &[0]), 1, &[2], &[4]);
+        let wide = |v: &[u16]| v.iter().map(|&x| x as i32).collect::<Vec<_>>();
+        let b = segment_bounds(&wide(&skill), &wide(&seg), &r, 0, 2).unwrap();
+        assert!((b[0] - 0.25).abs() < 1e-6 && b[1] == 1.0, "{b:?}");
+        assert_eq!(segment_bounds(&wide(&skill), &wide(&seg), &r, 1, 2), None);
     }
 
     #[test]

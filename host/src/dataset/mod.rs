@@ -9,4 +9,4 @@ pub use self::format::{
     Dataset, EpisodeData, EpisodeEntry, FORMAT, FORMAT_VERSION, MANIFEST, Manifest, SkillEntry,
     decode_episode, encode_episode, instruction,
 };
-pub use self::labels::{EpisodeTrace, execution_lengths, progress};
+pub use self::labels::{EpisodeTrace, execution_lengths, progress, segment_bounds};

@@ -38,6 +38,9 @@ pub struct Inference {
     pub step: u64,
     /// The skill ProGSS chose (`None` for a single-head model, or when all were done).
     pub chosen: Option<String>,
+    /// Its segment, for a skill of several segments when the model knows their bounds.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub segment: Option<String>,
     /// ρ per skill of the sequence (empty for a single-head model).
     pub progress: Vec<f32>,
     /// Tool position when the model looked, and the chunk's first target and suction.
@@ -81,21 +84,26 @@ impl ModelPolicy<'_> {
         }
         .to_device(self.model.device());
         let out = tch::no_grad(|| self.model.forward_all(&obs));
-        let (head, chosen, rho) = match (self.model.kind, &out.progress) {
+        let (head, chosen, segment, rho) = match (self.model.kind, &out.progress) {
             (PolicyKind::Must, Some(p)) => {
                 let all: Vec<f32> =
                     Vec::<f32>::try_from(&p.get(0).to_kind(Kind::Float)).unwrap_or_default();
                 let rho: Vec<f32> = self.progress_columns.iter().map(|&c| all[c]).collect();
                 let k = selector.select(&rho);
+                let segment = k.and_then(|k| {
+                    let j = selector.segment(k, rho[k])?;
+                    Some(sequence[k].descriptor.segments.get(j)?.to_string())
+                });
                 // All done: keep running the last skill's head, which backs away.
                 let k_run = k.unwrap_or(self.heads.len() - 1);
                 (
                     self.heads[k_run],
                     k.map(|k| sequence[k].name().to_string()),
+                    segment,
                     rho,
                 )
             }
-            _ => (0, None, Vec::new()),
+            _ => (0, None, None, Vec::new()),
         };
         let chunk = out.chunks[head].get(0).to_kind(Kind::Float);
         let rows: Vec<f32> = Vec::<f32>::try_from(&chunk.flatten(0, -1)).unwrap_or_default();
@@ -107,6 +115,7 @@ impl ModelPolicy<'_> {
         let inference = Inference {
             step: view.step,
             chosen,
+            segment,
             progress: rho,
             tool: view.tool.pose.pos,
             target: actions[0].target.pos,

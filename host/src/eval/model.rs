@@ -82,6 +82,25 @@ pub fn bind<'a>(
             }
         }
     }
+    let mut segment_bounds = Vec::new();
+    for p in sequence {
+        let bounds = file
+            .segment_bounds
+            .get(p.name())
+            .cloned()
+            .unwrap_or_default();
+        let segments = p.descriptor.segments.len();
+        if !bounds.is_empty() && bounds.len() != segments {
+            anyhow::bail!(
+                "{}: segment_bounds.{} has {} bounds, but the plugin `{}` has {segments} segments",
+                dir.join(backbone::checkpoint::MODEL_FILE).display(),
+                p.name(),
+                bounds.len(),
+                p.name()
+            );
+        }
+        segment_bounds.push(bounds);
+    }
     Ok(ModelPolicy {
         model,
         normalization: &file.normalization,
@@ -90,7 +109,8 @@ pub fn bind<'a>(
         selector: Selector::new(
             sequence.iter().map(|p| p.descriptor.threshold).collect(),
             hysteresis,
-        ),
+        )
+        .with_segments(segment_bounds),
         infer_every,
         ensemble,
     })

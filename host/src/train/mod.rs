@@ -1,11 +1,12 @@
 //! Training MuST and the single-head baseline from a dataset.
 
+mod ema;
 mod samples;
 mod trainer;
 
 pub use self::samples::{Samples, load as load_samples};
 pub use self::trainer::{
-    LossPoint, TrainOptions, checkpoint_root, latest_checkpoint, model_file, train,
+    EMA_DIR, LossPoint, TrainOptions, checkpoint_root, latest_checkpoint, model_file, train,
 };
 
 use std::path::Path;

@@ -1,10 +1,12 @@
 //! A dataset turned into training tensors: one sample per recorded camera frame.
 
+use std::collections::BTreeMap;
+
 use backbone::{ModelConfig, Normalization, tokenize};
 use tch::{Kind, Tensor};
 
 use crate::cell::Image;
-use crate::dataset::Dataset;
+use crate::dataset::{Dataset, EpisodeData, segment_bounds};
 use crate::episode::{ACTION_DIM, PROPRIO_DIM, to_tool_frame};
 
 /// Every sample of a dataset, in memory.
@@ -24,6 +26,8 @@ pub struct Samples {
     /// Sample indices per skill (index into the dataset's skills).
     pub by_skill: Vec<Vec<i64>>,
     pub normalization: Normalization,
+    /// Mean upper progress bound of each segment, for the skills of several segments.
+    pub segment_bounds: BTreeMap<String, Vec<f32>>,
 }
 
 impl Samples {
@@ -124,6 +128,7 @@ pub fn load(ds: &Dataset, cfg: &ModelConfig) -> anyhow::Result<Samples> {
         .flat_map(|p| norm.proprio(p))
         .collect();
     let (ih, iw) = (cfg.image_height, cfg.image_width);
+    let segment_bounds = mean_segment_bounds(ds, &episodes);
     Ok(Samples {
         pick: Tensor::from_slice(&pick).view([s, 2, ih, iw]),
         pack: Tensor::from_slice(&pack).view([s, 2, ih, iw]),
@@ -136,5 +141,30 @@ pub fn load(ds: &Dataset, cfg: &ModelConfig) -> anyhow::Result<Samples> {
         task_chunks: Tensor::from_slice(&task_chunks).view([s, cfg.chunk_len, cfg.action_dim]),
         by_skill,
         normalization: norm,
+        segment_bounds,
     })
+}
+
+/// Per skill of several segments: each segment's upper progress bound, averaged over the
+/// episodes where the skill acted (ProGSS compares ρ against them).
+fn mean_segment_bounds(ds: &Dataset, episodes: &[EpisodeData]) -> BTreeMap<String, Vec<f32>> {
+    let mut out = BTreeMap::new();
+    for (i, skill) in ds.manifest.skills.iter().enumerate() {
+        let k = skill.segments.len();
+        if k < 2 {
+            continue;
+        }
+        let found: Vec<Vec<f32>> = episodes
+            .iter()
+            .filter_map(|ep| segment_bounds(&ep.skill, &ep.segment, &ep.progress, i, k))
+            .collect();
+        if found.is_empty() {
+            continue;
+        }
+        let mean = (0..k)
+            .map(|j| found.iter().map(|b| b[j]).sum::<f32>() / found.len() as f32)
+            .collect();
+        out.insert(skill.name.clone(), mean);
+    }
+    out
 }

@@ -14,6 +14,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor, nn, nn::OptimizerConfig};
 
+use super::ema::Ema;
 use super::samples::Samples;
 use crate::dataset::Dataset;
 
@@ -30,7 +31,12 @@ pub struct TrainOptions {
     pub resume: bool,
     /// MuST batches per round of the schedule, by skill (absent: one).
     pub skill_weights: BTreeMap<String, u32>,
+    /// Decay of the weight average the run ships (None: ship the last weights).
+    pub ema: Option<f64>,
 }
+
+/// Where a checkpoint keeps the weight average, beside the raw weights it resumes from.
+pub const EMA_DIR: &str = "ema";
 
 /// One logged step.
 #[derive(Clone, Copy, Debug)]
@@ -153,7 +159,9 @@ pub fn model_file(
             batch_size: opts.batch_size,
             learning_rate: opts.learning_rate,
             skill_weights: opts.skill_weights.clone(),
+            ema: opts.ema,
         },
+        segment_bounds: samples.segment_bounds.clone(),
         heads,
     }
 }
@@ -188,6 +196,15 @@ pub fn train(
             eprintln!("resuming from {} (step {start})", dir.display());
         }
     }
+    // A checkpoint killed between its weights and its average resumes with the average
+    // restarted from the weights: a little worse, never wrong.
+    let mut ema = opts.ema.map(|decay| {
+        let saved = latest_checkpoint(&opts.out)
+            .filter(|_| opts.resume && start > 0)
+            .and_then(|dir| backbone::load(&dir.join(EMA_DIR), device).ok())
+            .map(|(m, _)| m);
+        Ema::new(&model, decay, start, saved.as_ref())
+    });
     let mut backbone_opt = nn::Adam::default().build(&model.backbone.vs, opts.learning_rate)?;
     let mut progress_opt = match &model.progress {
         Some(p) => Some(nn::Adam::default().build(&p.vs, opts.learning_rate)?),
@@ -252,16 +269,49 @@ pub fn train(
         if !point.action.is_finite() {
             anyhow::bail!("training diverged at step {step} (loss {})", point.action);
         }
+        if let Some(e) = ema.as_mut() {
+            e.update();
+        }
         losses.push(point);
         tick(step, &point);
         let done = step + 1;
-        if opts.checkpoint_every > 0 && done % opts.checkpoint_every == 0 && done < opts.steps {
-            let dir = checkpoint_root(&opts.out).join(format!("step-{done:07}"));
-            backbone::save(&model, &model_file(&model, ds, samples, opts, done), &dir)?;
-            prune_checkpoints(&opts.out, 2);
+        // With an average, the last raw weights are kept as a checkpoint too: the output
+        // folder gets the average.
+        let last = done == opts.steps && ema.is_some();
+        let periodic = done % opts.checkpoint_every.max(1) == 0 && done < opts.steps;
+        if opts.checkpoint_every > 0 && (periodic || last) {
+            save_checkpoint(&model, ema.as_mut(), ds, samples, opts, done)?;
         }
     }
+    if let Some(e) = ema.as_mut() {
+        e.swap();
+    }
     Ok((model, losses))
+}
+
+/// `<out>.ckpt/step-N`: the raw weights, and the average in its `ema/` folder.
+fn save_checkpoint(
+    model: &Model,
+    ema: Option<&mut Ema>,
+    ds: &Dataset,
+    samples: &Samples,
+    opts: &TrainOptions,
+    done: u64,
+) -> anyhow::Result<()> {
+    let dir = checkpoint_root(&opts.out).join(format!("step-{done:07}"));
+    backbone::save(model, &model_file(model, ds, samples, opts, done), &dir)?;
+    if let Some(e) = ema {
+        e.swap();
+        let saved = backbone::save(
+            model,
+            &model_file(model, ds, samples, opts, done),
+            &dir.join(EMA_DIR),
+        );
+        e.swap();
+        saved?;
+    }
+    prune_checkpoints(&opts.out, 2);
+    Ok(())
 }
 
 /// Keep the newest `keep` checkpoints of a run.
