@@ -9,6 +9,8 @@ source scripts/env.sh
 cargo build --release --workspace
 steps="${STEPS:-15000}"
 episodes="${EPISODES:-1000}"
+# --chunk-decay 20: a chunk's first steps, the ones the closed loop runs, weigh most in the
+# loss (MuST on the same data and seed: 51/80 on the tuning seeds with it, 35/80 without).
 # World-change redos (collect --redo) are off for the shipped models: with 0.5 MuST did worse
 # (README, "Measured").
 redo="${REDO:-0}"
@@ -23,7 +25,8 @@ start=$(date +%s)
 train() {
     rm -rf "$2" "$2.ckpt"
     ./target/release/must train --data "$data" --out "$2" --policy "$1" \
-        --steps "$steps" --batch-size 64 --lr 3e-3 --seed 0 --threads 2 > "$2.log" 2>&1
+        --steps "$steps" --batch-size 64 --lr 3e-3 --seed 0 --threads 2 --chunk-decay 20 \
+        > "$2.log" 2>&1
     rm -rf "$2.ckpt"
     echo "$1: $(( $(date +%s) - start )) s since the collection began"
 }

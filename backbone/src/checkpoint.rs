@@ -83,6 +83,10 @@ pub struct TrainingInfo {
     /// Decay of the weight average these weights are (`--ema`); absent: the last weights.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ema: Option<f64>,
+    /// e-folding length of the action loss's weight along a chunk (`--chunk-decay`);
+    /// absent: uniform.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub chunk_decay: Option<f64>,
 }
 
 /// The contents of `model.toml`.

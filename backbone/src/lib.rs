@@ -129,6 +129,7 @@ mod tests {
                 learning_rate: 0.0,
                 skill_weights: Default::default(),
                 ema: None,
+                chunk_decay: None,
             },
             segment_bounds: Default::default(),
             heads: skills

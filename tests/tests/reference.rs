@@ -106,6 +106,7 @@ fn random_model(kind: PolicyKind, seed: i64) -> tempfile::TempDir {
             learning_rate: 0.0,
             skill_weights: Default::default(),
             ema: None,
+            chunk_decay: None,
         },
         segment_bounds: Default::default(),
         heads: model

@@ -40,6 +40,7 @@ fn opts(policy: PolicyKind, out: PathBuf, steps: u64) -> TrainOptions {
         resume: false,
         skill_weights: Default::default(),
         ema: None,
+        chunk_decay: None,
     }
 }
 

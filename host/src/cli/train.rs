@@ -59,6 +59,10 @@ pub struct Args {
     /// (0: the last weights). The last raw weights stay in `<DIR>.ckpt/` beside it.
     #[arg(long, value_name = "DECAY", default_value_t = 0.0)]
     pub ema: f64,
+    /// Weigh a chunk's steps in the action loss by exp(−h/STEPS), so that the first steps,
+    /// the ones the closed loop runs, count most (0: every step the same).
+    #[arg(long, value_name = "STEPS", default_value_t = 0.0)]
+    pub chunk_decay: f64,
     #[command(flatten)]
     pub plugins: PluginArgs,
 }
@@ -125,6 +129,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         resume: args.resume,
         skill_weights,
         ema: (args.ema > 0.0).then_some(args.ema),
+        chunk_decay: (args.chunk_decay > 0.0).then_some(args.chunk_decay),
     };
     let bar = ProgressBar::new(args.steps);
     bar.set_style(

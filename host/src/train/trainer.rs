@@ -33,6 +33,9 @@ pub struct TrainOptions {
     pub skill_weights: BTreeMap<String, u32>,
     /// Decay of the weight average the run ships (None: ship the last weights).
     pub ema: Option<f64>,
+    /// e-folding length, in steps, of the action loss's weight along a chunk (None: every
+    /// step of a chunk weighs the same).
+    pub chunk_decay: Option<f64>,
 }
 
 /// Where a checkpoint keeps the weight average, beside the raw weights it resumes from.
@@ -79,6 +82,19 @@ fn learning_rate(base: f64, step: u64, steps: u64) -> f64 {
     }
     let t = (step - warm) as f64 / (steps - warm).max(1) as f64;
     base * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * t).cos()))
+}
+
+/// `[1, H, 1]` weights of a chunk's steps in the action loss, with mean 1 so the loss keeps
+/// its scale: uniform, or falling as `exp(−h/decay)`. Why fall: the closed loop runs only a
+/// chunk's first few steps before it looks again, so those are the ones whose precision
+/// counts, while later steps are the least certain and take an equal share of the gradient.
+fn chunk_weights(chunk_len: i64, decay: Option<f64>) -> Tensor {
+    let w: Vec<f32> = (0..chunk_len)
+        .map(|h| decay.map_or(1.0, |d| (-(h as f64) / d).exp()) as f32)
+        .collect();
+    let mean = w.iter().sum::<f32>() / w.len().max(1) as f32;
+    let w: Vec<f32> = w.iter().map(|x| x / mean).collect();
+    Tensor::from_slice(&w).view([1, chunk_len, 1])
 }
 
 /// The order in which MuST's batches visit the skills, repeated: round `r` visits every
@@ -160,6 +176,7 @@ pub fn model_file(
             learning_rate: opts.learning_rate,
             skill_weights: opts.skill_weights.clone(),
             ema: opts.ema,
+            chunk_decay: opts.chunk_decay,
         },
         segment_bounds: samples.segment_bounds.clone(),
         heads,
@@ -220,6 +237,7 @@ pub fn train(
         .filter(|&i| !samples.by_skill[i].is_empty())
         .collect();
     let schedule = skill_schedule(&trained, &model.skills, &opts.skill_weights);
+    let weights = chunk_weights(model.config.chunk_len, opts.chunk_decay).to_device(device);
     let mut losses = Vec::new();
 
     for step in start..opts.steps {
@@ -236,7 +254,7 @@ pub fn train(
         let target = chunks.index_select(0, &idx).to_device(device);
         let readouts = model.backbone.module.forward(&obs);
         let pred = model.heads[head].1.module.forward(&readouts);
-        let action_loss = (pred - target).abs().mean(Kind::Float);
+        let action_loss = ((pred - target).abs() * &weights).mean(Kind::Float);
         let progress_loss = match &model.progress {
             Some(p) => {
                 let labels = samples.progress.index_select(0, &idx).to_device(device);
@@ -299,7 +317,10 @@ fn save_checkpoint(
     done: u64,
 ) -> anyhow::Result<()> {
     let dir = checkpoint_root(&opts.out).join(format!("step-{done:07}"));
-    backbone::save(model, &model_file(model, ds, samples, opts, done), &dir)?;
+    // The raw weights are no average, whatever the run ships.
+    let mut raw = model_file(model, ds, samples, opts, done);
+    raw.training.ema = None;
+    backbone::save(model, &raw, &dir)?;
     if let Some(e) = ema {
         e.swap();
         let saved = backbone::save(
@@ -337,6 +358,16 @@ fn prune_checkpoints(out: &Path, keep: usize) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn chunk_weights_keep_the_loss_scale_and_fall_along_the_chunk() {
+        let flat: Vec<f32> = chunk_weights(4, None).flatten(0, -1).try_into().unwrap();
+        assert_eq!(flat, [1.0; 4]);
+        let w: Vec<f32> = chunk_weights(50, Some(10.0)).flatten(0, -1).try_into().unwrap();
+        assert!((w.iter().sum::<f32>() / 50.0 - 1.0).abs() < 1e-5);
+        assert!(w.windows(2).all(|p| p[1] < p[0]));
+        assert!((w[10] / w[0] - (-1.0f32).exp()).abs() < 1e-5);
+    }
 
     #[test]
     fn the_schedule_alternates_and_repeats_weighted_skills() {
