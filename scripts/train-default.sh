@@ -10,7 +10,8 @@ cargo build --release --workspace
 steps="${STEPS:-15000}"
 episodes="${EPISODES:-1000}"
 # --chunk-decay 20: a chunk's first steps, the ones the closed loop runs, weigh most in the
-# loss (MuST on the same data and seed: 51/80 on the tuning seeds with it, 35/80 without).
+# loss (MuST on the same data, tuning seeds: 51/80 with it and 35/80 without for seed 0,
+# 38/80 and 37/80 for seed 1; README, "Measured").
 # World-change redos (collect --redo) are off for the shipped models: with 0.5 MuST did worse
 # (README, "Measured").
 redo="${REDO:-0}"
