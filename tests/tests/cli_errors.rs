@@ -104,13 +104,10 @@ fn segment_bounds_that_do_not_fit_the_plugin_are_named() {
         std::fs::copy(e.path(), model.join("heads").join(e.file_name())).unwrap();
     }
     // Push has two segments; three bounds cannot be its.
-    let toml = model.join("model.toml");
-    let text = std::fs::read_to_string(&toml).unwrap();
-    std::fs::write(
-        &toml,
-        format!("{text}\n[segment_bounds]\npush = [0.5, 0.7, 1.0]\n"),
-    )
-    .unwrap();
+    let mut file = backbone::checkpoint::read_model_file(&model).unwrap();
+    file.segment_bounds
+        .insert("push".into(), vec![0.5, 0.7, 1.0]);
+    std::fs::write(model.join("model.toml"), toml::to_string(&file).unwrap()).unwrap();
     let task = repo_root().join("tasks/pick-n-pack.toml");
     let e = one_error(&eval_with_task(
         &task,
