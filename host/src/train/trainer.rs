@@ -363,7 +363,10 @@ mod tests {
     fn chunk_weights_keep_the_loss_scale_and_fall_along_the_chunk() {
         let flat: Vec<f32> = chunk_weights(4, None).flatten(0, -1).try_into().unwrap();
         assert_eq!(flat, [1.0; 4]);
-        let w: Vec<f32> = chunk_weights(50, Some(10.0)).flatten(0, -1).try_into().unwrap();
+        let w: Vec<f32> = chunk_weights(50, Some(10.0))
+            .flatten(0, -1)
+            .try_into()
+            .unwrap();
         assert!((w.iter().sum::<f32>() / 50.0 - 1.0).abs() < 1e-5);
         assert!(w.windows(2).all(|p| p[1] < p[0]));
         assert!((w[10] / w[0] - (-1.0f32).exp()).abs() < 1e-5);
