@@ -160,6 +160,26 @@ fn a_killed_run_keeps_its_last_checkpoint_and_resumes() {
 }
 
 #[test]
+fn bad_training_settings_are_named() {
+    let d = tempfile::tempdir().unwrap();
+    let ds = tiny_dataset(d.path());
+    for (flag, value) in [
+        ("--ema", "1"),
+        ("--chunk-decay", "-1"),
+        ("--chunk-decay", "NaN"),
+    ] {
+        let setting = format!("{flag}={value}");
+        let o = train_one_step(&ds, &d.path().join("m"), &[&setting]);
+        assert_eq!(o.status.code(), Some(2), "{flag} {value}");
+        assert!(
+            error_lines(&o)[0].contains(flag),
+            "{flag} {value}: {:?}",
+            error_lines(&o)
+        );
+    }
+}
+
+#[test]
 fn training_refuses_bad_datasets() {
     let d = tempfile::tempdir().unwrap();
     let ds = tiny_dataset(d.path());

@@ -103,6 +103,12 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             args.ema
         );
     }
+    if !(args.chunk_decay.is_finite() && args.chunk_decay >= 0.0) {
+        anyhow::bail!(
+            "--chunk-decay {}: must be a number of steps ≥ 0",
+            args.chunk_decay
+        );
+    }
     let policy = match args.policy {
         Policy::Must => PolicyKind::Must,
         Policy::SingleHead => PolicyKind::SingleHead,

@@ -68,8 +68,7 @@ impl Ema {
         let d = self.decay.min((1.0 + n) / (10.0 + n));
         tch::no_grad(|| {
             for (var, shadow) in &mut self.pairs {
-                let _ = shadow.g_mul_scalar_(d);
-                let _ = shadow.g_add_(&(&*var * (1.0 - d)));
+                let _ = shadow.lerp_(&*var, 1.0 - d);
             }
         });
         self.updates += 1;

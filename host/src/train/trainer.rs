@@ -197,27 +197,26 @@ pub fn train(
         Model::new(ModelConfig::small(), opts.policy, skills, device),
         0u64,
     );
-    if opts.resume {
-        if let Some(dir) = latest_checkpoint(&opts.out) {
-            let (m, file) = backbone::load(&dir, device)?;
-            if m.kind != opts.policy {
-                anyhow::bail!(
-                    "{}: a {} checkpoint cannot resume a {} run",
-                    dir.display(),
-                    m.kind.name(),
-                    opts.policy.name()
-                );
-            }
-            start = file.training.step;
-            model = m;
-            eprintln!("resuming from {} (step {start})", dir.display());
+    let resumed_from = latest_checkpoint(&opts.out).filter(|_| opts.resume);
+    if let Some(dir) = &resumed_from {
+        let (m, file) = backbone::load(dir, device)?;
+        if m.kind != opts.policy {
+            anyhow::bail!(
+                "{}: a {} checkpoint cannot resume a {} run",
+                dir.display(),
+                m.kind.name(),
+                opts.policy.name()
+            );
         }
+        start = file.training.step;
+        model = m;
+        eprintln!("resuming from {} (step {start})", dir.display());
     }
     // A checkpoint killed between its weights and its average resumes with the average
     // restarted from the weights: a little worse, never wrong.
     let mut ema = opts.ema.map(|decay| {
-        let saved = latest_checkpoint(&opts.out)
-            .filter(|_| opts.resume && start > 0)
+        let saved = resumed_from
+            .as_ref()
             .and_then(|dir| backbone::load(&dir.join(EMA_DIR), device).ok())
             .map(|(m, _)| m);
         Ema::new(&model, decay, start, saved.as_ref())
@@ -296,8 +295,9 @@ pub fn train(
         // With an average, the last raw weights are kept as a checkpoint too: the output
         // folder gets the average.
         let last = done == opts.steps && ema.is_some();
-        let periodic = done % opts.checkpoint_every.max(1) == 0 && done < opts.steps;
-        if opts.checkpoint_every > 0 && (periodic || last) {
+        if opts.checkpoint_every > 0
+            && ((done % opts.checkpoint_every == 0 && done < opts.steps) || last)
+        {
             save_checkpoint(&model, ema.as_mut(), ds, samples, opts, done)?;
         }
     }
