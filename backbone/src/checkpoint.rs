@@ -87,6 +87,10 @@ pub struct TrainingInfo {
     /// absent: uniform.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub chunk_decay: Option<f64>,
+    /// MuST's batches each held every skill, every head updated every step
+    /// (`--mixed-batches`); absent: batches alternate between skills.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub mixed_batches: bool,
 }
 
 /// The contents of `model.toml`.

@@ -130,6 +130,7 @@ mod tests {
                 skill_weights: Default::default(),
                 ema: None,
                 chunk_decay: None,
+                mixed_batches: false,
             },
             segment_bounds: Default::default(),
             heads: skills

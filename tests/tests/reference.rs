@@ -107,6 +107,7 @@ fn random_model(kind: PolicyKind, seed: i64) -> tempfile::TempDir {
             skill_weights: Default::default(),
             ema: None,
             chunk_decay: None,
+            mixed_batches: false,
         },
         segment_bounds: Default::default(),
         heads: model

@@ -41,6 +41,7 @@ fn opts(policy: PolicyKind, out: PathBuf, steps: u64) -> TrainOptions {
         skill_weights: Default::default(),
         ema: None,
         chunk_decay: None,
+        mixed_batches: false,
     }
 }
 
@@ -58,23 +59,62 @@ fn a_few_steps_lower_the_loss_for_both_policies() {
         "{push:?}"
     );
     assert_eq!(samples.segment_bounds.len(), 1, "only push has segments");
-    for policy in [PolicyKind::Must, PolicyKind::SingleHead] {
-        let (_, losses) = train(
-            &ds,
-            &samples,
-            &opts(policy, d.path().join("m"), 40),
-            |_, _| {},
-        )
-        .unwrap();
+    for (policy, mixed) in [
+        (PolicyKind::Must, false),
+        (PolicyKind::Must, true),
+        (PolicyKind::SingleHead, false),
+    ] {
+        let o = TrainOptions {
+            mixed_batches: mixed,
+            ..opts(policy, d.path().join("m"), 40)
+        };
+        let (_, losses) = train(&ds, &samples, &o, |_, _| {}).unwrap();
         let mean = |s: &[must::train::LossPoint]| {
             s.iter().map(|p| p.action + p.progress).sum::<f64>() / s.len() as f64
         };
         let (first, last) = (mean(&losses[..8]), mean(&losses[32..]));
         assert!(
             last < first * 0.9,
-            "{}: loss {first:.3} → {last:.3}",
+            "{} (mixed batches: {mixed}): loss {first:.3} → {last:.3}",
             policy.name()
         );
+    }
+}
+
+#[test]
+fn a_mixed_batch_updates_every_head_and_an_alternating_one_only_its_own() {
+    tch::set_num_threads(1);
+    let d = tempfile::tempdir().unwrap();
+    let ds = Dataset::open(&tiny_dataset(d.path())).unwrap();
+    let samples = load_samples(&ds, &ModelConfig::small()).unwrap();
+    let heads = |m: &backbone::Model| -> Vec<String> {
+        m.heads
+            .iter()
+            .map(|(_, h)| backbone::fingerprint(&h.vs))
+            .collect()
+    };
+    // The weights a run starts from: the seed fixes them.
+    let o = opts(PolicyKind::Must, d.path().join("m"), 1);
+    tch::manual_seed(o.seed as i64);
+    let skills: Vec<String> = ds.manifest.skills.iter().map(|s| s.name.clone()).collect();
+    let init = heads(&backbone::Model::new(
+        ModelConfig::small(),
+        PolicyKind::Must,
+        skills,
+        backbone::default_device(),
+    ));
+    for mixed in [false, true] {
+        let o = TrainOptions {
+            mixed_batches: mixed,
+            ..o.clone()
+        };
+        let (model, _) = train(&ds, &samples, &o, |_, _| {}).unwrap();
+        let changed = heads(&model)
+            .iter()
+            .zip(&init)
+            .filter(|(a, b)| a != b)
+            .count();
+        assert_eq!(changed, if mixed { 4 } else { 1 }, "mixed batches: {mixed}");
     }
 }
 

@@ -63,6 +63,10 @@ pub struct Args {
     /// the ones the closed loop runs, count most (0: every step the same).
     #[arg(long, value_name = "STEPS", default_value_t = 0.0)]
     pub chunk_decay: f64,
+    /// MuST: every batch holds every skill (shared by --skill-weight) and every head is
+    /// updated every step, instead of batches that alternate between skills.
+    #[arg(long)]
+    pub mixed_batches: bool,
     #[command(flatten)]
     pub plugins: PluginArgs,
 }
@@ -136,6 +140,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         skill_weights,
         ema: (args.ema > 0.0).then_some(args.ema),
         chunk_decay: (args.chunk_decay > 0.0).then_some(args.chunk_decay),
+        mixed_batches: args.mixed_batches,
     };
     let bar = ProgressBar::new(args.steps);
     bar.set_style(

@@ -11,7 +11,7 @@ pub use self::ensemble::ChunkBuffer;
 pub use self::model_runner::{Inference, ModelPolicy, run_model, run_model_observed};
 pub use self::perturb::{Perturbation, Perturber};
 pub use self::record::{
-    ACTION_DIM, Outcome, PROPRIO_DIM, Recording, SkillOutcome, StepRecord, action_vector,
-    from_tool_frame, proprio, to_tool_frame,
+    ACTION_DIM, FinalObject, Outcome, PROPRIO_DIM, Recording, SkillOutcome, StepRecord,
+    action_vector, from_tool_frame, proprio, to_tool_frame,
 };
 pub use self::runner::{EpisodeSpec, run_expert};

@@ -9,7 +9,7 @@ use skill_api::{Action, CellView, Pose};
 use tch::{Kind, Tensor};
 
 use super::ensemble::ChunkBuffer;
-use super::record::{Outcome, from_tool_frame, proprio};
+use super::record::{FinalObject, Outcome, from_tool_frame, proprio};
 use super::runner::EpisodeSpec;
 use crate::cell::{self, Cell, Image};
 use crate::dataset::instruction;
@@ -178,6 +178,7 @@ fn drive(
     let mut last_inference: Option<u64> = None;
     loop {
         let view = cell.view();
+        out.final_object = Some(FinalObject::of(&view));
         while stage < n {
             for (j, done) in out.skills[stage].segments.iter_mut().enumerate() {
                 *done |= skills[stage]

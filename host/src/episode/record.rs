@@ -1,6 +1,6 @@
 //! What an episode leaves behind: the outcome, and optionally every step for a dataset.
 
-use skill_api::geom::Quat;
+use skill_api::geom::{self, Quat};
 use skill_api::{Action, CellView, Corner, Pose};
 
 use crate::cell::Image;
@@ -119,6 +119,47 @@ pub struct SkillOutcome {
     pub segments: Vec<bool>,
 }
 
+/// Where the object ended, measured against the goal corner: what tells a near miss (a
+/// slide that stopped a centimetre short) from a lost object in a failed episode's report.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct FinalObject {
+    /// Centre, metres.
+    pub position: [f32; 3],
+    /// Gaps between the object's footprint and the goal corner's two walls (x wall, y wall),
+    /// centimetres; negative where it overlaps one.
+    pub corner_gaps_cm: [f32; 2],
+    /// Yaw of the object's long axis away from square to the walls, degrees.
+    pub off_square_deg: f32,
+    /// Still held by the suction cup.
+    pub held: bool,
+}
+
+impl FinalObject {
+    pub fn of(view: &CellView) -> FinalObject {
+        let [gx, gy] = geom::corner_gaps(view);
+        FinalObject {
+            position: view.object.pose.pos,
+            corner_gaps_cm: [gx * 100.0, gy * 100.0],
+            off_square_deg: geom::yaw_to_square(geom::long_axis_yaw(&view.object))
+                .to_degrees()
+                .abs(),
+            held: view.tool.attached,
+        }
+    }
+}
+
+impl std::fmt::Display for FinalObject {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let [gx, gy] = self.corner_gaps_cm;
+        write!(
+            f,
+            "object {gx:.1} and {gy:.1} cm from the goal corner's walls, {:.1}° off square, {}",
+            self.off_square_deg,
+            if self.held { "held" } else { "released" }
+        )
+    }
+}
+
 /// How an episode went.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Outcome {
@@ -133,6 +174,8 @@ pub struct Outcome {
     pub total_steps: u64,
     /// Why the episode failed, when it did.
     pub failure: Option<String>,
+    /// Where the object was when the episode ended (model episodes).
+    pub final_object: Option<FinalObject>,
 }
 
 impl Outcome {
@@ -160,6 +203,7 @@ impl Outcome {
             execution_steps: None,
             total_steps: 0,
             failure: None,
+            final_object: None,
         }
     }
 }

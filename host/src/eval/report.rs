@@ -5,7 +5,7 @@ use std::fmt::Write as _;
 
 use serde::Serialize;
 
-use crate::episode::{Inference, Outcome};
+use crate::episode::{FinalObject, Inference, Outcome};
 
 /// Rates over a group of episodes.
 #[derive(Clone, Debug, Serialize, PartialEq)]
@@ -31,6 +31,9 @@ pub struct EpisodeEntry {
     pub total_steps: u64,
     pub skills_completed: Vec<String>,
     pub failure: Option<String>,
+    /// Model policies: where the object was at the end.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub final_object: Option<FinalObject>,
     /// Model policies: every inference's chosen skill and ρ.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub inferences: Vec<Inference>,
@@ -183,6 +186,7 @@ impl Report {
                         .map(|s| s.name.clone())
                         .collect(),
                     failure: o.failure.clone(),
+                    final_object: o.final_object,
                     inferences: inferences.get(i).cloned().unwrap_or_default(),
                 })
                 .collect(),
@@ -278,9 +282,13 @@ impl Report {
         if !failures.is_empty() {
             md.push_str("\n## Failed episodes\n\n");
             for e in failures {
+                let end = e
+                    .final_object
+                    .map(|f| format!(" ({f})"))
+                    .unwrap_or_default();
                 let _ = writeln!(
                     md,
-                    "- seed {} ({}, {}): {}",
+                    "- seed {} ({}, {}): {}{end}",
                     e.seed,
                     e.object,
                     e.goal,

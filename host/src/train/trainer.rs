@@ -36,6 +36,9 @@ pub struct TrainOptions {
     /// e-folding length, in steps, of the action loss's weight along a chunk (None: every
     /// step of a chunk weighs the same).
     pub chunk_decay: Option<f64>,
+    /// MuST: every batch holds every skill (shares by `skill_weights`) and every head is
+    /// updated every step, instead of batches that alternate between skills.
+    pub mixed_batches: bool,
 }
 
 /// Where a checkpoint keeps the weight average, beside the raw weights it resumes from.
@@ -113,12 +116,43 @@ fn skill_schedule(
 
 /// A seeded batch of sample indices for one step (independent of earlier steps, so a resumed
 /// run draws the batches it would have drawn).
-fn batch_indices(pool: &[i64], batch: i64, seed: u64, step: u64) -> Tensor {
+fn batch_indices(pool: &[i64], batch: i64, seed: u64, step: u64) -> Vec<i64> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15));
-    let idx: Vec<i64> = (0..batch)
+    (0..batch)
         .map(|_| pool[rng.random_range(0..pool.len())])
+        .collect()
+}
+
+/// How a mixed batch of `batch` samples is shared between the trained skills: in
+/// proportion to their weights (largest remainders take the rounding), at least one each.
+fn mixed_shares(
+    trained: &[usize],
+    names: &[String],
+    weights: &BTreeMap<String, u32>,
+    batch: i64,
+) -> Vec<(usize, i64)> {
+    let weight = |i: usize| weights.get(&names[i]).copied().unwrap_or(1) as f64;
+    let total: f64 = trained.iter().map(|&i| weight(i)).sum();
+    let exact: Vec<f64> = trained
+        .iter()
+        .map(|&i| batch as f64 * weight(i) / total)
         .collect();
-    Tensor::from_slice(&idx)
+    let mut shares: Vec<i64> = exact.iter().map(|x| x.floor() as i64).collect();
+    let mut order: Vec<usize> = (0..trained.len()).collect();
+    order.sort_by(|&a, &b| {
+        (exact[b] - exact[b].floor())
+            .total_cmp(&(exact[a] - exact[a].floor()))
+            .then(a.cmp(&b))
+    });
+    let left = batch - shares.iter().sum::<i64>();
+    for &k in order.iter().take(left.max(0) as usize) {
+        shares[k] += 1;
+    }
+    trained
+        .iter()
+        .zip(shares)
+        .map(|(&i, n)| (i, n.max(1)))
+        .collect()
 }
 
 fn observation(samples: &Samples, idx: &Tensor, device: Device) -> Observation {
@@ -177,6 +211,7 @@ pub fn model_file(
             skill_weights: opts.skill_weights.clone(),
             ema: opts.ema,
             chunk_decay: opts.chunk_decay,
+            mixed_batches: opts.mixed_batches,
         },
         segment_bounds: samples.segment_bounds.clone(),
         heads,
@@ -236,24 +271,74 @@ pub fn train(
         .filter(|&i| !samples.by_skill[i].is_empty())
         .collect();
     let schedule = skill_schedule(&trained, &model.skills, &opts.skill_weights);
+    let shares = mixed_shares(
+        &trained,
+        &model.skills,
+        &opts.skill_weights,
+        opts.batch_size,
+    );
     let weights = chunk_weights(model.config.chunk_len, opts.chunk_decay).to_device(device);
     let mut losses = Vec::new();
 
     for step in start..opts.steps {
         let lr = learning_rate(opts.learning_rate, step, opts.steps);
-        let (head, pool, chunks) = match opts.policy {
+        // The batch, as (head, its rows): one run of rows per head it trains.
+        let (parts, chunks): (Vec<(usize, Vec<i64>)>, _) = match opts.policy {
+            PolicyKind::Must if opts.mixed_batches => (
+                shares
+                    .iter()
+                    .map(|&(skill, n)| {
+                        // Each skill draws from its own stream, so a share's rows do not
+                        // depend on the other shares.
+                        let stream =
+                            opts.seed ^ (skill as u64 + 1).wrapping_mul(0xD1B5_4A32_D192_ED03);
+                        (
+                            skill,
+                            batch_indices(&samples.by_skill[skill], n, stream, step),
+                        )
+                    })
+                    .collect(),
+                &samples.skill_chunks,
+            ),
             PolicyKind::Must => {
                 let skill = schedule[step as usize % schedule.len()];
-                (skill, &samples.by_skill[skill], &samples.skill_chunks)
+                let idx = batch_indices(&samples.by_skill[skill], opts.batch_size, opts.seed, step);
+                (vec![(skill, idx)], &samples.skill_chunks)
             }
-            PolicyKind::SingleHead => (0, &all, &samples.task_chunks),
+            PolicyKind::SingleHead => (
+                vec![(0, batch_indices(&all, opts.batch_size, opts.seed, step))],
+                &samples.task_chunks,
+            ),
         };
-        let idx = batch_indices(pool, opts.batch_size, opts.seed, step);
+        let idx = Tensor::from_slice(
+            &parts
+                .iter()
+                .flat_map(|(_, rows)| rows.clone())
+                .collect::<Vec<_>>(),
+        );
         let obs = observation(samples, &idx, device);
         let target = chunks.index_select(0, &idx).to_device(device);
         let readouts = model.backbone.module.forward(&obs);
-        let pred = model.heads[head].1.module.forward(&readouts);
-        let action_loss = ((pred - target).abs() * &weights).mean(Kind::Float);
+        let action_loss = if let [(head, _)] = parts.as_slice() {
+            let pred = model.heads[*head].1.module.forward(&readouts);
+            ((pred - target).abs() * &weights).mean(Kind::Float)
+        } else {
+            // Each head sees its own rows; the sum over heads, divided by the whole batch,
+            // is the batch's mean loss.
+            let mut offset = 0;
+            let mut sum = Tensor::zeros([], (Kind::Float, device));
+            for (head, rows) in &parts {
+                let n = rows.len() as i64;
+                let pred = model.heads[*head]
+                    .1
+                    .module
+                    .forward(&readouts.narrow(0, offset, n));
+                let err = (pred - target.narrow(0, offset, n)).abs() * &weights;
+                sum = sum + err.sum(Kind::Float);
+                offset += n;
+            }
+            sum / target.numel() as f64
+        };
         let progress_loss = match &model.progress {
             Some(p) => {
                 let labels = samples.progress.index_select(0, &idx).to_device(device);
@@ -265,15 +350,19 @@ pub fn train(
         };
         let loss = &action_loss + &progress_loss;
         backbone_opt.zero_grad();
-        head_opts[head].zero_grad();
+        for (head, _) in &parts {
+            head_opts[*head].zero_grad();
+        }
         if let Some(o) = progress_opt.as_mut() {
             o.zero_grad();
         }
         loss.backward();
         backbone_opt.set_lr(lr);
         backbone_opt.step();
-        head_opts[head].set_lr(lr);
-        head_opts[head].step();
+        for (head, _) in &parts {
+            head_opts[*head].set_lr(lr);
+            head_opts[*head].step();
+        }
         if let Some(o) = progress_opt.as_mut() {
             o.set_lr(lr);
             o.step();
@@ -370,6 +459,31 @@ mod tests {
         assert!((w.iter().sum::<f32>() / 50.0 - 1.0).abs() < 1e-5);
         assert!(w.windows(2).all(|p| p[1] < p[0]));
         assert!((w[10] / w[0] - (-1.0f32).exp()).abs() < 1e-5);
+    }
+
+    #[test]
+    fn mixed_shares_fill_the_batch_by_weight() {
+        let names: Vec<String> = ["flip", "pick", "pack", "push"].map(String::from).into();
+        let none = BTreeMap::new();
+        assert_eq!(
+            mixed_shares(&[0, 1, 2, 3], &names, &none, 64),
+            [(0, 16), (1, 16), (2, 16), (3, 16)]
+        );
+        let push2 = BTreeMap::from([("push".to_string(), 2)]);
+        // 10 × 1/5 = 2 each, 4 for push; 11 leaves one over for the largest remainder.
+        assert_eq!(
+            mixed_shares(&[0, 1, 2, 3], &names, &push2, 10),
+            [(0, 2), (1, 2), (2, 2), (3, 4)]
+        );
+        let shares = mixed_shares(&[0, 1, 2, 3], &names, &push2, 11);
+        assert_eq!(shares.iter().map(|s| s.1).sum::<i64>(), 11);
+        assert_eq!(shares[3], (3, 5));
+        // A batch smaller than the skills still gives every skill a row.
+        assert!(
+            mixed_shares(&[0, 1, 2, 3], &names, &none, 2)
+                .iter()
+                .all(|s| s.1 == 1)
+        );
     }
 
     #[test]

@@ -1,0 +1,87 @@
+//! The closed loop under the shipped models: `must eval --policy model` with a baseline writes
+//! the report the README describes, with ProGSS's choices and where the object ended.
+
+use must_tests::*;
+
+#[test]
+fn a_model_eval_reports_choices_progress_and_where_the_object_ended() {
+    let d = tempfile::tempdir().unwrap();
+    // One goal and a short step limit keep it quick: what is checked is the report, not
+    // whether a task is done (none can be in 400 steps).
+    let task = d.path().join("task.toml");
+    std::fs::write(
+        &task,
+        "name = \"short\"\nsequence = [\"flip\", \"pick\", \"pack\", \"push\"]\n\
+         goals = [\"top-left\"]\nobjects = [\"long-box\"]\nstep_limit = 400\nhold_steps = 100\n",
+    )
+    .unwrap();
+    let out = d.path().join("eval");
+    let root = repo_root();
+    let o = must(&[
+        "eval",
+        "--task",
+        task.to_str().unwrap(),
+        "--policy",
+        "model",
+        "--model",
+        root.join("models/default").to_str().unwrap(),
+        "--model",
+        root.join("models/single-head").to_str().unwrap(),
+        "--episodes-per-goal",
+        "2",
+        "--seed",
+        "1000",
+        "--infer-every",
+        "10",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let sequence = ["flip", "pick", "pack", "push"];
+    let episodes = report["episode_results"].as_array().unwrap();
+    assert_eq!(episodes.len(), 2);
+    for e in episodes {
+        let inferences = e["inferences"].as_array().unwrap();
+        // One inference every 10 steps of the episode.
+        let steps = e["total_steps"].as_u64().unwrap();
+        assert_eq!(inferences.len() as u64, steps.div_ceil(10), "{e}");
+        for i in inferences {
+            let rho = i["progress"].as_array().unwrap();
+            assert_eq!(rho.len(), 4);
+            assert!(
+                rho.iter()
+                    .all(|r| (0.0..=1.0).contains(&r.as_f64().unwrap()))
+            );
+            // ProGSS's choice is a skill of the sequence, or none once all are done.
+            assert!(
+                i["chosen"].is_null() || sequence.contains(&i["chosen"].as_str().unwrap()),
+                "{i}"
+            );
+        }
+        // The first inference sees a fresh scene: nothing done, so ProGSS runs flip.
+        assert_eq!(inferences[0]["chosen"], "flip");
+        let end = &e["final_object"];
+        let gaps = end["corner_gaps_cm"].as_array().unwrap();
+        assert!(
+            gaps.iter().all(|g| g.as_f64().unwrap().is_finite()),
+            "{end}"
+        );
+        assert!((0.0..=45.0).contains(&end["off_square_deg"].as_f64().unwrap()));
+    }
+    // The baseline ran on the same episodes, with no selector.
+    let base = &report["baselines"][0];
+    assert!(base["policy"].as_str().unwrap().starts_with("single-head"));
+    for (a, b) in episodes
+        .iter()
+        .zip(base["episode_results"].as_array().unwrap())
+    {
+        assert_eq!(a["seed"], b["seed"]);
+        assert!(b["inferences"][0]["chosen"].is_null());
+    }
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("from the goal corner's walls"), "{md}");
+    let plots = std::fs::read_dir(out.join("plots")).unwrap().count();
+    assert!(plots >= 2, "{plots} progress plots");
+}
