@@ -69,6 +69,7 @@ fn a_model_eval_reports_choices_progress_and_where_the_object_ended() {
             "{end}"
         );
         assert!((0.0..=45.0).contains(&end["off_square_deg"].as_f64().unwrap()));
+        assert!((0.0..=90.0).contains(&end["tilt_deg"].as_f64().unwrap()));
     }
     // The baseline ran on the same episodes, with no selector.
     let base = &report["baselines"][0];

@@ -130,6 +130,9 @@ pub struct FinalObject {
     pub corner_gaps_cm: [f32; 2],
     /// Yaw of the object's long axis away from square to the walls, degrees.
     pub off_square_deg: f32,
+    /// Tilt of the face nearest up away from level, degrees (a box wedged against a wall
+    /// is square but tilted).
+    pub tilt_deg: f32,
     /// Still held by the suction cup.
     pub held: bool,
 }
@@ -143,6 +146,7 @@ impl FinalObject {
             off_square_deg: geom::yaw_to_square(geom::long_axis_yaw(&view.object))
                 .to_degrees()
                 .abs(),
+            tilt_deg: geom::rest(&view.object).tilt.to_degrees(),
             held: view.tool.attached,
         }
     }
@@ -153,8 +157,10 @@ impl std::fmt::Display for FinalObject {
         let [gx, gy] = self.corner_gaps_cm;
         write!(
             f,
-            "object {gx:.1} and {gy:.1} cm from the goal corner's walls, {:.1}° off square, {}",
+            "object {gx:.1} and {gy:.1} cm from the goal corner's walls, {:.1}° off square, \
+             {:.1}° tilted, {}",
             self.off_square_deg,
+            self.tilt_deg,
             if self.held { "held" } else { "released" }
         )
     }
