@@ -109,6 +109,47 @@ fn the_tool_yields_instead_of_crushing_the_object_into_the_floor() {
 }
 
 #[test]
+fn a_held_object_stops_at_a_wall_and_the_command_records_the_lean() {
+    let mut c = Cell::new(&long_box(), &flat_scene());
+    let top = geom::top_point(&c.view().object);
+    for _ in 0..200 {
+        c.step(&Action {
+            target: Pose::at(geom::sub(top, [0.0, 0.0, 0.01])),
+            suction: 1,
+        });
+        if c.view().tool.attached {
+            break;
+        }
+    }
+    assert!(c.view().tool.attached, "the cup never held the object");
+    // Slide it along the floor far past the picking tote's +x wall.
+    let g = *c.geometry();
+    let wall = g.pick_tote.center[0] + g.pick_tote.inner_half[0];
+    let z = c.view().tool.pose.pos[2];
+    for _ in 0..400 {
+        c.step(&Action {
+            target: Pose::at([wall + 0.3, top[1], z]),
+            suction: 1,
+        });
+    }
+    assert!(c.fault().is_none(), "{:?}", c.fault());
+    let obj = c.view().object;
+    let gap = wall - (obj.pose.pos[0] + geom::footprint(&obj)[0]);
+    assert!((0.0..0.005).contains(&gap), "stopped {gap} m from the wall");
+    assert!(geom::speed(&obj) < 0.05, "{obj:?}");
+    let (tool, command) = (c.view().tool.pose.pos[0], c.last_command().pos[0]);
+    assert!(command > tool + 1e-3, "command {command} vs tool {tool}");
+    // Moving away from the wall is not held back.
+    for _ in 0..50 {
+        c.step(&Action {
+            target: Pose::at([top[0], top[1], z]),
+            suction: 1,
+        });
+    }
+    assert!(c.view().tool.pose.pos[0] < tool - 0.02);
+}
+
+#[test]
 fn the_same_actions_give_the_same_states() {
     let run = || {
         let mut c = Cell::new(&long_box(), &flat_scene());

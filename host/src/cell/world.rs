@@ -8,7 +8,7 @@ use skill_api::{
 
 /// Version of the cell's geometry and physics. Datasets record it; a dataset made by
 /// another cell version is refused, since its observations would not match.
-pub const CELL_VERSION: &str = "must-cell/3";
+pub const CELL_VERSION: &str = "must-cell/4";
 
 /// Control steps the object is left to settle before an episode starts.
 const SETTLE_STEPS: usize = 30;
@@ -33,6 +33,11 @@ const MAX_OBJECT_SPEED: f32 = 30.0;
 /// this the tool yields, as a force-limited arm with a compliant cup does, instead of
 /// crushing the object through the floor (which a kinematic tool would, explosively).
 const PRESS_LIMIT: f32 = 0.012;
+
+/// Where the tool yields sideways: with the held object's footprint this far from a wall
+/// (metres). Short of contact, so that nothing is pressed into the wall to spring back
+/// (a bottle would roll away) when the cup lets go.
+const WALL_YIELD_GAP: f32 = 0.002;
 
 /// The cell's fixed geometry (both totes, the tool's limits, the control period).
 pub fn geometry() -> CellGeometry {
@@ -113,7 +118,8 @@ pub struct Cell {
     in_contact: bool,
     step: u64,
     fault: Option<Fault>,
-    /// The pose the tool was commanded to in the last step (the target after limits).
+    /// The pose the tool was commanded to in the last step (the target after the speed and
+    /// press limits, before the sideways yield at a wall).
     last_command: Pose,
     /// How far the tool has pressed down since it began pushing the object into the tote.
     pressed: f32,
@@ -308,8 +314,14 @@ impl Cell {
         } else {
             self.pressed = 0.0;
         }
-        self.world.bodies[self.handles.tool_body].set_next_kinematic_position(next);
+        // Recorded before the sideways yield below: a demonstration that leans the object on
+        // a wall records the lean, so a learned slide aims past the wall and the wall, not the
+        // policy's precision, ends it.
         self.last_command = next;
+        if self.joint.is_some() {
+            next.translation = self.yield_at_walls(&current, next.translation);
+        }
+        self.world.bodies[self.handles.tool_body].set_next_kinematic_position(next);
 
         match action.suction {
             s if s > 0 => self.suction_on = true,
@@ -361,6 +373,33 @@ impl Cell {
             target.rotation
         };
         Pose::from_parts(current.translation + delta, rotation.normalize())
+    }
+
+    /// Sideways force limit: while the tool holds the object low in a tote, the tool stops
+    /// where the object's footprint comes within `WALL_YIELD_GAP` of a wall instead of
+    /// driving it in (a kinematic tool
+    /// would push it through, explosively), as a force-limited arm with a compliant cup does.
+    /// Moving away from a wall is never held back.
+    fn yield_at_walls(&self, current: &Pose, next: Vector) -> Vector {
+        let obj = self.view().object;
+        let [ex, ey] = skill_api::geom::footprint(&obj);
+        let lowest = skill_api::geom::lowest_z(&obj);
+        let p = obj.pose.pos;
+        let mut out = next;
+        for tote in [&self.geometry.pick_tote, &self.geometry.pack_tote] {
+            let (c, h) = (tote.center, tote.inner_half);
+            let inside = (p[0] - c[0]).abs() < h[0] && (p[1] - c[1]).abs() < h[1];
+            if !inside || lowest > c[2] + tote.wall_height {
+                continue;
+            }
+            for (i, e) in [(0, ex), (1, ey)] {
+                let room_up = (c[i] + h[i] - WALL_YIELD_GAP - e - p[i]).max(0.0);
+                let room_down = (c[i] - h[i] + WALL_YIELD_GAP + e - p[i]).min(0.0);
+                let d = next[i] - current.translation[i];
+                out[i] = current.translation[i] + d.clamp(room_down, room_up);
+            }
+        }
+        out
     }
 
     /// Whether the object rests on a tote floor: its lowest point is within a few

@@ -2,7 +2,8 @@
 //!
 //! Two segments. *Orientation*: the cup presses on the object's top and holds it by suction,
 //! draws it where it can turn freely and turns it square to the walls. *Position*: slides it
-//! along the floor into the corner. Success: square within 5° and each side within 2 cm of
+//! along the floor toward a point past both corner walls; the cell's tool stops where the
+//! held object meets them, and the cup lets go once it rests there. Success: square within 5° and each side within 2 cm of
 //! its corner wall, released.
 //!
 //! The turn is never skipped, however small: a learned policy cannot see a threshold on 2°
@@ -16,8 +17,13 @@ const SAFE_HEIGHT: f32 = 0.34;
 const SQUARE_TOL: f32 = 0.087;
 /// Largest gap between a side and its corner wall (metres).
 const CORNER_GAP: f32 = 0.02;
-/// Gap the expert aims for.
-const AIM_GAP: f32 = 0.006;
+/// Gap the expert aims for: past the wall. The cell's tool yields where the held object
+/// meets a wall, so the slide stops there; a learned slide that falls a few centimetres
+/// short of this aim still ends at the wall, inside the tolerance.
+const AIM_GAP: f32 = -0.015;
+/// Gap at which a side counts as at its wall (the slide is over when both are).
+/// (The cell's tool stops the held object 2 mm short of a wall.)
+const AT_WALL: f32 = 0.004;
 const FLAT_TILT: f32 = 0.14;
 const REST_SPEED: f32 = 0.05;
 
@@ -200,7 +206,18 @@ impl SkillLogic for Push {
                 self.phase = Phase::Slide;
                 self.target = Push::slide_target(view, &self.target);
             }
-            Phase::Slide if reached => self.phase = Phase::Release(0),
+            // At both walls the tool yields and never reaches the target; let go once the
+            // object has stopped there (a bottle let go while still moving rolls away).
+            Phase::Slide
+                if reached
+                    || (geom::corner_gaps(view).iter().all(|&g| g < AT_WALL)
+                        && geom::speed(obj) < REST_SPEED * 0.2) =>
+            {
+                // Let go where the tool is: the target past the wall, once nothing holds the
+                // tool back, would drive the cup into the object.
+                self.phase = Phase::Release(0);
+                self.target.pos = tool.pos;
+            }
             Phase::Release(n) if n >= 12 => {
                 self.phase = Phase::Retreat;
                 self.target.pos[2] = SAFE_HEIGHT;
