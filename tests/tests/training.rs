@@ -6,11 +6,21 @@ use std::time::{Duration, Instant};
 
 use backbone::{ModelConfig, PolicyKind};
 use must::dataset::Dataset;
-use must::train::{TrainOptions, latest_checkpoint, load_samples, train};
+use must::train::{Samples, TrainOptions, latest_checkpoint, load_samples, train};
 use must_tests::*;
 
 fn tiny_dataset(dir: &Path) -> PathBuf {
     collect_dataset(dir, "2", "21")
+}
+
+/// A tiny dataset in a temporary folder (kept while the folder lives), opened and loaded,
+/// with libtorch on one thread.
+fn tiny_samples() -> (tempfile::TempDir, Dataset, Samples) {
+    tch::set_num_threads(1);
+    let d = tempfile::tempdir().unwrap();
+    let ds = Dataset::open(&tiny_dataset(d.path())).unwrap();
+    let samples = load_samples(&ds, &ModelConfig::small()).unwrap();
+    (d, ds, samples)
 }
 
 /// `must train` for one step of `ds` into `out`, with `extra` arguments.
@@ -47,10 +57,7 @@ fn opts(policy: PolicyKind, out: PathBuf, steps: u64) -> TrainOptions {
 
 #[test]
 fn a_few_steps_lower_the_loss_for_both_policies() {
-    tch::set_num_threads(1);
-    let d = tempfile::tempdir().unwrap();
-    let ds = Dataset::open(&tiny_dataset(d.path())).unwrap();
-    let samples = load_samples(&ds, &ModelConfig::small()).unwrap();
+    let (d, ds, samples) = tiny_samples();
     // Push's two segments get rising bounds from the labels, the last one 1; ProGSS reads
     // the running segment off them.
     let push = &samples.segment_bounds["push"];
@@ -83,10 +90,7 @@ fn a_few_steps_lower_the_loss_for_both_policies() {
 
 #[test]
 fn a_mixed_batch_updates_every_head_and_an_alternating_one_only_its_own() {
-    tch::set_num_threads(1);
-    let d = tempfile::tempdir().unwrap();
-    let ds = Dataset::open(&tiny_dataset(d.path())).unwrap();
-    let samples = load_samples(&ds, &ModelConfig::small()).unwrap();
+    let (d, ds, samples) = tiny_samples();
     let heads = |m: &backbone::Model| -> Vec<String> {
         m.heads
             .iter()

@@ -377,9 +377,9 @@ impl Cell {
 
     /// Sideways force limit: while the tool holds the object low in a tote, the tool stops
     /// where the object's footprint comes within `WALL_YIELD_GAP` of a wall instead of
-    /// driving it in (a kinematic tool
-    /// would push it through, explosively), as a force-limited arm with a compliant cup does.
-    /// Moving away from a wall is never held back.
+    /// driving it in (a kinematic tool would push it through, explosively), as a
+    /// force-limited arm with a compliant cup does. Moving away from a wall is never held
+    /// back.
     fn yield_at_walls(&self, current: &Pose, next: Vector) -> Vector {
         let obj = self.view().object;
         let [ex, ey] = skill_api::geom::footprint(&obj);

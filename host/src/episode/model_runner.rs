@@ -176,71 +176,76 @@ fn drive(
     let mut chunks = ChunkBuffer::new(policy.ensemble);
     let mut selector = policy.selector.clone();
     let mut last_inference: Option<u64> = None;
-    loop {
-        let view = cell.view();
-        out.final_object = Some(FinalObject::of(&view));
-        while stage < n {
-            for (j, done) in out.skills[stage].segments.iter_mut().enumerate() {
-                *done |= skills[stage]
-                    .segment_success(&view, j as u32)
-                    .map_err(fault)?;
+    // Where the object ends is read once the loop is left, whichever way it is left.
+    let mut run = || -> Result<(), String> {
+        loop {
+            let view = cell.view();
+            while stage < n {
+                for (j, done) in out.skills[stage].segments.iter_mut().enumerate() {
+                    *done |= skills[stage]
+                        .segment_success(&view, j as u32)
+                        .map_err(fault)?;
+                }
+                // This skill's test, or else the furthest later one's: a learned policy may carry
+                // the task past a skill's own end state (ProGSS hands a flipped object on to
+                // `pick` before it is set down), and that skill then stays uncounted.
+                let mut reached = None;
+                for k in std::iter::once(stage).chain((stage + 1..n).rev()) {
+                    if skills[k].success(&view).map_err(fault)? {
+                        reached = Some(k);
+                        break;
+                    }
+                }
+                let Some(k) = reached else { break };
+                let s = &mut out.skills[k];
+                s.completed = true;
+                s.segments.iter_mut().for_each(|d| *d = true);
+                s.steps = view.step - stage_start;
+                stage_start = view.step;
+                stage = k + 1;
             }
-            // This skill's test, or else the furthest later one's: a learned policy may carry
-            // the task past a skill's own end state (ProGSS hands a flipped object on to
-            // `pick` before it is set down), and that skill then stays uncounted.
-            let mut reached = None;
-            for k in std::iter::once(stage).chain((stage + 1..n).rev()) {
-                if skills[k].success(&view).map_err(fault)? {
-                    reached = Some(k);
-                    break;
+            if stage == n {
+                if skills[n - 1].success(&view).map_err(fault)? {
+                    held += 1;
+                    if held >= spec.hold_steps {
+                        out.completed = true;
+                        out.execution_steps = Some(view.step);
+                        return Ok(());
+                    }
+                } else {
+                    held = 0;
                 }
             }
-            let Some(k) = reached else { break };
-            let s = &mut out.skills[k];
-            s.completed = true;
-            s.segments.iter_mut().for_each(|d| *d = true);
-            s.steps = view.step - stage_start;
-            stage_start = view.step;
-            stage = k + 1;
-        }
-        if stage == n {
-            if skills[n - 1].success(&view).map_err(fault)? {
-                held += 1;
-                if held >= spec.hold_steps {
-                    out.completed = true;
-                    out.execution_steps = Some(view.step);
-                    return Ok(());
-                }
-            } else {
-                held = 0;
+            if view.step >= spec.step_limit {
+                let at = if stage < n {
+                    format!("in `{}`", sequence[stage].name())
+                } else {
+                    "holding the goal".into()
+                };
+                return Err(format!(
+                    "the episode ran out of its {} steps {at}",
+                    spec.step_limit
+                ));
+            }
+            let step = view.step;
+            if last_inference.is_none_or(|t| step - t >= policy.infer_every as u64) {
+                let (head, actions, inference) = policy.infer(&cell, sequence, &mut selector);
+                chunks.push(step, head, actions);
+                observe(&view, &inference);
+                log.push(inference);
+                last_inference = Some(step);
+            }
+            let action = chunks
+                .action(step)
+                .expect("a chunk is at least `infer_every` long");
+            cell.step(&action);
+            out.total_steps = cell.steps();
+            if let Some(f) = cell.fault() {
+                return Err(f.to_string());
             }
         }
-        if view.step >= spec.step_limit {
-            let at = if stage < n {
-                format!("in `{}`", sequence[stage].name())
-            } else {
-                "holding the goal".into()
-            };
-            return Err(format!(
-                "the episode ran out of its {} steps {at}",
-                spec.step_limit
-            ));
-        }
-        let step = view.step;
-        if last_inference.is_none_or(|t| step - t >= policy.infer_every as u64) {
-            let (head, actions, inference) = policy.infer(&cell, sequence, &mut selector);
-            chunks.push(step, head, actions);
-            observe(&view, &inference);
-            log.push(inference);
-            last_inference = Some(step);
-        }
-        let action = chunks
-            .action(step)
-            .expect("a chunk is at least `infer_every` long");
-        cell.step(&action);
-        out.total_steps = cell.steps();
-        if let Some(f) = cell.fault() {
-            return Err(f.to_string());
-        }
-    }
+    };
+    let result = run();
+    out.final_object = Some(FinalObject::of(&cell.view()));
+    result
 }

@@ -313,12 +313,14 @@ pub fn train(
         let idx = Tensor::from_slice(
             &parts
                 .iter()
-                .flat_map(|(_, rows)| rows.clone())
+                .flat_map(|(_, rows)| rows.iter().copied())
                 .collect::<Vec<_>>(),
         );
         let obs = observation(samples, &idx, device);
         let target = chunks.index_select(0, &idx).to_device(device);
         let readouts = model.backbone.module.forward(&obs);
+        // One head (alternation, single-head) keeps the plain mean: the same arithmetic as
+        // before mixed batches, so those runs still give their shipped weights bit for bit.
         let action_loss = if let [(head, _)] = parts.as_slice() {
             let pred = model.heads[*head].1.module.forward(&readouts);
             ((pred - target).abs() * &weights).mean(Kind::Float)

@@ -3,8 +3,8 @@
 //! Two segments. *Orientation*: the cup presses on the object's top and holds it by suction,
 //! draws it where it can turn freely and turns it square to the walls. *Position*: slides it
 //! along the floor toward a point past both corner walls; the cell's tool stops where the
-//! held object meets them, and the cup lets go once it rests there. Success: square within 5° and each side within 2 cm of
-//! its corner wall, released.
+//! held object meets them, and the cup lets go once it rests there. Success: square within
+//! 5° and each side within 2 cm of its corner wall, released.
 //!
 //! The turn is never skipped, however small: a learned policy cannot see a threshold on 2°
 //! of yaw through 9 mm pixels, and an expert that switches strategy at one teaches it an
