@@ -12,14 +12,15 @@ episodes="${EPISODES:-1000}"
 # --chunk-decay 20: a chunk's first steps, the ones the closed loop runs, weigh most in the
 # loss (MuST on the same data, tuning seeds: 51/80 with it and 35/80 without for seed 0,
 # 38/80 and 37/80 for seed 1; README, "Measured").
-# The cell (must-cell/4) stops the tool where a held object meets a tote wall and push aims
-# past the walls: MuST with it, same recipe, 58/80 on the tuning seeds (README, "The wall stop").
+# The cell (must-cell/5) stops the tool where a held object meets a tote wall, turns it
+# square there, and push aims past the walls (README, "The wall stop" and "Squaring at the wall").
 # World-change redos (collect --redo) are off for the shipped models: with 0.5 MuST did worse
-# (README, "Measured").
+# in both cells it was tried in (README, "Measured").
 redo="${REDO:-0}"
 # POLICIES=must trains MuST alone (e.g. to try a recipe before the baseline).
 policies="${POLICIES:-must single-head}"
-data=data/pick-n-pack-${episodes}p
+# Each recipe of the data has its own folder, so trying one never deletes the shipped data.
+data=data/pick-n-pack-${episodes}p$( [ "$redo" = 0 ] || echo "-redo$redo" )
 models="${MODELS:-models}"
 rm -rf "$data"
 start=$(date +%s)

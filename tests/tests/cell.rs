@@ -1,7 +1,8 @@
 //! The cell's physics contract: speed limits, suction, determinism, faults.
 
 use must::cell::{self, Catalogue, Cell, Fault};
-use skill_api::{Action, Corner, Pose, SceneSpec, geom};
+use skill_api::geom::{self, Quat};
+use skill_api::{Action, Corner, Pose, SceneSpec};
 
 fn long_box() -> skill_api::ObjectSpec {
     Catalogue::builtin().get("long-box").unwrap().spec.clone()
@@ -108,8 +109,8 @@ fn the_tool_yields_instead_of_crushing_the_object_into_the_floor() {
     }
 }
 
-#[test]
-fn a_held_object_stops_at_a_wall_and_the_command_records_the_lean() {
+/// A cell whose cup holds the long box, lying flat in the picking tote.
+fn holding_the_long_box() -> (Cell, [f32; 3]) {
     let mut c = Cell::new(&long_box(), &flat_scene());
     let top = geom::top_point(&c.view().object);
     for _ in 0..200 {
@@ -122,6 +123,18 @@ fn a_held_object_stops_at_a_wall_and_the_command_records_the_lean() {
         }
     }
     assert!(c.view().tool.attached, "the cup never held the object");
+    (c, top)
+}
+
+fn off_square_deg(c: &Cell) -> f32 {
+    geom::yaw_to_square(geom::long_axis_yaw(&c.view().object))
+        .abs()
+        .to_degrees()
+}
+
+#[test]
+fn a_held_object_stops_at_a_wall_and_the_command_records_the_lean() {
+    let (mut c, top) = holding_the_long_box();
     // Slide it along the floor far past the picking tote's +x wall.
     let g = *c.geometry();
     let wall = g.pick_tote.center[0] + g.pick_tote.inner_half[0];
@@ -147,6 +160,57 @@ fn a_held_object_stops_at_a_wall_and_the_command_records_the_lean() {
         });
     }
     assert!(c.view().tool.pose.pos[0] < tool - 0.02);
+}
+
+#[test]
+fn a_held_object_pressed_into_a_wall_squares_up_only_from_a_small_misalignment() {
+    for (turn_deg, squares) in [(8.0_f32, true), (-8.0, true), (25.0, false)] {
+        let (mut c, top) = holding_the_long_box();
+        let z = c.view().tool.pose.pos[2];
+        // Turn the tool so that the box lies `turn_deg` off square (the scene lays it askew).
+        let start = Quat(c.view().tool.pose.rot);
+        let to_square = geom::yaw_to_square(geom::long_axis_yaw(&c.view().object));
+        let rot = Quat::from_yaw(to_square + turn_deg.to_radians())
+            .mul(start)
+            .normalized()
+            .0;
+        let at = |x: f32| Action {
+            target: Pose {
+                pos: [x, top[1], z],
+                rot,
+            },
+            suction: 1,
+        };
+        for _ in 0..60 {
+            c.step(&at(top[0]));
+        }
+        let before = off_square_deg(&c);
+        assert!((before - turn_deg.abs()).abs() < 1.0, "turned to {before}°");
+        // Press it on past the picking tote's +x wall, the turned command held throughout.
+        let wall = c.geometry().pick_tote.center[0] + c.geometry().pick_tote.inner_half[0];
+        for _ in 0..300 {
+            c.step(&at(wall + 0.3));
+        }
+        assert!(c.fault().is_none(), "{:?}", c.fault());
+        let after = off_square_deg(&c);
+        if squares {
+            assert!(
+                after < 1.0,
+                "{turn_deg}°: still {after}° off square at the wall"
+            );
+        } else {
+            assert!(
+                (after - before).abs() < 1.0,
+                "{turn_deg}°: turned to {after}°"
+            );
+        }
+        let obj = c.view().object;
+        let gap = wall - (obj.pose.pos[0] + geom::footprint(&obj)[0]);
+        assert!(
+            (0.0..0.005).contains(&gap),
+            "{turn_deg}°: stopped {gap} m from the wall"
+        );
+    }
 }
 
 #[test]

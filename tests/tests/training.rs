@@ -270,3 +270,22 @@ fn training_refuses_a_bad_skill_weight() {
         assert!(!out.exists(), "nothing is written for a refused run");
     }
 }
+
+#[test]
+fn single_head_refuses_the_flags_that_share_batches_between_heads() {
+    let d = tempfile::tempdir().unwrap();
+    let ds = tiny_dataset(d.path());
+    let out = d.path().join("sh");
+    for extra in [&["--mixed-batches"][..], &["--skill-weight", "push=2"][..]] {
+        let mut args = vec!["--policy", "single-head"];
+        args.extend_from_slice(extra);
+        let o = train_one_step(&ds, &out, &args);
+        assert_eq!(o.status.code(), Some(2), "{extra:?}");
+        let lines = error_lines(&o);
+        assert!(
+            lines.len() == 1 && lines[0].contains(extra[0]) && lines[0].contains("single-head"),
+            "{lines:?}"
+        );
+        assert!(!out.exists(), "nothing is written for a refused run");
+    }
+}

@@ -8,7 +8,7 @@ use skill_api::{
 
 /// Version of the cell's geometry and physics. Datasets record it; a dataset made by
 /// another cell version is refused, since its observations would not match.
-pub const CELL_VERSION: &str = "must-cell/4";
+pub const CELL_VERSION: &str = "must-cell/5";
 
 /// Control steps the object is left to settle before an episode starts.
 const SETTLE_STEPS: usize = 30;
@@ -38,6 +38,10 @@ const PRESS_LIMIT: f32 = 0.012;
 /// (metres). Short of contact, so that nothing is pressed into the wall to spring back
 /// (a bottle would roll away) when the cup lets go.
 const WALL_YIELD_GAP: f32 = 0.002;
+/// Largest misalignment (radians, about 15°) that a held object pressed against a wall
+/// squares itself from: the compliant cup and wrist give way in yaw to the wall's torque on
+/// the leading corner. Farther off, the corner digs in and the tool simply stops.
+const SQUARE_YIELD_MAX: f32 = 0.26;
 
 /// The cell's fixed geometry (both totes, the tool's limits, the control period).
 pub fn geometry() -> CellGeometry {
@@ -319,7 +323,9 @@ impl Cell {
         // policy's precision, ends it.
         self.last_command = next;
         if self.joint.is_some() {
-            next.translation = self.yield_at_walls(&current, next.translation);
+            let (translation, blocked) = self.yield_at_walls(&current, next.translation);
+            next.translation = translation;
+            next.rotation = self.square_at_walls(current.rotation, next.rotation, blocked);
         }
         self.world.bodies[self.handles.tool_body].set_next_kinematic_position(next);
 
@@ -379,13 +385,15 @@ impl Cell {
     /// where the object's footprint comes within `WALL_YIELD_GAP` of a wall instead of
     /// driving it in (a kinematic tool would push it through, explosively), as a
     /// force-limited arm with a compliant cup does. Moving away from a wall is never held
-    /// back.
-    fn yield_at_walls(&self, current: &Pose, next: Vector) -> Vector {
+    /// back. Also returns how far the command pressed on past the walls (metres, summed
+    /// over both axes).
+    fn yield_at_walls(&self, current: &Pose, next: Vector) -> (Vector, f32) {
         let obj = self.view().object;
         let [ex, ey] = skill_api::geom::footprint(&obj);
         let lowest = skill_api::geom::lowest_z(&obj);
         let p = obj.pose.pos;
         let mut out = next;
+        let mut blocked = 0.0;
         for tote in [&self.geometry.pick_tote, &self.geometry.pack_tote] {
             let (c, h) = (tote.center, tote.inner_half);
             let inside = (p[0] - c[0]).abs() < h[0] && (p[1] - c[1]).abs() < h[1];
@@ -397,9 +405,47 @@ impl Cell {
                 let room_down = (c[i] - h[i] + WALL_YIELD_GAP + e - p[i]).min(0.0);
                 let d = next[i] - current.translation[i];
                 out[i] = current.translation[i] + d.clamp(room_down, room_up);
+                blocked += (d - d.clamp(room_down, room_up)).abs();
             }
         }
-        out
+        (out, blocked)
+    }
+
+    /// Yaw compliance at a wall: a held object whose command presses it on into a wall
+    /// (`blocked` metres this step) turns toward square, as a box pushed into a wall by a
+    /// compliant cup pivots about its leading corner until it lies flush. The turn is the
+    /// press over the lever (the object's long half size), or the commanded turn if that is
+    /// toward square and larger, within the tool's turning speed and never past square; a
+    /// commanded turn away from square is held back by the wall. Nothing changes where
+    /// nothing presses or the object is far off square.
+    fn square_at_walls(&self, current: Rotation, next: Rotation, blocked: f32) -> Rotation {
+        if blocked <= 0.0 {
+            return next;
+        }
+        let obj = self.view().object;
+        let off = skill_api::geom::yaw_to_square(skill_api::geom::long_axis_yaw(&obj));
+        if off.abs() > SQUARE_YIELD_MAX {
+            return next;
+        }
+        // The commanded change, split into its turn about the vertical and the rest.
+        let change = next * current.inverse();
+        let commanded = 2.0 * change.z.atan2(change.w);
+        let commanded = skill_api::geom::wrap_angle(commanded);
+        let rest = Rotation::from_rotation_z(-commanded) * change;
+        let lever = obj
+            .half_extents
+            .iter()
+            .copied()
+            .fold(0.0, f32::max)
+            .max(0.01);
+        let max_turn = self.geometry.limits.max_ang_speed * self.geometry.dt;
+        let toward = if commanded * off > 0.0 {
+            commanded.abs()
+        } else {
+            0.0
+        };
+        let turn = off.abs().min((blocked / lever).max(toward)).min(max_turn);
+        (Rotation::from_rotation_z(turn.copysign(off)) * rest * current).normalize()
     }
 
     /// Whether the object rests on a tote floor: its lowest point is within a few

@@ -117,6 +117,16 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         Policy::Must => PolicyKind::Must,
         Policy::SingleHead => PolicyKind::SingleHead,
     };
+    // Both shape how batches are shared between MuST's heads; a single head has one, and a
+    // flag it would silently ignore must not be recorded in its model.toml as if it applied.
+    if policy == PolicyKind::SingleHead {
+        if args.mixed_batches {
+            anyhow::bail!("--mixed-batches is for --policy must: a single-head model has one head");
+        }
+        if !args.skill_weights.is_empty() {
+            anyhow::bail!("--skill-weight is for --policy must: a single-head model has one head");
+        }
+    }
     let t0 = Instant::now();
     let samples = load_samples(&ds, &ModelConfig::small())?;
     if samples.is_empty() {
