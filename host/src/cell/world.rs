@@ -323,9 +323,10 @@ impl Cell {
         // policy's precision, ends it.
         self.last_command = next;
         if self.joint.is_some() {
-            let (translation, blocked) = self.yield_at_walls(&current, next.translation);
+            let obj = self.view().object;
+            let (translation, blocked) = self.yield_at_walls(&obj, &current, next.translation);
             next.translation = translation;
-            next.rotation = self.square_at_walls(current.rotation, next.rotation, blocked);
+            next.rotation = self.square_at_walls(&obj, current.rotation, next.rotation, blocked);
         }
         self.world.bodies[self.handles.tool_body].set_next_kinematic_position(next);
 
@@ -387,10 +388,9 @@ impl Cell {
     /// force-limited arm with a compliant cup does. Moving away from a wall is never held
     /// back. Also returns how far the command pressed on past the walls (metres, summed
     /// over both axes).
-    fn yield_at_walls(&self, current: &Pose, next: Vector) -> (Vector, f32) {
-        let obj = self.view().object;
-        let [ex, ey] = skill_api::geom::footprint(&obj);
-        let lowest = skill_api::geom::lowest_z(&obj);
+    fn yield_at_walls(&self, obj: &ObjectView, current: &Pose, next: Vector) -> (Vector, f32) {
+        let [ex, ey] = skill_api::geom::footprint(obj);
+        let lowest = skill_api::geom::lowest_z(obj);
         let p = obj.pose.pos;
         let mut out = next;
         let mut blocked = 0.0;
@@ -418,12 +418,17 @@ impl Cell {
     /// toward square and larger, within the tool's turning speed and never past square; a
     /// commanded turn away from square is held back by the wall. Nothing changes where
     /// nothing presses or the object is far off square.
-    fn square_at_walls(&self, current: Rotation, next: Rotation, blocked: f32) -> Rotation {
+    fn square_at_walls(
+        &self,
+        obj: &ObjectView,
+        current: Rotation,
+        next: Rotation,
+        blocked: f32,
+    ) -> Rotation {
         if blocked <= 0.0 {
             return next;
         }
-        let obj = self.view().object;
-        let off = skill_api::geom::yaw_to_square(skill_api::geom::long_axis_yaw(&obj));
+        let off = skill_api::geom::yaw_to_square(skill_api::geom::long_axis_yaw(obj));
         if off.abs() > SQUARE_YIELD_MAX {
             return next;
         }
@@ -432,12 +437,8 @@ impl Cell {
         let commanded = 2.0 * change.z.atan2(change.w);
         let commanded = skill_api::geom::wrap_angle(commanded);
         let rest = Rotation::from_rotation_z(-commanded) * change;
-        let lever = obj
-            .half_extents
-            .iter()
-            .copied()
-            .fold(0.0, f32::max)
-            .max(0.01);
+        let h = obj.half_extents;
+        let lever = h[skill_api::geom::long_axis_index(h)].max(0.01);
         let max_turn = self.geometry.limits.max_ang_speed * self.geometry.dt;
         let toward = if commanded * off > 0.0 {
             commanded.abs()
