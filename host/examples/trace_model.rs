@@ -35,6 +35,7 @@ fn main() -> anyhow::Result<()> {
             infer_every: every,
             ensemble,
             hysteresis,
+            thresholds: Vec::new(),
         },
     )?;
     let object = Catalogue::builtin().get("long-box")?.spec.clone();

@@ -80,6 +80,10 @@ fn bad_closed_loop_settings_are_named() {
         ("--hysteresis", "1.5"),
         ("--infer-every", "0"),
         ("--ensemble", "-1"),
+        ("--threshold", "flip=1.5"),
+        ("--threshold", "grasp=0.9"),
+        ("--threshold", "flip"),
+        ("--threshold", "flip=high"),
     ] {
         let setting = format!("{flag}={value}");
         let e = one_error(&eval_with_task(

@@ -52,6 +52,10 @@ pub struct Args {
     /// progress falls below θ minus this (0: the paper's rule, back as soon as ρ < θ).
     #[arg(long, default_value_t = 0.0, value_name = "MARGIN")]
     pub hysteresis: f32,
+    /// ProGSS termination threshold θ for a skill, replacing its plugin's own for this run
+    /// (e.g. `flip=0.99`); may be given several times.
+    #[arg(long = "threshold", value_name = "SKILL=θ", value_parser = parse_threshold)]
+    pub thresholds: Vec<(String, f32)>,
     /// Progress plots to draw (for the first episodes), per model.
     #[arg(long, default_value_t = 4)]
     pub plots: usize,
@@ -60,6 +64,18 @@ pub struct Args {
     pub out: PathBuf,
     #[command(flatten)]
     pub plugins: PluginArgs,
+}
+
+/// `SKILL=θ` of `--threshold`.
+fn parse_threshold(s: &str) -> Result<(String, f32), String> {
+    let (skill, theta) = s
+        .split_once('=')
+        .ok_or_else(|| format!("`{s}`: expected SKILL=θ, e.g. flip=0.99"))?;
+    let theta: f32 = theta
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{s}`: θ `{theta}` is not a number"))?;
+    Ok((skill.trim().to_string(), theta))
 }
 
 /// Objects named on the command line, or the task's own.
@@ -147,6 +163,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                         infer_every: args.infer_every,
                         ensemble: args.ensemble,
                         hysteresis: args.hysteresis,
+                        thresholds: args.thresholds.clone(),
                     },
                 )?;
                 let label = format!("{} ({})", model.kind.name(), dir.display());

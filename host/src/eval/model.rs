@@ -6,14 +6,14 @@ use std::path::Path;
 use backbone::{Model, ModelFile, PolicyKind};
 
 use super::PlannedEpisode;
-use crate::episode::{Inference, ModelPolicy, Outcome, run_model};
+use crate::episode::{Inference, ModelPolicy, Outcome, PROPRIO_DIM, run_model};
 use crate::plot::{Canvas, PALETTE};
 use crate::plugins::Plugin;
 use crate::progss::Selector;
 use crate::task::Task;
 
 /// How the closed loop runs a model (the `eval` flags of the same names).
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct LoopSettings {
     /// Control steps between inferences.
     pub infer_every: usize,
@@ -21,6 +21,8 @@ pub struct LoopSettings {
     pub ensemble: Option<f32>,
     /// ProGSS hysteresis; 0 is the paper's rule.
     pub hysteresis: f32,
+    /// Termination thresholds θ that replace the plugins' own for this run, by skill name.
+    pub thresholds: Vec<(String, f32)>,
 }
 
 /// Check that the model and the plugins fit the task, and bind them.
@@ -36,6 +38,7 @@ pub fn bind<'a>(
         infer_every,
         ensemble,
         hysteresis,
+        thresholds,
     } = settings;
     if infer_every == 0 || infer_every as i64 > model.config.chunk_len {
         anyhow::bail!(
@@ -48,6 +51,28 @@ pub fn bind<'a>(
     }
     if !(0.0..=1.0).contains(&hysteresis) {
         anyhow::bail!("--hysteresis {hysteresis}: must be between 0 and 1");
+    }
+    for (skill, theta) in &thresholds {
+        if !sequence.iter().any(|p| p.name() == skill) {
+            anyhow::bail!("--threshold {skill}={theta}: `{skill}` is not in the task's sequence");
+        }
+        if !(*theta > 0.0 && *theta <= 1.0) {
+            anyhow::bail!("--threshold {skill}={theta}: θ must be in (0, 1]");
+        }
+    }
+    let theta_of = |p: &Plugin| {
+        thresholds
+            .iter()
+            .rev()
+            .find(|(s, _)| s == p.name())
+            .map_or(p.descriptor.threshold, |&(_, t)| t)
+    };
+    if model.config.proprio_dim != PROPRIO_DIM as i64 {
+        anyhow::bail!(
+            "{}: the model reads {} proprio features, this host's cell gives {PROPRIO_DIM} (a model from an older cell; retrain it)",
+            dir.display(),
+            model.config.proprio_dim
+        );
     }
     if model.kind == PolicyKind::Must {
         for (head, _) in &model.heads {
@@ -106,11 +131,8 @@ pub fn bind<'a>(
         normalization: &file.normalization,
         heads,
         progress_columns: columns,
-        selector: Selector::new(
-            sequence.iter().map(|p| p.descriptor.threshold).collect(),
-            hysteresis,
-        )
-        .with_segments(segment_bounds),
+        selector: Selector::new(sequence.iter().map(|p| theta_of(p)).collect(), hysteresis)
+            .with_segments(segment_bounds),
         infer_every,
         ensemble,
     })
