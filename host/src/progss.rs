@@ -45,6 +45,16 @@ impl Selector {
         self
     }
 
+    /// Termination threshold θ per position of the sequence.
+    pub fn thresholds(&self) -> &[f32] {
+        &self.thresholds
+    }
+
+    /// Hysteresis margin (0: the paper's rule).
+    pub fn hysteresis(&self) -> f32 {
+        self.hysteresis
+    }
+
     /// Segment of the skill at position `k` that runs at progress `rho`: the first `j` with
     /// `ρ < min(θ, α_j)` (the paper's rule), or `None` for a skill of one segment.
     pub fn segment(&self, k: usize, rho: f32) -> Option<usize> {

@@ -33,12 +33,24 @@ fn a_model_eval_reports_choices_progress_and_where_the_object_ended() {
         "1000",
         "--infer-every",
         "10",
+        "--threshold",
+        "pack=0.99",
         "--out",
         out.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    // The report says how the loop ran: ProGSS's θ per skill, the override in place.
+    let lp = &report["closed_loop"];
+    assert_eq!(lp["infer_every"], 10, "{lp}");
+    let theta = |s: &str| lp["thresholds"][s].as_f64().unwrap();
+    assert!((theta("pack") - 0.99).abs() < 1e-6 && (theta("flip") - 0.97).abs() < 1e-6);
+    let base = &report["baselines"][0]["closed_loop"];
+    assert!(
+        base["thresholds"].is_null(),
+        "a single head has no selector: {base}"
+    );
     let sequence = ["flip", "pick", "pack", "push"];
     let episodes = report["episode_results"].as_array().unwrap();
     assert_eq!(episodes.len(), 2);

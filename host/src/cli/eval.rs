@@ -8,7 +8,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use super::PluginArgs;
 use crate::cell::{Catalogue, ObjectKind};
 use crate::eval::model::{LoopSettings, bind, progress_plot};
-use crate::eval::{Comparison, Report, plan, run_experts, segment_names};
+use crate::eval::{ClosedLoop, Comparison, Report, plan, run_experts, segment_names};
 use crate::fsutil::{create_dir, write_atomic};
 use crate::task::Task;
 
@@ -184,9 +184,25 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                         progress_plot(log, &skills, o.total_steps, &plots.join(name))?;
                     }
                 }
-                reports.push(Report::with_inferences(
+                let mut report = Report::with_inferences(
                     &label, &task.name, args.seed, &outcomes, &logs, &names,
-                ));
+                );
+                let must = model.kind == backbone::PolicyKind::Must;
+                report.closed_loop = Some(ClosedLoop {
+                    infer_every: policy.infer_every,
+                    ensemble: policy.ensemble,
+                    hysteresis: must.then(|| policy.selector.hysteresis()),
+                    thresholds: if must {
+                        sequence
+                            .iter()
+                            .map(|p| p.name().to_string())
+                            .zip(policy.selector.thresholds().iter().copied())
+                            .collect()
+                    } else {
+                        Default::default()
+                    },
+                });
+                reports.push(report);
             }
             let mut main = reports.remove(0);
             main.comparisons = reports.iter().map(|b| Comparison::new(&main, b)).collect();

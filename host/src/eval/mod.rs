@@ -3,7 +3,9 @@
 pub mod model;
 mod report;
 
-pub use self::report::{Comparison, EpisodeEntry, Report, SegmentNames, Summary, summarize};
+pub use self::report::{
+    ClosedLoop, Comparison, EpisodeEntry, Report, SegmentNames, Summary, summarize,
+};
 
 use skill_api::Corner;
 

@@ -53,12 +53,28 @@ pub struct Report {
     pub per_goal: BTreeMap<String, Summary>,
     pub per_object: BTreeMap<String, Summary>,
     pub episode_results: Vec<EpisodeEntry>,
+    /// How a learned policy's closed loop ran (absent for the experts), so that a report
+    /// says which settings produced it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub closed_loop: Option<ClosedLoop>,
     /// Other policies evaluated on the same episodes (e.g. the single-head baseline).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub baselines: Vec<Report>,
     /// Against each baseline: mean execution steps over the episodes both completed.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub comparisons: Vec<Comparison>,
+}
+
+/// The closed-loop settings of a model's evaluation (the `eval` flags of the same names).
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct ClosedLoop {
+    pub infer_every: usize,
+    pub ensemble: Option<f32>,
+    /// ProGSS's hysteresis and the termination threshold θ it used per skill (MuST only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub hysteresis: Option<f32>,
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub thresholds: BTreeMap<String, f32>,
 }
 
 /// Execution time of two policies on the episodes both completed.
@@ -169,6 +185,7 @@ impl Report {
             mean_execution_steps: total.mean_execution_steps,
             per_goal: group(&|o| o.goal.name().to_string()),
             per_object: group(&|o| o.object.clone()),
+            closed_loop: None,
             episode_results: outcomes
                 .iter()
                 .enumerate()
@@ -274,6 +291,21 @@ impl Report {
             self.task_completion * 100.0,
             self.table(names)
         );
+        if let Some(lp) = &self.closed_loop {
+            let _ = write!(md, "\nA new chunk every {} steps", lp.infer_every);
+            if let Some(d) = lp.ensemble {
+                let _ = write!(md, ", temporal ensembling (decay {d})");
+            }
+            if let Some(h) = lp.hysteresis {
+                let thetas: Vec<String> = lp
+                    .thresholds
+                    .iter()
+                    .map(|(s, t)| format!("{s} {t}"))
+                    .collect();
+                let _ = write!(md, "; ProGSS θ: {}, hysteresis {h}", thetas.join(", "));
+            }
+            md.push_str(".\n");
+        }
         let failures: Vec<&EpisodeEntry> = self
             .episode_results
             .iter()
