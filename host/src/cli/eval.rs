@@ -100,7 +100,7 @@ pub fn resolve_objects(
         .map(|n| {
             catalogue
                 .get(n)
-                .map(|o| o.clone())
+                .cloned()
                 .map_err(|e| anyhow::anyhow!("--objects: {e}"))
         })
         .collect()

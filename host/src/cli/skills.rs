@@ -81,14 +81,14 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             .collect(),
     };
     let mut errors: Vec<String> = reg.errors.iter().map(|e| e.to_string()).collect();
-    if let (Some(m), Some(dir)) = (&model, &args.model) {
-        if m.policy == "must" {
-            for head in m.heads.keys().filter(|h| reg.get(h).is_none()) {
-                errors.push(format!(
-                    "{}: the model has a head for skill `{head}`, but no plugin provides it",
-                    dir.display()
-                ));
-            }
+    if let (Some(m), Some(dir)) = (&model, &args.model)
+        && m.policy == "must"
+    {
+        for head in m.heads.keys().filter(|h| reg.get(h).is_none()) {
+            errors.push(format!(
+                "{}: the model has a head for skill `{head}`, but no plugin provides it",
+                dir.display()
+            ));
         }
     }
     if args.json {

@@ -31,7 +31,7 @@ pub struct EpisodeSpec<'a> {
 
 fn record_step(rec: &mut Recording, cell: &Cell, spec: &EpisodeSpec, step: StepRecord) {
     // Counted from the recording's start, which is not the cell's for a redo.
-    if rec.steps.len() as u64 % spec.obs_stride == 0 {
+    if (rec.steps.len() as u64).is_multiple_of(spec.obs_stride) {
         let g = cell.geometry();
         rec.pick_images.push(cell::render(cell, &g.pick_tote));
         rec.pack_images.push(cell::render(cell, &g.pack_tote));
@@ -43,10 +43,10 @@ fn record_step(rec: &mut Recording, cell: &Cell, spec: &EpisodeSpec, step: StepR
 pub fn run_expert(
     sequence: &[&Plugin],
     spec: &EpisodeSpec,
-    mut rec: Option<&mut Recording>,
+    rec: Option<&mut Recording>,
 ) -> Outcome {
     let mut outcome = Outcome::start(spec.seed, &spec.object.name, spec.goal, sequence);
-    match drive(sequence, spec, &mut outcome, rec.as_deref_mut()) {
+    match drive(sequence, spec, &mut outcome, rec) {
         Ok(()) => {}
         Err(reason) => outcome.failure = Some(reason),
     }
@@ -89,11 +89,11 @@ fn drive(
             hold(&mut cell, &mut skills[k], spec, out)?;
         }
     }
-    if let Some(r) = rec {
-        if spec.redo > 0.0 {
-            r.redo = redo::world_change(&mut cell, &mut skills[last], last, sequence, spec)
-                .map(Box::new);
-        }
+    if let Some(r) = rec
+        && spec.redo > 0.0
+    {
+        r.redo =
+            redo::world_change(&mut cell, &mut skills[last], last, sequence, spec).map(Box::new);
     }
     Ok(())
 }

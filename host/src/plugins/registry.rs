@@ -88,12 +88,12 @@ impl Registry {
             }
             files.extend(candidates(dir, false)?);
         }
-        if let Some(dir) = default_dir {
-            if dir.is_dir() {
-                for f in candidates(dir, true)? {
-                    if !files.contains(&f) {
-                        files.push(f);
-                    }
+        if let Some(dir) = default_dir
+            && dir.is_dir()
+        {
+            for f in candidates(dir, true)? {
+                if !files.contains(&f) {
+                    files.push(f);
                 }
             }
         }
