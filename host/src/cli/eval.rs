@@ -7,8 +7,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use super::PluginArgs;
 use crate::cell::{Catalogue, ObjectKind};
-use crate::eval::model::{LoopSettings, bind, progress_plot};
-use crate::eval::{ClosedLoop, Comparison, Report, plan, run_experts, segment_names};
+use crate::eval::model::{LoopSettings, bind, closed_loop, progress_plot};
+use crate::eval::{Comparison, Report, plan, run_experts, segment_names};
 use crate::fsutil::{create_dir, write_atomic};
 use crate::task::Task;
 
@@ -187,21 +187,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 let mut report = Report::with_inferences(
                     &label, &task.name, args.seed, &outcomes, &logs, &names,
                 );
-                let must = model.kind == backbone::PolicyKind::Must;
-                report.closed_loop = Some(ClosedLoop {
-                    infer_every: policy.infer_every,
-                    ensemble: policy.ensemble,
-                    hysteresis: must.then(|| policy.selector.hysteresis()),
-                    thresholds: if must {
-                        sequence
-                            .iter()
-                            .map(|p| p.name().to_string())
-                            .zip(policy.selector.thresholds().iter().copied())
-                            .collect()
-                    } else {
-                        Default::default()
-                    },
-                });
+                report.closed_loop = Some(closed_loop(&policy, &sequence));
                 reports.push(report);
             }
             let mut main = reports.remove(0);

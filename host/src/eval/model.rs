@@ -5,7 +5,7 @@ use std::path::Path;
 
 use backbone::{Model, ModelFile, PolicyKind};
 
-use super::PlannedEpisode;
+use super::{ClosedLoop, PlannedEpisode};
 use crate::episode::{Inference, ModelPolicy, Outcome, PROPRIO_DIM, run_model};
 use crate::plot::{Canvas, PALETTE};
 use crate::plugins::Plugin;
@@ -40,6 +40,13 @@ pub fn bind<'a>(
         hysteresis,
         thresholds,
     } = settings;
+    if model.config.proprio_dim != PROPRIO_DIM as i64 {
+        anyhow::bail!(
+            "{}: the model reads {} proprio features, this host's cell gives {PROPRIO_DIM} (a model from an older cell; retrain it)",
+            dir.display(),
+            model.config.proprio_dim
+        );
+    }
     if infer_every == 0 || infer_every as i64 > model.config.chunk_len {
         anyhow::bail!(
             "--infer-every must be between 1 and the model's chunk length {}",
@@ -67,13 +74,6 @@ pub fn bind<'a>(
             .find(|(s, _)| s == p.name())
             .map_or(p.descriptor.threshold, |&(_, t)| t)
     };
-    if model.config.proprio_dim != PROPRIO_DIM as i64 {
-        anyhow::bail!(
-            "{}: the model reads {} proprio features, this host's cell gives {PROPRIO_DIM} (a model from an older cell; retrain it)",
-            dir.display(),
-            model.config.proprio_dim
-        );
-    }
     if model.kind == PolicyKind::Must {
         for (head, _) in &model.heads {
             if !all_plugins.iter().any(|p| p.name() == head) {
@@ -136,6 +136,26 @@ pub fn bind<'a>(
         infer_every,
         ensemble,
     })
+}
+
+/// The closed-loop settings `policy` runs with, for its report: for MuST also the
+/// hysteresis and the θ ProGSS uses per skill of `sequence` (a single head has no selector).
+pub fn closed_loop(policy: &ModelPolicy, sequence: &[&Plugin]) -> ClosedLoop {
+    let must = policy.model.kind == PolicyKind::Must;
+    ClosedLoop {
+        infer_every: policy.infer_every,
+        ensemble: policy.ensemble,
+        hysteresis: must.then(|| policy.selector.hysteresis()),
+        thresholds: if must {
+            sequence
+                .iter()
+                .map(|p| p.name().to_string())
+                .zip(policy.selector.thresholds().iter().copied())
+                .collect()
+        } else {
+            Default::default()
+        },
+    }
 }
 
 /// Run every planned episode under `policy`, one after another (libtorch uses the cores).
