@@ -181,7 +181,13 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                         sequence.iter().map(|p| p.name().to_string()).collect();
                     for (i, (o, log)) in outcomes.iter().zip(&logs).take(args.plots).enumerate() {
                         let name = format!("{}-{i:02}-{}.png", model.kind.name(), o.goal.name());
-                        progress_plot(log, &skills, o.total_steps, &plots.join(name))?;
+                        let verdict = if o.completed { "completed" } else { "failed" };
+                        let title = format!(
+                            "episode {i}, goal {}, {verdict} in {} steps",
+                            o.goal.name(),
+                            o.total_steps
+                        );
+                        progress_plot(log, &skills, o.total_steps, &title, &plots.join(name))?;
                     }
                 }
                 let mut report = Report::with_inferences(

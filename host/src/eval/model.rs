@@ -7,7 +7,7 @@ use backbone::{Model, ModelFile, PolicyKind};
 
 use super::{ClosedLoop, PlannedEpisode};
 use crate::episode::{Inference, ModelPolicy, Outcome, PROPRIO_DIM, run_model};
-use crate::plot::{Canvas, PALETTE};
+use crate::plot::{LinePlot, PALETTE};
 use crate::plugins::Plugin;
 use crate::progss::Selector;
 use crate::task::Task;
@@ -177,20 +177,27 @@ pub fn run(
 }
 
 /// One progress plot: each skill's ρ over the episode (a line per skill) and, below, which
-/// skill ProGSS chose at each inference (a band in that skill's colour).
+/// skill ProGSS chose at each inference (a strip in that skill's colour).
 pub fn progress_plot(
     log: &[Inference],
     skills: &[String],
     total_steps: u64,
+    title: &str,
     path: &Path,
 ) -> anyhow::Result<()> {
-    let mut c = Canvas::new(800, 320, (0.0, total_steps.max(1) as f64), (0.0, 1.0));
-    for (k, _) in skills.iter().enumerate() {
+    let mut plot = LinePlot::new(
+        title,
+        "step",
+        "progress ρ",
+        0.0..total_steps.max(1) as f64,
+        0.0..1.05,
+    );
+    for (k, name) in skills.iter().enumerate() {
         let pts: Vec<(f64, f64)> = log
             .iter()
             .filter_map(|i| i.progress.get(k).map(|&r| (i.step as f64, r as f64)))
             .collect();
-        c.line(&pts, PALETTE[k % PALETTE.len()]);
+        plot.series(name, pts, PALETTE[k % PALETTE.len()]);
     }
     for (i, inf) in log.iter().enumerate() {
         let end = log.get(i + 1).map_or(total_steps, |n| n.step) as f64;
@@ -199,8 +206,10 @@ pub fn progress_plot(
             .as_ref()
             .and_then(|s| skills.iter().position(|n| n == s))
         {
-            c.band(inf.step as f64, end, 0, PALETTE[k % PALETTE.len()]);
+            plot.spans
+                .push((inf.step as f64, end, PALETTE[k % PALETTE.len()]));
         }
     }
-    c.save(path)
+    plot.spans_label = "skill chosen by ProGSS".into();
+    plot.save(path, 800, 360)
 }

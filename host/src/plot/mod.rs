@@ -1,97 +1,194 @@
-//! Small line plots written as PNG: loss curves and progress traces.
+//! Line plots written as PNG: loss curves and progress traces, with titles, labelled axes
+//! and a legend, so a plot reads on its own.
 //!
-//! Deliberately plain (axes, grid, coloured lines, no text): the numbers themselves go to a
-//! CSV or JSON next to each plot.
+//! Drawn by plotters into an in-memory bitmap with an embedded font (DejaVu Sans Mono,
+//! `host/assets`), so nothing depends on the fonts a machine happens to have; encoded by
+//! `image` and written atomically. The numbers themselves go to a CSV or JSON beside each
+//! plot.
 
+use std::ops::Range;
 use std::path::Path;
+use std::sync::Once;
 
-use image::{Rgb, RgbImage};
+use image::RgbImage;
+use plotters::prelude::*;
+use plotters::style::FontStyle;
 
-pub const BLUE: Rgb<u8> = Rgb([31, 119, 180]);
-pub const ORANGE: Rgb<u8> = Rgb([255, 127, 14]);
-pub const GREEN: Rgb<u8> = Rgb([44, 160, 44]);
-pub const RED: Rgb<u8> = Rgb([214, 39, 40]);
-pub const PURPLE: Rgb<u8> = Rgb([148, 103, 189]);
-pub const PALETTE: [Rgb<u8>; 5] = [BLUE, ORANGE, GREEN, RED, PURPLE];
+pub const PALETTE: [RGBColor; 5] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+];
 
-/// A canvas mapping data coordinates onto pixels.
-pub struct Canvas {
-    img: RgbImage,
-    x: (f64, f64),
-    y: (f64, f64),
-    margin: u32,
+const FONT: &[u8] = include_bytes!("../../assets/DejaVuSansMono.ttf");
+const FAMILY: &str = "sans-serif";
+
+fn register_font() {
+    static ONCE: Once = Once::new();
+    ONCE.call_once(|| {
+        // The bytes are a font shipped in the source tree; a failure here is a build defect.
+        plotters::style::register_font(FAMILY, FontStyle::Normal, FONT)
+            .unwrap_or_else(|_| panic!("the embedded plot font is not a valid font"));
+    });
 }
 
-impl Canvas {
-    pub fn new(width: u32, height: u32, x: (f64, f64), y: (f64, f64)) -> Canvas {
-        let mut img = RgbImage::from_pixel(width, height, Rgb([255, 255, 255]));
-        let margin = 20;
-        let grey = Rgb([225, 225, 225]);
-        for i in 0..=4 {
-            let py = margin + (height - 2 * margin) * i / 4;
-            for px in margin..width - margin {
-                img.put_pixel(px, py, grey);
-            }
-        }
-        for py in margin..=height - margin {
-            img.put_pixel(margin, py, Rgb([0, 0, 0]));
-        }
-        for px in margin..width - margin {
-            img.put_pixel(px, height - margin, Rgb([0, 0, 0]));
-        }
-        Canvas { img, x, y, margin }
-    }
+/// One named line.
+pub struct Series {
+    pub name: String,
+    pub points: Vec<(f64, f64)>,
+    pub color: RGBColor,
+}
 
-    fn to_px(&self, x: f64, y: f64) -> (f64, f64) {
-        let (w, h) = (self.img.width() as f64, self.img.height() as f64);
-        let m = self.margin as f64;
-        let fx = (x - self.x.0) / (self.x.1 - self.x.0).max(1e-12);
-        let fy = (y - self.y.0) / (self.y.1 - self.y.0).max(1e-12);
-        (m + fx * (w - 2.0 * m), h - m - fy * (h - 2.0 * m))
-    }
+/// A plot of lines over a shared x axis, optionally with a strip of coloured spans under
+/// them (e.g. which skill ran when).
+pub struct LinePlot {
+    pub title: String,
+    pub x_label: String,
+    pub y_label: String,
+    pub x: Range<f64>,
+    pub y: Range<f64>,
+    /// The y values are log10 of the quantity: ticks read as the quantity itself.
+    pub log10_y: bool,
+    pub series: Vec<Series>,
+    /// Spans `[x0, x1)` drawn in a strip below the lines, with the strip's name.
+    pub spans: Vec<(f64, f64, RGBColor)>,
+    pub spans_label: String,
+}
 
-    /// A polyline through `points`.
-    pub fn line(&mut self, points: &[(f64, f64)], color: Rgb<u8>) {
-        for w in points.windows(2) {
-            let (a, b) = (self.to_px(w[0].0, w[0].1), self.to_px(w[1].0, w[1].1));
-            let n = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).max(1);
-            for i in 0..=n {
-                let t = i as f64 / n as f64;
-                let (px, py) = (a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t);
-                for d in [(0, 0), (0, 1), (1, 0)] {
-                    let (x, y) = (px as i64 + d.0, py as i64 + d.1);
-                    if x >= 0
-                        && y >= 0
-                        && (x as u32) < self.img.width()
-                        && (y as u32) < self.img.height()
-                    {
-                        self.img.put_pixel(x as u32, y as u32, color);
-                    }
-                }
-            }
+impl LinePlot {
+    pub fn new(title: &str, x_label: &str, y_label: &str, x: Range<f64>, y: Range<f64>) -> Self {
+        LinePlot {
+            title: title.to_string(),
+            x_label: x_label.to_string(),
+            y_label: y_label.to_string(),
+            x,
+            y,
+            log10_y: false,
+            series: Vec::new(),
+            spans: Vec::new(),
+            spans_label: String::new(),
         }
     }
 
-    /// A filled band from `x0` to `x1` at the bottom of the plot (e.g. which skill ran).
-    pub fn band(&mut self, x0: f64, x1: f64, row: u32, color: Rgb<u8>) {
-        let (a, _) = self.to_px(x0, self.y.0);
-        let (b, _) = self.to_px(x1, self.y.0);
-        let y0 = self.img.height() - self.margin + 3 + row * 5;
-        for px in a.max(0.0) as u32..(b as u32).min(self.img.width()) {
-            for py in y0..(y0 + 4).min(self.img.height()) {
-                self.img.put_pixel(px, py, color);
-            }
-        }
+    pub fn series(&mut self, name: &str, points: Vec<(f64, f64)>, color: RGBColor) {
+        self.series.push(Series {
+            name: name.to_string(),
+            points,
+            color,
+        });
     }
 
-    pub fn save(&self, path: &Path) -> anyhow::Result<()> {
+    /// Render at `width × height` pixels to a PNG at `path` (written atomically).
+    pub fn save(&self, path: &Path, width: u32, height: u32) -> anyhow::Result<()> {
+        let img = self
+            .render(width, height)
+            .map_err(|e| anyhow::anyhow!("drawing {}: {e}", path.display()))?;
         let mut bytes = Vec::new();
-        self.img
-            .write_to(
-                &mut std::io::Cursor::new(&mut bytes),
-                image::ImageFormat::Png,
-            )
-            .map_err(|e| anyhow::anyhow!("encoding {}: {e}", path.display()))?;
+        img.write_to(
+            &mut std::io::Cursor::new(&mut bytes),
+            image::ImageFormat::Png,
+        )
+        .map_err(|e| anyhow::anyhow!("encoding {}: {e}", path.display()))?;
         crate::fsutil::write_atomic(path, &bytes)
+    }
+
+    fn render(&self, width: u32, height: u32) -> Result<RgbImage, Box<dyn std::error::Error>> {
+        register_font();
+        let mut buf = vec![255u8; (width * height * 3) as usize];
+        {
+            let root = BitMapBackend::with_buffer(&mut buf, (width, height)).into_drawing_area();
+            root.fill(&WHITE)?;
+            // Room under the lines for the strip of spans, in data units.
+            let strip = if self.spans.is_empty() {
+                0.0
+            } else {
+                0.2 * (self.y.end - self.y.start)
+            };
+            let y = (self.y.start - strip)..self.y.end;
+            let x = self.x.start..self.x.end.max(self.x.start + 1e-9);
+            let mut chart = ChartBuilder::on(&root)
+                .caption(&self.title, (FAMILY, 18))
+                .margin(10)
+                .x_label_area_size(36)
+                .y_label_area_size(56)
+                .build_cartesian_2d(x, y)?;
+            let log10_y = self.log10_y;
+            let y_ticks = move |v: &f64| {
+                if log10_y {
+                    format!("{:.3}", 10f64.powf(*v))
+                } else {
+                    format!("{v:.2}")
+                }
+            };
+            chart
+                .configure_mesh()
+                .x_desc(&self.x_label)
+                .y_desc(&self.y_label)
+                .x_label_formatter(&|v| format!("{v:.0}"))
+                .y_label_formatter(&y_ticks)
+                .label_style((FAMILY, 12))
+                .axis_desc_style((FAMILY, 13))
+                .light_line_style(RGBColor(235, 235, 235))
+                .draw()?;
+            for s in &self.series {
+                let color = s.color;
+                chart
+                    .draw_series(LineSeries::new(
+                        s.points.iter().copied(),
+                        color.stroke_width(2),
+                    ))?
+                    .label(&s.name)
+                    .legend(move |(x, y)| {
+                        PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
+                    });
+            }
+            if !self.spans.is_empty() {
+                let (lo, hi) = (self.y.start - 0.95 * strip, self.y.start - 0.55 * strip);
+                chart.draw_series(
+                    self.spans
+                        .iter()
+                        .map(|&(x0, x1, c)| Rectangle::new([(x0, lo), (x1, hi)], c.filled())),
+                )?;
+                chart.draw_series(std::iter::once(Text::new(
+                    self.spans_label.clone(),
+                    (self.x.start, self.y.start - 0.08 * strip),
+                    (FAMILY, 11),
+                )))?;
+            }
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::UpperRight)
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .label_font((FAMILY, 12))
+                .draw()?;
+            root.present()?;
+        }
+        RgbImage::from_raw(width, height, buf).ok_or_else(|| "bitmap size mismatch".into())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_plot_draws_its_lines_text_and_spans() {
+        let mut p = LinePlot::new("t", "step", "ρ", 0.0..10.0, 0.0..1.0);
+        p.series("a", vec![(0.0, 0.0), (10.0, 1.0)], PALETTE[0]);
+        p.spans = vec![(0.0, 5.0, PALETTE[1])];
+        p.spans_label = "chosen".into();
+        let img = p.render(400, 240).unwrap();
+        let has = |c: RGBColor| img.pixels().any(|px| px.0 == [c.0, c.1, c.2]);
+        assert!(has(PALETTE[0]), "the line is drawn");
+        assert!(has(PALETTE[1]), "the span is drawn");
+        // Text is anti-aliased: grey pixels that are neither white, black nor a palette colour.
+        let grey = img
+            .pixels()
+            .filter(|px| px.0[0] == px.0[1] && px.0[1] == px.0[2] && px.0[0] > 40 && px.0[0] < 200)
+            .count();
+        assert!(grey > 50, "labels are drawn ({grey} grey pixels)");
     }
 }

@@ -11,9 +11,9 @@ pub use self::trainer::{
 
 use std::path::Path;
 
-use crate::plot::{BLUE, Canvas, ORANGE};
+use crate::plot::{LinePlot, PALETTE};
 
-/// Write `loss.csv` and `loss.png` (action loss blue, progress loss orange; log scale).
+/// Write `loss.csv` and `loss.png` (action and progress L1 against the step; log scale).
 pub fn write_loss_curve(dir: &Path, losses: &[LossPoint]) -> anyhow::Result<()> {
     let mut csv = String::from("step,action_l1,progress_l1\n");
     for p in losses {
@@ -40,17 +40,25 @@ pub fn write_loss_curve(dir: &Path, losses: &[LossPoint]) -> anyhow::Result<()> 
     };
     let action = smooth(&|p| p.action);
     let progress = smooth(&|p| p.progress);
+    // A single-head run has no progress loss (recorded as 0, floored at 1e-6).
+    let has_progress = progress.iter().any(|p| p.1 > -5.9);
     let ys = action
         .iter()
-        .chain(progress.iter())
-        .map(|p| p.1)
-        .filter(|y| *y > -5.9);
+        .chain(progress.iter().filter(|_| has_progress))
+        .map(|p| p.1);
     let (lo, hi) = ys.fold((f64::MAX, f64::MIN), |(a, b), y| (a.min(y), b.max(y)));
     let x1 = losses.last().map_or(1.0, |p| p.step as f64).max(1.0);
-    let mut c = Canvas::new(800, 400, (losses[0].step as f64, x1), (lo - 0.1, hi + 0.1));
-    c.line(&action, BLUE);
-    if progress.iter().any(|p| p.1 > -5.9) {
-        c.line(&progress, ORANGE);
+    let mut plot = LinePlot::new(
+        "training loss",
+        "step",
+        "L1 (log scale)",
+        losses[0].step as f64..x1,
+        lo - 0.1..hi + 0.1,
+    );
+    plot.log10_y = true;
+    plot.series("action L1 (normalised, chunk-weighted)", action, PALETTE[0]);
+    if has_progress {
+        plot.series("progress L1", progress, PALETTE[1]);
     }
-    c.save(&dir.join("loss.png"))
+    plot.save(&dir.join("loss.png"), 800, 400)
 }
