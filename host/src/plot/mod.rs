@@ -114,9 +114,12 @@ impl LinePlot {
                 .x_label_area_size(36)
                 .y_label_area_size(56)
                 .build_cartesian_2d(x, y)?;
-            let log10_y = self.log10_y;
+            let (log10_y, y0) = (self.log10_y, self.y.start);
             let y_ticks = move |v: &f64| {
-                if log10_y {
+                // The strip of spans below the data range has no values.
+                if *v < y0 - 1e-9 {
+                    String::new()
+                } else if log10_y {
                     format!("{:.3}", 10f64.powf(*v))
                 } else {
                     format!("{v:.2}")
