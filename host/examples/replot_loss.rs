@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use must::train::{LossPoint, write_loss_curve};
+use must::train::{draw_loss_curve, read_loss_csv};
 
 fn main() -> anyhow::Result<()> {
     let dir = PathBuf::from(
@@ -11,30 +11,7 @@ fn main() -> anyhow::Result<()> {
             .nth(1)
             .ok_or_else(|| anyhow::anyhow!("usage: replot_loss MODEL_DIR"))?,
     );
-    let csv_path = dir.join("loss.csv");
-    let csv = std::fs::read_to_string(&csv_path)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", csv_path.display()))?;
-    let mut losses = Vec::new();
-    for (n, line) in csv.lines().enumerate().skip(1) {
-        let bad = || {
-            anyhow::anyhow!(
-                "{}:{}: expected step,action,progress",
-                csv_path.display(),
-                n + 1
-            )
-        };
-        let mut f = line.split(',');
-        let mut next = || f.next().ok_or_else(bad);
-        let step = next()?.parse().map_err(|_| bad())?;
-        let action = next()?.parse().map_err(|_| bad())?;
-        let progress = next()?.parse().map_err(|_| bad())?;
-        losses.push(LossPoint {
-            step,
-            action,
-            progress,
-        });
-    }
-    write_loss_curve(&dir, &losses)?;
+    draw_loss_curve(&dir, &read_loss_csv(&dir)?)?;
     println!("wrote {}", dir.join("loss.png").display());
     Ok(())
 }

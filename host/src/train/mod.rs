@@ -13,13 +13,49 @@ use std::path::Path;
 
 use crate::plot::{LinePlot, PALETTE};
 
+const LOSS_CSV_HEADER: &str = "step,action_l1,progress_l1";
+
 /// Write `loss.csv` and `loss.png` (action and progress L1 against the step; log scale).
 pub fn write_loss_curve(dir: &Path, losses: &[LossPoint]) -> anyhow::Result<()> {
-    let mut csv = String::from("step,action_l1,progress_l1\n");
+    let mut csv = format!("{LOSS_CSV_HEADER}\n");
     for p in losses {
         csv.push_str(&format!("{},{:.6},{:.6}\n", p.step, p.action, p.progress));
     }
     crate::fsutil::write_atomic(&dir.join("loss.csv"), csv.as_bytes())?;
+    draw_loss_curve(dir, losses)
+}
+
+/// The losses of a model folder's `loss.csv`, as [`write_loss_curve`] wrote them.
+pub fn read_loss_csv(dir: &Path) -> anyhow::Result<Vec<LossPoint>> {
+    let path = dir.join("loss.csv");
+    let csv =
+        std::fs::read_to_string(&path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let mut lines = csv.lines().enumerate();
+    if lines.next().map(|(_, h)| h) != Some(LOSS_CSV_HEADER) {
+        anyhow::bail!(
+            "{}: the first line is not `{LOSS_CSV_HEADER}`",
+            path.display()
+        );
+    }
+    lines
+        .map(|(n, line)| {
+            let bad =
+                || anyhow::anyhow!("{}:{}: expected {LOSS_CSV_HEADER}", path.display(), n + 1);
+            let f: Vec<&str> = line.split(',').collect();
+            let [step, action, progress] = f[..] else {
+                return Err(bad());
+            };
+            Ok(LossPoint {
+                step: step.parse().map_err(|_| bad())?,
+                action: action.parse().map_err(|_| bad())?,
+                progress: progress.parse().map_err(|_| bad())?,
+            })
+        })
+        .collect()
+}
+
+/// Draw `loss.png` from the losses (nothing for an empty run).
+pub fn draw_loss_curve(dir: &Path, losses: &[LossPoint]) -> anyhow::Result<()> {
     if losses.is_empty() {
         return Ok(());
     }
@@ -61,4 +97,35 @@ pub fn write_loss_curve(dir: &Path, losses: &[LossPoint]) -> anyhow::Result<()> 
         plot.series("progress L1", progress, PALETTE[1]);
     }
     plot.save(&dir.join("loss.png"), 800, 400)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_loss_csv_reads_back_what_was_written() {
+        let dir = tempfile::tempdir().unwrap();
+        let losses: Vec<LossPoint> = (0..5)
+            .map(|i| LossPoint {
+                step: i,
+                action: 1.0 / (i + 1) as f64,
+                progress: 0.25,
+            })
+            .collect();
+        write_loss_curve(dir.path(), &losses).unwrap();
+        let back = read_loss_csv(dir.path()).unwrap();
+        assert_eq!(back.len(), losses.len());
+        for (a, b) in losses.iter().zip(&back) {
+            assert_eq!(a.step, b.step);
+            assert!((a.action - b.action).abs() < 1e-6 && (a.progress - b.progress).abs() < 1e-6);
+        }
+        std::fs::write(
+            dir.path().join("loss.csv"),
+            "step,action_l1,progress_l1\n3,0.5\n",
+        )
+        .unwrap();
+        let e = read_loss_csv(dir.path()).unwrap_err().to_string();
+        assert!(e.contains("loss.csv:2"), "{e}");
+    }
 }
