@@ -15,7 +15,7 @@ episodes="${EPISODES:-1000}"
 # The cell (must-cell/5) stops the tool where a held object meets a tote wall, turns it
 # square there, and push aims past the walls (README, "The wall stop" and "Squaring at the wall").
 # World-change redos (collect --redo) are off for the shipped models: with 0.5 MuST did worse
-# in both cells it was tried in (README, "Measured").
+# in all three cells it was tried in (README, "Measured").
 redo="${REDO:-0}"
 # POLICIES=must trains MuST alone (e.g. to try a recipe before the baseline).
 policies="${POLICIES:-must single-head}"
