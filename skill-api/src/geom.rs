@@ -49,6 +49,22 @@ pub fn normalize(a: Vec3) -> Vec3 {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Quat(pub [f32; 4]);
 
+/// Hamilton product `a * b` (apply `b` first).
+impl std::ops::Mul for Quat {
+    type Output = Quat;
+
+    fn mul(self, o: Quat) -> Quat {
+        let [ax, ay, az, aw] = self.0;
+        let [bx, by, bz, bw] = o.0;
+        Quat([
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ])
+    }
+}
+
 impl Quat {
     pub const IDENTITY: Quat = Quat([0.0, 0.0, 0.0, 1.0]);
 
@@ -98,18 +114,6 @@ impl Quat {
 
     pub fn conj(self) -> Quat {
         Quat([-self.0[0], -self.0[1], -self.0[2], self.0[3]])
-    }
-
-    /// Hamilton product `self * o` (apply `o` first).
-    pub fn mul(self, o: Quat) -> Quat {
-        let [ax, ay, az, aw] = self.0;
-        let [bx, by, bz, bw] = o.0;
-        Quat([
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz,
-        ])
     }
 
     pub fn rotate(self, v: Vec3) -> Vec3 {
@@ -205,7 +209,7 @@ pub fn compose(a: &Pose, b: &Pose) -> Pose {
     let qa = Quat(a.rot);
     Pose {
         pos: add(a.pos, qa.rotate(b.pos)),
-        rot: qa.mul(Quat(b.rot)).normalized().0,
+        rot: (qa * Quat(b.rot)).normalized().0,
     }
 }
 
@@ -349,12 +353,12 @@ pub fn flat_rotation(object: &ObjectSpec, yaw: f32) -> (Quat, f32) {
             } else {
                 Quat::from_yaw(-std::f32::consts::FRAC_PI_2)
             };
-            (Quat::from_yaw(yaw).mul(base), h[2])
+            (Quat::from_yaw(yaw) * base, h[2])
         }
         // A bottle lies on its side: its axis (local z) turned onto the floor.
         ObjectShape::Cylinder => {
             let side = Quat::from_axis_angle([0.0, 1.0, 0.0], std::f32::consts::FRAC_PI_2);
-            (Quat::from_yaw(yaw).mul(side), h[0])
+            (Quat::from_yaw(yaw) * side, h[0])
         }
     }
 }

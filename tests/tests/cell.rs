@@ -170,8 +170,7 @@ fn a_held_object_pressed_into_a_wall_squares_up_only_from_a_small_misalignment()
         // Turn the tool so that the box lies `turn_deg` off square (the scene lays it askew).
         let start = Quat(c.view().tool.pose.rot);
         let to_square = geom::yaw_to_square(geom::long_axis_yaw(&c.view().object));
-        let rot = Quat::from_yaw(to_square + turn_deg.to_radians())
-            .mul(start)
+        let rot = (Quat::from_yaw(to_square + turn_deg.to_radians()) * start)
             .normalized()
             .0;
         let at = |x: f32| Action {

@@ -67,7 +67,9 @@ impl Catalogue {
                     e.name
                 ),
             };
-            if e.size.iter().any(|s| !(*s > 0.0 && *s < 1.0)) || !(e.mass > 0.0) {
+            // Written so that NaN fails every test.
+            let bad_size = |s: &f32| !s.is_finite() || *s <= 0.0 || *s >= 1.0;
+            if e.size.iter().any(bad_size) || !e.mass.is_finite() || e.mass <= 0.0 {
                 anyhow::bail!(
                     "{}: object `{}` needs sizes in (0, 1) m and a positive mass",
                     origin.display(),

@@ -87,7 +87,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             .abs()
             .mean(Kind::Float);
         if let Some(p) = &model.progress {
-            loss = loss + (p.module.forward(&r) - &labels).abs().mean(Kind::Float);
+            loss += (p.module.forward(&r) - &labels).abs().mean(Kind::Float);
         }
         opts.iter_mut().for_each(|o| o.zero_grad());
         loss.backward();

@@ -103,11 +103,10 @@ pub fn progress(
             bounds[j + 1] = bounds[j] + (1.0 - alpha) * per_seg[j] as f32 / len as f32;
         }
         let mut seen = vec![0usize; nseg];
-        for step in c0..=c1 {
+        for (step, row) in rho.iter_mut().enumerate().take(c1 + 1).skip(c0) {
             let j = seg_of(step);
             seen[j] += 1;
-            rho[step][i] =
-                bounds[j] + (bounds[j + 1] - bounds[j]) * seen[j] as f32 / per_seg[j] as f32;
+            row[i] = bounds[j] + (bounds[j + 1] - bounds[j]) * seen[j] as f32 / per_seg[j] as f32;
         }
         // Post-skill transit and after: done. (Rows start at 1.)
     }

@@ -64,11 +64,11 @@ impl ChunkBuffer {
             } else {
                 1.0
             };
-            for i in 0..3 {
-                pos[i] += w * a.target.pos[i];
+            for (p, t) in pos.iter_mut().zip(a.target.pos) {
+                *p += w * t;
             }
-            for i in 0..4 {
-                rot[i] += w * side * q[i];
+            for (r, q) in rot.iter_mut().zip(q) {
+                *r += w * side * q;
             }
             suction += w * a.suction as f32;
             w_sum += w;

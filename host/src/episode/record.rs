@@ -35,7 +35,7 @@ pub fn to_tool_frame(
 ) -> [f32; ACTION_DIM] {
     let tool = Quat::from_rotvec([proprio[3], proprio[4], proprio[5]]);
     let target = Quat::from_rotvec([action[3], action[4], action[5]]);
-    let r = target.mul(tool.conj()).normalized().to_rotvec();
+    let r = (target * tool.conj()).normalized().to_rotvec();
     [
         action[0] - proprio[0],
         action[1] - proprio[1],
@@ -50,9 +50,7 @@ pub fn to_tool_frame(
 /// The inverse of [`to_tool_frame`]: the world action of a relative one, for a tool at
 /// `tool`. Suction above zero switches on, otherwise off.
 pub fn from_tool_frame(rel: &[f32], tool: &Pose) -> Action {
-    let rot = Quat::from_rotvec([rel[3], rel[4], rel[5]])
-        .mul(Quat(tool.rot))
-        .normalized();
+    let rot = (Quat::from_rotvec([rel[3], rel[4], rel[5]]) * Quat(tool.rot)).normalized();
     Action {
         target: Pose {
             pos: [

@@ -73,8 +73,7 @@ pub(super) fn world_change(
     let p = cell.view().object.pose;
     let knocked = Pose {
         pos: [p.pos[0] - sx * dx, p.pos[1] - sy * dy, p.pos[2] + 0.002],
-        rot: Quat::from_yaw(rng.range(-YAW_KNOCK, YAW_KNOCK))
-            .mul(Quat(p.rot))
+        rot: (Quat::from_yaw(rng.range(-YAW_KNOCK, YAW_KNOCK)) * Quat(p.rot))
             .normalized()
             .0,
     };

@@ -39,6 +39,9 @@ pub struct EpisodeEntry {
     pub inferences: Vec<Inference>,
 }
 
+/// One column of the paper-style table: its header and how a group's summary fills it.
+type Column = (String, Box<dyn Fn(&Summary) -> f64>);
+
 /// The whole report.
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct Report {
@@ -215,7 +218,7 @@ impl Report {
     /// The paper-style table: one row per group, completion per skill (and segment), then
     /// task completion and execution time.
     pub fn table(&self, names: &SegmentNames) -> String {
-        let mut cols: Vec<(String, Box<dyn Fn(&Summary) -> f64>)> = Vec::new();
+        let mut cols: Vec<Column> = Vec::new();
         for (name, segs) in names {
             if segs.len() > 1 {
                 for s in segs {

@@ -61,8 +61,8 @@ fn stats(rows: &[f32], dim: usize) -> (Vec<f32>, Vec<f32>) {
 
 fn normalize_rows(rows: &mut [f32], norm: &Normalization) {
     for row in rows.chunks_mut(ACTION_DIM) {
-        for d in 0..ACTION_DIM {
-            row[d] = (row[d] - norm.action_mean[d]) / norm.action_std[d];
+        for ((v, mean), std) in row.iter_mut().zip(&norm.action_mean).zip(&norm.action_std) {
+            *v = (*v - mean) / std;
         }
     }
 }

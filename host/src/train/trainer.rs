@@ -336,7 +336,7 @@ pub fn train(
                     .module
                     .forward(&readouts.narrow(0, offset, n));
                 let err = (pred - target.narrow(0, offset, n)).abs() * &weights;
-                sum = sum + err.sum(Kind::Float);
+                sum += err.sum(Kind::Float);
                 offset += n;
             }
             sum / target.numel() as f64

@@ -79,7 +79,7 @@ pub fn leaning_pose(
     if geom::dot(geom::cross(cols[0], cols[1]), cols[2]) < 0.0 {
         cols[third] = geom::scale(w, -1.0);
     }
-    let rot = Quat::from_yaw(skew).mul(Quat::from_axes(cols[0], cols[1], cols[2]));
+    let rot = Quat::from_yaw(skew) * Quat::from_axes(cols[0], cols[1], cols[2]);
     let mut lowest = f32::MAX;
     let mut toward_wall = f32::MIN;
     for corner in 0..8 {
@@ -205,7 +205,7 @@ impl Flip {
                 let turn = Quat::between(rod, [0.0, 0.0, 1.0]);
                 Pose {
                     pos: tool.pos,
-                    rot: turn.mul(Quat(tool.rot)).normalized().0,
+                    rot: (turn * Quat(tool.rot)).normalized().0,
                 }
             }
             Phase::Lower => {

@@ -200,7 +200,7 @@ impl SkillLogic for Push {
             Phase::Clear if near => {
                 self.phase = Phase::Turn;
                 let turn = geom::yaw_to_square(geom::long_axis_yaw(obj));
-                self.target.rot = Quat::from_yaw(turn).mul(Quat(tool.rot)).normalized().0;
+                self.target.rot = (Quat::from_yaw(turn) * Quat(tool.rot)).normalized().0;
             }
             Phase::Turn if reached => {
                 self.phase = Phase::Slide;
