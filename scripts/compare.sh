@@ -7,12 +7,15 @@
 #
 #   bash scripts/compare.sh MODEL_DIR...      (extra eval flags in EVAL_FLAGS)
 #
-# Reports go to out/compare-<model>-<seed>/.
+# Reports go to out/compare-<model>-<seed>/ (<model> is the path with `/` as `_`).
+# `scripts/tune.sh` is this on the tuning seeds alone (SEEDS, OUT_PREFIX).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
-[ $# -ge 1 ] || { echo "usage: scripts/compare.sh MODEL_DIR..." >&2; exit 2; }
-seeds="1000 3000 5000 6000"
+[ $# -ge 1 ] || { echo "usage: $(basename "$0") MODEL_DIR..." >&2; exit 2; }
+seeds="${SEEDS:-1000 3000 5000 6000}"
+prefix="${OUT_PREFIX:-compare}"
+episodes=$(( $(echo $seeds | wc -w) * 40 ))
 printf '%-32s' model
 for seed in $seeds; do printf ' %8s' "$seed"; done
 printf ' %8s\n' total
@@ -22,7 +25,7 @@ for model in "$@"; do
     printf '%-32s' "$model"
     total=0
     for seed in $seeds; do
-        out="out/compare-$name-$seed"
+        out="out/$prefix-$name-$seed"
         # shellcheck disable=SC2086
         ./target/release/must eval --task tasks/pick-n-pack.toml --policy model --model "$model" \
             --episodes-per-goal 10 --seed "$seed" --infer-every 10 ${EVAL_FLAGS:-} --out "$out" \
@@ -31,5 +34,5 @@ for model in "$@"; do
         total=$((total + done_here))
         printf ' %5s/40' "$done_here"
     done
-    printf ' %4s/160\n' "$total"
+    printf ' %4s/%s\n' "$total" "$episodes"
 done
