@@ -47,9 +47,11 @@ def spatial_soft_argmax(x):
     return torch.cat([(p * xs).sum(-1), (p * ys).sum(-1)], 1)
 
 
-def object_cloud(x):
+def object_cloud(x, edges):
     """From the stem input (image_features): mask area, mean (x, y, height), top height and
-    the (x, y, height) covariance of the object's pixels, second moments scaled by 10."""
+    the (x, y, height) covariance of the object's pixels, second moments scaled by 10; with
+    edges also where the pixels end on x and y: mean -/+ sqrt(3 var), then the outermost
+    pixels' coordinates (min x, max x, min y, max y), all zero with no object in view."""
     b, _, h, wd = x.shape
     height, mask, xs, ys = x[:, 0:1], x[:, 1:2], x[:, 4:5], x[:, 5:6]
     count = mask.sum((1, 2, 3))
@@ -60,17 +62,26 @@ def object_cloud(x):
     cov = lambda a, c: mean(a * c) * 10.0
     top = (mask * height).amax((1, 2, 3))
     area = count * (10.0 / (h * wd))
-    return torch.stack([area, mx, my, mh, top, cov(dx, dx), cov(dx, dy), cov(dy, dy),
-                        cov(dx, dh), cov(dy, dh), cov(dh, dh)], 1)
+    out = [area, mx, my, mh, top, cov(dx, dx), cov(dx, dy), cov(dy, dy),
+           cov(dx, dh), cov(dy, dh), cov(dh, dh)]
+    if edges:
+        seen = (count > 0).float()
+        sx = torch.sqrt(mean(dx * dx) * 3.0 + 1e-12)
+        sy = torch.sqrt(mean(dy * dy) * 3.0 + 1e-12)
+        most = lambda t: (mask * (t + 2.0)).amax((1, 2, 3)) - 2.0
+        least = lambda t: 2.0 - (mask * (2.0 - t)).amax((1, 2, 3))
+        out += [e * seen for e in [mx - sx, mx + sx, my - sy, my + sy,
+                                   least(xs), most(xs), least(ys), most(ys)]]
+    return torch.stack(out, 1)
 
 
-def stem(w, p, raw):
+def stem(w, p, raw, edges):
     features = image_features(raw)
     x = F.relu(F.conv2d(features, w[p + "conv1.weight"], w[p + "conv1.bias"], stride=2, padding=2))
     mid = F.conv2d(x, w[p + "conv2.weight"], w[p + "conv2.bias"], stride=2, padding=1)
     keypoints = linear(w, p + "keypoints.", spatial_soft_argmax(mid * w[p + "keypoint_scale"])).unsqueeze(1)
     x = F.conv2d(F.relu(mid), w[p + "conv3.weight"], w[p + "conv3.bias"], stride=3, padding=0)
-    cloud = linear(w, p + "cloud.", object_cloud(features)).unsqueeze(1)
+    cloud = linear(w, p + "cloud.", object_cloud(features, edges)).unsqueeze(1)
     return torch.cat([x.flatten(2).transpose(1, 2) + w[p + "pos"], keypoints, cloud], 1)
 
 
@@ -104,8 +115,9 @@ def backbone(cfg, w, pick, pack, proprio, goal):
     p = "backbone."
     b = proprio.shape[0]
     task = F.embedding(goal, w[p + "words.weight"]) + w[p + "words_pos"]
-    obs_pick = stem(w, p + "pick_stem.", pick)
-    obs_pack = stem(w, p + "pack_stem.", pack)
+    edges = cfg.get("cloud_edges", False)
+    obs_pick = stem(w, p + "pick_stem.", pick, edges)
+    obs_pack = stem(w, p + "pack_stem.", pack, edges)
     prop = (linear(w, p + "proprio.", proprio.float()) + w[p + "proprio_pos"]).unsqueeze(1)
     readouts = w[p + "readouts"].unsqueeze(0).expand(b, -1, -1)
     x = torch.cat([task, obs_pick, obs_pack, prop, readouts], 1)

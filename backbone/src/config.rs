@@ -30,6 +30,10 @@ pub struct ModelConfig {
     /// Actions per chunk and numbers per action.
     pub chunk_len: i64,
     pub action_dim: i64,
+    /// The object-cloud token also carries where the object's pixels end on each image
+    /// axis (see `layers::object_cloud`). Models saved before it existed have none.
+    #[serde(default)]
+    pub cloud_edges: bool,
 }
 
 impl ModelConfig {
@@ -48,7 +52,18 @@ impl ModelConfig {
             goal_tokens: 8,
             chunk_len: 50,
             action_dim: 7,
+            cloud_edges: true,
         }
+    }
+
+    /// Numbers in each camera's object-cloud summary.
+    pub fn cloud_features(&self) -> i64 {
+        crate::layers::CLOUD_FEATURES
+            + if self.cloud_edges {
+                crate::layers::CLOUD_EDGE_FEATURES
+            } else {
+                0
+            }
     }
 
     /// Patch grid `(rows, cols)` the stem turns one image into.

@@ -27,8 +27,10 @@ pub fn image_features(raw: &Tensor) -> Tensor {
     Tensor::cat(&[height, obj, tool, goal, xs, ys], 1)
 }
 
-/// Features of [`object_cloud`].
+/// Features of [`object_cloud`] without edges.
 pub const CLOUD_FEATURES: i64 = 11;
+/// Features [`object_cloud`] adds with edges.
+pub const CLOUD_EDGE_FEATURES: i64 = 8;
 /// Second moments are small in image units; this brings them near the means' scale.
 const CLOUD_MOMENT_SCALE: f64 = 10.0;
 
@@ -38,7 +40,13 @@ const CLOUD_MOMENT_SCALE: f64 = 10.0;
 /// face's tilt and the footprint's orientation, which a from-scratch conv stem is slow to
 /// learn to measure. It is a fixed function of the image (no weights, no privileged state);
 /// zeros when no object is in view.
-pub fn object_cloud(features: &Tensor) -> Tensor {
+///
+/// With `edges`, 8 more: where the object's pixels end along x and y, as the mean ∓ √3 σ
+/// (exact for an axis-aligned box, and finer than a pixel since every pixel counts) and as
+/// the outermost pixels' centres. A push ends on how far the object's side is from a wall,
+/// a difference of two edges the transformer can then read linearly, where from the means
+/// and covariances it would have to learn a square root and which side is long.
+pub fn object_cloud(features: &Tensor, edges: bool) -> Tensor {
     let (b, h, w) = (features.size()[0], features.size()[2], features.size()[3]);
     let channel = |c: i64| features.narrow(1, c, 1);
     let (height, mask, xs, ys) = (channel(0), channel(1), channel(4), channel(5));
@@ -52,23 +60,44 @@ pub fn object_cloud(features: &Tensor) -> Tensor {
     let dh = &height - mh.view([b, 1, 1, 1]);
     let cov = |a: &Tensor, c: &Tensor| mean(&(a * c)) * CLOUD_MOMENT_SCALE;
     let top = (&mask * &height).amax([1i64, 2, 3].as_slice(), false);
-    let area = count * (CLOUD_MOMENT_SCALE / (h * w) as f64);
-    Tensor::stack(
-        &[
-            area,
-            mx,
-            my,
-            mh,
-            top,
-            cov(&dx, &dx),
-            cov(&dx, &dy),
-            cov(&dy, &dy),
-            cov(&dx, &dh),
-            cov(&dy, &dh),
-            cov(&dh, &dh),
-        ],
-        1,
-    )
+    let area = &count * (CLOUD_MOMENT_SCALE / (h * w) as f64);
+    let mut out = vec![
+        area,
+        mx.shallow_clone(),
+        my.shallow_clone(),
+        mh,
+        top,
+        cov(&dx, &dx),
+        cov(&dx, &dy),
+        cov(&dy, &dy),
+        cov(&dx, &dh),
+        cov(&dy, &dh),
+        cov(&dh, &dh),
+    ];
+    if edges {
+        let seen = count.gt(0.0).to_kind(Kind::Float);
+        let spread = |d: &Tensor| (mean(&(d * d)) * 3.0 + 1e-12).sqrt();
+        let (sx, sy) = (spread(&dx), spread(&dy));
+        // Coordinates lie in [-1, 1]: shifted by 2 they are positive on the object and 0 off it.
+        let most = |t: &Tensor| (&mask * (t + 2.0)).amax([1i64, 2, 3].as_slice(), false) - 2.0;
+        let least = |t: &Tensor| {
+            let flipped: Tensor = t.neg() + 2.0;
+            (&mask * flipped).amax([1i64, 2, 3].as_slice(), false).neg() + 2.0
+        };
+        for edge in [
+            &mx - &sx,
+            &mx + &sx,
+            &my - &sy,
+            &my + &sy,
+            least(&xs),
+            most(&xs),
+            least(&ys),
+            most(&ys),
+        ] {
+            out.push(edge * &seen);
+        }
+    }
+    Tensor::stack(&out, 1)
 }
 
 /// Conv stem: one camera image to patch tokens with a learned positional embedding, plus
@@ -85,6 +114,8 @@ pub struct ImageStem {
     /// Per-channel sharpness of the soft-argmax; starts high so that positions carry signal
     /// from the first step (a near-uniform softmax would put every keypoint at the centre).
     keypoint_scale: Tensor,
+    /// Whether the cloud token carries the object's edges.
+    edges: bool,
 }
 
 /// Spatial soft-argmax: `[B, C, H, W]` feature maps → `[B, 2C]` expected (x, y) in [-1, 1].
@@ -126,7 +157,13 @@ impl ImageStem {
                 },
             ),
             keypoints: nn::linear(&p / "keypoints", 2 * c2, cfg.dim, Default::default()),
-            cloud: nn::linear(&p / "cloud", CLOUD_FEATURES, cfg.dim, Default::default()),
+            cloud: nn::linear(
+                &p / "cloud",
+                cfg.cloud_features(),
+                cfg.dim,
+                Default::default(),
+            ),
+            edges: cfg.cloud_edges,
             keypoint_scale: p.var("keypoint_scale", &[1, c2, 1, 1], nn::Init::Const(10.0)),
         }
     }
@@ -147,7 +184,10 @@ impl ImageStem {
             .flatten(2, 3)
             .transpose(1, 2)
             + &self.pos;
-        let cloud = self.cloud.forward(&object_cloud(&features)).unsqueeze(1);
+        let cloud = self
+            .cloud
+            .forward(&object_cloud(&features, self.edges))
+            .unsqueeze(1);
         Tensor::cat(&[patches, keypoints, cloud], 1)
     }
 }

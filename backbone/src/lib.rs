@@ -82,6 +82,57 @@ mod tests {
     }
 
     #[test]
+    fn the_cloud_finds_an_axis_aligned_objects_edges() {
+        // A 10 x 6 pixel object in a 48 x 60 image (rows 20..26, columns 30..40).
+        let (h, w) = (48i64, 60i64);
+        let mut raw = vec![0f32; (2 * h * w) as usize];
+        for r in 20..26 {
+            for c in 30..40 {
+                raw[(h * w + r * w + c) as usize] = 1.0;
+                raw[(r * w + c) as usize] = 100.0;
+            }
+        }
+        let raw = Tensor::from_slice(&raw).view([1, 2, h, w]);
+        let f = crate::layers::image_features(&raw);
+        let cloud = crate::layers::object_cloud(&f, true);
+        assert_eq!(cloud.size(), [1, 19]);
+        let v: Vec<f32> = cloud.flatten(0, -1).try_into().unwrap();
+        let x = |c: f32| -1.0 + 2.0 * c / (w - 1) as f32;
+        let y = |r: f32| -1.0 + 2.0 * r / (h - 1) as f32;
+        // From the moments: the pixels' centres spread half a pixel past the outermost ones.
+        let close = |a: f32, b: f32| (a - b).abs() < 0.01;
+        assert!(
+            close(v[11], x(29.5)) && close(v[12], x(39.5)),
+            "{:?}",
+            &v[11..13]
+        );
+        assert!(
+            close(v[13], y(19.5)) && close(v[14], y(25.5)),
+            "{:?}",
+            &v[13..15]
+        );
+        // The outermost pixels' centres.
+        let exact = [x(30.0), x(39.0), y(20.0), y(25.0)];
+        assert!(
+            v[15..].iter().zip(exact).all(|(a, b)| (a - b).abs() < 1e-5),
+            "{v:?}"
+        );
+        // Without edges the summary is the first 11 numbers; nothing in view gives zeros.
+        let plain: Vec<f32> = crate::layers::object_cloud(&f, false)
+            .flatten(0, -1)
+            .try_into()
+            .unwrap();
+        assert_eq!(plain[..], v[..11]);
+        let empty =
+            crate::layers::image_features(&Tensor::zeros([1, 2, h, w], tch::kind::FLOAT_CPU));
+        let e: Vec<f32> = crate::layers::object_cloud(&empty, true)
+            .flatten(0, -1)
+            .try_into()
+            .unwrap();
+        assert!(e.iter().all(|&z| z == 0.0), "{e:?}");
+    }
+
+    #[test]
     fn readouts_do_not_leak_into_observations() {
         // Nothing attends to a readout: changing the readout embeddings must not change
         // what the observation tokens compute — checked through the mask itself.
