@@ -62,14 +62,14 @@ def object_cloud(x, edges):
     cov = lambda a, c: mean(a * c) * 10.0
     top = (mask * height).amax((1, 2, 3))
     area = count * (10.0 / (h * wd))
-    out = [area, mx, my, mh, top, cov(dx, dx), cov(dx, dy), cov(dy, dy),
+    vx, vy = mean(dx * dx), mean(dy * dy)
+    out = [area, mx, my, mh, top, vx * 10.0, cov(dx, dy), vy * 10.0,
            cov(dx, dh), cov(dy, dh), cov(dh, dh)]
     if edges:
         seen = (count > 0).float()
-        sx = torch.sqrt(mean(dx * dx) * 3.0 + 1e-12)
-        sy = torch.sqrt(mean(dy * dy) * 3.0 + 1e-12)
+        sx, sy = torch.sqrt(vx * 3.0 + 1e-12), torch.sqrt(vy * 3.0 + 1e-12)
         most = lambda t: (mask * (t + 2.0)).amax((1, 2, 3)) - 2.0
-        least = lambda t: 2.0 - (mask * (2.0 - t)).amax((1, 2, 3))
+        least = lambda t: -most(-t)
         out += [e * seen for e in [mx - sx, mx + sx, my - sy, my + sy,
                                    least(xs), most(xs), least(ys), most(ys)]]
     return torch.stack(out, 1)

@@ -59,6 +59,8 @@ pub fn object_cloud(features: &Tensor, edges: bool) -> Tensor {
     let dy = &ys - my.view([b, 1, 1, 1]);
     let dh = &height - mh.view([b, 1, 1, 1]);
     let cov = |a: &Tensor, c: &Tensor| mean(&(a * c)) * CLOUD_MOMENT_SCALE;
+    // The variances along x and y serve the covariance and the edges alike.
+    let (vx, vy) = (mean(&(&dx * &dx)), mean(&(&dy * &dy)));
     let top = (&mask * &height).amax([1i64, 2, 3].as_slice(), false);
     let area = &count * (CLOUD_MOMENT_SCALE / (h * w) as f64);
     let mut out = vec![
@@ -67,23 +69,20 @@ pub fn object_cloud(features: &Tensor, edges: bool) -> Tensor {
         my.shallow_clone(),
         mh,
         top,
-        cov(&dx, &dx),
+        &vx * CLOUD_MOMENT_SCALE,
         cov(&dx, &dy),
-        cov(&dy, &dy),
+        &vy * CLOUD_MOMENT_SCALE,
         cov(&dx, &dh),
         cov(&dy, &dh),
         cov(&dh, &dh),
     ];
     if edges {
         let seen = count.gt(0.0).to_kind(Kind::Float);
-        let spread = |d: &Tensor| (mean(&(d * d)) * 3.0 + 1e-12).sqrt();
-        let (sx, sy) = (spread(&dx), spread(&dy));
+        let spread = |v: &Tensor| (v * 3.0 + 1e-12).sqrt();
+        let (sx, sy) = (spread(&vx), spread(&vy));
         // Coordinates lie in [-1, 1]: shifted by 2 they are positive on the object and 0 off it.
         let most = |t: &Tensor| (&mask * (t + 2.0)).amax([1i64, 2, 3].as_slice(), false) - 2.0;
-        let least = |t: &Tensor| {
-            let flipped: Tensor = t.neg() + 2.0;
-            (&mask * flipped).amax([1i64, 2, 3].as_slice(), false).neg() + 2.0
-        };
+        let least = |t: &Tensor| most(&t.neg()).neg();
         for edge in [
             &mx - &sx,
             &mx + &sx,
