@@ -3,9 +3,15 @@
 //! ```text
 //! model.toml                 architecture, policy, skill order, normalisation, fingerprints
 //! backbone.safetensors
-//! progress.safetensors       (MuST only)
+//! progress.safetensors       (MuST only) the progress head trained with the backbone
+//! progress/<skill>.safetensors  a skill's own progress output, for skills added later
 //! heads/<skill>.safetensors  (`heads/all.safetensors` for a single-head model)
 //! ```
+//!
+//! `model.toml` records per head (`[heads.<skill>.origin]`) and per progress output
+//! (`[progress.<skill>]`) how it was made: trained with the backbone, expanded onto the
+//! frozen backbone, or fine-tuned on it; from which data, task, steps and seed. Models saved
+//! before these records load as they are: their parts were all trained with the backbone.
 //!
 //! A head records the fingerprint of the backbone it was trained on; loading refuses a head
 //! whose fingerprint differs from the backbone's. A checkpoint is written into a temporary
@@ -65,6 +71,98 @@ pub struct HeadEntry {
     pub backbone_fingerprint: String,
     /// Version of the skill plugin whose demonstrations trained it (empty for `all`).
     pub skill_version: String,
+    /// How the head was made (absent in models saved before: trained with the backbone).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub origin: Option<Origin>,
+}
+
+/// How a part of the model came to be.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Made {
+    /// Trained together with the backbone (`must train`).
+    Trained,
+    /// Added to a trained model with its backbone frozen (`must expand`).
+    Expanded,
+    /// Refined on a frozen backbone, everything else frozen too (`must finetune`).
+    Finetuned,
+}
+
+impl Made {
+    pub fn name(self) -> &'static str {
+        match self {
+            Made::Trained => "trained",
+            Made::Expanded => "expanded",
+            Made::Finetuned => "finetuned",
+        }
+    }
+}
+
+/// The record of how one head or progress output was made.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Origin {
+    pub made: Made,
+    /// The demonstrations: a dataset folder, or how they were collected.
+    pub dataset: String,
+    /// The task file whose episodes they are, when known.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub task: Option<String>,
+    pub steps: u64,
+    pub seed: u64,
+    /// What this part was before it was fine-tuned.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub previous: Option<Box<Origin>>,
+}
+
+impl Origin {
+    /// One line for people, e.g. `expanded (tasks/x.toml, 200 episodes seed 7; 1500 steps)`.
+    pub fn summary(&self) -> String {
+        let task = self.task.as_deref().map(|t| format!("{t}, ")).unwrap_or_default();
+        format!(
+            "{} ({task}{}; {} steps, seed {})",
+            self.made.name(),
+            self.dataset,
+            self.steps,
+            self.seed
+        )
+    }
+}
+
+/// Where a skill's progress output lives.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ProgressPart {
+    /// A row of the progress head trained with the backbone (`progress.safetensors`).
+    Shared,
+    /// Its own pool and output (`progress/<skill>.safetensors`).
+    Own,
+}
+
+/// What `model.toml` records about one skill's progress output.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProgressEntry {
+    pub part: ProgressPart,
+    pub origin: Origin,
+}
+
+/// The closed-loop settings a model was shipped with: what `must eval` and `must regress`
+/// run it with unless a flag says otherwise.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClosedLoopDefaults {
+    /// Control steps between inferences.
+    pub infer_every: usize,
+    /// ProGSS hysteresis (0: the paper's rule).
+    #[serde(default)]
+    pub hysteresis: f32,
+    /// Temporal ensembling's decay (absent: plain chunks).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ensemble: Option<f32>,
+    /// ProGSS thresholds θ that replace the plugins' own, by skill.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub thresholds: BTreeMap<String, f32>,
 }
 
 /// How the model was made, for people and for `--resume`.
@@ -111,7 +209,60 @@ pub struct ModelFile {
     /// off them; a model without them reports skills only.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub segment_bounds: BTreeMap<String, Vec<f32>>,
+    /// The closed-loop settings the model was shipped with (absent: the host's defaults).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub closed_loop: Option<ClosedLoopDefaults>,
     pub heads: BTreeMap<String, HeadEntry>,
+    /// Per skill, where its progress output lives and how it was made (absent in models
+    /// saved before: every skill a row of the shared head, trained with the backbone).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub progress: BTreeMap<String, ProgressEntry>,
+}
+
+impl ModelFile {
+    /// The skills whose progress outputs are their own parts, in `skills` order.
+    pub fn own_progress(&self) -> Vec<String> {
+        self.skills
+            .iter()
+            .filter(|s| {
+                self.progress
+                    .get(*s)
+                    .is_some_and(|e| e.part == ProgressPart::Own)
+            })
+            .cloned()
+            .collect()
+    }
+
+    /// How a skill's head was made (a head with no record was trained with the backbone).
+    pub fn head_origin(&self, skill: &str) -> Option<Origin> {
+        let entry = self.heads.get(skill)?;
+        Some(entry.origin.clone().unwrap_or_else(|| self.trained_origin()))
+    }
+
+    /// How a skill's progress output was made.
+    pub fn progress_origin(&self, skill: &str) -> Option<Origin> {
+        if !self.skills.iter().any(|s| s == skill) || self.policy != "must" {
+            return None;
+        }
+        Some(
+            self.progress
+                .get(skill)
+                .map(|e| e.origin.clone())
+                .unwrap_or_else(|| self.trained_origin()),
+        )
+    }
+
+    /// The origin of a part trained with the backbone by this model's `[training]` run.
+    pub fn trained_origin(&self) -> Origin {
+        Origin {
+            made: Made::Trained,
+            dataset: self.training.dataset.clone(),
+            task: None,
+            steps: self.training.steps,
+            seed: self.training.seed,
+            previous: None,
+        }
+    }
 }
 
 /// A checkpoint could not be used.
@@ -247,6 +398,21 @@ pub fn read_model_file(dir: &Path) -> Result<ModelFile, CheckpointError> {
             ));
         }
     }
+    if let Some(extra) = file.progress.keys().find(|k| !file.skills.contains(k)) {
+        return Err(err(
+            &path,
+            format!("[progress.{extra}] names a skill the model does not have"),
+        ));
+    }
+    let own = file.own_progress();
+    if !file.skills.ends_with(&own) {
+        return Err(err(
+            &path,
+            format!(
+                "skills with their own progress output ({own:?}) must come after the shared head's in `skills`"
+            ),
+        ));
+    }
     Ok(file)
 }
 
@@ -263,7 +429,16 @@ pub fn load(dir: &Path, device: Device) -> Result<(Model, ModelFile), Checkpoint
             ),
         )
     })?;
-    let mut model = Model::new(file.config.clone(), kind, file.skills.clone(), device);
+    let own = file.own_progress();
+    let mut model = if own.is_empty() {
+        Model::new(file.config.clone(), kind, file.skills.clone(), device)
+    } else {
+        if kind != PolicyKind::Must {
+            return Err(err(&toml_path, "only a MuST model has progress outputs"));
+        }
+        let shared = file.skills[..file.skills.len() - own.len()].to_vec();
+        Model::with_own_progress(file.config.clone(), shared, &own, device)
+    };
     load_part(&mut model.backbone.vs, &dir.join(part_file("backbone")))?;
     let fp = fingerprint(&model.backbone.vs);
     if fp != file.backbone_fingerprint {
@@ -277,6 +452,9 @@ pub fn load(dir: &Path, device: Device) -> Result<(Model, ModelFile), Checkpoint
     }
     if let Some(p) = model.progress.as_mut() {
         load_part(&mut p.vs, &dir.join(part_file("progress")))?;
+    }
+    for (name, p) in model.progress_outputs.iter_mut() {
+        load_part(&mut p.vs, &dir.join("progress").join(part_file(name)))?;
     }
     for (name, head) in model.heads.iter_mut() {
         let entry = file.heads.get(name).ok_or_else(|| {
@@ -317,10 +495,17 @@ pub fn save(model: &Model, file: &ModelFile, dir: &Path) -> anyhow::Result<()> {
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(tmp.join("heads"))
         .map_err(|e| anyhow::anyhow!("creating {}: {e}", tmp.display()))?;
+    if !model.progress_outputs.is_empty() {
+        std::fs::create_dir_all(tmp.join("progress"))
+            .map_err(|e| anyhow::anyhow!("creating {}: {e}", tmp.display()))?;
+    }
     let write = || -> anyhow::Result<()> {
         model.backbone.vs.save(tmp.join(part_file("backbone")))?;
         if let Some(p) = &model.progress {
             p.vs.save(tmp.join(part_file("progress")))?;
+        }
+        for (n, p) in &model.progress_outputs {
+            p.vs.save(tmp.join("progress").join(part_file(n)))?;
         }
         for (n, h) in &model.heads {
             h.vs.save(tmp.join("heads").join(part_file(n)))?;

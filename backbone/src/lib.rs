@@ -8,11 +8,13 @@ pub mod layers;
 pub mod model;
 
 pub use crate::checkpoint::{
-    CheckpointError, HeadEntry, ModelFile, Normalization, TrainingInfo, fingerprint, load, save,
+    CheckpointError, ClosedLoopDefaults, HeadEntry, Made, ModelFile, Normalization, Origin,
+    ProgressEntry, ProgressPart, TrainingInfo, fingerprint, load, read_model_file, save,
 };
 pub use crate::config::{ModelConfig, VOCAB, tokenize};
 pub use crate::model::{
-    ActionHead, Backbone, Model, Observation, Outputs, PolicyKind, ProgressHead, SINGLE_HEAD,
+    ActionHead, Backbone, Model, Observation, Outputs, PolicyKind, ProgressHead, ProgressOutput,
+    SINGLE_HEAD,
     parameter_count,
 };
 
@@ -184,6 +186,8 @@ mod tests {
                 mixed_batches: false,
             },
             segment_bounds: Default::default(),
+            closed_loop: None,
+            progress: Default::default(),
             heads: skills
                 .iter()
                 .map(|s| {
@@ -192,6 +196,7 @@ mod tests {
                         HeadEntry {
                             backbone_fingerprint: fp.clone(),
                             skill_version: "0.1.0".into(),
+                            origin: None,
                         },
                     )
                 })

@@ -173,6 +173,42 @@ impl ProgressHead {
     }
 }
 
+/// One skill's own progress output, for a skill added to a trained model (`must expand`):
+/// its own attention pool over the frozen readouts and one output in [0, 1]. Nothing it
+/// has is shared, so adding or training it leaves every other skill's progress as it was,
+/// bit for bit.
+#[derive(Debug)]
+pub struct ProgressOutput {
+    pool: AttentionPool,
+    out: nn::Linear,
+}
+
+impl ProgressOutput {
+    pub fn new(p: nn::Path, cfg: &ModelConfig) -> ProgressOutput {
+        ProgressOutput {
+            pool: AttentionPool::new(&p / "pool", cfg.dim, cfg.heads),
+            out: nn::linear(&p / "out", cfg.dim, 1, Default::default()),
+        }
+    }
+
+    /// Readouts → this skill's progress `[B, 1]`.
+    pub fn forward(&self, readouts: &Tensor) -> Tensor {
+        self.out.forward(&self.pool.forward(readouts)).sigmoid()
+    }
+}
+
+impl ProgressHead {
+    /// The pooled token the outputs read, `[B, D]` (frozen when one row is fine-tuned).
+    pub fn pooled(&self, readouts: &Tensor) -> Tensor {
+        self.pool.forward(readouts)
+    }
+
+    /// The shared output layer: one row per skill trained with the backbone.
+    pub fn out_layer(&self) -> &nn::Linear {
+        &self.out
+    }
+}
+
 /// Which policy a model is.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum PolicyKind {
@@ -224,6 +260,9 @@ pub struct Model {
     pub skills: Vec<String>,
     pub backbone: Part<Backbone>,
     pub progress: Option<Part<ProgressHead>>,
+    /// Progress outputs of their own, for the skills added after the backbone was trained
+    /// (`must expand`), in `skills` order after the shared head's skills.
+    pub progress_outputs: Vec<(String, Part<ProgressOutput>)>,
     /// Action heads by name, in `skills` order (`all` for a single-head model).
     pub heads: Vec<(String, Part<ActionHead>)>,
 }
@@ -267,8 +306,66 @@ impl Model {
             skills,
             backbone,
             progress,
+            progress_outputs: Vec::new(),
             heads,
         }
+    }
+
+    /// A MuST model whose shared progress head covers `shared` and whose `own` skills (added
+    /// later) have progress outputs of their own: the layout of an expanded checkpoint.
+    pub fn with_own_progress(
+        config: ModelConfig,
+        shared: Vec<String>,
+        own: &[String],
+        device: Device,
+    ) -> Model {
+        let mut model = Model::new(config, PolicyKind::Must, shared, device);
+        for name in own {
+            model.add_skill(name);
+        }
+        model
+    }
+
+    /// Add a skill to a MuST model: a fresh action head and a progress output of its own,
+    /// appended after every existing skill. Nothing that exists changes. `tch::manual_seed`
+    /// before this fixes the new weights.
+    pub fn add_skill(&mut self, name: &str) {
+        assert_eq!(self.kind, PolicyKind::Must, "only a MuST model has skills to add");
+        let device = self.device();
+        let config = &self.config;
+        let head = Part::new(device, |p| ActionHead::new(p, config));
+        let progress = Part::new(device, |p| ProgressOutput::new(p, config));
+        self.skills.push(name.to_string());
+        self.heads.push((name.to_string(), head));
+        self.progress_outputs.push((name.to_string(), progress));
+    }
+
+    /// Replace a skill's action head with a freshly initialised one (`expand --force`).
+    pub fn reset_head(&mut self, index: usize) {
+        let device = self.device();
+        let config = &self.config;
+        self.heads[index].1 = Part::new(device, |p| ActionHead::new(p, config));
+    }
+
+    /// Index into `progress_outputs` of a skill's own progress output, if it has one.
+    pub fn own_progress_index(&self, name: &str) -> Option<usize> {
+        self.progress_outputs.iter().position(|(n, _)| n == name)
+    }
+
+    /// Progress `[B, N]` in `skills` order from the readouts: the shared head's outputs,
+    /// then each own output (absent for a single-head model).
+    pub fn progress_from(&self, readouts: &Tensor) -> Option<Tensor> {
+        let shared = self.progress.as_ref()?.module.forward(readouts);
+        if self.progress_outputs.is_empty() {
+            return Some(shared);
+        }
+        let mut parts = vec![shared];
+        parts.extend(
+            self.progress_outputs
+                .iter()
+                .map(|(_, p)| p.module.forward(readouts)),
+        );
+        Some(Tensor::cat(&parts, 1))
     }
 
     pub fn device(&self) -> Device {
@@ -283,7 +380,7 @@ impl Model {
     pub fn forward_all(&self, obs: &Observation) -> Outputs {
         let r = self.backbone.module.forward(obs);
         Outputs {
-            progress: self.progress.as_ref().map(|p| p.module.forward(&r)),
+            progress: self.progress_from(&r),
             chunks: self
                 .heads
                 .iter()
@@ -297,6 +394,9 @@ impl Model {
         let mut v = vec![("backbone".to_string(), &self.backbone.vs)];
         if let Some(p) = &self.progress {
             v.push(("progress".to_string(), &p.vs));
+        }
+        for (n, p) in &self.progress_outputs {
+            v.push((format!("progress/{n}"), &p.vs));
         }
         for (n, h) in &self.heads {
             v.push((format!("heads/{n}"), &h.vs));

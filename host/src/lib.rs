@@ -5,6 +5,7 @@ pub mod cli;
 pub mod dataset;
 pub mod episode;
 pub mod eval;
+pub mod frozen;
 pub mod fsutil;
 pub mod parallel;
 pub mod plot;

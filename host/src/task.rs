@@ -84,6 +84,26 @@ impl Task {
     }
 }
 
+/// Steps a skill run alone keeps its success before it counts (its own episodes end there).
+pub const SOLO_HOLD_STEPS: u64 = 1;
+
+impl Task {
+    /// A skill alone, from its own scene sampler: the task of its regression suite and of a
+    /// fine-tuning run given no task. Every goal, the long box, the skill's own step limit.
+    pub fn solo(plugin: &crate::plugins::Plugin) -> Task {
+        let limit = plugin.descriptor.step_limit as u64;
+        Task {
+            name: format!("{}-alone", plugin.name()),
+            path: plugin.path.clone(),
+            sequence: vec![plugin.name().to_string()],
+            goals: Corner::ALL.to_vec(),
+            objects: vec!["long-box".to_string()],
+            step_limit: limit + SOLO_HOLD_STEPS,
+            hold_steps: SOLO_HOLD_STEPS,
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

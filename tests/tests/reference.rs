@@ -110,6 +110,8 @@ fn random_model(kind: PolicyKind, seed: i64) -> tempfile::TempDir {
             mixed_batches: false,
         },
         segment_bounds: Default::default(),
+        closed_loop: None,
+        progress: Default::default(),
         heads: model
             .heads
             .iter()
@@ -119,6 +121,7 @@ fn random_model(kind: PolicyKind, seed: i64) -> tempfile::TempDir {
                     backbone::HeadEntry {
                         backbone_fingerprint: fp.clone(),
                         skill_version: String::new(),
+                        origin: None,
                     },
                 )
             })

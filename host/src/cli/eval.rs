@@ -7,7 +7,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use super::PluginArgs;
 use crate::cell::{Catalogue, ObjectKind};
-use crate::eval::model::{LoopSettings, bind, closed_loop, progress_plot};
+use crate::eval::model::{LoopOverrides, LoopSettings, bind, closed_loop, progress_plot};
 use crate::eval::{Comparison, Report, plan, run_experts, segment_names};
 use crate::fsutil::{create_dir, write_atomic};
 use crate::task::Task;
@@ -42,16 +42,18 @@ pub struct Args {
     #[arg(long = "model", value_name = "DIR")]
     pub models: Vec<PathBuf>,
     /// Control steps between inferences (each runs that many actions of the chunk).
-    #[arg(long, default_value_t = 50)]
-    pub infer_every: usize,
+    /// Default: the model's own `[closed_loop]` setting (10 for the shipped models).
+    #[arg(long)]
+    pub infer_every: Option<usize>,
     /// Temporal ensembling: run the weighted mean of every overlapping chunk's action, an
     /// older prediction weighted by exp(-DECAY · its age in steps). Off by default.
     #[arg(long, value_name = "DECAY")]
     pub ensemble: Option<f32>,
     /// ProGSS hysteresis: a skill before the one running is taken up again only when its
     /// progress falls below θ minus this (0: the paper's rule, back as soon as ρ < θ).
-    #[arg(long, default_value_t = 0.0, value_name = "MARGIN")]
-    pub hysteresis: f32,
+    /// Default: the model's own setting (0 for the shipped models).
+    #[arg(long, value_name = "MARGIN")]
+    pub hysteresis: Option<f32>,
     /// ProGSS termination threshold θ for a skill, replacing its plugin's own for this run
     /// (e.g. `flip=0.99`); may be given several times.
     #[arg(long = "threshold", value_name = "SKILL=θ", value_parser = parse_threshold)]
@@ -136,6 +138,19 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let sequence: Vec<&_> = sequence.iter().collect();
     create_dir(&args.out)?;
 
+    if args.policy == Policy::Expert {
+        // The experts run no model: a model flag would be silently ignored.
+        let model_flags = [
+            (!args.models.is_empty(), "--model"),
+            (args.infer_every.is_some(), "--infer-every"),
+            (args.ensemble.is_some(), "--ensemble"),
+            (args.hysteresis.is_some(), "--hysteresis"),
+            (!args.thresholds.is_empty(), "--threshold"),
+        ];
+        if let Some((_, flag)) = model_flags.iter().find(|(given, _)| *given) {
+            anyhow::bail!("{flag} is for --policy model; --policy expert runs the plugins' experts");
+        }
+    }
     let episodes = plan(&task, &objects, args.episodes_per_goal, args.seed);
     let names = segment_names(&sequence);
     let report = match args.policy {
@@ -159,12 +174,15 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                     dir,
                     &sequence,
                     &reg.plugins,
-                    LoopSettings {
-                        infer_every: args.infer_every,
-                        ensemble: args.ensemble,
-                        hysteresis: args.hysteresis,
-                        thresholds: args.thresholds.clone(),
-                    },
+                    LoopSettings::resolve(
+                        &file,
+                        &LoopOverrides {
+                            infer_every: args.infer_every,
+                            ensemble: args.ensemble,
+                            hysteresis: args.hysteresis,
+                            thresholds: args.thresholds.clone(),
+                        },
+                    ),
                 )?;
                 let label = format!("{} ({})", model.kind.name(), dir.display());
                 let bar = progress_bar(

@@ -4,8 +4,10 @@ mod bench;
 mod bench_model;
 mod collect;
 mod eval;
+mod expand;
 mod inspect;
 mod plugin_args;
+mod regress;
 mod skills;
 mod train;
 
@@ -33,6 +35,12 @@ pub enum Command {
     Train(train::Args),
     /// Run closed-loop episodes and report per-skill and task completion.
     Eval(eval::Args),
+    /// Add a skill to a trained model: its head and progress output, the backbone frozen.
+    Expand(expand::ExpandArgs),
+    /// Refine one skill's head (and progress output) of a trained model, all else frozen.
+    Finetune(expand::FinetuneArgs),
+    /// Run each trained skill alone, closed loop, against its plugin's regression floor.
+    Regress(regress::Args),
     /// Check a dataset end to end and summarise it.
     Inspect(inspect::Args),
     /// Measure the model: inference latency at batch 1 and training samples/s.
@@ -49,6 +57,9 @@ pub fn run() -> anyhow::Result<ExitCode> {
         Command::Collect(a) => collect::run(a),
         Command::Train(a) => train::run(a),
         Command::Eval(a) => eval::run(a),
+        Command::Expand(a) => expand::run_expand(a),
+        Command::Finetune(a) => expand::run_finetune(a),
+        Command::Regress(a) => regress::run(a),
         Command::Inspect(a) => inspect::run(a),
         Command::Bench(a) => bench::run(a),
         Command::BenchModel(a) => bench_model::run(a),

@@ -26,8 +26,9 @@ impl PluginArgs {
         Registry::discover(&self.dirs, default.as_deref())
     }
 
-    /// Discover, refuse if any plugin file failed, and resolve the task's sequence.
-    pub fn load_for_task(&self, task: &Task) -> anyhow::Result<(Registry, Vec<Plugin>)> {
+    /// Discover, and refuse if any plugin file failed (every failure printed, the last
+    /// one the error).
+    pub fn load_all(&self) -> anyhow::Result<Registry> {
         let reg = self.discover()?;
         if let Some((last, rest)) = reg.errors.split_last() {
             for e in rest {
@@ -35,6 +36,12 @@ impl PluginArgs {
             }
             anyhow::bail!("{last}");
         }
+        Ok(reg)
+    }
+
+    /// Discover, refuse if any plugin file failed, and resolve the task's sequence.
+    pub fn load_for_task(&self, task: &Task) -> anyhow::Result<(Registry, Vec<Plugin>)> {
+        let reg = self.load_all()?;
         let mut sequence = Vec::new();
         for name in &task.sequence {
             let p = reg.get(name).ok_or_else(|| {

@@ -25,6 +25,39 @@ pub struct LoopSettings {
     pub thresholds: Vec<(String, f32)>,
 }
 
+/// Chunk interval of the shipped models, and of any model that records none: a new chunk
+/// every 10 steps measured far better than every 50 (README, "Results").
+pub const SHIPPED_INFER_EVERY: usize = 10;
+
+/// Closed-loop flags a user gave; each one absent falls back to the model's own setting.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct LoopOverrides {
+    pub infer_every: Option<usize>,
+    pub ensemble: Option<f32>,
+    pub hysteresis: Option<f32>,
+    pub thresholds: Vec<(String, f32)>,
+}
+
+impl LoopSettings {
+    /// The settings `file`'s model was shipped with, with `flags` on top.
+    pub fn resolve(file: &ModelFile, flags: &LoopOverrides) -> LoopSettings {
+        let shipped = file.closed_loop.clone().unwrap_or(backbone::ClosedLoopDefaults {
+            infer_every: SHIPPED_INFER_EVERY,
+            hysteresis: 0.0,
+            ensemble: None,
+            thresholds: Default::default(),
+        });
+        let mut thresholds: Vec<(String, f32)> = shipped.thresholds.into_iter().collect();
+        thresholds.extend(flags.thresholds.iter().cloned());
+        LoopSettings {
+            infer_every: flags.infer_every.unwrap_or(shipped.infer_every),
+            ensemble: flags.ensemble.or(shipped.ensemble),
+            hysteresis: flags.hysteresis.unwrap_or(shipped.hysteresis),
+            thresholds,
+        }
+    }
+}
+
 /// Check that the model and the plugins fit the task, and bind them.
 pub fn bind<'a>(
     model: &'a Model,

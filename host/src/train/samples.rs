@@ -67,8 +67,18 @@ fn normalize_rows(rows: &mut [f32], norm: &Normalization) {
     }
 }
 
-/// Load every sample of `ds` for a model of `cfg`.
+/// Load every sample of `ds` for a model of `cfg`, normalised by the dataset's own statistics.
 pub fn load(ds: &Dataset, cfg: &ModelConfig) -> anyhow::Result<Samples> {
+    load_normalized(ds, cfg, None)
+}
+
+/// The same, normalised by `norm` when given: a frozen backbone reads proprio and its heads
+/// predict actions in the statistics it was trained with, whatever new data comes along.
+pub fn load_normalized(
+    ds: &Dataset,
+    cfg: &ModelConfig,
+    norm: Option<&Normalization>,
+) -> anyhow::Result<Samples> {
     // Decode every episode once: the statistics and the samples both need them.
     let episodes = (0..ds.manifest.episodes.len())
         .map(|i| ds.episode(i))
@@ -115,12 +125,12 @@ pub fn load(ds: &Dataset, cfg: &ModelConfig) -> anyhow::Result<Samples> {
     // Statistics of what the heads predict: the single head's chunks cover the skills'.
     let (action_mean, action_std) = stats(&task_chunks, ACTION_DIM);
     let (proprio_mean, proprio_std) = stats(&proprio, PROPRIO_DIM);
-    let norm = Normalization {
+    let norm = norm.cloned().unwrap_or(Normalization {
         action_mean,
         action_std,
         proprio_mean,
         proprio_std,
-    };
+    });
     normalize_rows(&mut skill_chunks, &norm);
     normalize_rows(&mut task_chunks, &norm);
     let proprio: Vec<f32> = proprio

@@ -8,7 +8,8 @@ use std::path::{Path, PathBuf};
 
 use backbone::checkpoint::{FORMAT, FORMAT_VERSION};
 use backbone::{
-    HeadEntry, Model, ModelConfig, ModelFile, Observation, PolicyKind, TrainingInfo, fingerprint,
+    HeadEntry, Made, Model, ModelConfig, ModelFile, Observation, Origin, PolicyKind, ProgressEntry,
+    ProgressPart, TrainingInfo, fingerprint,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -78,7 +79,7 @@ pub fn latest_checkpoint(out: &Path) -> Option<PathBuf> {
 }
 
 /// Learning rate: linear warm-up, then cosine decay to a tenth.
-fn learning_rate(base: f64, step: u64, steps: u64) -> f64 {
+pub fn learning_rate(base: f64, step: u64, steps: u64) -> f64 {
     let warm = 100.min(steps / 10).max(1);
     if step < warm {
         return base * (step + 1) as f64 / warm as f64;
@@ -91,7 +92,7 @@ fn learning_rate(base: f64, step: u64, steps: u64) -> f64 {
 /// its scale: uniform, or falling as `exp(−h/decay)`. Why fall: the closed loop runs only a
 /// chunk's first few steps before it looks again, so those are the ones whose precision
 /// counts, while later steps are the least certain and take an equal share of the gradient.
-fn chunk_weights(chunk_len: i64, decay: Option<f64>) -> Tensor {
+pub fn chunk_weights(chunk_len: i64, decay: Option<f64>) -> Tensor {
     let w: Vec<f32> = (0..chunk_len)
         .map(|h| decay.map_or(1.0, |d| (-(h as f64) / d).exp()) as f32)
         .collect();
@@ -116,7 +117,7 @@ fn skill_schedule(
 
 /// A seeded batch of sample indices for one step (independent of earlier steps, so a resumed
 /// run draws the batches it would have drawn).
-fn batch_indices(pool: &[i64], batch: i64, seed: u64, step: u64) -> Vec<i64> {
+pub fn batch_indices(pool: &[i64], batch: i64, seed: u64, step: u64) -> Vec<i64> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15));
     (0..batch)
         .map(|_| pool[rng.random_range(0..pool.len())])
@@ -173,6 +174,14 @@ pub fn model_file(
     step: u64,
 ) -> ModelFile {
     let fp = fingerprint(&model.backbone.vs);
+    let origin = Origin {
+        made: Made::Trained,
+        dataset: ds.dir.display().to_string(),
+        task: None,
+        steps: opts.steps,
+        seed: opts.seed,
+        previous: None,
+    };
     let heads: BTreeMap<String, HeadEntry> = model
         .heads
         .iter()
@@ -189,6 +198,7 @@ pub fn model_file(
                 HeadEntry {
                     backbone_fingerprint: fp.clone(),
                     skill_version: version,
+                    origin: Some(origin.clone()),
                 },
             )
         })
@@ -214,7 +224,27 @@ pub fn model_file(
             mixed_batches: opts.mixed_batches,
         },
         segment_bounds: samples.segment_bounds.clone(),
+        closed_loop: Some(backbone::ClosedLoopDefaults {
+            infer_every: crate::eval::model::SHIPPED_INFER_EVERY,
+            hysteresis: 0.0,
+            ensemble: None,
+            thresholds: Default::default(),
+        }),
         heads,
+        progress: match model.kind {
+            PolicyKind::Must => model
+                .skills
+                .iter()
+                .map(|s| {
+                    let entry = ProgressEntry {
+                        part: ProgressPart::Shared,
+                        origin: origin.clone(),
+                    };
+                    (s.clone(), entry)
+                })
+                .collect(),
+            PolicyKind::SingleHead => BTreeMap::new(),
+        },
     }
 }
 

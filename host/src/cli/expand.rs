@@ -1,0 +1,211 @@
+//! `must expand`: add a skill to a trained model with its backbone frozen, and
+//! `must finetune`: refine one skill of it the same way.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use super::PluginArgs;
+use super::eval::progress_bar;
+use crate::frozen::FrozenOptions;
+use crate::frozen::pipeline::{self, Demos, Mode, Request, Summary};
+
+/// Defaults that reach the expansion targets (README, "Adding a skill").
+pub const EXPAND_EPISODES: u64 = 200;
+pub const EXPAND_STEPS: u64 = 3000;
+pub const FINETUNE_EPISODES: u64 = 100;
+pub const FINETUNE_STEPS: u64 = 1000;
+
+/// The optimiser flags both commands share.
+#[derive(Debug, Clone, clap::Args)]
+pub struct Optim {
+    #[arg(long, default_value_t = 64)]
+    pub batch_size: i64,
+    /// Peak learning rate (linear warm-up, then cosine decay to a tenth).
+    #[arg(long, default_value_t = 3e-3)]
+    pub lr: f64,
+    /// Seed of the demonstrations' episodes, the new weights and the batches.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ExpandArgs {
+    /// The trained model to expand (only read).
+    #[arg(long, value_name = "DIR")]
+    pub model: PathBuf,
+    /// The skill to add: a discovered plugin that has no head in the model.
+    #[arg(long, value_name = "NAME")]
+    pub skill: String,
+    /// A task whose sequence holds the skill; its other skills must be trained in the model.
+    #[arg(long, value_name = "FILE")]
+    pub task: PathBuf,
+    /// The new model folder (must not exist).
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Expert episodes of the task to learn from.
+    #[arg(long, default_value_t = EXPAND_EPISODES)]
+    pub episodes: u64,
+    /// Optimiser steps of the new head and progress output.
+    #[arg(long, default_value_t = EXPAND_STEPS)]
+    pub steps: u64,
+    /// Learn from this dataset (made by `must collect` of the task) instead of collecting.
+    #[arg(long, value_name = "DIR")]
+    pub data: Option<PathBuf>,
+    /// Train the skill afresh even though the model already has it.
+    #[arg(long)]
+    pub force: bool,
+    #[command(flatten)]
+    pub optim: Optim,
+    #[command(flatten)]
+    pub plugins: PluginArgs,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct FinetuneArgs {
+    /// The trained model (only read).
+    #[arg(long, value_name = "DIR")]
+    pub model: PathBuf,
+    /// The skill to refine: one the model has a head for.
+    #[arg(long, value_name = "NAME")]
+    pub skill: String,
+    /// The new model folder (must not exist).
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Collect from this task (default: the skill alone, from its own scene sampler).
+    #[arg(long, value_name = "FILE", conflicts_with = "data")]
+    pub task: Option<PathBuf>,
+    /// Expert episodes to collect.
+    #[arg(long, default_value_t = FINETUNE_EPISODES, conflicts_with = "data")]
+    pub episodes: u64,
+    /// Learn from this dataset instead of collecting.
+    #[arg(long, value_name = "DIR")]
+    pub data: Option<PathBuf>,
+    /// Refine the skill's progress output too (its own, or its row of the shared head).
+    #[arg(long)]
+    pub with_progress: bool,
+    /// Optimiser steps.
+    #[arg(long, default_value_t = FINETUNE_STEPS)]
+    pub steps: u64,
+    #[command(flatten)]
+    pub optim: Optim,
+    #[command(flatten)]
+    pub plugins: PluginArgs,
+}
+
+fn options(steps: u64, optim: &Optim, model: &std::path::Path) -> anyhow::Result<FrozenOptions> {
+    if steps == 0 || optim.batch_size <= 0 {
+        anyhow::bail!("--steps and --batch-size must be positive");
+    }
+    if !(optim.lr.is_finite() && optim.lr > 0.0) {
+        anyhow::bail!("--lr {}: must be a positive number", optim.lr);
+    }
+    let file = backbone::read_model_file(model)?;
+    Ok(FrozenOptions {
+        steps,
+        batch_size: optim.batch_size,
+        learning_rate: optim.lr,
+        seed: optim.seed,
+        chunk_decay: file.training.chunk_decay,
+    })
+}
+
+fn execute(req: Request, what: &str) -> anyhow::Result<ExitCode> {
+    backbone::init_threads();
+    let started = Instant::now();
+    let bar = progress_bar(1, what);
+    let mut stage = String::new();
+    let summary: Summary = pipeline::run(&req, |s, done, len| {
+        if s != stage {
+            stage = s.to_string();
+            bar.set_message(format!("{what}: {s}"));
+            bar.set_length(len);
+        }
+        bar.set_position(done);
+    })?;
+    bar.finish_and_clear();
+    let total = started.elapsed().as_secs_f64();
+    let tail = &summary.losses[summary.losses.len().saturating_sub(50)..];
+    let mean = |f: &dyn Fn(&crate::train::LossPoint) -> f64| {
+        tail.iter().map(f).sum::<f64>() / tail.len().max(1) as f64
+    };
+    println!(
+        "{what} `{}`: {} samples from {} episodes ({} of the skill); action L1 {:.4}, progress L1 {:.4} (last 50 steps)",
+        req.skill,
+        summary.samples,
+        summary.episodes,
+        summary.skill_samples,
+        mean(&|p| p.action),
+        mean(&|p| p.progress)
+    );
+    println!(
+        "time {total:.0}s: collection {:.0}s, feature cache {:.1}s, training {:.1}s",
+        summary.collect_secs, summary.cache_secs, summary.train_secs
+    );
+    println!("wrote {}", req.out.display());
+    Ok(ExitCode::SUCCESS)
+}
+
+pub fn run_expand(args: ExpandArgs) -> anyhow::Result<ExitCode> {
+    if args.episodes == 0 {
+        anyhow::bail!("--episodes must be at least 1");
+    }
+    let registry = args.plugins.load_all()?;
+    let demos = match &args.data {
+        Some(dir) => Demos::Dataset(dir.clone()),
+        None => Demos::Collect {
+            task: Some(args.task.clone()),
+            episodes: args.episodes,
+            seed: args.optim.seed,
+        },
+    };
+    if args.data.is_some() {
+        // The task is still checked against the model and the skill.
+        let task = crate::task::Task::load(&args.task, &crate::cell::Catalogue::builtin())?;
+        if !task.sequence.contains(&args.skill) {
+            anyhow::bail!(
+                "task file {}: the sequence [{}] does not contain `{}`",
+                task.path.display(),
+                task.sequence.join(", "),
+                args.skill
+            );
+        }
+    }
+    let req = Request {
+        model_dir: &args.model,
+        skill: &args.skill,
+        out: &args.out,
+        mode: Mode::Expand { force: args.force },
+        demos,
+        opts: options(args.steps, &args.optim, &args.model)?,
+        registry: &registry,
+    };
+    execute(req, "expand")
+}
+
+pub fn run_finetune(args: FinetuneArgs) -> anyhow::Result<ExitCode> {
+    if args.episodes == 0 {
+        anyhow::bail!("--episodes must be at least 1");
+    }
+    let registry = args.plugins.load_all()?;
+    let demos = match &args.data {
+        Some(dir) => Demos::Dataset(dir.clone()),
+        None => Demos::Collect {
+            task: args.task.clone(),
+            episodes: args.episodes,
+            seed: args.optim.seed,
+        },
+    };
+    let req = Request {
+        model_dir: &args.model,
+        skill: &args.skill,
+        out: &args.out,
+        mode: Mode::Finetune {
+            with_progress: args.with_progress,
+        },
+        demos,
+        opts: options(args.steps, &args.optim, &args.model)?,
+        registry: &registry,
+    };
+    execute(req, "finetune")
+}

@@ -1,0 +1,62 @@
+//! The frozen backbone's outputs for every training frame, computed once.
+//!
+//! With the backbone frozen, a frame's readout tokens never change, so expansion and
+//! fine-tuning run the backbone over each frame once and train the new parts from this
+//! cache: each step then costs a head's forward and backward pass, not the backbone's.
+
+use backbone::{Model, Observation};
+use tch::{Kind, Tensor};
+
+use crate::train::Samples;
+
+/// Frames per backbone pass while filling the cache.
+const CACHE_BATCH: i64 = 256;
+
+/// The backbone's readouts `[S, R, D]` for every sample, and the shared progress head's
+/// pooled token `[S, D]` (what a fine-tuned row of it reads).
+pub struct FeatureCache {
+    pub readouts: Tensor,
+    pub pooled: Option<Tensor>,
+}
+
+impl FeatureCache {
+    /// Run the frozen backbone (and the shared progress pool) over every sample.
+    pub fn build(model: &Model, samples: &Samples, mut tick: impl FnMut(i64)) -> FeatureCache {
+        let device = model.device();
+        let n = samples.proprio.size()[0];
+        let mut readouts = Vec::new();
+        let mut pooled = Vec::new();
+        tch::no_grad(|| {
+            let mut start = 0;
+            while start < n {
+                let len = CACHE_BATCH.min(n - start);
+                let obs = Observation {
+                    pick: samples.pick.narrow(0, start, len),
+                    pack: samples.pack.narrow(0, start, len),
+                    proprio: samples.proprio.narrow(0, start, len),
+                    goal: samples.goal.narrow(0, start, len),
+                }
+                .to_device(device);
+                let r = model.backbone.module.forward(&obs);
+                if let Some(p) = &model.progress {
+                    pooled.push(p.module.pooled(&r));
+                }
+                readouts.push(r);
+                start += len;
+                tick(start);
+            }
+        });
+        FeatureCache {
+            readouts: Tensor::cat(&readouts, 0).to_kind(Kind::Float),
+            pooled: (!pooled.is_empty()).then(|| Tensor::cat(&pooled, 0)),
+        }
+    }
+
+    pub fn len(&self) -> i64 {
+        self.readouts.size()[0]
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}

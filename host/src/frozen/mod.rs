@@ -1,0 +1,208 @@
+//! Training on a frozen backbone (paper §IV-C): `must expand` adds a skill's action head and
+//! a progress output of its own; `must finetune` refines one skill's head (and its progress
+//! output). Only those parameters get an optimiser; the backbone, every other head and every
+//! other progress output are never written, so they come out bit for bit as they went in.
+
+mod cache;
+pub mod pipeline;
+
+pub use self::cache::FeatureCache;
+
+use backbone::Model;
+use tch::{Kind, Tensor, nn, nn::OptimizerConfig};
+
+use crate::train::{LossPoint, Samples, batch_indices, chunk_weights, learning_rate};
+
+/// Which progress output a run trains.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ProgressTarget {
+    /// None: the skill's progress output stays as it is.
+    Keep,
+    /// The skill's own progress output (`model.progress_outputs[i]`).
+    Own(usize),
+    /// Row `i` of the shared progress head, reading its frozen pooled token.
+    SharedRow(usize),
+}
+
+/// What one frozen run trains, and on which dataset column.
+#[derive(Clone, Copy, Debug)]
+pub struct Targets {
+    /// Index into `model.heads` of the head to train.
+    pub head: usize,
+    pub progress: ProgressTarget,
+    /// The skill's index among the dataset's skills (its samples and progress labels).
+    pub column: usize,
+}
+
+/// How a frozen run trains.
+#[derive(Clone, Debug)]
+pub struct FrozenOptions {
+    pub steps: u64,
+    pub batch_size: i64,
+    pub learning_rate: f64,
+    pub seed: u64,
+    /// The action loss's weight along a chunk, as the backbone was trained (None: uniform).
+    pub chunk_decay: Option<f64>,
+}
+
+/// A fine-tuned row of the shared progress head, trained apart and written back at the end.
+struct Row {
+    vs: nn::VarStore,
+    weight: Tensor,
+    bias: Tensor,
+    index: i64,
+}
+
+impl Row {
+    fn new(model: &Model, index: usize) -> Row {
+        let out = model
+            .progress
+            .as_ref()
+            .expect("a shared row needs the shared progress head")
+            .module
+            .out_layer();
+        let vs = nn::VarStore::new(model.device());
+        let i = index as i64;
+        let weight = vs.root().var_copy("weight", &out.ws.narrow(0, i, 1));
+        let bias = vs.root().var_copy(
+            "bias",
+            &out.bs.as_ref().expect("the progress layer has a bias").narrow(0, i, 1),
+        );
+        Row {
+            vs,
+            weight,
+            bias,
+            index: i,
+        }
+    }
+
+    fn forward(&self, pooled: &Tensor) -> Tensor {
+        (pooled.matmul(&self.weight.transpose(0, 1)) + &self.bias).sigmoid()
+    }
+
+    /// Write the trained row into the shared layer. Only that row's numbers change: every
+    /// other output of the layer is its own row's dot product, computed as before.
+    fn write_back(&self, model: &Model) {
+        let out = model
+            .progress
+            .as_ref()
+            .expect("a shared row needs the shared progress head")
+            .module
+            .out_layer();
+        tch::no_grad(|| {
+            let mut row = out.ws.narrow(0, self.index, 1);
+            row.copy_(&self.weight);
+            if let Some(b) = &out.bs {
+                let mut cell = b.narrow(0, self.index, 1);
+                cell.copy_(&self.bias);
+            }
+        });
+    }
+}
+
+/// Train `targets` of `model` from `cache` (the frozen backbone's outputs for `samples`).
+/// `tick(step, point)` is called after every step.
+pub fn train_parts(
+    model: &mut Model,
+    samples: &Samples,
+    cache: &FeatureCache,
+    targets: Targets,
+    opts: &FrozenOptions,
+    mut tick: impl FnMut(u64, &LossPoint),
+) -> anyhow::Result<Vec<LossPoint>> {
+    let device = model.device();
+    let skill_rows = &samples.by_skill[targets.column];
+    if skill_rows.is_empty() {
+        anyhow::bail!(
+            "the demonstrations hold no step of skill `{}`",
+            model.heads[targets.head].0
+        );
+    }
+    let all_rows: Vec<i64> = (0..cache.len()).collect();
+    let weights = chunk_weights(model.config.chunk_len, opts.chunk_decay).to_device(device);
+    let labels = samples
+        .progress
+        .narrow(1, targets.column as i64, 1)
+        .to_device(device);
+    let row = match targets.progress {
+        ProgressTarget::SharedRow(i) => Some(Row::new(model, i)),
+        _ => None,
+    };
+    let mut head_opt =
+        nn::Adam::default().build(&model.heads[targets.head].1.vs, opts.learning_rate)?;
+    let mut progress_opt = match targets.progress {
+        ProgressTarget::Keep => None,
+        ProgressTarget::Own(i) => Some(
+            nn::Adam::default().build(&model.progress_outputs[i].1.vs, opts.learning_rate)?,
+        ),
+        ProgressTarget::SharedRow(_) => Some(
+            nn::Adam::default().build(&row.as_ref().expect("built above").vs, opts.learning_rate)?,
+        ),
+    };
+    // The head and the progress output draw their batches from streams of their own.
+    let progress_seed = opts.seed ^ 0x5EED_0F_9A0C;
+    let mut losses = Vec::with_capacity(opts.steps as usize);
+    for step in 0..opts.steps {
+        let lr = learning_rate(opts.learning_rate, step, opts.steps);
+        let idx = Tensor::from_slice(&batch_indices(skill_rows, opts.batch_size, opts.seed, step))
+            .to_device(device);
+        let readouts = cache.readouts.index_select(0, &idx);
+        let target = samples.skill_chunks.index_select(0, &idx.to_device(tch::Device::Cpu));
+        let pred = model.heads[targets.head].1.module.forward(&readouts);
+        let action_loss = ((pred - target.to_device(device)).abs() * &weights).mean(Kind::Float);
+        head_opt.zero_grad();
+        action_loss.backward();
+        head_opt.set_lr(lr);
+        head_opt.step();
+
+        let progress_loss = match (&targets.progress, progress_opt.as_mut()) {
+            (ProgressTarget::Keep, _) | (_, None) => None,
+            (target, Some(opt)) => {
+                let idx = Tensor::from_slice(&batch_indices(
+                    &all_rows,
+                    opts.batch_size,
+                    progress_seed,
+                    step,
+                ))
+                .to_device(device);
+                let want = labels.index_select(0, &idx);
+                let got = match target {
+                    ProgressTarget::Own(i) => model.progress_outputs[*i]
+                        .1
+                        .module
+                        .forward(&cache.readouts.index_select(0, &idx)),
+                    _ => {
+                        let pooled = cache.pooled.as_ref().expect("MuST caches the pooled token");
+                        row.as_ref()
+                            .expect("built above")
+                            .forward(&pooled.index_select(0, &idx))
+                    }
+                };
+                let loss = (got - want).abs().mean(Kind::Float);
+                opt.zero_grad();
+                loss.backward();
+                opt.set_lr(lr);
+                opt.step();
+                Some(loss.double_value(&[]))
+            }
+        };
+        let point = LossPoint {
+            step,
+            action: action_loss.double_value(&[]),
+            progress: progress_loss.unwrap_or(0.0),
+        };
+        if !(point.action.is_finite() && point.progress.is_finite()) {
+            anyhow::bail!(
+                "training diverged at step {step} (action loss {}, progress loss {})",
+                point.action,
+                point.progress
+            );
+        }
+        losses.push(point);
+        tick(step, &point);
+    }
+    if let Some(row) = &row {
+        row.write_back(model);
+    }
+    Ok(losses)
+}

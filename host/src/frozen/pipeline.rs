@@ -1,0 +1,406 @@
+//! The whole of `must expand` and `must finetune`: check the request against the model, the
+//! plugins and the task, gather demonstrations, cache the frozen backbone's features, train
+//! the skill's parts, and write a complete new model. The source model is only read; the
+//! output appears whole or not at all.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use backbone::{HeadEntry, Made, Model, ModelFile, Origin, PolicyKind, ProgressEntry, ProgressPart};
+
+use super::{FeatureCache, FrozenOptions, ProgressTarget, Targets, train_parts};
+use crate::cell::Catalogue;
+use crate::dataset::{CollectPlan, Dataset, collect};
+use crate::episode::Perturbation;
+use crate::plugins::{Plugin, Registry};
+use crate::task::Task;
+use crate::train::{LossPoint, load_samples_normalized};
+
+/// Perturbation of the collected demonstrations: the shipped models' recipe (DART-style
+/// excursions, so the demonstrations show recoveries; `scripts/train-default.sh`).
+pub const DEMO_PERTURBATION: Perturbation = Perturbation {
+    rate: 0.6,
+    max_offset: 0.03,
+};
+
+/// What a run changes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Mode {
+    /// Add a skill the model lacks (with `force`, train a skill it has afresh).
+    Expand { force: bool },
+    /// Refine a skill the model has; with `with_progress` its progress output too.
+    Finetune { with_progress: bool },
+}
+
+/// Where the demonstrations come from.
+#[derive(Clone, Debug)]
+pub enum Demos {
+    /// Collect `episodes` expert episodes of `task` (None: the skill alone) from `seed`.
+    Collect {
+        task: Option<PathBuf>,
+        episodes: u64,
+        seed: u64,
+    },
+    /// A dataset made by `must collect`.
+    Dataset(PathBuf),
+}
+
+/// One expand or finetune run.
+pub struct Request<'a> {
+    pub model_dir: &'a Path,
+    pub skill: &'a str,
+    pub out: &'a Path,
+    pub mode: Mode,
+    pub demos: Demos,
+    pub opts: FrozenOptions,
+    pub registry: &'a Registry,
+}
+
+/// What a run did, and where its time went.
+pub struct Summary {
+    pub samples: usize,
+    pub skill_samples: usize,
+    pub episodes: usize,
+    pub collect_secs: f64,
+    pub cache_secs: f64,
+    pub train_secs: f64,
+    pub losses: Vec<LossPoint>,
+}
+
+/// Refuse, in one line naming the file or value, what cannot be done.
+fn check(
+    req: &Request,
+    file: &ModelFile,
+    plugin: &Plugin,
+    task: Option<&Task>,
+) -> anyhow::Result<()> {
+    let model = req.model_dir.display();
+    if file.policy != PolicyKind::Must.name() {
+        anyhow::bail!(
+            "{model}: a {} model has no skill heads to expand or fine-tune",
+            file.policy
+        );
+    }
+    let has = file.skills.iter().any(|s| s == req.skill);
+    match req.mode {
+        Mode::Expand { force: false } if has => anyhow::bail!(
+            "{model}: the model already has a head for `{}`; use --force to train it afresh, or `must finetune` to refine it",
+            req.skill
+        ),
+        Mode::Finetune { .. } if !has => anyhow::bail!(
+            "{model}: the model has no head for `{}`; add it with `must expand`",
+            req.skill
+        ),
+        _ => {}
+    }
+    let head = plugin.descriptor.head;
+    let cfg = &file.config;
+    if head.chunk_len as i64 != cfg.chunk_len || head.action_dim as i64 != cfg.action_dim {
+        anyhow::bail!(
+            "{}: skill `{}` declares a head of {} x {} actions, but the heads of {model} are {} x {}",
+            plugin.path.display(),
+            req.skill,
+            head.chunk_len,
+            head.action_dim,
+            cfg.chunk_len,
+            cfg.action_dim
+        );
+    }
+    if let Some(task) = task {
+        if !task.sequence.iter().any(|s| s == req.skill) {
+            anyhow::bail!(
+                "task file {}: the sequence [{}] does not contain `{}`",
+                task.path.display(),
+                task.sequence.join(", "),
+                req.skill
+            );
+        }
+        if let Some(untrained) = task
+            .sequence
+            .iter()
+            .find(|s| *s != req.skill && !file.skills.contains(s))
+        {
+            anyhow::bail!(
+                "task file {}: skill `{untrained}` is untrained in {model}; expand it first",
+                task.path.display()
+            );
+        }
+    }
+    if req.out.exists() {
+        anyhow::bail!(
+            "{} already exists; choose another --out or remove it",
+            req.out.display()
+        );
+    }
+    if req.out == req.model_dir {
+        anyhow::bail!("--out must differ from --model: the source model is never changed");
+    }
+    Ok(())
+}
+
+/// A temporary sibling of `out` for collected demonstrations, removed when dropped.
+struct TempData(PathBuf);
+
+impl Drop for TempData {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+pub fn run(
+    req: &Request,
+    mut tick: impl FnMut(&str, u64, u64) + Send,
+) -> anyhow::Result<Summary> {
+    let started = Instant::now();
+    let file = backbone::read_model_file(req.model_dir)?;
+    let plugin = req.registry.get(req.skill).ok_or_else(|| {
+        let known: Vec<&str> = req.registry.plugins.iter().map(|p| p.name()).collect();
+        anyhow::anyhow!(
+            "--skill {}: no plugin provides it (found: {})",
+            req.skill,
+            known.join(", ")
+        )
+    })?;
+    let catalogue = Catalogue::builtin();
+    let task = match &req.demos {
+        Demos::Collect {
+            task: Some(path), ..
+        } => Some(Task::load(path, &catalogue)?),
+        Demos::Collect { task: None, .. } => None,
+        Demos::Dataset(_) => None,
+    };
+    check(req, &file, plugin, task.as_ref())?;
+    let (mut model, file) = backbone::load(req.model_dir, backbone::default_device())?;
+
+    // The demonstrations.
+    let mut temp = None;
+    let (ds, dataset_note, task_note) = match &req.demos {
+        Demos::Dataset(dir) => {
+            let ds = Dataset::open(dir)?;
+            (ds, dir.display().to_string(), None)
+        }
+        Demos::Collect {
+            episodes, seed, ..
+        } => {
+            let task = task.clone().unwrap_or_else(|| Task::solo(plugin));
+            let mut sequence = Vec::new();
+            for name in &task.sequence {
+                sequence.push(req.registry.get(name).ok_or_else(|| {
+                    anyhow::anyhow!(
+                        "task file {}: skill `{name}` is not provided by any plugin",
+                        task.path.display()
+                    )
+                })?);
+            }
+            let objects = task
+                .objects
+                .iter()
+                .map(|n| catalogue.get(n).cloned().map_err(|e| anyhow::anyhow!("{e}")))
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            let name = req
+                .out
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            let dir = req
+                .out
+                .with_file_name(format!(".{name}.demos-{}", std::process::id()));
+            let _ = std::fs::remove_dir_all(&dir);
+            let guard = TempData(dir.clone());
+            let done = std::sync::atomic::AtomicU64::new(0);
+            let tick_ref = std::sync::Mutex::new(&mut tick);
+            let collected = collect(
+                &sequence,
+                &task,
+                &objects,
+                CollectPlan {
+                    episodes: *episodes,
+                    seed: *seed,
+                    obs_stride: 5,
+                    perturbation: DEMO_PERTURBATION,
+                    redo: 0.0,
+                },
+                &dir,
+                || {
+                    let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                    if let Ok(mut t) = tick_ref.lock() {
+                        (*t)("collect", n, *episodes);
+                    }
+                },
+            )?;
+            temp = Some(guard);
+            let note = format!(
+                "{} expert episodes from seed {seed} ({} kept), perturbed {}/{}",
+                episodes, collected.kept, DEMO_PERTURBATION.rate, DEMO_PERTURBATION.max_offset
+            );
+            let task_note = if task.sequence.len() == 1 && task.name.ends_with("-alone") {
+                format!("{} alone", req.skill)
+            } else {
+                task.path.display().to_string()
+            };
+            (Dataset::open(&dir)?, note, Some(task_note))
+        }
+    };
+    let collect_secs = started.elapsed().as_secs_f64();
+    let column = ds
+        .manifest
+        .skills
+        .iter()
+        .position(|s| s.name == req.skill)
+        .ok_or_else(|| {
+            anyhow::anyhow!(
+                "{}: the dataset has no skill `{}`",
+                ds.dir.display(),
+                req.skill
+            )
+        })?;
+    let ds_version = &ds.manifest.skills[column].version;
+    if ds_version != plugin.version() {
+        anyhow::bail!(
+            "{}: made by {} {ds_version}, but the loaded plugin is {}",
+            ds.dir.display(),
+            req.skill,
+            plugin.version()
+        );
+    }
+    let samples = load_samples_normalized(&ds, &model.config, Some(&file.normalization))?;
+    drop(temp);
+
+    // The parts to train.
+    tch::manual_seed(req.opts.seed as i64);
+    let existing = model.head_index(req.skill);
+    let (head, progress) = match (req.mode, existing) {
+        (Mode::Expand { .. }, None) => {
+            model.add_skill(req.skill);
+            let own = model.progress_outputs.len() - 1;
+            (model.heads.len() - 1, ProgressTarget::Own(own))
+        }
+        (Mode::Expand { .. }, Some(h)) => {
+            model.reset_head(h);
+            (h, progress_target(&model, req.skill))
+        }
+        (Mode::Finetune { with_progress }, Some(h)) => (
+            h,
+            if with_progress {
+                progress_target(&model, req.skill)
+            } else {
+                ProgressTarget::Keep
+            },
+        ),
+        (Mode::Finetune { .. }, None) => unreachable!("checked above"),
+    };
+    let t_cache = Instant::now();
+    let cache = FeatureCache::build(&model, &samples, |done| {
+        tick("cache", done as u64, samples.len() as u64)
+    });
+    let cache_secs = t_cache.elapsed().as_secs_f64();
+    let t_train = Instant::now();
+    let targets = Targets {
+        head,
+        progress,
+        column,
+    };
+    let losses = train_parts(&mut model, &samples, &cache, targets, &req.opts, |s, _| {
+        tick("train", s + 1, req.opts.steps)
+    })?;
+    let train_secs = t_train.elapsed().as_secs_f64();
+
+    let origin = Origin {
+        made: match req.mode {
+            Mode::Expand { .. } => Made::Expanded,
+            Mode::Finetune { .. } => Made::Finetuned,
+        },
+        dataset: dataset_note,
+        task: task_note,
+        steps: req.opts.steps,
+        seed: req.opts.seed,
+        previous: None,
+    };
+    let out_file = updated_file(&file, &model, req, plugin, &samples, origin, progress);
+    backbone::save(&model, &out_file, req.out)?;
+    crate::train::write_loss_curve(req.out, &losses).map_err(|e| {
+        anyhow::anyhow!("{}: the model is written, its loss curve is not ({e})", req.out.display())
+    })?;
+    Ok(Summary {
+        samples: samples.len(),
+        skill_samples: samples.by_skill[column].len(),
+        episodes: ds.manifest.episodes.len(),
+        collect_secs,
+        cache_secs,
+        train_secs,
+        losses,
+    })
+}
+
+/// The progress output of a skill the model has: its own part, or its shared row.
+fn progress_target(model: &Model, skill: &str) -> ProgressTarget {
+    match model.own_progress_index(skill) {
+        Some(i) => ProgressTarget::Own(i),
+        None => ProgressTarget::SharedRow(
+            model
+                .skills
+                .iter()
+                .position(|s| s == skill)
+                .expect("a MuST head has a progress output"),
+        ),
+    }
+}
+
+/// `model.toml` of the new model: the source's, with the skill's records replaced.
+fn updated_file(
+    source: &ModelFile,
+    model: &Model,
+    req: &Request,
+    plugin: &Plugin,
+    samples: &crate::train::Samples,
+    origin: Origin,
+    progress: ProgressTarget,
+) -> ModelFile {
+    let mut file = source.clone();
+    file.skills = model.skills.clone();
+    let skill = req.skill.to_string();
+    let with_previous = |previous: Option<Origin>| Origin {
+        previous: match req.mode {
+            Mode::Finetune { .. } => previous.map(Box::new),
+            Mode::Expand { .. } => None,
+        },
+        ..origin.clone()
+    };
+    let head_origin = with_previous(source.head_origin(&skill));
+    file.heads.insert(
+        skill.clone(),
+        HeadEntry {
+            backbone_fingerprint: source.backbone_fingerprint.clone(),
+            skill_version: plugin.version().to_string(),
+            origin: Some(head_origin),
+        },
+    );
+    // Every skill gets its progress record written out, so the file says where each lives.
+    for s in &model.skills {
+        if file.progress.contains_key(s) {
+            continue;
+        }
+        let part = if model.own_progress_index(s).is_some() {
+            ProgressPart::Own
+        } else {
+            ProgressPart::Shared
+        };
+        let origin = source
+            .progress_origin(s)
+            .unwrap_or_else(|| source.trained_origin());
+        file.progress.insert(s.clone(), ProgressEntry { part, origin });
+    }
+    if progress != ProgressTarget::Keep {
+        let part = match progress {
+            ProgressTarget::Own(_) => ProgressPart::Own,
+            _ => ProgressPart::Shared,
+        };
+        let origin = with_previous(source.progress_origin(&skill));
+        file.progress
+            .insert(skill.clone(), ProgressEntry { part, origin });
+    }
+    if let Some(bounds) = samples.segment_bounds.get(&skill) {
+        file.segment_bounds.insert(skill.clone(), bounds.clone());
+    }
+    file
+}
