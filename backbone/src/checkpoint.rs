@@ -26,6 +26,8 @@ use tch::{Device, Kind, Tensor, nn};
 use crate::config::ModelConfig;
 use crate::model::{Model, PolicyKind};
 
+pub use crate::model::HeadInput;
+
 pub const FORMAT: &str = "must-model";
 /// v2: chunks are relative to the tool pose they were predicted at, suction a ±1 level.
 pub const FORMAT_VERSION: u32 = 2;
@@ -74,6 +76,9 @@ pub struct HeadEntry {
     /// How the head was made (absent in models saved before: trained with the backbone).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub origin: Option<Origin>,
+    /// What the head reads (absent: the readouts, as every head trained with the backbone).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reads: Option<crate::model::HeadInput>,
 }
 
 /// How a part of the model came to be.
@@ -474,6 +479,7 @@ pub fn load(dir: &Path, device: Device) -> Result<(Model, ModelFile), Checkpoint
             ));
         }
         load_part(&mut head.vs, &path)?;
+        head.module.reads = entry.reads.unwrap_or(HeadInput::Readouts);
     }
     if let Some(extra) = file.heads.keys().find(|k| model.head_index(k).is_none()) {
         return Err(err(

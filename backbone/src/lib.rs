@@ -13,7 +13,7 @@ pub use crate::checkpoint::{
 };
 pub use crate::config::{ModelConfig, VOCAB, tokenize};
 pub use crate::model::{
-    ActionHead, Backbone, Model, Observation, Outputs, PolicyKind, ProgressHead, ProgressOutput,
+    ActionHead, Backbone, HeadInput, Model, Observation, Outputs, PolicyKind, ProgressHead, ProgressOutput,
     SINGLE_HEAD,
     parameter_count,
 };
@@ -197,6 +197,7 @@ mod tests {
                             backbone_fingerprint: fp.clone(),
                             skill_version: "0.1.0".into(),
                             origin: None,
+                            reads: None,
                         },
                     )
                 })

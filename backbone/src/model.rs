@@ -89,6 +89,18 @@ impl Backbone {
 
     /// Observation → readout tokens `[B, R, D]`.
     pub fn forward(&self, obs: &Observation) -> Tensor {
+        self.readouts_of(&self.forward_tokens(obs))
+    }
+
+    /// The readout tokens `[B, R, D]` of the whole output sequence.
+    pub fn readouts_of(&self, tokens: &Tensor) -> Tensor {
+        let r = self.readouts.size()[0];
+        tokens.narrow(1, tokens.size()[1] - r, r)
+    }
+
+    /// Observation → every output token `[B, T, D]` (task, observation, readout), after the
+    /// last LayerNorm.
+    pub fn forward_tokens(&self, obs: &Observation) -> Tensor {
         let b = obs.proprio.size()[0];
         let task = self.words.forward(&obs.goal) + &self.words_pos;
         let pick = self.pick_stem.forward(&obs.pick);
@@ -100,9 +112,7 @@ impl Backbone {
         for layer in &self.layers {
             x = layer.forward(&x, &self.mask);
         }
-        let x = self.ln.forward(&x);
-        let r = self.readouts.size()[0];
-        x.narrow(1, x.size()[1] - r, r)
+        self.ln.forward(&x)
     }
 }
 
@@ -116,6 +126,20 @@ pub struct ActionHead {
     out: nn::Linear,
     chunk_len: i64,
     action_dim: i64,
+    /// What the pool attends over: every output token of the backbone, or (as the heads
+    /// trained with the backbone do) its readout tokens. The weights are the same shapes
+    /// either way; an added skill's head reads every token (see [`ProgressOutput`]).
+    pub reads: HeadInput,
+}
+
+/// What a head's attention pool reads from the backbone.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum HeadInput {
+    /// The readout tokens, shaped for the skills trained with the backbone.
+    Readouts,
+    /// Every output token: the readouts and the task and observation tokens.
+    Tokens,
 }
 
 impl ActionHead {
@@ -136,15 +160,17 @@ impl ActionHead {
             ),
             chunk_len: cfg.chunk_len,
             action_dim: cfg.action_dim,
+            reads: HeadInput::Readouts,
         }
     }
 
-    /// Readouts → normalised action chunk.
-    pub fn forward(&self, readouts: &Tensor) -> Tensor {
-        let b = readouts.size()[0];
+    /// What the head reads (readouts or every token, see [`ActionHead::reads`]) →
+    /// normalised action chunk.
+    pub fn forward(&self, input: &Tensor) -> Tensor {
+        let b = input.size()[0];
         let h = self
             .hidden
-            .forward(&self.pool.forward(readouts))
+            .forward(&self.pool.forward(input))
             .gelu("none");
         self.out
             .forward(&h)
@@ -174,12 +200,18 @@ impl ProgressHead {
 }
 
 /// One skill's own progress output, for a skill added to a trained model (`must expand`):
-/// its own attention pool over the frozen readouts and one output in [0, 1]. Nothing it
-/// has is shared, so adding or training it leaves every other skill's progress as it was,
-/// bit for bit.
+/// its own attention pool over every output token of the frozen backbone (not only the
+/// readouts), a hidden layer, and one output in [0, 1]. Nothing it has is shared, so adding
+/// or training it leaves every other skill's progress as it was, bit for bit.
+///
+/// Why every token: the readouts were shaped for the skills trained with them. Read from
+/// them alone, the added skill's progress fell below θ in 9% of the next skill's frames,
+/// and ProGSS took the finished skill up again (README, "Adding a skill"); the observation
+/// tokens still carry what the readouts dropped, such as where the object lies in the tote.
 #[derive(Debug)]
 pub struct ProgressOutput {
     pool: AttentionPool,
+    hidden: nn::Linear,
     out: nn::Linear,
 }
 
@@ -187,13 +219,15 @@ impl ProgressOutput {
     pub fn new(p: nn::Path, cfg: &ModelConfig) -> ProgressOutput {
         ProgressOutput {
             pool: AttentionPool::new(&p / "pool", cfg.dim, cfg.heads),
-            out: nn::linear(&p / "out", cfg.dim, 1, Default::default()),
+            hidden: nn::linear(&p / "hidden", cfg.dim, cfg.head_hidden(), Default::default()),
+            out: nn::linear(&p / "out", cfg.head_hidden(), 1, Default::default()),
         }
     }
 
-    /// Readouts → this skill's progress `[B, 1]`.
-    pub fn forward(&self, readouts: &Tensor) -> Tensor {
-        self.out.forward(&self.pool.forward(readouts)).sigmoid()
+    /// Every output token `[B, T, D]` → this skill's progress `[B, 1]`.
+    pub fn forward(&self, tokens: &Tensor) -> Tensor {
+        let h = self.hidden.forward(&self.pool.forward(tokens)).gelu("none");
+        self.out.forward(&h).sigmoid()
     }
 }
 
@@ -333,18 +367,29 @@ impl Model {
         assert_eq!(self.kind, PolicyKind::Must, "only a MuST model has skills to add");
         let device = self.device();
         let config = &self.config;
-        let head = Part::new(device, |p| ActionHead::new(p, config));
+        let mut head = Part::new(device, |p| ActionHead::new(p, config));
+        head.module.reads = HeadInput::Tokens;
         let progress = Part::new(device, |p| ProgressOutput::new(p, config));
         self.skills.push(name.to_string());
         self.heads.push((name.to_string(), head));
         self.progress_outputs.push((name.to_string(), progress));
     }
 
-    /// Replace a skill's action head with a freshly initialised one (`expand --force`).
+    /// Replace a skill's action head with a freshly initialised one reading every token
+    /// (`expand --force`).
     pub fn reset_head(&mut self, index: usize) {
         let device = self.device();
         let config = &self.config;
         self.heads[index].1 = Part::new(device, |p| ActionHead::new(p, config));
+        self.heads[index].1.module.reads = HeadInput::Tokens;
+    }
+
+    /// What head `index` reads, taken from `tokens` (every output token).
+    pub fn head_input(&self, index: usize, tokens: &Tensor) -> Tensor {
+        match self.heads[index].1.module.reads {
+            HeadInput::Tokens => tokens.shallow_clone(),
+            HeadInput::Readouts => self.backbone.module.readouts_of(tokens),
+        }
     }
 
     /// Index into `progress_outputs` of a skill's own progress output, if it has one.
@@ -352,10 +397,12 @@ impl Model {
         self.progress_outputs.iter().position(|(n, _)| n == name)
     }
 
-    /// Progress `[B, N]` in `skills` order from the readouts: the shared head's outputs,
-    /// then each own output (absent for a single-head model).
-    pub fn progress_from(&self, readouts: &Tensor) -> Option<Tensor> {
-        let shared = self.progress.as_ref()?.module.forward(readouts);
+    /// Progress `[B, N]` in `skills` order from the backbone's output tokens: the shared
+    /// head's outputs (read from the readouts), then each own output (absent for a
+    /// single-head model).
+    pub fn progress_from(&self, tokens: &Tensor) -> Option<Tensor> {
+        let readouts = self.backbone.module.readouts_of(tokens);
+        let shared = self.progress.as_ref()?.module.forward(&readouts);
         if self.progress_outputs.is_empty() {
             return Some(shared);
         }
@@ -363,7 +410,7 @@ impl Model {
         parts.extend(
             self.progress_outputs
                 .iter()
-                .map(|(_, p)| p.module.forward(readouts)),
+                .map(|(_, p)| p.module.forward(tokens)),
         );
         Some(Tensor::cat(&parts, 1))
     }
@@ -378,13 +425,17 @@ impl Model {
 
     /// Backbone, progress head and every action head.
     pub fn forward_all(&self, obs: &Observation) -> Outputs {
-        let r = self.backbone.module.forward(obs);
+        let tokens = self.backbone.module.forward_tokens(obs);
+        let r = self.backbone.module.readouts_of(&tokens);
         Outputs {
-            progress: self.progress_from(&r),
+            progress: self.progress_from(&tokens),
             chunks: self
                 .heads
                 .iter()
-                .map(|(_, h)| h.module.forward(&r))
+                .map(|(_, h)| match h.module.reads {
+                    HeadInput::Readouts => h.module.forward(&r),
+                    HeadInput::Tokens => h.module.forward(&tokens),
+                })
                 .collect(),
         }
     }

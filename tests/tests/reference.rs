@@ -122,6 +122,7 @@ fn random_model(kind: PolicyKind, seed: i64) -> tempfile::TempDir {
                         backbone_fingerprint: fp.clone(),
                         skill_version: String::new(),
                         origin: None,
+                        reads: None,
                     },
                 )
             })

@@ -12,19 +12,29 @@ use crate::train::Samples;
 /// Frames per backbone pass while filling the cache.
 const CACHE_BATCH: i64 = 256;
 
-/// The backbone's readouts `[S, R, D]` for every sample, and the shared progress head's
-/// pooled token `[S, D]` (what a fine-tuned row of it reads).
+/// The backbone's output tokens for every sample: the readouts `[S, R, D]` (what action
+/// heads read), every token `[S, T, D]` when an own progress output is trained (what it
+/// reads), and the shared progress head's pooled token `[S, D]` (what a fine-tuned row of
+/// it reads).
 pub struct FeatureCache {
     pub readouts: Tensor,
+    pub tokens: Option<Tensor>,
     pub pooled: Option<Tensor>,
 }
 
 impl FeatureCache {
     /// Run the frozen backbone (and the shared progress pool) over every sample.
-    pub fn build(model: &Model, samples: &Samples, mut tick: impl FnMut(i64)) -> FeatureCache {
+    /// `with_tokens`: keep every token, not only the readouts (about 15 kB a frame).
+    pub fn build(
+        model: &Model,
+        samples: &Samples,
+        with_tokens: bool,
+        mut tick: impl FnMut(i64),
+    ) -> FeatureCache {
         let device = model.device();
         let n = samples.proprio.size()[0];
         let mut readouts = Vec::new();
+        let mut tokens = Vec::new();
         let mut pooled = Vec::new();
         tch::no_grad(|| {
             let mut start = 0;
@@ -37,17 +47,22 @@ impl FeatureCache {
                     goal: samples.goal.narrow(0, start, len),
                 }
                 .to_device(device);
-                let r = model.backbone.module.forward(&obs);
+                let t = model.backbone.module.forward_tokens(&obs);
+                let r = model.backbone.module.readouts_of(&t);
                 if let Some(p) = &model.progress {
                     pooled.push(p.module.pooled(&r));
                 }
-                readouts.push(r);
+                readouts.push(r.contiguous());
+                if with_tokens {
+                    tokens.push(t);
+                }
                 start += len;
                 tick(start);
             }
         });
         FeatureCache {
             readouts: Tensor::cat(&readouts, 0).to_kind(Kind::Float),
+            tokens: (!tokens.is_empty()).then(|| Tensor::cat(&tokens, 0)),
             pooled: (!pooled.is_empty()).then(|| Tensor::cat(&pooled, 0)),
         }
     }

@@ -146,9 +146,16 @@ pub fn train_parts(
         let lr = learning_rate(opts.learning_rate, step, opts.steps);
         let idx = Tensor::from_slice(&batch_indices(skill_rows, opts.batch_size, opts.seed, step))
             .to_device(device);
-        let readouts = cache.readouts.index_select(0, &idx);
+        let input = match model.heads[targets.head].1.module.reads {
+            backbone::HeadInput::Readouts => cache.readouts.index_select(0, &idx),
+            backbone::HeadInput::Tokens => cache
+                .tokens
+                .as_ref()
+                .expect("cached with tokens")
+                .index_select(0, &idx),
+        };
         let target = samples.skill_chunks.index_select(0, &idx.to_device(tch::Device::Cpu));
-        let pred = model.heads[targets.head].1.module.forward(&readouts);
+        let pred = model.heads[targets.head].1.module.forward(&input);
         let action_loss = ((pred - target.to_device(device)).abs() * &weights).mean(Kind::Float);
         head_opt.zero_grad();
         action_loss.backward();
@@ -167,10 +174,13 @@ pub fn train_parts(
                 .to_device(device);
                 let want = labels.index_select(0, &idx);
                 let got = match target {
-                    ProgressTarget::Own(i) => model.progress_outputs[*i]
-                        .1
-                        .module
-                        .forward(&cache.readouts.index_select(0, &idx)),
+                    ProgressTarget::Own(i) => {
+                        let tokens = cache.tokens.as_ref().expect("cached with tokens");
+                        model.progress_outputs[*i]
+                            .1
+                            .module
+                            .forward(&tokens.index_select(0, &idx))
+                    }
                     _ => {
                         let pooled = cache.pooled.as_ref().expect("MuST caches the pooled token");
                         row.as_ref()

@@ -290,7 +290,9 @@ pub fn run(
         (Mode::Finetune { .. }, None) => unreachable!("checked above"),
     };
     let t_cache = Instant::now();
-    let cache = FeatureCache::build(&model, &samples, |done| {
+    let with_tokens = matches!(progress, ProgressTarget::Own(_))
+        || model.heads[head].1.module.reads == backbone::HeadInput::Tokens;
+    let cache = FeatureCache::build(&model, &samples, with_tokens, |done| {
         tick("cache", done as u64, samples.len() as u64)
     });
     let cache_secs = t_cache.elapsed().as_secs_f64();
@@ -373,6 +375,7 @@ fn updated_file(
             backbone_fingerprint: source.backbone_fingerprint.clone(),
             skill_version: plugin.version().to_string(),
             origin: Some(head_origin),
+            reads: Some(model.heads[model.head_index(&skill).expect("trained above")].1.module.reads),
         },
     );
     // Every skill gets its progress record written out, so the file says where each lives.

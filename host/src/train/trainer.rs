@@ -199,6 +199,7 @@ pub fn model_file(
                     backbone_fingerprint: fp.clone(),
                     skill_version: version,
                     origin: Some(origin.clone()),
+                    reads: None,
                 },
             )
         })

@@ -18,6 +18,11 @@ const CARRY_LIFT: f32 = 0.02;
 const CENTER_TOL: [f32; 2] = [0.06, 0.045];
 /// The cup is clear once this far above the object's top.
 const CLEAR_ABOVE: f32 = 0.06;
+/// Largest misalignment with the walls that counts as square (radians, about 8.6°).
+const SQUARE_TOL: f32 = 0.15;
+/// Largest turn away from square of a scene's object: an object slid against a wall lies
+/// near square to it (radians).
+const MAX_SKEW: f32 = 0.35;
 const FLAT_TILT: f32 = 0.14;
 const REST_SPEED: f32 = 0.05;
 /// Gap the sampler leaves between the object and the wall(s) it lies against (metres).
@@ -85,7 +90,9 @@ impl SkillLogic for Center {
     ) -> Result<SceneSpec, String> {
         let mut rng = SplitMix::new(seed ^ 0xCE47);
         let tote = &cell.pick_tote;
-        let (rot, half_height) = geom::flat_rotation(object, rng.range(-3.1, 3.1));
+        let quarter = (rng.range(0.0, 4.0).floor()).min(3.0) * std::f32::consts::FRAC_PI_2;
+        let (rot, half_height) =
+            geom::flat_rotation(object, quarter + rng.range(-MAX_SKEW, MAX_SKEW));
         let view = ObjectView {
             shape: object.shape,
             half_extents: object.half_extents,
@@ -171,12 +178,16 @@ impl SkillLogic for Center {
                 };
             }
             Phase::Lift if near => {
-                // The tool holds the object off its centre by this much; the object's centre
-                // goes to the tote's.
+                // Turn the object square on the way; the tool holds it off its centre by
+                // `off`, which turns with it, and the object's centre goes to the tote's.
                 let tote = view.geometry.pick_tote.center;
-                let off = geom::sub(tool.pos, obj.pose.pos);
+                let turn = Quat::from_yaw(geom::yaw_to_square(geom::long_axis_yaw(obj)));
+                let off = turn.rotate(geom::sub(tool.pos, obj.pose.pos));
                 self.phase = Phase::Carry;
-                self.target.pos = [tote[0] + off[0], tote[1] + off[1], self.target.pos[2]];
+                self.target = Pose {
+                    pos: [tote[0] + off[0], tote[1] + off[1], self.target.pos[2]],
+                    rot: (turn * Quat(tool.rot)).normalized().0,
+                };
             }
             Phase::Carry if reached => {
                 self.phase = Phase::Lower;
@@ -215,6 +226,7 @@ impl SkillLogic for Center {
             && centred
             && geom::speed(obj) < REST_SPEED
             && geom::rest(obj).tilt < FLAT_TILT
+            && geom::yaw_to_square(geom::long_axis_yaw(obj)).abs() < SQUARE_TOL
             && view.tool.pose.pos[2] > geom::top_point(obj)[2] + CLEAR_ABOVE
     }
 }
