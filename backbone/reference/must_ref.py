@@ -15,14 +15,23 @@ import torch.nn.functional as F
 from safetensors.torch import load_file
 
 
+def own_progress(meta):
+    """Skills whose progress output is a part of its own (added by `must expand`), in order."""
+    entries = meta.get("progress", {})
+    return [s for s in meta["skills"] if entries.get(s, {}).get("part") == "own"]
+
+
 def load(model_dir):
-    """Return (config dict, model.toml dict, weights dict with 'backbone.', 'progress.' and
-    'heads.<name>.' prefixes)."""
+    """Return (config dict, model.toml dict, weights dict with 'backbone.', 'progress.',
+    'progress/<name>.' and 'heads.<name>.' prefixes)."""
     model_dir = Path(model_dir)
     meta = tomllib.loads((model_dir / "model.toml").read_text())
     w = {f"backbone.{k}": v for k, v in load_file(model_dir / "backbone.safetensors").items()}
     if meta["policy"] == "must":
         w.update({f"progress.{k}": v for k, v in load_file(model_dir / "progress.safetensors").items()})
+        for name in own_progress(meta):
+            part = load_file(model_dir / "progress" / f"{name}.safetensors")
+            w.update({f"progress/{name}.{k}": v for k, v in part.items()})
     for name in meta["heads"]:
         w.update({f"heads.{name}.{k}": v for k, v in load_file(model_dir / "heads" / f"{name}.safetensors").items()})
     return meta["config"], meta, w
@@ -128,9 +137,7 @@ def backbone(cfg, w, pick, pack, proprio, goal):
         x = x + attention(w, lp + "attn.", layer_norm(w, lp + "ln1.", x), mask, cfg["heads"])
         h = F.gelu(linear(w, lp + "fc1.", layer_norm(w, lp + "ln2.", x)))
         x = x + linear(w, lp + "fc2.", h)
-    x = layer_norm(w, p + "ln.", x)
-    r = readouts.shape[1]
-    return x[:, -r:]
+    return layer_norm(w, p + "ln.", x)
 
 
 def pool(w, p, x, heads):
@@ -153,12 +160,23 @@ def head_chunk(cfg, w, name, r):
 
 
 def forward(cfg, meta, w, pick, pack, proprio, goal):
-    """Return (readouts, progress or None, {head: chunk})."""
-    r = backbone(cfg, w, pick, pack, proprio, goal)
+    """Return (readouts, progress or None, {head: chunk}).
+
+    Heads and progress outputs trained with the backbone read its readout tokens; a skill
+    added by `must expand` has a progress output of its own (pool, GELU hidden layer, one
+    output) and a head, both reading every output token."""
+    tokens = backbone(cfg, w, pick, pack, proprio, goal)
+    r = tokens[:, -cfg["readouts"]:]
     progress = None
     if meta["policy"] == "must":
-        progress = torch.sigmoid(linear(w, "progress.out.", pool(w, "progress.pool.", r, cfg["heads"])))
+        parts = [torch.sigmoid(linear(w, "progress.out.", pool(w, "progress.pool.", r, cfg["heads"])))]
+        for name in own_progress(meta):
+            pp = f"progress/{name}."
+            hidden = F.gelu(linear(w, pp + "hidden.", pool(w, pp + "pool.", tokens, cfg["heads"])))
+            parts.append(torch.sigmoid(linear(w, pp + "out.", hidden)))
+        progress = torch.cat(parts, 1)
     chunks = {}
-    for name in meta["heads"]:
-        chunks[name] = head_chunk(cfg, w, name, r)
+    for name, entry in meta["heads"].items():
+        source = tokens if entry.get("reads") == "tokens" else r
+        chunks[name] = head_chunk(cfg, w, name, source)
     return r, progress, chunks

@@ -168,6 +168,10 @@ pub struct ClosedLoopDefaults {
     /// ProGSS thresholds θ that replace the plugins' own, by skill.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub thresholds: BTreeMap<String, f32>,
+    /// ProGSS hysteresis of one skill, where larger than `hysteresis` (`must expand` sets it
+    /// for the skill it adds).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub skill_hysteresis: BTreeMap<String, f32>,
 }
 
 /// How the model was made, for people and for `--resume`.

@@ -1,5 +1,6 @@
 //! Print a model-driven episode:
-//! `trace_model MODEL_DIR SEED [INFER_EVERY [GOAL [HYSTERESIS [ENSEMBLE_DECAY]]]]`. For debugging.
+//! `trace_model MODEL_DIR SEED [INFER_EVERY [GOAL [HYSTERESIS [ENSEMBLE_DECAY]]]]`, the skill
+//! sequence from `MUST_SEQUENCE` (default `flip,pick,pack,push`). For debugging.
 
 use must::cell::{self, Catalogue, Cell};
 use must::plugins::{Registry, default_plugin_dir};
@@ -20,10 +21,8 @@ fn main() -> anyhow::Result<()> {
     let ensemble: Option<f32> = args.get(6).map(|s| s.parse()).transpose()?;
     let plugin_dir = default_plugin_dir().map(|d| d.parent().unwrap().to_path_buf());
     let reg = Registry::discover(&[], plugin_dir.as_deref())?;
-    let seq: Vec<_> = ["flip", "pick", "pack", "push"]
-        .iter()
-        .map(|n| reg.get(n).unwrap())
-        .collect();
+    let names = std::env::var("MUST_SEQUENCE").unwrap_or_else(|_| "flip,pick,pack,push".into());
+    let seq: Vec<_> = names.split(',').map(|n| reg.get(n).unwrap()).collect();
     let (model, file) = backbone::load(&dir, tch::Device::Cpu)?;
     let policy = must::eval::model::bind(
         &model,
@@ -36,6 +35,7 @@ fn main() -> anyhow::Result<()> {
             ensemble,
             hysteresis,
             thresholds: Vec::new(),
+            skill_hysteresis: Vec::new(),
         },
     )?;
     let object = Catalogue::builtin().get("long-box")?.spec.clone();
@@ -67,7 +67,7 @@ fn main() -> anyhow::Result<()> {
         let obj = &view.object;
         let gaps = geom::corner_gaps(view);
         println!(
-            "{:>5} {:?} {:?} tool {:?} -> {:?} suction {} | obj {:?} square {:+.1}° gaps {:?} cm",
+            "{:>5} {:?} {:?} tool {:?} -> {:?} suction {} | obj {:?} attached {} square {:+.1}° gaps {:?} cm",
             i.step,
             i.chosen,
             i.progress
@@ -78,6 +78,7 @@ fn main() -> anyhow::Result<()> {
             r(i.target),
             i.suction,
             r(obj.pose.pos),
+            view.tool.attached,
             geom::yaw_to_square(geom::long_axis_yaw(obj)).to_degrees(),
             gaps.map(|g| (g * 1000.0).round() / 10.0),
         );

@@ -11,10 +11,16 @@
 /// back and forth every inference. A world change that really undoes a skill (the object
 /// knocked off the wall, dropped out of the tote) drops its ρ far below θ, so it is still
 /// redone.
+///
+/// A skill may carry a margin of its own ([`Selector::with_margins`]): a skill added to a
+/// trained model by `must expand` learns its progress output on a frozen backbone, and its
+/// ρ dips further below θ in the next skill's states than a skill trained with the backbone.
 #[derive(Clone, Debug)]
 pub struct Selector {
     thresholds: Vec<f32>,
     hysteresis: f32,
+    /// Per position: the margin of that skill (the global `hysteresis` unless it has one).
+    margins: Vec<f32>,
     /// Per position: the upper progress bound `α_j` of each segment (empty: one segment).
     segment_bounds: Vec<Vec<f32>>,
     /// Position chosen at the last inference (`thresholds.len()` once all were done; 0
@@ -28,9 +34,26 @@ impl Selector {
         Selector {
             thresholds,
             hysteresis,
+            margins: vec![hysteresis; n],
             segment_bounds: vec![Vec::new(); n],
             last: 0,
         }
+    }
+
+    /// The same, with the margin of the skill at position `k` raised to `margins[k]` where
+    /// that is larger than the global hysteresis.
+    pub fn with_margins(mut self, margins: Vec<f32>) -> Self {
+        assert_eq!(margins.len(), self.thresholds.len(), "one entry per position");
+        self.margins = margins
+            .into_iter()
+            .map(|m| m.max(self.hysteresis))
+            .collect();
+        self
+    }
+
+    /// Hysteresis margin per position of the sequence.
+    pub fn margins(&self) -> &[f32] {
+        &self.margins
     }
 
     /// The same, telling segments apart with `bounds[k]`, the segment bounds of the skill
@@ -78,7 +101,7 @@ impl Selector {
             .enumerate()
             .map(|(k, &theta)| {
                 if k < last {
-                    theta - self.hysteresis
+                    theta - self.margins[k]
                 } else {
                     theta
                 }
@@ -128,6 +151,22 @@ mod tests {
             select(&[0.95, 0.0, 0.0, 0.0], &[0, 1, 2, 3], &[0.9; 4]),
             Some(1)
         );
+    }
+
+    #[test]
+    fn a_skill_of_its_own_margin_is_taken_up_again_only_below_it() {
+        // center (margin 0.4) done, pick running: center's ρ dips to 0.7 and stays passed;
+        // pick keeps the paper's rule, and a real undo (0.3) sends ProGSS back to center.
+        let mut s = Selector::new(vec![0.97, 0.97], 0.0).with_margins(vec![0.4, 0.0]);
+        assert_eq!(s.select(&[0.3, 0.0]), Some(0));
+        assert_eq!(s.select(&[0.99, 0.1]), Some(1));
+        assert_eq!(s.select(&[0.7, 0.2]), Some(1));
+        assert_eq!(s.select(&[0.3, 0.2]), Some(0));
+        assert_eq!(s.margins(), [0.4, 0.0]);
+        // Without its margin the dip hands control back.
+        let mut plain = Selector::new(vec![0.97, 0.97], 0.0);
+        plain.select(&[0.99, 0.1]);
+        assert_eq!(plain.select(&[0.7, 0.2]), Some(0));
     }
 
     #[test]

@@ -58,6 +58,10 @@ pub struct Args {
     /// (e.g. `flip=0.99`); may be given several times.
     #[arg(long = "threshold", value_name = "SKILL=θ", value_parser = parse_threshold)]
     pub thresholds: Vec<(String, f32)>,
+    /// ProGSS hysteresis of one skill (e.g. `center=0.4`), replacing the model's own for it;
+    /// may be given several times.
+    #[arg(long = "skill-hysteresis", value_name = "SKILL=MARGIN", value_parser = parse_threshold)]
+    pub skill_hysteresis: Vec<(String, f32)>,
     /// Progress plots to draw (for the first episodes), per model.
     #[arg(long, default_value_t = 4)]
     pub plots: usize,
@@ -146,6 +150,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             (args.ensemble.is_some(), "--ensemble"),
             (args.hysteresis.is_some(), "--hysteresis"),
             (!args.thresholds.is_empty(), "--threshold"),
+            (!args.skill_hysteresis.is_empty(), "--skill-hysteresis"),
         ];
         if let Some((_, flag)) = model_flags.iter().find(|(given, _)| *given) {
             anyhow::bail!("{flag} is for --policy model; --policy expert runs the plugins' experts");
@@ -181,6 +186,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                             ensemble: args.ensemble,
                             hysteresis: args.hysteresis,
                             thresholds: args.thresholds.clone(),
+                            skill_hysteresis: args.skill_hysteresis.clone(),
                         },
                     ),
                 )?;

@@ -15,6 +15,10 @@ pub const EXPAND_EPISODES: u64 = 200;
 pub const EXPAND_STEPS: u64 = 3000;
 pub const FINETUNE_EPISODES: u64 = 100;
 pub const FINETUNE_STEPS: u64 = 1000;
+/// ProGSS hysteresis of an added skill: its progress output, learnt on the frozen backbone,
+/// dips to 0.6–0.8 in the next skill's states, and with the paper's rule ProGSS took the
+/// finished skill up again in 11 of 40 center-n-pack episodes (README, "Adding a skill").
+pub const EXPAND_HYSTERESIS: f32 = 0.4;
 
 /// The optimiser flags both commands share.
 #[derive(Debug, Clone, clap::Args)]
@@ -55,6 +59,10 @@ pub struct ExpandArgs {
     /// Train the skill afresh even though the model already has it.
     #[arg(long)]
     pub force: bool,
+    /// ProGSS hysteresis the new model records for the skill: once a later skill runs, the
+    /// skill is taken up again only when its progress falls below θ minus this.
+    #[arg(long, default_value_t = EXPAND_HYSTERESIS, value_name = "MARGIN")]
+    pub hysteresis: f32,
     #[command(flatten)]
     pub optim: Optim,
     #[command(flatten)]
@@ -150,6 +158,9 @@ pub fn run_expand(args: ExpandArgs) -> anyhow::Result<ExitCode> {
     if args.episodes == 0 {
         anyhow::bail!("--episodes must be at least 1");
     }
+    if !(0.0..=1.0).contains(&args.hysteresis) {
+        anyhow::bail!("--hysteresis {}: must be between 0 and 1", args.hysteresis);
+    }
     let registry = args.plugins.load_all()?;
     let demos = match &args.data {
         Some(dir) => Demos::Dataset(dir.clone()),
@@ -179,6 +190,7 @@ pub fn run_expand(args: ExpandArgs) -> anyhow::Result<ExitCode> {
         demos,
         opts: options(args.steps, &args.optim, &args.model)?,
         registry: &registry,
+        hysteresis: args.hysteresis,
     };
     execute(req, "expand")
 }
@@ -206,6 +218,7 @@ pub fn run_finetune(args: FinetuneArgs) -> anyhow::Result<ExitCode> {
         demos,
         opts: options(args.steps, &args.optim, &args.model)?,
         registry: &registry,
+        hysteresis: 0.0,
     };
     execute(req, "finetune")
 }

@@ -23,6 +23,8 @@ pub struct LoopSettings {
     pub hysteresis: f32,
     /// Termination thresholds θ that replace the plugins' own for this run, by skill name.
     pub thresholds: Vec<(String, f32)>,
+    /// ProGSS hysteresis of single skills, by skill name (larger than `hysteresis`).
+    pub skill_hysteresis: Vec<(String, f32)>,
 }
 
 /// Chunk interval of the shipped models, and of any model that records none: a new chunk
@@ -36,6 +38,7 @@ pub struct LoopOverrides {
     pub ensemble: Option<f32>,
     pub hysteresis: Option<f32>,
     pub thresholds: Vec<(String, f32)>,
+    pub skill_hysteresis: Vec<(String, f32)>,
 }
 
 impl LoopSettings {
@@ -46,14 +49,19 @@ impl LoopSettings {
             hysteresis: 0.0,
             ensemble: None,
             thresholds: Default::default(),
+            skill_hysteresis: Default::default(),
         });
         let mut thresholds: Vec<(String, f32)> = shipped.thresholds.into_iter().collect();
         thresholds.extend(flags.thresholds.iter().cloned());
+        let mut skill_hysteresis: Vec<(String, f32)> =
+            shipped.skill_hysteresis.into_iter().collect();
+        skill_hysteresis.extend(flags.skill_hysteresis.iter().cloned());
         LoopSettings {
             infer_every: flags.infer_every.unwrap_or(shipped.infer_every),
             ensemble: flags.ensemble.or(shipped.ensemble),
             hysteresis: flags.hysteresis.unwrap_or(shipped.hysteresis),
             thresholds,
+            skill_hysteresis,
         }
     }
 }
@@ -72,6 +80,7 @@ pub fn bind<'a>(
         ensemble,
         hysteresis,
         thresholds,
+        skill_hysteresis,
     } = settings;
     if model.config.proprio_dim != PROPRIO_DIM as i64 {
         anyhow::bail!(
@@ -100,6 +109,19 @@ pub fn bind<'a>(
             anyhow::bail!("--threshold {skill}={theta}: θ must be in (0, 1]");
         }
     }
+    for (skill, margin) in &skill_hysteresis {
+        if !(0.0..=1.0).contains(margin) {
+            anyhow::bail!("--skill-hysteresis {skill}={margin}: must be between 0 and 1");
+        }
+    }
+    // A skill not in this task's sequence keeps no margin here (it cannot be chosen).
+    let margin_of = |p: &Plugin| {
+        skill_hysteresis
+            .iter()
+            .rev()
+            .find(|(s, _)| s == p.name())
+            .map_or(hysteresis, |&(_, m)| m)
+    };
     let theta_of = |p: &Plugin| {
         thresholds
             .iter()
@@ -165,6 +187,7 @@ pub fn bind<'a>(
         heads,
         progress_columns: columns,
         selector: Selector::new(sequence.iter().map(|p| theta_of(p)).collect(), hysteresis)
+            .with_margins(sequence.iter().map(|p| margin_of(p)).collect())
             .with_segments(segment_bounds),
         infer_every,
         ensemble,
@@ -179,6 +202,16 @@ pub fn closed_loop(policy: &ModelPolicy, sequence: &[&Plugin]) -> ClosedLoop {
         infer_every: policy.infer_every,
         ensemble: policy.ensemble,
         hysteresis: must.then(|| policy.selector.hysteresis()),
+        skill_hysteresis: if must {
+            sequence
+                .iter()
+                .map(|p| p.name().to_string())
+                .zip(policy.selector.margins().iter().copied())
+                .filter(|&(_, m)| m > policy.selector.hysteresis())
+                .collect()
+        } else {
+            Default::default()
+        },
         thresholds: if must {
             sequence
                 .iter()

@@ -78,6 +78,9 @@ pub struct ClosedLoop {
     pub hysteresis: Option<f32>,
     #[serde(skip_serializing_if = "BTreeMap::is_empty")]
     pub thresholds: BTreeMap<String, f32>,
+    /// ProGSS hysteresis of the skills that have one of their own.
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub skill_hysteresis: BTreeMap<String, f32>,
 }
 
 /// Execution time of two policies on the episodes both completed.
@@ -306,6 +309,9 @@ impl Report {
                     .map(|(s, t)| format!("{s} {t}"))
                     .collect();
                 let _ = write!(md, "; ProGSS θ: {}, hysteresis {h}", thetas.join(", "));
+                for (s, m) in &lp.skill_hysteresis {
+                    let _ = write!(md, " ({s} {m})");
+                }
             }
             md.push_str(".\n");
         }

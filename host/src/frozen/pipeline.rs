@@ -54,6 +54,8 @@ pub struct Request<'a> {
     pub demos: Demos,
     pub opts: FrozenOptions,
     pub registry: &'a Registry,
+    /// ProGSS hysteresis the model records for an added skill (expand only).
+    pub hysteresis: f32,
 }
 
 /// What a run did, and where its time went.
@@ -401,6 +403,17 @@ fn updated_file(
         let origin = with_previous(source.progress_origin(&skill));
         file.progress
             .insert(skill.clone(), ProgressEntry { part, origin });
+    }
+    if let Mode::Expand { .. } = req.mode {
+        let mut lp = file.closed_loop.clone().unwrap_or(backbone::ClosedLoopDefaults {
+            infer_every: crate::eval::model::SHIPPED_INFER_EVERY,
+            hysteresis: 0.0,
+            ensemble: None,
+            thresholds: Default::default(),
+            skill_hysteresis: Default::default(),
+        });
+        lp.skill_hysteresis.insert(skill.clone(), req.hysteresis);
+        file.closed_loop = Some(lp);
     }
     if let Some(bounds) = samples.segment_bounds.get(&skill) {
         file.segment_bounds.insert(skill.clone(), bounds.clone());

@@ -230,6 +230,7 @@ pub fn model_file(
             hysteresis: 0.0,
             ensemble: None,
             thresholds: Default::default(),
+            skill_hysteresis: Default::default(),
         }),
         heads,
         progress: match model.kind {

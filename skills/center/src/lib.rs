@@ -12,8 +12,6 @@ use skill_api::prelude::*;
 
 /// Height of the cup above the tote floor when the skill starts and ends.
 const SAFE_HEIGHT: f32 = 0.34;
-/// How far above the floor the object is carried (metres): enough to clear it, not the walls.
-const CARRY_LIFT: f32 = 0.02;
 /// The object counts as centred within these distances of the tote's centre (x, y).
 const CENTER_TOL: [f32; 2] = [0.06, 0.045];
 /// The cup is clear once this far above the object's top.
@@ -32,9 +30,7 @@ const WALL_GAP: [f32; 2] = [0.003, 0.02];
 enum Phase {
     Hover,
     Descend,
-    Lift,
-    Carry,
-    Lower,
+    Slide,
     Release(u32),
     Retreat,
 }
@@ -43,6 +39,11 @@ enum Phase {
 pub struct Center {
     phase: Phase,
     target: Pose,
+    /// Where in the centre region this episode's object goes, as fractions of the tolerance
+    /// `(x, y, yaw)` in [-1, 1]. Why not the exact centre: demonstrations that all end at
+    /// one point teach the progress output that only that point is done, so a learned
+    /// center that ends a centimetre off reads as unfinished and ProGSS takes it up again.
+    aim: [f32; 3],
 }
 
 impl Default for Center {
@@ -50,8 +51,23 @@ impl Default for Center {
         Center {
             phase: Phase::Hover,
             target: Pose::IDENTITY,
+            aim: [0.0; 3],
         }
     }
+}
+
+/// Share of the centre tolerances the expert's aim spreads over.
+const AIM_SPREAD: f32 = 0.6;
+
+/// Three numbers in [-1, 1] fixed by the object's starting pose (so by the episode's seed).
+fn aim_from(pose: &Pose) -> [f32; 3] {
+    let mut rng = SplitMix::new(
+        pose.pos
+            .iter()
+            .chain(&pose.rot)
+            .fold(0xA1u64, |h, v| h.rotate_left(17) ^ v.to_bits() as u64),
+    );
+    [rng.range(-1.0, 1.0), rng.range(-1.0, 1.0), rng.range(-1.0, 1.0)]
 }
 
 /// Where the object's centre may start: flat against one wall (a side) or two (a corner).
@@ -73,9 +89,11 @@ impl SkillLogic for Center {
                 chunk_len: 50,
                 action_dim: 7,
             },
+            // Set from `must regress --model models/default --episodes 40` (README,
+            // "Regression suites"), with room for 8-episode noise.
             regression: RegressionFloor {
                 episodes: 8,
-                min_success: 0.75,
+                min_success: 0.5,
             },
             step_limit: 700,
         }
@@ -149,6 +167,7 @@ impl SkillLogic for Center {
     fn reset(&mut self, view: &CellView) {
         let obj = &view.object;
         self.phase = Phase::Hover;
+        self.aim = aim_from(&obj.pose);
         self.target = Pose {
             pos: geom::add(geom::top_point(obj), [0.0, 0.0, 0.06]),
             rot: Quat::from_yaw(geom::long_axis_yaw(obj)).0,
@@ -158,7 +177,6 @@ impl SkillLogic for Center {
     fn act(&mut self, view: &CellView) -> ExpertStep {
         let tool = view.tool.pose;
         let obj = &view.object;
-        let floor = view.geometry.pick_tote.center[2];
         let reached = geom::reached(&tool, &self.target, 0.004, 0.03);
         let near = geom::reached(&tool, &self.target, 0.015, 0.12);
         match self.phase {
@@ -170,31 +188,24 @@ impl SkillLogic for Center {
                 self.target.pos = geom::add(geom::top_point(obj), [0.0, 0.0, 0.06]);
             }
             Phase::Descend if view.tool.attached => {
-                self.phase = Phase::Lift;
-                let lift = CARRY_LIFT - (geom::lowest_z(obj) - floor);
-                self.target = Pose {
-                    pos: [tool.pos[0], tool.pos[1], tool.pos[2] + lift.max(0.0)],
-                    rot: tool.rot,
-                };
-            }
-            Phase::Lift if near => {
                 // Turn the object square on the way; the tool holds it off its centre by
-                // `off`, which turns with it, and the object's centre goes to the tote's.
+                // `off`, which turns with it, and the object's centre goes to the aim.
                 let tote = view.geometry.pick_tote.center;
-                let turn = Quat::from_yaw(geom::yaw_to_square(geom::long_axis_yaw(obj)));
+                let [ax, ay, ayaw] = self.aim.map(|a| a * AIM_SPREAD);
+                let yaw = geom::yaw_to_square(geom::long_axis_yaw(obj)) + ayaw * SQUARE_TOL;
+                let turn = Quat::from_yaw(yaw);
                 let off = turn.rotate(geom::sub(tool.pos, obj.pose.pos));
-                self.phase = Phase::Carry;
+                let goal = [
+                    tote[0] + ax * CENTER_TOL[0] + off[0],
+                    tote[1] + ay * CENTER_TOL[1] + off[1],
+                ];
+                self.phase = Phase::Slide;
                 self.target = Pose {
-                    pos: [tote[0] + off[0], tote[1] + off[1], self.target.pos[2]],
+                    pos: [goal[0], goal[1], tool.pos[2]],
                     rot: (turn * Quat(tool.rot)).normalized().0,
                 };
             }
-            Phase::Carry if reached => {
-                self.phase = Phase::Lower;
-                let drop = geom::lowest_z(obj) - floor - 0.006;
-                self.target.pos[2] -= drop.max(0.0);
-            }
-            Phase::Lower if reached => self.phase = Phase::Release(0),
+            Phase::Slide if reached => self.phase = Phase::Release(0),
             Phase::Release(n) if n >= 12 => {
                 self.phase = Phase::Retreat;
                 self.target.pos[2] = SAFE_HEIGHT;

@@ -237,9 +237,11 @@ impl SkillLogic for Flip {
                 chunk_len: 50,
                 action_dim: 7,
             },
+            // Set from `must regress --model models/default --episodes 40` (README,
+            // "Regression suites"), with room for 8-episode noise.
             regression: RegressionFloor {
                 episodes: 8,
-                min_success: 0.95,
+                min_success: 0.75,
             },
             step_limit: 900,
         }

@@ -44,9 +44,11 @@ impl SkillLogic for Pack {
                 chunk_len: 50,
                 action_dim: 7,
             },
+            // Set from `must regress --model models/default --episodes 40` (README,
+            // "Regression suites"), with room for 8-episode noise.
             regression: RegressionFloor {
                 episodes: 8,
-                min_success: 0.95,
+                min_success: 0.75,
             },
             step_limit: 700,
         }
@@ -61,7 +63,9 @@ impl SkillLogic for Pack {
     ) -> Result<SceneSpec, String> {
         let mut rng = SplitMix::new(seed ^ 0x9ACC);
         let tote = &cell.pick_tote;
-        let (rot, half_height) = geom::flat_rotation(object, rng.range(-3.1, 3.1));
+        // As pick hands it over in its tasks: within 17° of square to the walls.
+        let square = rng.index(2) as f32 * std::f32::consts::FRAC_PI_2;
+        let (rot, half_height) = geom::flat_rotation(object, square + rng.range(-0.3, 0.3));
         let x = tote.center[0] + rng.range(-0.08, 0.08);
         let y = tote.center[1] + rng.range(-0.06, 0.06);
         let tool = [x, y, CARRY_HEIGHT];

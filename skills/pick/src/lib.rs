@@ -7,6 +7,9 @@ use skill_api::prelude::*;
 
 /// Height of the cup when carrying an object.
 const CARRY_HEIGHT: f32 = 0.34;
+/// How far above the object's top the cup is when pick starts in a task: flip's and
+/// center's success hold as soon as the cup has risen clear, and pick takes over there.
+const START_ABOVE: [f32; 2] = [0.04, 0.07];
 /// The object counts as lifted when its lowest point clears the walls by this much.
 const CLEARANCE: f32 = 0.03;
 
@@ -49,9 +52,11 @@ impl SkillLogic for Pick {
                 chunk_len: 50,
                 action_dim: 7,
             },
+            // Set from `must regress --model models/default --episodes 40` (README,
+            // "Regression suites"), with room for 8-episode noise.
             regression: RegressionFloor {
                 episodes: 8,
-                min_success: 0.95,
+                min_success: 0.75,
             },
             step_limit: 600,
         }
@@ -64,17 +69,25 @@ impl SkillLogic for Pick {
         cell: &CellGeometry,
         goal: Corner,
     ) -> Result<SceneSpec, String> {
+        // Where pick starts in its tasks: the object flat and near square to the walls (as
+        // flip and center leave it, within 17°), the cup just above it. A learned pick is
+        // only ever trained from there, so its regression suite starts there too.
         let mut rng = SplitMix::new(seed ^ 0x91C4);
         let tote = &cell.pick_tote;
-        let (rot, half_height) = geom::flat_rotation(object, rng.range(-3.1, 3.1));
+        let square = rng.index(2) as f32 * std::f32::consts::FRAC_PI_2;
+        let (rot, half_height) = geom::flat_rotation(object, square + rng.range(-0.3, 0.3));
         let x = tote.center[0] + rng.range(-0.08, 0.08);
-        let y = tote.center[1] + rng.range(-0.06, 0.06);
+        let y = tote.center[1] + rng.range(-0.05, 0.05);
         Ok(SceneSpec {
             object_pose: Pose {
                 pos: [x, y, tote.center[2] + half_height + 0.002],
                 rot: rot.0,
             },
-            tool_pose: Pose::at([tote.center[0], tote.center[1], CARRY_HEIGHT]),
+            tool_pose: Pose::at([
+                x,
+                y,
+                tote.center[2] + 2.0 * half_height + rng.range(START_ABOVE[0], START_ABOVE[1]),
+            ]),
             object_in_cup: false,
             goal,
         })

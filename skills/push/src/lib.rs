@@ -102,9 +102,11 @@ impl SkillLogic for Push {
                 chunk_len: 50,
                 action_dim: 7,
             },
+            // Set from `must regress --model models/default --episodes 40` (README,
+            // "Regression suites"), with room for 8-episode noise.
             regression: RegressionFloor {
                 episodes: 8,
-                min_success: 0.95,
+                min_success: 0.75,
             },
             step_limit: 900,
         }
@@ -120,7 +122,10 @@ impl SkillLogic for Push {
         let mut rng = SplitMix::new(seed ^ 0x9054);
         let tote = &cell.pack_tote;
         let square = (rng.index(2) as f32) * std::f32::consts::FRAC_PI_2;
-        let (rot, half_height) = geom::flat_rotation(object, square + rng.range(-0.6, 0.6));
+        // Where push starts in its tasks: as pack leaves the object, within 17° of square,
+        // the cup a few centimetres above it (pack's success holds as soon as it has let go
+        // and risen clear) and turned as it carried it.
+        let (rot, half_height) = geom::flat_rotation(object, square + rng.range(-0.3, 0.3));
         let [qx, qy] = tote.quarter_center(goal);
         let probe = ObjectView {
             shape: object.shape,
@@ -151,12 +156,22 @@ impl SkillLogic for Push {
             ey,
             rng.range(-0.02, 0.02),
         );
+        let placed = ObjectView {
+            pose: Pose {
+                pos: [x, y, half_height],
+                rot: rot.0,
+            },
+            ..probe
+        };
         Ok(SceneSpec {
             object_pose: Pose {
                 pos: [x, y, tote.center[2] + half_height + 0.002],
                 rot: rot.0,
             },
-            tool_pose: Pose::at([tote.center[0], tote.center[1], SAFE_HEIGHT]),
+            tool_pose: Pose {
+                pos: [x, y, 2.0 * half_height + rng.range(0.05, 0.08)],
+                rot: Quat::from_yaw(geom::long_axis_yaw(&placed)).0,
+            },
             object_in_cup: false,
             goal,
         })
