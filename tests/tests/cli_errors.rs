@@ -98,7 +98,7 @@ fn bad_closed_loop_settings_are_named() {
 fn segment_bounds_that_do_not_fit_the_plugin_are_named() {
     let d = tempfile::tempdir().unwrap();
     let model = d.path().join("model");
-    let shipped = repo_root().join("models/default");
+    let shipped = repo_root().join("models/base");
     std::fs::create_dir_all(model.join("heads")).unwrap();
     for f in ["model.toml", "backbone.safetensors", "progress.safetensors"] {
         std::fs::copy(shipped.join(f), model.join(f)).unwrap();

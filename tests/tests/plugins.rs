@@ -18,8 +18,8 @@ fn builtin_skills_are_listed_with_api_version_and_segments() {
         .iter()
         .map(|s| s["name"].as_str().unwrap())
         .collect();
-    assert_eq!(names, ["flip", "pack", "pick", "push"]);
-    let push = &v["skills"][3];
+    assert_eq!(names, ["center", "flip", "pack", "pick", "push"]);
+    let push = &v["skills"][4];
     assert_eq!(
         push["segments"],
         serde_json::json!(["orientation", "position"])

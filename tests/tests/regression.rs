@@ -71,6 +71,11 @@ fn push_meets_its_floor() {
 }
 
 #[test]
+fn center_meets_its_floor() {
+    regress("center");
+}
+
+#[test]
 fn the_experts_chain_through_pick_n_pack_for_every_training_box() {
     let reg = registry();
     let seq: Vec<_> = ["flip", "pick", "pack", "push"]
@@ -93,5 +98,64 @@ fn the_experts_chain_through_pick_n_pack_for_every_training_box() {
         assert!(out.completed, "{}: {:?}", object.name(), out.failure);
         assert!(out.skills.iter().all(|s| s.completed));
         assert!(out.execution_steps.unwrap() > 100);
+    }
+}
+
+/// `must regress` of a model folder into `out`: its exit code and report.
+fn regress_model(model: &std::path::Path, out: &std::path::Path) -> (Option<i32>, serde_json::Value) {
+    let o = must_tests::must(&[
+        "regress",
+        "--model",
+        model.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let text = std::fs::read_to_string(out.join("report.json")).unwrap_or_else(|e| {
+        panic!("no report ({e}): {}", must_tests::stderr(&o))
+    });
+    (o.status.code(), serde_json::from_str(&text).unwrap())
+}
+
+#[test]
+fn every_skill_of_the_shipped_model_meets_its_floor_closed_loop() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = must_tests::repo_root().join("models/default");
+    let (code, report) = regress_model(&model, dir.path());
+    let skills = report["skills"].as_object().unwrap();
+    let names: Vec<&str> = skills.keys().map(String::as_str).collect();
+    assert_eq!(names, ["center", "flip", "pack", "pick", "push"]);
+    for (name, v) in skills {
+        assert_eq!(v["passed"], true, "{name}: {v}");
+        assert!(v["episodes"].as_u64().unwrap() >= 8, "{name}: {v}");
+    }
+    assert_eq!(code, Some(0));
+}
+
+#[test]
+fn a_damaged_head_fails_its_own_suite_and_no_other() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = must_tests::repo_root().join("models/default");
+    let model = dir.path().join("damaged");
+    for sub in ["", "heads", "progress"] {
+        std::fs::create_dir_all(model.join(sub)).unwrap();
+        for e in std::fs::read_dir(src.join(sub)).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_file() {
+                std::fs::copy(&p, model.join(sub).join(p.file_name().unwrap())).unwrap();
+            }
+        }
+    }
+    // Pick's head weights zeroed: it now always predicts the mean action.
+    let head = model.join("heads/pick.safetensors");
+    let zeroed: Vec<(String, tch::Tensor)> = tch::Tensor::read_safetensors(&head)
+        .unwrap()
+        .into_iter()
+        .map(|(n, t)| (n, t.zeros_like()))
+        .collect();
+    tch::Tensor::write_safetensors(&zeroed, &head).unwrap();
+    let (code, report) = regress_model(&model, &dir.path().join("r"));
+    assert_eq!(code, Some(1), "{report}");
+    for (name, v) in report["skills"].as_object().unwrap() {
+        assert_eq!(v["passed"], name != "pick", "{name}: {v}");
     }
 }

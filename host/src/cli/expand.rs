@@ -25,9 +25,10 @@ pub const EXPAND_HYSTERESIS: f32 = 0.4;
 pub struct Optim {
     #[arg(long, default_value_t = 64)]
     pub batch_size: i64,
-    /// Peak learning rate (linear warm-up, then cosine decay to a tenth).
-    #[arg(long, default_value_t = 3e-3)]
-    pub lr: f64,
+    /// Peak learning rate (linear warm-up, then cosine decay to a tenth). Default: 3e-3 for
+    /// `expand` (a new head), 3e-4 for `finetune` (refining a trained one).
+    #[arg(long)]
+    pub lr: Option<f64>,
     /// Seed of the demonstrations' episodes, the new weights and the batches.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -101,18 +102,29 @@ pub struct FinetuneArgs {
     pub plugins: PluginArgs,
 }
 
-fn options(steps: u64, optim: &Optim, model: &std::path::Path) -> anyhow::Result<FrozenOptions> {
+/// Peak learning rates: a new head from scratch, and a trained one refined (at 3e-3 a
+/// fine-tuned center lost 2 of 40 regression episodes; at 3e-4 it kept within noise).
+pub const EXPAND_LR: f64 = 3e-3;
+pub const FINETUNE_LR: f64 = 3e-4;
+
+fn options(
+    steps: u64,
+    optim: &Optim,
+    default_lr: f64,
+    model: &std::path::Path,
+) -> anyhow::Result<FrozenOptions> {
     if steps == 0 || optim.batch_size <= 0 {
         anyhow::bail!("--steps and --batch-size must be positive");
     }
-    if !(optim.lr.is_finite() && optim.lr > 0.0) {
-        anyhow::bail!("--lr {}: must be a positive number", optim.lr);
+    let lr = optim.lr.unwrap_or(default_lr);
+    if !(lr.is_finite() && lr > 0.0) {
+        anyhow::bail!("--lr {lr}: must be a positive number");
     }
     let file = backbone::read_model_file(model)?;
     Ok(FrozenOptions {
         steps,
         batch_size: optim.batch_size,
-        learning_rate: optim.lr,
+        learning_rate: lr,
         seed: optim.seed,
         chunk_decay: file.training.chunk_decay,
     })
@@ -188,7 +200,7 @@ pub fn run_expand(args: ExpandArgs) -> anyhow::Result<ExitCode> {
         out: &args.out,
         mode: Mode::Expand { force: args.force },
         demos,
-        opts: options(args.steps, &args.optim, &args.model)?,
+        opts: options(args.steps, &args.optim, EXPAND_LR, &args.model)?,
         registry: &registry,
         hysteresis: args.hysteresis,
     };
@@ -216,7 +228,7 @@ pub fn run_finetune(args: FinetuneArgs) -> anyhow::Result<ExitCode> {
             with_progress: args.with_progress,
         },
         demos,
-        opts: options(args.steps, &args.optim, &args.model)?,
+        opts: options(args.steps, &args.optim, FINETUNE_LR, &args.model)?,
         registry: &registry,
         hysteresis: 0.0,
     };

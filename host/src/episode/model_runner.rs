@@ -126,9 +126,9 @@ impl ModelPolicy<'_> {
 }
 
 /// Run one episode under the model. Skills are scored in sequence order: a skill counts as
-/// completed the first time its success test holds after an earlier one's did; when a later
-/// skill's test holds first, the ones between are passed uncounted. The task is complete
-/// when the last skill's test holds for the hold window.
+/// completed the first time its success test holds after an earlier one's did, or when a
+/// later skill's test holds first (the task went on past it; its strict `own_test` stays
+/// false). The task is complete when the last skill's test holds for the hold window.
 pub fn run_model(
     sequence: &[&Plugin],
     policy: &ModelPolicy,
@@ -197,8 +197,13 @@ fn drive(
                     }
                 }
                 let Some(k) = reached else { break };
+                for passed in &mut out.skills[stage..k] {
+                    passed.completed = true;
+                    passed.segments.iter_mut().for_each(|d| *d = true);
+                }
                 let s = &mut out.skills[k];
                 s.completed = true;
+                s.own_test = true;
                 s.segments.iter_mut().for_each(|d| *d = true);
                 s.steps = view.step - stage_start;
                 stage_start = view.step;

@@ -110,7 +110,12 @@ pub struct Recording {
 #[derive(Clone, Debug, PartialEq)]
 pub struct SkillOutcome {
     pub name: String,
+    /// The skill is done: its success test held, or (under a model) a later skill's test
+    /// held first, so the task went on past it.
     pub completed: bool,
+    /// Its own success test held (the strict count: a learned policy may hand a skill on
+    /// before its own end state, e.g. pick grasping before center's cup has risen clear).
+    pub own_test: bool,
     /// Steps the skill was active.
     pub steps: u64,
     /// Per segment: whether its test held while the skill was active.
@@ -199,6 +204,7 @@ impl Outcome {
                 .map(|p| SkillOutcome {
                     name: p.name().to_string(),
                     completed: false,
+                    own_test: false,
                     steps: 0,
                     segments: vec![false; p.descriptor.segments.len()],
                 })

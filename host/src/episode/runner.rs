@@ -129,6 +129,7 @@ impl SkillRun<'_, '_> {
             }
             if skill.success(&view).map_err(fault)? {
                 out.skills[k].completed = true;
+                out.skills[k].own_test = true;
                 out.skills[k].segments.iter_mut().for_each(|d| *d = true);
                 return Ok(());
             }

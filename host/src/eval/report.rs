@@ -12,8 +12,11 @@ use crate::episode::{FinalObject, Inference, Outcome};
 pub struct Summary {
     pub episodes: usize,
     pub task_completion: f64,
-    /// Skill name → completion rate.
+    /// Skill name → completion rate (done: its success test held, or a later skill's did
+    /// first and the task went on past it).
     pub skills: BTreeMap<String, f64>,
+    /// Skill name → how often the skill's own success test held (the strict count).
+    pub skills_own_test: BTreeMap<String, f64>,
     /// "skill/segment" → completion rate, for skills with more than one segment.
     pub segments: BTreeMap<String, f64>,
     /// Mean execution steps over the completed episodes (None when none completed).
@@ -29,7 +32,10 @@ pub struct EpisodeEntry {
     pub completed: bool,
     pub execution_steps: Option<u64>,
     pub total_steps: u64,
+    /// Skills done: their success test held, or a later skill's did first.
     pub skills_completed: Vec<String>,
+    /// Skills whose own success test held (the strict count).
+    pub skills_own_test: Vec<String>,
     pub failure: Option<String>,
     /// Model policies: where the object was at the end.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -51,6 +57,8 @@ pub struct Report {
     pub episodes: usize,
     pub task_completion: f64,
     pub skills: BTreeMap<String, f64>,
+    /// How often each skill's own success test held (see [`Summary::skills_own_test`]).
+    pub skills_own_test: BTreeMap<String, f64>,
     pub segments: BTreeMap<String, f64>,
     pub mean_execution_steps: Option<f64>,
     pub per_goal: BTreeMap<String, Summary>,
@@ -124,9 +132,11 @@ pub fn summarize(outcomes: &[&Outcome], segment_names: &SegmentNames) -> Summary
     let n = outcomes.len().max(1) as f64;
     let rate = |f: &dyn Fn(&Outcome) -> bool| outcomes.iter().filter(|o| f(o)).count() as f64 / n;
     let mut skills = BTreeMap::new();
+    let mut skills_own_test = BTreeMap::new();
     let mut segments = BTreeMap::new();
     for (k, (name, segs)) in segment_names.iter().enumerate() {
         skills.insert(name.clone(), rate(&|o| o.skills[k].completed));
+        skills_own_test.insert(name.clone(), rate(&|o| o.skills[k].own_test));
         if segs.len() > 1 {
             for (j, s) in segs.iter().enumerate() {
                 segments.insert(format!("{name}/{s}"), rate(&|o| o.skills[k].segments[j]));
@@ -142,6 +152,7 @@ pub fn summarize(outcomes: &[&Outcome], segment_names: &SegmentNames) -> Summary
         episodes: outcomes.len(),
         task_completion: rate(&|o| o.completed),
         skills,
+        skills_own_test,
         segments,
         mean_execution_steps: (!done.is_empty())
             .then(|| done.iter().sum::<f64>() / done.len() as f64),
@@ -187,6 +198,7 @@ impl Report {
             episodes: outcomes.len(),
             task_completion: total.task_completion,
             skills: total.skills,
+            skills_own_test: total.skills_own_test,
             segments: total.segments,
             mean_execution_steps: total.mean_execution_steps,
             per_goal: group(&|o| o.goal.name().to_string()),
@@ -206,6 +218,12 @@ impl Report {
                         .skills
                         .iter()
                         .filter(|s| s.completed)
+                        .map(|s| s.name.clone())
+                        .collect(),
+                    skills_own_test: o
+                        .skills
+                        .iter()
+                        .filter(|s| s.own_test)
                         .map(|s| s.name.clone())
                         .collect(),
                     failure: o.failure.clone(),
@@ -278,6 +296,7 @@ impl Report {
             episodes: self.episodes,
             task_completion: self.task_completion,
             skills: self.skills.clone(),
+            skills_own_test: self.skills_own_test.clone(),
             segments: self.segments.clone(),
             mean_execution_steps: self.mean_execution_steps,
         };

@@ -1,0 +1,329 @@
+//! `must expand` and `must finetune` change one skill and nothing else: every other tensor,
+//! every other skill's outputs on the same inputs, and a task that does not use the skill,
+//! episode for episode. And bad requests are refused in one line, with nothing written.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use backbone::{ModelConfig, Observation};
+use must_tests::*;
+use tch::{Device, Tensor};
+
+/// Every tensor of every part of a model folder, by `part:name`.
+fn tensors(dir: &Path) -> BTreeMap<String, Tensor> {
+    let mut files = vec![dir.join("backbone.safetensors"), dir.join("progress.safetensors")];
+    for sub in ["heads", "progress"] {
+        if let Ok(entries) = std::fs::read_dir(dir.join(sub)) {
+            files.extend(entries.map(|e| e.unwrap().path()));
+        }
+    }
+    let mut out = BTreeMap::new();
+    for f in files.into_iter().filter(|f| f.exists()) {
+        let part = f.strip_prefix(dir).unwrap().display().to_string();
+        for (name, t) in Tensor::read_safetensors(&f).unwrap() {
+            out.insert(format!("{part}:{name}"), t);
+        }
+    }
+    out
+}
+
+fn same(a: &Tensor, b: &Tensor) -> bool {
+    a.size() == b.size() && a.equal(b)
+}
+
+/// Run `must` and insist it succeeded.
+fn ok(args: &[&str]) -> std::process::Output {
+    let o = must(args);
+    assert!(o.status.success(), "must {args:?}\n{}{}", stdout(&o), stderr(&o));
+    o
+}
+
+/// `models/base` expanded with center on a few episodes and steps.
+fn small_expansion(dir: &Path) -> PathBuf {
+    let out = dir.join("expanded");
+    ok(&[
+        "expand",
+        "--model",
+        "models/base",
+        "--skill",
+        "center",
+        "--task",
+        "tasks/center-n-pack.toml",
+        "--out",
+        out.to_str().unwrap(),
+        "--episodes",
+        "4",
+        "--steps",
+        "80",
+        "--seed",
+        "3",
+    ]);
+    out
+}
+
+/// Mean action loss of the first and last `n` logged steps of a run's `loss.csv`.
+fn first_and_last_loss(dir: &Path, n: usize) -> (f64, f64) {
+    let csv = std::fs::read_to_string(dir.join("loss.csv")).unwrap();
+    let action: Vec<f64> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(1).unwrap().parse().unwrap())
+        .collect();
+    let mean = |s: &[f64]| s.iter().sum::<f64>() / s.len() as f64;
+    (mean(&action[..n]), mean(&action[action.len() - n..]))
+}
+
+fn model_toml(dir: &Path) -> toml::Table {
+    std::fs::read_to_string(dir.join("model.toml"))
+        .unwrap()
+        .parse()
+        .unwrap()
+}
+
+fn file_bytes(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
+    let mut out = BTreeMap::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.insert(p.clone(), std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn expansion_adds_a_head_and_a_progress_output_and_changes_nothing_else() {
+    let source = repo_root().join("models/base");
+    let before = file_bytes(&source);
+    let dir = tempfile::tempdir().unwrap();
+    let out = small_expansion(dir.path());
+    assert_eq!(before, file_bytes(&source), "the source model was changed");
+
+    let (old, new) = (tensors(&source), tensors(&out));
+    for (name, t) in &old {
+        assert!(same(t, &new[name]), "{name} changed");
+    }
+    let added: Vec<&String> = new.keys().filter(|k| !old.contains_key(*k)).collect();
+    assert!(added.iter().any(|k| k.starts_with("heads/center.safetensors:")));
+    assert!(added.iter().any(|k| k.starts_with("progress/center.safetensors:")));
+    assert!(
+        added.iter().all(|k| k.contains("center.safetensors:")),
+        "{added:?}"
+    );
+
+    let toml = model_toml(&out);
+    assert_eq!(toml["heads"]["center"]["origin"]["made"].as_str(), Some("expanded"));
+    assert_eq!(
+        toml["heads"]["center"]["origin"]["task"].as_str(),
+        Some("tasks/center-n-pack.toml")
+    );
+    assert_eq!(toml["progress"]["center"]["part"].as_str(), Some("own"));
+    assert_eq!(toml["progress"]["flip"]["part"].as_str(), Some("shared"));
+    assert_eq!(toml["heads"]["flip"].get("origin"), None);
+    let (first, last) = first_and_last_loss(&out, 10);
+    assert!(last < first, "the new head's loss did not fall: {first} -> {last}");
+
+    // The other skills' outputs on the same inputs, bit for bit.
+    let (a, _) = backbone::load(&source, Device::Cpu).unwrap();
+    let (b, _) = backbone::load(&out, Device::Cpu).unwrap();
+    tch::manual_seed(9);
+    let obs = Observation::synthetic(&ModelConfig::small(), 5);
+    let (oa, ob) = tch::no_grad(|| (a.forward_all(&obs), b.forward_all(&obs)));
+    for (i, (name, _)) in a.heads.iter().enumerate() {
+        let j = b.head_index(name).unwrap();
+        assert!(same(&oa.chunks[i], &ob.chunks[j]), "{name}'s chunk changed");
+    }
+    let (pa, pb) = (oa.progress.unwrap(), ob.progress.unwrap());
+    assert_eq!(pb.size(), [5, 5]);
+    assert!(same(&pa, &pb.narrow(1, 0, 4)), "the old skills' progress changed");
+}
+
+#[test]
+fn a_task_without_the_added_skill_runs_episode_for_episode_as_before() {
+    // The shipped pair: models/default is models/base expanded with center.
+    let dir = tempfile::tempdir().unwrap();
+    let report = |model: &str| -> serde_json::Value {
+        let out = dir.path().join(model.replace('/', "_"));
+        ok(&[
+            "eval",
+            "--task",
+            "tasks/pick-n-pack.toml",
+            "--policy",
+            "model",
+            "--model",
+            model,
+            "--episodes-per-goal",
+            "1",
+            "--seed",
+            "77",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        let text = std::fs::read_to_string(out.join("report.json")).unwrap();
+        serde_json::from_str(&text).unwrap()
+    };
+    let (a, b) = (report("models/base"), report("models/default"));
+    let episodes = a["episode_results"].as_array().unwrap();
+    assert_eq!(episodes.len(), 4);
+    assert!(episodes.iter().all(|e| !e["inferences"].as_array().unwrap().is_empty()));
+    // Every inference's choice, ρ and action, and every outcome.
+    assert_eq!(a["episode_results"], b["episode_results"]);
+    assert_eq!(a["closed_loop"], b["closed_loop"]);
+}
+
+#[test]
+fn finetuning_one_skill_changes_only_its_head_and_its_progress_row() {
+    let source = repo_root().join("models/default");
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("tuned");
+    ok(&[
+        "finetune",
+        "--model",
+        source.to_str().unwrap(),
+        "--skill",
+        "pick",
+        "--with-progress",
+        "--episodes",
+        "3",
+        "--steps",
+        "60",
+        "--lr",
+        "3e-3",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let (old, new) = (tensors(&source), tensors(&out));
+    assert_eq!(
+        old.keys().collect::<Vec<_>>(),
+        new.keys().collect::<Vec<_>>()
+    );
+    let pick_row = 1; // skills = [flip, pick, pack, push, center]
+    let mut changed = Vec::new();
+    for (name, t) in &old {
+        let n = &new[name];
+        if name.starts_with("heads/pick.safetensors:") {
+            if !same(t, n) {
+                changed.push(name.clone());
+            }
+        } else if name == "progress.safetensors:out.weight" || name == "progress.safetensors:out.bias" {
+            for row in 0..t.size()[0] {
+                let (a, b) = (t.get(row), n.get(row));
+                if row == pick_row {
+                    assert!(!same(&a, &b), "{name}: pick's row was not trained");
+                } else {
+                    assert!(same(&a, &b), "{name}: row {row} changed");
+                }
+            }
+        } else {
+            assert!(same(t, n), "{name} changed");
+        }
+    }
+    assert!(!changed.is_empty(), "pick's head was not trained");
+
+    let (a, _) = backbone::load(&source, Device::Cpu).unwrap();
+    let (b, fb) = backbone::load(&out, Device::Cpu).unwrap();
+    tch::manual_seed(4);
+    let obs = Observation::synthetic(&ModelConfig::small(), 5);
+    let (oa, ob) = tch::no_grad(|| (a.forward_all(&obs), b.forward_all(&obs)));
+    for (i, (name, _)) in a.heads.iter().enumerate() {
+        if name != "pick" {
+            assert!(same(&oa.chunks[i], &ob.chunks[i]), "{name}'s chunk changed");
+        }
+    }
+    let (pa, pb) = (oa.progress.unwrap(), ob.progress.unwrap());
+    for col in [0, 2, 3, 4] {
+        assert!(
+            same(&pa.narrow(1, col, 1), &pb.narrow(1, col, 1)),
+            "progress column {col} changed"
+        );
+    }
+    let origin = fb.head_origin("pick").unwrap();
+    assert_eq!(origin.made, backbone::Made::Finetuned);
+    assert_eq!(origin.previous.unwrap().made, backbone::Made::Trained);
+    assert_eq!(fb.progress["pick"].origin.made, backbone::Made::Finetuned);
+}
+
+/// The one error line of a refused run, after checking its exit status is 2.
+fn refused(args: &[&str]) -> String {
+    let o = must(args);
+    assert_eq!(o.status.code(), Some(2), "{}{}", stdout(&o), stderr(&o));
+    let errs = error_lines(&o);
+    assert_eq!(errs.len(), 1, "{errs:?}");
+    errs[0].clone()
+}
+
+#[test]
+fn bad_requests_are_refused_in_one_line_and_write_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("new");
+    let o = out.to_str().unwrap();
+    let expand = |model: &str, skill: &str, task: &str| {
+        refused(&[
+            "expand", "--model", model, "--skill", skill, "--task", task, "--out", o,
+        ])
+    };
+    let e = expand("models/default", "center", "tasks/center-n-pack.toml");
+    assert!(e.contains("models/default") && e.contains("already has a head for `center`") && e.contains("--force"), "{e}");
+    let e = expand("models/base", "center", "tasks/pick-n-pack.toml");
+    assert!(e.contains("tasks/pick-n-pack.toml") && e.contains("does not contain `center`"), "{e}");
+    let e = refused(&["finetune", "--model", "models/base", "--skill", "center", "--out", o]);
+    assert!(e.contains("models/base") && e.contains("no head for `center`") && e.contains("must expand"), "{e}");
+    // A task with a skill the model has not learnt.
+    let task = dir.path().join("two.toml");
+    std::fs::write(
+        &task,
+        "name='two'\nsequence=['center','pick']\ngoals=['top-left']\nobjects=['long-box']\nstep_limit=2000\nhold_steps=1\n",
+    )
+    .unwrap();
+    let e = refused(&[
+        "finetune", "--model", "models/base", "--skill", "pick", "--task",
+        task.to_str().unwrap(), "--out", o,
+    ]);
+    assert!(e.contains("two.toml") && e.contains("`center` is untrained"), "{e}");
+    // A plugin whose head is not the model's shape.
+    let plugins = dir.path().join("plugins");
+    std::fs::create_dir(&plugins).unwrap();
+    copy_lib("fixture_odd_head", &plugins, "libodd.so");
+    let odd_task = dir.path().join("odd.toml");
+    std::fs::write(
+        &odd_task,
+        "name='odd'\nsequence=['odd']\ngoals=['top-left']\nobjects=['long-box']\nstep_limit=20\nhold_steps=1\n",
+    )
+    .unwrap();
+    let e = refused(&[
+        "expand", "--model", "models/base", "--skill", "odd", "--task",
+        odd_task.to_str().unwrap(), "--out", o, "--plugins", plugins.to_str().unwrap(),
+    ]);
+    assert!(e.contains("libodd.so") && e.contains("20 x 7") && e.contains("50 x 7"), "{e}");
+    // A model whose backbone does not match its recorded fingerprint.
+    let broken = dir.path().join("broken");
+    std::fs::create_dir_all(broken.join("heads")).unwrap();
+    for f in file_bytes(&repo_root().join("models/base")).keys() {
+        let rel = f.strip_prefix(repo_root().join("models/base")).unwrap();
+        std::fs::copy(f, broken.join(rel)).unwrap();
+    }
+    let text = std::fs::read_to_string(broken.join("model.toml")).unwrap();
+    let fp = model_toml(&broken)["backbone_fingerprint"].as_str().unwrap().to_string();
+    std::fs::write(broken.join("model.toml"), text.replacen(&fp, "0123456789abcdef", 1)).unwrap();
+    let e = expand(broken.to_str().unwrap(), "center", "tasks/center-n-pack.toml");
+    assert!(e.contains("backbone.safetensors") && e.contains("fingerprint"), "{e}");
+    // An output that exists is never replaced.
+    std::fs::create_dir(&out).unwrap();
+    std::fs::write(out.join("keep"), "mine").unwrap();
+    let e = expand("models/base", "center", "tasks/center-n-pack.toml");
+    assert!(e.contains(o) && e.contains("already exists"), "{e}");
+    assert_eq!(std::fs::read_to_string(out.join("keep")).unwrap(), "mine");
+    std::fs::remove_dir_all(&out).unwrap();
+    // Nothing else was left behind.
+    let left: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with('.'))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+}
