@@ -29,6 +29,10 @@
 // `#[sabi_trait]` expands to impls outside its item; that is abi_stable's design.
 #![allow(non_local_definitions)]
 
+/// abi_stable, re-exported so that a plugin's only dependency is `skill-api`: what
+/// [`export_skill!`] expands to names it through this path.
+pub use abi_stable;
+
 pub mod geom;
 mod guard;
 pub mod rng;
@@ -56,8 +60,9 @@ pub mod prelude {
     pub use crate::{Descriptor, HeadSpec, RegressionFloor, SkillLogic};
 }
 
-/// Version of this contract. The host accepts a plugin whose `major` equals its own;
-/// a plugin with a greater `minor` is fine (new prefix fields are only ever appended).
+/// Version of this contract: the `major.minor` of this crate's own version (not the
+/// workspace's). A host accepts a plugin of its own major and a minor no greater than its
+/// own: a plugin built against 1.x loads in every host built with 1.y, y ≥ x.
 pub const API_VERSION: ApiVersion = ApiVersion { major: 1, minor: 0 };
 
 /// Name of the plain symbol every plugin exports with its [`ApiVersion`], read by the host
@@ -79,9 +84,10 @@ impl std::fmt::Display for ApiVersion {
 }
 
 impl ApiVersion {
-    /// Whether a host of version `self` can load a plugin built against `plugin`.
+    /// Whether a host of version `self` can load a plugin built against `plugin`: the same
+    /// major, and nothing newer than the host knows.
     pub fn accepts(self, plugin: ApiVersion) -> bool {
-        self.major == plugin.major
+        self.major == plugin.major && plugin.minor <= self.minor
     }
 }
 
@@ -237,8 +243,16 @@ impl RootModule for SkillModRef {
     declare_root_module_statics! {SkillModRef}
     const BASE_NAME: &'static str = "must_skill";
     const NAME: &'static str = "must_skill";
+    // abi_stable compares only the major of versions from 1.0 on: this crate's own version,
+    // so that a workspace release never refuses plugins built against the same contract.
     const VERSION_STRINGS: VersionStrings = package_version_strings!();
 }
+
+/// The symbol abi_stable's loader looks up in a plugin (`abi_stable::library::
+/// ROOT_MODULE_LOADER_NAME`), spelled out because [`export_skill!`] must name it in
+/// `export_name` (a test checks they agree).
+#[doc(hidden)]
+pub const ROOT_MODULE_LOADER_SYMBOL: &str = "_1as_0lib_1header_0root_bmodule_bloader";
 
 /// Export a [`SkillLogic`] implementation as a plugin.
 ///
@@ -252,9 +266,25 @@ macro_rules! export_skill {
         #[unsafe(no_mangle)]
         pub static MUST_SKILL_API_VERSION: $crate::ApiVersion = $crate::API_VERSION;
 
-        #[::abi_stable::export_root_module]
-        pub fn get_skill_module() -> $crate::SkillModRef {
-            use ::abi_stable::prefix_type::PrefixTypeTrait;
+        // What `#[abi_stable::export_root_module]` expands to, written against the
+        // re-exported `abi_stable` so that the plugin needs no dependency of its own on it.
+        #[unsafe(export_name = "_1as_0lib_1header_0root_bmodule_bloader")]
+        pub static __MUST_SKILL_LIB_HEADER: $crate::abi_stable::library::LibHeader = {
+            extern "C" fn erased_module() -> $crate::abi_stable::library::RootModuleResult {
+                $crate::abi_stable::library::__call_root_module_loader(__must_skill_module)
+            }
+            // SAFETY: the constructor returns the root module of type `SkillModRef`, which is
+            // the type whose layout the header records (abi_stable's own expansion).
+            unsafe {
+                $crate::abi_stable::library::LibHeader::from_constructor::<$crate::SkillModRef>(
+                    erased_module,
+                    $crate::abi_stable::library::CheckTypeLayout::Yes,
+                )
+            }
+        };
+
+        fn __must_skill_module() -> $crate::SkillModRef {
+            use $crate::abi_stable::prefix_type::PrefixTypeTrait;
             $crate::SkillMod {
                 api_version: $crate::API_VERSION,
                 new: __must_new_skill,
@@ -262,10 +292,40 @@ macro_rules! export_skill {
             .leak_into_prefix()
         }
 
-        #[::abi_stable::sabi_extern_fn]
-        fn __must_new_skill()
-        -> ::abi_stable::std_types::RResult<$crate::SkillBox, $crate::SkillError> {
+        // `guard_call` catches any panic, so nothing unwinds across the boundary.
+        extern "C" fn __must_new_skill()
+        -> $crate::abi_stable::std_types::RResult<$crate::SkillBox, $crate::SkillError> {
             $crate::guard_call(|| $crate::Guarded::boxed($ctor()))
         }
     };
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_api_version_is_this_crates_own_version() {
+        let major: u32 = env!("CARGO_PKG_VERSION_MAJOR").parse().unwrap();
+        let minor: u32 = env!("CARGO_PKG_VERSION_MINOR").parse().unwrap();
+        assert_eq!(API_VERSION, ApiVersion { major, minor });
+        assert!(major >= 1, "abi_stable checks the minor of 0.x versions too");
+    }
+
+    #[test]
+    fn the_loader_symbol_is_abi_stables() {
+        assert_eq!(
+            ROOT_MODULE_LOADER_SYMBOL,
+            abi_stable::library::ROOT_MODULE_LOADER_NAME
+        );
+    }
+
+    #[test]
+    fn a_host_loads_plugins_of_its_major_up_to_its_minor() {
+        let host = ApiVersion { major: 1, minor: 3 };
+        assert!(host.accepts(ApiVersion { major: 1, minor: 0 }));
+        assert!(host.accepts(ApiVersion { major: 1, minor: 3 }));
+        assert!(!host.accepts(ApiVersion { major: 1, minor: 4 }));
+        assert!(!host.accepts(ApiVersion { major: 2, minor: 0 }));
+    }
 }

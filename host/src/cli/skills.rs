@@ -30,6 +30,9 @@ struct Entry {
     /// With `--model`: whether the model has a head for this skill.
     #[serde(skip_serializing_if = "Option::is_none")]
     trained: Option<bool>,
+    /// With `--model`: how its head was made (trained, expanded, finetuned), or `untrained`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    head: Option<String>,
 }
 
 #[derive(Serialize)]
@@ -69,6 +72,14 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 threshold: p.descriptor.threshold,
                 summary: p.descriptor.summary.to_string(),
                 trained: trained(p.name()),
+                head: model.as_ref().map(|m| {
+                    if m.policy == "single-head" {
+                        "single head".to_string()
+                    } else {
+                        m.head_origin(p.name())
+                            .map_or("untrained".to_string(), |o| o.made.name().to_string())
+                    }
+                }),
             })
             .collect(),
         errors: reg
@@ -94,26 +105,37 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     if args.json {
         println!("{}", serde_json::to_string_pretty(&listing)?);
     } else {
+        let with_model = model.is_some();
         println!(
-            "{:<8} {:<8} {:<5} {:<24} {:<6} file",
-            "skill", "version", "api", "segments", "θ"
+            "{:<8} {:<8} {:<5} {:<24} {:<6} {}file",
+            "skill",
+            "version",
+            "api",
+            "segments",
+            "θ",
+            if with_model { "head       " } else { "" }
         );
         for s in &listing.skills {
             println!(
-                "{:<8} {:<8} {:<5} {:<24} {:<6} {}",
+                "{:<8} {:<8} {:<5} {:<24} {:<6} {}{}",
                 s.name,
                 s.version,
                 s.api_version,
                 s.segments.join(","),
                 s.threshold,
+                s.head
+                    .as_ref()
+                    .map(|h| format!("{h:<11}"))
+                    .unwrap_or_default(),
                 s.file
             );
         }
     }
-    for e in &reg.errors {
+    // Every problem is printed; a model with a head no plugin provides cannot be run.
+    for e in &errors {
         eprintln!("error: {e}");
     }
-    Ok(if reg.errors.is_empty() {
+    Ok(if errors.is_empty() {
         ExitCode::SUCCESS
     } else {
         ExitCode::from(2)
