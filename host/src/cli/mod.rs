@@ -6,6 +6,7 @@ mod collect;
 mod eval;
 mod expand;
 mod inspect;
+mod new_skill;
 mod plugin_args;
 mod regress;
 mod skills;
@@ -41,6 +42,8 @@ pub enum Command {
     Finetune(expand::FinetuneArgs),
     /// Run each trained skill alone, closed loop, against its plugin's regression floor.
     Regress(regress::Args),
+    /// Write a new skill plugin crate that builds outside this repository.
+    NewSkill(new_skill::Args),
     /// Check a dataset end to end and summarise it.
     Inspect(inspect::Args),
     /// Measure the model: inference latency at batch 1 and training samples/s.
@@ -60,6 +63,7 @@ pub fn run() -> anyhow::Result<ExitCode> {
         Command::Expand(a) => expand::run_expand(a),
         Command::Finetune(a) => expand::run_finetune(a),
         Command::Regress(a) => regress::run(a),
+        Command::NewSkill(a) => new_skill::run(a),
         Command::Inspect(a) => inspect::run(a),
         Command::Bench(a) => bench::run(a),
         Command::BenchModel(a) => bench_model::run(a),
