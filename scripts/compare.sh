@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# Compare trained models on all 160 episodes the README's figures use: the main job's seed
+# Compare trained models on all 160 episodes the figures in docs/experiments.md use: the main job's seed
 # (1000), seed 3000, and the tuning seeds (5000, 6000), 10 episodes per goal corner each, a
 # new chunk every 10 steps. One draw of a recipe is within about ±4 of 40 of another draw
-# (README, "Two training draws"), so compare recipes on all 160, and choose settings on the
+# (docs/experiments.md, "Training draws"), so compare recipes on all 160, and choose settings on the
 # tuning seeds alone (`scripts/tune.sh`).
 #
 #   bash scripts/compare.sh MODEL_DIR...      (extra eval flags in EVAL_FLAGS)

@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Set up (libtorch, once), build, and run the main job: the shipped MuST model and the
 # single-head baseline do language-conditioned pick-n-pack with the long box in the cell,
-# 4 goal corners x 10 episodes on the same seeds, a new chunk every 10 steps, and the
-# paper's table is printed.
+# 4 goal corners x 10 episodes on the same seeds, with the closed-loop settings each model
+# was shipped with (a new chunk every 10 steps, from its model.toml), and the paper's table
+# is printed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -10,4 +11,4 @@ cargo build --release --workspace
 ./target/release/must skills --model models/default
 ./target/release/must eval --task tasks/pick-n-pack.toml --policy model \
     --model models/default --model models/single-head \
-    --episodes-per-goal 10 --seed 1000 --infer-every 10 --out out/model-eval-10 "$@"
+    --episodes-per-goal 10 --seed 1000 --out out/model-eval-10 "$@"

@@ -206,7 +206,7 @@ impl ProgressHead {
 ///
 /// Why every token: the readouts were shaped for the skills trained with them. Read from
 /// them alone, the added skill's progress fell below θ in 9% of the next skill's frames,
-/// and ProGSS took the finished skill up again (README, "Adding a skill"); the observation
+/// and ProGSS took the finished skill up again (docs/experiments.md, "Adding a skill on a frozen backbone"); the observation
 /// tokens still carry what the readouts dropped, such as where the object lies in the tote.
 #[derive(Debug)]
 pub struct ProgressOutput {

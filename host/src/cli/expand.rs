@@ -10,14 +10,14 @@ use super::eval::progress_bar;
 use crate::frozen::FrozenOptions;
 use crate::frozen::pipeline::{self, Demos, Mode, Request, Summary};
 
-/// Defaults that reach the expansion targets (README, "Adding a skill").
+/// Defaults that reach the expansion targets (docs/experiments.md, "Adding a skill on a frozen backbone").
 pub const EXPAND_EPISODES: u64 = 200;
 pub const EXPAND_STEPS: u64 = 3000;
 pub const FINETUNE_EPISODES: u64 = 100;
 pub const FINETUNE_STEPS: u64 = 1000;
 /// ProGSS hysteresis of an added skill: its progress output, learnt on the frozen backbone,
 /// dips to 0.6–0.8 in the next skill's states, and with the paper's rule ProGSS took the
-/// finished skill up again in 11 of 40 center-n-pack episodes (README, "Adding a skill").
+/// finished skill up again in 11 of 40 center-n-pack episodes (docs/experiments.md, "Adding a skill on a frozen backbone").
 pub const EXPAND_HYSTERESIS: f32 = 0.4;
 
 /// The optimiser flags both commands share.

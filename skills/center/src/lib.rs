@@ -3,10 +3,15 @@
 //!
 //! A real picking tote is rarely tidy: items slide into its walls and corners while it is
 //! carried, and a suction tool that grasps them there grasps off-centre, next to a wall its
-//! rod may strike. The expert grasps the object's top by suction, lifts it just clear of the
-//! floor (no sliding, so friction and the walls never fight the tool), carries it to the
-//! middle of the tote, sets it down, lets go and rises clear. Success: the object rests flat
-//! within a few centimetres of the tote's centre, released, with the cup clear above it.
+//! rod may strike. The expert grasps the object's top by suction, slides it along the floor
+//! to the middle of the tote while turning it square to the walls, lets go and rises clear.
+//! Success: the object rests flat within 17° of square and a few centimetres of the tote's
+//! centre, released, with the cup clear above it: where pick starts from in its tasks.
+//!
+//! Why slide, not lift: the object never leaves the floor while center holds it, so a held,
+//! lifted object always means `pick` is under way. A center that lifted the object looked,
+//! at the middle of the tote, exactly like pick's first steps, and a learned progress
+//! estimate could not tell one from the other (docs/experiments.md).
 
 use skill_api::prelude::*;
 
@@ -16,8 +21,11 @@ const SAFE_HEIGHT: f32 = 0.34;
 const CENTER_TOL: [f32; 2] = [0.06, 0.045];
 /// The cup is clear once this far above the object's top.
 const CLEAR_ABOVE: f32 = 0.06;
-/// Largest misalignment with the walls that counts as square (radians, about 8.6°).
-const SQUARE_TOL: f32 = 0.15;
+/// Largest misalignment with the walls that counts as square enough (radians, about 17°):
+/// what pick starts from in pick-n-pack, where flip leaves the object. Tighter (8.6°), a
+/// learned center that turned an object to 10–16° counted as unfinished and was run again
+/// from a state its demonstrations never show (docs/experiments.md).
+const SQUARE_TOL: f32 = 0.3;
 /// Largest turn away from square of a scene's object: an object slid against a wall lies
 /// near square to it (radians).
 const MAX_SKEW: f32 = 0.35;
@@ -90,7 +98,7 @@ impl SkillLogic for Center {
                 action_dim: 7,
             },
             // Set from `must regress --model models/default --episodes 40` (README,
-            // "Regression suites"), with room for 8-episode noise.
+            // "Results"), with room for 8-episode noise.
             regression: RegressionFloor {
                 episodes: 8,
                 min_success: 0.5,

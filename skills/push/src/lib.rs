@@ -103,7 +103,7 @@ impl SkillLogic for Push {
                 action_dim: 7,
             },
             // Set from `must regress --model models/default --episodes 40` (README,
-            // "Regression suites"), with room for 8-episode noise.
+            // "Results"), with room for 8-episode noise.
             regression: RegressionFloor {
                 episodes: 8,
                 min_success: 0.75,
