@@ -101,7 +101,7 @@ impl SkillLogic for Center {
             // "Results"), with room for 8-episode noise.
             regression: RegressionFloor {
                 episodes: 8,
-                min_success: 0.5,
+                min_success: 0.75,
             },
             step_limit: 700,
         }
