@@ -12,7 +12,7 @@ use abi_stable::sabi_trait::TD_Opaque;
 use abi_stable::std_types::{RResult, RString};
 
 use crate::view::{CellGeometry, CellView, Corner, ExpertStep, ObjectSpec, SceneSpec};
-use crate::{Skill, Skill_TO, SkillBox, SkillDescriptor, SkillError, SkillLogic};
+use crate::{ContextBytes, Skill, Skill_TO, SkillBox, SkillDescriptor, SkillError, SkillLogic};
 
 thread_local! {
     static LAST_PANIC: RefCell<Option<String>> = const { RefCell::new(None) };
@@ -98,5 +98,11 @@ impl<T: SkillLogic> Skill for Guarded<T> {
 
     fn segment_success(&self, view: &CellView, segment: u32) -> RResult<bool, SkillError> {
         guard_call(|| self.0.segment_success(view, segment))
+    }
+
+    fn set_context(&mut self, context: ContextBytes) -> RResult<(), SkillError> {
+        // SAFETY: the host passes the bytes of a live `Context` for the call's duration.
+        let context = unsafe { context.read() };
+        guard_call(|| self.0.set_context(&context))
     }
 }

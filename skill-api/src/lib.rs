@@ -33,9 +33,11 @@
 /// [`export_skill!`] expands to names it through this path.
 pub use abi_stable;
 
+mod context;
 pub mod geom;
 mod guard;
 pub mod rng;
+pub mod v1_0;
 pub mod view;
 
 use abi_stable::{
@@ -46,6 +48,7 @@ use abi_stable::{
     std_types::{RBox, RResult, RString, RVec},
 };
 
+pub use crate::context::{Context, ContextBytes};
 pub use crate::guard::{Guarded, guard_call};
 pub use crate::view::{
     Action, CellGeometry, CellView, Corner, ExpertStep, ObjectShape, ObjectSpec, ObjectView, Pose,
@@ -57,13 +60,16 @@ pub mod prelude {
     pub use crate::geom::{self, Quat, Vec3};
     pub use crate::rng::SplitMix;
     pub use crate::view::*;
-    pub use crate::{Descriptor, HeadSpec, RegressionFloor, SkillLogic};
+    pub use crate::{Context, Descriptor, HeadSpec, RegressionFloor, SkillLogic};
 }
 
 /// Version of this contract: the `major.minor` of this crate's own version (not the
 /// workspace's). A host accepts a plugin of its own major and a minor no greater than its
 /// own: a plugin built against 1.x loads in every host built with 1.y, y ≥ x.
-pub const API_VERSION: ApiVersion = ApiVersion { major: 1, minor: 0 };
+///
+/// 1.1 added [`Context`] (what the host tells a skill about its episode: the object's mass
+/// and friction) through [`SkillLogic::set_context`], without changing any 1.0 layout.
+pub const API_VERSION: ApiVersion = ApiVersion { major: 1, minor: 1 };
 
 /// Name of the plain symbol every plugin exports with its [`ApiVersion`], read by the host
 /// before it checks the root module's layout, so that a mismatch can name both versions.
@@ -201,6 +207,11 @@ pub trait SkillLogic: Send + 'static {
         let _ = segment;
         self.success(view)
     }
+    /// What the host knows about this episode beyond the views (skill-api 1.1): called once
+    /// an episode, before [`reset`](SkillLogic::reset). Ignored unless you need it.
+    fn set_context(&mut self, context: &Context) {
+        let _ = context;
+    }
 }
 
 /// The skill trait object that crosses the boundary. Implemented for you by [`Guarded`].
@@ -219,7 +230,13 @@ pub trait Skill: Send {
     fn success(&self, view: &CellView) -> RResult<bool, SkillError>;
     #[sabi(last_prefix_field)]
     fn segment_success(&self, view: &CellView, segment: u32) -> RResult<bool, SkillError>;
-    // New methods go below `last_prefix_field` only.
+    // New methods go below `last_prefix_field` only, each with a default: a plugin built
+    // against an older contract lacks them, and the host's call then runs the default.
+    /// 1.1: the episode's [`Context`]. A 1.0 plugin ignores it (this default).
+    fn set_context(&mut self, context: ContextBytes) -> RResult<(), SkillError> {
+        let _ = context;
+        RResult::ROk(())
+    }
 }
 
 /// An owned, boxed [`Skill`] trait object.

@@ -24,7 +24,7 @@ fn builtin_skills_are_listed_with_api_version_and_segments() {
         push["segments"],
         serde_json::json!(["orientation", "position"])
     );
-    assert_eq!(push["api_version"], "1.0");
+    assert_eq!(push["api_version"], skill_api::API_VERSION.to_string());
     assert!(push["threshold"].as_f64().unwrap() > 0.0);
 }
 
@@ -69,7 +69,9 @@ fn a_plugin_of_another_api_major_is_refused_with_both_versions() {
     let errs = error_lines(&o);
     assert_eq!(errs.len(), 1, "{errs:?}");
     assert!(
-        errs[0].contains("libfuture.so") && errs[0].contains("2.0") && errs[0].contains("1.0"),
+        errs[0].contains("libfuture.so")
+            && errs[0].contains("2.0")
+            && errs[0].contains(&skill_api::API_VERSION.to_string()),
         "{errs:?}"
     );
 }

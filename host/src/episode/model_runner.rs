@@ -162,11 +162,18 @@ fn drive(
     observe: &mut dyn FnMut(&CellView, &Inference),
 ) -> Result<(), String> {
     let fault = |f: crate::plugins::PluginFault| f.to_string();
-    let skills: Vec<SkillHandle> = sequence
+    let mut skills: Vec<SkillHandle> = sequence
         .iter()
         .map(|p| p.instantiate())
         .collect::<Result<_, _>>()
         .map_err(fault)?;
+    let context = skill_api::Context {
+        object_mass: spec.object.mass,
+        object_friction: spec.object.friction,
+    };
+    for skill in &mut skills {
+        skill.set_context(&context).map_err(fault)?;
+    }
     let scene = skills[0]
         .sample_scene(spec.seed, spec.object, &cell::geometry(), spec.goal)
         .map_err(fault)?;

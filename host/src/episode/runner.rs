@@ -65,6 +65,13 @@ fn drive(
         .map(|p| p.instantiate())
         .collect::<Result<_, _>>()
         .map_err(fault)?;
+    let context = skill_api::Context {
+        object_mass: spec.object.mass,
+        object_friction: spec.object.friction,
+    };
+    for skill in &mut skills {
+        skill.set_context(&context).map_err(fault)?;
+    }
     let geometry = cell::geometry();
     let scene = skills[0]
         .sample_scene(spec.seed, spec.object, &geometry, spec.goal)

@@ -9,9 +9,11 @@
 use std::path::{Path, PathBuf};
 
 use abi_stable::library::{RawLibrary, lib_header_from_raw_library};
-use skill_api::{API_VERSION, API_VERSION_SYMBOL, ApiVersion, SkillDescriptor, SkillModRef};
+use skill_api::{
+    API_VERSION, API_VERSION_SYMBOL, ApiVersion, SkillDescriptor, SkillModRef, v1_0,
+};
 
-use super::skill::{Plugin, SkillHandle};
+use super::skill::{Module, Plugin, SkillHandle};
 
 /// Prefix of the built-in plugins' file names in the default folder, which also holds
 /// every other library the build made.
@@ -157,12 +159,18 @@ pub fn load(path: &Path) -> Result<Plugin, String> {
     std::mem::forget(lib);
     let header = header
         .map_err(|e| format!("no abi_stable root module ({})", first_line(&e.to_string())))?;
-    let module = header.init_root_module::<SkillModRef>().map_err(|e| {
+    let mismatch = |e: abi_stable::library::LibraryError| {
         format!(
             "its ABI does not match this host (plugin skill-api {version}, host {API_VERSION}): {}",
             first_line(&e.to_string())
         )
-    })?;
+    };
+    // A plugin is checked against the layouts of the contract it says it was built against.
+    let module = if version == (ApiVersion { major: 1, minor: 0 }) {
+        Module::V1_0(header.init_root_module::<v1_0::SkillModRef>().map_err(mismatch)?)
+    } else {
+        Module::Current(header.init_root_module::<SkillModRef>().map_err(mismatch)?)
+    };
     let probe = SkillHandle::construct(module, path)?;
     let descriptor = probe.descriptor_checked()?;
     Ok(Plugin {

@@ -5,8 +5,32 @@ use std::path::{Path, PathBuf};
 use abi_stable::std_types::RResult;
 use skill_api::{
     ApiVersion, CellGeometry, CellView, Corner, ExpertStep, ObjectSpec, SceneSpec, SkillBox,
-    SkillDescriptor, SkillError, SkillModRef,
+    SkillDescriptor, SkillError, SkillModRef, v1_0,
 };
+
+/// A plugin's root module, by the contract it was built against: a 1.0 plugin is checked
+/// against and called through the frozen 1.0 layouts (see `skill_api::v1_0`).
+#[derive(Clone, Copy)]
+pub(crate) enum Module {
+    V1_0(v1_0::SkillModRef),
+    Current(SkillModRef),
+}
+
+/// A live skill object, by contract.
+enum SkillObject {
+    V1_0(v1_0::SkillBox),
+    Current(SkillBox),
+}
+
+/// Call `$method` on whichever contract's object `$obj` holds.
+macro_rules! dispatch {
+    ($obj:expr, $method:ident ( $($arg:expr),* )) => {
+        match $obj {
+            SkillObject::V1_0(s) => s.$method($($arg),*),
+            SkillObject::Current(s) => s.$method($($arg),*),
+        }
+    };
+}
 
 use super::registry::validate;
 
@@ -15,7 +39,7 @@ use super::registry::validate;
 pub struct Plugin {
     pub path: PathBuf,
     pub api_version: ApiVersion,
-    pub(crate) module: SkillModRef,
+    pub(crate) module: Module,
     pub descriptor: SkillDescriptor,
 }
 
@@ -82,15 +106,24 @@ impl std::error::Error for PluginFault {}
 
 /// One live instance of a skill. Every call returns a [`PluginFault`] instead of panicking.
 pub struct SkillHandle {
-    skill: SkillBox,
+    skill: SkillObject,
     name: String,
     path: PathBuf,
 }
 
 impl SkillHandle {
-    pub(crate) fn construct(module: SkillModRef, path: &Path) -> Result<SkillHandle, String> {
-        let new = module.new();
-        match new() {
+    pub(crate) fn construct(module: Module, path: &Path) -> Result<SkillHandle, String> {
+        let made = match module {
+            Module::V1_0(m) => match (m.new())() {
+                RResult::ROk(s) => RResult::ROk(SkillObject::V1_0(s)),
+                RResult::RErr(e) => RResult::RErr(e),
+            },
+            Module::Current(m) => match (m.new())() {
+                RResult::ROk(s) => RResult::ROk(SkillObject::Current(s)),
+                RResult::RErr(e) => RResult::RErr(e),
+            },
+        };
+        match made {
             RResult::ROk(skill) => {
                 let mut h = SkillHandle {
                     skill,
@@ -116,8 +149,7 @@ impl SkillHandle {
     }
 
     pub fn descriptor(&self) -> Result<SkillDescriptor, PluginFault> {
-        self.skill
-            .descriptor()
+        dispatch!(&self.skill, descriptor())
             .into_result()
             .map_err(|e| self.fault("descriptor", e))
     }
@@ -138,32 +170,39 @@ impl SkillHandle {
         cell: &CellGeometry,
         goal: Corner,
     ) -> Result<SceneSpec, PluginFault> {
-        self.skill
-            .sample_scene(seed, object, cell, goal)
+        dispatch!(&self.skill, sample_scene(seed, object, cell, goal))
             .into_result()
             .map_err(|e| self.fault("sample_scene", e))
     }
 
+    /// Tell the skill about its episode (skill-api 1.1; a 1.0 plugin ignores it).
+    pub fn set_context(&mut self, context: &skill_api::Context) -> Result<(), PluginFault> {
+        let r = match &mut self.skill {
+            // A 1.0 skill has no context to take.
+            SkillObject::V1_0(_) => Ok(()),
+            SkillObject::Current(s) => s.set_context(context.as_bytes()).into_result(),
+        };
+        r.map_err(|e| self.fault("set_context", e))
+    }
+
     pub fn reset(&mut self, view: &CellView) -> Result<(), PluginFault> {
-        let r = self.skill.reset(view).into_result();
+        let r = dispatch!(&mut self.skill, reset(view)).into_result();
         r.map_err(|e| self.fault("reset", e))
     }
 
     pub fn act(&mut self, view: &CellView) -> Result<ExpertStep, PluginFault> {
-        let r = self.skill.act(view).into_result();
+        let r = dispatch!(&mut self.skill, act(view)).into_result();
         r.map_err(|e| self.fault("act", e))
     }
 
     pub fn success(&self, view: &CellView) -> Result<bool, PluginFault> {
-        self.skill
-            .success(view)
+        dispatch!(&self.skill, success(view))
             .into_result()
             .map_err(|e| self.fault("success", e))
     }
 
     pub fn segment_success(&self, view: &CellView, segment: u32) -> Result<bool, PluginFault> {
-        self.skill
-            .segment_success(view, segment)
+        dispatch!(&self.skill, segment_success(view, segment))
             .into_result()
             .map_err(|e| self.fault("segment_success", e))
     }
