@@ -149,14 +149,18 @@ fn execute(req: Request, what: &str) -> anyhow::Result<ExitCode> {
     let mean = |f: &dyn Fn(&crate::train::LossPoint) -> f64| {
         tail.iter().map(f).sum::<f64>() / tail.len().max(1) as f64
     };
+    let progress = if summary.trained_progress {
+        format!("progress L1 {:.4}", mean(&|p| p.progress))
+    } else {
+        "progress output kept".to_string()
+    };
     println!(
-        "{what} `{}`: {} samples from {} episodes ({} of the skill); action L1 {:.4}, progress L1 {:.4} (last 50 steps)",
+        "{what} `{}`: {} samples from {} episodes ({} of the skill); action L1 {:.4}, {progress} (last 50 steps)",
         req.skill,
         summary.samples,
         summary.episodes,
         summary.skill_samples,
         mean(&|p| p.action),
-        mean(&|p| p.progress)
     );
     println!(
         "time {total:.0}s: collection {:.0}s, feature cache {:.1}s, training {:.1}s",

@@ -67,6 +67,8 @@ pub struct Summary {
     pub cache_secs: f64,
     pub train_secs: f64,
     pub losses: Vec<LossPoint>,
+    /// Whether a progress output was trained (else its loss is not measured).
+    pub trained_progress: bool,
 }
 
 /// Refuse, in one line naming the file or value, what cannot be done.
@@ -333,6 +335,7 @@ pub fn run(
         cache_secs,
         train_secs,
         losses,
+        trained_progress: progress != ProgressTarget::Keep,
     })
 }
 
