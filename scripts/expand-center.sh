@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Build the shipped MuST (models/default): the four-skill model trained by
 # scripts/train-default.sh (models/base) expanded with the fifth skill, center, by
-# `must expand` at its defaults (200 expert episodes of tasks/center-n-pack.toml from seed 0,
-# 3000 steps of the new head and progress output, the backbone frozen). Then check it:
+# `must expand` at its defaults (400 expert episodes of tasks/center-n-pack.toml from seed 0,
+# 6000 steps of the new head and progress output, the backbone frozen). Then check it:
 # center-n-pack and pick-n-pack on held-out seeds, and every skill's regression suite.
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -11,8 +11,8 @@ use crate::frozen::FrozenOptions;
 use crate::frozen::pipeline::{self, Demos, Mode, Request, Summary};
 
 /// Defaults that reach the expansion targets (docs/experiments.md, "Adding a skill on a frozen backbone").
-pub const EXPAND_EPISODES: u64 = 200;
-pub const EXPAND_STEPS: u64 = 3000;
+pub const EXPAND_EPISODES: u64 = 400;
+pub const EXPAND_STEPS: u64 = 6000;
 pub const FINETUNE_EPISODES: u64 = 100;
 pub const FINETUNE_STEPS: u64 = 1000;
 /// ProGSS hysteresis of an added skill: its progress output, learnt on the frozen backbone,
