@@ -327,3 +327,39 @@ fn bad_requests_are_refused_in_one_line_and_write_nothing() {
         .collect();
     assert!(left.is_empty(), "{left:?}");
 }
+
+#[test]
+fn a_write_that_runs_out_of_room_leaves_no_model_behind() {
+    // A file-size limit on the run (as a full disk would) makes the model's first weights
+    // file fail to write: one error line, exit status 2, and neither the model nor a
+    // temporary sibling is left. The demonstrations are collected first, without a limit.
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("ds");
+    ok(&[
+        "collect", "--task", "tasks/center-n-pack.toml", "--episodes", "2", "--out",
+        data.to_str().unwrap(),
+    ]);
+    let out = dir.path().join("new");
+    let script = format!(
+        "trap '' XFSZ; ulimit -f 100; exec '{}' expand --model models/base --skill center \
+         --task tasks/center-n-pack.toml --data '{}' --steps 5 --out '{}'",
+        must_bin().display(),
+        data.display(),
+        out.display()
+    );
+    let o = std::process::Command::new("sh")
+        .arg("-c")
+        .arg(&script)
+        .current_dir(repo_root())
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}{}", stdout(&o), stderr(&o));
+    let errs = error_lines(&o);
+    assert_eq!(errs.len(), 1, "{errs:?}");
+    assert!(errs[0].contains(out.to_str().unwrap()), "{errs:?}");
+    let left: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(left, ["ds"], "{left:?}");
+}
