@@ -137,3 +137,24 @@ fn every_command_has_help() {
         assert!(stdout(&o).contains("Usage"), "{cmd}");
     }
 }
+
+#[test]
+fn train_never_replaces_a_model_nor_walks_into_an_old_runs_checkpoints() {
+    let d = tempfile::tempdir().unwrap();
+    let data = collect_dataset(d.path(), "1", "3");
+    let out = d.path().join("m");
+    std::fs::create_dir(&out).unwrap();
+    let train = |out: &std::path::Path| {
+        must(&[
+            "train", "--data", data.to_str().unwrap(), "--out", out.to_str().unwrap(),
+            "--steps", "2", "--batch-size", "4",
+        ])
+    };
+    let e = one_error(&train(&out));
+    assert!(e.contains(out.to_str().unwrap()) && e.contains("already exists"), "{e}");
+    let fresh = d.path().join("n");
+    std::fs::create_dir(d.path().join("n.ckpt")).unwrap();
+    let e = one_error(&train(&fresh));
+    assert!(e.contains("n.ckpt") && e.contains("--resume"), "{e}");
+    assert!(!fresh.exists());
+}

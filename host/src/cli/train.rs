@@ -80,6 +80,21 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         Some(n) => anyhow::bail!("--threads must be at least 1, not {n}"),
         None => backbone::init_threads(),
     };
+    // A finished model is never replaced, and checkpoints of an earlier run are never
+    // pruned into or resumed by accident.
+    if args.out.exists() && !args.resume {
+        anyhow::bail!(
+            "{} already exists; choose another --out or remove it (must train never replaces a model)",
+            args.out.display()
+        );
+    }
+    let ckpt = crate::train::checkpoint_root(&args.out);
+    if ckpt.exists() && !args.resume {
+        anyhow::bail!(
+            "{} holds checkpoints of an earlier run; pass --resume to continue it, or remove it",
+            ckpt.display()
+        );
+    }
     let ds = Dataset::open(&args.data)?;
     // The dataset must come from the skills that are loaded now, at the same versions.
     let reg = args.plugins.discover()?;
