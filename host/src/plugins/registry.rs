@@ -93,12 +93,17 @@ impl Registry {
         if let Some(dir) = default_dir
             && dir.is_dir()
         {
-            for f in candidates(dir, true)? {
-                if !files.contains(&f) {
-                    files.push(f);
-                }
-            }
+            files.extend(candidates(dir, true)?);
         }
+        // One file reached by two spellings (`--plugins target/release` and the default
+        // folder) is one plugin, not a duplicate of itself.
+        let mut seen = Vec::new();
+        files.retain(|f| {
+            let key = f.canonicalize().unwrap_or_else(|_| f.clone());
+            let new = !seen.contains(&key);
+            seen.push(key);
+            new
+        });
         let mut reg = Registry::default();
         for path in files {
             match load(&path) {
