@@ -158,3 +158,35 @@ fn train_never_replaces_a_model_nor_walks_into_an_old_runs_checkpoints() {
     assert!(e.contains("n.ckpt") && e.contains("--resume"), "{e}");
     assert!(!fresh.exists());
 }
+
+/// Rewrite one tensor of a dataset's first episode with Python (keeping its metadata).
+fn corrupt_first_episode(data: &std::path::Path, edit: &str) {
+    let python = std::env::var("MUST_PYTHON").expect("MUST_PYTHON is set by scripts/test.sh");
+    let file = data.join("episodes/000000.safetensors");
+    let script = format!(
+        "from safetensors import safe_open\nfrom safetensors.numpy import save_file\nimport numpy as np\n\
+         p = '{}'\nwith safe_open(p, 'np') as f:\n    meta = f.metadata()\n    t = {{k: f.get_tensor(k) for k in f.keys()}}\n\
+         {edit}\nsave_file(t, p, metadata=meta)\n",
+        file.display()
+    );
+    let o = std::process::Command::new(python).arg("-c").arg(&script).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+#[test]
+fn a_dataset_with_a_bad_skill_index_or_a_nan_is_refused_naming_the_episode() {
+    for (edit, says) in [
+        ("t['skill'][0] = 9", "names skill 9"),
+        ("t['proprio'][0, 0] = np.nan", "non-finite"),
+    ] {
+        let d = tempfile::tempdir().unwrap();
+        let data = collect_dataset(d.path(), "1", "5");
+        corrupt_first_episode(&data, edit);
+        let o = must(&[
+            "train", "--data", data.to_str().unwrap(), "--out",
+            d.path().join("m").to_str().unwrap(), "--steps", "2",
+        ]);
+        let e = one_error(&o);
+        assert!(e.contains("000000.safetensors") && e.contains(says), "{edit}: {e}");
+    }
+}
