@@ -5,11 +5,17 @@ use std::path::{Path, PathBuf};
 
 /// A sibling temporary path for `path`, unique to this process.
 pub fn temp_path(path: &Path) -> PathBuf {
+    sibling(path, "tmp")
+}
+
+/// A hidden sibling of `path` for work in progress of kind `tag`, unique to this process:
+/// `.NAME.TAG-PID`, renamed onto `path` or removed when done.
+pub fn sibling(path: &Path, tag: &str) -> PathBuf {
     let name = path
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
-    path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
+    path.with_file_name(format!(".{name}.{tag}-{}", std::process::id()))
 }
 
 /// Write `bytes` to `path` through a temporary file and a rename, so that readers see

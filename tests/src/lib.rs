@@ -99,3 +99,41 @@ pub fn collect_dataset(dir: &Path, episodes: &str, seed: &str) -> PathBuf {
     assert!(o.status.success(), "{}", stderr(&o));
     out
 }
+
+/// Build the crate or workspace at `manifest_dir` outside this workspace, as its author
+/// would, into `<target>/NAME` (kept between runs), and return its release folder. The
+/// workspace's lock is copied in first: it pins the same dependency versions, so the
+/// build needs no registry.
+pub fn build_outside(manifest_dir: &Path, name: &str) -> PathBuf {
+    std::fs::copy(repo_root().join("Cargo.lock"), manifest_dir.join("Cargo.lock"))
+        .expect("copy Cargo.lock");
+    let target = build_dir().parent().expect("<target>/<profile>").join(name);
+    let build = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
+        .args(["build", "--release", "--offline", "--manifest-path"])
+        .arg(manifest_dir.join("Cargo.toml"))
+        .env("CARGO_TARGET_DIR", &target)
+        .output()
+        .expect("run cargo");
+    assert!(
+        build.status.success(),
+        "{}",
+        String::from_utf8_lossy(&build.stderr)
+    );
+    target.join("release")
+}
+
+/// Copy the folder `from` to `to`, every file in it and below, leaving out `target/`.
+pub fn copy_tree(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).expect("create folder");
+    for e in std::fs::read_dir(from).expect("read folder") {
+        let p = e.expect("folder entry").path();
+        let dest = to.join(p.file_name().expect("a name"));
+        if p.is_dir() {
+            if p.file_name().is_some_and(|n| n != "target") {
+                copy_tree(&p, &dest);
+            }
+        } else {
+            std::fs::copy(&p, &dest).expect("copy file");
+        }
+    }
+}

@@ -4,24 +4,8 @@
 //! built against 1.1.
 
 use std::path::Path;
-use std::process::Command;
 
 use must_tests::*;
-
-fn copy_tree(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let p = e.unwrap().path();
-        let dest = to.join(p.file_name().unwrap());
-        if p.is_dir() {
-            if p.file_name().unwrap() != "target" {
-                copy_tree(&p, &dest);
-            }
-        } else {
-            std::fs::copy(&p, &dest).unwrap();
-        }
-    }
-}
 
 fn task(dir: &Path, skill: &str) -> String {
     let path = dir.join(format!("{skill}.toml"));
@@ -51,17 +35,7 @@ fn a_plugin_built_against_the_frozen_1_0_contract_loads_and_runs() {
     let dir = tempfile::tempdir().unwrap();
     let src = dir.path().join("contract-1.0");
     copy_tree(&repo_root().join("tests/fixtures/contract-1.0"), &src);
-    // The workspace's lock pins the same dependency versions: no registry is needed.
-    std::fs::copy(repo_root().join("Cargo.lock"), src.join("Cargo.lock")).unwrap();
-    let target = build_dir().parent().unwrap().join("contract-1.0");
-    let build = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
-        .args(["build", "--release", "--offline", "--manifest-path"])
-        .arg(src.join("Cargo.toml"))
-        .env("CARGO_TARGET_DIR", &target)
-        .output()
-        .unwrap();
-    assert!(build.status.success(), "{}", String::from_utf8_lossy(&build.stderr));
-    let plugins = target.join("release");
+    let plugins = build_outside(&src, "contract-1.0");
     let p = plugins.to_str().unwrap();
 
     let o = must(&["skills", "--plugins", p, "--json"]);

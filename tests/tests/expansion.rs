@@ -302,11 +302,7 @@ fn bad_requests_are_refused_in_one_line_and_write_nothing() {
     assert!(e.contains("libodd.so") && e.contains("20 x 7") && e.contains("50 x 7"), "{e}");
     // A model whose backbone does not match its recorded fingerprint.
     let broken = dir.path().join("broken");
-    std::fs::create_dir_all(broken.join("heads")).unwrap();
-    for f in file_bytes(&repo_root().join("models/base")).keys() {
-        let rel = f.strip_prefix(repo_root().join("models/base")).unwrap();
-        std::fs::copy(f, broken.join(rel)).unwrap();
-    }
+    copy_tree(&repo_root().join("models/base"), &broken);
     let text = std::fs::read_to_string(broken.join("model.toml")).unwrap();
     let fp = model_toml(&broken)["backbone_fingerprint"].as_str().unwrap().to_string();
     std::fs::write(broken.join("model.toml"), text.replacen(&fp, "0123456789abcdef", 1)).unwrap();

@@ -1,8 +1,6 @@
 //! `must new-skill` writes a crate that builds outside this workspace against skill-api
 //! alone; the host discovers its plugin, and `must expand` trains it.
 
-use std::process::Command;
-
 use must_tests::*;
 
 #[test]
@@ -15,18 +13,7 @@ fn a_new_skill_builds_outside_the_workspace_loads_and_expands() {
     for f in ["Cargo.toml", "src/lib.rs", "task.toml", "README.md"] {
         assert!(krate.join(f).exists(), "{f}");
     }
-    // The workspace's lock pins the same dependency versions, so the build needs no
-    // registry; the target folder is kept between runs.
-    std::fs::copy(repo_root().join("Cargo.lock"), krate.join("Cargo.lock")).unwrap();
-    let target = build_dir().parent().unwrap().join("new-skill");
-    let build = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
-        .args(["build", "--release", "--offline", "--manifest-path"])
-        .arg(krate.join("Cargo.toml"))
-        .env("CARGO_TARGET_DIR", &target)
-        .output()
-        .unwrap();
-    assert!(build.status.success(), "{}", String::from_utf8_lossy(&build.stderr));
-    let plugins = target.join("release");
+    let plugins = build_outside(&krate, "new-skill");
     let p = plugins.to_str().unwrap();
 
     let o = must(&["skills", "--plugins", p, "--model", "models/base", "--json"]);

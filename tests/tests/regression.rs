@@ -136,15 +136,7 @@ fn a_damaged_head_fails_its_own_suite_and_no_other() {
     let dir = tempfile::tempdir().unwrap();
     let src = must_tests::repo_root().join("models/default");
     let model = dir.path().join("damaged");
-    for sub in ["", "heads", "progress"] {
-        std::fs::create_dir_all(model.join(sub)).unwrap();
-        for e in std::fs::read_dir(src.join(sub)).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_file() {
-                std::fs::copy(&p, model.join(sub).join(p.file_name().unwrap())).unwrap();
-            }
-        }
-    }
+    must_tests::copy_tree(&src, &model);
     // Pick's head weights zeroed: it now always predicts the mean action.
     let head = model.join("heads/pick.safetensors");
     let zeroed: Vec<(String, tch::Tensor)> = tch::Tensor::read_safetensors(&head)

@@ -181,28 +181,16 @@ pub fn run_expand(args: ExpandArgs) -> anyhow::Result<ExitCode> {
     let demos = match &args.data {
         Some(dir) => Demos::Dataset(dir.clone()),
         None => Demos::Collect {
-            task: Some(args.task.clone()),
             episodes: args.episodes,
             seed: args.optim.seed,
         },
     };
-    if args.data.is_some() {
-        // The task is still checked against the model and the skill.
-        let task = crate::task::Task::load(&args.task, &crate::cell::Catalogue::builtin())?;
-        if !task.sequence.contains(&args.skill) {
-            anyhow::bail!(
-                "task file {}: the sequence [{}] does not contain `{}`",
-                task.path.display(),
-                task.sequence.join(", "),
-                args.skill
-            );
-        }
-    }
     let req = Request {
         model_dir: &args.model,
         skill: &args.skill,
         out: &args.out,
         mode: Mode::Expand { force: args.force },
+        task: Some(&args.task),
         demos,
         opts: options(args.steps, &args.optim, EXPAND_LR, &args.model)?,
         registry: &registry,
@@ -219,7 +207,6 @@ pub fn run_finetune(args: FinetuneArgs) -> anyhow::Result<ExitCode> {
     let demos = match &args.data {
         Some(dir) => Demos::Dataset(dir.clone()),
         None => Demos::Collect {
-            task: args.task.clone(),
             episodes: args.episodes,
             seed: args.optim.seed,
         },
@@ -231,6 +218,7 @@ pub fn run_finetune(args: FinetuneArgs) -> anyhow::Result<ExitCode> {
         mode: Mode::Finetune {
             with_progress: args.with_progress,
         },
+        task: args.task.as_deref(),
         demos,
         opts: options(args.steps, &args.optim, FINETUNE_LR, &args.model)?,
         registry: &registry,

@@ -13,7 +13,7 @@ use super::record::{FinalObject, Outcome, from_tool_frame, proprio};
 use super::runner::EpisodeSpec;
 use crate::cell::{self, Cell, Image};
 use crate::dataset::instruction;
-use crate::plugins::{Plugin, SkillHandle};
+use crate::plugins::Plugin;
 use crate::progss::Selector;
 
 /// A model bound to a task's sequence.
@@ -162,22 +162,7 @@ fn drive(
     observe: &mut dyn FnMut(&CellView, &Inference),
 ) -> Result<(), String> {
     let fault = |f: crate::plugins::PluginFault| f.to_string();
-    let mut skills: Vec<SkillHandle> = sequence
-        .iter()
-        .map(|p| p.instantiate())
-        .collect::<Result<_, _>>()
-        .map_err(fault)?;
-    let context = skill_api::Context {
-        object_mass: spec.object.mass,
-        object_friction: spec.object.friction,
-    };
-    for skill in &mut skills {
-        skill.set_context(&context).map_err(fault)?;
-    }
-    let scene = skills[0]
-        .sample_scene(spec.seed, spec.object, &cell::geometry(), spec.goal)
-        .map_err(fault)?;
-    let mut cell = Cell::new(spec.object, &scene);
+    let (skills, mut cell) = super::runner::start(sequence, spec).map_err(fault)?;
     let n = skills.len();
     let (mut stage, mut held, mut stage_start) = (0usize, 0u64, 0u64);
     let mut chunks = ChunkBuffer::new(policy.ensemble);

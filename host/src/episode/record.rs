@@ -188,6 +188,15 @@ pub struct Outcome {
 }
 
 impl Outcome {
+    /// Names of the skills for which `pick` holds, in sequence order.
+    pub fn skill_names(&self, pick: impl Fn(&SkillOutcome) -> bool) -> Vec<String> {
+        self.skills
+            .iter()
+            .filter(|s| pick(s))
+            .map(|s| s.name.clone())
+            .collect()
+    }
+
     /// An episode not yet run: nothing completed.
     pub fn start(
         seed: u64,

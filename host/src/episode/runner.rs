@@ -59,24 +59,7 @@ fn drive(
     out: &mut Outcome,
     mut rec: Option<&mut Recording>,
 ) -> Result<(), String> {
-    let fault = |f: PluginFault| f.to_string();
-    let mut skills: Vec<SkillHandle> = sequence
-        .iter()
-        .map(|p| p.instantiate())
-        .collect::<Result<_, _>>()
-        .map_err(fault)?;
-    let context = skill_api::Context {
-        object_mass: spec.object.mass,
-        object_friction: spec.object.friction,
-    };
-    for skill in &mut skills {
-        skill.set_context(&context).map_err(fault)?;
-    }
-    let geometry = cell::geometry();
-    let scene = skills[0]
-        .sample_scene(spec.seed, spec.object, &geometry, spec.goal)
-        .map_err(fault)?;
-    let mut cell = Cell::new(spec.object, &scene);
+    let (mut skills, mut cell) = start(sequence, spec).map_err(|f| f.to_string())?;
     if let Some(r) = rec.as_deref_mut() {
         r.goal_image = Some(cell::goal_image(&cell, spec.goal));
     }
@@ -103,6 +86,28 @@ fn drive(
             redo::world_change(&mut cell, &mut skills[last], last, sequence, spec).map(Box::new);
     }
     Ok(())
+}
+
+/// The start of an episode, whoever drives it: a fresh instance of each skill, told the
+/// episode's context, and the cell in the first skill's seeded scene.
+pub(super) fn start(
+    sequence: &[&Plugin],
+    spec: &EpisodeSpec,
+) -> Result<(Vec<SkillHandle>, Cell), PluginFault> {
+    let mut skills: Vec<SkillHandle> = sequence
+        .iter()
+        .map(|p| p.instantiate())
+        .collect::<Result<_, _>>()?;
+    let context = skill_api::Context {
+        object_mass: spec.object.mass,
+        object_friction: spec.object.friction,
+    };
+    for skill in &mut skills {
+        skill.set_context(&context)?;
+    }
+    let scene = skills[0].sample_scene(spec.seed, spec.object, &cell::geometry(), spec.goal)?;
+    let cell = Cell::new(spec.object, &scene);
+    Ok((skills, cell))
 }
 
 /// One skill driven by its expert until its success test passes.

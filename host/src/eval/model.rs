@@ -31,6 +31,18 @@ pub struct LoopSettings {
 /// every 10 steps measured far better than every 50 (README, "Results").
 pub const SHIPPED_INFER_EVERY: usize = 10;
 
+/// The closed-loop settings a model trained now ships with, and that a model recording
+/// none runs with: a chunk every [`SHIPPED_INFER_EVERY`] steps, the paper's ProGSS rule.
+pub fn shipped_closed_loop() -> backbone::ClosedLoopDefaults {
+    backbone::ClosedLoopDefaults {
+        infer_every: SHIPPED_INFER_EVERY,
+        hysteresis: 0.0,
+        ensemble: None,
+        thresholds: Default::default(),
+        skill_hysteresis: Default::default(),
+    }
+}
+
 /// Closed-loop flags a user gave; each one absent falls back to the model's own setting.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct LoopOverrides {
@@ -44,13 +56,7 @@ pub struct LoopOverrides {
 impl LoopSettings {
     /// The settings `file`'s model was shipped with, with `flags` on top.
     pub fn resolve(file: &ModelFile, flags: &LoopOverrides) -> LoopSettings {
-        let shipped = file.closed_loop.clone().unwrap_or(backbone::ClosedLoopDefaults {
-            infer_every: SHIPPED_INFER_EVERY,
-            hysteresis: 0.0,
-            ensemble: None,
-            thresholds: Default::default(),
-            skill_hysteresis: Default::default(),
-        });
+        let shipped = file.closed_loop.clone().unwrap_or_else(shipped_closed_loop);
         let mut thresholds: Vec<(String, f32)> = shipped.thresholds.into_iter().collect();
         thresholds.extend(flags.thresholds.iter().cloned());
         let mut skill_hysteresis: Vec<(String, f32)> =

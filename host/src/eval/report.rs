@@ -214,18 +214,8 @@ impl Report {
                     completed: o.completed,
                     execution_steps: o.execution_steps,
                     total_steps: o.total_steps,
-                    skills_completed: o
-                        .skills
-                        .iter()
-                        .filter(|s| s.completed)
-                        .map(|s| s.name.clone())
-                        .collect(),
-                    skills_own_test: o
-                        .skills
-                        .iter()
-                        .filter(|s| s.own_test)
-                        .map(|s| s.name.clone())
-                        .collect(),
+                    skills_completed: o.skill_names(|s| s.completed),
+                    skills_own_test: o.skill_names(|s| s.own_test),
                     failure: o.failure.clone(),
                     final_object: o.final_object,
                     inferences: inferences.get(i).cloned().unwrap_or_default(),

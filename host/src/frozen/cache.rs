@@ -13,9 +13,9 @@ use crate::train::Samples;
 const CACHE_BATCH: i64 = 256;
 
 /// The backbone's output tokens for every sample: the readouts `[S, R, D]` (what action
-/// heads read), every token `[S, T, D]` when an own progress output is trained (what it
-/// reads), and the shared progress head's pooled token `[S, D]` (what a fine-tuned row of
-/// it reads).
+/// heads read; a view of `tokens` when those are kept), every token `[S, T, D]` when a part
+/// that reads them is trained, and the shared progress head's pooled token `[S, D]` (what a
+/// fine-tuned row of it reads).
 pub struct FeatureCache {
     pub readouts: Tensor,
     pub tokens: Option<Tensor>,
@@ -52,17 +52,24 @@ impl FeatureCache {
                 if let Some(p) = &model.progress {
                     pooled.push(p.module.pooled(&r));
                 }
-                readouts.push(r.contiguous());
+                // With every token kept, the readouts are a view of them (below).
                 if with_tokens {
                     tokens.push(t);
+                } else {
+                    readouts.push(r.contiguous());
                 }
                 start += len;
                 tick(start);
             }
         });
+        let tokens = (!tokens.is_empty()).then(|| Tensor::cat(&tokens, 0));
+        let readouts = match &tokens {
+            Some(t) => model.backbone.module.readouts_of(t),
+            None => Tensor::cat(&readouts, 0).to_kind(Kind::Float),
+        };
         FeatureCache {
-            readouts: Tensor::cat(&readouts, 0).to_kind(Kind::Float),
-            tokens: (!tokens.is_empty()).then(|| Tensor::cat(&tokens, 0)),
+            readouts,
+            tokens,
             pooled: (!pooled.is_empty()).then(|| Tensor::cat(&pooled, 0)),
         }
     }

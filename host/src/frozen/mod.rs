@@ -53,14 +53,20 @@ struct Row {
     index: i64,
 }
 
+/// The shared progress head's output layer, whose rows a fine-tuned row comes from and
+/// goes back to.
+fn shared_out(model: &Model) -> &nn::Linear {
+    model
+        .progress
+        .as_ref()
+        .expect("a shared row needs the shared progress head")
+        .module
+        .out_layer()
+}
+
 impl Row {
     fn new(model: &Model, index: usize) -> Row {
-        let out = model
-            .progress
-            .as_ref()
-            .expect("a shared row needs the shared progress head")
-            .module
-            .out_layer();
+        let out = shared_out(model);
         let vs = nn::VarStore::new(model.device());
         let i = index as i64;
         let weight = vs.root().var_copy("weight", &out.ws.narrow(0, i, 1));
@@ -83,12 +89,7 @@ impl Row {
     /// Write the trained row into the shared layer. Only that row's numbers change: every
     /// other output of the layer is its own row's dot product, computed as before.
     fn write_back(&self, model: &Model) {
-        let out = model
-            .progress
-            .as_ref()
-            .expect("a shared row needs the shared progress head")
-            .module
-            .out_layer();
+        let out = shared_out(model);
         tch::no_grad(|| {
             let mut row = out.ws.narrow(0, self.index, 1);
             row.copy_(&self.weight);

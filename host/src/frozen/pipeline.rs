@@ -35,12 +35,9 @@ pub enum Mode {
 /// Where the demonstrations come from.
 #[derive(Clone, Debug)]
 pub enum Demos {
-    /// Collect `episodes` expert episodes of `task` (None: the skill alone) from `seed`.
-    Collect {
-        task: Option<PathBuf>,
-        episodes: u64,
-        seed: u64,
-    },
+    /// Collect `episodes` expert episodes of the request's task (the skill alone without
+    /// one) from `seed`.
+    Collect { episodes: u64, seed: u64 },
     /// A dataset made by `must collect`.
     Dataset(PathBuf),
 }
@@ -51,6 +48,9 @@ pub struct Request<'a> {
     pub skill: &'a str,
     pub out: &'a Path,
     pub mode: Mode,
+    /// The task the skill is learnt in, checked against the model and the skill whatever
+    /// the demonstrations' source (None: the skill alone).
+    pub task: Option<&'a Path>,
     pub demos: Demos,
     pub opts: FrozenOptions,
     pub registry: &'a Registry,
@@ -136,9 +136,6 @@ fn check(
             req.out.display()
         );
     }
-    if req.out == req.model_dir {
-        anyhow::bail!("--out must differ from --model: the source model is never changed");
-    }
     Ok(())
 }
 
@@ -166,26 +163,22 @@ pub fn run(
         )
     })?;
     let catalogue = Catalogue::builtin();
-    let task = match &req.demos {
-        Demos::Collect {
-            task: Some(path), ..
-        } => Some(Task::load(path, &catalogue)?),
-        Demos::Collect { task: None, .. } => None,
-        Demos::Dataset(_) => None,
-    };
+    let task = req
+        .task
+        .map(|path| Task::load(path, &catalogue))
+        .transpose()?;
     check(req, &file, plugin, task.as_ref())?;
+    let task_note = Some(match req.task {
+        Some(path) => path.display().to_string(),
+        None => format!("{} alone", req.skill),
+    });
     let (mut model, file) = backbone::load(req.model_dir, backbone::default_device())?;
 
     // The demonstrations.
     let mut temp = None;
-    let (ds, dataset_note, task_note) = match &req.demos {
-        Demos::Dataset(dir) => {
-            let ds = Dataset::open(dir)?;
-            (ds, dir.display().to_string(), None)
-        }
-        Demos::Collect {
-            episodes, seed, ..
-        } => {
+    let (ds, dataset_note) = match &req.demos {
+        Demos::Dataset(dir) => (Dataset::open(dir)?, dir.display().to_string()),
+        Demos::Collect { episodes, seed } => {
             let task = task.clone().unwrap_or_else(|| Task::solo(plugin));
             let mut sequence = Vec::new();
             for name in &task.sequence {
@@ -201,14 +194,7 @@ pub fn run(
                 .iter()
                 .map(|n| catalogue.get(n).cloned().map_err(|e| anyhow::anyhow!("{e}")))
                 .collect::<anyhow::Result<Vec<_>>>()?;
-            let name = req
-                .out
-                .file_name()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_default();
-            let dir = req
-                .out
-                .with_file_name(format!(".{name}.demos-{}", std::process::id()));
+            let dir = crate::fsutil::sibling(req.out, "demos");
             let _ = std::fs::remove_dir_all(&dir);
             let guard = TempData(dir.clone());
             let done = std::sync::atomic::AtomicU64::new(0);
@@ -237,12 +223,7 @@ pub fn run(
                 "{} expert episodes from seed {seed} ({} kept), perturbed {}/{}",
                 episodes, collected.kept, DEMO_PERTURBATION.rate, DEMO_PERTURBATION.max_offset
             );
-            let task_note = if task.sequence.len() == 1 && task.name.ends_with("-alone") {
-                format!("{} alone", req.skill)
-            } else {
-                task.path.display().to_string()
-            };
-            (Dataset::open(&dir)?, note, Some(task_note))
+            (Dataset::open(&dir)?, note)
         }
     };
     let collect_secs = started.elapsed().as_secs_f64();
@@ -408,13 +389,10 @@ fn updated_file(
             .insert(skill.clone(), ProgressEntry { part, origin });
     }
     if let Mode::Expand { .. } = req.mode {
-        let mut lp = file.closed_loop.clone().unwrap_or(backbone::ClosedLoopDefaults {
-            infer_every: crate::eval::model::SHIPPED_INFER_EVERY,
-            hysteresis: 0.0,
-            ensemble: None,
-            thresholds: Default::default(),
-            skill_hysteresis: Default::default(),
-        });
+        let mut lp = file
+            .closed_loop
+            .clone()
+            .unwrap_or_else(crate::eval::model::shipped_closed_loop);
         lp.skill_hysteresis.insert(skill.clone(), req.hysteresis);
         file.closed_loop = Some(lp);
     }

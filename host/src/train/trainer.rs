@@ -225,13 +225,7 @@ pub fn model_file(
             mixed_batches: opts.mixed_batches,
         },
         segment_bounds: samples.segment_bounds.clone(),
-        closed_loop: Some(backbone::ClosedLoopDefaults {
-            infer_every: crate::eval::model::SHIPPED_INFER_EVERY,
-            hysteresis: 0.0,
-            ensemble: None,
-            thresholds: Default::default(),
-            skill_hysteresis: Default::default(),
-        }),
+        closed_loop: Some(crate::eval::model::shipped_closed_loop()),
         heads,
         progress: match model.kind {
             PolicyKind::Must => model

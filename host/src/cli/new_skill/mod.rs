@@ -128,14 +128,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         )
     })?;
     // Written into a sibling and renamed: the crate appears whole or not at all.
-    let name = args
-        .dir
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = args
-        .dir
-        .with_file_name(format!(".{name}.new-{}", std::process::id()));
+    let tmp = crate::fsutil::sibling(&args.dir, "new");
     let _ = std::fs::remove_dir_all(&tmp);
     let write = || -> anyhow::Result<()> {
         for (path, text) in files(&args.name, &api) {
