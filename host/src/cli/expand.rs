@@ -107,12 +107,7 @@ pub struct FinetuneArgs {
 pub const EXPAND_LR: f64 = 3e-3;
 pub const FINETUNE_LR: f64 = 3e-4;
 
-fn options(
-    steps: u64,
-    optim: &Optim,
-    default_lr: f64,
-    model: &std::path::Path,
-) -> anyhow::Result<FrozenOptions> {
+fn options(steps: u64, optim: &Optim, default_lr: f64) -> anyhow::Result<FrozenOptions> {
     if steps == 0 || optim.batch_size <= 0 {
         anyhow::bail!("--steps and --batch-size must be positive");
     }
@@ -120,13 +115,11 @@ fn options(
     if !(lr.is_finite() && lr > 0.0) {
         anyhow::bail!("--lr {lr}: must be a positive number");
     }
-    let file = backbone::read_model_file(model)?;
     Ok(FrozenOptions {
         steps,
         batch_size: optim.batch_size,
         learning_rate: lr,
         seed: optim.seed,
-        chunk_decay: file.training.chunk_decay,
     })
 }
 
@@ -192,7 +185,7 @@ pub fn run_expand(args: ExpandArgs) -> anyhow::Result<ExitCode> {
         mode: Mode::Expand { force: args.force },
         task: Some(&args.task),
         demos,
-        opts: options(args.steps, &args.optim, EXPAND_LR, &args.model)?,
+        opts: options(args.steps, &args.optim, EXPAND_LR)?,
         registry: &registry,
         hysteresis: args.hysteresis,
     };
@@ -220,7 +213,7 @@ pub fn run_finetune(args: FinetuneArgs) -> anyhow::Result<ExitCode> {
         },
         task: args.task.as_deref(),
         demos,
-        opts: options(args.steps, &args.optim, FINETUNE_LR, &args.model)?,
+        opts: options(args.steps, &args.optim, FINETUNE_LR)?,
         registry: &registry,
         hysteresis: 0.0,
     };

@@ -41,8 +41,6 @@ pub struct FrozenOptions {
     pub batch_size: i64,
     pub learning_rate: f64,
     pub seed: u64,
-    /// The action loss's weight along a chunk, as the backbone was trained (None: uniform).
-    pub chunk_decay: Option<f64>,
 }
 
 /// A fine-tuned row of the shared progress head, trained apart and written back at the end.
@@ -101,14 +99,16 @@ impl Row {
     }
 }
 
-/// Train `targets` of `model` from `cache` (the frozen backbone's outputs for `samples`).
-/// `tick(step, point)` is called after every step.
+/// Train `targets` of `model` from `cache` (the frozen backbone's outputs for `samples`),
+/// weighing the action loss along a chunk by `chunk_decay` as the backbone was trained
+/// (`[training]` of its model.toml). `tick(step, point)` is called after every step.
 pub fn train_parts(
     model: &mut Model,
     samples: &Samples,
     cache: &FeatureCache,
     targets: Targets,
     opts: &FrozenOptions,
+    chunk_decay: Option<f64>,
     mut tick: impl FnMut(u64, &LossPoint),
 ) -> anyhow::Result<Vec<LossPoint>> {
     let device = model.device();
@@ -120,7 +120,7 @@ pub fn train_parts(
         );
     }
     let all_rows: Vec<i64> = (0..cache.len()).collect();
-    let weights = chunk_weights(model.config.chunk_len, opts.chunk_decay).to_device(device);
+    let weights = chunk_weights(model.config.chunk_len, chunk_decay).to_device(device);
     let labels = samples
         .progress
         .narrow(1, targets.column as i64, 1)

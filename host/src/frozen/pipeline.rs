@@ -287,7 +287,8 @@ pub fn run(
         progress,
         column,
     };
-    let losses = train_parts(&mut model, &samples, &cache, targets, &req.opts, |s, _| {
+    let decay = file.training.chunk_decay;
+    let losses = train_parts(&mut model, &samples, &cache, targets, &req.opts, decay, |s, _| {
         tick("train", s + 1, req.opts.steps)
     })?;
     let train_secs = t_train.elapsed().as_secs_f64();
