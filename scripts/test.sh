@@ -6,7 +6,8 @@ source scripts/env.sh
 # The plugin tests load the built cdylibs and run the `must` binary: build them all first.
 cargo build --release --workspace --all-targets
 if cargo nextest --version >/dev/null 2>&1; then
-    cargo nextest run --release --workspace --no-fail-fast "$@"
+    # --status-level skip: tests that do not apply here (the CUDA ones) are named as skipped.
+    cargo nextest run --release --workspace --no-fail-fast --status-level skip "$@"
 else
     cargo test --release --workspace --no-fail-fast "$@"
 fi

@@ -123,7 +123,11 @@ pub struct Origin {
 impl Origin {
     /// One line for people, e.g. `expanded (tasks/x.toml, 200 episodes seed 7; 1500 steps)`.
     pub fn summary(&self) -> String {
-        let task = self.task.as_deref().map(|t| format!("{t}, ")).unwrap_or_default();
+        let task = self
+            .task
+            .as_deref()
+            .map(|t| format!("{t}, "))
+            .unwrap_or_default();
         format!(
             "{} ({task}{}; {} steps, seed {})",
             self.made.name(),
@@ -245,7 +249,12 @@ impl ModelFile {
     /// How a skill's head was made (a head with no record was trained with the backbone).
     pub fn head_origin(&self, skill: &str) -> Option<Origin> {
         let entry = self.heads.get(skill)?;
-        Some(entry.origin.clone().unwrap_or_else(|| self.trained_origin()))
+        Some(
+            entry
+                .origin
+                .clone()
+                .unwrap_or_else(|| self.trained_origin()),
+        )
     }
 
     /// How a skill's progress output was made.

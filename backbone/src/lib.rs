@@ -13,12 +13,9 @@ pub use crate::checkpoint::{
 };
 pub use crate::config::{ModelConfig, VOCAB, tokenize};
 pub use crate::model::{
-    ActionHead, Backbone, HeadInput, Model, Observation, Outputs, PolicyKind, ProgressHead, ProgressOutput,
-    SINGLE_HEAD,
-    parameter_count,
+    ActionHead, Backbone, HeadInput, Model, Observation, Outputs, PolicyKind, ProgressHead,
+    ProgressOutput, SINGLE_HEAD, parameter_count,
 };
-
-use tch::Device;
 
 /// Set libtorch's intra-op threads to the machine's cores (libtorch's own default can
 /// oversubscribe a small machine).
@@ -28,11 +25,6 @@ pub fn init_threads() -> usize {
         .unwrap_or(1);
     tch::set_num_threads(n as i32);
     n
-}
-
-/// The device models run on: CUDA when libtorch sees a GPU, else the CPU.
-pub fn default_device() -> Device {
-    Device::cuda_if_available()
 }
 
 /// Flush denormal floats to zero (FTZ and DAZ) on this thread and every thread it starts
@@ -55,7 +47,7 @@ pub fn flush_denormals() {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use tch::Tensor;
+    use tch::{Device, Tensor};
 
     #[test]
     fn libtorch_runs_a_tensor_op() {

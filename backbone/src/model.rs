@@ -168,10 +168,7 @@ impl ActionHead {
     /// normalised action chunk.
     pub fn forward(&self, input: &Tensor) -> Tensor {
         let b = input.size()[0];
-        let h = self
-            .hidden
-            .forward(&self.pool.forward(input))
-            .gelu("none");
+        let h = self.hidden.forward(&self.pool.forward(input)).gelu("none");
         self.out
             .forward(&h)
             .view([b, self.chunk_len, self.action_dim])
@@ -219,7 +216,12 @@ impl ProgressOutput {
     pub fn new(p: nn::Path, cfg: &ModelConfig) -> ProgressOutput {
         ProgressOutput {
             pool: AttentionPool::new(&p / "pool", cfg.dim, cfg.heads),
-            hidden: nn::linear(&p / "hidden", cfg.dim, cfg.head_hidden(), Default::default()),
+            hidden: nn::linear(
+                &p / "hidden",
+                cfg.dim,
+                cfg.head_hidden(),
+                Default::default(),
+            ),
             out: nn::linear(&p / "out", cfg.head_hidden(), 1, Default::default()),
         }
     }
@@ -364,7 +366,11 @@ impl Model {
     /// appended after every existing skill. Nothing that exists changes. `tch::manual_seed`
     /// before this fixes the new weights.
     pub fn add_skill(&mut self, name: &str) {
-        assert_eq!(self.kind, PolicyKind::Must, "only a MuST model has skills to add");
+        assert_eq!(
+            self.kind,
+            PolicyKind::Must,
+            "only a MuST model has skills to add"
+        );
         let device = self.device();
         let config = &self.config;
         let mut head = Part::new(device, |p| ActionHead::new(p, config));

@@ -13,8 +13,17 @@ fn main() -> anyhow::Result<()> {
     let skill = &args[3];
     let theta: f64 = args.get(4).map_or(Ok(0.97), |t| t.parse())?;
     let s = must::train::load_samples_normalized(&ds, &model.config, Some(&file.normalization))?;
-    let col = ds.manifest.skills.iter().position(|x| &x.name == skill).expect("skill in data");
-    let out_col = model.skills.iter().position(|x| x == skill).expect("skill in model") as i64;
+    let col = ds
+        .manifest
+        .skills
+        .iter()
+        .position(|x| &x.name == skill)
+        .expect("skill in data");
+    let out_col = model
+        .skills
+        .iter()
+        .position(|x| x == skill)
+        .expect("skill in model") as i64;
     for (k, idx) in s.by_skill.iter().enumerate() {
         if idx.is_empty() {
             continue;
@@ -27,11 +36,21 @@ fn main() -> anyhow::Result<()> {
             goal: s.goal.index_select(0, &idx_t),
         };
         let out = tch::no_grad(|| model.forward_all(&obs));
-        let got = out.progress.expect("MuST").narrow(1, out_col, 1).squeeze_dim(1);
-        let want = s.progress.index_select(0, &idx_t).narrow(1, col as i64, 1).squeeze_dim(1);
+        let got = out
+            .progress
+            .expect("MuST")
+            .narrow(1, out_col, 1)
+            .squeeze_dim(1);
+        let want = s
+            .progress
+            .index_select(0, &idx_t)
+            .narrow(1, col as i64, 1)
+            .squeeze_dim(1);
         let err = (&got - &want).abs().mean(Kind::Float).double_value(&[]);
         let done = want.ge(theta);
-        let missed = (&done.logical_and(&got.lt(theta))).sum(Kind::Float).double_value(&[]);
+        let missed = (&done.logical_and(&got.lt(theta)))
+            .sum(Kind::Float)
+            .double_value(&[]);
         println!(
             "acting {:<8} frames {:>6}  label {:.3}  estimate {:.3}  |err| {:.3}  below θ though done {:.1}%",
             ds.manifest.skills[k].name,

@@ -43,7 +43,11 @@ impl Selector {
     /// The same, with the margin of the skill at position `k` raised to `margins[k]` where
     /// that is larger than the global hysteresis.
     pub fn with_margins(mut self, margins: Vec<f32>) -> Self {
-        assert_eq!(margins.len(), self.thresholds.len(), "one entry per position");
+        assert_eq!(
+            margins.len(),
+            self.thresholds.len(),
+            "one entry per position"
+        );
         self.margins = margins
             .into_iter()
             .map(|m| m.max(self.hysteresis))

@@ -74,11 +74,7 @@ impl ContextBytes {
             // SAFETY: the host's bytes are readable for `len >= n`; the destination is a
             // `Context` of at least `n` bytes, and `Context` is plain `f32`s (any bits valid).
             unsafe {
-                std::ptr::copy_nonoverlapping(
-                    self.ptr,
-                    (&mut ctx as *mut Context).cast::<u8>(),
-                    n,
-                );
+                std::ptr::copy_nonoverlapping(self.ptr, (&mut ctx as *mut Context).cast::<u8>(), n);
             }
         }
         ctx
@@ -98,7 +94,10 @@ mod tests {
         let bytes = c.as_bytes();
         assert_eq!(unsafe { bytes.read() }, c);
         // An older host that sent only the mass.
-        let short = ContextBytes { ptr: bytes.ptr, len: 4 };
+        let short = ContextBytes {
+            ptr: bytes.ptr,
+            len: 4,
+        };
         let back = unsafe { short.read() };
         assert_eq!(back.object_mass, 0.25);
         assert!(back.object_friction.is_nan());

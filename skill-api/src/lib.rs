@@ -326,7 +326,10 @@ mod tests {
         let major: u32 = env!("CARGO_PKG_VERSION_MAJOR").parse().unwrap();
         let minor: u32 = env!("CARGO_PKG_VERSION_MINOR").parse().unwrap();
         assert_eq!(API_VERSION, ApiVersion { major, minor });
-        assert!(major >= 1, "abi_stable checks the minor of 0.x versions too");
+        assert!(
+            major >= 1,
+            "abi_stable checks the minor of 0.x versions too"
+        );
     }
 
     #[test]

@@ -105,8 +105,11 @@ pub fn collect_dataset(dir: &Path, episodes: &str, seed: &str) -> PathBuf {
 /// workspace's lock is copied in first: it pins the same dependency versions, so the
 /// build needs no registry.
 pub fn build_outside(manifest_dir: &Path, name: &str) -> PathBuf {
-    std::fs::copy(repo_root().join("Cargo.lock"), manifest_dir.join("Cargo.lock"))
-        .expect("copy Cargo.lock");
+    std::fs::copy(
+        repo_root().join("Cargo.lock"),
+        manifest_dir.join("Cargo.lock"),
+    )
+    .expect("copy Cargo.lock");
     let target = build_dir().parent().expect("<target>/<profile>").join(name);
     let build = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
         .args(["build", "--release", "--offline", "--manifest-path"])

@@ -146,12 +146,22 @@ fn train_never_replaces_a_model_nor_walks_into_an_old_runs_checkpoints() {
     std::fs::create_dir(&out).unwrap();
     let train = |out: &std::path::Path| {
         must(&[
-            "train", "--data", data.to_str().unwrap(), "--out", out.to_str().unwrap(),
-            "--steps", "2", "--batch-size", "4",
+            "train",
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--steps",
+            "2",
+            "--batch-size",
+            "4",
         ])
     };
     let e = one_error(&train(&out));
-    assert!(e.contains(out.to_str().unwrap()) && e.contains("already exists"), "{e}");
+    assert!(
+        e.contains(out.to_str().unwrap()) && e.contains("already exists"),
+        "{e}"
+    );
     let fresh = d.path().join("n");
     std::fs::create_dir(d.path().join("n.ckpt")).unwrap();
     let e = one_error(&train(&fresh));
@@ -169,7 +179,11 @@ fn corrupt_first_episode(data: &std::path::Path, edit: &str) {
          {edit}\nsave_file(t, p, metadata=meta)\n",
         file.display()
     );
-    let o = std::process::Command::new(python).arg("-c").arg(&script).output().unwrap();
+    let o = std::process::Command::new(python)
+        .arg("-c")
+        .arg(&script)
+        .output()
+        .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
@@ -183,10 +197,18 @@ fn a_dataset_with_a_bad_skill_index_or_a_nan_is_refused_naming_the_episode() {
         let data = collect_dataset(d.path(), "1", "5");
         corrupt_first_episode(&data, edit);
         let o = must(&[
-            "train", "--data", data.to_str().unwrap(), "--out",
-            d.path().join("m").to_str().unwrap(), "--steps", "2",
+            "train",
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            d.path().join("m").to_str().unwrap(),
+            "--steps",
+            "2",
         ]);
         let e = one_error(&o);
-        assert!(e.contains("000000.safetensors") && e.contains(says), "{edit}: {e}");
+        assert!(
+            e.contains("000000.safetensors") && e.contains(says),
+            "{edit}: {e}"
+        );
     }
 }

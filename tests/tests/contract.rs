@@ -21,8 +21,17 @@ fn task(dir: &Path, skill: &str) -> String {
 
 fn expert_completion(task: &str, plugins: &str, out: &Path) -> f64 {
     let o = must(&[
-        "eval", "--task", task, "--policy", "expert", "--plugins", plugins,
-        "--episodes-per-goal", "2", "--out", out.to_str().unwrap(),
+        "eval",
+        "--task",
+        task,
+        "--policy",
+        "expert",
+        "--plugins",
+        plugins,
+        "--episodes-per-goal",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}{}", stdout(&o), stderr(&o));
     let report: serde_json::Value =
@@ -52,7 +61,10 @@ fn a_plugin_built_against_the_frozen_1_0_contract_loads_and_runs() {
     };
     assert_eq!(api("legacy"), "1.0");
     assert_eq!(api("pick"), skill_api::API_VERSION.to_string());
-    assert!(skill_api::API_VERSION.minor > 0, "the contract has grown since 1.0");
+    assert!(
+        skill_api::API_VERSION.minor > 0,
+        "the contract has grown since 1.0"
+    );
 
     let completion = expert_completion(&task(dir.path(), "legacy"), p, &dir.path().join("r"));
     assert_eq!(completion, 1.0);

@@ -37,10 +37,11 @@ fn collect_writes_a_checked_dataset_with_progress_labels() {
     }
     // The acting skill walks the sequence in order.
     assert!(ep.skill.windows(2).all(|w| w[1] >= w[0]));
-    // Suction is recorded as a level, and a clean collection perturbs nothing.
+    // Suction is recorded as a level, and the default collection is the shipped data's
+    // recipe (DART-style perturbed).
     assert!(ep.actions.iter().all(|a| a[6] == 1.0 || a[6] == -1.0));
     assert!(ep.actions.iter().any(|a| a[6] == 1.0));
-    assert!(ep.perturbed.iter().all(|&p| !p));
+    assert_eq!(data.manifest.perturbation.rate, 0.6);
     assert_eq!(
         ep.metadata["instruction"],
         must::dataset::instruction(skill_api::Corner::TopLeft)

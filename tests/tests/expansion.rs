@@ -11,7 +11,10 @@ use tch::{Device, Tensor};
 
 /// Every tensor of every part of a model folder, by `part:name`.
 fn tensors(dir: &Path) -> BTreeMap<String, Tensor> {
-    let mut files = vec![dir.join("backbone.safetensors"), dir.join("progress.safetensors")];
+    let mut files = vec![
+        dir.join("backbone.safetensors"),
+        dir.join("progress.safetensors"),
+    ];
     for sub in ["heads", "progress"] {
         if let Ok(entries) = std::fs::read_dir(dir.join(sub)) {
             files.extend(entries.map(|e| e.unwrap().path()));
@@ -34,7 +37,12 @@ fn same(a: &Tensor, b: &Tensor) -> bool {
 /// Run `must` and insist it succeeded.
 fn ok(args: &[&str]) -> std::process::Output {
     let o = must(args);
-    assert!(o.status.success(), "must {args:?}\n{}{}", stdout(&o), stderr(&o));
+    assert!(
+        o.status.success(),
+        "must {args:?}\n{}{}",
+        stdout(&o),
+        stderr(&o)
+    );
     o
 }
 
@@ -109,15 +117,26 @@ fn expansion_adds_a_head_and_a_progress_output_and_changes_nothing_else() {
         assert!(same(t, &new[name]), "{name} changed");
     }
     let added: Vec<&String> = new.keys().filter(|k| !old.contains_key(*k)).collect();
-    assert!(added.iter().any(|k| k.starts_with("heads/center.safetensors:")));
-    assert!(added.iter().any(|k| k.starts_with("progress/center.safetensors:")));
+    assert!(
+        added
+            .iter()
+            .any(|k| k.starts_with("heads/center.safetensors:"))
+    );
+    assert!(
+        added
+            .iter()
+            .any(|k| k.starts_with("progress/center.safetensors:"))
+    );
     assert!(
         added.iter().all(|k| k.contains("center.safetensors:")),
         "{added:?}"
     );
 
     let toml = model_toml(&out);
-    assert_eq!(toml["heads"]["center"]["origin"]["made"].as_str(), Some("expanded"));
+    assert_eq!(
+        toml["heads"]["center"]["origin"]["made"].as_str(),
+        Some("expanded")
+    );
     assert_eq!(
         toml["heads"]["center"]["origin"]["task"].as_str(),
         Some("tasks/center-n-pack.toml")
@@ -126,7 +145,10 @@ fn expansion_adds_a_head_and_a_progress_output_and_changes_nothing_else() {
     assert_eq!(toml["progress"]["flip"]["part"].as_str(), Some("shared"));
     assert_eq!(toml["heads"]["flip"].get("origin"), None);
     let (first, last) = first_and_last_loss(&out, 10);
-    assert!(last < first, "the new head's loss did not fall: {first} -> {last}");
+    assert!(
+        last < first,
+        "the new head's loss did not fall: {first} -> {last}"
+    );
 
     // The other skills' outputs on the same inputs, bit for bit.
     let (a, _) = backbone::load(&source, Device::Cpu).unwrap();
@@ -140,7 +162,10 @@ fn expansion_adds_a_head_and_a_progress_output_and_changes_nothing_else() {
     }
     let (pa, pb) = (oa.progress.unwrap(), ob.progress.unwrap());
     assert_eq!(pb.size(), [5, 5]);
-    assert!(same(&pa, &pb.narrow(1, 0, 4)), "the old skills' progress changed");
+    assert!(
+        same(&pa, &pb.narrow(1, 0, 4)),
+        "the old skills' progress changed"
+    );
 }
 
 #[test]
@@ -170,7 +195,11 @@ fn a_task_without_the_added_skill_runs_episode_for_episode_as_before() {
     let (a, b) = (report("models/base"), report("models/default"));
     let episodes = a["episode_results"].as_array().unwrap();
     assert_eq!(episodes.len(), 4);
-    assert!(episodes.iter().all(|e| !e["inferences"].as_array().unwrap().is_empty()));
+    assert!(
+        episodes
+            .iter()
+            .all(|e| !e["inferences"].as_array().unwrap().is_empty())
+    );
     // Every inference's choice, ρ and action, and every outcome.
     assert_eq!(a["episode_results"], b["episode_results"]);
     assert_eq!(a["closed_loop"], b["closed_loop"]);
@@ -210,7 +239,9 @@ fn finetuning_one_skill_changes_only_its_head_and_its_progress_row() {
             if !same(t, n) {
                 changed.push(name.clone());
             }
-        } else if name == "progress.safetensors:out.weight" || name == "progress.safetensors:out.bias" {
+        } else if name == "progress.safetensors:out.weight"
+            || name == "progress.safetensors:out.bias"
+        {
             for row in 0..t.size()[0] {
                 let (a, b) = (t.get(row), n.get(row));
                 if row == pick_row {
@@ -268,11 +299,32 @@ fn bad_requests_are_refused_in_one_line_and_write_nothing() {
         ])
     };
     let e = expand("models/default", "center", "tasks/center-n-pack.toml");
-    assert!(e.contains("models/default") && e.contains("already has a head for `center`") && e.contains("--force"), "{e}");
+    assert!(
+        e.contains("models/default")
+            && e.contains("already has a head for `center`")
+            && e.contains("--force"),
+        "{e}"
+    );
     let e = expand("models/base", "center", "tasks/pick-n-pack.toml");
-    assert!(e.contains("tasks/pick-n-pack.toml") && e.contains("does not contain `center`"), "{e}");
-    let e = refused(&["finetune", "--model", "models/base", "--skill", "center", "--out", o]);
-    assert!(e.contains("models/base") && e.contains("no head for `center`") && e.contains("must expand"), "{e}");
+    assert!(
+        e.contains("tasks/pick-n-pack.toml") && e.contains("does not contain `center`"),
+        "{e}"
+    );
+    let e = refused(&[
+        "finetune",
+        "--model",
+        "models/base",
+        "--skill",
+        "center",
+        "--out",
+        o,
+    ]);
+    assert!(
+        e.contains("models/base")
+            && e.contains("no head for `center`")
+            && e.contains("must expand"),
+        "{e}"
+    );
     // A task with a skill the model has not learnt.
     let task = dir.path().join("two.toml");
     std::fs::write(
@@ -281,10 +333,20 @@ fn bad_requests_are_refused_in_one_line_and_write_nothing() {
     )
     .unwrap();
     let e = refused(&[
-        "finetune", "--model", "models/base", "--skill", "pick", "--task",
-        task.to_str().unwrap(), "--out", o,
+        "finetune",
+        "--model",
+        "models/base",
+        "--skill",
+        "pick",
+        "--task",
+        task.to_str().unwrap(),
+        "--out",
+        o,
     ]);
-    assert!(e.contains("two.toml") && e.contains("`center` is untrained"), "{e}");
+    assert!(
+        e.contains("two.toml") && e.contains("`center` is untrained"),
+        "{e}"
+    );
     // A plugin whose head is not the model's shape.
     let plugins = dir.path().join("plugins");
     std::fs::create_dir(&plugins).unwrap();
@@ -296,18 +358,44 @@ fn bad_requests_are_refused_in_one_line_and_write_nothing() {
     )
     .unwrap();
     let e = refused(&[
-        "expand", "--model", "models/base", "--skill", "odd", "--task",
-        odd_task.to_str().unwrap(), "--out", o, "--plugins", plugins.to_str().unwrap(),
+        "expand",
+        "--model",
+        "models/base",
+        "--skill",
+        "odd",
+        "--task",
+        odd_task.to_str().unwrap(),
+        "--out",
+        o,
+        "--plugins",
+        plugins.to_str().unwrap(),
     ]);
-    assert!(e.contains("libodd.so") && e.contains("20 x 7") && e.contains("50 x 7"), "{e}");
+    assert!(
+        e.contains("libodd.so") && e.contains("20 x 7") && e.contains("50 x 7"),
+        "{e}"
+    );
     // A model whose backbone does not match its recorded fingerprint.
     let broken = dir.path().join("broken");
     copy_tree(&repo_root().join("models/base"), &broken);
     let text = std::fs::read_to_string(broken.join("model.toml")).unwrap();
-    let fp = model_toml(&broken)["backbone_fingerprint"].as_str().unwrap().to_string();
-    std::fs::write(broken.join("model.toml"), text.replacen(&fp, "0123456789abcdef", 1)).unwrap();
-    let e = expand(broken.to_str().unwrap(), "center", "tasks/center-n-pack.toml");
-    assert!(e.contains("backbone.safetensors") && e.contains("fingerprint"), "{e}");
+    let fp = model_toml(&broken)["backbone_fingerprint"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    std::fs::write(
+        broken.join("model.toml"),
+        text.replacen(&fp, "0123456789abcdef", 1),
+    )
+    .unwrap();
+    let e = expand(
+        broken.to_str().unwrap(),
+        "center",
+        "tasks/center-n-pack.toml",
+    );
+    assert!(
+        e.contains("backbone.safetensors") && e.contains("fingerprint"),
+        "{e}"
+    );
     // An output that exists is never replaced.
     std::fs::create_dir(&out).unwrap();
     std::fs::write(out.join("keep"), "mine").unwrap();
@@ -332,7 +420,12 @@ fn a_write_that_runs_out_of_room_leaves_no_model_behind() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("ds");
     ok(&[
-        "collect", "--task", "tasks/center-n-pack.toml", "--episodes", "2", "--out",
+        "collect",
+        "--task",
+        "tasks/center-n-pack.toml",
+        "--episodes",
+        "2",
+        "--out",
         data.to_str().unwrap(),
     ]);
     let out = dir.path().join("new");

@@ -30,12 +30,31 @@ fn a_new_skill_builds_outside_the_workspace_loads_and_expands() {
     let task = krate.join("task.toml");
     let out = dir.path().join("with-lift");
     let o = must(&[
-        "expand", "--model", "models/base", "--skill", "lift", "--task",
-        task.to_str().unwrap(), "--plugins", p, "--episodes", "3", "--steps", "20",
-        "--out", out.to_str().unwrap(),
+        "expand",
+        "--model",
+        "models/base",
+        "--skill",
+        "lift",
+        "--task",
+        task.to_str().unwrap(),
+        "--plugins",
+        p,
+        "--episodes",
+        "3",
+        "--steps",
+        "20",
+        "--out",
+        out.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}{}", stdout(&o), stderr(&o));
-    let o = must(&["skills", "--plugins", p, "--model", out.to_str().unwrap(), "--json"]);
+    let o = must(&[
+        "skills",
+        "--plugins",
+        p,
+        "--model",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let heads: Vec<(&str, &str)> = v["skills"]
         .as_array()
@@ -50,7 +69,12 @@ fn a_new_skill_builds_outside_the_workspace_loads_and_expands() {
 #[test]
 fn a_bad_name_or_a_full_folder_is_refused() {
     let dir = tempfile::tempdir().unwrap();
-    let o = must(&["new-skill", "Lift", "--dir", dir.path().join("x").to_str().unwrap()]);
+    let o = must(&[
+        "new-skill",
+        "Lift",
+        "--dir",
+        dir.path().join("x").to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("`Lift`"), "{}", stderr(&o));
     std::fs::write(dir.path().join("keep"), "mine").unwrap();

@@ -193,7 +193,10 @@ fn a_plugin_that_panics_during_an_episode_fails_that_episode_only() {
 #[test]
 fn the_default_folder_named_again_is_not_a_duplicate_of_itself() {
     let folder = build_dir();
-    let relative = folder.strip_prefix(repo_root()).unwrap_or(&folder).to_path_buf();
+    let relative = folder
+        .strip_prefix(repo_root())
+        .unwrap_or(&folder)
+        .to_path_buf();
     // The build folder also holds the test fixtures, which are refused for their own
     // reasons; none of the built-in plugins may be reported as a duplicate.
     let o = must(&["skills", "--plugins", relative.to_str().unwrap()]);
@@ -202,5 +205,10 @@ fn the_default_folder_named_again_is_not_a_duplicate_of_itself() {
         .filter(|e| e.contains("already provided"))
         .collect();
     assert!(dups.is_empty(), "{dups:?}");
-    assert_eq!(stdout(&o).matches("libmust_skill_pick").count(), 1, "{}", stdout(&o));
+    assert_eq!(
+        stdout(&o).matches("libmust_skill_pick").count(),
+        1,
+        "{}",
+        stdout(&o)
+    );
 }

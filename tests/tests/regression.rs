@@ -102,7 +102,10 @@ fn the_experts_chain_through_pick_n_pack_for_every_training_box() {
 }
 
 /// `must regress` of a model folder into `out`: its exit code and report.
-fn regress_model(model: &std::path::Path, out: &std::path::Path) -> (Option<i32>, serde_json::Value) {
+fn regress_model(
+    model: &std::path::Path,
+    out: &std::path::Path,
+) -> (Option<i32>, serde_json::Value) {
     let o = must_tests::must(&[
         "regress",
         "--model",
@@ -110,9 +113,8 @@ fn regress_model(model: &std::path::Path, out: &std::path::Path) -> (Option<i32>
         "--out",
         out.to_str().unwrap(),
     ]);
-    let text = std::fs::read_to_string(out.join("report.json")).unwrap_or_else(|e| {
-        panic!("no report ({e}): {}", must_tests::stderr(&o))
-    });
+    let text = std::fs::read_to_string(out.join("report.json"))
+        .unwrap_or_else(|e| panic!("no report ({e}): {}", must_tests::stderr(&o)));
     (o.status.code(), serde_json::from_str(&text).unwrap())
 }
 

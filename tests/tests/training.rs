@@ -2,7 +2,6 @@
 //! checkpoint loadable and `--resume` finishes it; bad datasets are refused.
 
 use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant};
 
 use backbone::{ModelConfig, PolicyKind};
 use must::dataset::Dataset;
@@ -52,6 +51,7 @@ fn opts(policy: PolicyKind, out: PathBuf, steps: u64) -> TrainOptions {
         ema: None,
         chunk_decay: None,
         mixed_batches: false,
+        device: tch::Device::Cpu,
     }
 }
 
@@ -73,6 +73,7 @@ fn a_few_steps_lower_the_loss_for_both_policies() {
     ] {
         let o = TrainOptions {
             mixed_batches: mixed,
+            device: tch::Device::Cpu,
             ..opts(policy, d.path().join("m"), 40)
         };
         let (_, losses) = train(&ds, &samples, &o, |_, _| {}).unwrap();
@@ -105,11 +106,12 @@ fn a_mixed_batch_updates_every_head_and_an_alternating_one_only_its_own() {
         ModelConfig::small(),
         PolicyKind::Must,
         skills,
-        backbone::default_device(),
+        tch::Device::Cpu,
     ));
     for mixed in [false, true] {
         let o = TrainOptions {
             mixed_batches: mixed,
+            device: tch::Device::Cpu,
             ..o.clone()
         };
         let (model, _) = train(&ds, &samples, &o, |_, _| {}).unwrap();
@@ -149,34 +151,18 @@ fn a_killed_run_keeps_its_last_checkpoint_and_resumes() {
         }
         a
     };
-    let mut child = std::process::Command::new(must_bin())
+    // Killed after step 10 (the trainer's fault injection, so that the kill is not a race
+    // against a fast machine): checkpoints of steps 3, 6 and 9 were written.
+    let killed = std::process::Command::new(must_bin())
         .args(args(false))
         .current_dir(repo_root())
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
+        .env("MUST_FAULT_ABORT_AFTER_STEP", "10")
+        .output()
         .unwrap();
-    // Kill it as soon as it has written a couple of checkpoints, mid-way through others.
-    let deadline = Instant::now() + Duration::from_secs(120);
-    loop {
-        let ckpts = std::fs::read_dir(must::train::checkpoint_root(&out))
-            .map(|r| r.count())
-            .unwrap_or(0);
-        if ckpts >= 2 {
-            break;
-        }
-        assert!(Instant::now() < deadline, "no checkpoint appeared");
-        assert!(
-            child.try_wait().unwrap().is_none(),
-            "training ended before it could be killed"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    child.kill().unwrap();
-    child.wait().unwrap();
+    assert!(!killed.status.success(), "the injected abort ends the run");
     let last = latest_checkpoint(&out).expect("a complete checkpoint survives the kill");
     let (_, file) = backbone::load(&last, tch::Device::Cpu).expect("the last checkpoint loads");
-    assert!(file.training.step > 0 && file.training.step % 3 == 0);
+    assert_eq!(file.training.step, 9);
     assert!(
         !out.join("model.toml").exists(),
         "no final model from a killed run"
@@ -201,6 +187,52 @@ fn a_killed_run_keeps_its_last_checkpoint_and_resumes() {
     let obs = backbone::Observation::synthetic(&shipped.config, 1);
     let (a, b) = tch::no_grad(|| (shipped.forward_all(&obs), raw.forward_all(&obs)));
     assert!(!a.chunks[0].allclose(&b.chunks[0], 1e-6, 1e-6, false));
+}
+
+#[test]
+fn resume_refuses_the_checkpoints_of_another_run() {
+    let d = tempfile::tempdir().unwrap();
+    let ds = tiny_dataset(d.path());
+    let out = d.path().join("model");
+    let run = |steps: &str, resume: bool, abort: Option<&str>| {
+        let mut cmd = std::process::Command::new(must_bin());
+        cmd.args([
+            "train",
+            "--data",
+            ds.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--steps",
+            steps,
+            "--batch-size",
+            "8",
+            "--checkpoint-every",
+            "2",
+        ])
+        .current_dir(repo_root());
+        if resume {
+            cmd.arg("--resume");
+        }
+        if let Some(n) = abort {
+            cmd.env("MUST_FAULT_ABORT_AFTER_STEP", n);
+        }
+        cmd.output().unwrap()
+    };
+    // A longer run, killed at step 4, leaves its checkpoints; a shorter one must not resume
+    // them as its own.
+    assert!(!run("50", false, Some("4")).status.success());
+    let o = run("20", true, None);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let e = &error_lines(&o)[0];
+    assert!(
+        e.contains("another steps (50)") && e.contains(".ckpt"),
+        "{e}"
+    );
+    assert!(!out.join("model.toml").exists());
+    // With its own options it resumes.
+    let o = run("50", true, None);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("(step 4)"), "{}", stderr(&o));
 }
 
 #[test]

@@ -8,7 +8,7 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use backbone::{Model, ModelConfig, Observation, PolicyKind};
-use tch::{Device, Kind, Tensor, nn, nn::OptimizerConfig};
+use tch::{Kind, Tensor, nn, nn::OptimizerConfig};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -29,6 +29,8 @@ pub struct Args {
     /// Print one JSON line instead of text.
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub device: super::DeviceArgs,
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
@@ -38,18 +40,19 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     tch::set_num_threads(args.threads);
     tch::manual_seed(0);
+    let device = args.device.resolve()?;
     let model = match &args.model {
-        Some(dir) => backbone::load(dir, Device::Cpu)?.0,
+        Some(dir) => backbone::load(dir, device)?.0,
         None => {
             let skills = ["flip", "pick", "pack", "push"]
                 .iter()
                 .map(|s| s.to_string())
                 .collect();
-            Model::new(ModelConfig::small(), PolicyKind::Must, skills, Device::Cpu)
+            Model::new(ModelConfig::small(), PolicyKind::Must, skills, device)
         }
     };
     let cfg = model.config.clone();
-    let one = Observation::synthetic(&cfg, 1);
+    let one = Observation::synthetic(&cfg, 1).to_device(device);
     for _ in 0..20 {
         tch::no_grad(|| model.forward_all(&one));
     }
@@ -66,16 +69,16 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
 
     // Training: what one MuST step does — backbone, one head, progress head; L1 losses;
     // backward; Adam on each part.
-    let batch = Observation::synthetic(&cfg, args.batch_size);
+    let batch = Observation::synthetic(&cfg, args.batch_size).to_device(device);
     let target = Tensor::randn(
         [args.batch_size, cfg.chunk_len, cfg.action_dim],
-        (Kind::Float, Device::Cpu),
+        (Kind::Float, device),
     );
     let n = model
         .progress
         .as_ref()
         .map_or(0, |_| model.skills.len() as i64);
-    let labels = Tensor::rand([args.batch_size, n.max(1)], (Kind::Float, Device::Cpu));
+    let labels = Tensor::rand([args.batch_size, n.max(1)], (Kind::Float, device));
     let mut opts = vec![nn::Adam::default().build(&model.backbone.vs, 1e-4)?];
     if let Some(p) = &model.progress {
         opts.push(nn::Adam::default().build(&p.vs, 1e-4)?);
@@ -105,10 +108,12 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         (args.train_steps as i64 * args.batch_size) as f64 / t.elapsed().as_secs_f64();
     if args.json {
         println!(
-            "{{\"impl\": \"rust-tch\", \"p50_ms\": {p50:.4}, \"p99_ms\": {p99:.4}, \"train_samples_per_sec\": {samples_per_sec:.1}, \"threads\": {}}}",
-            args.threads
+            "{{\"impl\": \"rust-tch\", \"p50_ms\": {p50:.4}, \"p99_ms\": {p99:.4}, \"train_samples_per_sec\": {samples_per_sec:.1}, \"threads\": {}, \"device\": \"{}\"}}",
+            args.threads,
+            super::device_name(device)
         );
     } else {
+        println!("on {}", super::device_name(device));
         println!(
             "inference (batch 1, backbone + {} heads + progress): p50 {p50:.3} ms, p99 {p99:.3} ms",
             model.heads.len()

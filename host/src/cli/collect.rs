@@ -30,8 +30,8 @@ pub struct Args {
     pub obs_stride: u64,
     /// Perturb the experts DART-style: excursions off their path started per 100 steps on
     /// average (0: clean demonstrations). Chunks that contain a perturbed step are never
-    /// trained on; the experts' recoveries are.
-    #[arg(long, default_value_t = 0.0, value_name = "RATE")]
+    /// trained on; the experts' recoveries are. The shipped models' data uses the default.
+    #[arg(long, default_value_t = 0.6, value_name = "RATE")]
     pub perturb: f32,
     /// Largest excursion offset along each axis, metres.
     #[arg(long, default_value_t = 0.03, value_name = "METRES")]
@@ -40,7 +40,13 @@ pub struct Args {
     /// a few centimetres off the goal and out of square, and the last skill's expert redoes
     /// it from there, recorded as an episode of its own. It shows a policy how to recover a
     /// near miss of its own, and its progress falling when the world undoes a skill.
-    #[arg(long, default_value_t = 0.0, value_name = "CHANCE")]
+    /// Measured no gain (docs/experiments.md).
+    #[arg(
+        long,
+        default_value_t = 0.0,
+        value_name = "CHANCE",
+        help_heading = "Experimental (measured no gain)"
+    )]
     pub redo: f32,
     /// Output dataset folder (must not exist yet).
     #[arg(long, value_name = "DIR")]

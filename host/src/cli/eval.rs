@@ -46,8 +46,13 @@ pub struct Args {
     #[arg(long)]
     pub infer_every: Option<usize>,
     /// Temporal ensembling: run the weighted mean of every overlapping chunk's action, an
-    /// older prediction weighted by exp(-DECAY · its age in steps). Off by default.
-    #[arg(long, value_name = "DECAY")]
+    /// older prediction weighted by exp(-DECAY · its age in steps). Default: the model's own
+    /// setting (off for the shipped models). Measured no gain (docs/experiments.md).
+    #[arg(
+        long,
+        value_name = "DECAY",
+        help_heading = "Experimental (measured no gain)"
+    )]
     pub ensemble: Option<f32>,
     /// ProGSS hysteresis: a skill before the one running is taken up again only when its
     /// progress falls below θ minus this (0: the paper's rule, back as soon as ρ < θ).
@@ -68,6 +73,8 @@ pub struct Args {
     /// Output folder for report.json and report.md.
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
+    #[command(flatten)]
+    pub device: super::DeviceArgs,
     #[command(flatten)]
     pub plugins: PluginArgs,
 }
@@ -153,7 +160,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             (!args.skill_hysteresis.is_empty(), "--skill-hysteresis"),
         ];
         if let Some((_, flag)) = model_flags.iter().find(|(given, _)| *given) {
-            anyhow::bail!("{flag} is for --policy model; --policy expert runs the plugins' experts");
+            anyhow::bail!(
+                "{flag} is for --policy model; --policy expert runs the plugins' experts"
+            );
         }
     }
     let episodes = plan(&task, &objects, args.episodes_per_goal, args.seed);
@@ -170,9 +179,10 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 anyhow::bail!("--policy model needs --model DIR");
             }
             backbone::init_threads();
+            let device = args.device.resolve()?;
             let mut reports = Vec::new();
             for dir in &args.models {
-                let (model, file) = backbone::load(dir, backbone::default_device())?;
+                let (model, file) = backbone::load(dir, device)?;
                 let policy = bind(
                     &model,
                     &file,
@@ -218,6 +228,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                     &label, &task.name, args.seed, &outcomes, &logs, &names,
                 );
                 report.closed_loop = Some(closed_loop(&policy, &sequence));
+                report.device = Some(super::device_name(device));
                 reports.push(report);
             }
             let mut main = reports.remove(0);

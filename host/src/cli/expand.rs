@@ -32,6 +32,8 @@ pub struct Optim {
     /// Seed of the demonstrations' episodes, the new weights and the batches.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    #[command(flatten)]
+    pub device: super::DeviceArgs,
 }
 
 #[derive(Debug, clap::Args)]
@@ -188,6 +190,7 @@ pub fn run_expand(args: ExpandArgs) -> anyhow::Result<ExitCode> {
         opts: options(args.steps, &args.optim, EXPAND_LR)?,
         registry: &registry,
         hysteresis: args.hysteresis,
+        device: args.optim.device.resolve()?,
     };
     execute(req, "expand")
 }
@@ -216,6 +219,7 @@ pub fn run_finetune(args: FinetuneArgs) -> anyhow::Result<ExitCode> {
         opts: options(args.steps, &args.optim, FINETUNE_LR)?,
         registry: &registry,
         hysteresis: 0.0,
+        device: args.optim.device.resolve()?,
     };
     execute(req, "finetune")
 }

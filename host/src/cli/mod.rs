@@ -3,6 +3,7 @@
 mod bench;
 mod bench_model;
 mod collect;
+mod device_args;
 mod eval;
 mod expand;
 mod inspect;
@@ -16,6 +17,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+pub use self::device_args::{DeviceArgs, device_name};
 pub use self::plugin_args::PluginArgs;
 
 /// MuST: chains of skill plugins over one shared backbone, in a rapier3d cell.

@@ -33,6 +33,8 @@ pub struct Args {
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
     #[command(flatten)]
+    pub device: super::DeviceArgs,
+    #[command(flatten)]
     pub plugins: PluginArgs,
 }
 
@@ -62,7 +64,12 @@ fn suite(task: &Task, object: &crate::cell::ObjectKind, n: u32, seed: u64) -> Ve
         .map(|i| {
             let goal = task.goals[i as usize % task.goals.len()];
             PlannedEpisode {
-                seed: crate::eval::episode_seed(seed, object.name(), goal, i / task.goals.len() as u64),
+                seed: crate::eval::episode_seed(
+                    seed,
+                    object.name(),
+                    goal,
+                    i / task.goals.len() as u64,
+                ),
                 object: object.clone(),
                 goal,
             }
@@ -73,7 +80,7 @@ fn suite(task: &Task, object: &crate::cell::ObjectKind, n: u32, seed: u64) -> Ve
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let registry = args.plugins.load_all()?;
     backbone::init_threads();
-    let (model, file) = backbone::load(&args.model, backbone::default_device())?;
+    let (model, file) = backbone::load(&args.model, args.device.resolve()?)?;
     if model.kind != backbone::PolicyKind::Must {
         anyhow::bail!(
             "{}: a {} model has no per-skill heads to regress",
@@ -97,9 +104,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let settings = LoopSettings::resolve(&file, &LoopOverrides::default());
     let mut verdicts = BTreeMap::new();
     for name in &skills {
-        let plugin = registry.get(name).ok_or_else(|| {
-            anyhow::anyhow!("--skill {name}: no plugin provides it")
-        })?;
+        let plugin = registry
+            .get(name)
+            .ok_or_else(|| anyhow::anyhow!("--skill {name}: no plugin provides it"))?;
         if model.head_index(name).is_none() {
             anyhow::bail!(
                 "--skill {name}: {} has no head for it (expand it first)",

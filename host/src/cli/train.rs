@@ -11,6 +11,10 @@ use super::PluginArgs;
 use crate::dataset::Dataset;
 use crate::train::{TrainOptions, load_samples, model_file, train, write_loss_curve};
 
+/// `--help` heading of the options that were measured and did not help: kept so that the
+/// trials in docs/experiments.md can be rerun, never part of the shipped recipe.
+const EXPERIMENTAL: &str = "Experimental (measured no gain)";
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Policy {
     /// One head per skill and a progress head (MuST).
@@ -29,8 +33,8 @@ pub struct Args {
     pub out: PathBuf,
     #[arg(long, value_enum, default_value_t = Policy::Must)]
     pub policy: Policy,
-    /// Optimiser steps.
-    #[arg(long, default_value_t = 3000)]
+    /// Optimiser steps (the shipped models: 15 000).
+    #[arg(long, default_value_t = 15_000)]
     pub steps: u64,
     #[arg(long, default_value_t = 64)]
     pub batch_size: i64,
@@ -52,26 +56,32 @@ pub struct Args {
     #[arg(long)]
     pub resume: bool,
     /// `SKILL=W`: give a MuST skill W batches per round of the schedule instead of one
-    /// (repeatable), for a skill that needs more updates than the others.
-    #[arg(long = "skill-weight", value_name = "SKILL=W")]
+    /// (repeatable). Measured no gain (docs/experiments.md).
+    #[arg(long = "skill-weight", value_name = "SKILL=W", help_heading = EXPERIMENTAL)]
     pub skill_weights: Vec<String>,
     /// Ship an exponential moving average of the weights with this decay per step
     /// (0: the last weights). The last raw weights stay in `<DIR>.ckpt/` beside it.
-    #[arg(long, value_name = "DECAY", default_value_t = 0.0)]
+    /// Measured no gain (docs/experiments.md).
+    #[arg(long, value_name = "DECAY", default_value_t = 0.0, help_heading = EXPERIMENTAL)]
     pub ema: f64,
     /// Weigh a chunk's steps in the action loss by exp(−h/STEPS), so that the first steps,
-    /// the ones the closed loop runs, count most (0: every step the same).
-    #[arg(long, value_name = "STEPS", default_value_t = 0.0)]
+    /// the ones the closed loop runs, count most (0: every step the same). The shipped
+    /// models use 20.
+    #[arg(long, value_name = "STEPS", default_value_t = 20.0)]
     pub chunk_decay: f64,
     /// MuST: every batch holds every skill (shared by --skill-weight) and every head is
-    /// updated every step, instead of batches that alternate between skills.
-    #[arg(long)]
+    /// updated every step, instead of batches that alternate between skills. Measured no
+    /// gain (docs/experiments.md).
+    #[arg(long, help_heading = EXPERIMENTAL)]
     pub mixed_batches: bool,
+    #[command(flatten)]
+    pub device: super::DeviceArgs,
     #[command(flatten)]
     pub plugins: PluginArgs,
 }
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    let device = args.device.resolve()?;
     let threads = match args.threads {
         Some(n) if n >= 1 => {
             tch::set_num_threads(n);
@@ -148,10 +158,11 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         anyhow::bail!("{}: the dataset has no samples", args.data.display());
     }
     eprintln!(
-        "{} samples from {} episodes, loaded in {:.1}s; {threads} threads",
+        "{} samples from {} episodes, loaded in {:.1}s; training on {} with {threads} threads",
         samples.len(),
         ds.manifest.episodes.len(),
-        t0.elapsed().as_secs_f64()
+        t0.elapsed().as_secs_f64(),
+        super::device_name(device)
     );
     let opts = TrainOptions {
         policy,
@@ -166,6 +177,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         ema: (args.ema > 0.0).then_some(args.ema),
         chunk_decay: (args.chunk_decay > 0.0).then_some(args.chunk_decay),
         mixed_batches: args.mixed_batches,
+        device,
     };
     let bar = ProgressBar::new(args.steps);
     bar.set_style(

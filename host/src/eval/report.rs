@@ -68,6 +68,9 @@ pub struct Report {
     /// says which settings produced it.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub closed_loop: Option<ClosedLoop>,
+    /// Where a learned policy ran (`cpu`, `cuda:0`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub device: Option<String>,
     /// Other policies evaluated on the same episodes (e.g. the single-head baseline).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub baselines: Vec<Report>,
@@ -204,6 +207,7 @@ impl Report {
             per_goal: group(&|o| o.goal.name().to_string()),
             per_object: group(&|o| o.object.clone()),
             closed_loop: None,
+            device: None,
             episode_results: outcomes
                 .iter()
                 .enumerate()

@@ -70,7 +70,10 @@ impl Row {
         let weight = vs.root().var_copy("weight", &out.ws.narrow(0, i, 1));
         let bias = vs.root().var_copy(
             "bias",
-            &out.bs.as_ref().expect("the progress layer has a bias").narrow(0, i, 1),
+            &out.bs
+                .as_ref()
+                .expect("the progress layer has a bias")
+                .narrow(0, i, 1),
         );
         Row {
             vs,
@@ -133,11 +136,12 @@ pub fn train_parts(
         nn::Adam::default().build(&model.heads[targets.head].1.vs, opts.learning_rate)?;
     let mut progress_opt = match targets.progress {
         ProgressTarget::Keep => None,
-        ProgressTarget::Own(i) => Some(
-            nn::Adam::default().build(&model.progress_outputs[i].1.vs, opts.learning_rate)?,
-        ),
+        ProgressTarget::Own(i) => {
+            Some(nn::Adam::default().build(&model.progress_outputs[i].1.vs, opts.learning_rate)?)
+        }
         ProgressTarget::SharedRow(_) => Some(
-            nn::Adam::default().build(&row.as_ref().expect("built above").vs, opts.learning_rate)?,
+            nn::Adam::default()
+                .build(&row.as_ref().expect("built above").vs, opts.learning_rate)?,
         ),
     };
     // The head and the progress output draw their batches from streams of their own.
@@ -155,7 +159,9 @@ pub fn train_parts(
                 .expect("cached with tokens")
                 .index_select(0, &idx),
         };
-        let target = samples.skill_chunks.index_select(0, &idx.to_device(tch::Device::Cpu));
+        let target = samples
+            .skill_chunks
+            .index_select(0, &idx.to_device(tch::Device::Cpu));
         let pred = model.heads[targets.head].1.module.forward(&input);
         let action_loss = ((pred - target.to_device(device)).abs() * &weights).mean(Kind::Float);
         head_opt.zero_grad();

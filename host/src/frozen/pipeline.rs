@@ -6,7 +6,9 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use backbone::{HeadEntry, Made, Model, ModelFile, Origin, PolicyKind, ProgressEntry, ProgressPart};
+use backbone::{
+    HeadEntry, Made, Model, ModelFile, Origin, PolicyKind, ProgressEntry, ProgressPart,
+};
 
 use super::{FeatureCache, FrozenOptions, ProgressTarget, Targets, train_parts};
 use crate::cell::Catalogue;
@@ -56,6 +58,8 @@ pub struct Request<'a> {
     pub registry: &'a Registry,
     /// ProGSS hysteresis the model records for an added skill (expand only).
     pub hysteresis: f32,
+    /// Where the model runs (`--device`).
+    pub device: tch::Device,
 }
 
 /// What a run did, and where its time went.
@@ -148,10 +152,7 @@ impl Drop for TempData {
     }
 }
 
-pub fn run(
-    req: &Request,
-    mut tick: impl FnMut(&str, u64, u64) + Send,
-) -> anyhow::Result<Summary> {
+pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64) + Send) -> anyhow::Result<Summary> {
     let started = Instant::now();
     let file = backbone::read_model_file(req.model_dir)?;
     let plugin = req.registry.get(req.skill).ok_or_else(|| {
@@ -172,7 +173,7 @@ pub fn run(
         Some(path) => path.display().to_string(),
         None => format!("{} alone", req.skill),
     });
-    let (mut model, file) = backbone::load(req.model_dir, backbone::default_device())?;
+    let (mut model, file) = backbone::load(req.model_dir, req.device)?;
 
     // The demonstrations.
     let mut temp = None;
@@ -192,7 +193,12 @@ pub fn run(
             let objects = task
                 .objects
                 .iter()
-                .map(|n| catalogue.get(n).cloned().map_err(|e| anyhow::anyhow!("{e}")))
+                .map(|n| {
+                    catalogue
+                        .get(n)
+                        .cloned()
+                        .map_err(|e| anyhow::anyhow!("{e}"))
+                })
                 .collect::<anyhow::Result<Vec<_>>>()?;
             let dir = crate::fsutil::sibling(req.out, "demos");
             let _ = std::fs::remove_dir_all(&dir);
@@ -288,9 +294,15 @@ pub fn run(
         column,
     };
     let decay = file.training.chunk_decay;
-    let losses = train_parts(&mut model, &samples, &cache, targets, &req.opts, decay, |s, _| {
-        tick("train", s + 1, req.opts.steps)
-    })?;
+    let losses = train_parts(
+        &mut model,
+        &samples,
+        &cache,
+        targets,
+        &req.opts,
+        decay,
+        |s, _| tick("train", s + 1, req.opts.steps),
+    )?;
     let train_secs = t_train.elapsed().as_secs_f64();
 
     let origin = Origin {
@@ -307,7 +319,10 @@ pub fn run(
     let out_file = updated_file(&file, &model, req, plugin, &samples, origin, progress);
     backbone::save(&model, &out_file, req.out)?;
     crate::train::write_loss_curve(req.out, &losses).map_err(|e| {
-        anyhow::anyhow!("{}: the model is written, its loss curve is not ({e})", req.out.display())
+        anyhow::anyhow!(
+            "{}: the model is written, its loss curve is not ({e})",
+            req.out.display()
+        )
     })?;
     Ok(Summary {
         samples: samples.len(),
@@ -362,7 +377,12 @@ fn updated_file(
             backbone_fingerprint: source.backbone_fingerprint.clone(),
             skill_version: plugin.version().to_string(),
             origin: Some(head_origin),
-            reads: Some(model.heads[model.head_index(&skill).expect("trained above")].1.module.reads),
+            reads: Some(
+                model.heads[model.head_index(&skill).expect("trained above")]
+                    .1
+                    .module
+                    .reads,
+            ),
         },
     );
     // Every skill gets its progress record written out, so the file says where each lives.
@@ -378,7 +398,8 @@ fn updated_file(
         let origin = source
             .progress_origin(s)
             .unwrap_or_else(|| source.trained_origin());
-        file.progress.insert(s.clone(), ProgressEntry { part, origin });
+        file.progress
+            .insert(s.clone(), ProgressEntry { part, origin });
     }
     if progress != ProgressTarget::Keep {
         let part = match progress {

@@ -9,9 +9,7 @@
 use std::path::{Path, PathBuf};
 
 use abi_stable::library::{RawLibrary, lib_header_from_raw_library};
-use skill_api::{
-    API_VERSION, API_VERSION_SYMBOL, ApiVersion, SkillDescriptor, SkillModRef, v1_0,
-};
+use skill_api::{API_VERSION, API_VERSION_SYMBOL, ApiVersion, SkillDescriptor, SkillModRef, v1_0};
 
 use super::skill::{Module, Plugin, SkillHandle};
 
@@ -172,7 +170,11 @@ pub fn load(path: &Path) -> Result<Plugin, String> {
     };
     // A plugin is checked against the layouts of the contract it says it was built against.
     let module = if version == (ApiVersion { major: 1, minor: 0 }) {
-        Module::V1_0(header.init_root_module::<v1_0::SkillModRef>().map_err(mismatch)?)
+        Module::V1_0(
+            header
+                .init_root_module::<v1_0::SkillModRef>()
+                .map_err(mismatch)?,
+        )
     } else {
         Module::Current(header.init_root_module::<SkillModRef>().map_err(mismatch)?)
     };

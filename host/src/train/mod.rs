@@ -1,13 +1,17 @@
 //! Training MuST and the single-head baseline from a dataset.
 
+mod batches;
 mod ema;
 mod samples;
 mod trainer;
 
-pub use self::samples::{Samples, load as load_samples, load_normalized as load_samples_normalized};
+pub use self::batches::batch_indices;
+pub use self::samples::{
+    Samples, load as load_samples, load_normalized as load_samples_normalized,
+};
 pub use self::trainer::{
-    EMA_DIR, LossPoint, TrainOptions, batch_indices, checkpoint_root, chunk_weights,
-    latest_checkpoint, learning_rate, model_file, train,
+    EMA_DIR, LossPoint, TrainOptions, checkpoint_root, chunk_weights, latest_checkpoint,
+    learning_rate, model_file, train,
 };
 
 use std::path::Path;

@@ -11,10 +11,9 @@ use backbone::{
     HeadEntry, Made, Model, ModelConfig, ModelFile, Observation, Origin, PolicyKind, ProgressEntry,
     ProgressPart, TrainingInfo, fingerprint,
 };
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor, nn, nn::OptimizerConfig};
 
+use super::batches::{Batch, Batches};
 use super::ema::Ema;
 use super::samples::Samples;
 use crate::dataset::Dataset;
@@ -40,6 +39,8 @@ pub struct TrainOptions {
     /// MuST: every batch holds every skill (shares by `skill_weights`) and every head is
     /// updated every step, instead of batches that alternate between skills.
     pub mixed_batches: bool,
+    /// Where the model trains (`--device`).
+    pub device: Device,
 }
 
 /// Where a checkpoint keeps the weight average, beside the raw weights it resumes from.
@@ -99,61 +100,6 @@ pub fn chunk_weights(chunk_len: i64, decay: Option<f64>) -> Tensor {
     let mean = w.iter().sum::<f32>() / w.len().max(1) as f32;
     let w: Vec<f32> = w.iter().map(|x| x / mean).collect();
     Tensor::from_slice(&w).view([1, chunk_len, 1])
-}
-
-/// The order in which MuST's batches visit the skills, repeated: round `r` visits every
-/// skill whose weight is above `r`, so with no weights it is plain alternation.
-fn skill_schedule(
-    trained: &[usize],
-    names: &[String],
-    weights: &BTreeMap<String, u32>,
-) -> Vec<usize> {
-    let weight = |i: usize| weights.get(&names[i]).copied().unwrap_or(1);
-    let rounds = trained.iter().map(|&i| weight(i)).max().unwrap_or(1);
-    (0..rounds)
-        .flat_map(|r| trained.iter().copied().filter(move |&i| weight(i) > r))
-        .collect()
-}
-
-/// A seeded batch of sample indices for one step (independent of earlier steps, so a resumed
-/// run draws the batches it would have drawn).
-pub fn batch_indices(pool: &[i64], batch: i64, seed: u64, step: u64) -> Vec<i64> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15));
-    (0..batch)
-        .map(|_| pool[rng.random_range(0..pool.len())])
-        .collect()
-}
-
-/// How a mixed batch of `batch` samples is shared between the trained skills: in
-/// proportion to their weights (largest remainders take the rounding), at least one each.
-fn mixed_shares(
-    trained: &[usize],
-    names: &[String],
-    weights: &BTreeMap<String, u32>,
-    batch: i64,
-) -> Vec<(usize, i64)> {
-    let weight = |i: usize| weights.get(&names[i]).copied().unwrap_or(1) as f64;
-    let total: f64 = trained.iter().map(|&i| weight(i)).sum();
-    let exact: Vec<f64> = trained
-        .iter()
-        .map(|&i| batch as f64 * weight(i) / total)
-        .collect();
-    let mut shares: Vec<i64> = exact.iter().map(|x| x.floor() as i64).collect();
-    let mut order: Vec<usize> = (0..trained.len()).collect();
-    order.sort_by(|&a, &b| {
-        (exact[b] - exact[b].floor())
-            .total_cmp(&(exact[a] - exact[a].floor()))
-            .then(a.cmp(&b))
-    });
-    let left = batch - shares.iter().sum::<i64>();
-    for &k in order.iter().take(left.max(0) as usize) {
-        shares[k] += 1;
-    }
-    trained
-        .iter()
-        .zip(shares)
-        .map(|(&i, n)| (i, n.max(1)))
-        .collect()
 }
 
 fn observation(samples: &Samples, idx: &Tensor, device: Device) -> Observation {
@@ -251,28 +197,8 @@ pub fn train(
     opts: &TrainOptions,
     mut tick: impl FnMut(u64, &LossPoint),
 ) -> anyhow::Result<(Model, Vec<LossPoint>)> {
-    let device = backbone::default_device();
-    let skills: Vec<String> = ds.manifest.skills.iter().map(|s| s.name.clone()).collect();
-    tch::manual_seed(opts.seed as i64);
-    let (mut model, mut start) = (
-        Model::new(ModelConfig::small(), opts.policy, skills, device),
-        0u64,
-    );
-    let resumed_from = latest_checkpoint(&opts.out).filter(|_| opts.resume);
-    if let Some(dir) = &resumed_from {
-        let (m, file) = backbone::load(dir, device)?;
-        if m.kind != opts.policy {
-            anyhow::bail!(
-                "{}: a {} checkpoint cannot resume a {} run",
-                dir.display(),
-                m.kind.name(),
-                opts.policy.name()
-            );
-        }
-        start = file.training.step;
-        model = m;
-        eprintln!("resuming from {} (step {start})", dir.display());
-    }
+    let device = opts.device;
+    let (model, start, resumed_from) = start_or_resume(ds, samples, opts)?;
     // A checkpoint killed between its weights and its average resumes with the average
     // restarted from the weights: a little worse, never wrong.
     let mut ema = opts.ema.map(|decay| {
@@ -292,93 +218,22 @@ pub fn train(
         .iter()
         .map(|(_, h)| nn::Adam::default().build(&h.vs, opts.learning_rate))
         .collect::<Result<Vec<_>, _>>()?;
-    let all: Vec<i64> = samples.by_skill.iter().flatten().copied().collect();
-    let trained: Vec<usize> = (0..samples.by_skill.len())
-        .filter(|&i| !samples.by_skill[i].is_empty())
-        .collect();
-    let schedule = skill_schedule(&trained, &model.skills, &opts.skill_weights);
-    let shares = mixed_shares(
-        &trained,
-        &model.skills,
-        &opts.skill_weights,
-        opts.batch_size,
-    );
+    let batches = Batches::new(samples, &model.skills, opts);
     let weights = chunk_weights(model.config.chunk_len, opts.chunk_decay).to_device(device);
     let mut losses = Vec::new();
+    // Fault injection for the tests: die as a kill would, after this many steps, so that a
+    // killed run is reproduced exactly rather than raced against.
+    let abort_after: Option<u64> = std::env::var("MUST_FAULT_ABORT_AFTER_STEP")
+        .ok()
+        .and_then(|v| v.parse().ok());
 
     for step in start..opts.steps {
         let lr = learning_rate(opts.learning_rate, step, opts.steps);
-        // The batch, as (head, its rows): one run of rows per head it trains.
-        let (parts, chunks): (Vec<(usize, Vec<i64>)>, _) = match opts.policy {
-            PolicyKind::Must if opts.mixed_batches => (
-                shares
-                    .iter()
-                    .map(|&(skill, n)| {
-                        // Each skill draws from its own stream, so a share's rows do not
-                        // depend on the other shares.
-                        let stream =
-                            opts.seed ^ (skill as u64 + 1).wrapping_mul(0xD1B5_4A32_D192_ED03);
-                        (
-                            skill,
-                            batch_indices(&samples.by_skill[skill], n, stream, step),
-                        )
-                    })
-                    .collect(),
-                &samples.skill_chunks,
-            ),
-            PolicyKind::Must => {
-                let skill = schedule[step as usize % schedule.len()];
-                let idx = batch_indices(&samples.by_skill[skill], opts.batch_size, opts.seed, step);
-                (vec![(skill, idx)], &samples.skill_chunks)
-            }
-            PolicyKind::SingleHead => (
-                vec![(0, batch_indices(&all, opts.batch_size, opts.seed, step))],
-                &samples.task_chunks,
-            ),
-        };
-        let idx = Tensor::from_slice(
-            &parts
-                .iter()
-                .flat_map(|(_, rows)| rows.iter().copied())
-                .collect::<Vec<_>>(),
-        );
-        let obs = observation(samples, &idx, device);
-        let target = chunks.index_select(0, &idx).to_device(device);
-        let readouts = model.backbone.module.forward(&obs);
-        // One head (alternation, single-head) keeps the plain mean: the same arithmetic as
-        // before mixed batches, so those runs still give their shipped weights bit for bit.
-        let action_loss = if let [(head, _)] = parts.as_slice() {
-            let pred = model.heads[*head].1.module.forward(&readouts);
-            ((pred - target).abs() * &weights).mean(Kind::Float)
-        } else {
-            // Each head sees its own rows; the sum over heads, divided by the whole batch,
-            // is the batch's mean loss.
-            let mut offset = 0;
-            let mut sum = Tensor::zeros([], (Kind::Float, device));
-            for (head, rows) in &parts {
-                let n = rows.len() as i64;
-                let pred = model.heads[*head]
-                    .1
-                    .module
-                    .forward(&readouts.narrow(0, offset, n));
-                let err = (pred - target.narrow(0, offset, n)).abs() * &weights;
-                sum += err.sum(Kind::Float);
-                offset += n;
-            }
-            sum / target.numel() as f64
-        };
-        let progress_loss = match &model.progress {
-            Some(p) => {
-                let labels = samples.progress.index_select(0, &idx).to_device(device);
-                (p.module.forward(&readouts) - labels)
-                    .abs()
-                    .mean(Kind::Float)
-            }
-            None => Tensor::zeros([], (Kind::Float, device)),
-        };
+        let batch = batches.at(step);
+        let (action_loss, progress_loss) = batch_losses(&model, samples, &batch, &weights, device);
         let loss = &action_loss + &progress_loss;
         backbone_opt.zero_grad();
-        for (head, _) in &parts {
+        for (head, _) in &batch.parts {
             head_opts[*head].zero_grad();
         }
         if let Some(o) = progress_opt.as_mut() {
@@ -387,7 +242,7 @@ pub fn train(
         loss.backward();
         backbone_opt.set_lr(lr);
         backbone_opt.step();
-        for (head, _) in &parts {
+        for (head, _) in &batch.parts {
             head_opts[*head].set_lr(lr);
             head_opts[*head].step();
         }
@@ -400,8 +255,16 @@ pub fn train(
             action: action_loss.double_value(&[]),
             progress: progress_loss.double_value(&[]),
         };
-        if !point.action.is_finite() {
-            anyhow::bail!("training diverged at step {step} (loss {})", point.action);
+        // A non-finite loss has already poisoned the weights it updated: stop, and leave
+        // the last checkpoint as it was.
+        if !(point.action.is_finite() && point.progress.is_finite()) {
+            anyhow::bail!(
+                "training diverged at step {step} (action loss {}, progress loss {}); the \
+                 newest checkpoint in {} is from before it",
+                point.action,
+                point.progress,
+                checkpoint_root(&opts.out).display()
+            );
         }
         if let Some(e) = ema.as_mut() {
             e.update();
@@ -417,11 +280,139 @@ pub fn train(
         {
             save_checkpoint(&model, ema.as_mut(), ds, samples, opts, done)?;
         }
+        if abort_after == Some(done) {
+            // No unwinding, no destructors: what is on disk is what a kill leaves.
+            std::process::exit(137);
+        }
     }
     if let Some(e) = ema.as_mut() {
         e.swap();
     }
     Ok((model, losses))
+}
+
+/// A fresh model, or with `--resume` the newest checkpoint of this run: its step, and its
+/// folder. A checkpoint of a run with other options (an earlier run into the same `--out`)
+/// is refused, naming what differs, rather than resumed as if it were this one.
+fn start_or_resume(
+    ds: &Dataset,
+    samples: &Samples,
+    opts: &TrainOptions,
+) -> anyhow::Result<(Model, u64, Option<PathBuf>)> {
+    let skills: Vec<String> = ds.manifest.skills.iter().map(|s| s.name.clone()).collect();
+    tch::manual_seed(opts.seed as i64);
+    let fresh = Model::new(ModelConfig::small(), opts.policy, skills, opts.device);
+    let Some(dir) = latest_checkpoint(&opts.out).filter(|_| opts.resume) else {
+        return Ok((fresh, 0, None));
+    };
+    let (m, file) = backbone::load(&dir, opts.device)?;
+    if m.kind != opts.policy {
+        anyhow::bail!(
+            "{}: a {} checkpoint cannot resume a {} run",
+            dir.display(),
+            m.kind.name(),
+            opts.policy.name()
+        );
+    }
+    let mut want = model_file(&m, ds, samples, opts, file.training.step).training;
+    // The raw weights of an averaging run record no average (see save_checkpoint).
+    want.ema = file.training.ema;
+    if let Some(field) = differing_field(&file.training, &want) {
+        anyhow::bail!(
+            "{}: this checkpoint is of a run with another {field} ({}); remove {} to start afresh, or resume with that run's options",
+            dir.display(),
+            field_value(&file.training, field),
+            checkpoint_root(&opts.out).display()
+        );
+    }
+    eprintln!(
+        "resuming from {} (step {})",
+        dir.display(),
+        file.training.step
+    );
+    Ok((m, file.training.step, Some(dir)))
+}
+
+/// The first recorded training option (other than the step reached) in which two runs
+/// differ.
+fn differing_field(a: &TrainingInfo, b: &TrainingInfo) -> Option<&'static str> {
+    [
+        (a.dataset != b.dataset, "dataset"),
+        (a.seed != b.seed, "seed"),
+        (a.steps != b.steps, "steps"),
+        (a.batch_size != b.batch_size, "batch size"),
+        (a.learning_rate != b.learning_rate, "learning rate"),
+        (a.skill_weights != b.skill_weights, "skill weights"),
+        (a.chunk_decay != b.chunk_decay, "chunk decay"),
+        (a.mixed_batches != b.mixed_batches, "batch mixing"),
+    ]
+    .into_iter()
+    .find_map(|(differs, name)| differs.then_some(name))
+}
+
+fn field_value(t: &TrainingInfo, field: &str) -> String {
+    match field {
+        "dataset" => t.dataset.clone(),
+        "seed" => t.seed.to_string(),
+        "steps" => t.steps.to_string(),
+        "batch size" => t.batch_size.to_string(),
+        "learning rate" => t.learning_rate.to_string(),
+        "skill weights" => format!("{:?}", t.skill_weights),
+        "chunk decay" => format!("{:?}", t.chunk_decay),
+        _ => t.mixed_batches.to_string(),
+    }
+}
+
+/// The action and progress losses of one batch.
+fn batch_losses(
+    model: &Model,
+    samples: &Samples,
+    batch: &Batch,
+    weights: &Tensor,
+    device: Device,
+) -> (Tensor, Tensor) {
+    let idx = Tensor::from_slice(
+        &batch
+            .parts
+            .iter()
+            .flat_map(|(_, rows)| rows.iter().copied())
+            .collect::<Vec<_>>(),
+    );
+    let obs = observation(samples, &idx, device);
+    let target = batch.chunks.index_select(0, &idx).to_device(device);
+    let readouts = model.backbone.module.forward(&obs);
+    // One head (alternation, single-head) keeps the plain mean: the same arithmetic as
+    // before mixed batches, so those runs still give their shipped weights bit for bit.
+    let action_loss = if let [(head, _)] = batch.parts.as_slice() {
+        let pred = model.heads[*head].1.module.forward(&readouts);
+        ((pred - target).abs() * weights).mean(Kind::Float)
+    } else {
+        // Each head sees its own rows; the sum over heads, divided by the whole batch, is
+        // the batch's mean loss.
+        let mut offset = 0;
+        let mut sum = Tensor::zeros([], (Kind::Float, device));
+        for (head, rows) in &batch.parts {
+            let n = rows.len() as i64;
+            let pred = model.heads[*head]
+                .1
+                .module
+                .forward(&readouts.narrow(0, offset, n));
+            let err = (pred - target.narrow(0, offset, n)).abs() * weights;
+            sum += err.sum(Kind::Float);
+            offset += n;
+        }
+        sum / target.numel() as f64
+    };
+    let progress_loss = match &model.progress {
+        Some(p) => {
+            let labels = samples.progress.index_select(0, &idx).to_device(device);
+            (p.module.forward(&readouts) - labels)
+                .abs()
+                .mean(Kind::Float)
+        }
+        None => Tensor::zeros([], (Kind::Float, device)),
+    };
+    (action_loss, progress_loss)
 }
 
 /// `<out>.ckpt/step-N`: the raw weights, and the average in its `ema/` folder.
@@ -487,44 +478,5 @@ mod tests {
         assert!((w.iter().sum::<f32>() / 50.0 - 1.0).abs() < 1e-5);
         assert!(w.windows(2).all(|p| p[1] < p[0]));
         assert!((w[10] / w[0] - (-1.0f32).exp()).abs() < 1e-5);
-    }
-
-    #[test]
-    fn mixed_shares_fill_the_batch_by_weight() {
-        let names: Vec<String> = ["flip", "pick", "pack", "push"].map(String::from).into();
-        let none = BTreeMap::new();
-        assert_eq!(
-            mixed_shares(&[0, 1, 2, 3], &names, &none, 64),
-            [(0, 16), (1, 16), (2, 16), (3, 16)]
-        );
-        let push2 = BTreeMap::from([("push".to_string(), 2)]);
-        // 10 × 1/5 = 2 each, 4 for push; 11 leaves one over for the largest remainder.
-        assert_eq!(
-            mixed_shares(&[0, 1, 2, 3], &names, &push2, 10),
-            [(0, 2), (1, 2), (2, 2), (3, 4)]
-        );
-        let shares = mixed_shares(&[0, 1, 2, 3], &names, &push2, 11);
-        assert_eq!(shares.iter().map(|s| s.1).sum::<i64>(), 11);
-        assert_eq!(shares[3], (3, 5));
-        // A batch smaller than the skills still gives every skill a row.
-        assert!(
-            mixed_shares(&[0, 1, 2, 3], &names, &none, 2)
-                .iter()
-                .all(|s| s.1 == 1)
-        );
-    }
-
-    #[test]
-    fn the_schedule_alternates_and_repeats_weighted_skills() {
-        let names: Vec<String> = ["flip", "pick", "pack", "push"].map(String::from).into();
-        let none = BTreeMap::new();
-        assert_eq!(skill_schedule(&[0, 1, 2, 3], &names, &none), [0, 1, 2, 3]);
-        let push2 = BTreeMap::from([("push".to_string(), 2)]);
-        assert_eq!(
-            skill_schedule(&[0, 1, 2, 3], &names, &push2),
-            [0, 1, 2, 3, 3]
-        );
-        // A skill with no samples stays out whatever its weight.
-        assert_eq!(skill_schedule(&[0, 1, 2], &names, &push2), [0, 1, 2]);
     }
 }

@@ -75,7 +75,11 @@ fn aim_from(pose: &Pose) -> [f32; 3] {
             .chain(&pose.rot)
             .fold(0xA1u64, |h, v| h.rotate_left(17) ^ v.to_bits() as u64),
     );
-    [rng.range(-1.0, 1.0), rng.range(-1.0, 1.0), rng.range(-1.0, 1.0)]
+    [
+        rng.range(-1.0, 1.0),
+        rng.range(-1.0, 1.0),
+        rng.range(-1.0, 1.0),
+    ]
 }
 
 /// Where the object's centre may start: flat against one wall (a side) or two (a corner).
@@ -150,7 +154,11 @@ impl SkillLogic for Center {
                 let span = room(along, 0.03).max(0.0);
                 let t = (g_along - WALL_GAP[0]) / (WALL_GAP[1] - WALL_GAP[0]) * 2.0 - 1.0;
                 let off = t * span;
-                if axis == 0 { (at_wall, off) } else { (off, at_wall) }
+                if axis == 0 {
+                    (at_wall, off)
+                } else {
+                    (off, at_wall)
+                }
             }
             Place::Corner(sx, sy) => (sx * room(0, gap()), sy * room(1, gap())),
         };
@@ -299,7 +307,10 @@ mod tests {
             let gaps: Vec<f32> = (0..2)
                 .map(|i| tote.inner_half[i] - fp[i] - (s.object_pose.pos[i] - tote.center[i]).abs())
                 .collect();
-            assert!(gaps.iter().all(|&g| g > 0.0), "seed {seed}: inside, {gaps:?}");
+            assert!(
+                gaps.iter().all(|&g| g > 0.0),
+                "seed {seed}: inside, {gaps:?}"
+            );
             assert!(
                 gaps.iter().any(|&g| g <= WALL_GAP[1] + 1e-4),
                 "seed {seed}: against a wall, {gaps:?}"

@@ -174,6 +174,10 @@ mod tests {
         let lib = &files[1].1;
         assert!(lib.contains(r#"name: "lift-2""#) && !lib.contains("__NAME__"));
         assert!(lib.contains("libmust_skill_lift_2.so"));
-        assert!(files[0].1.contains(r#"skill-api = { path = "/x/skill-api" }"#));
+        assert!(
+            files[0]
+                .1
+                .contains(r#"skill-api = { path = "/x/skill-api" }"#)
+        );
     }
 }
