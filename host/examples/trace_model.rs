@@ -62,7 +62,8 @@ fn main() -> anyhow::Result<()> {
     );
     // What the model never sees: the object's pose, how far it is from square, and its gaps
     // to the goal corner's walls (push succeeds within 5° and 2 cm).
-    let (out, _) = must::episode::run_model_observed(&seq, &policy, &spec, |view, i| {
+    let (out, _) = must::episode::run_model_observed(&seq, &policy, &spec, |seen| {
+        let (view, i) = (seen.view, seen.inference);
         let r = |v: [f32; 3]| v.map(|x| (x * 1000.0).round() / 1000.0);
         let obj = &view.object;
         let gaps = geom::corner_gaps(view);

@@ -39,3 +39,15 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
 pub fn create_dir(dir: &Path) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("creating {}: {e}", dir.display()))
 }
+
+/// Move a folder built at `partial` (a [`sibling`] of `out`) onto `out`, creating `out`'s
+/// parent: readers see no folder or the whole one. `out` must not exist.
+pub fn publish_dir(partial: &Path, out: &Path) -> anyhow::Result<()> {
+    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        create_dir(parent)?;
+    }
+    std::fs::rename(partial, out).map_err(|e| {
+        let _ = std::fs::remove_dir_all(partial);
+        anyhow::anyhow!("moving the folder into {}: {e}", out.display())
+    })
+}

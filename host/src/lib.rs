@@ -11,5 +11,6 @@ pub mod parallel;
 pub mod plot;
 pub mod plugins;
 pub mod progss;
+pub mod shard;
 pub mod task;
 pub mod train;

@@ -97,4 +97,110 @@ fn a_model_eval_reports_choices_progress_and_where_the_object_ended() {
     assert!(md.contains("from the goal corner's walls"), "{md}");
     let plots = std::fs::read_dir(out.join("plots")).unwrap().count();
     assert!(plots >= 2, "{plots} progress plots");
+    html_references_only_files_that_exist_and_animations_decode(&out, &report);
+}
+
+/// `report.html` links only files that exist beside it, and each animation decodes with one
+/// frame per inference of its episode.
+fn html_references_only_files_that_exist_and_animations_decode(
+    out: &std::path::Path,
+    report: &serde_json::Value,
+) {
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    let mut linked = Vec::new();
+    for attr in ["src=\"", "href=\""] {
+        for part in html.split(attr).skip(1) {
+            let target = part.split('"').next().unwrap();
+            assert!(
+                !target.contains("://"),
+                "the page reaches outside: {target}"
+            );
+            assert!(
+                out.join(target).is_file(),
+                "report.html links {target}, which is missing"
+            );
+            linked.push(target.to_string());
+        }
+    }
+    assert!(
+        html.contains("<table>") && html.contains("single-head"),
+        "the table with the baseline"
+    );
+    let mut animations = 0;
+    for r in std::iter::once(report).chain(report["baselines"].as_array().unwrap()) {
+        for f in r["figures"].as_array().unwrap() {
+            let file = f["file"].as_str().unwrap();
+            assert!(
+                linked.iter().any(|l| l == file),
+                "{file} is not on the page"
+            );
+            let Some(frames) = f["frames"].as_u64() else {
+                continue;
+            };
+            let episode = r["episode_results"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|e| e["seed"] == f["seed"])
+                .unwrap();
+            assert_eq!(
+                frames as usize,
+                episode["inferences"].as_array().unwrap().len(),
+                "{file}"
+            );
+            let mut decoder = gif::DecodeOptions::new()
+                .read_info(std::fs::File::open(out.join(file)).unwrap())
+                .unwrap();
+            let mut decoded = 0;
+            while decoder.read_next_frame().unwrap().is_some() {
+                decoded += 1;
+            }
+            assert_eq!(decoded, frames, "{file} decodes with its frame count");
+            animations += 1;
+        }
+    }
+    // The default: the first two episodes of each model.
+    assert_eq!(animations, 4);
+}
+
+/// The shipped MuST still does the main task: a few fixed episodes against a floor, so a
+/// change that breaks the closed loop fails here rather than only in the README's figures.
+#[test]
+fn the_shipped_must_completes_most_fixed_main_job_episodes() {
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("eval");
+    let o = must(&[
+        "eval",
+        "--task",
+        "tasks/pick-n-pack.toml",
+        "--policy",
+        "model",
+        "--model",
+        "models/default",
+        "--episodes-per-goal",
+        "2",
+        "--seed",
+        "1000",
+        "--videos",
+        "0",
+        "--plots",
+        "0",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let done = report["episode_results"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|e| e["completed"] == true)
+        .count();
+    // 8/8 on the machine the README's figures come from; 6 leaves room for another CPU's
+    // rounding, none for a broken loop.
+    assert!(
+        done >= 6,
+        "the shipped MuST completed {done} of 8 fixed episodes"
+    );
 }

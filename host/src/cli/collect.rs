@@ -51,6 +51,10 @@ pub struct Args {
     /// Output dataset folder (must not exist yet).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
+    /// Record only part I of N (from 0) of the run's episodes; `must merge` joins the parts
+    /// into the dataset the whole run writes.
+    #[arg(long, value_name = "I/N")]
+    pub shard: Option<crate::shard::Shard>,
     #[command(flatten)]
     pub plugins: PluginArgs,
 }
@@ -74,7 +78,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     if !(0.0..=1.0).contains(&args.redo) {
         anyhow::bail!("--redo must be a chance from 0 to 1 (got {})", args.redo);
     }
-    let bar = progress_bar(args.episodes, "collect");
+    let shard = args.shard.unwrap_or(crate::shard::Shard::WHOLE);
+    let bar = progress_bar(shard.range(args.episodes as usize).len() as u64, "collect");
     let done = collect(
         &sequence,
         &task,
@@ -88,15 +93,21 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 max_offset: args.perturb_offset,
             },
             redo: args.redo,
+            shard,
         },
         &args.out,
         || bar.inc(1),
     )?;
     bar.finish_and_clear();
     println!(
-        "kept {} of {} episodes and {} redos ({} steps) in {}",
+        "kept {} of {} episodes{} and {} redos ({} steps) in {}",
         done.kept,
-        args.episodes,
+        shard.range(args.episodes as usize).len(),
+        if shard.is_whole() {
+            String::new()
+        } else {
+            format!(" (shard {shard})")
+        },
         done.redos,
         done.steps,
         args.out.display()

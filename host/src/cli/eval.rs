@@ -67,9 +67,17 @@ pub struct Args {
     /// may be given several times.
     #[arg(long = "skill-hysteresis", value_name = "SKILL=MARGIN", value_parser = parse_threshold)]
     pub skill_hysteresis: Vec<(String, f32)>,
-    /// Progress plots to draw (for the first episodes), per model.
+    /// Progress plots to draw (for the first episodes), per MuST model.
     #[arg(long, default_value_t = 4)]
     pub plots: usize,
+    /// Episodes to animate for report.html (the first ones), per model: both camera views
+    /// at every inference with the step, the chosen skill and each ρ drawn on.
+    #[arg(long, default_value_t = 2)]
+    pub videos: usize,
+    /// Run only part I of N (from 0) of the episodes; `must merge` joins the parts' reports
+    /// into the whole run's.
+    #[arg(long, value_name = "I/N")]
+    pub shard: Option<crate::shard::Shard>,
     /// Output folder for report.json and report.md.
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
@@ -131,9 +139,9 @@ pub fn progress_bar(len: u64, what: &str) -> ProgressBar {
 }
 
 /// A report's policy, its table and its task completion, for the terminal.
-fn print_summary(report: &Report, names: &crate::eval::SegmentNames) {
+pub fn print_summary(report: &Report) {
     println!("{}", report.policy);
-    print!("{}", report.table(names));
+    print!("{}", report.table());
     println!(
         "task completion {:.1}% over {} episodes",
         report.task_completion * 100.0,
@@ -165,12 +173,16 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             );
         }
     }
-    let episodes = plan(&task, &objects, args.episodes_per_goal, args.seed);
+    let shard = args.shard.unwrap_or(crate::shard::Shard::WHOLE);
+    let planned = plan(&task, &objects, args.episodes_per_goal, args.seed);
+    // A shard numbers its episodes as the whole run does (plots are named by that number).
+    let first_index = shard.range(planned.len()).start;
+    let episodes = &planned[shard.range(planned.len())];
     let names = segment_names(&sequence);
     let report = match args.policy {
         Policy::Expert => {
             let bar = progress_bar(episodes.len() as u64, "eval");
-            let outcomes = run_experts(&sequence, &task, &episodes, || bar.inc(1));
+            let outcomes = run_experts(&sequence, &task, episodes, || bar.inc(1));
             bar.finish_and_clear();
             Report::new("expert", &task.name, args.seed, &outcomes, &names)
         }
@@ -181,7 +193,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             backbone::init_threads();
             let device = args.device.resolve()?;
             let mut reports = Vec::new();
-            for dir in &args.models {
+            for (m, dir) in args.models.iter().enumerate() {
                 let (model, file) = backbone::load(dir, device)?;
                 let policy = bind(
                     &model,
@@ -205,23 +217,56 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                     episodes.len() as u64,
                     &format!("eval {}", model.kind.name()),
                 );
-                let (outcomes, logs) =
-                    crate::eval::model::run(&sequence, &policy, &task, &episodes, || bar.inc(1));
+                let videos = args.videos.saturating_sub(first_index);
+                let (outcomes, logs, drawn) =
+                    crate::eval::model::run(&sequence, &policy, &task, episodes, videos, || {
+                        bar.inc(1)
+                    });
                 bar.finish_and_clear();
+                // Files are named by the episode's number in the whole run, and by the
+                // model's place on the command line when two models are of one kind.
+                let kind = match m {
+                    0 => model.kind.name().to_string(),
+                    m => format!("{}-{m}", model.kind.name()),
+                };
+                let mut figures = Vec::new();
+                if !drawn.is_empty() {
+                    create_dir(&args.out.join("videos"))?;
+                }
+                for (i, video) in &drawn {
+                    let o = &outcomes[*i];
+                    let file =
+                        format!("videos/{kind}-{:02}-{}.gif", first_index + i, o.goal.name());
+                    let frames = video.write(&args.out.join(&file), 100)?;
+                    figures.push(crate::eval::Figure {
+                        file,
+                        episode: first_index + i,
+                        seed: o.seed,
+                        frames: Some(frames),
+                    });
+                }
                 if model.kind == backbone::PolicyKind::Must {
                     let plots = args.out.join("plots");
                     create_dir(&plots)?;
                     let skills: Vec<String> =
                         sequence.iter().map(|p| p.name().to_string()).collect();
-                    for (i, (o, log)) in outcomes.iter().zip(&logs).take(args.plots).enumerate() {
-                        let name = format!("{}-{i:02}-{}.png", model.kind.name(), o.goal.name());
+                    let plotted = args.plots.saturating_sub(first_index);
+                    for (i, (o, log)) in outcomes.iter().zip(&logs).take(plotted).enumerate() {
+                        let i = first_index + i;
+                        let name = format!("{kind}-{i:02}-{}.png", o.goal.name());
                         let verdict = if o.completed { "completed" } else { "failed" };
                         let title = format!(
                             "episode {i}, goal {}, {verdict} in {} steps",
                             o.goal.name(),
                             o.total_steps
                         );
-                        progress_plot(log, &skills, o.total_steps, &title, &plots.join(name))?;
+                        progress_plot(log, &skills, o.total_steps, &title, &plots.join(&name))?;
+                        figures.push(crate::eval::Figure {
+                            file: format!("plots/{name}"),
+                            episode: i,
+                            seed: o.seed,
+                            frames: None,
+                        });
                     }
                 }
                 let mut report = Report::with_inferences(
@@ -229,6 +274,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 );
                 report.closed_loop = Some(closed_loop(&policy, &sequence));
                 report.device = Some(super::device_name(device));
+                figures.sort_by_key(|f| (f.episode, f.frames.is_none()));
+                report.figures = figures;
                 reports.push(report);
             }
             let mut main = reports.remove(0);
@@ -237,10 +284,18 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             main
         }
     };
-    print_summary(&report, &names);
+    let mut report = report;
+    report.shard = (!shard.is_whole()).then_some(shard);
+    write_report(&report, &args.out)?;
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Print a report's tables and write its files into `out`.
+pub fn write_report(report: &Report, out: &std::path::Path) -> anyhow::Result<()> {
+    print_summary(report);
     for (b, c) in report.baselines.iter().zip(&report.comparisons) {
         println!();
-        print_summary(b, &names);
+        print_summary(b);
         match (
             c.mean_execution_steps,
             c.baseline_mean_execution_steps,
@@ -254,12 +309,13 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             _ => println!("no episode was completed by both"),
         }
     }
-    let json = serde_json::to_string_pretty(&report)?;
-    write_atomic(&args.out.join("report.json"), json.as_bytes())?;
+    let json = serde_json::to_string_pretty(report)?;
+    write_atomic(&out.join("report.json"), json.as_bytes())?;
+    write_atomic(&out.join("report.md"), report.markdown().as_bytes())?;
     write_atomic(
-        &args.out.join("report.md"),
-        report.markdown(&names).as_bytes(),
+        &out.join("report.html"),
+        crate::eval::html(report).as_bytes(),
     )?;
-    println!("wrote {}", args.out.join("report.json").display());
-    Ok(ExitCode::SUCCESS)
+    println!("wrote {}", out.join("report.json").display());
+    Ok(())
 }

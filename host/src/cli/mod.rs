@@ -7,6 +7,7 @@ mod device_args;
 mod eval;
 mod expand;
 mod inspect;
+mod merge;
 mod new_skill;
 mod plugin_args;
 mod regress;
@@ -44,6 +45,8 @@ pub enum Command {
     Finetune(expand::FinetuneArgs),
     /// Run each trained skill alone, closed loop, against its plugin's regression floor.
     Regress(regress::Args),
+    /// Join the shards of a sharded collect, eval or regress into the whole run's output.
+    Merge(merge::Args),
     /// Write a new skill plugin crate that builds outside this repository.
     NewSkill(new_skill::Args),
     /// Check a dataset end to end and summarise it.
@@ -65,6 +68,7 @@ pub fn run() -> anyhow::Result<ExitCode> {
         Command::Expand(a) => expand::run_expand(a),
         Command::Finetune(a) => expand::run_finetune(a),
         Command::Regress(a) => regress::run(a),
+        Command::Merge(a) => merge::run(a),
         Command::NewSkill(a) => new_skill::run(a),
         Command::Inspect(a) => inspect::run(a),
         Command::Bench(a) => bench::run(a),

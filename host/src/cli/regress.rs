@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::PluginArgs;
 use super::eval::progress_bar;
@@ -29,6 +29,10 @@ pub struct Args {
     /// Seed of the run; each episode's seed is derived from it.
     #[arg(long, default_value_t = 2000)]
     pub seed: u64,
+    /// Run only part I of N (from 0) of the episodes (all skills' suites, in order); the
+    /// verdict is `must merge`'s, over the parts' reports.
+    #[arg(long, value_name = "I/N")]
+    pub shard: Option<crate::shard::Shard>,
     /// Folder for report.json (default: none written).
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
@@ -39,7 +43,8 @@ pub struct Args {
 }
 
 /// One skill's verdict.
-#[derive(Clone, Debug, Serialize, PartialEq)]
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
 pub struct SkillVerdict {
     pub episodes: u32,
     pub successes: u32,
@@ -47,15 +52,103 @@ pub struct SkillVerdict {
     pub floor: f32,
     pub passed: bool,
     /// Why each failed episode failed, by its seed.
-    #[serde(skip_serializing_if = "Vec::is_empty")]
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub failures: Vec<String>,
 }
 
-#[derive(Debug, Serialize)]
-struct RegressReport {
-    model: String,
-    seed: u64,
-    skills: BTreeMap<String, SkillVerdict>,
+impl SkillVerdict {
+    fn new(episodes: u32, successes: u32, floor: f32, failures: Vec<String>) -> SkillVerdict {
+        let rate = if episodes == 0 {
+            0.0
+        } else {
+            successes as f32 / episodes as f32
+        };
+        SkillVerdict {
+            episodes,
+            successes,
+            rate,
+            floor,
+            passed: rate >= floor,
+            failures,
+        }
+    }
+}
+
+/// `report.json` of `must regress`.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RegressReport {
+    pub model: String,
+    pub seed: u64,
+    pub skills: BTreeMap<String, SkillVerdict>,
+    /// Which part of a sharded run this is; its verdicts count only its own episodes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<crate::shard::Shard>,
+}
+
+impl RegressReport {
+    /// The whole run's report from its shards' (`name` each, for errors): each skill's
+    /// episodes, successes and failures summed in shard order, its verdict recomputed.
+    pub fn merge(parts: &[(RegressReport, String)]) -> anyhow::Result<RegressReport> {
+        let shards = parts
+            .iter()
+            .map(|(r, name)| {
+                let s = r.shard.ok_or_else(|| {
+                    anyhow::anyhow!("{name}: a whole run's report, not a shard's (`regress --shard I/N` makes shards)")
+                })?;
+                Ok((s, name.clone()))
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let order = crate::shard::complete_set(&shards)?;
+        let (first, first_name) = &parts[order[0]];
+        let mut skills: BTreeMap<String, (u32, u32, f32, Vec<String>)> = BTreeMap::new();
+        for &k in &order {
+            let (r, name) = &parts[k];
+            if r.model != first.model || r.seed != first.seed {
+                anyhow::bail!("{name}: another model or seed than {first_name}'s");
+            }
+            for (skill, v) in &r.skills {
+                let e = skills
+                    .entry(skill.clone())
+                    .or_insert((0, 0, v.floor, Vec::new()));
+                e.0 += v.episodes;
+                e.1 += v.successes;
+                e.3.extend(v.failures.iter().cloned());
+            }
+        }
+        Ok(RegressReport {
+            model: first.model.clone(),
+            seed: first.seed,
+            skills: skills
+                .into_iter()
+                .map(|(n, (eps, ok, floor, fails))| (n, SkillVerdict::new(eps, ok, floor, fails)))
+                .collect(),
+            shard: None,
+        })
+    }
+
+    /// The verdict table, and the exit status: 0 when every skill passed, 1 otherwise.
+    pub fn print(&self) -> ExitCode {
+        println!(
+            "{:<10} {:>8} {:>9} {:>6} {:>6}  verdict",
+            "skill", "episodes", "successes", "rate", "floor"
+        );
+        for (name, v) in &self.skills {
+            println!(
+                "{name:<10} {:>8} {:>9} {:>5.0}% {:>5.0}%  {}",
+                v.episodes,
+                v.successes,
+                v.rate * 100.0,
+                v.floor * 100.0,
+                if v.passed { "pass" } else { "FAIL" }
+            );
+        }
+        if self.skills.values().all(|v| v.passed) {
+            ExitCode::SUCCESS
+        } else {
+            ExitCode::from(1)
+        }
+    }
 }
 
 /// The episodes of a skill's suite: goals in turn, seeds derived from the run's seed.
@@ -102,7 +195,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         .cloned()
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     let settings = LoopSettings::resolve(&file, &LoopOverrides::default());
-    let mut verdicts = BTreeMap::new();
+    // Every skill's suite, in order: a shard runs its part of them all.
+    let mut suites = Vec::new();
     for name in &skills {
         let plugin = registry
             .get(name)
@@ -113,8 +207,28 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 args.model.display()
             );
         }
+        let n = args
+            .episodes
+            .unwrap_or(plugin.descriptor.regression.episodes)
+            .max(1);
+        suites.push((name, plugin, n));
+    }
+    let shard = args.shard.unwrap_or(crate::shard::Shard::WHOLE);
+    if !shard.is_whole() && args.out.is_none() {
+        anyhow::bail!(
+            "--shard needs --out: a shard's verdict is made by `must merge` over the parts' reports"
+        );
+    }
+    let total: usize = suites.iter().map(|s| s.2 as usize).sum();
+    let part = shard.range(total);
+    let mut verdicts = BTreeMap::new();
+    let mut offset = 0usize;
+    for (name, plugin, n) in suites {
+        // This suite's episodes within the shard's part of the run.
+        let mine = part.start.max(offset)..part.end.min(offset + n as usize);
+        let mine = (mine.start - offset)..(mine.end.max(mine.start) - offset);
+        offset += n as usize;
         let floor = plugin.descriptor.regression;
-        let n = args.episodes.unwrap_or(floor.episodes).max(1);
         let task = Task::solo(plugin);
         let sequence = vec![plugin];
         let policy = bind(
@@ -125,65 +239,51 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             &registry.plugins,
             settings.clone(),
         )?;
-        let episodes = suite(&task, &object, n, args.seed);
-        let bar = progress_bar(n as u64, &format!("regress {name}"));
-        let (outcomes, _) =
-            crate::eval::model::run(&sequence, &policy, &task, &episodes, || bar.inc(1));
+        let episodes = &suite(&task, &object, n, args.seed)[mine];
+        let bar = progress_bar(episodes.len() as u64, &format!("regress {name}"));
+        let (outcomes, _, _) =
+            crate::eval::model::run(&sequence, &policy, &task, episodes, 0, || bar.inc(1));
         bar.finish_and_clear();
         let successes = outcomes.iter().filter(|o| o.completed).count() as u32;
-        let rate = successes as f32 / n as f32;
+        let failures = outcomes
+            .iter()
+            .filter(|o| !o.completed)
+            .map(|o| {
+                format!(
+                    "seed {}: {}",
+                    o.seed,
+                    o.failure.as_deref().unwrap_or("did not finish")
+                )
+            })
+            .collect();
         verdicts.insert(
             name.clone(),
-            SkillVerdict {
-                episodes: n,
+            SkillVerdict::new(
+                episodes.len() as u32,
                 successes,
-                rate,
-                floor: floor.min_success,
-                passed: rate >= floor.min_success,
-                failures: outcomes
-                    .iter()
-                    .filter(|o| !o.completed)
-                    .map(|o| {
-                        format!(
-                            "seed {}: {}",
-                            o.seed,
-                            o.failure.as_deref().unwrap_or("did not finish")
-                        )
-                    })
-                    .collect(),
-            },
+                floor.min_success,
+                failures,
+            ),
         );
     }
-    println!(
-        "{:<10} {:>8} {:>9} {:>6} {:>6}  verdict",
-        "skill", "episodes", "successes", "rate", "floor"
-    );
-    for (name, v) in &verdicts {
-        println!(
-            "{name:<10} {:>8} {:>9} {:>5.0}% {:>5.0}%  {}",
-            v.episodes,
-            v.successes,
-            v.rate * 100.0,
-            v.floor * 100.0,
-            if v.passed { "pass" } else { "FAIL" }
-        );
-    }
+    let report = RegressReport {
+        model: args.model.display().to_string(),
+        seed: args.seed,
+        skills: verdicts,
+        shard: (!shard.is_whole()).then_some(shard),
+    };
+    let status = report.print();
     if let Some(out) = &args.out {
         create_dir(out)?;
-        let report = RegressReport {
-            model: args.model.display().to_string(),
-            seed: args.seed,
-            skills: verdicts.clone(),
-        };
         write_atomic(
             &out.join("report.json"),
             serde_json::to_string_pretty(&report)?.as_bytes(),
         )?;
         println!("wrote {}", out.join("report.json").display());
     }
-    Ok(if verdicts.values().all(|v| v.passed) {
-        ExitCode::SUCCESS
-    } else {
-        ExitCode::from(1)
-    })
+    if !shard.is_whole() {
+        println!("shard {shard}: the verdict is `must merge`'s, over every shard's report");
+        return Ok(ExitCode::SUCCESS);
+    }
+    Ok(status)
 }

@@ -122,6 +122,12 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         })
         .collect();
     ds.check_skills(&current)?;
+    if let Some(shard) = ds.manifest.shard {
+        anyhow::bail!(
+            "{}: shard {shard} of a collection, labelled against its own episodes only; join the shards with `must merge` and train on that",
+            args.data.display()
+        );
+    }
     if args.batch_size <= 0 || args.steps == 0 {
         anyhow::bail!("--steps and --batch-size must be positive");
     }

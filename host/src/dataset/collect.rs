@@ -17,6 +17,7 @@ use crate::episode::{EpisodeSpec, Outcome, Perturbation, Recording, run_expert};
 use crate::eval::episode_seed;
 use crate::fsutil::{create_dir, write_atomic};
 use crate::plugins::Plugin;
+use crate::shard::Shard;
 use crate::task::Task;
 
 /// What a collection run did.
@@ -61,6 +62,8 @@ pub struct CollectPlan {
     /// Chance that a kept episode is followed by a world-change redo of its last skill,
     /// written as an episode of its own.
     pub redo: f32,
+    /// The part of the run's episodes to record (`--shard`).
+    pub shard: Shard,
 }
 
 pub fn collect(
@@ -77,6 +80,7 @@ pub fn collect(
         obs_stride,
         perturbation,
         redo,
+        shard,
     } = plan;
     if out.exists() {
         anyhow::bail!(
@@ -84,8 +88,12 @@ pub fn collect(
             out.display()
         );
     }
+    let mut slots = slots(task, objects, episodes, seed);
+    let part = shard.range(slots.len());
+    slots.truncate(part.end);
+    slots.drain(..part.start);
     let runs: Vec<(Outcome, Recording)> = crate::parallel::map(
-        &slots(task, objects, episodes, seed),
+        &slots,
         crate::parallel::cores(),
         |slot| {
             let spec = EpisodeSpec {
@@ -105,7 +113,7 @@ pub fn collect(
         progress_tick,
     );
     let (good, bad): (Vec<_>, Vec<_>) = runs.into_iter().partition(|(o, _)| o.completed);
-    if good.is_empty() {
+    if good.is_empty() && shard.is_whole() {
         anyhow::bail!(
             "no expert episode succeeded, so there is nothing to write to {}",
             out.display()
@@ -167,14 +175,9 @@ pub fn collect(
         obs_stride,
         perturbation,
     );
+    manifest.shard = (!shard.is_whole()).then_some(shard);
 
-    let partial = out.with_file_name(format!(
-        ".{}.partial-{}",
-        out.file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default(),
-        std::process::id()
-    ));
+    let partial = crate::fsutil::sibling(out, "partial");
     let _ = std::fs::remove_dir_all(&partial);
     create_dir(&partial.join("episodes"))?;
     let mut steps = 0;
@@ -211,11 +214,7 @@ pub fn collect(
         &partial.join(MANIFEST),
         serde_json::to_string_pretty(&manifest)?.as_bytes(),
     )?;
-    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        create_dir(parent)?;
-    }
-    std::fs::rename(&partial, out)
-        .map_err(|e| anyhow::anyhow!("moving the dataset into {}: {e}", out.display()))?;
+    crate::fsutil::publish_dir(&partial, out)?;
     Ok(Collected {
         kept: good.iter().filter(|(_, _, redo)| !redo).count(),
         redos: good.iter().filter(|(_, _, redo)| *redo).count(),

@@ -75,6 +75,10 @@ pub struct Manifest {
     pub proprio_dim: usize,
     pub action_dim: usize,
     pub episodes: Vec<EpisodeEntry>,
+    /// Which part of a sharded collection this is (`collect --shard`); absent for a whole
+    /// dataset, which is what `must merge` makes of the parts.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<crate::shard::Shard>,
 }
 
 impl Manifest {
@@ -100,6 +104,7 @@ impl Manifest {
             proprio_dim: PROPRIO_DIM,
             action_dim: ACTION_DIM,
             episodes: Vec::new(),
+            shard: None,
         }
     }
 }

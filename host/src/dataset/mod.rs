@@ -3,6 +3,7 @@
 mod collect;
 mod format;
 mod labels;
+mod merge;
 
 pub use self::collect::{CollectPlan, Collected, collect};
 pub use self::format::{
@@ -10,3 +11,4 @@ pub use self::format::{
     decode_episode, encode_episode, instruction,
 };
 pub use self::labels::{EpisodeTrace, execution_lengths, progress, segment_bounds};
+pub use self::merge::merge;

@@ -8,7 +8,7 @@ mod redo;
 mod runner;
 
 pub use self::ensemble::ChunkBuffer;
-pub use self::model_runner::{Inference, ModelPolicy, run_model, run_model_observed};
+pub use self::model_runner::{Inference, ModelPolicy, Seen, run_model, run_model_observed};
 pub use self::perturb::{Perturbation, Perturber};
 pub use self::record::{
     ACTION_DIM, FinalObject, Outcome, PROPRIO_DIM, Recording, SkillOutcome, StepRecord,

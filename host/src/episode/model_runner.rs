@@ -33,13 +33,13 @@ pub struct ModelPolicy<'a> {
 }
 
 /// One inference of an episode, for the report and the progress plots.
-#[derive(Clone, Debug, Serialize, PartialEq)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize, PartialEq)]
 pub struct Inference {
     pub step: u64,
     /// The skill ProGSS chose (`None` for a single-head model, or when all were done).
     pub chosen: Option<String>,
     /// Its segment, for a skill of several segments when the model knows their bounds.
-    #[serde(skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub segment: Option<String>,
     /// ρ per skill of the sequence (empty for a single-head model).
     pub progress: Vec<f32>,
@@ -47,6 +47,24 @@ pub struct Inference {
     pub tool: [f32; 3],
     pub target: [f32; 3],
     pub suction: i8,
+}
+
+/// What the model saw and chose at one inference (for tracing and the report's
+/// animations; the model itself never sees `view`).
+pub struct Seen<'a> {
+    pub view: &'a CellView,
+    pub inference: &'a Inference,
+    pub pick: &'a Image,
+    pub pack: &'a Image,
+}
+
+/// One inference's result: the head that ran, its chunk, the log entry and the images.
+struct Inferred {
+    head: usize,
+    actions: Vec<Action>,
+    inference: Inference,
+    pick: Image,
+    pack: Image,
 }
 
 fn image_tensor(img: &Image) -> Tensor {
@@ -64,19 +82,24 @@ fn decode(row: &[f32], norm: &Normalization, tool: &Pose) -> Action {
 }
 
 impl ModelPolicy<'_> {
-    /// Infer once: the head that ran, its whole chunk of actions, and what was chosen.
+    /// Infer once: the head that ran, its whole chunk of actions, and what was chosen. A
+    /// chunk or ρ that is not finite (a model that diverged) fails the episode, named.
     fn infer(
         &self,
         cell: &Cell,
         sequence: &[&Plugin],
         selector: &mut Selector,
-    ) -> (usize, Vec<Action>, Inference) {
+    ) -> Result<Inferred, String> {
         let view = cell.view();
         let g = cell.geometry();
         let cfg = &self.model.config;
+        let (pick, pack) = (
+            cell::render(cell, &g.pick_tote),
+            cell::render(cell, &g.pack_tote),
+        );
         let obs = Observation {
-            pick: image_tensor(&cell::render(cell, &g.pick_tote)),
-            pack: image_tensor(&cell::render(cell, &g.pack_tote)),
+            pick: image_tensor(&pick),
+            pack: image_tensor(&pack),
             proprio: Tensor::from_slice(&self.normalization.proprio(&proprio(&view)))
                 .view([1, cfg.proprio_dim]),
             goal: Tensor::from_slice(&tokenize(&instruction(view.goal), cfg.goal_tokens as usize))
@@ -89,6 +112,12 @@ impl ModelPolicy<'_> {
                 let all: Vec<f32> =
                     Vec::<f32>::try_from(&p.get(0).to_kind(Kind::Float)).unwrap_or_default();
                 let rho: Vec<f32> = self.progress_columns.iter().map(|&c| all[c]).collect();
+                if let Some(bad) = rho.iter().find(|r| !r.is_finite()) {
+                    return Err(format!(
+                        "the model's progress estimate is {bad} at step {}",
+                        view.step
+                    ));
+                }
                 let k = selector.select(&rho);
                 let segment = k.and_then(|k| {
                     let j = selector.segment(k, rho[k])?;
@@ -107,6 +136,12 @@ impl ModelPolicy<'_> {
         };
         let chunk = out.chunks[head].get(0).to_kind(Kind::Float);
         let rows: Vec<f32> = Vec::<f32>::try_from(&chunk.flatten(0, -1)).unwrap_or_default();
+        if let Some(bad) = rows.iter().find(|r| !r.is_finite()) {
+            return Err(format!(
+                "the model's action chunk holds {bad} at step {}",
+                view.step
+            ));
+        }
         let a = cfg.action_dim as usize;
         let actions: Vec<Action> = rows
             .chunks(a)
@@ -121,7 +156,13 @@ impl ModelPolicy<'_> {
             target: actions[0].target.pos,
             suction: actions[0].suction,
         };
-        (head, actions, inference)
+        Ok(Inferred {
+            head,
+            actions,
+            inference,
+            pick,
+            pack,
+        })
     }
 }
 
@@ -134,7 +175,7 @@ pub fn run_model(
     policy: &ModelPolicy,
     spec: &EpisodeSpec,
 ) -> (Outcome, Vec<Inference>) {
-    run_model_observed(sequence, policy, spec, |_, _| {})
+    run_model_observed(sequence, policy, spec, |_| {})
 }
 
 /// [`run_model`], calling `observe` with the cell's state at every inference (for tracing a
@@ -143,7 +184,7 @@ pub fn run_model_observed(
     sequence: &[&Plugin],
     policy: &ModelPolicy,
     spec: &EpisodeSpec,
-    mut observe: impl FnMut(&CellView, &Inference),
+    mut observe: impl FnMut(&Seen),
 ) -> (Outcome, Vec<Inference>) {
     let mut out = Outcome::start(spec.seed, &spec.object.name, spec.goal, sequence);
     let mut log = Vec::new();
@@ -159,7 +200,7 @@ fn drive(
     spec: &EpisodeSpec,
     out: &mut Outcome,
     log: &mut Vec<Inference>,
-    observe: &mut dyn FnMut(&CellView, &Inference),
+    observe: &mut dyn FnMut(&Seen),
 ) -> Result<(), String> {
     let fault = |f: crate::plugins::PluginFault| f.to_string();
     let (skills, mut cell) = super::runner::start(sequence, spec).map_err(fault)?;
@@ -226,10 +267,15 @@ fn drive(
             }
             let step = view.step;
             if last_inference.is_none_or(|t| step - t >= policy.infer_every as u64) {
-                let (head, actions, inference) = policy.infer(&cell, sequence, &mut selector);
-                chunks.push(step, head, actions);
-                observe(&view, &inference);
-                log.push(inference);
+                let i = policy.infer(&cell, sequence, &mut selector)?;
+                chunks.push(step, i.head, i.actions);
+                observe(&Seen {
+                    view: &view,
+                    inference: &i.inference,
+                    pick: &i.pick,
+                    pack: &i.pack,
+                });
+                log.push(i.inference);
                 last_inference = Some(step);
             }
             let action = chunks

@@ -124,7 +124,7 @@ pub struct SkillOutcome {
 
 /// Where the object ended, measured against the goal corner: what tells a near miss (a
 /// slide that stopped a centimetre short) from a lost object in a failed episode's report.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FinalObject {
     /// Centre, metres.
     pub position: [f32; 3],

@@ -1,10 +1,15 @@
 //! Closed-loop evaluation over goals × objects × episodes, and its reports.
 
+mod html;
+mod merge;
 pub mod model;
 mod report;
+pub mod video;
 
+pub use self::html::html;
+pub use self::merge::merge_reports;
 pub use self::report::{
-    ClosedLoop, Comparison, EpisodeEntry, Report, SegmentNames, Summary, summarize,
+    ClosedLoop, Comparison, EpisodeEntry, Figure, Report, SegmentNames, Summary, summarize,
 };
 
 use skill_api::Corner;

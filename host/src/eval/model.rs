@@ -5,6 +5,7 @@ use std::path::Path;
 
 use backbone::{Model, ModelFile, PolicyKind};
 
+use super::video::EpisodeVideo;
 use super::{ClosedLoop, PlannedEpisode};
 use crate::episode::{Inference, ModelPolicy, Outcome, PROPRIO_DIM, run_model};
 use crate::plot::{LinePlot, PALETTE};
@@ -230,22 +231,55 @@ pub fn closed_loop(policy: &ModelPolicy, sequence: &[&Plugin]) -> ClosedLoop {
     }
 }
 
-/// Run every planned episode under `policy`, one after another (libtorch uses the cores).
+/// Run the planned episodes under the model, one after another (libtorch takes the cores);
+/// the first `videos` of them are also drawn, frame by frame, for the report.
 pub fn run(
     sequence: &[&Plugin],
     policy: &ModelPolicy,
     task: &Task,
     episodes: &[PlannedEpisode],
+    videos: usize,
     progress: impl Fn(),
-) -> (Vec<Outcome>, Vec<Vec<Inference>>) {
-    episodes
+) -> (
+    Vec<Outcome>,
+    Vec<Vec<Inference>>,
+    Vec<(usize, EpisodeVideo)>,
+) {
+    let skills: Vec<String> = match policy.model.kind {
+        backbone::PolicyKind::Must => sequence.iter().map(|p| p.name().to_string()).collect(),
+        backbone::PolicyKind::SingleHead => Vec::new(),
+    };
+    let mut drawn = Vec::new();
+    let (outcomes, logs) = episodes
         .iter()
-        .map(|e| {
-            let r = run_model(sequence, policy, &e.spec(task));
+        .enumerate()
+        .map(|(i, e)| {
+            let spec = e.spec(task);
+            let r = if i < videos {
+                let title = format!("{} {} seed {}", e.object.name(), e.goal.name(), e.seed);
+                let mut video =
+                    EpisodeVideo::new(skills.clone(), policy.selector.thresholds().to_vec(), title);
+                let mut failed = None;
+                let r = crate::episode::run_model_observed(sequence, policy, &spec, |seen| {
+                    if let Err(err) = video.push(seen) {
+                        failed.get_or_insert(err);
+                    }
+                });
+                // A frame that could not be drawn costs the animation, never the episode.
+                if let Some(err) = failed {
+                    eprintln!("warning: episode {i}'s animation: {err}");
+                } else {
+                    drawn.push((i, video));
+                }
+                r
+            } else {
+                run_model(sequence, policy, &spec)
+            };
             progress();
             r
         })
-        .unzip()
+        .unzip();
+    (outcomes, logs, drawn)
 }
 
 /// One progress plot: each skill's ρ over the episode (a line per skill) and, below, which

@@ -3,12 +3,13 @@
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::episode::{FinalObject, Inference, Outcome};
+use crate::shard::Shard;
 
 /// Rates over a group of episodes.
-#[derive(Clone, Debug, Serialize, PartialEq)]
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct Summary {
     pub episodes: usize,
     pub task_completion: f64,
@@ -24,7 +25,7 @@ pub struct Summary {
 }
 
 /// One episode in the report.
-#[derive(Clone, Debug, Serialize, PartialEq)]
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct EpisodeEntry {
     pub seed: u64,
     pub object: String,
@@ -36,12 +37,15 @@ pub struct EpisodeEntry {
     pub skills_completed: Vec<String>,
     /// Skills whose own success test held (the strict count).
     pub skills_own_test: Vec<String>,
+    /// "skill/segment" of the multi-segment skills' segments done.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub segments_completed: Vec<String>,
     pub failure: Option<String>,
     /// Model policies: where the object was at the end.
-    #[serde(skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub final_object: Option<FinalObject>,
     /// Model policies: every inference's chosen skill and ρ.
-    #[serde(skip_serializing_if = "Vec::is_empty")]
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub inferences: Vec<Inference>,
 }
 
@@ -49,7 +53,7 @@ pub struct EpisodeEntry {
 type Column = (String, Box<dyn Fn(&Summary) -> f64>);
 
 /// The whole report.
-#[derive(Clone, Debug, Serialize, PartialEq)]
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct Report {
     pub policy: String,
     pub task: String,
@@ -63,39 +67,61 @@ pub struct Report {
     pub mean_execution_steps: Option<f64>,
     pub per_goal: BTreeMap<String, Summary>,
     pub per_object: BTreeMap<String, Summary>,
+    /// The task's skills in sequence order, with their segments: the table's columns.
+    pub sequence: SegmentNames,
+    /// Which part of a sharded evaluation this is (`eval --shard`); absent for a whole run,
+    /// which is what `must merge` makes of the parts.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<Shard>,
     pub episode_results: Vec<EpisodeEntry>,
+    /// Progress plots and episode animations beside the report, by episode number.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub figures: Vec<Figure>,
     /// How a learned policy's closed loop ran (absent for the experts), so that a report
     /// says which settings produced it.
-    #[serde(skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub closed_loop: Option<ClosedLoop>,
     /// Where a learned policy ran (`cpu`, `cuda:0`).
-    #[serde(skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub device: Option<String>,
     /// Other policies evaluated on the same episodes (e.g. the single-head baseline).
-    #[serde(skip_serializing_if = "Vec::is_empty")]
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub baselines: Vec<Report>,
     /// Against each baseline: mean execution steps over the episodes both completed.
-    #[serde(skip_serializing_if = "Vec::is_empty")]
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub comparisons: Vec<Comparison>,
 }
 
 /// The closed-loop settings of a model's evaluation (the `eval` flags of the same names).
-#[derive(Clone, Debug, Serialize, PartialEq)]
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct ClosedLoop {
     pub infer_every: usize,
     pub ensemble: Option<f32>,
     /// ProGSS's hysteresis and the termination threshold θ it used per skill (MuST only).
-    #[serde(skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub hysteresis: Option<f32>,
-    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub thresholds: BTreeMap<String, f32>,
     /// ProGSS hysteresis of the skills that have one of their own.
-    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub skill_hysteresis: BTreeMap<String, f32>,
 }
 
+/// A file beside the report that shows one episode.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Figure {
+    /// Path relative to the report's folder.
+    pub file: String,
+    /// The episode's number in the run (its index in `episode_results`).
+    pub episode: usize,
+    pub seed: u64,
+    /// An animation's frame count (one per inference); absent for a still plot.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frames: Option<usize>,
+}
+
 /// Execution time of two policies on the episodes both completed.
-#[derive(Clone, Debug, Serialize, PartialEq)]
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct Comparison {
     pub baseline: String,
     pub both_completed: usize,
@@ -131,34 +157,69 @@ impl Comparison {
 /// Multi-segment skills' segment names, "skill/segment", in order.
 pub type SegmentNames = Vec<(String, Vec<String>)>;
 
-pub fn summarize(outcomes: &[&Outcome], segment_names: &SegmentNames) -> Summary {
-    let n = outcomes.len().max(1) as f64;
-    let rate = |f: &dyn Fn(&Outcome) -> bool| outcomes.iter().filter(|o| f(o)).count() as f64 / n;
+/// Rates over a group of report entries.
+pub fn summarize(entries: &[&EpisodeEntry], segment_names: &SegmentNames) -> Summary {
+    let n = entries.len().max(1) as f64;
+    let rate =
+        |f: &dyn Fn(&EpisodeEntry) -> bool| entries.iter().filter(|e| f(e)).count() as f64 / n;
+    let has = |list: &[String], name: &str| list.iter().any(|s| s == name);
     let mut skills = BTreeMap::new();
     let mut skills_own_test = BTreeMap::new();
     let mut segments = BTreeMap::new();
-    for (k, (name, segs)) in segment_names.iter().enumerate() {
-        skills.insert(name.clone(), rate(&|o| o.skills[k].completed));
-        skills_own_test.insert(name.clone(), rate(&|o| o.skills[k].own_test));
+    for (name, segs) in segment_names {
+        skills.insert(name.clone(), rate(&|e| has(&e.skills_completed, name)));
+        skills_own_test.insert(name.clone(), rate(&|e| has(&e.skills_own_test, name)));
         if segs.len() > 1 {
-            for (j, s) in segs.iter().enumerate() {
-                segments.insert(format!("{name}/{s}"), rate(&|o| o.skills[k].segments[j]));
+            for s in segs {
+                let key = format!("{name}/{s}");
+                segments.insert(key.clone(), rate(&|e| has(&e.segments_completed, &key)));
             }
         }
     }
-    let done: Vec<f64> = outcomes
+    let done: Vec<f64> = entries
         .iter()
-        .filter_map(|o| o.execution_steps)
+        .filter_map(|e| e.execution_steps)
         .map(|s| s as f64)
         .collect();
     Summary {
-        episodes: outcomes.len(),
-        task_completion: rate(&|o| o.completed),
+        episodes: entries.len(),
+        task_completion: rate(&|e| e.completed),
         skills,
         skills_own_test,
         segments,
         mean_execution_steps: (!done.is_empty())
             .then(|| done.iter().sum::<f64>() / done.len() as f64),
+    }
+}
+
+impl EpisodeEntry {
+    /// The report's entry for one episode's outcome (and its inferences, for a model).
+    pub fn of(o: &Outcome, inferences: Vec<Inference>, names: &SegmentNames) -> EpisodeEntry {
+        let segments_completed = names
+            .iter()
+            .zip(&o.skills)
+            .filter(|((_, segs), _)| segs.len() > 1)
+            .flat_map(|((name, segs), s)| {
+                segs.iter()
+                    .zip(&s.segments)
+                    .filter(|(_, done)| **done)
+                    .map(move |(seg, _)| format!("{name}/{seg}"))
+            })
+            .collect();
+        EpisodeEntry {
+            seed: o.seed,
+            object: o.object.clone(),
+            goal: o.goal.name().to_string(),
+            completed: o.completed,
+            execution_steps: o.execution_steps,
+            total_steps: o.total_steps,
+            skills_completed: o.skill_names(|s| s.completed),
+            skills_own_test: o.skill_names(|s| s.own_test),
+            segments_completed,
+            failure: o.failure.clone(),
+            final_object: o.final_object,
+            inferences,
+        }
     }
 }
 
@@ -182,12 +243,31 @@ impl Report {
         inferences: &[Vec<Inference>],
         names: &SegmentNames,
     ) -> Report {
-        let all: Vec<&Outcome> = outcomes.iter().collect();
+        let entries = outcomes
+            .iter()
+            .enumerate()
+            .map(|(i, o)| {
+                EpisodeEntry::of(o, inferences.get(i).cloned().unwrap_or_default(), names)
+            })
+            .collect();
+        Report::from_entries(policy, task, seed, entries, names)
+    }
+
+    /// The report of these episodes: every rate is computed from the entries, so a report
+    /// merged from shards is computed exactly as the whole run's.
+    pub fn from_entries(
+        policy: &str,
+        task: &str,
+        seed: u64,
+        entries: Vec<EpisodeEntry>,
+        names: &SegmentNames,
+    ) -> Report {
+        let all: Vec<&EpisodeEntry> = entries.iter().collect();
         let total = summarize(&all, names);
-        let group = |key: &dyn Fn(&Outcome) -> String| {
-            let mut groups: BTreeMap<String, Vec<&Outcome>> = BTreeMap::new();
-            for o in outcomes {
-                groups.entry(key(o)).or_default().push(o);
+        let group = |key: &dyn Fn(&EpisodeEntry) -> String| {
+            let mut groups: BTreeMap<String, Vec<&EpisodeEntry>> = BTreeMap::new();
+            for e in &entries {
+                groups.entry(key(e)).or_default().push(e);
             }
             groups
                 .into_iter()
@@ -198,33 +278,20 @@ impl Report {
             policy: policy.to_string(),
             task: task.to_string(),
             seed,
-            episodes: outcomes.len(),
+            episodes: entries.len(),
             task_completion: total.task_completion,
             skills: total.skills,
             skills_own_test: total.skills_own_test,
             segments: total.segments,
             mean_execution_steps: total.mean_execution_steps,
-            per_goal: group(&|o| o.goal.name().to_string()),
-            per_object: group(&|o| o.object.clone()),
+            per_goal: group(&|e| e.goal.clone()),
+            per_object: group(&|e| e.object.clone()),
+            sequence: names.clone(),
+            shard: None,
             closed_loop: None,
             device: None,
-            episode_results: outcomes
-                .iter()
-                .enumerate()
-                .map(|(i, o)| EpisodeEntry {
-                    seed: o.seed,
-                    object: o.object.clone(),
-                    goal: o.goal.name().to_string(),
-                    completed: o.completed,
-                    execution_steps: o.execution_steps,
-                    total_steps: o.total_steps,
-                    skills_completed: o.skill_names(|s| s.completed),
-                    skills_own_test: o.skill_names(|s| s.own_test),
-                    failure: o.failure.clone(),
-                    final_object: o.final_object,
-                    inferences: inferences.get(i).cloned().unwrap_or_default(),
-                })
-                .collect(),
+            episode_results: entries,
+            figures: Vec::new(),
             baselines: Vec::new(),
             comparisons: Vec::new(),
         }
@@ -232,7 +299,8 @@ impl Report {
 
     /// The paper-style table: one row per group, completion per skill (and segment), then
     /// task completion and execution time.
-    pub fn table(&self, names: &SegmentNames) -> String {
+    pub fn table(&self) -> String {
+        let names = &self.sequence;
         let mut cols: Vec<Column> = Vec::new();
         for (name, segs) in names {
             if segs.len() > 1 {
@@ -299,7 +367,7 @@ impl Report {
     }
 
     /// The report for people: the table and the failures.
-    pub fn markdown(&self, names: &SegmentNames) -> String {
+    pub fn markdown(&self) -> String {
         let mut md = format!(
             "# Evaluation: {} on {}\n\npolicy `{}`, {} episodes, seed {}; task completion {:.1}%\n\n```\n{}```\n",
             self.policy,
@@ -308,7 +376,7 @@ impl Report {
             self.episodes,
             self.seed,
             self.task_completion * 100.0,
-            self.table(names)
+            self.table()
         );
         if let Some(lp) = &self.closed_loop {
             let _ = write!(md, "\nA new chunk every {} steps", lp.infer_every);

@@ -23,9 +23,9 @@ pub const PALETTE: [RGBColor; 5] = [
 ];
 
 const FONT: &[u8] = include_bytes!("../../assets/DejaVuSansMono.ttf");
-const FAMILY: &str = "sans-serif";
+pub(crate) const FAMILY: &str = "sans-serif";
 
-fn register_font() {
+pub(crate) fn register_font() {
     static ONCE: Once = Once::new();
     ONCE.call_once(|| {
         // The bytes are a font shipped in the source tree; a failure here is a build defect.

@@ -1,0 +1,165 @@
+//! Joining the shards of a collection (`collect --shard I/N`) into the dataset the whole
+//! run writes. Each shard labelled its episodes against the longest executions among its
+//! own episodes; the whole run's longest execution of a skill is the longest over the
+//! shards, so the merge relabels every episode against that, from the skill, segment and
+//! contact steps the episode file keeps, with the same labeller. Every other tensor and
+//! the episode order are kept as the shards wrote them.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use safetensors::{Dtype, SafeTensors, tensor::TensorView};
+
+use super::format::{Dataset, MANIFEST};
+use super::labels::{EpisodeTrace, progress};
+use crate::fsutil::{create_dir, publish_dir, sibling, write_atomic};
+use crate::shard::complete_set;
+
+/// Merge the shard datasets `parts` into `out` (which must not exist); returns the number
+/// of episodes written.
+pub fn merge(parts: &[PathBuf], out: &Path) -> anyhow::Result<usize> {
+    if out.exists() {
+        anyhow::bail!(
+            "{} already exists; choose another --out or remove it",
+            out.display()
+        );
+    }
+    let sets: Vec<Dataset> = parts
+        .iter()
+        .map(|p| Dataset::open(p))
+        .collect::<anyhow::Result<_>>()?;
+    let shards = sets
+        .iter()
+        .map(|d| {
+            let s = d.manifest.shard.ok_or_else(|| {
+                anyhow::anyhow!(
+                    "{}: a whole dataset, not a shard (`collect --shard I/N` makes shards)",
+                    d.dir.display()
+                )
+            })?;
+            Ok((s, d.dir.display().to_string()))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let order = complete_set(&shards)?;
+    let first = &sets[order[0]];
+    for &k in &order[1..] {
+        if let Some(field) = differing_field(&first.manifest, &sets[k].manifest)? {
+            anyhow::bail!(
+                "{}: its `{field}` differs from {}'s; shards of one run agree on everything but their episodes",
+                sets[k].dir.display(),
+                first.dir.display()
+            );
+        }
+    }
+    let mut manifest = first.manifest.clone();
+    manifest.shard = None;
+    manifest.episodes.clear();
+    for (i, skill) in manifest.skills.iter_mut().enumerate() {
+        skill.max_execution = order
+            .iter()
+            .map(|&k| sets[k].manifest.skills[i].max_execution)
+            .max()
+            .unwrap_or(0);
+    }
+    let max_execution: Vec<usize> = manifest.skills.iter().map(|s| s.max_execution).collect();
+    let segments: Vec<usize> = manifest.skills.iter().map(|s| s.segments.len()).collect();
+
+    let partial = sibling(out, "partial");
+    let _ = std::fs::remove_dir_all(&partial);
+    create_dir(&partial.join("episodes"))?;
+    let written = (|| -> anyhow::Result<()> {
+        for &k in &order {
+            let set = &sets[k];
+            for entry in &set.manifest.episodes {
+                let src = set.dir.join(&entry.file);
+                let bytes =
+                    std::fs::read(&src).map_err(|e| anyhow::anyhow!("{}: {e}", src.display()))?;
+                let file = format!("episodes/{:06}.safetensors", manifest.episodes.len());
+                let relabelled = relabel(&bytes, &manifest.sequence, &segments, &max_execution)
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", src.display()))?;
+                write_atomic(&partial.join(&file), &relabelled)?;
+                let mut entry = entry.clone();
+                entry.file = file;
+                manifest.episodes.push(entry);
+            }
+        }
+        write_atomic(
+            &partial.join(MANIFEST),
+            serde_json::to_string_pretty(&manifest)?.as_bytes(),
+        )
+    })();
+    if let Err(e) = written {
+        let _ = std::fs::remove_dir_all(&partial);
+        return Err(e);
+    }
+    publish_dir(&partial, out)?;
+    Ok(manifest.episodes.len())
+}
+
+/// The first manifest field, other than the episodes, the shard and the longest
+/// executions, in which two shards differ.
+fn differing_field(a: &super::Manifest, b: &super::Manifest) -> anyhow::Result<Option<String>> {
+    let strip = |m: &super::Manifest| -> anyhow::Result<serde_json::Value> {
+        let mut m = m.clone();
+        m.episodes.clear();
+        m.shard = None;
+        m.skills.iter_mut().for_each(|s| s.max_execution = 0);
+        Ok(serde_json::to_value(m)?)
+    };
+    let (a, b) = (strip(a)?, strip(b)?);
+    let (Some(a), Some(b)) = (a.as_object(), b.as_object()) else {
+        return Ok(None);
+    };
+    Ok(a.iter()
+        .find(|(k, v)| b.get(*k) != Some(v))
+        .map(|(k, _)| k.clone()))
+}
+
+/// An episode file with its `progress` tensor recomputed against `max_execution`.
+fn relabel(
+    bytes: &[u8],
+    sequence: &[u16],
+    segments: &[usize],
+    max_execution: &[usize],
+) -> anyhow::Result<Vec<u8>> {
+    let st = SafeTensors::deserialize(bytes)?;
+    let (_, header) = SafeTensors::read_metadata(bytes)?;
+    let ints = |name: &str| -> anyhow::Result<Vec<u16>> {
+        let t = st.tensor(name)?;
+        Ok(match t.dtype() {
+            Dtype::I32 => t
+                .data()
+                .chunks_exact(4)
+                .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as u16)
+                .collect(),
+            _ => t.data().iter().map(|&b| b as u16).collect(),
+        })
+    };
+    let (skill, segment) = (ints("skill")?, ints("segment")?);
+    let contact: Vec<bool> = st
+        .tensor("contact")?
+        .data()
+        .iter()
+        .map(|&b| b != 0)
+        .collect();
+    let trace = EpisodeTrace {
+        skill: &skill,
+        segment: &segment,
+        contact: &contact,
+        sequence,
+    };
+    let labels = progress(&trace, sequence.len(), segments, max_execution);
+    let label_bytes: Vec<u8> = labels
+        .iter()
+        .flatten()
+        .flat_map(|x| x.to_le_bytes())
+        .collect();
+    let mut views: Vec<(String, TensorView)> = st.tensors();
+    for (name, view) in views.iter_mut() {
+        if name == "progress" {
+            *view = TensorView::new(Dtype::F32, view.shape().to_vec(), &label_bytes)?;
+        }
+    }
+    let meta: Option<HashMap<String, String>> = header.metadata().clone();
+    Ok(safetensors::serialize(views, meta)?)
+}

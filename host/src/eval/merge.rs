@@ -1,0 +1,81 @@
+//! Joining the shards of an evaluation (`eval --shard I/N`) into the report the whole run
+//! writes: the entries in run order, every rate recomputed from them.
+
+use super::{Comparison, Report};
+use crate::shard::complete_set;
+
+/// The whole run's report from its shards' reports (`name` each, for errors).
+pub fn merge_reports(parts: &[(Report, String)]) -> anyhow::Result<Report> {
+    let shards = parts
+        .iter()
+        .map(|(r, name)| {
+            let s = r.shard.ok_or_else(|| {
+                anyhow::anyhow!(
+                    "{name}: a whole run's report, not a shard's (`eval --shard I/N` makes shards)"
+                )
+            })?;
+            Ok((s, name.clone()))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let order = complete_set(&shards)?;
+    let (first, first_name) = &parts[order[0]];
+    for &k in &order[1..] {
+        let (r, name) = &parts[k];
+        let same = [
+            (r.policy == first.policy, "policy"),
+            (r.task == first.task, "task"),
+            (r.seed == first.seed, "seed"),
+            (r.sequence == first.sequence, "skills"),
+            (r.closed_loop == first.closed_loop, "closed-loop settings"),
+            (r.baselines.len() == first.baselines.len(), "baselines"),
+        ];
+        if let Some((_, what)) = same.iter().find(|(ok, _)| !ok) {
+            anyhow::bail!(
+                "{name}: its {what} differ from {first_name}'s; shards of one run agree on everything but their episodes"
+            );
+        }
+        for (b, fb) in r.baselines.iter().zip(&first.baselines) {
+            if b.policy != fb.policy || b.closed_loop != fb.closed_loop {
+                anyhow::bail!(
+                    "{name}: baseline {} differs from {first_name}'s {}",
+                    b.policy,
+                    fb.policy
+                );
+            }
+        }
+    }
+    let ordered: Vec<&Report> = order.iter().map(|&k| &parts[k].0).collect();
+    let mut whole = join(&ordered);
+    whole.baselines = (0..first.baselines.len())
+        .map(|b| join(&ordered.iter().map(|r| &r.baselines[b]).collect::<Vec<_>>()))
+        .collect();
+    whole.comparisons = whole
+        .baselines
+        .iter()
+        .map(|b| Comparison::new(&whole, b))
+        .collect();
+    Ok(whole)
+}
+
+/// One policy's entries of every shard, in order, as one report.
+fn join(parts: &[&Report]) -> Report {
+    let first = parts[0];
+    let entries = parts
+        .iter()
+        .flat_map(|r| r.episode_results.iter().cloned())
+        .collect();
+    let mut whole = Report::from_entries(
+        &first.policy,
+        &first.task,
+        first.seed,
+        entries,
+        &first.sequence,
+    );
+    whole.figures = parts
+        .iter()
+        .flat_map(|r| r.figures.iter().cloned())
+        .collect();
+    whole.closed_loop = first.closed_loop.clone();
+    whole.device = first.device.clone();
+    whole
+}

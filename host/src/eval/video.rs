@@ -1,0 +1,233 @@
+//! Episode animations for `report.html`: at every inference, what the model saw (both
+//! camera views, height as brightness, the class mask as colour, scaled up) with the step,
+//! the skill ProGSS chose and each skill's ρ against its θ drawn under them, written as
+//! an animated GIF (the `gif` crate) on a fixed palette, so that encoding is a table
+//! look-up rather than a per-frame colour quantisation.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use plotters::prelude::*;
+
+use crate::cell::{HEIGHT, WIDTH, class};
+use crate::episode::{Inference, Seen};
+use crate::plot::{FAMILY, PALETTE, register_font};
+
+/// Camera pixels per image pixel.
+const SCALE: usize = 4;
+const GAP: usize = 8;
+const VIEW_W: usize = WIDTH * SCALE;
+const VIEW_H: usize = HEIGHT * SCALE;
+pub const FRAME_W: usize = 2 * VIEW_W + GAP;
+const LINE: usize = 16;
+
+/// The frames of one episode, drawn as they come and encoded at the end.
+pub struct EpisodeVideo {
+    skills: Vec<String>,
+    thresholds: Vec<f32>,
+    title: String,
+    height: usize,
+    frames: Vec<Vec<u8>>,
+}
+
+/// Levels of brightness per mask class in the palette.
+const LEVELS: usize = 48;
+const CLASSES: [(u8, [f32; 3]); 3] = [
+    (class::BACKGROUND, [1.0, 1.0, 1.0]),
+    (class::OBJECT, [1.0, 0.62, 0.2]),
+    (class::TOOL, [0.35, 0.6, 1.0]),
+];
+
+fn class_tint(c: u8) -> (usize, [f32; 3]) {
+    CLASSES
+        .iter()
+        .enumerate()
+        .find(|(_, (k, _))| *k == c)
+        .map(|(i, (_, t))| (i, *t))
+        .unwrap_or((0, CLASSES[0].1))
+}
+
+fn level_rgb(tint: [f32; 3], level: usize) -> [u8; 3] {
+    // Brightness from 0.2 (the floor) to 1 (the camera's ceiling).
+    let v = 0.2 + 0.8 * level as f32 / (LEVELS - 1) as f32;
+    tint.map(|t| (t * v * 255.0).round() as u8)
+}
+
+/// The fixed palette: the camera ramps first, then greys for text, then the skill colours.
+fn palette() -> Vec<[u8; 3]> {
+    let mut p = Vec::with_capacity(256);
+    for (_, tint) in CLASSES {
+        for l in 0..LEVELS {
+            p.push(level_rgb(tint, l));
+        }
+    }
+    for g in 0..(256 - p.len() - PALETTE.len()) {
+        let v = (g * 255 / (256 - 3 * LEVELS - PALETTE.len() - 1)) as u8;
+        p.push([v, v, v]);
+    }
+    for c in PALETTE {
+        p.push([c.0, c.1, c.2]);
+    }
+    p
+}
+
+impl EpisodeVideo {
+    pub fn new(skills: Vec<String>, thresholds: Vec<f32>, title: String) -> EpisodeVideo {
+        let height = VIEW_H + LINE * (2 + skills.len()) + 6;
+        EpisodeVideo {
+            skills,
+            thresholds,
+            title,
+            height,
+            frames: Vec::new(),
+        }
+    }
+
+    pub fn frames(&self) -> usize {
+        self.frames.len()
+    }
+
+    /// Draw one frame.
+    pub fn push(&mut self, seen: &Seen) -> anyhow::Result<()> {
+        let (w, h) = (FRAME_W, self.height);
+        let mut rgb = vec![0u8; w * h * 3];
+        for (k, img) in [seen.pick, seen.pack].into_iter().enumerate() {
+            let x0 = k * (VIEW_W + GAP);
+            for row in 0..HEIGHT {
+                for col in 0..WIDTH {
+                    let (_, tint) = class_tint(img.class_at(row, col));
+                    let level = img.height_at(row, col) as usize * (LEVELS - 1) / 255;
+                    let c = level_rgb(tint, level);
+                    for dy in 0..SCALE {
+                        let y = row * SCALE + dy;
+                        let at = (y * w + x0 + col * SCALE) * 3;
+                        for dx in 0..SCALE {
+                            rgb[at + dx * 3..at + dx * 3 + 3].copy_from_slice(&c);
+                        }
+                    }
+                }
+            }
+        }
+        self.annotate(&mut rgb, seen.inference)?;
+        self.frames.push(rgb);
+        Ok(())
+    }
+
+    /// The text and bars under the views.
+    fn annotate(&self, rgb: &mut [u8], inf: &Inference) -> anyhow::Result<()> {
+        register_font();
+        let (w, h) = (FRAME_W as u32, self.height as u32);
+        let root = BitMapBackend::with_buffer(rgb, (w, h)).into_drawing_area();
+        let text = |s: &str, x: i32, y: i32, color: RGBColor| {
+            root.draw(&Text::new(
+                s.to_string(),
+                (x, y),
+                (FAMILY, 13).into_font().color(&color),
+            ))
+        };
+        let top = VIEW_H as i32 + 4;
+        let chosen = match (&inf.chosen, &inf.segment) {
+            (Some(k), Some(s)) => format!("{k}/{s}"),
+            (Some(k), None) => k.clone(),
+            (None, _) if self.skills.is_empty() => "single head".into(),
+            (None, _) => "all done".into(),
+        };
+        text(
+            &format!("step {:>4}   running: {chosen}   {}", inf.step, self.title),
+            4,
+            top,
+            WHITE,
+        )
+        .map_err(|e| anyhow::anyhow!("drawing a frame: {e}"))?;
+        let bar_x = 80;
+        let bar_w = FRAME_W as i32 - bar_x - 70;
+        for (i, name) in self.skills.iter().enumerate() {
+            let y = top + LINE as i32 * (i as i32 + 1) + 2;
+            let color = PALETTE[i % PALETTE.len()];
+            let rho = inf.progress.get(i).copied().unwrap_or(0.0).clamp(0.0, 1.0);
+            let err = |e: DrawingAreaErrorKind<_>| anyhow::anyhow!("drawing a frame: {e}");
+            text(name, 4, y, color).map_err(err)?;
+            root.draw(&Rectangle::new(
+                [(bar_x, y + 1), (bar_x + bar_w, y + 11)],
+                RGBColor(60, 60, 60).filled(),
+            ))
+            .map_err(err)?;
+            root.draw(&Rectangle::new(
+                [
+                    (bar_x, y + 1),
+                    (bar_x + (rho * bar_w as f32) as i32, y + 11),
+                ],
+                color.filled(),
+            ))
+            .map_err(err)?;
+            if let Some(&theta) = self.thresholds.get(i) {
+                let x = bar_x + (theta * bar_w as f32) as i32;
+                root.draw(&Rectangle::new(
+                    [(x, y - 1), (x + 1, y + 13)],
+                    WHITE.filled(),
+                ))
+                .map_err(err)?;
+            }
+            text(&format!("ρ {rho:.2}"), bar_x + bar_w + 8, y, WHITE).map_err(err)?;
+        }
+        root.present()
+            .map_err(|e| anyhow::anyhow!("drawing a frame: {e}"))?;
+        Ok(())
+    }
+
+    /// Encode the frames as a looping GIF at `path` (written atomically); returns the
+    /// number of frames.
+    pub fn write(&self, path: &Path, frame_ms: u16) -> anyhow::Result<usize> {
+        let pal = palette();
+        let flat: Vec<u8> = pal.iter().flatten().copied().collect();
+        let mut nearest: HashMap<[u8; 3], u8> = HashMap::new();
+        let mut index = |c: [u8; 3]| -> u8 {
+            *nearest.entry(c).or_insert_with(|| {
+                let d = |p: &[u8; 3]| {
+                    (0..3)
+                        .map(|i| (p[i] as i32 - c[i] as i32).pow(2))
+                        .sum::<i32>()
+                };
+                (0..pal.len()).min_by_key(|&i| d(&pal[i])).unwrap_or(0) as u8
+            })
+        };
+        let mut bytes = Vec::new();
+        {
+            let mut enc = gif::Encoder::new(&mut bytes, FRAME_W as u16, self.height as u16, &flat)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            enc.set_repeat(gif::Repeat::Infinite)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            for rgb in &self.frames {
+                let indexed: Vec<u8> = rgb
+                    .chunks_exact(3)
+                    .map(|p| index([p[0], p[1], p[2]]))
+                    .collect();
+                let mut frame = gif::Frame::from_indexed_pixels(
+                    FRAME_W as u16,
+                    self.height as u16,
+                    indexed,
+                    None,
+                );
+                frame.delay = frame_ms / 10;
+                enc.write_frame(&frame)
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            }
+        }
+        crate::fsutil::write_atomic(path, &bytes)?;
+        Ok(self.frames.len())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_palette_is_full_and_holds_every_camera_level() {
+        let p = palette();
+        assert_eq!(p.len(), 256);
+        for (_, tint) in CLASSES {
+            assert!(p.contains(&level_rgb(tint, 0)) && p.contains(&level_rgb(tint, LEVELS - 1)));
+        }
+    }
+}
