@@ -128,26 +128,40 @@ mod tests {
 
     #[test]
     fn readouts_do_not_leak_into_observations() {
-        // Nothing attends to a readout: changing the readout embeddings must not change
-        // what the observation tokens compute — checked through the mask itself.
-        let m = crate::layers::blockwise_mask(2, 3, 1);
-        let v: Vec<f32> = m.flatten(0, -1).try_into().unwrap();
-        let at = |i: usize, j: usize| v[i * 6 + j];
-        assert_eq!(
-            at(0, 2),
-            f32::NEG_INFINITY,
-            "task does not see observations"
-        );
-        assert_eq!(at(2, 0), 0.0, "observations see the task");
-        assert_eq!(
-            at(4, 5),
-            f32::NEG_INFINITY,
-            "observations do not see the readout"
-        );
+        // Through the model, not the mask's entries: changing the readout embeddings
+        // changes only the readout tokens, and changing the observation changes the
+        // observation and readout tokens but never the task's.
+        tch::manual_seed(3);
+        let cfg = ModelConfig::small();
+        let m = Model::new(cfg.clone(), PolicyKind::Must, vec!["a".into()], Device::Cpu);
+        let obs = Observation::synthetic(&cfg, 2);
+        let tokens =
+            |m: &Model, o: &Observation| tch::no_grad(|| m.backbone.module.forward_tokens(o));
+        let before = tokens(&m, &obs);
+        let (task, obs_n, r) = (cfg.task_tokens(), cfg.obs_tokens(), cfg.readouts);
+        let part = |t: &Tensor, from: i64, n: i64| t.narrow(1, from, n);
+        tch::no_grad(|| {
+            let mut vars = m.backbone.vs.variables();
+            let readouts = vars.get_mut("readouts").expect("a readouts variable");
+            // Random, not constant: LayerNorm removes a constant shift of a token.
+            let _ = readouts.g_add_(&Tensor::randn_like(readouts));
+        });
+        let after = tokens(&m, &obs);
+        assert!(part(&before, 0, task + obs_n).equal(&part(&after, 0, task + obs_n)));
+        assert!(!part(&before, task + obs_n, r).allclose(
+            &part(&after, task + obs_n, r),
+            1e-4,
+            1e-4,
+            false
+        ));
+        let mut other = Observation::synthetic(&cfg, 2);
+        other.goal = obs.goal.shallow_clone();
+        let moved = tokens(&m, &other);
         assert!(
-            (0..6).all(|j| at(5, j) == 0.0),
-            "the readout sees everything"
+            part(&after, 0, task).equal(&part(&moved, 0, task)),
+            "the task sees no observation"
         );
+        assert!(!part(&after, task, obs_n).allclose(&part(&moved, task, obs_n), 1e-4, 1e-4, false));
     }
 
     #[test]

@@ -124,6 +124,27 @@ fn segment_bounds_that_do_not_fit_the_plugin_are_named() {
 }
 
 #[test]
+fn a_head_trained_on_another_version_of_its_skill_is_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let model = d.path().join("model");
+    copy_tree(&repo_root().join("models/base"), &model);
+    let mut file = backbone::checkpoint::read_model_file(&model).unwrap();
+    file.heads.get_mut("pick").unwrap().skill_version = "0.0.1".into();
+    std::fs::write(model.join("model.toml"), toml::to_string(&file).unwrap()).unwrap();
+    let task = repo_root().join("tasks/pick-n-pack.toml");
+    let e = one_error(&eval_with_task(
+        &task,
+        &["--policy", "model", "--model", model.to_str().unwrap()],
+    ));
+    assert!(
+        e.contains("`pick`")
+            && e.contains("version 0.0.1")
+            && e.contains("must finetune --skill pick"),
+        "{e}"
+    );
+}
+
+#[test]
 fn an_unknown_flag_is_a_usage_error() {
     let o = must(&["eval", "--frobnicate"]);
     assert_eq!(o.status.code(), Some(2));

@@ -79,23 +79,26 @@ fn a_plugin_of_another_api_major_is_refused_with_both_versions() {
 #[test]
 fn a_shared_library_without_the_version_symbol_is_not_a_plugin() {
     let d = dir();
-    // The panicky fixture without its version symbol is not available, but any
-    // non-plugin shared library will do: the skill-api test build has none, so use the
-    // host's own dependency on the C runtime via a copy of a system library.
-    let libm = [
-        "/lib/x86_64-linux-gnu/libm.so.6",
-        "/usr/lib/x86_64-linux-gnu/libm.so.6",
-    ]
-    .into_iter()
-    .find(|p| std::path::Path::new(p).exists());
-    let Some(libm) = libm else { return };
-    std::fs::copy(libm, d.path().join("libm-copy.so")).unwrap();
+    // Any shared library that is not a plugin will do: the unwinder's libgcc_s, which
+    // every Rust test process has loaded (found where the loader put it, on any
+    // distribution), and which a second copy of does no harm.
+    let maps = std::fs::read_to_string("/proc/self/maps").unwrap();
+    let lib = maps
+        .lines()
+        .filter_map(|l| l.split_whitespace().nth(5))
+        .find(|p| {
+            p.rsplit('/')
+                .next()
+                .is_some_and(|n| n.starts_with("libgcc_s.so"))
+        })
+        .expect("the test process has libgcc_s loaded");
+    std::fs::copy(lib, d.path().join("libgcc-copy.so")).unwrap();
     let o = must(&["skills", "--plugins", d.path().to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
     let errs = error_lines(&o);
     assert!(
         errs.iter()
-            .any(|e| e.contains("libm-copy.so") && e.contains("not a must skill plugin")),
+            .any(|e| e.contains("libgcc-copy.so") && e.contains("not a must skill plugin")),
         "{errs:?}"
     );
 }

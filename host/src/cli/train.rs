@@ -122,6 +122,23 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         })
         .collect();
     ds.check_skills(&current)?;
+    // Every head is built to the model's chunk shape: a skill declaring another cannot be
+    // trained in it.
+    let cfg = ModelConfig::small();
+    for s in &ds.manifest.skills {
+        if let Some(head) = reg.get(&s.name).map(|p| p.descriptor.head) {
+            if head.chunk_len as i64 != cfg.chunk_len || head.action_dim as i64 != cfg.action_dim {
+                anyhow::bail!(
+                    "skill `{}` declares chunks of {} actions of {} numbers; this model's heads give {} of {}",
+                    s.name,
+                    head.chunk_len,
+                    head.action_dim,
+                    cfg.chunk_len,
+                    cfg.action_dim
+                );
+            }
+        }
+    }
     if let Some(shard) = ds.manifest.shard {
         anyhow::bail!(
             "{}: shard {shard} of a collection, labelled against its own episodes only; join the shards with `must merge` and train on that",

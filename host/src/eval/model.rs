@@ -74,6 +74,39 @@ impl LoopSettings {
 }
 
 /// Check that the model and the plugins fit the task, and bind them.
+/// A head runs only for the plugin it was trained for: the chunk shape the plugin declares
+/// must be the model's, and the plugin must be at the version whose demonstrations
+/// trained the head (a changed expert or success test makes a head stale).
+fn check_head(file: &ModelFile, dir: &Path, p: &Plugin, model: &Model) -> anyhow::Result<()> {
+    let spec = p.descriptor.head;
+    if spec.chunk_len as i64 != model.config.chunk_len
+        || spec.action_dim as i64 != model.config.action_dim
+    {
+        anyhow::bail!(
+            "skill `{}` declares chunks of {} actions of {} numbers, but {}'s heads give {} of {}",
+            p.name(),
+            spec.chunk_len,
+            spec.action_dim,
+            dir.display(),
+            model.config.chunk_len,
+            model.config.action_dim
+        );
+    }
+    if let Some(entry) = file.heads.get(p.name()) {
+        if !entry.skill_version.is_empty() && entry.skill_version != p.version() {
+            anyhow::bail!(
+                "{}: the head of `{}` was trained on version {} of the skill, but the plugin is version {}; finetune it against this version (must finetune --skill {}) or load the plugin it was trained with",
+                dir.display(),
+                p.name(),
+                entry.skill_version,
+                p.version(),
+                p.name()
+            );
+        }
+    }
+    Ok(())
+}
+
 pub fn bind<'a>(
     model: &'a Model,
     file: &'a ModelFile,
@@ -154,6 +187,7 @@ pub fn bind<'a>(
                 let h = model.head_index(p.name()).ok_or_else(|| {
                     anyhow::anyhow!("{}: skill `{}` is untrained in this model (no head); train or expand it first", dir.display(), p.name())
                 })?;
+                check_head(file, dir, p, model)?;
                 heads.push(h);
                 columns.push(
                     model
