@@ -6,6 +6,7 @@ mod perturb;
 mod record;
 mod redo;
 mod runner;
+mod score;
 
 pub use self::ensemble::ChunkBuffer;
 pub use self::model_runner::{Inference, ModelPolicy, Seen, run_model, run_model_observed};

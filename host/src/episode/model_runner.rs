@@ -11,6 +11,7 @@ use tch::{Kind, Tensor};
 use super::ensemble::ChunkBuffer;
 use super::record::{FinalObject, Outcome, from_tool_frame, proprio};
 use super::runner::EpisodeSpec;
+use super::score::Scorer;
 use crate::cell::{self, Cell, Image};
 use crate::dataset::instruction;
 use crate::plugins::Plugin;
@@ -166,10 +167,7 @@ impl ModelPolicy<'_> {
     }
 }
 
-/// Run one episode under the model. Skills are scored in sequence order: a skill counts as
-/// completed the first time its success test holds after an earlier one's did, or when a
-/// later skill's test holds first (the task went on past it; its strict `own_test` stays
-/// false). The task is complete when the last skill's test holds for the hold window.
+/// Run one episode under the model, scored as every episode is (`score.rs`).
 pub fn run_model(
     sequence: &[&Plugin],
     policy: &ModelPolicy,
@@ -205,7 +203,8 @@ fn drive(
     let fault = |f: crate::plugins::PluginFault| f.to_string();
     let (skills, mut cell) = super::runner::start(sequence, spec).map_err(fault)?;
     let n = skills.len();
-    let (mut stage, mut held, mut stage_start) = (0usize, 0u64, 0u64);
+    let mut skills = skills;
+    let mut scorer = Scorer::from_stage(0, cell.steps());
     let mut chunks = ChunkBuffer::new(policy.ensemble);
     let mut selector = policy.selector.clone();
     let mut last_inference: Option<u64> = None;
@@ -213,46 +212,13 @@ fn drive(
     let mut run = || -> Result<(), String> {
         loop {
             let view = cell.view();
-            while stage < n {
-                for (j, done) in out.skills[stage].segments.iter_mut().enumerate() {
-                    *done |= skills[stage]
-                        .segment_success(&view, j as u32)
-                        .map_err(fault)?;
-                }
-                // This skill's test, or else the furthest later one's: a learned policy may carry
-                // the task past a skill's own end state (ProGSS hands a flipped object on to
-                // `pick` before it is set down), and that skill then stays uncounted.
-                let mut reached = None;
-                for k in std::iter::once(stage).chain((stage + 1..n).rev()) {
-                    if skills[k].success(&view).map_err(fault)? {
-                        reached = Some(k);
-                        break;
-                    }
-                }
-                let Some(k) = reached else { break };
-                for passed in &mut out.skills[stage..k] {
-                    passed.completed = true;
-                    passed.segments.iter_mut().for_each(|d| *d = true);
-                }
-                let s = &mut out.skills[k];
-                s.completed = true;
-                s.own_test = true;
-                s.segments.iter_mut().for_each(|d| *d = true);
-                s.steps = view.step - stage_start;
-                stage_start = view.step;
-                stage = k + 1;
-            }
-            if stage == n {
-                if skills[n - 1].success(&view).map_err(fault)? {
-                    held += 1;
-                    if held >= spec.hold_steps {
-                        out.completed = true;
-                        out.execution_steps = Some(view.step);
-                        return Ok(());
-                    }
-                } else {
-                    held = 0;
-                }
+            let stage = scorer.update(&view, &mut skills, out).map_err(fault)?;
+            if stage == n
+                && scorer
+                    .hold(&view, &mut skills[n - 1], spec.hold_steps, out)
+                    .map_err(fault)?
+            {
+                return Ok(());
             }
             if view.step >= spec.step_limit {
                 let at = if stage < n {

@@ -13,6 +13,7 @@ use skill_api::{Action, Pose};
 use super::perturb::Perturber;
 use super::record::{Outcome, Recording};
 use super::runner::{EpisodeSpec, SkillRun, hold};
+use super::score::Scorer;
 use crate::cell::{self, Cell};
 use crate::plugins::{Plugin, SkillHandle};
 
@@ -30,16 +31,16 @@ const SIDE_OFFSET: f32 = 0.03;
 const YAW_KNOCK: f32 = 0.12;
 
 /// With chance `spec.redo`, knock the object off the goal the completed episode left it at
-/// and record the last skill's expert (position `k` of `sequence`) doing it again. `None`
+/// and record the last skill's expert (the last of `skills`) doing it again. `None`
 /// when not drawn, when the knock left the object at the goal anyway, or when the redo
 /// failed (it is then simply not kept).
 pub(super) fn world_change(
     cell: &mut Cell,
-    skill: &mut SkillHandle,
-    k: usize,
+    skills: &mut [SkillHandle],
     sequence: &[&Plugin],
     spec: &EpisodeSpec,
 ) -> Option<Recording> {
+    let k = skills.len() - 1;
     let mut rng = SplitMix::new(spec.seed ^ 0x2ED0_5EED_C4A1_9E07);
     if rng.next_f32() >= spec.redo {
         return None;
@@ -85,7 +86,7 @@ pub(super) fn world_change(
     for _ in 0..SETTLE_STEPS {
         cell.step(&still);
     }
-    if cell.fault().is_some() || skill.success(&cell.view()).unwrap_or(true) {
+    if cell.fault().is_some() || skills[k].success(&cell.view()).unwrap_or(true) {
         return None;
     }
 
@@ -102,7 +103,9 @@ pub(super) fn world_change(
         perturber: &mut perturber,
         rec: Some(&mut rec),
     };
-    run.until_success(cell, skill, &mut out).ok()?;
-    hold(cell, skill, spec, &mut out).ok()?;
+    // Scored from the last skill on: the earlier ones are not redone.
+    let mut scorer = Scorer::from_stage(k, cell.steps());
+    run.until_done(cell, skills, &mut scorer, &mut out).ok()?;
+    hold(cell, skills, &mut scorer, spec, &mut out).ok()?;
     Some(rec)
 }

@@ -7,6 +7,7 @@ use skill_api::{Corner, ObjectSpec};
 use super::perturb::{Perturbation, Perturber};
 use super::record::{Outcome, Recording, StepRecord, action_vector, proprio};
 use super::redo;
+use super::score::Scorer;
 use crate::cell::{self, Cell};
 use crate::plugins::{Plugin, PluginFault, SkillHandle};
 
@@ -65,25 +66,24 @@ fn drive(
     }
     let mut perturber = Perturber::new(spec.perturbation, spec.seed);
     let last = skills.len() - 1;
-    for k in 0..skills.len() {
-        let limit = sequence[k].descriptor.step_limit as u64;
+    let mut scorer = Scorer::from_stage(0, cell.steps());
+    // Each skill's expert in turn, from where the scorer says the task stands.
+    while scorer.stage() <= last {
+        let k = scorer.stage();
         let mut run = SkillRun {
             k,
-            limit,
+            limit: sequence[k].descriptor.step_limit as u64,
             spec,
             perturber: &mut perturber,
             rec: rec.as_deref_mut(),
         };
-        run.until_success(&mut cell, &mut skills[k], out)?;
-        if k == last {
-            hold(&mut cell, &mut skills[k], spec, out)?;
-        }
+        run.until_done(&mut cell, &mut skills, &mut scorer, out)?;
     }
+    hold(&mut cell, &mut skills, &mut scorer, spec, out)?;
     if let Some(r) = rec
         && spec.redo > 0.0
     {
-        r.redo =
-            redo::world_change(&mut cell, &mut skills[last], last, sequence, spec).map(Box::new);
+        r.redo = redo::world_change(&mut cell, &mut skills, sequence, spec).map(Box::new);
     }
     Ok(())
 }
@@ -110,7 +110,7 @@ pub(super) fn start(
     Ok((skills, cell))
 }
 
-/// One skill driven by its expert until its success test passes.
+/// One skill driven by its expert until the scorer counts it done.
 pub(super) struct SkillRun<'a, 'r> {
     /// Position of the skill in the task's sequence.
     pub k: usize,
@@ -122,27 +122,23 @@ pub(super) struct SkillRun<'a, 'r> {
 }
 
 impl SkillRun<'_, '_> {
-    /// Reset the skill's expert on the cell as it is, then act until it succeeds, recording
-    /// every step when recording. `out`'s entry for this skill tracks how it went.
-    pub fn until_success(
+    /// Reset the skill's expert on the cell as it is, then act until the scorer counts the
+    /// skill done, recording every step when recording. `out`'s entry for this skill
+    /// tracks how it went.
+    pub fn until_done(
         &mut self,
         cell: &mut Cell,
-        skill: &mut SkillHandle,
+        skills: &mut [SkillHandle],
+        scorer: &mut Scorer,
         out: &mut Outcome,
     ) -> Result<(), String> {
         let fault = |f: PluginFault| f.to_string();
         let (k, limit, spec) = (self.k, self.limit, self.spec);
-        skill.reset(&cell.view()).map_err(fault)?;
+        skills[k].reset(&cell.view()).map_err(fault)?;
         let mut taken = 0u64;
         loop {
             let view = cell.view();
-            for (j, done) in out.skills[k].segments.iter_mut().enumerate() {
-                *done |= skill.segment_success(&view, j as u32).map_err(fault)?;
-            }
-            if skill.success(&view).map_err(fault)? {
-                out.skills[k].completed = true;
-                out.skills[k].own_test = true;
-                out.skills[k].segments.iter_mut().for_each(|d| *d = true);
+            if scorer.update(&view, skills, out).map_err(fault)? > k {
                 return Ok(());
             }
             if taken >= limit {
@@ -157,7 +153,7 @@ impl SkillRun<'_, '_> {
                     spec.step_limit, out.skills[k].name
                 ));
             }
-            let step = skill.act(&view).map_err(fault)?;
+            let step = skills[k].act(&view).map_err(fault)?;
             let (action, perturbed) = self.perturber.apply(&step.action);
             cell.step(&action);
             taken += 1;
@@ -197,26 +193,23 @@ impl SkillRun<'_, '_> {
     }
 }
 
-/// After the last skill: keep its expert acting (it backs away) and count how long the
-/// success test holds without a break.
+/// After the last skill: keep its expert acting (it backs away) until the scorer's hold
+/// window is complete.
 pub(super) fn hold(
     cell: &mut Cell,
-    skill: &mut SkillHandle,
+    skills: &mut [SkillHandle],
+    scorer: &mut Scorer,
     spec: &EpisodeSpec,
     out: &mut Outcome,
 ) -> Result<(), String> {
-    let mut held = 0u64;
+    let skill = skills.last_mut().expect("a sequence has a skill");
     loop {
         let view = cell.view();
-        if skill.success(&view).map_err(|f| f.to_string())? {
-            held += 1;
-            if held >= spec.hold_steps {
-                out.completed = true;
-                out.execution_steps = Some(cell.steps());
-                return Ok(());
-            }
-        } else {
-            held = 0;
+        if scorer
+            .hold(&view, skill, spec.hold_steps, out)
+            .map_err(|f| f.to_string())?
+        {
+            return Ok(());
         }
         if cell.steps() >= spec.step_limit {
             return Err(format!(
