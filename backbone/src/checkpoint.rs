@@ -503,22 +503,14 @@ pub fn load(dir: &Path, device: Device) -> Result<(Model, ModelFile), Checkpoint
     Ok((model, file))
 }
 
-/// Write a checkpoint folder atomically: into `DIR.tmp-<pid>`, then renamed onto `dir`.
+/// Write a checkpoint folder atomically (built at a sibling, then renamed onto `dir`,
+/// replacing an older one).
 pub fn save(model: &Model, file: &ModelFile, dir: &Path) -> anyhow::Result<()> {
-    let name = dir
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = dir.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
-    let old = dir.with_file_name(format!(".{name}.old-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(tmp.join("heads"))
-        .map_err(|e| anyhow::anyhow!("creating {}: {e}", tmp.display()))?;
-    if !model.progress_outputs.is_empty() {
-        std::fs::create_dir_all(tmp.join("progress"))
-            .map_err(|e| anyhow::anyhow!("creating {}: {e}", tmp.display()))?;
-    }
-    let write = || -> anyhow::Result<()> {
+    let write = |tmp: &Path| -> anyhow::Result<()> {
+        atomic_fs::create_dir(&tmp.join("heads"))?;
+        if !model.progress_outputs.is_empty() {
+            atomic_fs::create_dir(&tmp.join("progress"))?;
+        }
         model.backbone.vs.save(tmp.join(part_file("backbone")))?;
         if let Some(p) = &model.progress {
             p.vs.save(tmp.join(part_file("progress")))?;
@@ -529,19 +521,11 @@ pub fn save(model: &Model, file: &ModelFile, dir: &Path) -> anyhow::Result<()> {
         for (n, h) in &model.heads {
             h.vs.save(tmp.join("heads").join(part_file(n)))?;
         }
-        std::fs::write(tmp.join(MODEL_FILE), toml::to_string_pretty(file)?)?;
-        Ok(())
+        atomic_fs::write_atomic(
+            &tmp.join(MODEL_FILE),
+            toml::to_string_pretty(file)?.as_bytes(),
+        )
     };
-    if let Err(e) = write() {
-        let _ = std::fs::remove_dir_all(&tmp);
-        anyhow::bail!("writing checkpoint {}: {e}", dir.display());
-    }
-    if dir.exists() {
-        std::fs::rename(dir, &old)
-            .map_err(|e| anyhow::anyhow!("replacing {}: {e}", dir.display()))?;
-    }
-    std::fs::rename(&tmp, dir)
-        .map_err(|e| anyhow::anyhow!("moving checkpoint into {}: {e}", dir.display()))?;
-    let _ = std::fs::remove_dir_all(&old);
-    Ok(())
+    atomic_fs::publish_dir(dir, true, write)
+        .map_err(|e| anyhow::anyhow!("writing checkpoint {}: {e}", dir.display()))
 }

@@ -48,6 +48,7 @@ fn main() -> anyhow::Result<()> {
         obs_stride: 1,
         perturbation: must::episode::Perturbation::NONE,
         redo: 0.0,
+        camera: must::cell::CameraNoise::EXACT,
     };
     let scene = seq[0]
         .instantiate()

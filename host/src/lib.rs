@@ -6,8 +6,10 @@ pub mod dataset;
 pub mod episode;
 pub mod eval;
 pub mod frozen;
-pub mod fsutil;
+/// Files and folders that appear whole or not at all (the workspace's one scheme).
+pub use atomic_fs as fsutil;
 pub mod parallel;
+pub mod perception;
 pub mod plot;
 pub mod plugins;
 pub mod progss;

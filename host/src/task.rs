@@ -159,3 +159,11 @@ mod tests {
         assert!(e.starts_with("task file t.toml:"), "{e}");
     }
 }
+
+/// The instruction for a goal corner, as a user would say it.
+pub fn instruction(goal: skill_api::Corner) -> String {
+    format!(
+        "pack the object into the {} corner",
+        goal.name().replace('-', " ")
+    )
+}

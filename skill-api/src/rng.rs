@@ -10,9 +10,18 @@ impl SplitMix {
         SplitMix(seed)
     }
 
+    /// The golden-ratio increment of the sequence, also the workspace's multiplier for
+    /// spreading an index over a seed (`seed ^ i * GOLDEN`).
+    pub const GOLDEN: u64 = 0x9E37_79B9_7F4A_7C15;
+
     pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
+        self.0 = self.0.wrapping_add(Self::GOLDEN);
+        Self::mix(self.0)
+    }
+
+    /// SplitMix64's finaliser: a well-spread 64-bit hash of `z`. Every seed the workspace
+    /// derives (an episode's from a run's, a batch's from a step) goes through it.
+    pub fn mix(mut z: u64) -> u64 {
         z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
         z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
         z ^ (z >> 31)

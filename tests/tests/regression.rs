@@ -33,6 +33,7 @@ fn regress(skill: &str) {
             obs_stride: 1,
             perturbation: must::episode::Perturbation::NONE,
             redo: 0.0,
+            camera: must::cell::CameraNoise::EXACT,
         };
         let out = run_expert(&[plugin], &spec, None);
         if out.completed {
@@ -93,6 +94,7 @@ fn the_experts_chain_through_pick_n_pack_for_every_training_box() {
             obs_stride: 1,
             perturbation: must::episode::Perturbation::NONE,
             redo: 0.0,
+            camera: must::cell::CameraNoise::EXACT,
         };
         let out = run_expert(&seq, &spec, None);
         assert!(out.completed, "{}: {:?}", object.name(), out.failure);

@@ -1,11 +1,13 @@
 //! The built-in rapier3d cell: totes, suction tool, objects and cameras.
 
 mod camera;
+mod noise;
 mod objects;
 mod world;
 
 pub use self::camera::{
     CHANNELS, HEIGHT, Image, MAX_HEIGHT, PIXEL, WIDTH, class, goal_image, pixel_center, render,
 };
+pub use self::noise::{Camera, CameraNoise, EpisodeCameras};
 pub use self::objects::{BUILTIN_OBJECTS, Catalogue, ObjectKind};
 pub use self::world::{CELL_VERSION, Cell, Fault, flat_scene, geometry};

@@ -80,6 +80,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                         obs_stride: 1,
                         perturbation: crate::episode::Perturbation::NONE,
                         redo: 0.0,
+                        camera: crate::cell::CameraNoise::EXACT,
                     };
                     steps += run_expert(&seq, &spec, None).total_steps;
                 }

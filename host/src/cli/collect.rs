@@ -56,6 +56,8 @@ pub struct Args {
     #[arg(long, value_name = "I/N")]
     pub shard: Option<crate::shard::Shard>,
     #[command(flatten)]
+    pub camera: super::CameraArgs,
+    #[command(flatten)]
     pub plugins: PluginArgs,
 }
 
@@ -94,6 +96,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             },
             redo: args.redo,
             shard,
+            camera: args.camera.camera_noise,
         },
         &args.out,
         || bar.inc(1),

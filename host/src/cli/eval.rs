@@ -78,6 +78,8 @@ pub struct Args {
     /// into the whole run's.
     #[arg(long, value_name = "I/N")]
     pub shard: Option<crate::shard::Shard>,
+    #[command(flatten)]
+    pub camera: super::CameraArgs,
     /// Output folder for report.json and report.md.
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
@@ -174,6 +176,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         }
     }
     let shard = args.shard.unwrap_or(crate::shard::Shard::WHOLE);
+    let camera = args.camera.camera_noise;
     let planned = plan(&task, &objects, args.episodes_per_goal, args.seed);
     // A shard numbers its episodes as the whole run does (plots are named by that number).
     let first_index = shard.range(planned.len()).start;
@@ -182,7 +185,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let report = match args.policy {
         Policy::Expert => {
             let bar = progress_bar(episodes.len() as u64, "eval");
-            let outcomes = run_experts(&sequence, &task, episodes, || bar.inc(1));
+            let outcomes = run_experts(&sequence, &task, episodes, camera, || bar.inc(1));
             bar.finish_and_clear();
             Report::new("expert", &task.name, args.seed, &outcomes, &names)
         }
@@ -218,10 +221,15 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                     &format!("eval {}", model.kind.name()),
                 );
                 let videos = args.videos.saturating_sub(first_index);
-                let (outcomes, logs, drawn) =
-                    crate::eval::model::run(&sequence, &policy, &task, episodes, videos, || {
-                        bar.inc(1)
-                    });
+                let (outcomes, logs, drawn) = crate::eval::model::run(
+                    &sequence,
+                    &policy,
+                    &task,
+                    episodes,
+                    camera,
+                    videos,
+                    || bar.inc(1),
+                );
                 bar.finish_and_clear();
                 // Files are named by the episode's number in the whole run, and by the
                 // model's place on the command line when two models are of one kind.
@@ -286,6 +294,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     };
     let mut report = report;
     report.shard = (!shard.is_whole()).then_some(shard);
+    report.set_camera_noise(camera);
     write_report(&report, &args.out)?;
     Ok(ExitCode::SUCCESS)
 }

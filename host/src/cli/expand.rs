@@ -34,6 +34,8 @@ pub struct Optim {
     pub seed: u64,
     #[command(flatten)]
     pub device: super::DeviceArgs,
+    #[command(flatten)]
+    pub camera: super::CameraArgs,
 }
 
 #[derive(Debug, clap::Args)]
@@ -191,6 +193,7 @@ pub fn run_expand(args: ExpandArgs) -> anyhow::Result<ExitCode> {
         registry: &registry,
         hysteresis: args.hysteresis,
         device: args.optim.device.resolve()?,
+        camera: args.optim.camera.camera_noise,
     };
     execute(req, "expand")
 }
@@ -220,6 +223,7 @@ pub fn run_finetune(args: FinetuneArgs) -> anyhow::Result<ExitCode> {
         registry: &registry,
         hysteresis: 0.0,
         device: args.optim.device.resolve()?,
+        camera: args.optim.camera.camera_noise,
     };
     execute(req, "finetune")
 }

@@ -18,7 +18,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
-pub use self::device_args::{DeviceArgs, device_name};
+pub use self::device_args::{CameraArgs, DeviceArgs, device_name};
 pub use self::plugin_args::PluginArgs;
 
 /// MuST: chains of skill plugins over one shared backbone, in a rapier3d cell.

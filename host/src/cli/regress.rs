@@ -33,6 +33,8 @@ pub struct Args {
     /// verdict is `must merge`'s, over the parts' reports.
     #[arg(long, value_name = "I/N")]
     pub shard: Option<crate::shard::Shard>,
+    #[command(flatten)]
+    pub camera: super::CameraArgs,
     /// Folder for report.json (default: none written).
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
@@ -81,6 +83,9 @@ pub struct RegressReport {
     pub model: String,
     pub seed: u64,
     pub skills: BTreeMap<String, SkillVerdict>,
+    /// The `--camera-noise` the episodes ran under (absent: the exact camera).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera_noise: Option<String>,
     /// Which part of a sharded run this is; its verdicts count only its own episodes.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shard: Option<crate::shard::Shard>,
@@ -104,7 +109,10 @@ impl RegressReport {
         let mut skills: BTreeMap<String, (u32, u32, f32, Vec<String>)> = BTreeMap::new();
         for &k in &order {
             let (r, name) = &parts[k];
-            if r.model != first.model || r.seed != first.seed {
+            if r.model != first.model
+                || r.seed != first.seed
+                || r.camera_noise != first.camera_noise
+            {
                 anyhow::bail!("{name}: another model or seed than {first_name}'s");
             }
             for (skill, v) in &r.skills {
@@ -124,6 +132,7 @@ impl RegressReport {
                 .map(|(n, (eps, ok, floor, fails))| (n, SkillVerdict::new(eps, ok, floor, fails)))
                 .collect(),
             shard: None,
+            camera_noise: first.camera_noise.clone(),
         })
     }
 
@@ -241,8 +250,15 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         )?;
         let episodes = &suite(&task, &object, n, args.seed)[mine];
         let bar = progress_bar(episodes.len() as u64, &format!("regress {name}"));
-        let (outcomes, _, _) =
-            crate::eval::model::run(&sequence, &policy, &task, episodes, 0, || bar.inc(1));
+        let (outcomes, _, _) = crate::eval::model::run(
+            &sequence,
+            &policy,
+            &task,
+            episodes,
+            args.camera.camera_noise,
+            0,
+            || bar.inc(1),
+        );
         bar.finish_and_clear();
         let successes = outcomes.iter().filter(|o| o.completed).count() as u32;
         let failures = outcomes
@@ -271,6 +287,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         seed: args.seed,
         skills: verdicts,
         shard: (!shard.is_whole()).then_some(shard),
+        camera_noise: (!args.camera.camera_noise.is_exact())
+            .then(|| args.camera.camera_noise.to_string()),
     };
     let status = report.print();
     if let Some(out) = &args.out {

@@ -10,15 +10,16 @@ use std::path::Path;
 
 use skill_api::Corner;
 
-use super::format::{EpisodeEntry, MANIFEST, Manifest, SkillEntry, encode_episode, instruction};
+use super::format::{EpisodeEntry, MANIFEST, Manifest, SkillEntry, encode_episode};
 use super::labels::{EpisodeTrace, execution_lengths, progress};
 use crate::cell::{CELL_VERSION, ObjectKind};
+use crate::episode::episode_seed;
 use crate::episode::{EpisodeSpec, Outcome, Perturbation, Recording, run_expert};
-use crate::eval::episode_seed;
 use crate::fsutil::{create_dir, write_atomic};
 use crate::plugins::Plugin;
 use crate::shard::Shard;
 use crate::task::Task;
+use crate::task::instruction;
 
 /// What a collection run did.
 #[derive(Debug)]
@@ -64,6 +65,8 @@ pub struct CollectPlan {
     pub redo: f32,
     /// The part of the run's episodes to record (`--shard`).
     pub shard: Shard,
+    /// What the cameras do to the recorded images (`--camera-noise`).
+    pub camera: crate::cell::CameraNoise,
 }
 
 pub fn collect(
@@ -81,6 +84,7 @@ pub fn collect(
         perturbation,
         redo,
         shard,
+        camera,
     } = plan;
     if out.exists() {
         anyhow::bail!(
@@ -105,6 +109,7 @@ pub fn collect(
                 obs_stride,
                 perturbation,
                 redo,
+                camera,
             };
             let mut rec = Recording::default();
             let outcome = run_expert(sequence, &spec, Some(&mut rec));
@@ -176,45 +181,45 @@ pub fn collect(
         perturbation,
     );
     manifest.shard = (!shard.is_whole()).then_some(shard);
+    manifest.camera_noise = camera;
 
-    let partial = crate::fsutil::sibling(out, "partial");
-    let _ = std::fs::remove_dir_all(&partial);
-    create_dir(&partial.join("episodes"))?;
     let mut steps = 0;
-    for (i, ((outcome, rec, is_redo), t)) in good.iter().zip(&traces).enumerate() {
-        let labels = progress(
-            &trace(t, &sequence_ids),
-            sequence.len(),
-            &segments,
-            &max_execution,
-        );
-        let file = format!("episodes/{i:06}.safetensors");
-        let meta = HashMap::from([
-            ("cell_version".to_string(), CELL_VERSION.to_string()),
-            ("task".to_string(), task.name.clone()),
-            ("object".to_string(), outcome.object.clone()),
-            ("goal".to_string(), outcome.goal.name().to_string()),
-            ("seed".to_string(), outcome.seed.to_string()),
-            ("instruction".to_string(), instruction(outcome.goal)),
-            ("redo".to_string(), is_redo.to_string()),
-        ]);
-        write_atomic(&partial.join(&file), &encode_episode(rec, &labels, meta)?)?;
-        steps += rec.steps.len();
-        manifest.episodes.push(EpisodeEntry {
-            file,
-            seed: outcome.seed,
-            object: outcome.object.clone(),
-            goal: outcome.goal.name().to_string(),
-            steps: rec.steps.len(),
-            instruction: instruction(outcome.goal),
-            redo: *is_redo,
-        });
-    }
-    write_atomic(
-        &partial.join(MANIFEST),
-        serde_json::to_string_pretty(&manifest)?.as_bytes(),
-    )?;
-    crate::fsutil::publish_dir(&partial, out)?;
+    crate::fsutil::publish_dir(out, false, |partial| {
+        create_dir(&partial.join("episodes"))?;
+        for (i, ((outcome, rec, is_redo), t)) in good.iter().zip(&traces).enumerate() {
+            let labels = progress(
+                &trace(t, &sequence_ids),
+                sequence.len(),
+                &segments,
+                &max_execution,
+            );
+            let file = format!("episodes/{i:06}.safetensors");
+            let meta = HashMap::from([
+                ("cell_version".to_string(), CELL_VERSION.to_string()),
+                ("task".to_string(), task.name.clone()),
+                ("object".to_string(), outcome.object.clone()),
+                ("goal".to_string(), outcome.goal.name().to_string()),
+                ("seed".to_string(), outcome.seed.to_string()),
+                ("instruction".to_string(), instruction(outcome.goal)),
+                ("redo".to_string(), is_redo.to_string()),
+            ]);
+            write_atomic(&partial.join(&file), &encode_episode(rec, &labels, meta)?)?;
+            steps += rec.steps.len();
+            manifest.episodes.push(EpisodeEntry {
+                file,
+                seed: outcome.seed,
+                object: outcome.object.clone(),
+                goal: outcome.goal.name().to_string(),
+                steps: rec.steps.len(),
+                instruction: instruction(outcome.goal),
+                redo: *is_redo,
+            });
+        }
+        write_atomic(
+            &partial.join(MANIFEST),
+            serde_json::to_string_pretty(&manifest)?.as_bytes(),
+        )
+    })?;
     Ok(Collected {
         kept: good.iter().filter(|(_, _, redo)| !redo).count(),
         redos: good.iter().filter(|(_, _, redo)| *redo).count(),

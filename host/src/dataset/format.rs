@@ -79,6 +79,10 @@ pub struct Manifest {
     /// dataset, which is what `must merge` makes of the parts.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shard: Option<crate::shard::Shard>,
+    /// What the cameras did to the recorded images (`collect --camera-noise`); absent for
+    /// the exact camera.
+    #[serde(default, skip_serializing_if = "crate::cell::CameraNoise::is_exact")]
+    pub camera_noise: crate::cell::CameraNoise,
 }
 
 impl Manifest {
@@ -105,6 +109,7 @@ impl Manifest {
             action_dim: ACTION_DIM,
             episodes: Vec::new(),
             shard: None,
+            camera_noise: crate::cell::CameraNoise::EXACT,
         }
     }
 }
@@ -119,14 +124,6 @@ fn bytes_i32(v: impl Iterator<Item = i32>) -> Vec<u8> {
 
 fn images(v: &[Image]) -> Vec<u8> {
     v.iter().flat_map(|i| i.data.iter().copied()).collect()
-}
-
-/// The instruction for a goal corner, as a user would say it.
-pub fn instruction(goal: skill_api::Corner) -> String {
-    format!(
-        "pack the object into the {} corner",
-        goal.name().replace('-', " ")
-    )
 }
 
 /// Serialise one episode (with its labels) to safetensors bytes.

@@ -12,7 +12,7 @@ use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 
 use super::format::{Dataset, MANIFEST};
 use super::labels::{EpisodeTrace, progress};
-use crate::fsutil::{create_dir, publish_dir, sibling, write_atomic};
+use crate::fsutil::{create_dir, publish_dir, write_atomic};
 use crate::shard::complete_set;
 
 /// Merge the shard datasets `parts` into `out` (which must not exist); returns the number
@@ -64,10 +64,8 @@ pub fn merge(parts: &[PathBuf], out: &Path) -> anyhow::Result<usize> {
     let max_execution: Vec<usize> = manifest.skills.iter().map(|s| s.max_execution).collect();
     let segments: Vec<usize> = manifest.skills.iter().map(|s| s.segments.len()).collect();
 
-    let partial = sibling(out, "partial");
-    let _ = std::fs::remove_dir_all(&partial);
-    create_dir(&partial.join("episodes"))?;
-    let written = (|| -> anyhow::Result<()> {
+    publish_dir(out, false, |partial| {
+        create_dir(&partial.join("episodes"))?;
         for &k in &order {
             let set = &sets[k];
             for entry in &set.manifest.episodes {
@@ -87,12 +85,7 @@ pub fn merge(parts: &[PathBuf], out: &Path) -> anyhow::Result<usize> {
             &partial.join(MANIFEST),
             serde_json::to_string_pretty(&manifest)?.as_bytes(),
         )
-    })();
-    if let Err(e) = written {
-        let _ = std::fs::remove_dir_all(&partial);
-        return Err(e);
-    }
-    publish_dir(&partial, out)?;
+    })?;
     Ok(manifest.episodes.len())
 }
 

@@ -8,7 +8,8 @@ mod merge;
 pub use self::collect::{CollectPlan, Collected, collect};
 pub use self::format::{
     Dataset, EpisodeData, EpisodeEntry, FORMAT, FORMAT_VERSION, MANIFEST, Manifest, SkillEntry,
-    decode_episode, encode_episode, instruction,
+    decode_episode, encode_episode,
 };
 pub use self::labels::{EpisodeTrace, execution_lengths, progress, segment_bounds};
 pub use self::merge::merge;
+pub use crate::task::instruction;

@@ -16,3 +16,15 @@ pub use self::record::{
     action_vector, from_tool_frame, proprio, to_tool_frame,
 };
 pub use self::runner::{EpisodeSpec, run_expert};
+
+/// A seed for episode `index` of `(object, goal)` derived from the run's seed, so that
+/// adding objects or goals does not change the other episodes.
+pub fn episode_seed(seed: u64, object: &str, goal: skill_api::Corner, index: u64) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in object.bytes().chain(goal.name().bytes()) {
+        h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);
+    }
+    skill_api::prelude::SplitMix::mix(
+        seed ^ h ^ index.wrapping_mul(skill_api::prelude::SplitMix::GOLDEN),
+    )
+}

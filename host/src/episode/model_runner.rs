@@ -12,10 +12,10 @@ use super::ensemble::ChunkBuffer;
 use super::record::{FinalObject, Outcome, from_tool_frame, proprio};
 use super::runner::EpisodeSpec;
 use super::score::Scorer;
-use crate::cell::{self, Cell, Image};
-use crate::dataset::instruction;
+use crate::cell::{self, Camera, Cell, EpisodeCameras, Image};
 use crate::plugins::Plugin;
 use crate::progss::Selector;
+use crate::task::instruction;
 
 /// A model bound to a task's sequence.
 pub struct ModelPolicy<'a> {
@@ -88,15 +88,23 @@ impl ModelPolicy<'_> {
     fn infer(
         &self,
         cell: &Cell,
+        cameras: &EpisodeCameras,
         sequence: &[&Plugin],
         selector: &mut Selector,
     ) -> Result<Inferred, String> {
         let view = cell.view();
         let g = cell.geometry();
         let cfg = &self.model.config;
+        // What the cameras see, then what the policy makes of it.
+        let look = |camera, tote| {
+            let mut img = cell::render(cell, tote);
+            cameras.apply(camera, view.step, &mut img);
+            crate::perception::clean(&mut img);
+            img
+        };
         let (pick, pack) = (
-            cell::render(cell, &g.pick_tote),
-            cell::render(cell, &g.pack_tote),
+            look(Camera::Pick, &g.pick_tote),
+            look(Camera::Pack, &g.pack_tote),
         );
         let obs = Observation {
             pick: image_tensor(&pick),
@@ -205,6 +213,7 @@ fn drive(
     let n = skills.len();
     let mut skills = skills;
     let mut scorer = Scorer::from_stage(0, cell.steps());
+    let cameras = spec.cameras();
     let mut chunks = ChunkBuffer::new(policy.ensemble);
     let mut selector = policy.selector.clone();
     let mut last_inference: Option<u64> = None;
@@ -233,7 +242,7 @@ fn drive(
             }
             let step = view.step;
             if last_inference.is_none_or(|t| step - t >= policy.infer_every as u64) {
-                let i = policy.infer(&cell, sequence, &mut selector)?;
+                let i = policy.infer(&cell, &cameras, sequence, &mut selector)?;
                 chunks.push(step, i.head, i.actions);
                 observe(&Seen {
                     view: &view,

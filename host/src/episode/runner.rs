@@ -8,7 +8,7 @@ use super::perturb::{Perturbation, Perturber};
 use super::record::{Outcome, Recording, StepRecord, action_vector, proprio};
 use super::redo;
 use super::score::Scorer;
-use crate::cell::{self, Cell};
+use crate::cell::{self, Camera, CameraNoise, Cell, EpisodeCameras};
 use crate::plugins::{Plugin, PluginFault, SkillHandle};
 
 /// What fixes an episode.
@@ -28,14 +28,30 @@ pub struct EpisodeSpec<'a> {
     /// Chance that a completed recorded episode is followed by a world change and a redo of
     /// its last skill, recorded as [`Recording::redo`] (see `redo`).
     pub redo: f32,
+    /// What the tote cameras do to their images (recorded and observed alike).
+    pub camera: CameraNoise,
+}
+
+impl EpisodeSpec<'_> {
+    /// The episode's cameras, their per-episode draws fixed by its seed.
+    pub fn cameras(&self) -> EpisodeCameras {
+        EpisodeCameras::new(self.camera, self.seed)
+    }
 }
 
 fn record_step(rec: &mut Recording, cell: &Cell, spec: &EpisodeSpec, step: StepRecord) {
     // Counted from the recording's start, which is not the cell's for a redo.
     if (rec.steps.len() as u64).is_multiple_of(spec.obs_stride) {
         let g = cell.geometry();
-        rec.pick_images.push(cell::render(cell, &g.pick_tote));
-        rec.pack_images.push(cell::render(cell, &g.pack_tote));
+        let cameras = spec.cameras();
+        for (camera, tote, images) in [
+            (Camera::Pick, &g.pick_tote, &mut rec.pick_images),
+            (Camera::Pack, &g.pack_tote, &mut rec.pack_images),
+        ] {
+            let mut img = cell::render(cell, tote);
+            cameras.apply(camera, cell.steps(), &mut img);
+            images.push(img);
+        }
     }
     rec.steps.push(step);
 }

@@ -27,6 +27,7 @@ pub fn merge_reports(parts: &[(Report, String)]) -> anyhow::Result<Report> {
             (r.seed == first.seed, "seed"),
             (r.sequence == first.sequence, "skills"),
             (r.closed_loop == first.closed_loop, "closed-loop settings"),
+            (r.camera_noise == first.camera_noise, "camera noise"),
             (r.baselines.len() == first.baselines.len(), "baselines"),
         ];
         if let Some((_, what)) = same.iter().find(|(ok, _)| !ok) {
@@ -77,5 +78,6 @@ fn join(parts: &[&Report]) -> Report {
         .collect();
     whole.closed_loop = first.closed_loop.clone();
     whole.device = first.device.clone();
+    whole.camera_noise = first.camera_noise.clone();
     whole
 }

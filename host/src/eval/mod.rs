@@ -14,7 +14,8 @@ pub use self::report::{
 
 use skill_api::Corner;
 
-use crate::cell::ObjectKind;
+use crate::cell::{CameraNoise, ObjectKind};
+pub use crate::episode::episode_seed;
 use crate::episode::{EpisodeSpec, Outcome, run_expert};
 use crate::plugins::Plugin;
 use crate::task::Task;
@@ -28,8 +29,8 @@ pub struct PlannedEpisode {
 }
 
 impl PlannedEpisode {
-    /// What fixes this episode under `task`'s limits.
-    pub fn spec<'a>(&'a self, task: &Task) -> EpisodeSpec<'a> {
+    /// What fixes this episode under `task`'s limits, seen through `camera`.
+    pub fn spec<'a>(&'a self, task: &Task, camera: CameraNoise) -> EpisodeSpec<'a> {
         EpisodeSpec {
             seed: self.seed,
             object: &self.object.spec,
@@ -39,21 +40,9 @@ impl PlannedEpisode {
             obs_stride: 1,
             perturbation: crate::episode::Perturbation::NONE,
             redo: 0.0,
+            camera,
         }
     }
-}
-
-/// A seed for episode `index` of `(object, goal)` derived from the run's seed, so that
-/// adding objects or goals does not change the other episodes.
-pub fn episode_seed(seed: u64, object: &str, goal: Corner, index: u64) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in object.bytes().chain(goal.name().bytes()) {
-        h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);
-    }
-    let mut z = seed ^ h ^ index.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
 }
 
 /// Every episode of an evaluation: per object, per goal, `per_goal` episodes.
@@ -86,12 +75,13 @@ pub fn run_experts(
     sequence: &[&Plugin],
     task: &Task,
     episodes: &[PlannedEpisode],
+    camera: CameraNoise,
     progress: impl Fn() + Sync,
 ) -> Vec<Outcome> {
     crate::parallel::map(
         episodes,
         crate::parallel::cores(),
-        |e| run_expert(sequence, &e.spec(task), None),
+        |e| run_expert(sequence, &e.spec(task, camera), None),
         progress,
     )
 }

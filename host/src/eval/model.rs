@@ -272,6 +272,7 @@ pub fn run(
     policy: &ModelPolicy,
     task: &Task,
     episodes: &[PlannedEpisode],
+    camera: crate::cell::CameraNoise,
     videos: usize,
     progress: impl Fn(),
 ) -> (
@@ -288,7 +289,7 @@ pub fn run(
         .iter()
         .enumerate()
         .map(|(i, e)| {
-            let spec = e.spec(task);
+            let spec = e.spec(task, camera);
             let r = if i < videos {
                 let title = format!("{} {} seed {}", e.object.name(), e.goal.name(), e.seed);
                 let mut video =

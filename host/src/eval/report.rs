@@ -81,6 +81,9 @@ pub struct Report {
     /// says which settings produced it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub closed_loop: Option<ClosedLoop>,
+    /// The `--camera-noise` the episodes ran under (absent: the exact camera).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera_noise: Option<String>,
     /// Where a learned policy ran (`cpu`, `cuda:0`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub device: Option<String>,
@@ -224,6 +227,15 @@ impl EpisodeEntry {
 }
 
 impl Report {
+    /// Record the camera noise of the run, on this report and its baselines.
+    pub fn set_camera_noise(&mut self, camera: crate::cell::CameraNoise) {
+        let spec = (!camera.is_exact()).then(|| camera.to_string());
+        self.camera_noise = spec.clone();
+        for b in &mut self.baselines {
+            b.camera_noise = spec.clone();
+        }
+    }
+
     pub fn new(
         policy: &str,
         task: &str,
@@ -290,6 +302,7 @@ impl Report {
             shard: None,
             closed_loop: None,
             device: None,
+            camera_noise: None,
             episode_results: entries,
             figures: Vec::new(),
             baselines: Vec::new(),

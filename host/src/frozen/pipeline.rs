@@ -60,6 +60,8 @@ pub struct Request<'a> {
     pub hysteresis: f32,
     /// Where the model runs (`--device`).
     pub device: tch::Device,
+    /// What the cameras do to the collected demonstrations' images (`--camera-noise`).
+    pub camera: crate::cell::CameraNoise,
 }
 
 /// What a run did, and where its time went.
@@ -216,6 +218,7 @@ pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64) + Send) -> anyhow
                     perturbation: DEMO_PERTURBATION,
                     redo: 0.0,
                     shard: crate::shard::Shard::WHOLE,
+                    camera: req.camera,
                 },
                 &dir,
                 || {

@@ -7,6 +7,7 @@ use std::collections::BTreeMap;
 use backbone::PolicyKind;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use skill_api::prelude::SplitMix;
 use tch::Tensor;
 
 use super::samples::Samples;
@@ -29,7 +30,7 @@ fn skill_schedule(
 /// A seeded batch of sample indices for one step (independent of earlier steps, so a resumed
 /// run draws the batches it would have drawn).
 pub fn batch_indices(pool: &[i64], batch: i64, seed: u64, step: u64) -> Vec<i64> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ step.wrapping_mul(SplitMix::GOLDEN));
     (0..batch)
         .map(|_| pool[rng.random_range(0..pool.len())])
         .collect()

@@ -103,8 +103,14 @@ pub fn load_normalized(
             if ep.perturbed[step..(step + h).min(t)].iter().any(|&p| p) {
                 continue;
             }
-            pick.extend_from_slice(&ep.pick_images[k * img..(k + 1) * img]);
-            pack.extend_from_slice(&ep.pack_images[k * img..(k + 1) * img]);
+            // What the camera recorded, cleaned as the closed loop cleans what it sees.
+            for (images, out) in [(&ep.pick_images, &mut pick), (&ep.pack_images, &mut pack)] {
+                let mut frame = crate::cell::Image {
+                    data: images[k * img..(k + 1) * img].to_vec(),
+                };
+                crate::perception::clean(&mut frame);
+                out.extend_from_slice(&frame.data);
+            }
             proprio.extend_from_slice(&ep.proprio[step]);
             goal.extend_from_slice(&tokens);
             progress.extend_from_slice(&ep.progress[step]);

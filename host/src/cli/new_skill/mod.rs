@@ -128,25 +128,15 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         )
     })?;
     // Written into a sibling and renamed: the crate appears whole or not at all.
-    let tmp = crate::fsutil::sibling(&args.dir, "new");
-    let _ = std::fs::remove_dir_all(&tmp);
-    let write = || -> anyhow::Result<()> {
+    // An empty --dir (checked above) is replaced.
+    crate::fsutil::publish_dir(&args.dir, true, |tmp| {
         for (path, text) in files(&args.name, &api) {
             let path = tmp.join(path);
             create_dir(path.parent().expect("a file in a folder"))?;
             write_atomic(&path, text.as_bytes())?;
         }
-        if args.dir.exists() {
-            std::fs::remove_dir(&args.dir)
-                .map_err(|e| anyhow::anyhow!("{}: {e}", args.dir.display()))?;
-        }
-        std::fs::rename(&tmp, &args.dir)
-            .map_err(|e| anyhow::anyhow!("moving the crate into {}: {e}", args.dir.display()))
-    };
-    if let Err(e) = write() {
-        let _ = std::fs::remove_dir_all(&tmp);
-        return Err(e);
-    }
+        Ok(())
+    })?;
     let dir = args.dir.display();
     println!("wrote the `{}` skill crate in {dir}:", args.name);
     println!("  cargo build --release --manifest-path {dir}/Cargo.toml");
