@@ -21,9 +21,9 @@
 //!   object. A segmentation that sits a pixel out or in moves the outermost pixels by 9 mm
 //!   and the area by a third; the heights do not move with it.
 //!
-//! Every image the model reads goes through [`clean`]: the closed loop's observations and
-//! the training samples (datasets keep what the camera saw), so training and acting see the
-//! same.
+//! Every image the closed loop's model reads goes through [`clean`], and so does every
+//! training sample of a dataset recorded through a noisy camera (datasets keep what the
+//! camera saw), so training and acting see the same.
 
 use crate::cell::{HEIGHT, Image, WIDTH, class};
 

@@ -135,3 +135,53 @@ fn noisy_collection_is_seeded_and_recorded_and_bad_specs_are_named() {
         assert!(e.len() == 1 && e[0].contains(named), "{spec}: {e:?}");
     }
 }
+
+/// The numpy port of the cleaning (`backbone/reference/perception.py`), for a user who runs
+/// the PyTorch reference on a real camera, cleans as the host does, pixel for pixel.
+#[test]
+fn the_python_cleaning_matches_the_host_pixel_for_pixel() {
+    let python = std::env::var("MUST_PYTHON").expect("MUST_PYTHON is set by scripts/test.sh");
+    let d = tempfile::tempdir().unwrap();
+    let ds = collect_dataset(d.path(), "1", "21");
+    let cams = EpisodeCameras::new(CameraNoise::REALISTIC, 9);
+    let noisy: Vec<Image> = images_of(&ds)
+        .into_iter()
+        .step_by(7)
+        .enumerate()
+        .map(|(k, mut img)| {
+            cams.apply(Camera::Pack, k as u64, &mut img);
+            img
+        })
+        .collect();
+    let flat: Vec<u8> = noisy.iter().flat_map(|i| i.data.iter().copied()).collect();
+    let shape = vec![noisy.len(), 2, HEIGHT, WIDTH];
+    let view = safetensors::tensor::TensorView::new(safetensors::Dtype::U8, shape, &flat).unwrap();
+    let (input, output) = (
+        d.path().join("in.safetensors"),
+        d.path().join("out.safetensors"),
+    );
+    std::fs::write(
+        &input,
+        safetensors::serialize([("images", view)], None).unwrap(),
+    )
+    .unwrap();
+    let o = std::process::Command::new(python)
+        .arg(repo_root().join("backbone/reference/perception.py"))
+        .arg(&input)
+        .arg(&output)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let bytes = std::fs::read(&output).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let theirs = st.tensor("images").unwrap();
+    for (k, img) in noisy.iter().enumerate() {
+        let mut ours = img.clone();
+        must::perception::clean(&mut ours);
+        assert_eq!(
+            &theirs.data()[k * Image::LEN..(k + 1) * Image::LEN],
+            &ours.data[..],
+            "image {k}"
+        );
+    }
+}

@@ -92,6 +92,7 @@ pub fn load_normalized(
     let (mut skill_chunks, mut task_chunks) = (vec![], vec![]);
     let mut by_skill = vec![Vec::new(); n_skills];
     let mut s = 0i64;
+    let clean_images = !ds.manifest.camera_noise.is_exact();
     for (i, ep) in episodes.iter().enumerate() {
         let t = ep.actions.len();
         let tokens = tokenize(
@@ -103,12 +104,17 @@ pub fn load_normalized(
             if ep.perturbed[step..(step + h).min(t)].iter().any(|&p| p) {
                 continue;
             }
-            // What the camera recorded, cleaned as the closed loop cleans what it sees.
+            // What a noisy camera recorded is cleaned as the closed loop cleans what it
+            // sees. The exact camera's renders pass the cleaning unchanged but for a speck in
+            // about 1 of 1 300 images, so they are trained on as recorded: the shipped recipe
+            // then gives the shipped models bit for bit.
             for (images, out) in [(&ep.pick_images, &mut pick), (&ep.pack_images, &mut pack)] {
                 let mut frame = crate::cell::Image {
                     data: images[k * img..(k + 1) * img].to_vec(),
                 };
-                crate::perception::clean(&mut frame);
+                if clean_images {
+                    crate::perception::clean(&mut frame);
+                }
                 out.extend_from_slice(&frame.data);
             }
             proprio.extend_from_slice(&ep.proprio[step]);
