@@ -311,9 +311,9 @@ pub fn write_report(report: &Report, out: &std::path::Path) -> anyhow::Result<()
             c.speedup,
         ) {
             (Some(a), Some(bm), Some(s)) => println!(
-                "on the {} episodes both completed: {a:.0} vs {bm:.0} execution steps ({:+.1}% faster)",
+                "on the {} episodes both completed: {a:.0} vs {bm:.0} execution steps ({})",
                 c.both_completed,
-                s * 100.0
+                Comparison::speed_words(s)
             ),
             _ => println!("no episode was completed by both"),
         }

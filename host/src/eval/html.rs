@@ -175,9 +175,9 @@ pub fn html(report: &Report) -> String {
         ) {
             let _ = write!(
                 h,
-                "<p>On the {} episodes both completed: {a:.0} against {b:.0} execution steps ({:+.1}% faster than {}).</p>",
+                "<p>On the {} episodes both completed: {a:.0} against {b:.0} execution steps ({} than {}).</p>",
                 c.both_completed,
-                s * 100.0,
+                super::Comparison::speed_words(s),
                 esc(short(&c.baseline))
             );
         }

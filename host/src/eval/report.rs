@@ -135,6 +135,15 @@ pub struct Comparison {
 }
 
 impl Comparison {
+    /// "12.3% faster" or "6.4% slower", for people.
+    pub fn speed_words(speedup: f64) -> String {
+        if speedup >= 0.0 {
+            format!("{:.1}% faster", speedup * 100.0)
+        } else {
+            format!("{:.1}% slower", -speedup * 100.0)
+        }
+    }
+
     pub fn new(ours: &Report, base: &Report) -> Comparison {
         let pairs: Vec<(f64, f64)> = ours
             .episode_results
