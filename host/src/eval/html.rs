@@ -93,17 +93,6 @@ fn short(policy: &str) -> &str {
     policy.split(" (").next().unwrap_or(policy)
 }
 
-fn total(r: &Report) -> Summary {
-    Summary {
-        episodes: r.episodes,
-        task_completion: r.task_completion,
-        skills: r.skills.clone(),
-        skills_own_test: r.skills_own_test.clone(),
-        segments: r.segments.clone(),
-        mean_execution_steps: r.mean_execution_steps,
-    }
-}
-
 /// The page for `report` (its baselines beside it).
 pub fn html(report: &Report) -> String {
     let policies: Vec<&Report> = std::iter::once(report).chain(&report.baselines).collect();
@@ -132,21 +121,7 @@ pub fn html(report: &Report) -> String {
             p.task_completion * 100.0
         );
         if let Some(lp) = &p.closed_loop {
-            let _ = write!(h, "; a new chunk every {} steps", lp.infer_every);
-            if let Some(e) = lp.ensemble {
-                let _ = write!(h, ", ensembling decay {e}");
-            }
-            if let Some(hy) = lp.hysteresis {
-                let thetas: Vec<String> = lp
-                    .thresholds
-                    .iter()
-                    .map(|(s, t)| format!("{s} {t}"))
-                    .collect();
-                let _ = write!(h, "; ProGSS θ {}, hysteresis {hy}", esc(&thetas.join(", ")));
-                for (s, m) in &lp.skill_hysteresis {
-                    let _ = write!(h, " ({} {m})", esc(s));
-                }
-            }
+            let _ = write!(h, "; a {}", esc(&lp.describe()));
         }
         h.push_str("</li>");
     }
@@ -157,7 +132,7 @@ pub fn html(report: &Report) -> String {
             .iter()
             .map(|(k, v)| (k.clone(), v.clone()))
             .collect();
-        rows.push(("all".into(), total(r)));
+        rows.push(("all".into(), r.total()));
         rows
     }));
     h.push_str("<h2>Completion per object</h2>");

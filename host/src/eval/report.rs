@@ -235,7 +235,41 @@ impl EpisodeEntry {
     }
 }
 
+impl ClosedLoop {
+    /// "new chunk every 10 steps; ProGSS θ: flip 0.97, …, hysteresis 0 (center 0.4)".
+    pub fn describe(&self) -> String {
+        let mut d = format!("new chunk every {} steps", self.infer_every);
+        if let Some(e) = self.ensemble {
+            let _ = write!(d, ", temporal ensembling (decay {e})");
+        }
+        if let Some(h) = self.hysteresis {
+            let thetas: Vec<String> = self
+                .thresholds
+                .iter()
+                .map(|(s, t)| format!("{s} {t}"))
+                .collect();
+            let _ = write!(d, "; ProGSS θ: {}, hysteresis {h}", thetas.join(", "));
+            for (s, m) in &self.skill_hysteresis {
+                let _ = write!(d, " ({s} {m})");
+            }
+        }
+        d
+    }
+}
+
 impl Report {
+    /// The whole run's rates, as one group.
+    pub fn total(&self) -> Summary {
+        Summary {
+            episodes: self.episodes,
+            task_completion: self.task_completion,
+            skills: self.skills.clone(),
+            skills_own_test: self.skills_own_test.clone(),
+            segments: self.segments.clone(),
+            mean_execution_steps: self.mean_execution_steps,
+        }
+    }
+
     /// Record the camera noise of the run, on this report and its baselines.
     pub fn set_camera_noise(&mut self, camera: crate::cell::CameraNoise) {
         let spec = (!camera.is_exact()).then(|| camera.to_string());
@@ -376,15 +410,7 @@ impl Report {
                 row(obj, m, &mut out);
             }
         }
-        let total = Summary {
-            episodes: self.episodes,
-            task_completion: self.task_completion,
-            skills: self.skills.clone(),
-            skills_own_test: self.skills_own_test.clone(),
-            segments: self.segments.clone(),
-            mean_execution_steps: self.mean_execution_steps,
-        };
-        row("all", &total, &mut out);
+        row("all", &self.total(), &mut out);
         out
     }
 
@@ -401,22 +427,7 @@ impl Report {
             self.table()
         );
         if let Some(lp) = &self.closed_loop {
-            let _ = write!(md, "\nA new chunk every {} steps", lp.infer_every);
-            if let Some(d) = lp.ensemble {
-                let _ = write!(md, ", temporal ensembling (decay {d})");
-            }
-            if let Some(h) = lp.hysteresis {
-                let thetas: Vec<String> = lp
-                    .thresholds
-                    .iter()
-                    .map(|(s, t)| format!("{s} {t}"))
-                    .collect();
-                let _ = write!(md, "; ProGSS θ: {}, hysteresis {h}", thetas.join(", "));
-                for (s, m) in &lp.skill_hysteresis {
-                    let _ = write!(md, " ({s} {m})");
-                }
-            }
-            md.push_str(".\n");
+            let _ = writeln!(md, "\nA {}.", lp.describe());
         }
         let failures: Vec<&EpisodeEntry> = self
             .episode_results
