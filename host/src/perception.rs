@@ -25,7 +25,7 @@
 //! training sample of a dataset recorded through a noisy camera (datasets keep what the
 //! camera saw), so training and acting see the same.
 
-use crate::cell::{HEIGHT, Image, WIDTH, class};
+use crate::cell::{HEIGHT, Image, WIDTH, class, neighbours4};
 
 /// Object components smaller than this many pixels are specks.
 pub const SPECK: usize = 3;
@@ -50,21 +50,11 @@ pub fn clean(img: &mut Image) {
     boundary_from_heights(heights, classes);
 }
 
-fn neighbours(i: usize) -> [Option<usize>; 4] {
-    let (row, col) = (i / WIDTH, i % WIDTH);
-    [
-        (row > 0).then(|| i - WIDTH),
-        (row + 1 < HEIGHT).then(|| i + WIDTH),
-        (col > 0).then(|| i - 1),
-        (col + 1 < WIDTH).then(|| i + 1),
-    ]
-}
-
 fn boundary_from_heights(h: &[u8], c: &mut [u8]) {
     let (floor, similar) = (units(MIN_OBJECT_MM), units(SIMILAR_MM));
     let before = c.to_vec();
     for i in 0..c.len() {
-        let on_boundary = neighbours(i)
+        let on_boundary = neighbours4(i)
             .into_iter()
             .flatten()
             .any(|j| before[j] == class::BACKGROUND);
@@ -80,7 +70,7 @@ fn boundary_from_heights(h: &[u8], c: &mut [u8]) {
         if trimmed[i] != class::BACKGROUND || !inside || (h[i] as f32) < floor {
             continue;
         }
-        let like_object = neighbours(i)
+        let like_object = neighbours4(i)
             .into_iter()
             .flatten()
             .any(|j| trimmed[j] == class::OBJECT && (h[i] as f32 - h[j] as f32).abs() <= similar);
@@ -105,14 +95,7 @@ fn remove_specks(c: &mut [u8]) {
         seen[start] = true;
         while let Some(i) = stack.pop() {
             component.push(i);
-            let (row, col) = (i / WIDTH, i % WIDTH);
-            let neighbours = [
-                (row > 0).then(|| i - WIDTH),
-                (row + 1 < HEIGHT).then(|| i + WIDTH),
-                (col > 0).then(|| i - 1),
-                (col + 1 < WIDTH).then(|| i + 1),
-            ];
-            for j in neighbours.into_iter().flatten() {
+            for j in neighbours4(i).into_iter().flatten() {
                 touches_tool |= c[j] == class::TOOL;
                 if !seen[j] && c[j] == class::OBJECT {
                     seen[j] = true;

@@ -71,26 +71,22 @@ pub fn complete_set(shards: &[(Shard, String)]) -> anyhow::Result<Vec<usize>> {
                 s.count
             );
         }
-    }
-    let mut order: Vec<usize> = (0..shards.len()).collect();
-    order.sort_by_key(|&k| shards[k].0.index);
-    for (want, &k) in order.iter().enumerate() {
-        let (s, name) = &shards[k];
-        if s.index as usize != want {
-            let missing = (want as u32..count).find(|i| !shards.iter().any(|(s, _)| s.index == *i));
-            return Err(match missing {
-                Some(m) if (s.index as usize) > want => {
-                    anyhow::anyhow!("shard {m}/{count} is missing from the folders given")
-                }
-                _ => anyhow::anyhow!("{name}: shard {s} is given twice"),
-            });
+        if s.index >= count {
+            anyhow::bail!("{name}: shard {s} does not exist (shards are numbered from 0)");
         }
     }
-    if shards.len() != count as usize {
-        anyhow::bail!(
-            "shard {}/{count} is missing from the folders given",
-            shards.len()
-        );
+    // Each index once, in index order: the part it is given by, or why not.
+    let mut order = Vec::with_capacity(count as usize);
+    for index in 0..count {
+        let mut given = shards
+            .iter()
+            .enumerate()
+            .filter(|(_, (s, _))| s.index == index);
+        match (given.next(), given.next()) {
+            (None, _) => anyhow::bail!("shard {index}/{count} is missing from the folders given"),
+            (Some(_), Some((_, (s, name)))) => anyhow::bail!("{name}: shard {s} is given twice"),
+            (Some((k, _)), None) => order.push(k),
+        }
     }
     Ok(order)
 }

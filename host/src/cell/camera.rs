@@ -60,6 +60,18 @@ impl Image {
     }
 }
 
+/// The 4-neighbours (up, down, left, right) of pixel `i` (`row * WIDTH + col`) of an
+/// image channel, where they exist.
+pub fn neighbours4(i: usize) -> [Option<usize>; 4] {
+    let (row, col) = (i / WIDTH, i % WIDTH);
+    [
+        (row > 0).then(|| i - WIDTH),
+        (row + 1 < HEIGHT).then(|| i + WIDTH),
+        (col > 0).then(|| i - 1),
+        (col + 1 < WIDTH).then(|| i + 1),
+    ]
+}
+
 /// Floor position of the centre of pixel `(row, col)` of the camera over `tote`.
 pub fn pixel_center(tote: &ToteView, row: usize, col: usize) -> [f32; 2] {
     let x = tote.center[0] + (col as f32 + 0.5 - WIDTH as f32 * 0.5) * PIXEL;

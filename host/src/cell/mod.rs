@@ -6,7 +6,8 @@ mod objects;
 mod world;
 
 pub use self::camera::{
-    CHANNELS, HEIGHT, Image, MAX_HEIGHT, PIXEL, WIDTH, class, goal_image, pixel_center, render,
+    CHANNELS, HEIGHT, Image, MAX_HEIGHT, PIXEL, WIDTH, class, goal_image, neighbours4,
+    pixel_center, render,
 };
 pub use self::noise::{Camera, CameraNoise, EpisodeCameras};
 pub use self::objects::{BUILTIN_OBJECTS, Catalogue, ObjectKind};

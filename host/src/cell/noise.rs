@@ -11,7 +11,7 @@ use std::str::FromStr;
 use serde::{Deserialize, Serialize};
 use skill_api::prelude::SplitMix;
 
-use super::camera::{HEIGHT, Image, MAX_HEIGHT, WIDTH, class};
+use super::camera::{HEIGHT, Image, MAX_HEIGHT, WIDTH, class, neighbours4};
 
 /// The noise of a camera; the default is the exact camera.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -250,26 +250,17 @@ fn shifted(src: &[u8], dy: i32, dx: i32, fill: u8) -> Vec<u8> {
 fn morph_object(c: &mut [u8], by: i32) {
     for _ in 0..by.unsigned_abs() {
         let before = c.to_vec();
-        for row in 0..HEIGHT {
-            for col in 0..WIDTH {
-                let i = row * WIDTH + col;
-                let neighbours = [
-                    (row > 0).then(|| i - WIDTH),
-                    (row + 1 < HEIGHT).then(|| i + WIDTH),
-                    (col > 0).then(|| i - 1),
-                    (col + 1 < WIDTH).then(|| i + 1),
-                ];
-                let touches = |want_object: bool| {
-                    neighbours
-                        .iter()
-                        .flatten()
-                        .any(|&j| (before[j] == class::OBJECT) == want_object)
-                };
-                if by > 0 && before[i] == class::BACKGROUND && touches(true) {
-                    c[i] = class::OBJECT;
-                } else if by < 0 && before[i] == class::OBJECT && touches(false) {
-                    c[i] = class::BACKGROUND;
-                }
+        for i in 0..c.len() {
+            let touches = |want_object: bool| {
+                neighbours4(i)
+                    .into_iter()
+                    .flatten()
+                    .any(|j| (before[j] == class::OBJECT) == want_object)
+            };
+            if by > 0 && before[i] == class::BACKGROUND && touches(true) {
+                c[i] = class::OBJECT;
+            } else if by < 0 && before[i] == class::OBJECT && touches(false) {
+                c[i] = class::BACKGROUND;
             }
         }
     }

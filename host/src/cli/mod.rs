@@ -2,6 +2,7 @@
 
 mod bench;
 mod bench_model;
+mod camera_args;
 mod collect;
 mod device_args;
 mod eval;
@@ -18,7 +19,8 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
-pub use self::device_args::{CameraArgs, DeviceArgs, device_name};
+pub use self::camera_args::CameraArgs;
+pub use self::device_args::{DeviceArgs, device_name};
 pub use self::plugin_args::PluginArgs;
 
 /// MuST: chains of skill plugins over one shared backbone, in a rapier3d cell.

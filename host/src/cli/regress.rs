@@ -234,8 +234,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let mut offset = 0usize;
     for (name, plugin, n) in suites {
         // This suite's episodes within the shard's part of the run.
-        let mine = part.start.max(offset)..part.end.min(offset + n as usize);
-        let mine = (mine.start - offset)..(mine.end.max(mine.start) - offset);
+        let within = |i: usize| i.clamp(offset, offset + n as usize) - offset;
+        let mine = within(part.start)..within(part.end);
         offset += n as usize;
         let floor = plugin.descriptor.regression;
         let task = Task::solo(plugin);

@@ -124,20 +124,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     ds.check_skills(&current)?;
     // Every head is built to the model's chunk shape: a skill declaring another cannot be
     // trained in it.
-    let cfg = ModelConfig::small();
-    for s in &ds.manifest.skills {
-        if let Some(head) = reg.get(&s.name).map(|p| p.descriptor.head) {
-            if head.chunk_len as i64 != cfg.chunk_len || head.action_dim as i64 != cfg.action_dim {
-                anyhow::bail!(
-                    "skill `{}` declares chunks of {} actions of {} numbers; this model's heads give {} of {}",
-                    s.name,
-                    head.chunk_len,
-                    head.action_dim,
-                    cfg.chunk_len,
-                    cfg.action_dim
-                );
-            }
-        }
+    let out = args.out.display().to_string();
+    for p in ds.manifest.skills.iter().filter_map(|s| reg.get(&s.name)) {
+        p.check_head_shape(&ModelConfig::small(), &out)?;
     }
     if let Some(shard) = ds.manifest.shard {
         anyhow::bail!(

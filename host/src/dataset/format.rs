@@ -232,7 +232,7 @@ pub struct EpisodeData {
     pub metadata: HashMap<String, String>,
 }
 
-fn tensor<'a>(
+pub(super) fn tensor<'a>(
     st: &'a SafeTensors,
     name: &str,
     dtype: Dtype,
@@ -261,7 +261,7 @@ fn f32s(data: &[u8]) -> Vec<f32> {
         .collect()
 }
 
-fn i32s(data: &[u8]) -> Vec<i32> {
+pub(super) fn i32s(data: &[u8]) -> Vec<i32> {
     data.chunks_exact(4)
         .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
         .collect()

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 
-use super::format::{Dataset, MANIFEST};
+use super::format::{Dataset, MANIFEST, i32s, tensor};
 use super::labels::{EpisodeTrace, progress};
 use crate::fsutil::{create_dir, publish_dir, write_atomic};
 use crate::shard::complete_set;
@@ -73,8 +73,14 @@ pub fn merge(parts: &[PathBuf], out: &Path) -> anyhow::Result<usize> {
                 let bytes =
                     std::fs::read(&src).map_err(|e| anyhow::anyhow!("{}: {e}", src.display()))?;
                 let file = format!("episodes/{:06}.safetensors", manifest.episodes.len());
-                let relabelled = relabel(&bytes, &manifest.sequence, &segments, &max_execution)
-                    .map_err(|e| anyhow::anyhow!("{}: {e}", src.display()))?;
+                let relabelled = relabel(
+                    &bytes,
+                    &src,
+                    entry.steps,
+                    &manifest.sequence,
+                    &segments,
+                    &max_execution,
+                )?;
                 write_atomic(&partial.join(&file), &relabelled)?;
                 let mut entry = entry.clone();
                 entry.file = file;
@@ -108,29 +114,31 @@ fn differing_field(a: &super::Manifest, b: &super::Manifest) -> anyhow::Result<O
         .map(|(k, _)| k.clone()))
 }
 
-/// An episode file with its `progress` tensor recomputed against `max_execution`.
+/// An episode file (`file`, of `steps` steps) with its `progress` tensor recomputed
+/// against `max_execution`; the steps it is labelled from are read and checked as
+/// `Dataset::episode` reads them.
 fn relabel(
     bytes: &[u8],
+    file: &Path,
+    steps: usize,
     sequence: &[u16],
     segments: &[usize],
     max_execution: &[usize],
 ) -> anyhow::Result<Vec<u8>> {
-    let st = SafeTensors::deserialize(bytes)?;
-    let (_, header) = SafeTensors::read_metadata(bytes)?;
+    let corrupt = |e: safetensors::SafeTensorError| {
+        anyhow::anyhow!(
+            "{}: truncated or corrupt safetensors file ({e})",
+            file.display()
+        )
+    };
+    let st = SafeTensors::deserialize(bytes).map_err(corrupt)?;
+    let (_, header) = SafeTensors::read_metadata(bytes).map_err(corrupt)?;
     let ints = |name: &str| -> anyhow::Result<Vec<u16>> {
-        let t = st.tensor(name)?;
-        Ok(match t.dtype() {
-            Dtype::I32 => t
-                .data()
-                .chunks_exact(4)
-                .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as u16)
-                .collect(),
-            _ => t.data().iter().map(|&b| b as u16).collect(),
-        })
+        let t = tensor(&st, name, Dtype::I32, &[steps], file)?;
+        Ok(i32s(t.data()).into_iter().map(|v| v as u16).collect())
     };
     let (skill, segment) = (ints("skill")?, ints("segment")?);
-    let contact: Vec<bool> = st
-        .tensor("contact")?
+    let contact: Vec<bool> = tensor(&st, "contact", Dtype::U8, &[steps], file)?
         .data()
         .iter()
         .map(|&b| b != 0)

@@ -20,34 +20,10 @@ fn esc(s: &str) -> String {
         .replace('"', "&quot;")
 }
 
-/// The table's columns: each single-segment skill, each segment of the others, then task.
-fn columns(report: &Report) -> Vec<(String, Box<dyn Fn(&Summary) -> f64 + '_>)> {
-    let mut cols: Vec<(String, Box<dyn Fn(&Summary) -> f64>)> = Vec::new();
-    for (name, segs) in &report.sequence {
-        if segs.len() > 1 {
-            for s in segs {
-                let key = format!("{name}/{s}");
-                let k = key.clone();
-                cols.push((
-                    key,
-                    Box::new(move |m: &Summary| m.segments.get(&k).copied().unwrap_or(0.0)),
-                ));
-            }
-        } else {
-            let n = name.clone();
-            cols.push((
-                name.clone(),
-                Box::new(move |m: &Summary| m.skills.get(&n).copied().unwrap_or(0.0)),
-            ));
-        }
-    }
-    cols.push(("task".into(), Box::new(|m: &Summary| m.task_completion)));
-    cols
-}
-
 /// One table: a row per group, for each column a cell per policy.
 fn table(policies: &[&Report], groups: &dyn Fn(&Report) -> Vec<(String, Summary)>) -> String {
-    let cols = columns(policies[0]);
+    let mut cols = policies[0].completion_columns();
+    cols.push(("task".into(), Box::new(|m: &Summary| m.task_completion)));
     let mut t = String::from("<table><tr><th class=l rowspan=2></th>");
     for (c, _) in &cols {
         let _ = write!(t, "<th colspan={}>{}</th>", policies.len(), esc(c));

@@ -78,20 +78,7 @@ impl LoopSettings {
 /// must be the model's, and the plugin must be at the version whose demonstrations
 /// trained the head (a changed expert or success test makes a head stale).
 fn check_head(file: &ModelFile, dir: &Path, p: &Plugin, model: &Model) -> anyhow::Result<()> {
-    let spec = p.descriptor.head;
-    if spec.chunk_len as i64 != model.config.chunk_len
-        || spec.action_dim as i64 != model.config.action_dim
-    {
-        anyhow::bail!(
-            "skill `{}` declares chunks of {} actions of {} numbers, but {}'s heads give {} of {}",
-            p.name(),
-            spec.chunk_len,
-            spec.action_dim,
-            dir.display(),
-            model.config.chunk_len,
-            model.config.action_dim
-        );
-    }
+    p.check_head_shape(&model.config, &dir.display().to_string())?;
     if let Some(entry) = file.heads.get(p.name()) {
         if !entry.skill_version.is_empty() && entry.skill_version != p.version() {
             anyhow::bail!(

@@ -50,7 +50,7 @@ pub struct EpisodeEntry {
 }
 
 /// One column of the paper-style table: its header and how a group's summary fills it.
-type Column = (String, Box<dyn Fn(&Summary) -> f64>);
+pub(super) type Column = (String, Box<dyn Fn(&Summary) -> f64>);
 
 /// The whole report.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -353,23 +353,29 @@ impl Report {
         }
     }
 
-    /// The paper-style table: one row per group, completion per skill (and segment), then
-    /// task completion and execution time.
-    pub fn table(&self) -> String {
-        let names = &self.sequence;
+    /// The table's completion columns, in sequence order: each single-segment skill, and
+    /// each segment of the others.
+    pub(super) fn completion_columns(&self) -> Vec<Column> {
         let mut cols: Vec<Column> = Vec::new();
-        for (name, segs) in names {
+        for (name, segs) in &self.sequence {
             if segs.len() > 1 {
                 for s in segs {
                     let key = format!("{name}/{s}");
-                    let k2 = key.clone();
-                    cols.push((key, Box::new(move |m: &Summary| m.segments[&k2])));
+                    let k = key.clone();
+                    cols.push((key, Box::new(move |m: &Summary| m.segments[&k])));
                 }
             } else {
-                let n2 = name.clone();
-                cols.push((name.clone(), Box::new(move |m: &Summary| m.skills[&n2])));
+                let n = name.clone();
+                cols.push((name.clone(), Box::new(move |m: &Summary| m.skills[&n])));
             }
         }
+        cols
+    }
+
+    /// The paper-style table: one row per group, completion per skill (and segment), then
+    /// task completion and execution time.
+    pub fn table(&self) -> String {
+        let cols = self.completion_columns();
         let mut out = String::new();
         let width = cols.iter().map(|c| c.0.len()).max().unwrap_or(8).max(8);
         let _ = write!(out, "{:<14}", "");

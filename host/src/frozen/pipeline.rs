@@ -103,19 +103,7 @@ fn check(
         ),
         _ => {}
     }
-    let head = plugin.descriptor.head;
-    let cfg = &file.config;
-    if head.chunk_len as i64 != cfg.chunk_len || head.action_dim as i64 != cfg.action_dim {
-        anyhow::bail!(
-            "{}: skill `{}` declares a head of {} x {} actions, but the heads of {model} are {} x {}",
-            plugin.path.display(),
-            req.skill,
-            head.chunk_len,
-            head.action_dim,
-            cfg.chunk_len,
-            cfg.action_dim
-        );
-    }
+    plugin.check_head_shape(&file.config, &model.to_string())?;
     if let Some(task) = task {
         if !task.sequence.iter().any(|s| s == req.skill) {
             anyhow::bail!(

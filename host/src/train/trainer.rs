@@ -317,11 +317,10 @@ fn start_or_resume(
     let mut want = model_file(&m, ds, samples, opts, file.training.step).training;
     // The raw weights of an averaging run record no average (see save_checkpoint).
     want.ema = file.training.ema;
-    if let Some(field) = differing_field(&file.training, &want) {
+    if let Some((option, value)) = differing_option(&file.training, &want) {
         anyhow::bail!(
-            "{}: this checkpoint is of a run with another {field} ({}); remove {} to start afresh, or resume with that run's options",
+            "{}: this checkpoint is of a run with another {option} ({value}); remove {} to start afresh, or resume with that run's options",
             dir.display(),
-            field_value(&file.training, field),
             checkpoint_root(&opts.out).display()
         );
     }
@@ -334,33 +333,25 @@ fn start_or_resume(
 }
 
 /// The first recorded training option (other than the step reached) in which two runs
-/// differ.
-fn differing_field(a: &TrainingInfo, b: &TrainingInfo) -> Option<&'static str> {
-    [
-        (a.dataset != b.dataset, "dataset"),
-        (a.seed != b.seed, "seed"),
-        (a.steps != b.steps, "steps"),
-        (a.batch_size != b.batch_size, "batch size"),
-        (a.learning_rate != b.learning_rate, "learning rate"),
-        (a.skill_weights != b.skill_weights, "skill weights"),
-        (a.chunk_decay != b.chunk_decay, "chunk decay"),
-        (a.mixed_batches != b.mixed_batches, "batch mixing"),
-    ]
-    .into_iter()
-    .find_map(|(differs, name)| differs.then_some(name))
-}
-
-fn field_value(t: &TrainingInfo, field: &str) -> String {
-    match field {
-        "dataset" => t.dataset.clone(),
-        "seed" => t.seed.to_string(),
-        "steps" => t.steps.to_string(),
-        "batch size" => t.batch_size.to_string(),
-        "learning rate" => t.learning_rate.to_string(),
-        "skill weights" => format!("{:?}", t.skill_weights),
-        "chunk decay" => format!("{:?}", t.chunk_decay),
-        _ => t.mixed_batches.to_string(),
-    }
+/// differ: its name and its value in `a`.
+fn differing_option(a: &TrainingInfo, b: &TrainingInfo) -> Option<(&'static str, String)> {
+    let options = |t: &TrainingInfo| {
+        [
+            ("dataset", t.dataset.clone()),
+            ("seed", t.seed.to_string()),
+            ("steps", t.steps.to_string()),
+            ("batch size", t.batch_size.to_string()),
+            ("learning rate", t.learning_rate.to_string()),
+            ("skill weights", format!("{:?}", t.skill_weights)),
+            ("chunk decay", format!("{:?}", t.chunk_decay)),
+            ("batch mixing", t.mixed_batches.to_string()),
+        ]
+    };
+    options(a)
+        .into_iter()
+        .zip(options(b))
+        .find(|((_, x), (_, y))| x != y)
+        .map(|(first, _)| first)
 }
 
 /// The action and progress losses of one batch.
