@@ -14,8 +14,13 @@ pub fn map<T: Sync, R: Send>(
     let mut slots: Vec<Option<R>> = (0..items.len()).map(|_| None).collect();
     let results = std::sync::Mutex::new(&mut slots);
     std::thread::scope(|s| {
-        for _ in 0..threads.clamp(1, items.len().max(1)) {
-            s.spawn(|| {
+        for w in 0..threads.clamp(1, items.len().max(1)) {
+            let (next, results, f, progress) = (&next, &results, &f, &progress);
+            s.spawn(move || {
+                // A worker and the children of its isolated plugins share one core.
+                if crate::plugins::isolate::in_use() {
+                    crate::plugins::isolate::pin_worker(w);
+                }
                 loop {
                     let i = next.fetch_add(1, Ordering::Relaxed);
                     if i >= items.len() {

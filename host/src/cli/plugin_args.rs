@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use crate::plugins::{Plugin, Registry, default_plugin_dir};
+use crate::plugins::{Isolation, Limits, Placement, Plugin, Registry, default_plugin_dir, watchdog};
 use crate::task::Task;
 
 #[derive(Debug, Clone, clap::Args)]
@@ -14,16 +14,59 @@ pub struct PluginArgs {
     /// Do not load the built-in plugins next to the `must` binary.
     #[arg(long)]
     pub no_default_plugins: bool,
+    /// Which plugins run out of process, each instance in a child of its own, so that a
+    /// crash or hang in one fails its own episodes only: `external` (those from `--plugins`
+    /// folders; the built-in ones stay in process), `all`, or `none`. `--isolate` alone is
+    /// `all`.
+    #[arg(
+        long,
+        value_enum,
+        value_name = "WHICH",
+        default_value_t = Isolation::External,
+        num_args = 0..=1,
+        default_missing_value = "all"
+    )]
+    pub isolate: Isolation,
+    /// Longest one plugin call may take, in seconds. Out of process the child is killed and
+    /// the episode fails; in process the run stops with exit status 4 after writing what
+    /// it finished.
+    #[arg(long, value_name = "SECS", default_value_t = 5.0, value_parser = parse_timeout)]
+    pub plugin_timeout: f64,
+    /// Memory an isolated plugin's child may take beyond its image at start, in MiB
+    /// (0: unlimited). An allocation past it fails in the child, which then dies alone.
+    #[arg(long, value_name = "MIB", default_value_t = 1024)]
+    pub plugin_memory: u64,
+}
+
+fn parse_timeout(s: &str) -> Result<f64, String> {
+    let v: f64 = s.parse().map_err(|_| format!("`{s}` is not a number of seconds"))?;
+    if !(v > 0.0 && v.is_finite()) {
+        return Err(format!("`{s}`: the time-out must be a positive number of seconds"));
+    }
+    Ok(v)
 }
 
 impl PluginArgs {
+    /// Discover the plugins, placed as the flags say, and watch the calls of those in
+    /// process from now on.
     pub fn discover(&self) -> anyhow::Result<Registry> {
         let default = if self.no_default_plugins {
             None
         } else {
             default_plugin_dir()
         };
-        Registry::discover(&self.dirs, default.as_deref())
+        let timeout = std::time::Duration::from_secs_f64(self.plugin_timeout);
+        let placement = Placement {
+            isolation: self.isolate,
+            limits: Limits {
+                timeout,
+                memory: self.plugin_memory << 20,
+            },
+        };
+        let reg = Registry::discover_placed(&self.dirs, default.as_deref(), placement)?;
+        // After discovery: the zygote is forked while the host has one thread.
+        watchdog::arm(timeout);
+        Ok(reg)
     }
 
     /// Discover, and refuse if any plugin file failed (every failure printed, the last

@@ -154,6 +154,11 @@ impl SkillRun<'_, '_> {
         let mut taken = 0u64;
         loop {
             let view = cell.view();
+            // The step's one exchange with an isolated skill: it acts unless its own test
+            // holds. Should a later skill's test hold instead, this skill is not called again.
+            if taken < limit && cell.steps() < spec.step_limit {
+                skills[k].prefetch_act(&view, true);
+            }
             if scorer.update(&view, skills, out).map_err(fault)? > k {
                 return Ok(());
             }
@@ -221,6 +226,8 @@ pub(super) fn hold(
     let skill = skills.last_mut().expect("a sequence has a skill");
     loop {
         let view = cell.view();
+        // It acts unless this step completes the hold, which only its test holding can.
+        skill.prefetch_act(&view, scorer.completes_on_success(spec.hold_steps));
         if scorer
             .hold(&view, skill, spec.hold_steps, out)
             .map_err(|f| f.to_string())?

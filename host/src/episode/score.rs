@@ -44,6 +44,10 @@ impl Scorer {
         out: &mut Outcome,
     ) -> Result<usize, PluginFault> {
         let n = skills.len();
+        // Every test this may read, asked at once (isolated skills answer in parallel).
+        for skill in &mut skills[self.stage.min(n)..] {
+            skill.prefetch_tests(view);
+        }
         while self.stage < n {
             let stage = self.stage;
             for (j, done) in out.skills[stage].segments.iter_mut().enumerate() {
@@ -71,6 +75,11 @@ impl Scorer {
             self.stage = k + 1;
         }
         Ok(self.stage)
+    }
+
+    /// Whether the last skill's test holding now would complete the hold window.
+    pub fn completes_on_success(&self, hold_steps: u64) -> bool {
+        self.held + 1 >= hold_steps
     }
 
     /// Once every skill is done: whether the last skill's test has now held for

@@ -11,7 +11,26 @@ use std::path::{Path, PathBuf};
 use abi_stable::library::{RawLibrary, lib_header_from_raw_library};
 use skill_api::{API_VERSION, API_VERSION_SYMBOL, ApiVersion, SkillDescriptor, SkillModRef, v1_0};
 
-use super::skill::{Module, Plugin, SkillHandle};
+use super::isolate::{self, ChildPool, Hello, Isolation, Limits};
+use super::skill::{Backend, Module, Plugin, SkillHandle};
+
+/// Where discovered plugins run, and under which limits when out of process.
+#[derive(Clone, Copy, Debug)]
+pub struct Placement {
+    pub isolation: Isolation,
+    pub limits: Limits,
+}
+
+impl Placement {
+    /// Every plugin in the host's process, calls unwatched.
+    pub const IN_PROCESS: Placement = Placement {
+        isolation: Isolation::None,
+        limits: Limits {
+            timeout: std::time::Duration::from_secs(3600),
+            memory: 0,
+        },
+    };
+}
 
 /// Prefix of the built-in plugins' file names in the default folder, which also holds
 /// every other library the build made.
@@ -78,6 +97,18 @@ impl Registry {
     /// the built-in `libmust_skill_*` files). A missing or unreadable folder named by the
     /// user is a usage error; a bad file inside one is recorded in `errors`.
     pub fn discover(dirs: &[PathBuf], default_dir: Option<&Path>) -> anyhow::Result<Registry> {
+        Registry::discover_placed(dirs, default_dir, Placement::IN_PROCESS)
+    }
+
+    /// [`discover`](Registry::discover), each plugin placed in process or in children of its
+    /// own by `placement`. An isolated file is loaded only by its child: a plugin that
+    /// crashes while loading is then a failed file, not a failed host.
+    pub fn discover_placed(
+        dirs: &[PathBuf],
+        default_dir: Option<&Path>,
+        placement: Placement,
+    ) -> anyhow::Result<Registry> {
+        let builtin_dir = default_dir.and_then(|d| d.canonicalize().ok());
         let mut files = Vec::new();
         for dir in dirs {
             if !dir.is_dir() {
@@ -104,7 +135,22 @@ impl Registry {
         });
         let mut reg = Registry::default();
         for path in files {
-            match load(&path) {
+            let builtin = path
+                .canonicalize()
+                .ok()
+                .and_then(|p| p.parent().map(Path::to_path_buf))
+                .is_some_and(|p| Some(&p) == builtin_dir.as_ref());
+            let isolated = match placement.isolation {
+                Isolation::None => false,
+                Isolation::External => !builtin,
+                Isolation::All => true,
+            };
+            let loaded = if isolated {
+                load_isolated(&path, placement.limits)?
+            } else {
+                load(&path)
+            };
+            match loaded {
                 Ok(plugin) => {
                     if let Some(first) = reg.plugins.iter().find(|p| p.name() == plugin.name()) {
                         reg.errors.push(LoadError {
@@ -130,7 +176,25 @@ impl Registry {
     }
 }
 
-/// Load one plugin file, or say in one line why not.
+/// Open one plugin file in a child process of its own, or say in one line why it cannot
+/// be used. An error is only for a host that cannot start children at all.
+fn load_isolated(path: &Path, limits: Limits) -> anyhow::Result<Result<Plugin, String>> {
+    let zygote = isolate::zygote()?;
+    Ok(
+        match ChildPool::open(zygote, path.to_path_buf(), limits) {
+            Ok((pool, Hello::Plugin { api_version, descriptor })) => Ok(Plugin {
+                path: path.to_path_buf(),
+                api_version,
+                backend: Backend::Isolated(pool),
+                descriptor,
+            }),
+            Ok((_, Hello::Refused(reason))) => Err(reason),
+            Err(reason) => Err(format!("failed while loading: {reason}")),
+        },
+    )
+}
+
+/// Load one plugin file into this process, or say in one line why not.
 pub fn load(path: &Path) -> Result<Plugin, String> {
     let lib = RawLibrary::load_at(path).map_err(|e| {
         format!(
@@ -178,12 +242,12 @@ pub fn load(path: &Path) -> Result<Plugin, String> {
     } else {
         Module::Current(header.init_root_module::<SkillModRef>().map_err(mismatch)?)
     };
-    let probe = SkillHandle::construct(module, path)?;
+    let mut probe = SkillHandle::construct(module, path)?;
     let descriptor = probe.descriptor_checked()?;
     Ok(Plugin {
         path: path.to_path_buf(),
         api_version: version,
-        module,
+        backend: Backend::Local(module),
         descriptor,
     })
 }

@@ -1,6 +1,7 @@
 //! A loaded plugin and live instances of its skill.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use abi_stable::std_types::RResult;
 use skill_api::{
@@ -16,30 +17,53 @@ pub(crate) enum Module {
     Current(SkillModRef),
 }
 
-/// A live skill object, by contract.
+/// A live skill object: in process by contract, or in a child.
 enum SkillObject {
     V1_0(v1_0::SkillBox),
     Current(SkillBox),
+    Remote(RemoteSkill),
 }
 
-/// Call `$method` on whichever contract's object `$obj` holds.
+/// Call `$method` on whichever object `$handle` holds: in process under the watchdog (the
+/// boundary's `RResult` made a [`PluginFault`]), or in its child.
 macro_rules! dispatch {
-    ($obj:expr, $method:ident ( $($arg:expr),* )) => {
-        match $obj {
-            SkillObject::V1_0(s) => s.$method($($arg),*),
-            SkillObject::Current(s) => s.$method($($arg),*),
-        }
-    };
+    ($handle:expr, $method:ident ( $($arg:expr),* )) => {{
+        let h = $handle;
+        let call = stringify!($method);
+        let r = match &mut h.skill {
+            SkillObject::V1_0(s) => {
+                let _watched = watchdog::enter(&h.path, &h.name, call);
+                s.$method($($arg),*).into_result()
+            }
+            SkillObject::Current(s) => {
+                let _watched = watchdog::enter(&h.path, &h.name, call);
+                s.$method($($arg),*).into_result()
+            }
+            SkillObject::Remote(s) => return s.$method($($arg),*),
+        };
+        r.map_err(|e| h.fault(call, e))
+    }};
 }
 
+use super::isolate::{ChildPool, RemoteSkill};
 use super::registry::validate;
+use super::watchdog;
+
+/// Where a plugin's code runs.
+#[derive(Clone)]
+pub(crate) enum Backend {
+    /// Loaded into the host's process.
+    Local(Module),
+    /// In child processes, one per live instance.
+    Isolated(Arc<ChildPool>),
+}
 
 /// A plugin that loaded and passed its checks.
 #[derive(Clone)]
 pub struct Plugin {
     pub path: PathBuf,
     pub api_version: ApiVersion,
-    pub(crate) module: Module,
+    pub(crate) backend: Backend,
     pub descriptor: SkillDescriptor,
 }
 
@@ -87,24 +111,57 @@ impl Plugin {
             .collect()
     }
 
-    /// A fresh instance of the skill.
+    /// Whether the plugin runs out of process.
+    pub fn isolated(&self) -> bool {
+        matches!(self.backend, Backend::Isolated(_))
+    }
+
+    /// A fresh instance of the skill, in process or in a child of its own.
     pub fn instantiate(&self) -> Result<SkillHandle, PluginFault> {
-        SkillHandle::construct(self.module, &self.path).map_err(|message| PluginFault {
+        match &self.backend {
+            Backend::Local(_) => self.instantiate_local(),
+            Backend::Isolated(pool) => Ok(SkillHandle {
+                skill: SkillObject::Remote(pool.instantiate()?),
+                name: self.name().to_string(),
+                path: self.path.clone(),
+            }),
+        }
+    }
+
+    /// A fresh instance in this process (what a child serving the plugin makes).
+    pub(crate) fn instantiate_local(&self) -> Result<SkillHandle, PluginFault> {
+        let Backend::Local(module) = self.backend else {
+            unreachable!("an isolated plugin is instantiated in its child");
+        };
+        SkillHandle::construct(module, &self.path).map_err(|message| PluginFault {
             skill: self.name().to_string(),
             path: self.path.clone(),
             call: "new",
             message,
+            kind: FaultKind::Error,
         })
     }
 }
 
-/// A call into a plugin that failed: it panicked or refused its input.
+/// How a call into a plugin failed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FaultKind {
+    /// The skill panicked or refused its input (and said so).
+    Error,
+    /// Its process died (a signal, an abort, an exit) or sent nonsense.
+    Crashed,
+    /// The call did not return within `--plugin-timeout`.
+    TimedOut,
+}
+
+/// A call into a plugin that failed: it panicked, refused its input, crashed or hung.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PluginFault {
     pub skill: String,
     pub path: PathBuf,
     pub call: &'static str,
     pub message: String,
+    pub kind: FaultKind,
 }
 
 impl std::fmt::Display for PluginFault {
@@ -148,6 +205,7 @@ impl SkillHandle {
                     name: String::new(),
                     path: path.to_path_buf(),
                 };
+                // Named by the file until the skill says its name.
                 if let Ok(d) = h.descriptor() {
                     h.name = d.name.to_string();
                 }
@@ -163,17 +221,16 @@ impl SkillHandle {
             path: self.path.clone(),
             call,
             message: e.to_string(),
+            kind: FaultKind::Error,
         }
     }
 
-    pub fn descriptor(&self) -> Result<SkillDescriptor, PluginFault> {
-        dispatch!(&self.skill, descriptor())
-            .into_result()
-            .map_err(|e| self.fault("descriptor", e))
+    pub fn descriptor(&mut self) -> Result<SkillDescriptor, PluginFault> {
+        dispatch!(self, descriptor())
     }
 
     /// The descriptor, validated, with failures as one line for discovery.
-    pub(crate) fn descriptor_checked(&self) -> Result<SkillDescriptor, String> {
+    pub(crate) fn descriptor_checked(&mut self) -> Result<SkillDescriptor, String> {
         let d = self
             .descriptor()
             .map_err(|f| format!("descriptor failed: {}", f.message))?;
@@ -182,15 +239,13 @@ impl SkillHandle {
     }
 
     pub fn sample_scene(
-        &self,
+        &mut self,
         seed: u64,
         object: &ObjectSpec,
         cell: &CellGeometry,
         goal: Corner,
     ) -> Result<SceneSpec, PluginFault> {
-        dispatch!(&self.skill, sample_scene(seed, object, cell, goal))
-            .into_result()
-            .map_err(|e| self.fault("sample_scene", e))
+        dispatch!(self, sample_scene(seed, object, cell, goal))
     }
 
     /// Tell the skill about its episode (skill-api 1.1; a 1.0 plugin ignores it).
@@ -198,30 +253,44 @@ impl SkillHandle {
         let r = match &mut self.skill {
             // A 1.0 skill has no context to take.
             SkillObject::V1_0(_) => Ok(()),
-            SkillObject::Current(s) => s.set_context(context.as_bytes()).into_result(),
+            SkillObject::Current(s) => {
+                let _watched = watchdog::enter(&self.path, &self.name, "set_context");
+                s.set_context(context.as_bytes()).into_result()
+            }
+            SkillObject::Remote(s) => return s.set_context(context),
         };
         r.map_err(|e| self.fault("set_context", e))
     }
 
     pub fn reset(&mut self, view: &CellView) -> Result<(), PluginFault> {
-        let r = dispatch!(&mut self.skill, reset(view)).into_result();
-        r.map_err(|e| self.fault("reset", e))
+        dispatch!(self, reset(view))
     }
 
     pub fn act(&mut self, view: &CellView) -> Result<ExpertStep, PluginFault> {
-        let r = dispatch!(&mut self.skill, act(view)).into_result();
-        r.map_err(|e| self.fault("act", e))
+        dispatch!(self, act(view))
     }
 
-    pub fn success(&self, view: &CellView) -> Result<bool, PluginFault> {
-        dispatch!(&self.skill, success(view))
-            .into_result()
-            .map_err(|e| self.fault("success", e))
+    pub fn success(&mut self, view: &CellView) -> Result<bool, PluginFault> {
+        dispatch!(self, success(view))
     }
 
-    pub fn segment_success(&self, view: &CellView, segment: u32) -> Result<bool, PluginFault> {
-        dispatch!(&self.skill, segment_success(view, segment))
-            .into_result()
-            .map_err(|e| self.fault("segment_success", e))
+    pub fn segment_success(&mut self, view: &CellView, segment: u32) -> Result<bool, PluginFault> {
+        dispatch!(self, segment_success(view, segment))
+    }
+
+    /// Ask an isolated skill for `view`'s tests ahead of the calls that read them, so that
+    /// several children work at once; nothing for a skill in process.
+    pub fn prefetch_tests(&mut self, view: &CellView) {
+        if let SkillObject::Remote(s) = &mut self.skill {
+            s.prefetch_tests(view);
+        }
+    }
+
+    /// For an isolated skill, ask for `view`'s tests and the `act` that follows them in one
+    /// exchange (see `RemoteSkill::prefetch_act` for when a caller may); nothing in process.
+    pub fn prefetch_act(&mut self, view: &CellView, unless_success: bool) {
+        if let SkillObject::Remote(s) = &mut self.skill {
+            s.prefetch_act(view, unless_success);
+        }
     }
 }

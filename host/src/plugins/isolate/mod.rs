@@ -1,0 +1,48 @@
+//! Plugins out of process: each instance of an isolated plugin runs in a child process,
+//! so that a crash, an abort, a hang or a runaway allocation in it fails its own episode,
+//! never the host's run.
+//!
+//! - [`zygote`] starts children quickly and safely (a fork server taken while the host is
+//!   single-threaded);
+//! - [`serve`] is the child's side: the plugin-host mode of the `must` process;
+//! - [`remote`] is the host's side, a drop-in for an in-process skill;
+//! - [`wire`] is the bytes between them.
+
+mod remote;
+mod serve;
+pub mod wire;
+mod zygote;
+
+use std::sync::{Arc, OnceLock};
+
+pub use self::remote::{ChildPool, Hello, Limits, RemoteSkill, pin_worker};
+pub use self::zygote::describe_status;
+
+/// Which plugins run out of process.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Isolation {
+    /// Every plugin in the host's process.
+    None,
+    /// Plugins from `--plugins` folders out of process; the built-in ones (the build's
+    /// default folder) in process.
+    External,
+    /// Every plugin out of process.
+    All,
+}
+
+/// Whether any plugin of this run is isolated (workers then pin themselves to cores).
+pub fn in_use() -> bool {
+    ZYGOTE.get().is_some()
+}
+
+static ZYGOTE: OnceLock<Arc<zygote::Zygote>> = OnceLock::new();
+
+/// The process's zygote, forked on first use (which must come before any thread starts).
+pub(crate) fn zygote() -> anyhow::Result<Arc<zygote::Zygote>> {
+    if let Some(z) = ZYGOTE.get() {
+        return Ok(z.clone());
+    }
+    let z = Arc::new(zygote::Zygote::start()?);
+    Ok(ZYGOTE.get_or_init(|| z).clone())
+}

@@ -1,0 +1,550 @@
+//! The host's side of a plugin child: calls with a deadline, and a death or a time-out turned
+//! into a [`PluginFault`] that names the file, the call and the signal.
+
+use std::collections::VecDeque;
+use std::io::{BufRead, BufReader, ErrorKind, Write};
+use std::os::unix::net::UnixStream;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use skill_api::{
+    CellGeometry, CellView, Context, Corner, ExpertStep, ObjectSpec, SceneSpec, SkillDescriptor,
+    SkillError,
+};
+
+use super::wire::{self, Reader, Request, Writer};
+use super::zygote::{Zygote, describe_status};
+use crate::plugins::{FaultKind, PluginFault};
+
+/// Lines of a child's stderr kept for the reason of its death.
+const TAIL_LINES: usize = 3;
+
+/// How isolated plugins are run.
+#[derive(Clone, Copy, Debug)]
+pub struct Limits {
+    /// Longest a call may take before its child is killed.
+    pub timeout: Duration,
+    /// Address space a child may take beyond its image at start (bytes; 0: unlimited).
+    pub memory: u64,
+}
+
+/// One running child.
+struct Child {
+    pid: i32,
+    socket: UnixStream,
+    tail: Arc<Mutex<VecDeque<String>>>,
+    /// The stderr forwarder, which ends when the child's stderr closes.
+    forwarder: Option<std::thread::JoinHandle<()>>,
+}
+
+/// The children of one plugin file: idle ones wait here between episodes.
+pub struct ChildPool {
+    pub path: PathBuf,
+    /// The skill's name once known (for faults and forwarded output).
+    name: Mutex<String>,
+    zygote: Arc<Zygote>,
+    limits: Limits,
+    idle: Mutex<Vec<Child>>,
+}
+
+/// What a child said when it started.
+pub enum Hello {
+    Plugin {
+        api_version: skill_api::ApiVersion,
+        descriptor: SkillDescriptor,
+    },
+    /// The file is not a usable plugin: why.
+    Refused(String),
+}
+
+impl ChildPool {
+    /// Start the first child of `path` and read its hello: the pool and what it said, or
+    /// why no child could say anything (it crashed while loading, or hung).
+    pub fn open(
+        zygote: Arc<Zygote>,
+        path: PathBuf,
+        limits: Limits,
+    ) -> Result<(Arc<ChildPool>, Hello), String> {
+        let pool = Arc::new(ChildPool {
+            name: Mutex::new(String::new()),
+            path,
+            zygote,
+            limits,
+            idle: Mutex::new(Vec::new()),
+        });
+        let mut child = pool.spawn().map_err(|e| format!("could not start its process: {e}"))?;
+        let hello = pool.hello(&mut child).map_err(|f| f.message)?;
+        if let Hello::Plugin { descriptor, .. } = &hello {
+            *pool.name.lock().unwrap() = descriptor.name.to_string();
+            pool.idle.lock().unwrap().push(child);
+        } else {
+            pool.retire(child);
+        }
+        Ok((pool, hello))
+    }
+
+    fn name(&self) -> String {
+        self.name.lock().unwrap().clone()
+    }
+
+    fn spawn(&self) -> std::io::Result<Child> {
+        let s = self.zygote.spawn(&self.path, self.limits.memory)?;
+        s.socket.set_read_timeout(Some(self.limits.timeout))?;
+        let tail = Arc::new(Mutex::new(VecDeque::new()));
+        let lines = tail.clone();
+        let file = self.path.file_name().unwrap_or_default().to_string_lossy().to_string();
+        let forwarder = std::thread::spawn(move || {
+            for line in BufReader::new(s.stderr).lines() {
+                let Ok(line) = line else { break };
+                eprintln!("[{file}] {line}");
+                let mut t = lines.lock().unwrap();
+                if t.len() == TAIL_LINES {
+                    t.pop_front();
+                }
+                t.push_back(line);
+            }
+        });
+        Ok(Child {
+            pid: s.pid,
+            socket: s.socket,
+            tail,
+            forwarder: Some(forwarder),
+        })
+    }
+
+    fn hello(&self, child: &mut Child) -> Result<Hello, PluginFault> {
+        let reply = self.receive(child, "loading")?;
+        let mut r = Reader::new(&reply);
+        let parsed = (|| -> wire::Got<Hello> {
+            r.u8()?;
+            match r.u8()? {
+                wire::OK => {
+                    let api_version = skill_api::ApiVersion {
+                        major: r.u32()?,
+                        minor: r.u32()?,
+                    };
+                    Ok(Hello::Plugin {
+                        api_version,
+                        descriptor: r.descriptor()?,
+                    })
+                }
+                _ => Ok(Hello::Refused(r.str()?)),
+            }
+        })();
+        parsed.map_err(|e| self.garbled(child, "loading", e))
+    }
+
+    /// Read one reply frame within the time-out.
+    fn receive(&self, child: &mut Child, call: &'static str) -> Result<Vec<u8>, PluginFault> {
+        let mut frame = Vec::new();
+        match wire::read_frame(&mut child.socket, &mut frame) {
+            Ok(Some(())) => Ok(frame),
+            Ok(None) => Err(self.died(child, call)),
+            Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => {
+                Err(self.timed_out(child, call))
+            }
+            Err(e) if e.kind() == ErrorKind::InvalidData => {
+                Err(self.garbled(child, call, e.to_string()))
+            }
+            Err(_) => Err(self.died(child, call)),
+        }
+    }
+
+    fn fault(&self, kind: FaultKind, call: &'static str, message: String) -> PluginFault {
+        PluginFault {
+            skill: self.name(),
+            path: self.path.clone(),
+            call,
+            message,
+            kind,
+        }
+    }
+
+    /// The child ended: reap it and say how, with the last thing it printed.
+    fn died(&self, child: &mut Child, call: &'static str) -> PluginFault {
+        let status = self.zygote.reap(child.pid);
+        let tail = self.tail_of(child);
+        let how = match status {
+            Ok(s) => describe_status(s),
+            Err(e) => format!("its process was lost ({e})"),
+        };
+        let message = match tail {
+            Some(t) => format!("the plugin's process died: {how}; it printed `{t}`"),
+            None => format!("the plugin's process died: {how}"),
+        };
+        self.fault(FaultKind::Crashed, call, message)
+    }
+
+    fn timed_out(&self, child: &mut Child, call: &'static str) -> PluginFault {
+        // SAFETY: signalling a process this host started (through the zygote).
+        unsafe { libc::kill(child.pid, libc::SIGKILL) };
+        let _ = self.zygote.reap(child.pid);
+        let secs = self.limits.timeout.as_secs_f64();
+        self.fault(
+            FaultKind::TimedOut,
+            call,
+            format!("did not return within {secs} s (--plugin-timeout); its process was killed"),
+        )
+    }
+
+    fn garbled(&self, child: &mut Child, call: &'static str, e: String) -> PluginFault {
+        // SAFETY: as in `timed_out`.
+        unsafe { libc::kill(child.pid, libc::SIGKILL) };
+        let _ = self.zygote.reap(child.pid);
+        self.fault(
+            FaultKind::Crashed,
+            call,
+            format!("its process sent a malformed reply ({e}) and was killed"),
+        )
+    }
+
+    /// Join the child's stderr forwarder (its pipe is closed once it is dead) and give its
+    /// last line.
+    fn tail_of(&self, child: &mut Child) -> Option<String> {
+        if let Some(f) = child.forwarder.take() {
+            // A grandchild the plugin started could hold the pipe open: do not wait on it.
+            for _ in 0..200 {
+                if f.is_finished() {
+                    let _ = f.join();
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        }
+        child.tail.lock().unwrap().back().cloned()
+    }
+
+    /// End a child that is no longer wanted: closing its socket ends its loop.
+    fn retire(&self, child: Child) {
+        let pid = child.pid;
+        drop(child.socket);
+        let _ = self.zygote.reap(pid);
+    }
+
+    /// A fresh instance: an idle child told `new`, or a new child.
+    pub fn instantiate(self: &Arc<Self>) -> Result<RemoteSkill, PluginFault> {
+        let idle = self.idle.lock().unwrap().pop();
+        let mut child = match idle {
+            Some(c) => c,
+            None => {
+                let mut c = self.spawn().map_err(|e| {
+                    self.fault(FaultKind::Crashed, "new", format!("could not start its process: {e}"))
+                })?;
+                match self.hello(&mut c)? {
+                    Hello::Plugin { .. } => c,
+                    Hello::Refused(why) => {
+                        self.retire(c);
+                        return Err(self.fault(FaultKind::Crashed, "new", why));
+                    }
+                }
+            }
+        };
+        pin_with_caller(child.pid);
+        let mut skill = RemoteSkill {
+            pool: self.clone(),
+            child: None,
+            tests: None,
+        };
+        let reply = skill.exchange(&mut child, Writer::frame(Request::New as u8), "new")?;
+        skill.child = Some(child);
+        skill.decode(&reply, "new", |_| Ok(()))?;
+        Ok(skill)
+    }
+}
+
+/// Put child `pid` on the core of the calling thread, pinning the thread to the core it is
+/// on when it is free to move. Each call is a wake-up of the other side: on the reference
+/// VM one across cores costs about 50 µs, one on the same core about 4 µs
+/// (docs/experiments.md), which is most of what isolating a plugin costs.
+fn pin_with_caller(pid: i32) {
+    // SAFETY: plain scheduler calls on a zeroed set, this thread (0) and a child of ours.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        let size = std::mem::size_of::<libc::cpu_set_t>();
+        if libc::sched_getaffinity(0, size, &mut set) != 0 {
+            return;
+        }
+        if libc::CPU_COUNT(&set) > 1 {
+            let cpu = libc::sched_getcpu();
+            if cpu < 0 {
+                return;
+            }
+            libc::CPU_ZERO(&mut set);
+            libc::CPU_SET(cpu as usize, &mut set);
+            libc::sched_setaffinity(0, size, &set);
+        }
+        libc::sched_setaffinity(pid, size, &set);
+    }
+}
+
+/// Pin the calling thread to the `i`-th core it may run on (modulo their number): what a
+/// pool of workers that talk to isolated plugins does, so that each has a core of its own.
+pub fn pin_worker(i: usize) {
+    // SAFETY: as in `pin_with_caller`.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        let size = std::mem::size_of::<libc::cpu_set_t>();
+        if libc::sched_getaffinity(0, size, &mut set) != 0 {
+            return;
+        }
+        let cpus: Vec<usize> = (0..libc::CPU_SETSIZE as usize)
+            .filter(|&c| libc::CPU_ISSET(c, &set))
+            .collect();
+        if cpus.len() < 2 {
+            return;
+        }
+        libc::CPU_ZERO(&mut set);
+        libc::CPU_SET(cpus[i % cpus.len()], &mut set);
+        libc::sched_setaffinity(0, size, &set);
+    }
+}
+
+/// What a skill's tests said about one view: its success, and each segment's.
+type TestResults = (Result<bool, SkillError>, Vec<Result<bool, SkillError>>);
+
+/// The results of one [`Request::Tests`] or [`Request::TestsAct`], for the view they were
+/// asked on.
+struct Tests {
+    view: CellView,
+    /// Whether the request was a `TestsAct` (its reply then carries whether it acted).
+    with_act: bool,
+    /// `None` while the request is in flight.
+    results: Option<TestResults>,
+    /// The `act` a `TestsAct` ran on the view, until [`RemoteSkill::act`] takes it.
+    act: Option<Result<ExpertStep, SkillError>>,
+}
+
+/// One instance of a skill, in its own child.
+pub struct RemoteSkill {
+    pool: Arc<ChildPool>,
+    /// `None` once the child has died or was killed: every later call fails at once.
+    child: Option<Child>,
+    tests: Option<Tests>,
+}
+
+impl Drop for RemoteSkill {
+    fn drop(&mut self) {
+        if let Some(mut child) = self.child.take() {
+            // A reply still in flight would answer the next episode's first call.
+            if matches!(&self.tests, Some(Tests { results: None, .. }))
+                && self.pool.receive(&mut child, "success").is_err()
+            {
+                return;
+            }
+            self.pool.idle.lock().unwrap().push(child);
+        }
+    }
+}
+
+impl RemoteSkill {
+    /// Send a request and wait for its reply; the child is consumed when it fails.
+    fn exchange(
+        &self,
+        child: &mut Child,
+        mut request: Writer,
+        call: &'static str,
+    ) -> Result<Vec<u8>, PluginFault> {
+        if request.send(&mut child.socket).and_then(|()| child.socket.flush()).is_err() {
+            return Err(self.pool.died(child, call));
+        }
+        self.pool.receive(child, call)
+    }
+
+    fn gone(&self, call: &'static str) -> PluginFault {
+        self.pool.fault(
+            FaultKind::Crashed,
+            call,
+            "the plugin's process died earlier in this episode".into(),
+        )
+    }
+
+    /// Wait for a tests reply still in flight, so that the next reply read is this call's.
+    fn settle(&mut self) -> Result<(), PluginFault> {
+        if let Some(t) = &self.tests
+            && t.results.is_none()
+        {
+            let mut child = self.child.take().ok_or_else(|| self.gone("success"))?;
+            let reply = self.pool.receive(&mut child, "success")?;
+            self.child = Some(child);
+            let with_act = t.with_act;
+            let (results, act) = self.decode(&reply, "success", |r| {
+                let success = r.result(|r| r.bool())?;
+                let n = r.u32()?;
+                let segments = (0..n).map(|_| r.result(|r| r.bool())).collect::<wire::Got<_>>()?;
+                let act = match with_act && r.bool()? {
+                    true => Some(r.result(|r| r.expert_step())?),
+                    false => None,
+                };
+                Ok(((success, segments), act))
+            })?;
+            let t = self.tests.as_mut().expect("checked");
+            t.results = Some(results);
+            t.act = act;
+        }
+        Ok(())
+    }
+
+    /// A call and its decoded value.
+    fn call<T>(
+        &mut self,
+        request: Writer,
+        call: &'static str,
+        get: impl FnOnce(&mut Reader) -> wire::Got<T>,
+    ) -> Result<T, PluginFault> {
+        self.settle()?;
+        let mut child = self.child.take().ok_or_else(|| self.gone(call))?;
+        let reply = self.exchange(&mut child, request, call)?;
+        self.child = Some(child);
+        self.decode(&reply, call, get)
+    }
+
+    /// Decode a reply: `OK` and a value, or the skill's own error.
+    fn decode<T>(
+        &mut self,
+        reply: &[u8],
+        call: &'static str,
+        get: impl FnOnce(&mut Reader) -> wire::Got<T>,
+    ) -> Result<T, PluginFault> {
+        let mut r = Reader::new(reply);
+        let value = r.u8().and_then(|_| r.result(get)).and_then(|v| r.end().map(|()| v));
+        match value {
+            Ok(Ok(v)) => Ok(v),
+            Ok(Err(e)) => Err(self.pool.fault(FaultKind::Error, call, e.to_string())),
+            Err(e) => {
+                let mut child = self.child.take().expect("a reply came from a child");
+                Err(self.pool.garbled(&mut child, call, e))
+            }
+        }
+    }
+
+    pub fn descriptor(&mut self) -> Result<SkillDescriptor, PluginFault> {
+        self.call(Writer::frame(Request::Descriptor as u8), "descriptor", |r| r.descriptor())
+    }
+
+    pub fn sample_scene(
+        &mut self,
+        seed: u64,
+        object: &ObjectSpec,
+        cell: &CellGeometry,
+        goal: Corner,
+    ) -> Result<SceneSpec, PluginFault> {
+        let mut w = Writer::frame(Request::SampleScene as u8);
+        w.u64(seed);
+        w.object_spec(object);
+        w.geometry(cell);
+        w.corner(goal);
+        self.call(w, "sample_scene", |r| r.scene())
+    }
+
+    pub fn set_context(&mut self, context: &Context) -> Result<(), PluginFault> {
+        self.tests = None;
+        let mut w = Writer::frame(Request::SetContext as u8);
+        w.context(context);
+        self.call(w, "set_context", |_| Ok(()))
+    }
+
+    pub fn reset(&mut self, view: &CellView) -> Result<(), PluginFault> {
+        self.tests = None;
+        let mut w = Writer::frame(Request::Reset as u8);
+        w.view(view);
+        let r = self.call(w, "reset", |_| Ok(()));
+        self.tests = None;
+        r
+    }
+
+    pub fn act(&mut self, view: &CellView) -> Result<ExpertStep, PluginFault> {
+        if self.tests.as_ref().is_some_and(|t| t.view == *view && t.with_act) {
+            self.settle()?;
+            if let Some(step) = self.tests.take().and_then(|t| t.act) {
+                return step.map_err(|e| self.pool.fault(FaultKind::Error, "act", e.to_string()));
+            }
+        }
+        let mut w = Writer::frame(Request::Act as u8);
+        w.view(view);
+        let r = self.call(w, "act", |r| r.expert_step());
+        // `act` may change what the tests say about any view.
+        self.tests = None;
+        r
+    }
+
+    /// Ask for `view`'s tests (success and every segment's) without waiting for them: the
+    /// scorer asks several skills about one view, and their children answer in parallel.
+    /// Nothing is sent while another reply is in flight; a failure here shows in the call
+    /// that reads the tests.
+    pub fn prefetch_tests(&mut self, view: &CellView) {
+        self.prefetch(view, None);
+    }
+
+    /// [`prefetch_tests`](Self::prefetch_tests), and have the child `act` on `view` right
+    /// after them (unless `unless_success` and the success test held), so that a control
+    /// step is one exchange. The caller asks only when it will act on `view` whatever the
+    /// other skills' tests say, or when, if they make it not act, this skill is never
+    /// called again in the episode (a later skill's test held: the task went past it).
+    pub fn prefetch_act(&mut self, view: &CellView, unless_success: bool) {
+        self.prefetch(view, Some(unless_success));
+    }
+
+    fn prefetch(&mut self, view: &CellView, act: Option<bool>) {
+        if self.tests.as_ref().is_some_and(|t| t.view == *view || t.results.is_none()) {
+            return;
+        }
+        let Some(child) = self.child.as_mut() else {
+            return;
+        };
+        let mut w = match act {
+            None => Writer::frame(Request::Tests as u8),
+            Some(_) => Writer::frame(Request::TestsAct as u8),
+        };
+        w.view(view);
+        if let Some(unless_success) = act {
+            w.bool(unless_success);
+        }
+        self.tests = w.send(&mut child.socket).is_ok().then_some(Tests {
+            view: *view,
+            with_act: act.is_some(),
+            results: None,
+            act: None,
+        });
+    }
+
+    /// The tests of `view`, from the cache when they were asked for already.
+    fn tests(
+        &mut self,
+        view: &CellView,
+    ) -> Result<&(Result<bool, SkillError>, Vec<Result<bool, SkillError>>), PluginFault> {
+        if self.tests.as_ref().is_none_or(|t| t.view != *view) {
+            self.settle()?;
+            self.tests = None;
+            self.prefetch_tests(view);
+            if self.tests.is_none() {
+                // The request could not be sent: the child is gone.
+                let mut child = self.child.take().ok_or_else(|| self.gone("success"))?;
+                return Err(self.pool.died(&mut child, "success"));
+            }
+        }
+        self.settle()?;
+        Ok(self.tests.as_ref().and_then(|t| t.results.as_ref()).expect("settled"))
+    }
+
+    pub fn success(&mut self, view: &CellView) -> Result<bool, PluginFault> {
+        let pool = self.pool.clone();
+        match &self.tests(view)?.0 {
+            Ok(b) => Ok(*b),
+            Err(e) => Err(pool.fault(FaultKind::Error, "success", e.to_string())),
+        }
+    }
+
+    pub fn segment_success(&mut self, view: &CellView, segment: u32) -> Result<bool, PluginFault> {
+        let pool = self.pool.clone();
+        match self.tests(view)?.1.get(segment as usize) {
+            Some(Ok(b)) => Ok(*b),
+            Some(Err(e)) => Err(pool.fault(FaultKind::Error, "segment_success", e.to_string())),
+            None => Err(pool.fault(
+                FaultKind::Error,
+                "segment_success",
+                format!("segment {segment} does not exist"),
+            )),
+        }
+    }
+}

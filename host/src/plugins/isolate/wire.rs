@@ -1,0 +1,496 @@
+//! The bytes between the host and a plugin's child process: the contract's own `#[repr(C)]`
+//! types, written field by field in their declared order (little-endian), so that no
+//! padding byte is read and every value the host takes from a child is checked (a child
+//! runs untrusted code and may send anything).
+//!
+//! A frame is a `u32` length and that many bytes: a tag, then its payload.
+
+use std::io::{self, Read, Write};
+
+use skill_api::{
+    CellGeometry, CellView, Context, Corner, ExpertStep, HeadSpec, ObjectShape, ObjectSpec,
+    ObjectView, Pose, RegressionFloor, SceneSpec, SkillDescriptor, SkillError, ToolLimits,
+    ToolView, ToteView,
+};
+
+/// Largest frame either side accepts: a descriptor with long strings is a few KiB.
+const MAX_FRAME: u32 = 1 << 20;
+
+/// What the host asks of a child.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u8)]
+pub enum Request {
+    /// A fresh instance of the skill, replacing the child's current one.
+    New = 1,
+    Descriptor = 2,
+    SampleScene = 3,
+    SetContext = 4,
+    Reset = 5,
+    Act = 6,
+    /// `success` and every segment's `segment_success` on one view, each with its own
+    /// result (see `RemoteSkill::prefetch_tests`).
+    Tests = 7,
+    /// [`Tests`](Request::Tests), then `act` on the same view unless (when asked so) the
+    /// success test held: the one exchange of an expert's control step.
+    TestsAct = 8,
+}
+
+impl Request {
+    pub fn from_u8(b: u8) -> Option<Request> {
+        use Request::*;
+        [New, Descriptor, SampleScene, SetContext, Reset, Act, Tests, TestsAct]
+            .into_iter()
+            .find(|r| *r as u8 == b)
+    }
+}
+
+/// Reply status: the call's value follows, or the skill's error message.
+pub const OK: u8 = 0;
+pub const PANICKED: u8 = 1;
+pub const INVALID: u8 = 2;
+
+/// A frame being written.
+#[derive(Default)]
+pub struct Writer(pub Vec<u8>);
+
+impl Writer {
+    pub fn frame(tag: u8) -> Writer {
+        let mut w = Writer(Vec::with_capacity(256));
+        w.0.extend_from_slice(&[0; 4]);
+        w.u8(tag);
+        w
+    }
+
+    /// Fill in the length and write the frame in one call.
+    pub fn send(&mut self, to: &mut impl Write) -> io::Result<()> {
+        let len = (self.0.len() - 4) as u32;
+        self.0[..4].copy_from_slice(&len.to_le_bytes());
+        to.write_all(&self.0)
+    }
+
+    pub fn u8(&mut self, v: u8) {
+        self.0.push(v);
+    }
+    pub fn bool(&mut self, v: bool) {
+        self.0.push(v as u8);
+    }
+    pub fn u32(&mut self, v: u32) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    pub fn u64(&mut self, v: u64) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    pub fn f32(&mut self, v: f32) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    pub fn f32s(&mut self, v: &[f32]) {
+        v.iter().for_each(|&x| self.f32(x));
+    }
+    pub fn str(&mut self, s: &str) {
+        self.u32(s.len() as u32);
+        self.0.extend_from_slice(s.as_bytes());
+    }
+
+    pub fn pose(&mut self, p: &Pose) {
+        self.f32s(&p.pos);
+        self.f32s(&p.rot);
+    }
+    pub fn corner(&mut self, c: Corner) {
+        self.u8(c as u8);
+    }
+    fn tote(&mut self, t: &ToteView) {
+        self.f32s(&t.center);
+        self.f32s(&t.inner_half);
+        self.f32(t.wall_height);
+        self.f32(t.wall_thickness);
+    }
+    pub fn geometry(&mut self, g: &CellGeometry) {
+        self.tote(&g.pick_tote);
+        self.tote(&g.pack_tote);
+        self.f32(g.limits.max_lin_speed);
+        self.f32(g.limits.max_ang_speed);
+        self.f32(g.dt);
+    }
+    pub fn view(&mut self, v: &CellView) {
+        self.u64(v.step);
+        self.geometry(&v.geometry);
+        let t = &v.tool;
+        self.pose(&t.pose);
+        self.bool(t.suction_on);
+        self.bool(t.attached);
+        self.bool(t.in_contact);
+        self.f32(t.cup_radius);
+        let o = &v.object;
+        self.u8(o.shape as u8);
+        self.f32s(&o.half_extents);
+        self.pose(&o.pose);
+        self.f32s(&o.lin_vel);
+        self.f32s(&o.ang_vel);
+        self.corner(v.goal);
+    }
+    pub fn object_spec(&mut self, o: &ObjectSpec) {
+        self.str(o.name.as_str());
+        self.u8(o.shape as u8);
+        self.f32s(&o.half_extents);
+        self.f32(o.mass);
+        self.f32(o.friction);
+    }
+    pub fn context(&mut self, c: &Context) {
+        self.f32(c.object_mass);
+        self.f32(c.object_friction);
+    }
+    pub fn scene(&mut self, s: &SceneSpec) {
+        self.pose(&s.object_pose);
+        self.pose(&s.tool_pose);
+        self.bool(s.object_in_cup);
+        self.corner(s.goal);
+    }
+    pub fn expert_step(&mut self, s: &ExpertStep) {
+        self.pose(&s.action.target);
+        self.0.push(s.action.suction as u8);
+        self.u32(s.segment);
+    }
+    pub fn descriptor(&mut self, d: &SkillDescriptor) {
+        self.str(d.name.as_str());
+        self.str(d.version.as_str());
+        self.str(d.summary.as_str());
+        self.u32(d.segments.len() as u32);
+        d.segments.iter().for_each(|s| self.str(s.as_str()));
+        self.f32(d.threshold);
+        self.u32(d.head.chunk_len);
+        self.u32(d.head.action_dim);
+        self.u32(d.regression.episodes);
+        self.f32(d.regression.min_success);
+        self.u32(d.step_limit);
+    }
+    /// A call's result: `OK` and the value `put` writes, or the skill's error.
+    pub fn result<T>(&mut self, r: Result<T, SkillError>, put: impl FnOnce(&mut Writer, T)) {
+        match r {
+            Ok(v) => {
+                self.u8(OK);
+                put(self, v);
+            }
+            Err(SkillError::Panicked(m)) => {
+                self.u8(PANICKED);
+                self.str(m.as_str());
+            }
+            Err(SkillError::Invalid(m)) => {
+                self.u8(INVALID);
+                self.str(m.as_str());
+            }
+        }
+    }
+}
+
+/// Read one frame (tag and payload); `Ok(None)` at a clean end of the stream.
+pub fn read_frame(from: &mut impl Read, buf: &mut Vec<u8>) -> io::Result<Option<()>> {
+    let mut len = [0u8; 4];
+    match from.read_exact(&mut len) {
+        Ok(()) => {}
+        Err(e) if e.kind() == io::ErrorKind::UnexpectedEof => return Ok(None),
+        Err(e) => return Err(e),
+    }
+    let len = u32::from_le_bytes(len);
+    if len == 0 || len > MAX_FRAME {
+        return Err(io::Error::new(
+            io::ErrorKind::InvalidData,
+            format!("a frame of {len} bytes"),
+        ));
+    }
+    buf.resize(len as usize, 0);
+    from.read_exact(buf)?;
+    Ok(Some(()))
+}
+
+/// A frame being read; every getter checks what it reads.
+pub struct Reader<'a> {
+    bytes: &'a [u8],
+}
+
+pub type Got<T> = Result<T, String>;
+
+impl<'a> Reader<'a> {
+    pub fn new(bytes: &'a [u8]) -> Reader<'a> {
+        Reader { bytes }
+    }
+
+    fn take(&mut self, n: usize) -> Got<&'a [u8]> {
+        if self.bytes.len() < n {
+            return Err(format!("a frame ended {} bytes early", n - self.bytes.len()));
+        }
+        let (head, rest) = self.bytes.split_at(n);
+        self.bytes = rest;
+        Ok(head)
+    }
+    fn array<const N: usize>(&mut self) -> Got<[u8; N]> {
+        Ok(self.take(N)?.try_into().expect("took N bytes"))
+    }
+    pub fn u8(&mut self) -> Got<u8> {
+        Ok(self.take(1)?[0])
+    }
+    pub fn bool(&mut self) -> Got<bool> {
+        match self.u8()? {
+            0 => Ok(false),
+            1 => Ok(true),
+            b => Err(format!("a bool of value {b}")),
+        }
+    }
+    pub fn u32(&mut self) -> Got<u32> {
+        Ok(u32::from_le_bytes(self.array()?))
+    }
+    pub fn u64(&mut self) -> Got<u64> {
+        Ok(u64::from_le_bytes(self.array()?))
+    }
+    pub fn f32(&mut self) -> Got<f32> {
+        Ok(f32::from_le_bytes(self.array()?))
+    }
+    pub fn f32s<const N: usize>(&mut self) -> Got<[f32; N]> {
+        let mut out = [0.0; N];
+        for v in &mut out {
+            *v = self.f32()?;
+        }
+        Ok(out)
+    }
+    pub fn str(&mut self) -> Got<String> {
+        let n = self.u32()? as usize;
+        String::from_utf8(self.take(n)?.to_vec()).map_err(|_| "a string that is not UTF-8".into())
+    }
+    /// The frame must end here.
+    pub fn end(&self) -> Got<()> {
+        if self.bytes.is_empty() {
+            Ok(())
+        } else {
+            Err(format!("{} bytes after the frame's value", self.bytes.len()))
+        }
+    }
+
+    pub fn pose(&mut self) -> Got<Pose> {
+        Ok(Pose {
+            pos: self.f32s()?,
+            rot: self.f32s()?,
+        })
+    }
+    pub fn corner(&mut self) -> Got<Corner> {
+        let b = self.u8()?;
+        Corner::ALL
+            .into_iter()
+            .find(|c| *c as u8 == b)
+            .ok_or_else(|| format!("a goal corner of value {b}"))
+    }
+    fn shape(&mut self) -> Got<ObjectShape> {
+        match self.u8()? {
+            b if b == ObjectShape::Cuboid as u8 => Ok(ObjectShape::Cuboid),
+            b if b == ObjectShape::Cylinder as u8 => Ok(ObjectShape::Cylinder),
+            b => Err(format!("an object shape of value {b}")),
+        }
+    }
+    fn tote(&mut self) -> Got<ToteView> {
+        Ok(ToteView {
+            center: self.f32s()?,
+            inner_half: self.f32s()?,
+            wall_height: self.f32()?,
+            wall_thickness: self.f32()?,
+        })
+    }
+    pub fn geometry(&mut self) -> Got<CellGeometry> {
+        Ok(CellGeometry {
+            pick_tote: self.tote()?,
+            pack_tote: self.tote()?,
+            limits: ToolLimits {
+                max_lin_speed: self.f32()?,
+                max_ang_speed: self.f32()?,
+            },
+            dt: self.f32()?,
+        })
+    }
+    pub fn view(&mut self) -> Got<CellView> {
+        Ok(CellView {
+            step: self.u64()?,
+            geometry: self.geometry()?,
+            tool: ToolView {
+                pose: self.pose()?,
+                suction_on: self.bool()?,
+                attached: self.bool()?,
+                in_contact: self.bool()?,
+                cup_radius: self.f32()?,
+            },
+            object: ObjectView {
+                shape: self.shape()?,
+                half_extents: self.f32s()?,
+                pose: self.pose()?,
+                lin_vel: self.f32s()?,
+                ang_vel: self.f32s()?,
+            },
+            goal: self.corner()?,
+        })
+    }
+    pub fn object_spec(&mut self) -> Got<ObjectSpec> {
+        Ok(ObjectSpec {
+            name: self.str()?.into(),
+            shape: self.shape()?,
+            half_extents: self.f32s()?,
+            mass: self.f32()?,
+            friction: self.f32()?,
+        })
+    }
+    pub fn context(&mut self) -> Got<Context> {
+        Ok(Context {
+            object_mass: self.f32()?,
+            object_friction: self.f32()?,
+        })
+    }
+    pub fn scene(&mut self) -> Got<SceneSpec> {
+        Ok(SceneSpec {
+            object_pose: self.pose()?,
+            tool_pose: self.pose()?,
+            object_in_cup: self.bool()?,
+            goal: self.corner()?,
+        })
+    }
+    pub fn expert_step(&mut self) -> Got<ExpertStep> {
+        let target = self.pose()?;
+        let suction = self.u8()? as i8;
+        Ok(ExpertStep {
+            action: skill_api::Action { target, suction },
+            segment: self.u32()?,
+        })
+    }
+    pub fn descriptor(&mut self) -> Got<SkillDescriptor> {
+        let name = self.str()?;
+        let version = self.str()?;
+        let summary = self.str()?;
+        let n = self.u32()?;
+        if n > 1024 {
+            return Err(format!("a descriptor of {n} segments"));
+        }
+        let segments = (0..n)
+            .map(|_| self.str().map(Into::into))
+            .collect::<Got<_>>()?;
+        Ok(SkillDescriptor {
+            name: name.into(),
+            version: version.into(),
+            summary: summary.into(),
+            segments,
+            threshold: self.f32()?,
+            head: HeadSpec {
+                chunk_len: self.u32()?,
+                action_dim: self.u32()?,
+            },
+            regression: RegressionFloor {
+                episodes: self.u32()?,
+                min_success: self.f32()?,
+            },
+            step_limit: self.u32()?,
+        })
+    }
+    /// A call's result as [`Writer::result`] wrote it.
+    pub fn result<T>(
+        &mut self,
+        get: impl FnOnce(&mut Reader<'a>) -> Got<T>,
+    ) -> Got<Result<T, SkillError>> {
+        match self.u8()? {
+            OK => Ok(Ok(get(self)?)),
+            PANICKED => Ok(Err(SkillError::Panicked(self.str()?.into()))),
+            INVALID => Ok(Err(SkillError::Invalid(self.str()?.into()))),
+            b => Err(format!("a reply status of value {b}")),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn view() -> CellView {
+        let g = crate::cell::geometry();
+        CellView {
+            step: 77,
+            geometry: g,
+            tool: ToolView {
+                pose: Pose::at([0.1, 0.2, 0.3]),
+                suction_on: true,
+                attached: false,
+                in_contact: true,
+                cup_radius: 0.02,
+            },
+            object: ObjectView {
+                shape: ObjectShape::Cylinder,
+                half_extents: [0.03, 0.03, 0.1],
+                pose: Pose {
+                    pos: [-0.2, 0.0, 0.05],
+                    rot: [0.0, 0.6, 0.0, 0.8],
+                },
+                lin_vel: [1.0, -2.0, 3.0],
+                ang_vel: [-0.5, 0.25, 0.125],
+            },
+            goal: Corner::BottomLeft,
+        }
+    }
+
+    #[test]
+    fn every_type_round_trips_exactly() {
+        let mut w = Writer::frame(Request::Act as u8);
+        let v = view();
+        w.view(&v);
+        let scene = SceneSpec {
+            object_pose: v.object.pose,
+            tool_pose: v.tool.pose,
+            object_in_cup: true,
+            goal: Corner::TopRight,
+        };
+        w.scene(&scene);
+        let step = ExpertStep {
+            action: skill_api::Action {
+                target: v.tool.pose,
+                suction: -1,
+            },
+            segment: 3,
+        };
+        w.expert_step(&step);
+        let d: SkillDescriptor = skill_api::Descriptor {
+            name: "wave",
+            version: "1.2.3",
+            summary: "waves",
+            segments: &["up", "down"],
+            threshold: 0.9,
+            head: HeadSpec {
+                chunk_len: 50,
+                action_dim: 7,
+            },
+            regression: RegressionFloor {
+                episodes: 20,
+                min_success: 0.8,
+            },
+            step_limit: 300,
+        }
+        .into();
+        w.descriptor(&d);
+        w.result::<bool>(Err(SkillError::Invalid("no".into())), |w, b| w.bool(b));
+        let mut buf = Vec::new();
+        w.send(&mut buf).unwrap();
+        let mut frame = Vec::new();
+        read_frame(&mut buf.as_slice(), &mut frame).unwrap().unwrap();
+        let mut r = Reader::new(&frame);
+        assert_eq!(r.u8().unwrap(), Request::Act as u8);
+        assert_eq!(r.view().unwrap(), v);
+        assert_eq!(r.scene().unwrap(), scene);
+        assert_eq!(r.expert_step().unwrap(), step);
+        assert_eq!(r.descriptor().unwrap(), d);
+        assert_eq!(
+            r.result(|r| r.bool()).unwrap(),
+            Err(SkillError::Invalid("no".into()))
+        );
+        r.end().unwrap();
+    }
+
+    #[test]
+    fn a_bad_value_from_a_child_is_an_error_not_a_value() {
+        assert!(Reader::new(&[2]).bool().is_err());
+        assert!(Reader::new(&[9]).corner().is_err());
+        assert!(Reader::new(&[1, 2]).u32().is_err());
+        assert!(Reader::new(&[7]).result(|r| r.bool()).is_err());
+        let mut huge = Vec::new();
+        huge.extend_from_slice(&(MAX_FRAME + 1).to_le_bytes());
+        assert!(read_frame(&mut huge.as_slice(), &mut Vec::new()).is_err());
+    }
+}

@@ -1,0 +1,308 @@
+//! The fork server that starts plugin children.
+//!
+//! Exec'ing the `must` binary costs about 0.37 s before `main` on the reference machine
+//! (libtorch's static initialisers register its operators), which would dwarf an expert
+//! episode. So, as browsers and Android do, the host forks one *zygote* early, while it is
+//! still single-threaded; the zygote is the `must` process itself, already loaded, and forks
+//! one child per plugin instance it is asked for. A child is therefore the `must` binary in
+//! its plugin-host mode ([`super::serve`]) and starts in a few milliseconds. Forking from a
+//! single-threaded process is what makes the children safe: no lock can be held by a thread
+//! that does not exist in them.
+//!
+//! The zygote hands the host each child's socket and stderr pipe over its control socket
+//! (`SCM_RIGHTS`), and reaps children for the host, which is not their parent.
+
+use std::io::{self, Read, Write};
+use std::os::fd::{AsRawFd, FromRawFd, OwnedFd, RawFd};
+use std::os::unix::net::UnixStream;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+const SPAWN: u8 = 1;
+const REAP: u8 = 2;
+
+/// A child the zygote started: its pid, the socket the host talks to it over, and the read
+/// end of its stderr.
+pub struct Spawned {
+    pub pid: i32,
+    pub socket: UnixStream,
+    pub stderr: std::fs::File,
+}
+
+/// The host's end of the zygote.
+pub struct Zygote {
+    control: Mutex<UnixStream>,
+}
+
+/// Threads of this process, from `/proc/self/status`.
+fn threads() -> Option<usize> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("Threads:"))
+        .and_then(|n| n.trim().parse().ok())
+}
+
+fn check(rc: libc::c_int, what: &str) -> io::Result<libc::c_int> {
+    if rc < 0 {
+        Err(io::Error::new(
+            io::Error::last_os_error().kind(),
+            format!("{what}: {}", io::Error::last_os_error()),
+        ))
+    } else {
+        Ok(rc)
+    }
+}
+
+impl Zygote {
+    /// Fork the zygote. Refused once the host has started a second thread.
+    pub fn start() -> anyhow::Result<Zygote> {
+        if let Some(n) = threads()
+            && n > 1
+        {
+            anyhow::bail!(
+                "plugin isolation must start before the host starts threads ({n} running); \
+                 this is a bug in must"
+            );
+        }
+        let (host, zygote) = UnixStream::pair()?;
+        // SAFETY: the process is single-threaded (checked above), so the child may run any
+        // code; it never returns from `zygote_main`.
+        let pid = check(unsafe { libc::fork() }, "fork")?;
+        if pid == 0 {
+            drop(host);
+            zygote_main(zygote);
+        }
+        drop(zygote);
+        Ok(Zygote {
+            control: Mutex::new(host),
+        })
+    }
+
+    /// A new child serving the plugin at `path`, its address space limited to its image at
+    /// start plus `memory` bytes (0: unlimited).
+    pub fn spawn(&self, path: &Path, memory: u64) -> io::Result<Spawned> {
+        let mut control = self.control.lock().unwrap_or_else(|e| e.into_inner());
+        let path = path.as_os_str().as_encoded_bytes();
+        let mut msg = vec![SPAWN];
+        msg.extend_from_slice(&(path.len() as u32).to_le_bytes());
+        msg.extend_from_slice(path);
+        msg.extend_from_slice(&memory.to_le_bytes());
+        control.write_all(&msg)?;
+        let (pid, fds) = recv_fds(&control)?;
+        let [socket, stderr] = <[OwnedFd; 2]>::try_from(fds).map_err(|_| {
+            io::Error::new(io::ErrorKind::InvalidData, "the zygote sent no child")
+        })?;
+        Ok(Spawned {
+            pid,
+            socket: UnixStream::from(socket),
+            stderr: std::fs::File::from(stderr),
+        })
+    }
+
+    /// Wait for child `pid` to end (killing it if it has not within a second) and return its
+    /// raw wait status.
+    pub fn reap(&self, pid: i32) -> io::Result<i32> {
+        let mut control = self.control.lock().unwrap_or_else(|e| e.into_inner());
+        let mut msg = vec![REAP];
+        msg.extend_from_slice(&pid.to_le_bytes());
+        control.write_all(&msg)?;
+        let mut status = [0u8; 4];
+        control.read_exact(&mut status)?;
+        Ok(i32::from_le_bytes(status))
+    }
+}
+
+/// The zygote: serve spawn and reap requests until the host goes away.
+fn zygote_main(mut control: UnixStream) -> ! {
+    // SAFETY: plain system calls in a single-threaded process.
+    unsafe {
+        // The host's death ends the zygote (and, through theirs, its children).
+        libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+        // Ctrl-C in the terminal is for the host, which ends the zygote by going away.
+        libc::signal(libc::SIGINT, libc::SIG_IGN);
+    }
+    loop {
+        let mut tag = [0u8; 1];
+        if control.read_exact(&mut tag).is_err() {
+            // SAFETY: leaving without running the host's exit handlers or destructors.
+            unsafe { libc::_exit(0) }
+        }
+        let served = match tag[0] {
+            SPAWN => serve_spawn(&mut control),
+            REAP => serve_reap(&mut control),
+            _ => Err(io::Error::new(io::ErrorKind::InvalidData, "unknown request")),
+        };
+        if served.is_err() {
+            // SAFETY: as above.
+            unsafe { libc::_exit(1) }
+        }
+    }
+}
+
+fn serve_spawn(control: &mut UnixStream) -> io::Result<()> {
+    let mut len = [0u8; 4];
+    control.read_exact(&mut len)?;
+    let mut path = vec![0u8; u32::from_le_bytes(len) as usize];
+    control.read_exact(&mut path)?;
+    let mut memory = [0u8; 8];
+    control.read_exact(&mut memory)?;
+    let memory = u64::from_le_bytes(memory);
+    // SAFETY: the bytes came from `as_encoded_bytes` of an `OsStr` in the host.
+    let path = PathBuf::from(unsafe { std::ffi::OsString::from_encoded_bytes_unchecked(path) });
+
+    let (host_end, child_end) = UnixStream::pair()?;
+    let mut pipe = [0 as RawFd; 2];
+    // SAFETY: `pipe` has room for the two descriptors.
+    check(unsafe { libc::pipe(pipe.as_mut_ptr()) }, "pipe")?;
+    // SAFETY: the descriptors were just made and are owned by nobody else.
+    let (err_r, err_w) = unsafe { (OwnedFd::from_raw_fd(pipe[0]), OwnedFd::from_raw_fd(pipe[1])) };
+    // SAFETY: the zygote is single-threaded.
+    let pid = check(unsafe { libc::fork() }, "fork")?;
+    if pid == 0 {
+        drop(host_end);
+        drop(err_r);
+        // The control socket is the zygote's; a child holding it would keep it open.
+        // SAFETY: closing a descriptor this process owns and never uses again.
+        unsafe { libc::close(control.as_raw_fd()) };
+        let code = super::serve::child_main(&path, child_end, err_w, memory);
+        // SAFETY: leaving without the host's exit handlers.
+        unsafe { libc::_exit(code) }
+    }
+    drop(child_end);
+    drop(err_w);
+    send_fds(control, pid, &[host_end.as_raw_fd(), err_r.as_raw_fd()])
+}
+
+fn serve_reap(control: &mut UnixStream) -> io::Result<()> {
+    let mut pid = [0u8; 4];
+    control.read_exact(&mut pid)?;
+    let pid = i32::from_le_bytes(pid);
+    let mut status: libc::c_int = 0;
+    let deadline = Instant::now() + Duration::from_secs(1);
+    loop {
+        // SAFETY: waiting on a child of this process.
+        let r = unsafe { libc::waitpid(pid, &mut status, libc::WNOHANG) };
+        if r == pid || r < 0 {
+            break;
+        }
+        if Instant::now() >= deadline {
+            // A child that closed its socket but lives on is ended here.
+            // SAFETY: signalling and waiting on a child of this process.
+            unsafe {
+                libc::kill(pid, libc::SIGKILL);
+                libc::waitpid(pid, &mut status, 0);
+            }
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    control.write_all(&status.to_le_bytes())
+}
+
+/// Send `pid` with descriptors `fds` in one message.
+fn send_fds(to: &UnixStream, pid: i32, fds: &[RawFd]) -> io::Result<()> {
+    let data = pid.to_le_bytes();
+    let mut iov = libc::iovec {
+        iov_base: data.as_ptr() as *mut libc::c_void,
+        iov_len: data.len(),
+    };
+    let fd_bytes = std::mem::size_of_val(fds) as u32;
+    // SAFETY: CMSG_SPACE is a pure size computation.
+    let space = unsafe { libc::CMSG_SPACE(fd_bytes) } as usize;
+    let mut cbuf = vec![0u8; space];
+    // SAFETY: a zeroed msghdr is valid; every pointer set below outlives the call, and the
+    // control buffer has the room CMSG_SPACE asked for.
+    unsafe {
+        let mut msg: libc::msghdr = std::mem::zeroed();
+        msg.msg_iov = &mut iov;
+        msg.msg_iovlen = 1;
+        msg.msg_control = cbuf.as_mut_ptr() as *mut libc::c_void;
+        msg.msg_controllen = space as _;
+        let cmsg = libc::CMSG_FIRSTHDR(&msg);
+        (*cmsg).cmsg_level = libc::SOL_SOCKET;
+        (*cmsg).cmsg_type = libc::SCM_RIGHTS;
+        (*cmsg).cmsg_len = libc::CMSG_LEN(fd_bytes) as _;
+        std::ptr::copy_nonoverlapping(
+            fds.as_ptr(),
+            libc::CMSG_DATA(cmsg) as *mut RawFd,
+            fds.len(),
+        );
+        check(
+            libc::sendmsg(to.as_raw_fd(), &msg, 0) as libc::c_int,
+            "sendmsg",
+        )?;
+    }
+    Ok(())
+}
+
+/// Receive what [`send_fds`] sent.
+fn recv_fds(from: &UnixStream) -> io::Result<(i32, Vec<OwnedFd>)> {
+    let mut data = [0u8; 4];
+    let mut iov = libc::iovec {
+        iov_base: data.as_mut_ptr() as *mut libc::c_void,
+        iov_len: data.len(),
+    };
+    // SAFETY: as in `send_fds`; room for up to four descriptors.
+    let space = unsafe { libc::CMSG_SPACE(4 * std::mem::size_of::<RawFd>() as u32) } as usize;
+    let mut cbuf = vec![0u8; space];
+    let mut fds = Vec::new();
+    // SAFETY: the buffers outlive the call; descriptors are taken only from a SCM_RIGHTS
+    // header the kernel filled in, each now owned by this process.
+    unsafe {
+        let mut msg: libc::msghdr = std::mem::zeroed();
+        msg.msg_iov = &mut iov;
+        msg.msg_iovlen = 1;
+        msg.msg_control = cbuf.as_mut_ptr() as *mut libc::c_void;
+        msg.msg_controllen = space as _;
+        let n = libc::recvmsg(from.as_raw_fd(), &mut msg, libc::MSG_CMSG_CLOEXEC);
+        check(n as libc::c_int, "recvmsg")?;
+        if n as usize != data.len() {
+            return Err(io::Error::new(
+                io::ErrorKind::UnexpectedEof,
+                "the plugin zygote went away",
+            ));
+        }
+        let mut cmsg = libc::CMSG_FIRSTHDR(&msg);
+        while !cmsg.is_null() {
+            if (*cmsg).cmsg_level == libc::SOL_SOCKET && (*cmsg).cmsg_type == libc::SCM_RIGHTS {
+                let n = ((*cmsg).cmsg_len as usize - libc::CMSG_LEN(0) as usize)
+                    / std::mem::size_of::<RawFd>();
+                let p = libc::CMSG_DATA(cmsg) as *const RawFd;
+                for i in 0..n {
+                    fds.push(OwnedFd::from_raw_fd(p.add(i).read_unaligned()));
+                }
+            }
+            cmsg = libc::CMSG_NXTHDR(&msg, cmsg);
+        }
+    }
+    Ok((i32::from_le_bytes(data), fds))
+}
+
+/// A raw wait status in words: `killed by signal 11 (SIGSEGV)`, `exited with status 3`.
+pub fn describe_status(status: i32) -> String {
+    if libc::WIFSIGNALED(status) {
+        let sig = libc::WTERMSIG(status);
+        format!("killed by signal {sig} ({})", signal_name(sig))
+    } else if libc::WIFEXITED(status) {
+        format!("exited with status {}", libc::WEXITSTATUS(status))
+    } else {
+        format!("ended with wait status {status}")
+    }
+}
+
+fn signal_name(sig: i32) -> &'static str {
+    match sig {
+        libc::SIGSEGV => "SIGSEGV",
+        libc::SIGABRT => "SIGABRT",
+        libc::SIGKILL => "SIGKILL",
+        libc::SIGBUS => "SIGBUS",
+        libc::SIGFPE => "SIGFPE",
+        libc::SIGILL => "SIGILL",
+        libc::SIGTERM => "SIGTERM",
+        libc::SIGTRAP => "SIGTRAP",
+        libc::SIGSYS => "SIGSYS",
+        _ => "signal",
+    }
+}
