@@ -8,7 +8,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 use super::PluginArgs;
 use crate::cell::{Catalogue, ObjectKind};
 use crate::eval::model::{LoopOverrides, LoopSettings, bind, closed_loop, progress_plot};
-use crate::eval::{Comparison, Report, plan, run_experts, segment_names};
+use crate::episode::run_expert;
+use crate::eval::log::{EpisodeLog, Logged, read_log};
+use crate::eval::{Comparison, EpisodeEntry, Report, plan, segment_names};
 use crate::fsutil::{create_dir, write_atomic};
 use crate::task::Task;
 
@@ -83,6 +85,10 @@ pub struct Args {
     /// Output folder for report.json and report.md.
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
+    /// Continue a run that was stopped: keep the episodes its `episodes/` log holds, run
+    /// the rest, and write the report the uninterrupted run would have written.
+    #[arg(long)]
+    pub resume: bool,
     #[command(flatten)]
     pub device: super::DeviceArgs,
     #[command(flatten)]
@@ -182,12 +188,49 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let first_index = shard.range(planned.len()).start;
     let episodes = &planned[shard.range(planned.len())];
     let names = segment_names(&sequence);
+    let object_names: Vec<&str> = objects.iter().map(|o| o.name()).collect();
+    // What makes this run this run, for `--resume` (`videos` and `plots` only draw it).
+    let run_of = |policy: serde_json::Value| {
+        serde_json::json!({
+            "command": "eval",
+            "task": task.name,
+            "task_file": std::fs::read_to_string(&task.path).unwrap_or_default(),
+            "seed": args.seed,
+            "episodes_per_goal": args.episodes_per_goal,
+            "objects": object_names,
+            "shard": shard.to_string(),
+            "camera_noise": camera.to_string(),
+            "policy": policy,
+        })
+    };
+    let mut plugin_faults = 0;
     let report = match args.policy {
         Policy::Expert => {
-            let bar = progress_bar(episodes.len() as u64, "eval");
-            let outcomes = run_experts(&sequence, &task, episodes, camera, || bar.inc(1));
+            let log_path = args.out.join("episodes/expert.jsonl");
+            let log = EpisodeLog::open(&log_path, run_of(serde_json::json!("expert")), args.resume)?;
+            stop_on_hang(&args.out, &log_path, "expert", &task.name, args.seed, &names);
+            let pending: Vec<usize> = (0..episodes.len())
+                .filter(|i| !log.done().contains_key(&(first_index + i)))
+                .collect();
+            let bar = progress_bar(pending.len() as u64, "eval");
+            let logged = crate::parallel::map(
+                &pending,
+                crate::parallel::cores(),
+                |&i| {
+                    let o = run_expert(&sequence, &episodes[i].spec(&task, camera), None);
+                    let l = Logged {
+                        index: first_index + i,
+                        entry: EpisodeEntry::of(&o, Vec::new(), &names),
+                        frames: None,
+                    };
+                    let written = log.append(&l);
+                    (l, written)
+                },
+                || bar.inc(1),
+            );
             bar.finish_and_clear();
-            Report::new("expert", &task.name, args.seed, &outcomes, &names)
+            let entries = finished(&log, logged)?;
+            Report::from_entries("expert", &task.name, args.seed, entries, &names)
         }
         Policy::Model => {
             if args.models.is_empty() {
@@ -216,41 +259,78 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                     ),
                 )?;
                 let label = format!("{} ({})", model.kind.name(), dir.display());
-                let bar = progress_bar(
-                    episodes.len() as u64,
-                    &format!("eval {}", model.kind.name()),
-                );
-                let videos = args.videos.saturating_sub(first_index);
-                let (outcomes, logs, drawn) = crate::eval::model::run(
-                    &sequence,
-                    &policy,
-                    &task,
-                    episodes,
-                    camera,
-                    videos,
-                    || bar.inc(1),
-                );
-                bar.finish_and_clear();
+                let lp = closed_loop(&policy, &sequence);
+                let log_path = args.out.join(format!("episodes/model-{m}.jsonl"));
+                let log = EpisodeLog::open(
+                    &log_path,
+                    run_of(serde_json::json!({
+                        "model": dir.display().to_string(),
+                        "model_file": serde_json::to_value(&file)?,
+                        "closed_loop": serde_json::to_value(&lp)?,
+                    })),
+                    args.resume,
+                )?;
+                stop_on_hang(&args.out, &log_path, &label, &task.name, args.seed, &names);
                 // Files are named by the episode's number in the whole run, and by the
                 // model's place on the command line when two models are of one kind.
                 let kind = match m {
                     0 => model.kind.name().to_string(),
                     m => format!("{}-{m}", model.kind.name()),
                 };
+                let video_file = |i: usize, goal: &str| format!("videos/{kind}-{i:02}-{goal}.gif");
+                let pending: Vec<(usize, &crate::eval::PlannedEpisode)> = (0..episodes.len())
+                    .filter(|i| !log.done().contains_key(&(first_index + i)))
+                    .map(|i| (first_index + i, &episodes[i]))
+                    .collect();
+                let bar = progress_bar(
+                    pending.len() as u64,
+                    &format!("eval {}", model.kind.name()),
+                );
+                let mut logged = Vec::new();
+                crate::eval::model::run(
+                    &sequence,
+                    &policy,
+                    &task,
+                    &pending,
+                    camera,
+                    args.videos,
+                    |i, o, inferences, video| {
+                        // Each episode's animation is written as it finishes, like its line.
+                        let frames = match video {
+                            Some(video) => {
+                                create_dir(&args.out.join("videos"))?;
+                                let file = video_file(i, o.goal.name());
+                                Some(video.write(&args.out.join(&file), 100)?)
+                            }
+                            None => None,
+                        };
+                        let l = Logged {
+                            index: i,
+                            entry: EpisodeEntry::of(&o, inferences, &names),
+                            frames,
+                        };
+                        let written = log.append(&l);
+                        logged.push((l, written));
+                        bar.inc(1);
+                        Ok(())
+                    },
+                )?;
+                bar.finish_and_clear();
+                let done: Vec<Logged> = {
+                    let mut all: std::collections::BTreeMap<usize, Logged> = log.done().clone();
+                    for (l, written) in logged {
+                        written?;
+                        all.insert(l.index, l);
+                    }
+                    all.into_values().collect()
+                };
                 let mut figures = Vec::new();
-                if !drawn.is_empty() {
-                    create_dir(&args.out.join("videos"))?;
-                }
-                for (i, video) in &drawn {
-                    let o = &outcomes[*i];
-                    let file =
-                        format!("videos/{kind}-{:02}-{}.gif", first_index + i, o.goal.name());
-                    let frames = video.write(&args.out.join(&file), 100)?;
+                for l in done.iter().filter(|l| l.frames.is_some()) {
                     figures.push(crate::eval::Figure {
-                        file,
-                        episode: first_index + i,
-                        seed: o.seed,
-                        frames: Some(frames),
+                        file: video_file(l.index, &l.entry.goal),
+                        episode: l.index,
+                        seed: l.entry.seed,
+                        frames: l.frames,
                     });
                 }
                 if model.kind == backbone::PolicyKind::Must {
@@ -258,45 +338,112 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                     create_dir(&plots)?;
                     let skills: Vec<String> =
                         sequence.iter().map(|p| p.name().to_string()).collect();
-                    let plotted = args.plots.saturating_sub(first_index);
-                    for (i, (o, log)) in outcomes.iter().zip(&logs).take(plotted).enumerate() {
-                        let i = first_index + i;
-                        let name = format!("{kind}-{i:02}-{}.png", o.goal.name());
-                        let verdict = if o.completed { "completed" } else { "failed" };
+                    for l in done.iter().filter(|l| l.index < args.plots) {
+                        let (i, e) = (l.index, &l.entry);
+                        let name = format!("{kind}-{i:02}-{}.png", e.goal);
+                        let verdict = if e.completed { "completed" } else { "failed" };
                         let title = format!(
                             "episode {i}, goal {}, {verdict} in {} steps",
-                            o.goal.name(),
-                            o.total_steps
+                            e.goal, e.total_steps
                         );
-                        progress_plot(log, &skills, o.total_steps, &title, &plots.join(&name))?;
+                        progress_plot(
+                            &e.inferences,
+                            &skills,
+                            e.total_steps,
+                            &title,
+                            &plots.join(&name),
+                        )?;
                         figures.push(crate::eval::Figure {
                             file: format!("plots/{name}"),
                             episode: i,
-                            seed: o.seed,
+                            seed: e.seed,
                             frames: None,
                         });
                     }
                 }
-                let mut report = Report::with_inferences(
-                    &label, &task.name, args.seed, &outcomes, &logs, &names,
-                );
-                report.closed_loop = Some(closed_loop(&policy, &sequence));
+                let entries = done.into_iter().map(|l| l.entry).collect();
+                let mut report =
+                    Report::from_entries(&label, &task.name, args.seed, entries, &names);
+                report.closed_loop = Some(lp);
                 report.device = Some(super::device_name(device));
                 figures.sort_by_key(|f| (f.episode, f.frames.is_none()));
                 report.figures = figures;
                 reports.push(report);
             }
             let mut main = reports.remove(0);
+            plugin_faults += reports.iter().map(|r| r.plugin_faults).sum::<usize>();
             main.comparisons = reports.iter().map(|b| Comparison::new(&main, b)).collect();
             main.baselines = reports;
             main
         }
     };
     let mut report = report;
+    plugin_faults += report.plugin_faults;
     report.shard = (!shard.is_whole()).then_some(shard);
     report.set_camera_noise(camera);
     write_report(&report, &args.out)?;
-    Ok(ExitCode::SUCCESS)
+    Ok(fault_status(plugin_faults))
+}
+
+/// Exit status of a run in which some episodes failed through a plugin fault.
+pub const PLUGIN_FAULT_EXIT: u8 = 3;
+
+/// 0, or [`PLUGIN_FAULT_EXIT`] with a line saying so when `faults` episodes failed that way.
+pub fn fault_status(faults: usize) -> ExitCode {
+    if faults == 0 {
+        return ExitCode::SUCCESS;
+    }
+    eprintln!(
+        "error: {faults} episode(s) failed through a plugin fault (see the report's failures); \
+         exit status {PLUGIN_FAULT_EXIT}"
+    );
+    ExitCode::from(PLUGIN_FAULT_EXIT)
+}
+
+/// The log's earlier episodes and this run's, in episode order; an episode whose line could
+/// not be written fails the run (its result would be lost to `--resume`).
+fn finished(
+    log: &EpisodeLog,
+    new: Vec<(Logged, anyhow::Result<()>)>,
+) -> anyhow::Result<Vec<EpisodeEntry>> {
+    let mut all: std::collections::BTreeMap<usize, EpisodeEntry> =
+        log.done().iter().map(|(i, l)| (*i, l.entry.clone())).collect();
+    for (l, written) in new {
+        written?;
+        all.insert(l.index, l.entry);
+    }
+    Ok(all.into_values().collect())
+}
+
+/// Should an in-process plugin call hang while `policy` runs, write the report of its
+/// episodes finished so far (from its log, which the hung thread does not hold) first.
+fn stop_on_hang(
+    out: &std::path::Path,
+    log: &std::path::Path,
+    policy: &str,
+    task: &str,
+    seed: u64,
+    names: &crate::eval::SegmentNames,
+) {
+    let (out, log, policy, task, names) = (
+        out.to_path_buf(),
+        log.to_path_buf(),
+        policy.to_string(),
+        task.to_string(),
+        names.clone(),
+    );
+    crate::plugins::watchdog::on_hang(move |why| {
+        let Ok(done) = read_log(&log) else { return };
+        let entries = done.into_iter().map(|l| l.entry).collect();
+        let mut report = Report::from_entries(&policy, &task, seed, entries, &names);
+        report.stopped = Some(why.to_string());
+        if write_report(&report, &out).is_ok() {
+            eprintln!(
+                "wrote the report of the {} episodes finished; --resume continues the run",
+                report.episodes
+            );
+        }
+    });
 }
 
 /// Print a report's tables and write its files into `out`.

@@ -10,7 +10,8 @@ use serde::{Deserialize, Serialize};
 use super::PluginArgs;
 use super::eval::progress_bar;
 use crate::cell::Catalogue;
-use crate::eval::PlannedEpisode;
+use crate::eval::log::{EpisodeLog, Logged};
+use crate::eval::{EpisodeEntry, PlannedEpisode};
 use crate::eval::model::{LoopOverrides, LoopSettings, bind};
 use crate::fsutil::{create_dir, write_atomic};
 use crate::task::Task;
@@ -38,6 +39,10 @@ pub struct Args {
     /// Folder for report.json (default: none written).
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
+    /// Continue a run that was stopped: keep the episodes its `--out` folder's episode log
+    /// holds and run the rest.
+    #[arg(long)]
+    pub resume: bool,
     #[command(flatten)]
     pub device: super::DeviceArgs,
     #[command(flatten)]
@@ -228,8 +233,28 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             "--shard needs --out: a shard's verdict is made by `must merge` over the parts' reports"
         );
     }
+    if args.resume && args.out.is_none() {
+        anyhow::bail!("--resume needs --out: the episode log it continues is kept there");
+    }
     let total: usize = suites.iter().map(|s| s.2 as usize).sum();
     let part = shard.range(total);
+    // Each finished episode is logged as it finishes (with --out), for --resume.
+    let log = match &args.out {
+        Some(out) => {
+            let run = serde_json::json!({
+                "command": "regress",
+                "model": args.model.display().to_string(),
+                "model_file": serde_json::to_value(&file)?,
+                "suites": suites.iter().map(|(n, _, k)| format!("{n}:{k}")).collect::<Vec<_>>(),
+                "seed": args.seed,
+                "shard": shard.to_string(),
+                "camera_noise": args.camera.camera_noise.to_string(),
+            });
+            Some(EpisodeLog::open(&out.join("episodes/regress.jsonl"), run, args.resume)?)
+        }
+        None => None,
+    };
+    let mut faults = 0;
     let mut verdicts = BTreeMap::new();
     let mut offset = 0usize;
     for (name, plugin, n) in suites {
@@ -248,34 +273,60 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             &registry.plugins,
             settings.clone(),
         )?;
-        let episodes = &suite(&task, &object, n, args.seed)[mine];
-        let bar = progress_bar(episodes.len() as u64, &format!("regress {name}"));
-        let (outcomes, _, _) = crate::eval::model::run(
+        let planned = suite(&task, &object, n, args.seed);
+        let first = offset - n as usize;
+        let mut entries: BTreeMap<usize, EpisodeEntry> = BTreeMap::new();
+        let mut pending = Vec::new();
+        for i in mine.clone() {
+            match log.as_ref().and_then(|l| l.done().get(&(first + i))) {
+                Some(l) => {
+                    entries.insert(i, l.entry.clone());
+                }
+                None => pending.push((i, &planned[i])),
+            }
+        }
+        let bar = progress_bar(pending.len() as u64, &format!("regress {name}"));
+        let names = crate::eval::segment_names(&sequence);
+        crate::eval::model::run(
             &sequence,
             &policy,
             &task,
-            episodes,
+            &pending,
             args.camera.camera_noise,
             0,
-            || bar.inc(1),
-        );
+            |i, o, _, _| {
+                let entry = EpisodeEntry::of(&o, Vec::new(), &names);
+                if let Some(log) = &log {
+                    log.append(&Logged {
+                        index: first + i,
+                        entry: entry.clone(),
+                        frames: None,
+                    })?;
+                }
+                entries.insert(i, entry);
+                bar.inc(1);
+                Ok(())
+            },
+        )?;
         bar.finish_and_clear();
-        let successes = outcomes.iter().filter(|o| o.completed).count() as u32;
-        let failures = outcomes
-            .iter()
-            .filter(|o| !o.completed)
-            .map(|o| {
+        let episodes = entries.len();
+        faults += entries.values().filter(|e| e.plugin_fault).count();
+        let successes = entries.values().filter(|e| e.completed).count() as u32;
+        let failures = entries
+            .values()
+            .filter(|e| !e.completed)
+            .map(|e| {
                 format!(
                     "seed {}: {}",
-                    o.seed,
-                    o.failure.as_deref().unwrap_or("did not finish")
+                    e.seed,
+                    e.failure.as_deref().unwrap_or("did not finish")
                 )
             })
             .collect();
         verdicts.insert(
             name.clone(),
             SkillVerdict::new(
-                episodes.len() as u32,
+                episodes as u32,
                 successes,
                 floor.min_success,
                 failures,
@@ -298,6 +349,10 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             serde_json::to_string_pretty(&report)?.as_bytes(),
         )?;
         println!("wrote {}", out.join("report.json").display());
+    }
+    // A plugin fault says more than the floor: the skill's code failed, not its head.
+    if faults > 0 {
+        return Ok(super::eval::fault_status(faults));
     }
     if !shard.is_whole() {
         println!("shard {shard}: the verdict is `must merge`'s, over every shard's report");

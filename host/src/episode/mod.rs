@@ -7,6 +7,7 @@ mod record;
 mod redo;
 mod runner;
 mod score;
+mod stop;
 
 pub use self::ensemble::ChunkBuffer;
 pub use self::model_runner::{Inference, ModelPolicy, Seen, run_model, run_model_observed};

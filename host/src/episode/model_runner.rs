@@ -12,6 +12,7 @@ use super::ensemble::ChunkBuffer;
 use super::record::{FinalObject, Outcome, from_tool_frame, proprio};
 use super::runner::EpisodeSpec;
 use super::score::Scorer;
+use super::stop::Stop;
 use crate::cell::{self, Camera, Cell, EpisodeCameras, Image};
 use crate::plugins::Plugin;
 use crate::progss::Selector;
@@ -194,8 +195,8 @@ pub fn run_model_observed(
 ) -> (Outcome, Vec<Inference>) {
     let mut out = Outcome::start(spec.seed, &spec.object.name, spec.goal, sequence);
     let mut log = Vec::new();
-    if let Err(reason) = drive(sequence, policy, spec, &mut out, &mut log, &mut observe) {
-        out.failure = Some(reason);
+    if let Err(stop) = drive(sequence, policy, spec, &mut out, &mut log, &mut observe) {
+        stop.record(&mut out);
     }
     (out, log)
 }
@@ -207,9 +208,8 @@ fn drive(
     out: &mut Outcome,
     log: &mut Vec<Inference>,
     observe: &mut dyn FnMut(&Seen),
-) -> Result<(), String> {
-    let fault = |f: crate::plugins::PluginFault| f.to_string();
-    let (skills, mut cell) = super::runner::start(sequence, spec).map_err(fault)?;
+) -> Result<(), Stop> {
+    let (skills, mut cell) = super::runner::start(sequence, spec)?;
     let n = skills.len();
     let mut skills = skills;
     let mut scorer = Scorer::from_stage(0, cell.steps());
@@ -218,14 +218,14 @@ fn drive(
     let mut selector = policy.selector.clone();
     let mut last_inference: Option<u64> = None;
     // Where the object ends is read once the loop is left, whichever way it is left.
-    let mut run = || -> Result<(), String> {
+    let mut run = || -> Result<(), Stop> {
         loop {
             let view = cell.view();
-            let stage = scorer.update(&view, &mut skills, out).map_err(fault)?;
+            let stage = scorer.update(&view, &mut skills, out)?;
             if stage == n
                 && scorer
                     .hold(&view, &mut skills[n - 1], spec.hold_steps, out)
-                    .map_err(fault)?
+                    ?
             {
                 return Ok(());
             }
@@ -235,10 +235,10 @@ fn drive(
                 } else {
                     "holding the goal".into()
                 };
-                return Err(format!(
+                return Err(Stop::Failed(format!(
                     "the episode ran out of its {} steps {at}",
                     spec.step_limit
-                ));
+                )));
             }
             let step = view.step;
             if last_inference.is_none_or(|t| step - t >= policy.infer_every as u64) {
@@ -259,7 +259,7 @@ fn drive(
             cell.step(&action);
             out.total_steps = cell.steps();
             if let Some(f) = cell.fault() {
-                return Err(f.to_string());
+                return Err(Stop::Failed(f.to_string()));
             }
         }
     };

@@ -183,6 +183,9 @@ pub struct Outcome {
     pub total_steps: u64,
     /// Why the episode failed, when it did.
     pub failure: Option<String>,
+    /// It failed because a call into a plugin failed (a panic, a refusal, a crash or a
+    /// time-out), not on the task's own terms.
+    pub plugin_fault: bool,
     /// Where the object was when the episode ended (model episodes).
     pub final_object: Option<FinalObject>,
 }
@@ -222,6 +225,7 @@ impl Outcome {
             execution_steps: None,
             total_steps: 0,
             failure: None,
+            plugin_fault: false,
             final_object: None,
         }
     }

@@ -8,6 +8,7 @@ use super::perturb::{Perturbation, Perturber};
 use super::record::{Outcome, Recording, StepRecord, action_vector, proprio};
 use super::redo;
 use super::score::Scorer;
+use super::stop::Stop;
 use crate::cell::{self, Camera, CameraNoise, Cell, EpisodeCameras};
 use crate::plugins::{Plugin, PluginFault, SkillHandle};
 
@@ -63,9 +64,8 @@ pub fn run_expert(
     rec: Option<&mut Recording>,
 ) -> Outcome {
     let mut outcome = Outcome::start(spec.seed, &spec.object.name, spec.goal, sequence);
-    match drive(sequence, spec, &mut outcome, rec) {
-        Ok(()) => {}
-        Err(reason) => outcome.failure = Some(reason),
+    if let Err(stop) = drive(sequence, spec, &mut outcome, rec) {
+        stop.record(&mut outcome);
     }
     outcome
 }
@@ -75,8 +75,8 @@ fn drive(
     spec: &EpisodeSpec,
     out: &mut Outcome,
     mut rec: Option<&mut Recording>,
-) -> Result<(), String> {
-    let (mut skills, mut cell) = start(sequence, spec).map_err(|f| f.to_string())?;
+) -> Result<(), Stop> {
+    let (mut skills, mut cell) = start(sequence, spec)?;
     if let Some(r) = rec.as_deref_mut() {
         r.goal_image = Some(cell::goal_image(&cell, spec.goal));
     }
@@ -147,10 +147,9 @@ impl SkillRun<'_, '_> {
         skills: &mut [SkillHandle],
         scorer: &mut Scorer,
         out: &mut Outcome,
-    ) -> Result<(), String> {
-        let fault = |f: PluginFault| f.to_string();
+    ) -> Result<(), Stop> {
         let (k, limit, spec) = (self.k, self.limit, self.spec);
-        skills[k].reset(&cell.view()).map_err(fault)?;
+        skills[k].reset(&cell.view())?;
         let mut taken = 0u64;
         loop {
             let view = cell.view();
@@ -159,22 +158,22 @@ impl SkillRun<'_, '_> {
             if taken < limit && cell.steps() < spec.step_limit {
                 skills[k].prefetch_act(&view, true);
             }
-            if scorer.update(&view, skills, out).map_err(fault)? > k {
+            if scorer.update(&view, skills, out)? > k {
                 return Ok(());
             }
             if taken >= limit {
-                return Err(format!(
+                return Err(Stop::Failed(format!(
                     "skill `{}` did not succeed within its {limit} steps",
                     out.skills[k].name
-                ));
+                )));
             }
             if cell.steps() >= spec.step_limit {
-                return Err(format!(
+                return Err(Stop::Failed(format!(
                     "the episode ran out of its {} steps in `{}`",
                     spec.step_limit, out.skills[k].name
-                ));
+                )));
             }
-            let step = skills[k].act(&view).map_err(fault)?;
+            let step = skills[k].act(&view)?;
             let (action, perturbed) = self.perturber.apply(&step.action);
             cell.step(&action);
             taken += 1;
@@ -208,7 +207,7 @@ impl SkillRun<'_, '_> {
                 record_step(r, cell, spec, record);
             }
             if let Some(f) = cell.fault() {
-                return Err(format!("{} during `{}`", f, out.skills[k].name));
+                return Err(Stop::Failed(format!("{} during `{}`", f, out.skills[k].name)));
             }
         }
     }
@@ -222,29 +221,28 @@ pub(super) fn hold(
     scorer: &mut Scorer,
     spec: &EpisodeSpec,
     out: &mut Outcome,
-) -> Result<(), String> {
+) -> Result<(), Stop> {
     let skill = skills.last_mut().expect("a sequence has a skill");
     loop {
         let view = cell.view();
         // It acts unless this step completes the hold, which only its test holding can.
         skill.prefetch_act(&view, scorer.completes_on_success(spec.hold_steps));
         if scorer
-            .hold(&view, skill, spec.hold_steps, out)
-            .map_err(|f| f.to_string())?
+            .hold(&view, skill, spec.hold_steps, out)?
         {
             return Ok(());
         }
         if cell.steps() >= spec.step_limit {
-            return Err(format!(
+            return Err(Stop::Failed(format!(
                 "the object did not stay at the goal for {} steps",
                 spec.hold_steps
-            ));
+            )));
         }
-        let step = skill.act(&view).map_err(|f| f.to_string())?;
+        let step = skill.act(&view)?;
         cell.step(&step.action);
         out.total_steps = cell.steps();
         if let Some(f) = cell.fault() {
-            return Err(f.to_string());
+            return Err(Stop::Failed(f.to_string()));
         }
     }
 }

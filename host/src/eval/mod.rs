@@ -1,6 +1,7 @@
 //! Closed-loop evaluation over goals × objects × episodes, and its reports.
 
 mod html;
+pub mod log;
 mod merge;
 pub mod model;
 mod report;

@@ -41,6 +41,9 @@ pub struct EpisodeEntry {
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub segments_completed: Vec<String>,
     pub failure: Option<String>,
+    /// It failed because a call into a plugin failed (the failure names the file and call).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub plugin_fault: bool,
     /// Model policies: where the object was at the end.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub final_object: Option<FinalObject>,
@@ -60,6 +63,14 @@ pub struct Report {
     pub seed: u64,
     pub episodes: usize,
     pub task_completion: f64,
+    /// Episodes that failed because a plugin call failed (panicked, refused, crashed or
+    /// hung): `eval` then exits with status 3.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub plugin_faults: usize,
+    /// Why the run stopped before its last episode (an in-process plugin call hung); the
+    /// report holds the episodes finished by then, and `--resume` continues the run.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stopped: Option<String>,
     pub skills: BTreeMap<String, f64>,
     /// How often each skill's own success test held (see [`Summary::skills_own_test`]).
     pub skills_own_test: BTreeMap<String, f64>,
@@ -229,6 +240,7 @@ impl EpisodeEntry {
             skills_own_test: o.skill_names(|s| s.own_test),
             segments_completed,
             failure: o.failure.clone(),
+            plugin_fault: o.plugin_fault,
             final_object: o.final_object,
             inferences,
         }
@@ -255,6 +267,10 @@ impl ClosedLoop {
         }
         d
     }
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 impl Report {
@@ -335,6 +351,8 @@ impl Report {
             seed,
             episodes: entries.len(),
             task_completion: total.task_completion,
+            plugin_faults: entries.iter().filter(|e| e.plugin_fault).count(),
+            stopped: None,
             skills: total.skills,
             skills_own_test: total.skills_own_test,
             segments: total.segments,

@@ -18,7 +18,7 @@ struct Slot {
 }
 
 /// What the watchdog runs, once, when a call hangs: write the finished part of the run.
-type OnHang = Box<dyn Fn() + Send>;
+type OnHang = Box<dyn Fn(&str) + Send>;
 
 struct Watchdog {
     epoch: Instant,
@@ -56,7 +56,7 @@ pub fn arm(timeout: Duration) {
 
 /// What to do before exiting on a hang (write the report of the episodes finished). A
 /// command sets it once it has something to write.
-pub fn on_hang(f: impl Fn() + Send + 'static) {
+pub fn on_hang(f: impl Fn(&str) + Send + 'static) {
     if let Some(w) = WATCHDOG.get() {
         *w.on_hang.lock().unwrap() = Some(Box::new(f));
     }
@@ -116,15 +116,17 @@ fn watch() {
                 .then(|| s.what.lock().unwrap().clone())
         });
         if let Some((path, skill, call)) = hung {
-            eprintln!(
-                "error: {}: skill `{skill}` did not return from {call} within {} s \
-                 (--plugin-timeout); stopping the run (exit status {HUNG_EXIT}); \
-                 --isolate runs it out of process, where only its episodes fail",
+            let why = format!(
+                "{}: skill `{skill}` did not return from {call} within {} s (--plugin-timeout)",
                 path.display(),
                 w.timeout.as_secs_f64()
             );
+            eprintln!(
+                "error: {why}; stopping the run (exit status {HUNG_EXIT}); --isolate runs it \
+                 out of process, where only its own episodes fail"
+            );
             if let Some(f) = w.on_hang.lock().unwrap().as_ref() {
-                f();
+                f(&why);
             }
             std::process::exit(HUNG_EXIT as i32);
         }

@@ -18,7 +18,7 @@ use super::zygote::{Zygote, describe_status};
 use crate::plugins::{FaultKind, PluginFault};
 
 /// Lines of a child's stderr kept for the reason of its death.
-const TAIL_LINES: usize = 3;
+const TAIL_LINES: usize = 40;
 
 /// How isolated plugins are run.
 #[derive(Clone, Copy, Debug)]
@@ -33,6 +33,8 @@ pub struct Limits {
 struct Child {
     pid: i32,
     socket: UnixStream,
+    /// The same socket, buffered for reading: a reply frame in one system call.
+    replies: BufReader<UnixStream>,
     tail: Arc<Mutex<VecDeque<String>>>,
     /// The stderr forwarder, which ends when the child's stderr closes.
     forwarder: Option<std::thread::JoinHandle<()>>,
@@ -107,6 +109,7 @@ impl ChildPool {
         });
         Ok(Child {
             pid: s.pid,
+            replies: BufReader::new(s.socket.try_clone()?),
             socket: s.socket,
             tail,
             forwarder: Some(forwarder),
@@ -138,7 +141,7 @@ impl ChildPool {
     /// Read one reply frame within the time-out.
     fn receive(&self, child: &mut Child, call: &'static str) -> Result<Vec<u8>, PluginFault> {
         let mut frame = Vec::new();
-        match wire::read_frame(&mut child.socket, &mut frame) {
+        match wire::read_frame(&mut child.replies, &mut frame) {
             Ok(Some(())) => Ok(frame),
             Ok(None) => Err(self.died(child, call)),
             Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => {
@@ -212,13 +215,23 @@ impl ChildPool {
                 std::thread::sleep(Duration::from_millis(1));
             }
         }
-        child.tail.lock().unwrap().back().cloned()
+        // The message, not the backtrace lines or notes after it.
+        let informative = |l: &&String| {
+            let t = l.trim_start();
+            !(t.is_empty()
+                || l.starts_with(char::is_whitespace)
+                || t.starts_with("note:")
+                || t.starts_with("stack backtrace")
+                || t.starts_with("at "))
+        };
+        child.tail.lock().unwrap().iter().rev().find(informative).cloned()
     }
 
     /// End a child that is no longer wanted: closing its socket ends its loop.
     fn retire(&self, child: Child) {
         let pid = child.pid;
         drop(child.socket);
+        drop(child.replies);
         let _ = self.zygote.reap(pid);
     }
 
@@ -311,8 +324,9 @@ struct Tests {
     with_act: bool,
     /// `None` while the request is in flight.
     results: Option<TestResults>,
-    /// The `act` a `TestsAct` ran on the view, until [`RemoteSkill::act`] takes it.
-    act: Option<Result<ExpertStep, SkillError>>,
+    /// The child acted on the view after its tests: the reply is the next frame, which
+    /// [`RemoteSkill::act`] reads.
+    acted: bool,
 }
 
 /// One instance of a skill, in its own child.
@@ -325,14 +339,15 @@ pub struct RemoteSkill {
 
 impl Drop for RemoteSkill {
     fn drop(&mut self) {
-        if let Some(mut child) = self.child.take() {
+        if let Some(child) = self.child.take() {
             // A reply still in flight would answer the next episode's first call.
-            if matches!(&self.tests, Some(Tests { results: None, .. }))
-                && self.pool.receive(&mut child, "success").is_err()
-            {
+            self.child = Some(child);
+            if self.settle().is_err() || self.tests.as_ref().is_some_and(|t| t.acted) {
                 return;
             }
-            self.pool.idle.lock().unwrap().push(child);
+            if let Some(child) = self.child.take() {
+                self.pool.idle.lock().unwrap().push(child);
+            }
         }
     }
 }
@@ -361,6 +376,16 @@ impl RemoteSkill {
 
     /// Wait for a tests reply still in flight, so that the next reply read is this call's.
     fn settle(&mut self) -> Result<(), PluginFault> {
+        if self.tests.as_ref().is_some_and(|t| t.acted) {
+            // An act nobody took (the scorer moved past this skill): read it off the wire.
+            self.tests.as_mut().expect("checked").acted = false;
+            self.read_act()?;
+        }
+        self.settle_tests()
+    }
+
+    /// Wait for a tests reply still in flight (not the act that may follow it).
+    fn settle_tests(&mut self) -> Result<(), PluginFault> {
         if let Some(t) = &self.tests
             && t.results.is_none()
         {
@@ -368,21 +393,26 @@ impl RemoteSkill {
             let reply = self.pool.receive(&mut child, "success")?;
             self.child = Some(child);
             let with_act = t.with_act;
-            let (results, act) = self.decode(&reply, "success", |r| {
+            let (results, acted) = self.decode(&reply, "success", |r| {
                 let success = r.result(|r| r.bool())?;
                 let n = r.u32()?;
                 let segments = (0..n).map(|_| r.result(|r| r.bool())).collect::<wire::Got<_>>()?;
-                let act = match with_act && r.bool()? {
-                    true => Some(r.result(|r| r.expert_step())?),
-                    false => None,
-                };
-                Ok(((success, segments), act))
+                let acted = with_act && r.bool()?;
+                Ok(((success, segments), acted))
             })?;
             let t = self.tests.as_mut().expect("checked");
             t.results = Some(results);
-            t.act = act;
+            t.acted = acted;
         }
         Ok(())
+    }
+
+    /// The reply to the `act` a `TestsAct` ran.
+    fn read_act(&mut self) -> Result<ExpertStep, PluginFault> {
+        let mut child = self.child.take().ok_or_else(|| self.gone("act"))?;
+        let reply = self.pool.receive(&mut child, "act")?;
+        self.child = Some(child);
+        self.decode(&reply, "act", |r| r.expert_step())
     }
 
     /// A call and its decoded value.
@@ -455,9 +485,9 @@ impl RemoteSkill {
 
     pub fn act(&mut self, view: &CellView) -> Result<ExpertStep, PluginFault> {
         if self.tests.as_ref().is_some_and(|t| t.view == *view && t.with_act) {
-            self.settle()?;
-            if let Some(step) = self.tests.take().and_then(|t| t.act) {
-                return step.map_err(|e| self.pool.fault(FaultKind::Error, "act", e.to_string()));
+            self.settle_tests()?;
+            if self.tests.take().is_some_and(|t| t.acted) {
+                return self.read_act();
             }
         }
         let mut w = Writer::frame(Request::Act as u8);
@@ -504,7 +534,7 @@ impl RemoteSkill {
             view: *view,
             with_act: act.is_some(),
             results: None,
-            act: None,
+            acted: false,
         });
     }
 
@@ -523,7 +553,7 @@ impl RemoteSkill {
                 return Err(self.pool.died(&mut child, "success"));
             }
         }
-        self.settle()?;
+        self.settle_tests()?;
         Ok(self.tests.as_ref().and_then(|t| t.results.as_ref()).expect("settled"))
     }
 

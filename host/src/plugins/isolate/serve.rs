@@ -41,6 +41,10 @@ pub fn child_main(path: &Path, socket: UnixStream, stderr: OwnedFd, memory: u64)
         }
     }
     drop(stderr);
+    // A backtrace of this large binary takes seconds to symbolise, and says nothing of the
+    // plugin's own code: the reason is the message before it.
+    // SAFETY: the child is single-threaded; nothing reads the environment concurrently.
+    unsafe { std::env::set_var("RUST_BACKTRACE", "0") };
     if memory > 0
         && let Some(now) = address_space()
     {
@@ -156,6 +160,10 @@ fn serve(path: &Path, socket: UnixStream) -> std::io::Result<()> {
                         if request == Request::TestsAct {
                             w.bool(go);
                             if go {
+                                // The tests go first, in a frame of their own, so that a
+                                // death in `act` is named as one.
+                                w.send(&mut out)?;
+                                w = Writer::frame(Request::Act as u8);
                                 w.result(s.act(&v).map_err(err), |w, a| w.expert_step(&a));
                             }
                         }
