@@ -176,8 +176,10 @@ fn a_plugin_that_panics_during_an_episode_fails_that_episode_only() {
             ],
             &[("MUST_PANICKY_AT", call)],
         );
-        assert!(
-            o.status.success(),
+        // Every episode failed through the plugin: the run finishes and says so (status 3).
+        assert_eq!(
+            o.status.code(),
+            Some(3),
             "{call}: the host must not abort: {}",
             stderr(&o)
         );
@@ -185,6 +187,7 @@ fn a_plugin_that_panics_during_an_episode_fails_that_episode_only() {
             serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap())
                 .unwrap();
         assert_eq!(report["task_completion"], 0.0);
+        assert_eq!(report["plugin_faults"], 2);
         let failure = report["episode_results"][0]["failure"].as_str().unwrap();
         assert!(
             failure.contains(&format!("panics in {call}")) && failure.contains("libpanicky.so"),
