@@ -27,6 +27,8 @@ struct Entry {
     segments: Vec<String>,
     threshold: f32,
     summary: String,
+    /// Where its code runs: `in-process`, or `isolated` (a child process per instance).
+    runs: &'static str,
     /// With `--model`: whether the model has a head for this skill.
     #[serde(skip_serializing_if = "Option::is_none")]
     trained: Option<bool>,
@@ -71,6 +73,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 segments: p.segments(),
                 threshold: p.descriptor.threshold,
                 summary: p.descriptor.summary.to_string(),
+                runs: if p.isolated() { "isolated" } else { "in-process" },
                 trained: trained(p.name()),
                 head: model.as_ref().map(|m| {
                     if m.policy == "single-head" {
@@ -107,22 +110,24 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     } else {
         let with_model = model.is_some();
         println!(
-            "{:<8} {:<8} {:<5} {:<24} {:<6} {}file",
+            "{:<8} {:<8} {:<5} {:<24} {:<6} {:<10} {}file",
             "skill",
             "version",
             "api",
             "segments",
             "θ",
+            "runs",
             if with_model { "head       " } else { "" }
         );
         for s in &listing.skills {
             println!(
-                "{:<8} {:<8} {:<5} {:<24} {:<6} {}{}",
+                "{:<8} {:<8} {:<5} {:<24} {:<6} {:<10} {}{}",
                 s.name,
                 s.version,
                 s.api_version,
                 s.segments.join(","),
                 s.threshold,
+                s.runs,
                 s.head
                     .as_ref()
                     .map(|h| format!("{h:<11}"))
