@@ -90,6 +90,8 @@ pub struct Args {
     #[arg(long)]
     pub resume: bool,
     #[command(flatten)]
+    pub batch: super::BatchArgs,
+    #[command(flatten)]
     pub device: super::DeviceArgs,
     #[command(flatten)]
     pub plugins: PluginArgs,
@@ -264,6 +266,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 let log = EpisodeLog::open(
                     &log_path,
                     run_of(serde_json::json!({
+                        "batch": args.batch.size,
                         "model": dir.display().to_string(),
                         "model_file": serde_json::to_value(&file)?,
                         "closed_loop": serde_json::to_value(&lp)?,
@@ -287,13 +290,14 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                     &format!("eval {}", model.kind.name()),
                 );
                 let mut logged = Vec::new();
-                crate::eval::model::run(
+                crate::eval::run_model_episodes(
                     &sequence,
                     &policy,
                     &task,
                     &pending,
                     camera,
                     args.videos,
+                    args.batch.size,
                     |i, o, inferences, video| {
                         // Each episode's animation is written as it finishes, like its line.
                         let frames = match video {

@@ -1,5 +1,6 @@
 //! The command line: one file per command, each turning raw arguments into a run.
 
+mod batch_args;
 mod bench;
 mod bench_model;
 mod camera_args;
@@ -19,6 +20,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+pub use self::batch_args::BatchArgs;
 pub use self::camera_args::CameraArgs;
 pub use self::device_args::{DeviceArgs, device_name};
 pub use self::plugin_args::PluginArgs;

@@ -44,6 +44,8 @@ pub struct Args {
     #[arg(long)]
     pub resume: bool,
     #[command(flatten)]
+    pub batch: super::BatchArgs,
+    #[command(flatten)]
     pub device: super::DeviceArgs,
     #[command(flatten)]
     pub plugins: PluginArgs,
@@ -247,6 +249,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 "model_file": serde_json::to_value(&file)?,
                 "suites": suites.iter().map(|(n, _, k)| format!("{n}:{k}")).collect::<Vec<_>>(),
                 "seed": args.seed,
+                "batch": args.batch.size,
                 "shard": shard.to_string(),
                 "camera_noise": args.camera.camera_noise.to_string(),
             });
@@ -287,13 +290,14 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         }
         let bar = progress_bar(pending.len() as u64, &format!("regress {name}"));
         let names = crate::eval::segment_names(&sequence);
-        crate::eval::model::run(
+        crate::eval::run_model_episodes(
             &sequence,
             &policy,
             &task,
             &pending,
             args.camera.camera_noise,
             0,
+            args.batch.size,
             |i, o, _, _| {
                 let entry = EpisodeEntry::of(&o, Vec::new(), &names);
                 if let Some(log) = &log {

@@ -11,6 +11,7 @@ mod stop;
 
 pub use self::ensemble::ChunkBuffer;
 pub use self::model_runner::{Inference, ModelPolicy, Seen, run_model, run_model_observed};
+pub(crate) use self::model_runner::{ModelEpisode, Tick};
 pub use self::perturb::{Perturbation, Perturber};
 pub use self::record::{
     ACTION_DIM, FinalObject, Outcome, PROPRIO_DIM, Recording, SkillOutcome, StepRecord,

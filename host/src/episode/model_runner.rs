@@ -69,10 +69,6 @@ struct Inferred {
     pack: Image,
 }
 
-fn image_tensor(img: &Image) -> Tensor {
-    Tensor::from_slice(&img.data).view([1, 2, cell::HEIGHT as i64, cell::WIDTH as i64])
-}
-
 /// The action of one normalised chunk row predicted with the tool at `tool`.
 fn decode(row: &[f32], norm: &Normalization, tool: &Pose) -> Action {
     let rel: Vec<f32> = row
@@ -83,44 +79,119 @@ fn decode(row: &[f32], norm: &Normalization, tool: &Pose) -> Action {
     from_tool_frame(&rel, tool)
 }
 
+/// The part of a [`ModelPolicy`] an episode steers by, without the model's tensors (which
+/// stay on the thread that runs the forward pass): episodes can then step on any thread.
+#[derive(Clone, Copy)]
+pub(crate) struct Steering<'p> {
+    normalization: &'p Normalization,
+    kind: PolicyKind,
+    heads: &'p [usize],
+    progress_columns: &'p [usize],
+    infer_every: usize,
+    goal_tokens: usize,
+    action_dim: usize,
+}
+
+/// A forward pass's outputs as plain numbers, row-major: `progress` `[B, N]` (MuST), and per
+/// head its chunks `[B, H·A]`.
+pub(crate) struct Rows {
+    progress: Option<(Vec<f32>, usize)>,
+    chunks: Vec<(Vec<f32>, usize)>,
+}
+
+fn rows_of(t: &Tensor) -> (Vec<f32>, usize) {
+    let b = t.size()[0].max(1) as usize;
+    let v = Vec::<f32>::try_from(&t.to_kind(Kind::Float).flatten(0, -1)).unwrap_or_default();
+    let w = v.len() / b;
+    (v, w)
+}
+
+/// What one episode shows the model at an inference: both cameras' images (cleaned as the
+/// policy cleans them), the normalised proprio and the instruction's tokens.
+pub(crate) struct Look {
+    pub view: CellView,
+    pub pick: Image,
+    pub pack: Image,
+    proprio: Vec<f32>,
+    goal: Vec<i64>,
+}
+
 impl ModelPolicy<'_> {
-    /// Infer once: the head that ran, its whole chunk of actions, and what was chosen. A
-    /// chunk or ρ that is not finite (a model that diverged) fails the episode, named.
-    fn infer(
-        &self,
-        cell: &Cell,
-        cameras: &EpisodeCameras,
-        sequence: &[&Plugin],
-        selector: &mut Selector,
-    ) -> Result<Inferred, String> {
+    pub(crate) fn steering(&self) -> Steering<'_> {
+        Steering {
+            normalization: self.normalization,
+            kind: self.model.kind,
+            heads: &self.heads,
+            progress_columns: &self.progress_columns,
+            infer_every: self.infer_every,
+            goal_tokens: self.model.config.goal_tokens as usize,
+            action_dim: self.model.config.action_dim as usize,
+        }
+    }
+
+    /// One forward pass over the looks of several episodes (a batch of one row each).
+    pub(crate) fn forward(&self, looks: &[&Look]) -> Rows {
+        let cfg = &self.model.config;
+        let b = looks.len() as i64;
+        let images = |pick: bool| {
+            let mut data = Vec::with_capacity(looks.len() * looks[0].pick.data.len());
+            for l in looks {
+                data.extend_from_slice(if pick { &l.pick.data } else { &l.pack.data });
+            }
+            Tensor::from_slice(&data).view([b, 2, cell::HEIGHT as i64, cell::WIDTH as i64])
+        };
+        let proprio: Vec<f32> = looks.iter().flat_map(|l| l.proprio.iter().copied()).collect();
+        let goal: Vec<i64> = looks.iter().flat_map(|l| l.goal.iter().copied()).collect();
+        let obs = Observation {
+            pick: images(true),
+            pack: images(false),
+            proprio: Tensor::from_slice(&proprio).view([b, cfg.proprio_dim]),
+            goal: Tensor::from_slice(&goal).view([b, cfg.goal_tokens]),
+        }
+        .to_device(self.model.device());
+        let out = tch::no_grad(|| self.model.forward_all(&obs));
+        Rows {
+            progress: out.progress.as_ref().map(rows_of),
+            chunks: out.chunks.iter().map(rows_of).collect(),
+        }
+    }
+}
+
+impl Steering<'_> {
+    /// What the cameras see, then what the policy makes of it.
+    pub(crate) fn look(&self, cell: &Cell, cameras: &EpisodeCameras) -> Look {
         let view = cell.view();
         let g = cell.geometry();
-        let cfg = &self.model.config;
-        // What the cameras see, then what the policy makes of it.
         let look = |camera, tote| {
             let mut img = cell::render(cell, tote);
             cameras.apply(camera, view.step, &mut img);
             crate::perception::clean(&mut img);
             img
         };
-        let (pick, pack) = (
-            look(Camera::Pick, &g.pick_tote),
-            look(Camera::Pack, &g.pack_tote),
-        );
-        let obs = Observation {
-            pick: image_tensor(&pick),
-            pack: image_tensor(&pack),
-            proprio: Tensor::from_slice(&self.normalization.proprio(&proprio(&view)))
-                .view([1, cfg.proprio_dim]),
-            goal: Tensor::from_slice(&tokenize(&instruction(view.goal), cfg.goal_tokens as usize))
-                .view([1, cfg.goal_tokens]),
+        Look {
+            pick: look(Camera::Pick, &g.pick_tote),
+            pack: look(Camera::Pack, &g.pack_tote),
+            proprio: self.normalization.proprio(&proprio(&view)).to_vec(),
+            goal: tokenize(&instruction(view.goal), self.goal_tokens),
+            view,
         }
-        .to_device(self.model.device());
-        let out = tch::no_grad(|| self.model.forward_all(&obs));
-        let (head, chosen, segment, rho) = match (self.model.kind, &out.progress) {
-            (PolicyKind::Must, Some(p)) => {
-                let all: Vec<f32> =
-                    Vec::<f32>::try_from(&p.get(0).to_kind(Kind::Float)).unwrap_or_default();
+    }
+
+    /// Row `row` of `out`, the forward pass of `look`: ρ, ProGSS's choice, that head's
+    /// chunk. A chunk or ρ that is not finite (a model that diverged) fails the episode,
+    /// named.
+    fn decide(
+        &self,
+        look: Look,
+        out: &Rows,
+        row: usize,
+        sequence: &[&Plugin],
+        selector: &mut Selector,
+    ) -> Result<Inferred, String> {
+        let view = look.view;
+        let (head, chosen, segment, rho) = match (self.kind, &out.progress) {
+            (PolicyKind::Must, Some((p, n))) => {
+                let all = &p[row * n..(row + 1) * n];
                 let rho: Vec<f32> = self.progress_columns.iter().map(|&c| all[c]).collect();
                 if let Some(bad) = rho.iter().find(|r| !r.is_finite()) {
                     return Err(format!(
@@ -144,15 +215,15 @@ impl ModelPolicy<'_> {
             }
             _ => (0, None, None, Vec::new()),
         };
-        let chunk = out.chunks[head].get(0).to_kind(Kind::Float);
-        let rows: Vec<f32> = Vec::<f32>::try_from(&chunk.flatten(0, -1)).unwrap_or_default();
+        let (chunks, w) = &out.chunks[head];
+        let rows = &chunks[row * w..(row + 1) * w];
         if let Some(bad) = rows.iter().find(|r| !r.is_finite()) {
             return Err(format!(
                 "the model's action chunk holds {bad} at step {}",
                 view.step
             ));
         }
-        let a = cfg.action_dim as usize;
+        let a = self.action_dim;
         let actions: Vec<Action> = rows
             .chunks(a)
             .map(|r| decode(r, self.normalization, &view.tool.pose))
@@ -170,9 +241,174 @@ impl ModelPolicy<'_> {
             head,
             actions,
             inference,
-            pick,
-            pack,
+            pick: look.pick,
+            pack: look.pack,
         })
+    }
+}
+
+/// An episode under the model, stepped by its caller: [`advance`](ModelEpisode::advance)
+/// runs the cell until the next inference falls due, the caller makes the forward pass (for
+/// one episode or for many at once), and [`infer`](ModelEpisode::infer) hands it its row.
+pub(crate) struct ModelEpisode<'s, 'p> {
+    sequence: &'s [&'s Plugin],
+    policy: Steering<'p>,
+    spec: &'s EpisodeSpec<'s>,
+    skills: Vec<crate::plugins::SkillHandle>,
+    cell: Cell,
+    scorer: Scorer,
+    cameras: EpisodeCameras,
+    chunks: ChunkBuffer,
+    selector: Selector,
+    last_inference: Option<u64>,
+    pub out: Outcome,
+    pub log: Vec<Inference>,
+}
+
+/// Where an episode stands after [`ModelEpisode::advance`].
+pub(crate) enum Tick {
+    /// The model must look now.
+    Infer,
+    /// The episode is over: completed, or failed for the reason given.
+    Done(Result<(), Stop>),
+}
+
+impl<'s, 'p> ModelEpisode<'s, 'p> {
+    /// A fresh episode, or its outcome when it could not start (a plugin failed).
+    pub fn start(
+        sequence: &'s [&'s Plugin],
+        policy: &'p ModelPolicy<'p>,
+        spec: &'s EpisodeSpec<'s>,
+    ) -> Result<ModelEpisode<'s, 'p>, Outcome> {
+        let mut out = Outcome::start(spec.seed, &spec.object.name, spec.goal, sequence);
+        let (skills, cell) = match super::runner::start(sequence, spec) {
+            Ok(started) => started,
+            Err(f) => {
+                Stop::Plugin(f).record(&mut out);
+                return Err(out);
+            }
+        };
+        let scorer = Scorer::from_stage(0, cell.steps());
+        Ok(ModelEpisode {
+            sequence,
+            policy: policy.steering(),
+            spec,
+            skills,
+            cell,
+            scorer,
+            cameras: spec.cameras(),
+            chunks: ChunkBuffer::new(policy.ensemble),
+            selector: policy.selector.clone(),
+            last_inference: None,
+            out,
+            log: Vec::new(),
+        })
+    }
+
+    /// Score and step the cell until an inference falls due or the episode ends.
+    pub fn advance(&mut self) -> Tick {
+        match self.run_until_inference() {
+            Ok(true) => Tick::Infer,
+            Ok(false) => Tick::Done(Ok(())),
+            Err(stop) => Tick::Done(Err(stop)),
+        }
+    }
+
+    /// `Ok(true)`: an inference is due; `Ok(false)`: the task is complete.
+    fn run_until_inference(&mut self) -> Result<bool, Stop> {
+        let n = self.skills.len();
+        loop {
+            let view = self.cell.view();
+            let stage = self.scorer.update(&view, &mut self.skills, &mut self.out)?;
+            if stage == n
+                && self
+                    .scorer
+                    .hold(&view, &mut self.skills[n - 1], self.spec.hold_steps, &mut self.out)?
+            {
+                return Ok(false);
+            }
+            if view.step >= self.spec.step_limit {
+                let at = if stage < n {
+                    format!("in `{}`", self.sequence[stage].name())
+                } else {
+                    "holding the goal".into()
+                };
+                return Err(Stop::Failed(format!(
+                    "the episode ran out of its {} steps {at}",
+                    self.spec.step_limit
+                )));
+            }
+            let step = view.step;
+            if self
+                .last_inference
+                .is_none_or(|t| step - t >= self.policy.infer_every as u64)
+            {
+                return Ok(true);
+            }
+            self.act()?;
+        }
+    }
+
+    /// Run this step's action of the chunks.
+    fn act(&mut self) -> Result<(), Stop> {
+        let step = self.cell.steps();
+        let action = self
+            .chunks
+            .action(step)
+            .expect("a chunk is at least `infer_every` long");
+        self.cell.step(&action);
+        self.out.total_steps = self.cell.steps();
+        if let Some(f) = self.cell.fault() {
+            return Err(Stop::Failed(f.to_string()));
+        }
+        Ok(())
+    }
+
+    /// What the model sees now (when [`advance`](Self::advance) said to infer).
+    pub fn look(&self) -> Look {
+        self.policy.look(&self.cell, &self.cameras)
+    }
+
+    /// Take row `row` of the forward pass of [`look`](Self::look), run its first action, and
+    /// go on to the next inference or the end.
+    pub fn infer(
+        &mut self,
+        look: Look,
+        out: &Rows,
+        row: usize,
+        observe: &mut dyn FnMut(&Seen),
+    ) -> Tick {
+        let view = look.view;
+        let i = match self
+            .policy
+            .decide(look, out, row, self.sequence, &mut self.selector)
+        {
+            Ok(i) => i,
+            Err(reason) => return Tick::Done(Err(Stop::Failed(reason))),
+        };
+        self.chunks.push(view.step, i.head, i.actions);
+        observe(&Seen {
+            view: &view,
+            inference: &i.inference,
+            pick: &i.pick,
+            pack: &i.pack,
+        });
+        self.log.push(i.inference);
+        self.last_inference = Some(view.step);
+        if let Err(stop) = self.act() {
+            return Tick::Done(Err(stop));
+        }
+        self.advance()
+    }
+
+    /// The episode's outcome and inferences, once it is over.
+    pub fn finish(mut self, result: Result<(), Stop>) -> (Outcome, Vec<Inference>) {
+        if let Err(stop) = result {
+            stop.record(&mut self.out);
+        }
+        // Where the object ends is read however the episode ended.
+        self.out.final_object = Some(FinalObject::of(&self.cell.view()));
+        (self.out, self.log)
     }
 }
 
@@ -193,77 +429,19 @@ pub fn run_model_observed(
     spec: &EpisodeSpec,
     mut observe: impl FnMut(&Seen),
 ) -> (Outcome, Vec<Inference>) {
-    let mut out = Outcome::start(spec.seed, &spec.object.name, spec.goal, sequence);
-    let mut log = Vec::new();
-    if let Err(stop) = drive(sequence, policy, spec, &mut out, &mut log, &mut observe) {
-        stop.record(&mut out);
-    }
-    (out, log)
-}
-
-fn drive(
-    sequence: &[&Plugin],
-    policy: &ModelPolicy,
-    spec: &EpisodeSpec,
-    out: &mut Outcome,
-    log: &mut Vec<Inference>,
-    observe: &mut dyn FnMut(&Seen),
-) -> Result<(), Stop> {
-    let (skills, mut cell) = super::runner::start(sequence, spec)?;
-    let n = skills.len();
-    let mut skills = skills;
-    let mut scorer = Scorer::from_stage(0, cell.steps());
-    let cameras = spec.cameras();
-    let mut chunks = ChunkBuffer::new(policy.ensemble);
-    let mut selector = policy.selector.clone();
-    let mut last_inference: Option<u64> = None;
-    // Where the object ends is read once the loop is left, whichever way it is left.
-    let mut run = || -> Result<(), Stop> {
-        loop {
-            let view = cell.view();
-            let stage = scorer.update(&view, &mut skills, out)?;
-            if stage == n
-                && scorer
-                    .hold(&view, &mut skills[n - 1], spec.hold_steps, out)
-                    ?
-            {
-                return Ok(());
-            }
-            if view.step >= spec.step_limit {
-                let at = if stage < n {
-                    format!("in `{}`", sequence[stage].name())
-                } else {
-                    "holding the goal".into()
-                };
-                return Err(Stop::Failed(format!(
-                    "the episode ran out of its {} steps {at}",
-                    spec.step_limit
-                )));
-            }
-            let step = view.step;
-            if last_inference.is_none_or(|t| step - t >= policy.infer_every as u64) {
-                let i = policy.infer(&cell, &cameras, sequence, &mut selector)?;
-                chunks.push(step, i.head, i.actions);
-                observe(&Seen {
-                    view: &view,
-                    inference: &i.inference,
-                    pick: &i.pick,
-                    pack: &i.pack,
-                });
-                log.push(i.inference);
-                last_inference = Some(step);
-            }
-            let action = chunks
-                .action(step)
-                .expect("a chunk is at least `infer_every` long");
-            cell.step(&action);
-            out.total_steps = cell.steps();
-            if let Some(f) = cell.fault() {
-                return Err(Stop::Failed(f.to_string()));
+    let mut episode = match ModelEpisode::start(sequence, policy, spec) {
+        Ok(e) => e,
+        Err(out) => return (out, Vec::new()),
+    };
+    let mut tick = episode.advance();
+    loop {
+        match tick {
+            Tick::Done(result) => return episode.finish(result),
+            Tick::Infer => {
+                let look = episode.look();
+                let out = policy.forward(&[&look]);
+                tick = episode.infer(look, &out, 0, &mut observe);
             }
         }
-    };
-    let result = run();
-    out.final_object = Some(FinalObject::of(&cell.view()));
-    result
+    }
 }

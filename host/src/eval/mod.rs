@@ -1,6 +1,7 @@
 //! Closed-loop evaluation over goals × objects × episodes, and its reports.
 
 mod html;
+mod lockstep;
 pub mod log;
 mod merge;
 pub mod model;
@@ -8,6 +9,7 @@ mod report;
 pub mod video;
 
 pub use self::html::html;
+pub use self::lockstep::run as run_model_episodes;
 pub use self::merge::merge_reports;
 pub use self::report::{
     ClosedLoop, Comparison, EpisodeEntry, Figure, Report, SegmentNames, Summary, summarize,

@@ -5,13 +5,11 @@ use std::path::Path;
 
 use backbone::{Model, ModelFile, PolicyKind};
 
-use super::video::EpisodeVideo;
-use super::{ClosedLoop, PlannedEpisode};
-use crate::episode::{Inference, ModelPolicy, Outcome, PROPRIO_DIM, run_model};
+use super::ClosedLoop;
+use crate::episode::{Inference, ModelPolicy, PROPRIO_DIM};
 use crate::plot::{LinePlot, PALETTE};
 use crate::plugins::Plugin;
 use crate::progss::Selector;
-use crate::task::Task;
 
 /// How the closed loop runs a model (the `eval` flags of the same names).
 #[derive(Clone, Debug, PartialEq)]
@@ -250,50 +248,6 @@ pub fn closed_loop(policy: &ModelPolicy, sequence: &[&Plugin]) -> ClosedLoop {
             Default::default()
         },
     }
-}
-
-/// Run the planned episodes (each with its number in the run) under the model, one after
-/// another (libtorch takes the cores), handing each to `on_done` as it finishes; those
-/// numbered below `videos` are also drawn, frame by frame, for the report.
-pub fn run(
-    sequence: &[&Plugin],
-    policy: &ModelPolicy,
-    task: &Task,
-    episodes: &[(usize, &PlannedEpisode)],
-    camera: crate::cell::CameraNoise,
-    videos: usize,
-    mut on_done: impl FnMut(usize, Outcome, Vec<Inference>, Option<EpisodeVideo>) -> anyhow::Result<()>,
-) -> anyhow::Result<()> {
-    let skills: Vec<String> = match policy.model.kind {
-        backbone::PolicyKind::Must => sequence.iter().map(|p| p.name().to_string()).collect(),
-        backbone::PolicyKind::SingleHead => Vec::new(),
-    };
-    for &(i, e) in episodes {
-        let spec = e.spec(task, camera);
-        let (outcome, log, drawn) = if i < videos {
-            let title = format!("{} {} seed {}", e.object.name(), e.goal.name(), e.seed);
-            let mut video =
-                EpisodeVideo::new(skills.clone(), policy.selector.thresholds().to_vec(), title);
-            let mut failed = None;
-            let (o, log) = crate::episode::run_model_observed(sequence, policy, &spec, |seen| {
-                if let Err(err) = video.push(seen) {
-                    failed.get_or_insert(err);
-                }
-            });
-            // A frame that could not be drawn costs the animation, never the episode.
-            if let Some(err) = failed {
-                eprintln!("warning: episode {i}'s animation: {err}");
-                (o, log, None)
-            } else {
-                (o, log, Some(video))
-            }
-        } else {
-            let (o, log) = run_model(sequence, policy, &spec);
-            (o, log, None)
-        };
-        on_done(i, outcome, log, drawn)?;
-    }
-    Ok(())
 }
 
 /// One progress plot: each skill's ρ over the episode (a line per skill) and, below, which
