@@ -1,20 +1,44 @@
 #!/usr/bin/env bash
-# Inference latency (batch 1, p50/p99) and training samples/s of the Rust model against the
-# PyTorch reference on the same checkpoint, shapes and threads, in one run.
-# usage: scripts/bench-model.sh [MODEL_DIR]   (default: models/default)
+# The Rust model against the PyTorch reference on the same checkpoint, shapes and threads,
+# in one run: inference latency (p50/p99) at batch 1, 16 and 64, and training samples/s at
+# batch 64, for Rust (tch), PyTorch eager and PyTorch compiled (torch.compile: inference in
+# mode "max-autotune-no-cudagraphs", training in the default mode; the compile time is
+# printed apart and is in none of the per-call figures). Takes about 4 minutes, most of it
+# compiling.
+# usage: scripts/bench-model.sh [--json] [MODEL_DIR]   (default: models/default)
+# With --json the last line is one JSON object: {"rust": {...}, "pytorch_eager": {...},
+# "pytorch_compiled": {...}}, each with p50_ms, p99_ms (batch 1), train_samples_per_sec and
+# inference (per batch size).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
+json=
+if [ "${1:-}" = --json ]; then
+    json=1
+    shift
+fi
 model="${1:-models/default}"
 cargo build --release -p must >/dev/null 2>&1 || cargo build --release -p must
-rust=$(./target/release/must bench-model --model "$model" --threads 2 --json)
-py=$(cd backbone/reference && "$MUST_PYTHON" bench.py "../../$model" --threads 2)
-echo "rust:    $rust"
-echo "pytorch: $py"
-"$MUST_PYTHON" - "$rust" "$py" <<'PY'
+rust=$(./target/release/must bench-model --model "$model" --threads 2 --batches 1,16,64 --json)
+py=$(cd backbone/reference && "$MUST_PYTHON" bench.py "../../$model" --threads 2 --batches 1,16,64 2>/dev/null)
+"$MUST_PYTHON" - "$rust" "$py" "$json" <<'PY'
 import json, sys
-r, p = json.loads(sys.argv[1]), json.loads(sys.argv[2])
-print(f"inference p50: rust {r['p50_ms']:.3f} ms, pytorch {p['p50_ms']:.3f} ms -> pytorch/rust = {p['p50_ms']/r['p50_ms']:.2f}x")
-print(f"inference p99: rust {r['p99_ms']:.3f} ms, pytorch {p['p99_ms']:.3f} ms -> pytorch/rust = {p['p99_ms']/r['p99_ms']:.2f}x")
-print(f"training: rust {r['train_samples_per_sec']:.0f} samples/s, pytorch {p['train_samples_per_sec']:.0f} -> rust/pytorch = {r['train_samples_per_sec']/p['train_samples_per_sec']:.2f}x")
+r, p, as_json = json.loads(sys.argv[1]), json.loads(sys.argv[2]), sys.argv[3]
+eager, compiled = p["pytorch_eager"], p["pytorch_compiled"]
+print(f"{'':24}{'rust (tch)':>14}{'pytorch eager':>16}{'pytorch compiled':>18}{'eager/rust':>12}{'compiled/rust':>15}")
+for b in r["inference"]:
+    for q in ("p50_ms", "p99_ms"):
+        rv, ev, cv = r["inference"][b][q], eager["inference"][b][q], compiled["inference"][b][q]
+        print(f"{'batch ' + b + ' ' + q.replace('_ms', ''):24}{rv:>11.3f} ms{ev:>13.3f} ms{cv:>15.3f} ms{ev / rv:>11.2f}x{cv / rv:>14.2f}x")
+rt, et, ct = r["train_samples_per_sec"], eager["train_samples_per_sec"], compiled["train_samples_per_sec"]
+print(f"{'training, samples/s':24}{rt:>14.0f}{et:>16.0f}{ct:>18.0f}{rt / et:>11.2f}x{rt / ct:>14.2f}x")
+print(f"(training: rust/pytorch; inference: pytorch/rust; above 1 means rust is faster)")
+c = compiled["compile_s"]
+print(f"torch.compile took {c['inference']:.0f} s for the three inference shapes and {c['training']:.0f} s for training")
+if as_json:
+    keep = lambda d: {k: d[k] for k in ("p50_ms", "p99_ms", "train_samples_per_sec", "inference") if k in d}
+    out = {"rust": keep(r), "pytorch_eager": keep(eager), "pytorch_compiled": keep(compiled)}
+    out["pytorch_compiled"]["compile_s"] = c
+    out["threads"] = r["threads"]
+    print(json.dumps(out))
 PY

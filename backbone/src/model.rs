@@ -421,6 +421,34 @@ impl Model {
         Some(Tensor::cat(&parts, 1))
     }
 
+    /// [`progress_from`](Self::progress_from)'s first `columns` columns at least (the shared
+    /// head's, then as many own outputs as it takes): the same numbers, without computing
+    /// the own outputs of skills a task does not run.
+    pub fn progress_upto(&self, tokens: &Tensor, columns: usize) -> Option<Tensor> {
+        let readouts = self.backbone.module.readouts_of(tokens);
+        let shared = self.progress.as_ref()?.module.forward(&readouts);
+        let own = columns.saturating_sub(shared.size()[1] as usize);
+        if own == 0 {
+            return Some(shared);
+        }
+        let mut parts = vec![shared];
+        parts.extend(
+            self.progress_outputs
+                .iter()
+                .take(own)
+                .map(|(_, p)| p.module.forward(tokens)),
+        );
+        Some(Tensor::cat(&parts, 1))
+    }
+
+    /// Head `index`'s normalised chunks `[B, H, A]` from the backbone's output tokens.
+    pub fn head_chunk(&self, index: usize, tokens: &Tensor) -> Tensor {
+        self.heads[index]
+            .1
+            .module
+            .forward(&self.head_input(index, tokens))
+    }
+
     pub fn device(&self) -> Device {
         self.backbone.vs.device()
     }

@@ -43,11 +43,14 @@ fn cpu_is_used_and_reported_when_asked() {
         "1",
         "--batch-size",
         "4",
+        "--batches",
+        "1,2",
         "--device",
         "cpu",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stdout(&o).contains("on cpu"), "{}", stdout(&o));
+    assert!(stdout(&o).contains("inference (batch 2,"), "{}", stdout(&o));
 }
 
 /// On a GPU machine the shipped model runs on CUDA: inference and a training step.

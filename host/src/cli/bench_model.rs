@@ -1,7 +1,7 @@
-//! `must bench-model`: inference latency at batch 1 (backbone + every head + progress) and
-//! training samples per second, on synthetic inputs of the model's shapes. The same
-//! measurement of the PyTorch reference is `backbone/reference/bench.py`;
-//! `scripts/bench-model.sh` runs both and prints the ratios.
+//! `must bench-model`: inference latency (backbone + every head + progress) at each of a
+//! few batch sizes, and training samples per second, on synthetic inputs of the model's
+//! shapes. The same measurement of the PyTorch reference, eager and compiled, is
+//! `backbone/reference/bench.py`; `scripts/bench-model.sh` runs both and prints the ratios.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -15,10 +15,14 @@ pub struct Args {
     /// Model folder (default: a freshly initialised MuST model with four skills).
     #[arg(long, value_name = "DIR")]
     pub model: Option<PathBuf>,
-    /// Timed inferences.
+    /// Timed inferences at the first batch size (a quarter as many, at least 20, at the
+    /// others).
     #[arg(long, default_value_t = 300)]
     pub iters: usize,
-    /// Timed training steps.
+    /// Inference batch sizes; the first one's figures are `p50_ms` and `p99_ms`.
+    #[arg(long, value_delimiter = ',', default_value = "1,16,64")]
+    pub batches: Vec<i64>,
+    /// Timed training steps (batch `--batch-size`).
     #[arg(long, default_value_t = 40)]
     pub train_steps: usize,
     #[arg(long, default_value_t = 64)]
@@ -37,6 +41,23 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * p).round() as usize]
 }
 
+/// p50 and p99 of one forward pass over `obs`, in ms, after a warm-up.
+fn time_inference(model: &Model, obs: &Observation, iters: usize) -> (f64, f64) {
+    for _ in 0..20 {
+        tch::no_grad(|| model.forward_all(obs));
+    }
+    let mut times = Vec::with_capacity(iters);
+    for _ in 0..iters {
+        let t = Instant::now();
+        let out = tch::no_grad(|| model.forward_all(obs));
+        // Read a value so the work is done before the clock stops.
+        let _ = out.chunks[0].double_value(&[0, 0, 0]);
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    times.sort_by(f64::total_cmp);
+    (percentile(&times, 0.5), percentile(&times, 0.99))
+}
+
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     tch::set_num_threads(args.threads);
     tch::manual_seed(0);
@@ -52,20 +73,16 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         }
     };
     let cfg = model.config.clone();
-    let one = Observation::synthetic(&cfg, 1).to_device(device);
-    for _ in 0..20 {
-        tch::no_grad(|| model.forward_all(&one));
+    if args.batches.is_empty() || args.batches.iter().any(|&b| b < 1) {
+        anyhow::bail!("--batches: every batch size must be at least 1");
     }
-    let mut times = Vec::with_capacity(args.iters);
-    for _ in 0..args.iters {
-        let t = Instant::now();
-        let out = tch::no_grad(|| model.forward_all(&one));
-        // Read a value so the work is done before the clock stops.
-        let _ = out.chunks[0].double_value(&[0, 0, 0]);
-        times.push(t.elapsed().as_secs_f64() * 1e3);
+    let mut inference = Vec::new();
+    for (i, &b) in args.batches.iter().enumerate() {
+        let iters = if i == 0 { args.iters } else { (args.iters / 4).max(20) };
+        let (p50, p99) = time_inference(&model, &Observation::synthetic(&cfg, b).to_device(device), iters);
+        inference.push((b, p50, p99));
     }
-    times.sort_by(f64::total_cmp);
-    let (p50, p99) = (percentile(&times, 0.5), percentile(&times, 0.99));
+    let (_, p50, p99) = inference[0];
 
     // Training: what one MuST step does — backbone, one head, progress head; L1 losses;
     // backward; Adam on each part.
@@ -74,10 +91,10 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         [args.batch_size, cfg.chunk_len, cfg.action_dim],
         (Kind::Float, device),
     );
-    let n = model
-        .progress
-        .as_ref()
-        .map_or(0, |_| model.skills.len() as i64);
+    // The core progress head's outputs (a skill added by `must expand` has its own).
+    let n = model.progress.as_ref().map_or(0, |p| {
+        tch::no_grad(|| p.module.forward(&model.backbone.module.forward(&batch))).size()[1]
+    });
     let labels = Tensor::rand([args.batch_size, n.max(1)], (Kind::Float, device));
     let mut opts = vec![nn::Adam::default().build(&model.backbone.vs, 1e-4)?];
     if let Some(p) = &model.progress {
@@ -106,18 +123,31 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     let samples_per_sec =
         (args.train_steps as i64 * args.batch_size) as f64 / t.elapsed().as_secs_f64();
+    let per_batch: Vec<String> = inference
+        .iter()
+        .map(|(b, p50, p99)| {
+            format!(
+                "\"{b}\": {{\"p50_ms\": {p50:.4}, \"p99_ms\": {p99:.4}, \"samples_per_sec\": {:.1}}}",
+                *b as f64 / p50 * 1e3
+            )
+        })
+        .collect();
     if args.json {
         println!(
-            "{{\"impl\": \"rust-tch\", \"p50_ms\": {p50:.4}, \"p99_ms\": {p99:.4}, \"train_samples_per_sec\": {samples_per_sec:.1}, \"threads\": {}, \"device\": \"{}\"}}",
+            "{{\"impl\": \"rust-tch\", \"p50_ms\": {p50:.4}, \"p99_ms\": {p99:.4}, \"train_samples_per_sec\": {samples_per_sec:.1}, \"inference\": {{{}}}, \"threads\": {}, \"device\": \"{}\"}}",
+            per_batch.join(", "),
             args.threads,
             super::device_name(device)
         );
     } else {
         println!("on {}", super::device_name(device));
-        println!(
-            "inference (batch 1, backbone + {} heads + progress): p50 {p50:.3} ms, p99 {p99:.3} ms",
-            model.heads.len()
-        );
+        for (b, p50, p99) in &inference {
+            println!(
+                "inference (batch {b}, backbone + {} heads + progress): p50 {p50:.3} ms, p99 {p99:.3} ms, {:.0} samples/s",
+                model.heads.len(),
+                *b as f64 / p50 * 1e3
+            );
+        }
         println!(
             "training (batch {}): {samples_per_sec:.0} samples/s",
             args.batch_size

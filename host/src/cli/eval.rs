@@ -290,7 +290,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                     &format!("eval {}", model.kind.name()),
                 );
                 let mut logged = Vec::new();
-                crate::eval::run_model_episodes(
+                let timing = crate::eval::run_model_episodes(
                     &sequence,
                     &policy,
                     &task,
@@ -320,6 +320,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                     },
                 )?;
                 bar.finish_and_clear();
+                eprintln!("{label}: {timing}");
                 let done: Vec<Logged> = {
                     let mut all: std::collections::BTreeMap<usize, Logged> = log.done().clone();
                     for (l, written) in logged {

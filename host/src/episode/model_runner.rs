@@ -92,11 +92,19 @@ pub(crate) struct Steering<'p> {
     action_dim: usize,
 }
 
-/// A forward pass's outputs as plain numbers, row-major: `progress` `[B, N]` (MuST), and per
-/// head its chunks `[B, H·A]`.
-pub(crate) struct Rows {
-    progress: Option<(Vec<f32>, usize)>,
-    chunks: Vec<(Vec<f32>, usize)>,
+/// The first half of a forward pass: the backbone's output tokens (which stay with the
+/// thread that runs the model) and ρ as plain numbers, row-major `[B, N]` (MuST).
+pub(crate) struct Trunk {
+    tokens: Tensor,
+    pub progress: Option<(Vec<f32>, usize)>,
+}
+
+/// What ProGSS made of one row's ρ: the head to run and the log's view of the choice.
+pub(crate) struct Choice {
+    pub head: usize,
+    chosen: Option<String>,
+    segment: Option<String>,
+    rho: Vec<f32>,
 }
 
 fn rows_of(t: &Tensor) -> (Vec<f32>, usize) {
@@ -129,8 +137,10 @@ impl ModelPolicy<'_> {
         }
     }
 
-    /// One forward pass over the looks of several episodes (a batch of one row each).
-    pub(crate) fn forward(&self, looks: &[&Look]) -> Rows {
+    /// The backbone and ρ over the looks of several episodes (a batch of one row each); the
+    /// chosen heads then run in [`forward_heads`](Self::forward_heads). Only the progress
+    /// columns the task reads are computed.
+    pub(crate) fn forward_trunk(&self, looks: &[&Look]) -> Trunk {
         let cfg = &self.model.config;
         let b = looks.len() as i64;
         let images = |pick: bool| {
@@ -149,11 +159,42 @@ impl ModelPolicy<'_> {
             goal: Tensor::from_slice(&goal).view([b, cfg.goal_tokens]),
         }
         .to_device(self.model.device());
-        let out = tch::no_grad(|| self.model.forward_all(&obs));
-        Rows {
-            progress: out.progress.as_ref().map(rows_of),
-            chunks: out.chunks.iter().map(rows_of).collect(),
+        let columns = self.progress_columns.iter().max().map_or(0, |c| c + 1);
+        let (tokens, progress) = tch::no_grad(|| {
+            let tokens = self.model.backbone.module.forward_tokens(&obs);
+            let progress = self.model.progress_upto(&tokens, columns);
+            (tokens, progress)
+        });
+        Trunk {
+            tokens,
+            progress: progress.as_ref().map(rows_of),
         }
+    }
+
+    /// Each row's chosen head on its tokens (`None`: the row needs no chunk): per row, its
+    /// normalised chunk `H·A` (empty where `None`). Rows that chose the same head share
+    /// one pass of it; the heads no row chose do not run.
+    pub(crate) fn forward_heads(&self, trunk: &Trunk, heads: &[Option<usize>]) -> Vec<Vec<f32>> {
+        let mut chunks = vec![Vec::new(); heads.len()];
+        let mut distinct: Vec<usize> = heads.iter().flatten().copied().collect();
+        distinct.sort_unstable();
+        distinct.dedup();
+        for head in distinct {
+            let rows: Vec<usize> = (0..heads.len()).filter(|&r| heads[r] == Some(head)).collect();
+            let tokens = if rows.len() == heads.len() {
+                trunk.tokens.shallow_clone()
+            } else {
+                let index: Vec<i64> = rows.iter().map(|&r| r as i64).collect();
+                trunk
+                    .tokens
+                    .index_select(0, &Tensor::from_slice(&index).to_device(trunk.tokens.device()))
+            };
+            let (values, w) = rows_of(&tch::no_grad(|| self.model.head_chunk(head, &tokens)));
+            for (i, &r) in rows.iter().enumerate() {
+                chunks[r] = values[i * w..(i + 1) * w].to_vec();
+            }
+        }
+        chunks
     }
 }
 
@@ -177,19 +218,17 @@ impl Steering<'_> {
         }
     }
 
-    /// Row `row` of `out`, the forward pass of `look`: ρ, ProGSS's choice, that head's
-    /// chunk. A chunk or ρ that is not finite (a model that diverged) fails the episode,
-    /// named.
-    fn decide(
+    /// ProGSS's choice from row `row` of ρ (MuST; a single-head model runs its one head).
+    /// A ρ that is not finite (a model that diverged) fails the episode, named.
+    fn choose(
         &self,
-        look: Look,
-        out: &Rows,
+        view: &CellView,
+        progress: &Option<(Vec<f32>, usize)>,
         row: usize,
         sequence: &[&Plugin],
         selector: &mut Selector,
-    ) -> Result<Inferred, String> {
-        let view = look.view;
-        let (head, chosen, segment, rho) = match (self.kind, &out.progress) {
+    ) -> Result<Choice, String> {
+        let (head, chosen, segment, rho) = match (self.kind, progress) {
             (PolicyKind::Must, Some((p, n))) => {
                 let all = &p[row * n..(row + 1) * n];
                 let rho: Vec<f32> = self.progress_columns.iter().map(|&c| all[c]).collect();
@@ -215,8 +254,25 @@ impl Steering<'_> {
             }
             _ => (0, None, None, Vec::new()),
         };
-        let (chunks, w) = &out.chunks[head];
-        let rows = &chunks[row * w..(row + 1) * w];
+        Ok(Choice {
+            head,
+            chosen,
+            segment,
+            rho,
+        })
+    }
+
+    /// `look`'s inference from the chunk `chunk` of the head `choice` named. A chunk that is
+    /// not finite (a model that diverged) fails the episode, named.
+    fn take(&self, look: Look, choice: Choice, chunk: &[f32]) -> Result<Inferred, String> {
+        let view = look.view;
+        let Choice {
+            head,
+            chosen,
+            segment,
+            rho,
+        } = choice;
+        let rows = chunk;
         if let Some(bad) = rows.iter().find(|r| !r.is_finite()) {
             return Err(format!(
                 "the model's action chunk holds {bad} at step {}",
@@ -369,20 +425,25 @@ impl<'s, 'p> ModelEpisode<'s, 'p> {
         self.policy.look(&self.cell, &self.cameras)
     }
 
-    /// Take row `row` of the forward pass of [`look`](Self::look), run its first action, and
-    /// go on to the next inference or the end.
+    /// ProGSS's choice of head from row `row` of the trunk's ρ for [`look`](Self::look);
+    /// an error ends the episode (hand it to [`finish`](Self::finish)).
+    pub fn choose(&mut self, look: &Look, trunk: &Trunk, row: usize) -> Result<Choice, Stop> {
+        self.policy
+            .choose(&look.view, &trunk.progress, row, self.sequence, &mut self.selector)
+            .map_err(Stop::Failed)
+    }
+
+    /// Take the chosen head's chunk for [`look`](Self::look), run its first action, and go
+    /// on to the next inference or the end.
     pub fn infer(
         &mut self,
         look: Look,
-        out: &Rows,
-        row: usize,
+        choice: Choice,
+        chunk: &[f32],
         observe: &mut dyn FnMut(&Seen),
     ) -> Tick {
         let view = look.view;
-        let i = match self
-            .policy
-            .decide(look, out, row, self.sequence, &mut self.selector)
-        {
+        let i = match self.policy.take(look, choice, chunk) {
             Ok(i) => i,
             Err(reason) => return Tick::Done(Err(Stop::Failed(reason))),
         };
@@ -439,8 +500,14 @@ pub fn run_model_observed(
             Tick::Done(result) => return episode.finish(result),
             Tick::Infer => {
                 let look = episode.look();
-                let out = policy.forward(&[&look]);
-                tick = episode.infer(look, &out, 0, &mut observe);
+                let trunk = policy.forward_trunk(&[&look]);
+                tick = match episode.choose(&look, &trunk, 0) {
+                    Ok(choice) => {
+                        let chunk = policy.forward_heads(&trunk, &[Some(choice.head)]).remove(0);
+                        episode.infer(look, choice, &chunk, &mut observe)
+                    }
+                    Err(stop) => Tick::Done(Err(stop)),
+                };
             }
         }
     }

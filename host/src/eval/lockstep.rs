@@ -8,6 +8,8 @@
 //! order); a larger batch may round differently in the forward pass, so its results are
 //! deterministic for a given seed and batch, not identical to batch 1's.
 
+use std::time::{Duration, Instant};
+
 use crate::cell::CameraNoise;
 use crate::episode::{Inference, ModelEpisode, ModelPolicy, Outcome, Tick};
 use crate::eval::PlannedEpisode;
@@ -40,9 +42,38 @@ impl Slot<'_, '_> {
     }
 }
 
+/// Where a lockstep run's time went, for sizing an evaluation budget: the cells' phases
+/// (physics, cameras, the plugins' tests) against the model's (its forward passes).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Timing {
+    pub episodes: usize,
+    /// Forward passes (ticks) and the inferences they served.
+    pub passes: usize,
+    pub inferences: usize,
+    pub cells: Duration,
+    pub model: Duration,
+    pub wall: Duration,
+}
+
+impl std::fmt::Display for Timing {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        write!(
+            f,
+            "{} episodes in {:.1} s ({:.1} a second): {} forward passes of {:.1} inferences on average; cells {:.1} s, model {:.1} s",
+            self.episodes,
+            self.wall.as_secs_f64(),
+            self.episodes as f64 / self.wall.as_secs_f64().max(1e-9),
+            self.passes,
+            self.inferences as f64 / self.passes.max(1) as f64,
+            self.cells.as_secs_f64(),
+            self.model.as_secs_f64(),
+        )
+    }
+}
+
 /// Run the planned episodes (each with its number in the run) under the model, `batch` at a
 /// time in lockstep, handing each to `on_done` as it finishes; those numbered below
-/// `videos` are also drawn, frame by frame, for the report.
+/// `videos` are also drawn, frame by frame, for the report. Returns where the time went.
 #[allow(clippy::too_many_arguments)]
 pub fn run(
     sequence: &[&Plugin],
@@ -53,7 +84,12 @@ pub fn run(
     videos: usize,
     batch: usize,
     mut on_done: impl FnMut(usize, Outcome, Vec<Inference>, Option<EpisodeVideo>) -> anyhow::Result<()>,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<Timing> {
+    let started = Instant::now();
+    let mut timing = Timing {
+        episodes: episodes.len(),
+        ..Timing::default()
+    };
     let skills: Vec<String> = match policy.model.kind {
         backbone::PolicyKind::Must => sequence.iter().map(|p| p.name().to_string()).collect(),
         backbone::PolicyKind::SingleHead => Vec::new(),
@@ -75,6 +111,7 @@ pub fn run(
     let mut next = 0;
     let mut active: Vec<Slot> = Vec::new();
     loop {
+        let cells = Instant::now();
         // Fill the batch with episodes that start and reach their first inference.
         while active.len() < batch.max(1) && next < episodes.len() {
             let (index, e) = episodes[next];
@@ -106,19 +143,38 @@ pub fn run(
             }
         }
         if active.is_empty() {
-            return Ok(());
+            timing.cells += cells.elapsed();
+            timing.wall = started.elapsed();
+            return Ok(timing);
         }
         // The cells' phase: every episode renders what it sees.
         let slots: Vec<&mut Slot> = active.iter_mut().collect();
         let looks = crate::parallel::map_owned(slots, workers, |s| s.episode.look());
-        // The model's phase: one forward pass for the whole tick.
-        let rows = policy.forward(&looks.iter().collect::<Vec<_>>());
-        // The cells' phase again: each episode takes its row and steps to its next inference.
-        let work: Vec<(usize, (&mut Slot, _))> =
-            active.iter_mut().zip(looks).enumerate().collect();
-        let ticks = crate::parallel::map_owned(work, workers, |(row, (s, look))| {
+        // The model's phase: one pass of the backbone and ρ for the whole tick, ProGSS's
+        // choice for each episode, then one pass of each head some episode chose.
+        timing.cells += cells.elapsed();
+        let model = Instant::now();
+        timing.passes += 1;
+        timing.inferences += looks.len();
+        let trunk = policy.forward_trunk(&looks.iter().collect::<Vec<_>>());
+        let choices: Vec<_> = active
+            .iter_mut()
+            .zip(&looks)
+            .enumerate()
+            .map(|(row, (s, look))| s.episode.choose(look, &trunk, row))
+            .collect();
+        let heads: Vec<_> = choices.iter().map(|c| c.as_ref().ok().map(|c| c.head)).collect();
+        let chunks = policy.forward_heads(&trunk, &heads);
+        timing.model += model.elapsed();
+        let cells = Instant::now();
+        // The cells' phase again: each episode takes its chunk and steps to its next inference.
+        let work: Vec<_> = active.iter_mut().zip(looks).zip(choices).zip(chunks).collect();
+        let ticks = crate::parallel::map_owned(work, workers, |(((s, look), choice), chunk)| {
             let mut observe = Slot::observe(&mut s.video, &mut s.video_error);
-            s.episode.infer(look, &rows, row, &mut observe)
+            match choice {
+                Ok(choice) => s.episode.infer(look, choice, &chunk, &mut observe),
+                Err(stop) => Tick::Done(Err(stop)),
+            }
         });
         // Episodes that ended leave the batch, in order; the others wait for the next tick.
         let mut kept = Vec::with_capacity(active.len());
@@ -132,5 +188,6 @@ pub fn run(
             }
         }
         active = kept;
+        timing.cells += cells.elapsed();
     }
 }
