@@ -20,7 +20,10 @@ fi
 model="${1:-models/default}"
 cargo build --release -p must >/dev/null 2>&1 || cargo build --release -p must
 rust=$(./target/release/must bench-model --model "$model" --threads 2 --batches 1,16,64 --json)
-py=$(cd backbone/reference && "$MUST_PYTHON" bench.py "../../$model" --threads 2 --batches 1,16,64 2>/dev/null)
+# A fresh inductor cache: the compile time is what a user's first run pays.
+cache=$(mktemp -d)
+trap 'rm -rf "$cache"' EXIT
+py=$(cd backbone/reference && TORCHINDUCTOR_CACHE_DIR="$cache" "$MUST_PYTHON" bench.py "../../$model" --threads 2 --batches 1,16,64 2>/dev/null)
 "$MUST_PYTHON" - "$rust" "$py" "$json" <<'PY'
 import json, sys
 r, p, as_json = json.loads(sys.argv[1]), json.loads(sys.argv[2]), sys.argv[3]
@@ -34,7 +37,7 @@ rt, et, ct = r["train_samples_per_sec"], eager["train_samples_per_sec"], compile
 print(f"{'training, samples/s':24}{rt:>14.0f}{et:>16.0f}{ct:>18.0f}{rt / et:>11.2f}x{rt / ct:>14.2f}x")
 print(f"(training: rust/pytorch; inference: pytorch/rust; above 1 means rust is faster)")
 c = compiled["compile_s"]
-print(f"torch.compile took {c['inference']:.0f} s for the three inference shapes and {c['training']:.0f} s for training")
+print(f"torch.compile took {c['inference']:.0f} s for the three inference shapes and {c['training']:.0f} s for training (cold cache)")
 if as_json:
     keep = lambda d: {k: d[k] for k in ("p50_ms", "p99_ms", "train_samples_per_sec", "inference") if k in d}
     out = {"rust": keep(r), "pytorch_eager": keep(eager), "pytorch_compiled": keep(compiled)}

@@ -264,3 +264,44 @@ fn cameras_see_the_object_and_the_goal_image_marks_the_corner() {
     assert_eq!(goal.class_at(8, cell::WIDTH - 8), cell::class::GOAL);
     assert_ne!(goal.class_at(cell::HEIGHT - 8, 8), cell::class::GOAL);
 }
+
+#[test]
+fn a_render_equals_every_ray_through_the_whole_world_pixel_for_pixel() {
+    // Every object, several yaws: reach it, hold it, carry it over the pack tote, let go.
+    let catalogue = Catalogue::builtin();
+    let mut frames = 0;
+    for name in ["long-box", "cracker-box", "bottle-1", "oil-tin"] {
+        let object = catalogue.get(name).unwrap().spec.clone();
+        for yaw in [0.0, 0.4, 1.3] {
+            let mut c = Cell::new(&object, &cell::flat_scene(&object, yaw, Corner::BottomLeft));
+            let g = *c.geometry();
+            let top = geom::top_point(&c.view().object);
+            let above_pack = [g.pack_tote.center[0] + 0.05, g.pack_tote.center[1] - 0.03, 0.3];
+            let legs: [([f32; 3], i8, usize); 5] = [
+                ([top[0], top[1], top[2] + 0.1], -1, 60),
+                (geom::sub(top, [0.0, 0.0, 0.01]), 1, 80),
+                ([top[0], top[1], 0.35], 1, 80),
+                (above_pack, 1, 200),
+                (above_pack, -1, 60),
+            ];
+            for (target, suction, steps) in legs {
+                for _ in 0..steps {
+                    c.step(&Action {
+                        target: Pose::at(target),
+                        suction,
+                    });
+                    for tote in [&g.pick_tote, &g.pack_tote] {
+                        assert_eq!(
+                            cell::render(&c, tote),
+                            cell::render_reference(&c, tote),
+                            "{name}, yaw {yaw}, step {}",
+                            c.steps()
+                        );
+                    }
+                    frames += 1;
+                }
+            }
+        }
+    }
+    assert!(frames > 5000);
+}

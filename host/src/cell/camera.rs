@@ -79,29 +79,126 @@ pub fn pixel_center(tote: &ToteView, row: usize, col: usize) -> [f32; 2] {
     [x, y]
 }
 
-fn render_with(cell: &Cell, tote: &ToteView, filter: QueryFilter) -> Image {
+fn ray_at(tote: &ToteView, row: usize, col: usize) -> Ray {
+    let [x, y] = pixel_center(tote, row, col);
+    Ray::new(
+        Vector::new(x, y, tote.center[2] + EYE_HEIGHT),
+        Vector::new(0.0, 0.0, -1.0),
+    )
+}
+
+/// Longest ray: from the eye to just below the floor.
+const MAX_TOI: f32 = EYE_HEIGHT + 0.1;
+
+fn set_hit(img: &mut Image, row: usize, col: usize, toi: f32, class: u8) {
+    let height = (EYE_HEIGHT - toi).clamp(0.0, MAX_HEIGHT);
+    img.set(row, col, (height / MAX_HEIGHT * 255.0).round() as u8, class);
+}
+
+/// The class a ray's hit on collider `hit` gives its pixel.
+fn class_of(h: super::world::Handles, hit: ColliderHandle) -> u8 {
+    if hit == h.object {
+        class::OBJECT
+    } else if hit == h.cup || hit == h.rod {
+        class::TOOL
+    } else {
+        class::BACKGROUND
+    }
+}
+
+/// Every ray through the world's query pipeline (what `render` computed before it cached
+/// the static cell; kept for the goal image and as the reference a test holds it to).
+pub(crate) fn render_with(cell: &Cell, tote: &ToteView, filter: QueryFilter) -> Image {
     let h = cell.handles;
     let query = cell.world.query_pipeline_with_filter(filter);
     let mut img = Image::blank();
-    let floor = tote.center[2];
     for row in 0..HEIGHT {
         for col in 0..WIDTH {
-            let [x, y] = pixel_center(tote, row, col);
-            let ray = Ray::new(
-                Vector::new(x, y, floor + EYE_HEIGHT),
-                Vector::new(0.0, 0.0, -1.0),
-            );
-            if let Some((hit, toi)) = query.cast_ray(&ray, EYE_HEIGHT + 0.1, true) {
-                let height = (EYE_HEIGHT - toi).clamp(0.0, MAX_HEIGHT);
-                let class = if hit == h.object {
-                    class::OBJECT
-                } else if hit == h.cup || hit == h.rod {
-                    class::TOOL
-                } else {
-                    class::BACKGROUND
-                };
-                img.set(row, col, (height / MAX_HEIGHT * 255.0).round() as u8, class);
+            if let Some((hit, toi)) = query.cast_ray(&ray_at(tote, row, col), MAX_TOI, true) {
+                set_hit(&mut img, row, col, toi, class_of(h, hit));
             }
+        }
+    }
+    img
+}
+
+/// What the camera over `tote` sees, every ray cast through the whole world (what
+/// [`render`] computed before it cached the static cell): the reference `render` is tested
+/// against, pixel for pixel.
+pub fn render_reference(cell: &Cell, tote: &ToteView) -> Image {
+    render_with(cell, tote, QueryFilter::default())
+}
+
+/// The time of impact of each pixel's ray on the static cell (`None`: no hit).
+pub(crate) struct Backdrop(Vec<Option<f32>>);
+
+fn backdrop(cell: &Cell, tote: &ToteView) -> Backdrop {
+    let h = cell.handles;
+    // A filter excludes one collider at most: the moving ones go by predicate.
+    let is_static = |c: ColliderHandle, _: &Collider| c != h.object && c != h.cup && c != h.rod;
+    let filter = QueryFilter::default().predicate(&is_static);
+    let query = cell.world.query_pipeline_with_filter(filter);
+    let mut toi = Vec::with_capacity(HEIGHT * WIDTH);
+    for row in 0..HEIGHT {
+        for col in 0..WIDTH {
+            toi.push(query.cast_ray(&ray_at(tote, row, col), MAX_TOI, true).map(|(_, t)| t));
+        }
+    }
+    Backdrop(toi)
+}
+
+/// The camera over `tote` (the pick tote's or the pack tote's), equal to
+/// [`render_reference`] pixel for pixel: a ray that passes outside every moving collider's
+/// leaf of the broad phase's tree meets only the static cell, whose hits are cached; every
+/// other ray is cast through the whole world as the reference casts it. (Those leaves, not
+/// the colliders' own boxes, decide: a leaf is fattened beyond its collider, and a cylinder's
+/// cast can report a hit outside its own box, which the reference then shows.)
+fn render_moving(cell: &Cell, tote: &ToteView) -> Image {
+    let g = cell.geometry();
+    let which = usize::from(tote.center != g.pick_tote.center);
+    let backdrops = cell
+        .backdrop
+        .get_or_init(|| [backdrop(cell, &g.pick_tote), backdrop(cell, &g.pack_tote)]);
+    let mut best: Vec<Option<(f32, u8)>> = backdrops[which]
+        .0
+        .iter()
+        .map(|t| t.map(|t| (t, class::BACKGROUND)))
+        .collect();
+    let h = cell.handles;
+    let query = cell.world.query_pipeline_with_filter(QueryFilter::default());
+    let mut near_moving = vec![false; HEIGHT * WIDTH];
+    for handle in [h.object, h.cup, h.rod] {
+        let Some(leaf) = query.bvh().leaf_node(handle.into_raw_parts().0) else {
+            continue;
+        };
+        let aabb = leaf.aabb();
+        // Pixels whose centre lies within the leaf's footprint (a pixel's ray is vertical),
+        // and a pixel more on each side, so that no ray grazing its edge is missed.
+        let col_of = |x: f32| (x - tote.center[0]) / PIXEL + WIDTH as f32 * 0.5 - 0.5;
+        let row_of = |y: f32| (tote.center[1] - y) / PIXEL + HEIGHT as f32 * 0.5 - 0.5;
+        let (c0, c1) = (col_of(aabb.mins.x).floor() - 1.0, col_of(aabb.maxs.x).ceil() + 1.0);
+        let (r0, r1) = (row_of(aabb.maxs.y).floor() - 1.0, row_of(aabb.mins.y).ceil() + 1.0);
+        if !(c1 >= 0.0 && r1 >= 0.0 && c0 <= (WIDTH - 1) as f32 && r0 <= (HEIGHT - 1) as f32) {
+            continue;
+        }
+        let clamp = |v: f32, n: usize| (v.max(0.0) as usize).min(n - 1);
+        for row in clamp(r0, HEIGHT)..=clamp(r1, HEIGHT) {
+            for col in clamp(c0, WIDTH)..=clamp(c1, WIDTH) {
+                near_moving[row * WIDTH + col] = true;
+            }
+        }
+    }
+    for (i, near) in near_moving.into_iter().enumerate() {
+        if near {
+            best[i] = query
+                .cast_ray(&ray_at(tote, i / WIDTH, i % WIDTH), MAX_TOI, true)
+                .map(|(hit, toi)| (toi, class_of(h, hit)));
+        }
+    }
+    let mut img = Image::blank();
+    for (i, hit) in best.into_iter().enumerate() {
+        if let Some((toi, class)) = hit {
+            set_hit(&mut img, i / WIDTH, i % WIDTH, toi, class);
         }
     }
     img
@@ -109,17 +206,16 @@ fn render_with(cell: &Cell, tote: &ToteView, filter: QueryFilter) -> Image {
 
 /// What the camera over `tote` sees now.
 pub fn render(cell: &Cell, tote: &ToteView) -> Image {
-    render_with(cell, tote, QueryFilter::default())
+    render_moving(cell, tote)
 }
 
 /// The goal image: the empty packing tote with a patch over the goal corner's quarter
 /// (a blue patch in the paper; here its own class), independent of the object.
 pub fn goal_image(cell: &Cell, corner: Corner) -> Image {
     let h = cell.handles;
-    let filter = QueryFilter::default()
-        .exclude_collider(h.object)
-        .exclude_collider(h.cup)
-        .exclude_collider(h.rod);
+    // A filter excludes one collider at most: the moving ones go by predicate.
+    let is_static = |c: ColliderHandle, _: &Collider| c != h.object && c != h.cup && c != h.rod;
+    let filter = QueryFilter::default().predicate(&is_static);
     let tote = cell.geometry().pack_tote;
     let mut img = render_with(cell, &tote, filter);
     let [cx, cy] = tote.corner(corner);

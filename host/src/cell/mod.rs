@@ -7,7 +7,7 @@ mod world;
 
 pub use self::camera::{
     CHANNELS, HEIGHT, Image, MAX_HEIGHT, PIXEL, WIDTH, class, goal_image, neighbours4,
-    pixel_center, render,
+    pixel_center, render, render_reference,
 };
 pub use self::noise::{Camera, CameraNoise, EpisodeCameras};
 pub use self::objects::{BUILTIN_OBJECTS, Catalogue, ObjectKind};

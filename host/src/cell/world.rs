@@ -127,6 +127,9 @@ pub struct Cell {
     last_command: Pose,
     /// How far the tool has pressed down since it began pushing the object into the tote.
     pressed: f32,
+    /// What each camera sees of the static cell (totes and floor), pick then pack: it never
+    /// moves, so a render casts its rays only against the object and the tool.
+    pub(crate) backdrop: std::sync::OnceLock<[super::camera::Backdrop; 2]>,
 }
 
 fn to_glam_pose(p: &skill_api::Pose) -> Pose {
@@ -236,6 +239,7 @@ impl Cell {
             fault: None,
             last_command: to_glam_pose(&scene.tool_pose),
             pressed: 0.0,
+            backdrop: std::sync::OnceLock::new(),
         };
         if scene.object_in_cup {
             cell.suction_on = true;
