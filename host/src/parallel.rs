@@ -57,6 +57,51 @@ pub fn map_owned<T: Send, R: Send>(items: Vec<T>, threads: usize, f: impl Fn(T) 
     )
 }
 
+/// [`map_owned`] with item `i` on worker `worker[i] % threads`, in input order there:
+/// for work that should stay where it ran before (an episode whose isolated plugins' children
+/// share its worker's core). Results in input order.
+pub fn map_owned_on<T: Send, R: Send>(
+    items: Vec<T>,
+    worker: &[usize],
+    threads: usize,
+    f: impl Fn(T) -> R + Sync,
+) -> Vec<R> {
+    let n = items.len();
+    let threads = threads.max(1);
+    if threads == 1 {
+        return items.into_iter().map(f).collect();
+    }
+    let mut queues: Vec<Vec<(usize, T)>> = (0..threads).map(|_| Vec::new()).collect();
+    for (i, item) in items.into_iter().enumerate() {
+        queues[worker[i] % threads].push((i, item));
+    }
+    let results: std::sync::Mutex<Vec<Option<R>>> =
+        std::sync::Mutex::new((0..n).map(|_| None).collect());
+    std::thread::scope(|s| {
+        for (w, queue) in queues.into_iter().enumerate() {
+            if queue.is_empty() {
+                continue;
+            }
+            let (results, f) = (&results, &f);
+            s.spawn(move || {
+                if crate::plugins::isolate::in_use() {
+                    crate::plugins::isolate::pin_worker(w);
+                }
+                for (i, item) in queue {
+                    let r = f(item);
+                    results.lock().unwrap()[i] = Some(r);
+                }
+            });
+        }
+    });
+    results
+        .into_inner()
+        .unwrap()
+        .into_iter()
+        .map(|r| r.expect("every item was processed"))
+        .collect()
+}
+
 /// Worker threads to use: the machine's cores.
 pub fn cores() -> usize {
     std::thread::available_parallelism()

@@ -21,6 +21,9 @@ use crate::task::Task;
 struct Slot<'s, 'p> {
     /// Its number in the run.
     index: usize,
+    /// The worker that steps it, every tick (its isolated plugins' children share that
+    /// worker's core).
+    worker: usize,
     episode: ModelEpisode<'s, 'p>,
     video: Option<EpisodeVideo>,
     /// Why its animation could not be drawn, if a frame failed.
@@ -39,6 +42,22 @@ impl Slot<'_, '_> {
                 error.get_or_insert(e.to_string());
             }
         }
+    }
+}
+
+/// Each episode on its own worker when plugins run out of process (their children follow
+/// the worker's core, and moving them every tick would cost more than an even load gains);
+/// on whichever worker is free otherwise.
+fn on_workers<T: Send, R: Send>(
+    items: Vec<T>,
+    on: &[usize],
+    workers: usize,
+    f: impl Fn(T) -> R + Sync,
+) -> Vec<R> {
+    if crate::plugins::isolate::in_use() {
+        crate::parallel::map_owned_on(items, on, workers, f)
+    } else {
+        crate::parallel::map_owned(items, workers, f)
     }
 }
 
@@ -128,8 +147,13 @@ pub fn run(
                 let title = format!("{} {} seed {}", e.object.name(), e.goal.name(), e.seed);
                 EpisodeVideo::new(skills.clone(), policy.selector.thresholds().to_vec(), title)
             });
+            // The worker with the fewest episodes in flight, the first of equals.
+            let worker = (0..workers)
+                .min_by_key(|&w| active.iter().filter(|s| s.worker == w).count())
+                .unwrap_or(0);
             let mut slot = Slot {
                 index,
+                worker,
                 episode,
                 video,
                 video_error: None,
@@ -148,8 +172,9 @@ pub fn run(
             return Ok(timing);
         }
         // The cells' phase: every episode renders what it sees.
+        let on: Vec<usize> = active.iter().map(|s| s.worker).collect();
         let slots: Vec<&mut Slot> = active.iter_mut().collect();
-        let looks = crate::parallel::map_owned(slots, workers, |s| s.episode.look());
+        let looks = on_workers(slots, &on, workers, |s| s.episode.look());
         // The model's phase: one pass of the backbone and ρ for the whole tick, ProGSS's
         // choice for each episode, then one pass of each head some episode chose.
         timing.cells += cells.elapsed();
@@ -169,7 +194,7 @@ pub fn run(
         let cells = Instant::now();
         // The cells' phase again: each episode takes its chunk and steps to its next inference.
         let work: Vec<_> = active.iter_mut().zip(looks).zip(choices).zip(chunks).collect();
-        let ticks = crate::parallel::map_owned(work, workers, |(((s, look), choice), chunk)| {
+        let ticks = on_workers(work, &on, workers, |(((s, look), choice), chunk)| {
             let mut observe = Slot::observe(&mut s.video, &mut s.video_error);
             match choice {
                 Ok(choice) => s.episode.infer(look, choice, &chunk, &mut observe),

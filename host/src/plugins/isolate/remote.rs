@@ -38,6 +38,8 @@ struct Child {
     tail: Arc<Mutex<VecDeque<String>>>,
     /// The stderr forwarder, which ends when the child's stderr closes.
     forwarder: Option<std::thread::JoinHandle<()>>,
+    /// The core it is pinned to, with the thread that last called it (-1: none yet).
+    cpu: i32,
 }
 
 /// The children of one plugin file: idle ones wait here between episodes.
@@ -113,6 +115,7 @@ impl ChildPool {
             socket: s.socket,
             tail,
             forwarder: Some(forwarder),
+            cpu: -1,
         })
     }
 
@@ -253,7 +256,7 @@ impl ChildPool {
                 }
             }
         };
-        pin_with_caller(child.pid);
+        follow_caller(&mut child);
         let mut skill = RemoteSkill {
             pool: self.clone(),
             child: None,
@@ -263,6 +266,19 @@ impl ChildPool {
         skill.child = Some(child);
         skill.decode(&reply, "new", |_| Ok(()))?;
         Ok(skill)
+    }
+}
+
+/// Keep `child` on the calling thread's core: an episode can be stepped by another worker
+/// than the one that started it (a core of its own each), and a call across cores costs
+/// ten times one within a core. Checking is a vDSO read; moving, one system call.
+fn follow_caller(child: &mut Child) {
+    // SAFETY: reads the calling thread's current CPU.
+    let cpu = unsafe { libc::sched_getcpu() };
+    if cpu != child.cpu {
+        pin_with_caller(child.pid);
+        // SAFETY: as above; the caller may have been pinned just now.
+        child.cpu = unsafe { libc::sched_getcpu() };
     }
 }
 
@@ -360,6 +376,7 @@ impl RemoteSkill {
         mut request: Writer,
         call: &'static str,
     ) -> Result<Vec<u8>, PluginFault> {
+        follow_caller(child);
         if request.send(&mut child.socket).and_then(|()| child.socket.flush()).is_err() {
             return Err(self.pool.died(child, call));
         }
