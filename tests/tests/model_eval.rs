@@ -204,3 +204,60 @@ fn the_shipped_must_completes_most_fixed_main_job_episodes() {
         "the shipped MuST completed {done} of 8 fixed episodes"
     );
 }
+
+/// Episodes share forward passes within their block of the run, so a run resumed from an
+/// episode log with episodes of a block missing (as a killed run leaves it) reruns that
+/// block and gives the uninterrupted run's report, episode for episode.
+#[test]
+fn a_resumed_model_eval_gives_the_uninterrupted_report_at_the_default_batch() {
+    let d = tempfile::tempdir().unwrap();
+    let task = d.path().join("task.toml");
+    std::fs::write(
+        &task,
+        "name = \"short\"\nsequence = [\"flip\", \"pick\", \"pack\", \"push\"]\n\
+         goals = [\"top-left\", \"bottom-right\"]\nobjects = [\"long-box\"]\nstep_limit = 300\nhold_steps = 100\n",
+    )
+    .unwrap();
+    let model = repo_root().join("models/default");
+    let eval = |out: &std::path::Path, extra: &[&str]| {
+        let args = [
+            &[
+                "eval",
+                "--task",
+                task.to_str().unwrap(),
+                "--policy",
+                "model",
+                "--model",
+                model.to_str().unwrap(),
+                "--episodes-per-goal",
+                "2",
+                "--seed",
+                "1000",
+                "--videos",
+                "0",
+                "--plots",
+                "0",
+                "--out",
+                out.to_str().unwrap(),
+            ][..],
+            extra,
+        ]
+        .concat();
+        let o = must(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+    };
+    let whole = d.path().join("whole");
+    eval(&whole, &[]);
+    // A run killed with its first episodes logged: keep the header and two of four.
+    let cut = d.path().join("cut");
+    std::fs::create_dir_all(cut.join("episodes")).unwrap();
+    let log = std::fs::read_to_string(whole.join("episodes/model-0.jsonl")).unwrap();
+    let kept: Vec<&str> = log.lines().take(3).collect();
+    assert_eq!(kept.len(), 3, "a header and episodes: {log}");
+    std::fs::write(cut.join("episodes/model-0.jsonl"), kept.join("\n") + "\n").unwrap();
+    eval(&cut, &["--resume"]);
+    let report = |dir: &std::path::Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap()).unwrap()
+    };
+    assert_eq!(report(&cut), report(&whole));
+}

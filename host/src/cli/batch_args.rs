@@ -1,12 +1,14 @@
-//! `--batch`: how many model episodes step in lockstep, sharing each forward pass.
+//! `--batch`: how many consecutive model episodes form a block that steps in lockstep,
+//! sharing each forward pass.
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct BatchArgs {
-    /// Model episodes run side by side in lockstep, every inference of a tick served by one
-    /// batched forward pass. 1 runs one episode at a time, exactly as before batching; a
-    /// larger batch may round differently in the forward pass (its results are fixed by the
-    /// seed and the batch).
-    #[arg(long = "batch", value_name = "N", default_value_t = 16, value_parser = parse_batch)]
+    /// Model episodes in a block: the run's episodes go in blocks of N consecutive ones,
+    /// each block's episodes stepping side by side and sharing every forward pass. 1 runs
+    /// each episode alone, exactly as before batching; a larger batch may round differently
+    /// in the forward pass (results are fixed by the seed and the batch, whatever the shard
+    /// or a resumed run holds).
+    #[arg(long = "batch", value_name = "N", default_value_t = 32, value_parser = parse_batch)]
     pub size: usize,
 }
 

@@ -281,9 +281,10 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                     m => format!("{}-{m}", model.kind.name()),
                 };
                 let video_file = |i: usize, goal: &str| format!("videos/{kind}-{i:02}-{goal}.gif");
-                let pending: Vec<(usize, &crate::eval::PlannedEpisode)> = (0..episodes.len())
-                    .filter(|i| !log.done().contains_key(&(first_index + i)))
-                    .map(|i| (first_index + i, &episodes[i]))
+                // Numbers in the whole run: a block may hold another shard's episodes too.
+                let pending: Vec<usize> = (0..episodes.len())
+                    .map(|i| first_index + i)
+                    .filter(|i| !log.done().contains_key(i))
                     .collect();
                 let bar = progress_bar(
                     pending.len() as u64,
@@ -294,6 +295,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                     &sequence,
                     &policy,
                     &task,
+                    &planned,
                     &pending,
                     camera,
                     args.videos,

@@ -285,7 +285,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 Some(l) => {
                     entries.insert(i, l.entry.clone());
                 }
-                None => pending.push((i, &planned[i])),
+                None => pending.push(i),
             }
         }
         let bar = progress_bar(pending.len() as u64, &format!("regress {name}"));
@@ -294,6 +294,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             &sequence,
             &policy,
             &task,
+            &planned,
             &pending,
             args.camera.camera_noise,
             0,

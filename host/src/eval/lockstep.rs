@@ -1,12 +1,16 @@
-//! Model episodes in lockstep: up to `batch` episodes step their cells side by side, and
-//! every inference that falls due in the same tick is served by one batched forward pass.
+//! Model episodes in lockstep: episodes step their cells side by side, and the inferences of
+//! one block of episodes that fall due in the same tick are served by one batched forward
+//! pass.
 //!
 //! A tick has two phases that never overlap, so the cores are never oversubscribed: the
 //! cells (physics, cameras, the plugins' tests) step on the episode workers, one per core,
-//! then libtorch runs the forward pass on its own pool. With `batch` 1 this is the episode
-//! loop one episode at a time, exactly as before batching (the same operations in the same
-//! order); a larger batch may round differently in the forward pass, so its results are
-//! deterministic for a given seed and batch, not identical to batch 1's.
+//! then libtorch runs the forward passes on its own pool. A block is `batch` consecutive
+//! episodes of the run's plan, and its episodes share their forward passes from start to
+//! end, so an episode's course depends on its block alone: a shard or a resumed run gives
+//! the whole run's episodes exactly. With `batch` 1 every episode runs as it did before
+//! batching (the same operations in the same order); a larger batch may round differently
+//! in the forward pass, so its results are deterministic for a given seed and batch, not
+//! identical to batch 1's.
 
 use std::time::{Duration, Instant};
 
@@ -19,8 +23,9 @@ use crate::task::Task;
 
 /// One episode in flight.
 struct Slot<'s, 'p> {
-    /// Its number in the run.
+    /// Its number in the run, and its block's.
     index: usize,
+    block: usize,
     /// The worker that steps it, every tick (its isolated plugins' children share that
     /// worker's core).
     worker: usize,
@@ -90,30 +95,54 @@ impl std::fmt::Display for Timing {
     }
 }
 
-/// Run the planned episodes (each with its number in the run) under the model, `batch` at a
-/// time in lockstep, handing each to `on_done` as it finishes; those numbered below
-/// `videos` are also drawn, frame by frame, for the report. Returns where the time went.
+/// Episodes in flight at once, in whole blocks (at least two): enough to keep both phases
+/// busy as blocks thin out, few enough that the cells stay small in memory.
+fn in_flight(batch: usize) -> usize {
+    (2 * batch).max(48)
+}
+
+/// Run the episodes numbered `wanted` of the run's plan `planned` under the model, handing
+/// each to `on_done` as it finishes; those numbered below `videos` are also drawn, frame by
+/// frame, for the report. Returns where the time went.
+///
+/// The plan is cut into blocks of `batch` consecutive episodes, and a block's episodes
+/// always start together and share every forward pass until each ends: an episode's course
+/// then depends only on its block, never on which other episodes a run, a shard or a resumed
+/// run happens to hold. A block with any wanted episode runs whole; the episodes it holds
+/// beyond `wanted` (another shard's, or ones a resumed run already has) are run for their
+/// part in the forward passes and dropped. Several blocks are in flight at once, each with
+/// its own forward passes.
 #[allow(clippy::too_many_arguments)]
 pub fn run(
     sequence: &[&Plugin],
     policy: &ModelPolicy,
     task: &Task,
-    episodes: &[(usize, &PlannedEpisode)],
+    planned: &[PlannedEpisode],
+    wanted: &[usize],
     camera: CameraNoise,
     videos: usize,
     batch: usize,
     mut on_done: impl FnMut(usize, Outcome, Vec<Inference>, Option<EpisodeVideo>) -> anyhow::Result<()>,
 ) -> anyhow::Result<Timing> {
     let started = Instant::now();
+    let batch = batch.max(1);
     let mut timing = Timing {
-        episodes: episodes.len(),
+        episodes: wanted.len(),
         ..Timing::default()
     };
     let skills: Vec<String> = match policy.model.kind {
         backbone::PolicyKind::Must => sequence.iter().map(|p| p.name().to_string()).collect(),
         backbone::PolicyKind::SingleHead => Vec::new(),
     };
-    let specs: Vec<_> = episodes.iter().map(|(_, e)| e.spec(task, camera)).collect();
+    let is_wanted: std::collections::BTreeSet<usize> = wanted.iter().copied().collect();
+    let mut blocks: Vec<usize> = wanted.iter().map(|&i| i / batch).collect();
+    blocks.sort_unstable();
+    blocks.dedup();
+    let specs: std::collections::BTreeMap<usize, _> = blocks
+        .iter()
+        .flat_map(|&b| b * batch..((b + 1) * batch).min(planned.len()))
+        .map(|i| (i, planned[i].spec(task, camera)))
+        .collect();
     let workers = crate::parallel::cores();
     let finish = |slot: Slot, result| {
         let (outcome, log) = slot.episode.finish(result);
@@ -127,42 +156,52 @@ pub fn run(
         };
         (slot.index, outcome, log, video)
     };
-    let mut next = 0;
+    let mut done = |i: usize, o: Outcome, l: Vec<Inference>, v: Option<EpisodeVideo>| {
+        if is_wanted.contains(&i) {
+            on_done(i, o, l, v)
+        } else {
+            Ok(())
+        }
+    };
+    let mut next_block = 0;
     let mut active: Vec<Slot> = Vec::new();
     loop {
         let cells = Instant::now();
-        // Fill the batch with episodes that start and reach their first inference.
-        while active.len() < batch.max(1) && next < episodes.len() {
-            let (index, e) = episodes[next];
-            let spec = &specs[next];
-            next += 1;
-            let episode = match ModelEpisode::start(sequence, policy, spec) {
-                Ok(ep) => ep,
-                Err(outcome) => {
-                    on_done(index, outcome, Vec::new(), None)?;
-                    continue;
-                }
-            };
-            let video = (index < videos).then(|| {
-                let title = format!("{} {} seed {}", e.object.name(), e.goal.name(), e.seed);
-                EpisodeVideo::new(skills.clone(), policy.selector.thresholds().to_vec(), title)
-            });
-            // The worker with the fewest episodes in flight, the first of equals.
-            let worker = (0..workers)
-                .min_by_key(|&w| active.iter().filter(|s| s.worker == w).count())
-                .unwrap_or(0);
-            let mut slot = Slot {
-                index,
-                worker,
-                episode,
-                video,
-                video_error: None,
-            };
-            match slot.episode.advance() {
-                Tick::Infer => active.push(slot),
-                Tick::Done(result) => {
-                    let (i, o, l, v) = finish(slot, result);
-                    on_done(i, o, l, v)?
+        // Start whole blocks while there is room; each episode runs to its first inference.
+        while next_block < blocks.len() && (active.is_empty() || active.len() + batch <= in_flight(batch)) {
+            let block = blocks[next_block];
+            next_block += 1;
+            for index in block * batch..((block + 1) * batch).min(planned.len()) {
+                let e = &planned[index];
+                let episode = match ModelEpisode::start(sequence, policy, &specs[&index]) {
+                    Ok(ep) => ep,
+                    Err(outcome) => {
+                        done(index, outcome, Vec::new(), None)?;
+                        continue;
+                    }
+                };
+                let video = (index < videos && is_wanted.contains(&index)).then(|| {
+                    let title = format!("{} {} seed {}", e.object.name(), e.goal.name(), e.seed);
+                    EpisodeVideo::new(skills.clone(), policy.selector.thresholds().to_vec(), title)
+                });
+                // The worker with the fewest episodes in flight, the first of equals.
+                let worker = (0..workers)
+                    .min_by_key(|&w| active.iter().filter(|s| s.worker == w).count())
+                    .unwrap_or(0);
+                let mut slot = Slot {
+                    index,
+                    block,
+                    worker,
+                    episode,
+                    video,
+                    video_error: None,
+                };
+                match slot.episode.advance() {
+                    Tick::Infer => active.push(slot),
+                    Tick::Done(result) => {
+                        let (i, o, l, v) = finish(slot, result);
+                        done(i, o, l, v)?
+                    }
                 }
             }
         }
@@ -175,21 +214,30 @@ pub fn run(
         let on: Vec<usize> = active.iter().map(|s| s.worker).collect();
         let slots: Vec<&mut Slot> = active.iter_mut().collect();
         let looks = on_workers(slots, &on, workers, |s| s.episode.look());
-        // The model's phase: one pass of the backbone and ρ for the whole tick, ProGSS's
-        // choice for each episode, then one pass of each head some episode chose.
         timing.cells += cells.elapsed();
+        // The model's phase, block by block: one pass of the backbone and ρ, ProGSS's
+        // choice for each episode, then one pass of each head some episode chose.
         let model = Instant::now();
-        timing.passes += 1;
-        timing.inferences += looks.len();
-        let trunk = policy.forward_trunk(&looks.iter().collect::<Vec<_>>());
-        let choices: Vec<_> = active
-            .iter_mut()
-            .zip(&looks)
-            .enumerate()
-            .map(|(row, (s, look))| s.episode.choose(look, &trunk, row))
-            .collect();
-        let heads: Vec<_> = choices.iter().map(|c| c.as_ref().ok().map(|c| c.head)).collect();
-        let chunks = policy.forward_heads(&trunk, &heads);
+        let mut choices = Vec::with_capacity(active.len());
+        let mut chunks = Vec::with_capacity(active.len());
+        let mut first = 0;
+        while first < active.len() {
+            let block = active[first].block;
+            let end = first + active[first..].iter().take_while(|s| s.block == block).count();
+            timing.passes += 1;
+            timing.inferences += end - first;
+            let trunk = policy.forward_trunk(&looks[first..end].iter().collect::<Vec<_>>());
+            let chosen: Vec<_> = active[first..end]
+                .iter_mut()
+                .zip(&looks[first..end])
+                .enumerate()
+                .map(|(row, (s, look))| s.episode.choose(look, &trunk, row))
+                .collect();
+            let heads: Vec<_> = chosen.iter().map(|c| c.as_ref().ok().map(|c| c.head)).collect();
+            chunks.extend(policy.forward_heads(&trunk, &heads));
+            choices.extend(chosen);
+            first = end;
+        }
         timing.model += model.elapsed();
         let cells = Instant::now();
         // The cells' phase again: each episode takes its chunk and steps to its next inference.
@@ -201,14 +249,14 @@ pub fn run(
                 Err(stop) => Tick::Done(Err(stop)),
             }
         });
-        // Episodes that ended leave the batch, in order; the others wait for the next tick.
+        // Episodes that ended leave their block, in order; the others wait for the next tick.
         let mut kept = Vec::with_capacity(active.len());
         for (slot, tick) in active.into_iter().zip(ticks) {
             match tick {
                 Tick::Infer => kept.push(slot),
                 Tick::Done(result) => {
                     let (i, o, l, v) = finish(slot, result);
-                    on_done(i, o, l, v)?
+                    done(i, o, l, v)?
                 }
             }
         }

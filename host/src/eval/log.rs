@@ -99,6 +99,10 @@ fn read_same_run(path: &Path, run: &serde_json::Value) -> anyhow::Result<BTreeMa
         .next()
         .and_then(|l| serde_json::from_str(l).ok())
         .ok_or_else(|| anyhow::anyhow!("{}: not an episode log", path.display()))?;
+    // Compared as the log holds it, text read back: a float parsed from its text need not
+    // be the float it was written from, to the last bit.
+    let run: serde_json::Value = serde_json::from_str(&run.to_string())?;
+    let run = &run;
     if header.run != *run {
         let differs = first_difference(&header.run, run);
         anyhow::bail!(
