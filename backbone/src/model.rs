@@ -407,18 +407,7 @@ impl Model {
     /// head's outputs (read from the readouts), then each own output (absent for a
     /// single-head model).
     pub fn progress_from(&self, tokens: &Tensor) -> Option<Tensor> {
-        let readouts = self.backbone.module.readouts_of(tokens);
-        let shared = self.progress.as_ref()?.module.forward(&readouts);
-        if self.progress_outputs.is_empty() {
-            return Some(shared);
-        }
-        let mut parts = vec![shared];
-        parts.extend(
-            self.progress_outputs
-                .iter()
-                .map(|(_, p)| p.module.forward(tokens)),
-        );
-        Some(Tensor::cat(&parts, 1))
+        self.progress_upto(tokens, self.skills.len())
     }
 
     /// [`progress_from`](Self::progress_from)'s first `columns` columns at least (the shared

@@ -3,18 +3,27 @@
 
 use must_tests::*;
 
+/// pick-n-pack with the long box, the goals given and a short step limit, as `task.toml`
+/// in `dir`.
+fn short_task(dir: &std::path::Path, goals: &str, step_limit: u32) -> std::path::PathBuf {
+    let task = dir.join("task.toml");
+    std::fs::write(
+        &task,
+        format!(
+            "name = \"short\"\nsequence = [\"flip\", \"pick\", \"pack\", \"push\"]\n\
+             goals = [{goals}]\nobjects = [\"long-box\"]\nstep_limit = {step_limit}\nhold_steps = 100\n"
+        ),
+    )
+    .unwrap();
+    task
+}
+
 #[test]
 fn a_model_eval_reports_choices_progress_and_where_the_object_ended() {
     let d = tempfile::tempdir().unwrap();
     // One goal and a short step limit keep it quick: what is checked is the report, not
     // whether a task is done (none can be in 400 steps).
-    let task = d.path().join("task.toml");
-    std::fs::write(
-        &task,
-        "name = \"short\"\nsequence = [\"flip\", \"pick\", \"pack\", \"push\"]\n\
-         goals = [\"top-left\"]\nobjects = [\"long-box\"]\nstep_limit = 400\nhold_steps = 100\n",
-    )
-    .unwrap();
+    let task = short_task(d.path(), "\"top-left\"", 400);
     let out = d.path().join("eval");
     let root = repo_root();
     let o = must(&[
@@ -211,13 +220,7 @@ fn the_shipped_must_completes_most_fixed_main_job_episodes() {
 #[test]
 fn a_resumed_model_eval_gives_the_uninterrupted_report_at_the_default_batch() {
     let d = tempfile::tempdir().unwrap();
-    let task = d.path().join("task.toml");
-    std::fs::write(
-        &task,
-        "name = \"short\"\nsequence = [\"flip\", \"pick\", \"pack\", \"push\"]\n\
-         goals = [\"top-left\", \"bottom-right\"]\nobjects = [\"long-box\"]\nstep_limit = 300\nhold_steps = 100\n",
-    )
-    .unwrap();
+    let task = short_task(d.path(), "\"top-left\", \"bottom-right\"", 300);
     let model = repo_root().join("models/default");
     let eval = |out: &std::path::Path, extra: &[&str]| {
         let args = [

@@ -132,12 +132,17 @@ pub fn render_reference(cell: &Cell, tote: &ToteView) -> Image {
 /// The time of impact of each pixel's ray on the static cell (`None`: no hit).
 pub(crate) struct Backdrop(Vec<Option<f32>>);
 
+/// Whether a collider is part of the static cell: not the object, not the tool. (A query
+/// filter excludes one collider at most, so the moving ones go by predicate.)
+fn is_static(h: super::world::Handles) -> impl Fn(ColliderHandle, &Collider) -> bool {
+    move |c, _| c != h.object && c != h.cup && c != h.rod
+}
+
 fn backdrop(cell: &Cell, tote: &ToteView) -> Backdrop {
-    let h = cell.handles;
-    // A filter excludes one collider at most: the moving ones go by predicate.
-    let is_static = |c: ColliderHandle, _: &Collider| c != h.object && c != h.cup && c != h.rod;
-    let filter = QueryFilter::default().predicate(&is_static);
-    let query = cell.world.query_pipeline_with_filter(filter);
+    let is_static = is_static(cell.handles);
+    let query = cell
+        .world
+        .query_pipeline_with_filter(QueryFilter::default().predicate(&is_static));
     let mut toi = Vec::with_capacity(HEIGHT * WIDTH);
     for row in 0..HEIGHT {
         for col in 0..WIDTH {
@@ -147,13 +152,13 @@ fn backdrop(cell: &Cell, tote: &ToteView) -> Backdrop {
     Backdrop(toi)
 }
 
-/// The camera over `tote` (the pick tote's or the pack tote's), equal to
+/// What the camera over `tote` (the pick tote's or the pack tote's) sees now, equal to
 /// [`render_reference`] pixel for pixel: a ray that passes outside every moving collider's
 /// leaf of the broad phase's tree meets only the static cell, whose hits are cached; every
 /// other ray is cast through the whole world as the reference casts it. (Those leaves, not
 /// the colliders' own boxes, decide: a leaf is fattened beyond its collider, and a cylinder's
 /// cast can report a hit outside its own box, which the reference then shows.)
-fn render_moving(cell: &Cell, tote: &ToteView) -> Image {
+pub fn render(cell: &Cell, tote: &ToteView) -> Image {
     let g = cell.geometry();
     let which = usize::from(tote.center != g.pick_tote.center);
     let backdrops = cell
@@ -204,20 +209,12 @@ fn render_moving(cell: &Cell, tote: &ToteView) -> Image {
     img
 }
 
-/// What the camera over `tote` sees now.
-pub fn render(cell: &Cell, tote: &ToteView) -> Image {
-    render_moving(cell, tote)
-}
-
 /// The goal image: the empty packing tote with a patch over the goal corner's quarter
 /// (a blue patch in the paper; here its own class), independent of the object.
 pub fn goal_image(cell: &Cell, corner: Corner) -> Image {
-    let h = cell.handles;
-    // A filter excludes one collider at most: the moving ones go by predicate.
-    let is_static = |c: ColliderHandle, _: &Collider| c != h.object && c != h.cup && c != h.rod;
-    let filter = QueryFilter::default().predicate(&is_static);
+    let is_static = is_static(cell.handles);
     let tote = cell.geometry().pack_tote;
-    let mut img = render_with(cell, &tote, filter);
+    let mut img = render_with(cell, &tote, QueryFilter::default().predicate(&is_static));
     let [cx, cy] = tote.corner(corner);
     let patch = 0.1;
     for row in 0..HEIGHT {

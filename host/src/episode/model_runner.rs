@@ -94,9 +94,9 @@ pub(crate) struct Steering<'p> {
 
 /// The first half of a forward pass: the backbone's output tokens (which stay with the
 /// thread that runs the model) and ρ as plain numbers, row-major `[B, N]` (MuST).
-pub(crate) struct Trunk {
+struct Trunk {
     tokens: Tensor,
-    pub progress: Option<(Vec<f32>, usize)>,
+    progress: Option<(Vec<f32>, usize)>,
 }
 
 /// What ProGSS made of one row's ρ: the head to run and the log's view of the choice.
@@ -140,7 +140,7 @@ impl ModelPolicy<'_> {
     /// The backbone and ρ over the looks of several episodes (a batch of one row each); the
     /// chosen heads then run in [`forward_heads`](Self::forward_heads). Only the progress
     /// columns the task reads are computed.
-    pub(crate) fn forward_trunk(&self, looks: &[&Look]) -> Trunk {
+    fn forward_trunk(&self, looks: &[&Look]) -> Trunk {
         let cfg = &self.model.config;
         let b = looks.len() as i64;
         let images = |pick: bool| {
@@ -171,10 +171,30 @@ impl ModelPolicy<'_> {
         }
     }
 
+    /// One model pass for episodes that look in the same tick (a batch of one row each):
+    /// the backbone and ρ, ProGSS's choice for each episode, then one pass of each head some
+    /// episode chose. Per episode, its choice (or why it ended) and its chunk.
+    pub(crate) fn decide<'e, 's: 'e, 'p: 'e>(
+        &self,
+        episodes: impl IntoIterator<Item = &'e mut ModelEpisode<'s, 'p>>,
+        looks: &[Look],
+    ) -> Vec<(Result<Choice, Stop>, Vec<f32>)> {
+        let trunk = self.forward_trunk(&looks.iter().collect::<Vec<_>>());
+        let choices: Vec<_> = episodes
+            .into_iter()
+            .zip(looks)
+            .enumerate()
+            .map(|(row, (episode, look))| episode.choose(look, &trunk, row))
+            .collect();
+        let heads: Vec<_> = choices.iter().map(|c| c.as_ref().ok().map(|c| c.head)).collect();
+        let chunks = self.forward_heads(&trunk, &heads);
+        choices.into_iter().zip(chunks).collect()
+    }
+
     /// Each row's chosen head on its tokens (`None`: the row needs no chunk): per row, its
     /// normalised chunk `H·A` (empty where `None`). Rows that chose the same head share
     /// one pass of it; the heads no row chose do not run.
-    pub(crate) fn forward_heads(&self, trunk: &Trunk, heads: &[Option<usize>]) -> Vec<Vec<f32>> {
+    fn forward_heads(&self, trunk: &Trunk, heads: &[Option<usize>]) -> Vec<Vec<f32>> {
         let mut chunks = vec![Vec::new(); heads.len()];
         let mut distinct: Vec<usize> = heads.iter().flatten().copied().collect();
         distinct.sort_unstable();
@@ -262,9 +282,9 @@ impl Steering<'_> {
         })
     }
 
-    /// `look`'s inference from the chunk `chunk` of the head `choice` named. A chunk that is
-    /// not finite (a model that diverged) fails the episode, named.
-    fn take(&self, look: Look, choice: Choice, chunk: &[f32]) -> Result<Inferred, String> {
+    /// `look`'s inference from `rows`, the normalised chunk of the head `choice` named. A
+    /// chunk that is not finite (a model that diverged) fails the episode, named.
+    fn take(&self, look: Look, choice: Choice, rows: &[f32]) -> Result<Inferred, String> {
         let view = look.view;
         let Choice {
             head,
@@ -272,7 +292,6 @@ impl Steering<'_> {
             segment,
             rho,
         } = choice;
-        let rows = chunk;
         if let Some(bad) = rows.iter().find(|r| !r.is_finite()) {
             return Err(format!(
                 "the model's action chunk holds {bad} at step {}",
@@ -304,8 +323,9 @@ impl Steering<'_> {
 }
 
 /// An episode under the model, stepped by its caller: [`advance`](ModelEpisode::advance)
-/// runs the cell until the next inference falls due, the caller makes the forward pass (for
-/// one episode or for many at once), and [`infer`](ModelEpisode::infer) hands it its row.
+/// runs the cell until the next inference falls due, the caller has the policy
+/// [`decide`](ModelPolicy::decide) (for one episode or for many at once), and
+/// [`infer`](ModelEpisode::infer) hands it its choice and chunk.
 pub(crate) struct ModelEpisode<'s, 'p> {
     sequence: &'s [&'s Plugin],
     policy: Steering<'p>,
@@ -427,7 +447,7 @@ impl<'s, 'p> ModelEpisode<'s, 'p> {
 
     /// ProGSS's choice of head from row `row` of the trunk's ρ for [`look`](Self::look);
     /// an error ends the episode (hand it to [`finish`](Self::finish)).
-    pub fn choose(&mut self, look: &Look, trunk: &Trunk, row: usize) -> Result<Choice, Stop> {
+    fn choose(&mut self, look: &Look, trunk: &Trunk, row: usize) -> Result<Choice, Stop> {
         self.policy
             .choose(&look.view, &trunk.progress, row, self.sequence, &mut self.selector)
             .map_err(Stop::Failed)
@@ -500,12 +520,11 @@ pub fn run_model_observed(
             Tick::Done(result) => return episode.finish(result),
             Tick::Infer => {
                 let look = episode.look();
-                let trunk = policy.forward_trunk(&[&look]);
-                tick = match episode.choose(&look, &trunk, 0) {
-                    Ok(choice) => {
-                        let chunk = policy.forward_heads(&trunk, &[Some(choice.head)]).remove(0);
-                        episode.infer(look, choice, &chunk, &mut observe)
-                    }
+                let (choice, chunk) = policy
+                    .decide([&mut episode], std::slice::from_ref(&look))
+                    .remove(0);
+                tick = match choice {
+                    Ok(choice) => episode.infer(look, choice, &chunk, &mut observe),
                     Err(stop) => Tick::Done(Err(stop)),
                 };
             }

@@ -218,31 +218,22 @@ pub fn run(
         // The model's phase, block by block: one pass of the backbone and ρ, ProGSS's
         // choice for each episode, then one pass of each head some episode chose.
         let model = Instant::now();
-        let mut choices = Vec::with_capacity(active.len());
-        let mut chunks = Vec::with_capacity(active.len());
+        let mut decided = Vec::with_capacity(active.len());
         let mut first = 0;
         while first < active.len() {
             let block = active[first].block;
             let end = first + active[first..].iter().take_while(|s| s.block == block).count();
             timing.passes += 1;
             timing.inferences += end - first;
-            let trunk = policy.forward_trunk(&looks[first..end].iter().collect::<Vec<_>>());
-            let chosen: Vec<_> = active[first..end]
-                .iter_mut()
-                .zip(&looks[first..end])
-                .enumerate()
-                .map(|(row, (s, look))| s.episode.choose(look, &trunk, row))
-                .collect();
-            let heads: Vec<_> = chosen.iter().map(|c| c.as_ref().ok().map(|c| c.head)).collect();
-            chunks.extend(policy.forward_heads(&trunk, &heads));
-            choices.extend(chosen);
+            let episodes = active[first..end].iter_mut().map(|s| &mut s.episode);
+            decided.extend(policy.decide(episodes, &looks[first..end]));
             first = end;
         }
         timing.model += model.elapsed();
         let cells = Instant::now();
         // The cells' phase again: each episode takes its chunk and steps to its next inference.
-        let work: Vec<_> = active.iter_mut().zip(looks).zip(choices).zip(chunks).collect();
-        let ticks = on_workers(work, &on, workers, |(((s, look), choice), chunk)| {
+        let work: Vec<_> = active.iter_mut().zip(looks).zip(decided).collect();
+        let ticks = on_workers(work, &on, workers, |((s, look), (choice, chunk))| {
             let mut observe = Slot::observe(&mut s.video, &mut s.video_error);
             match choice {
                 Ok(choice) => s.episode.infer(look, choice, &chunk, &mut observe),

@@ -256,7 +256,6 @@ impl ChildPool {
                 }
             }
         };
-        follow_caller(&mut child);
         let mut skill = RemoteSkill {
             pool: self.clone(),
             child: None,
@@ -556,10 +555,7 @@ impl RemoteSkill {
     }
 
     /// The tests of `view`, from the cache when they were asked for already.
-    fn tests(
-        &mut self,
-        view: &CellView,
-    ) -> Result<&(Result<bool, SkillError>, Vec<Result<bool, SkillError>>), PluginFault> {
+    fn tests(&mut self, view: &CellView) -> Result<&TestResults, PluginFault> {
         if self.tests.as_ref().is_none_or(|t| t.view != *view) {
             self.settle()?;
             self.tests = None;

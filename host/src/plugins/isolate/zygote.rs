@@ -201,6 +201,18 @@ fn serve_reap(control: &mut UnixStream) -> io::Result<()> {
     control.write_all(&status.to_le_bytes())
 }
 
+/// A message header over one data buffer and a control buffer (the pointers it holds are
+/// the callers' to keep alive).
+fn message(iov: &mut libc::iovec, control: &mut [u8]) -> libc::msghdr {
+    // SAFETY: a zeroed msghdr is valid (no buffers); the fields are then set.
+    let mut msg: libc::msghdr = unsafe { std::mem::zeroed() };
+    msg.msg_iov = iov;
+    msg.msg_iovlen = 1;
+    msg.msg_control = control.as_mut_ptr() as *mut libc::c_void;
+    msg.msg_controllen = control.len() as _;
+    msg
+}
+
 /// Send `pid` with descriptors `fds` in one message.
 fn send_fds(to: &UnixStream, pid: i32, fds: &[RawFd]) -> io::Result<()> {
     let data = pid.to_le_bytes();
@@ -212,14 +224,10 @@ fn send_fds(to: &UnixStream, pid: i32, fds: &[RawFd]) -> io::Result<()> {
     // SAFETY: CMSG_SPACE is a pure size computation.
     let space = unsafe { libc::CMSG_SPACE(fd_bytes) } as usize;
     let mut cbuf = vec![0u8; space];
-    // SAFETY: a zeroed msghdr is valid; every pointer set below outlives the call, and the
-    // control buffer has the room CMSG_SPACE asked for.
+    // SAFETY: the buffers `msg` points to outlive the call, and the control buffer has the
+    // room CMSG_SPACE asked for.
     unsafe {
-        let mut msg: libc::msghdr = std::mem::zeroed();
-        msg.msg_iov = &mut iov;
-        msg.msg_iovlen = 1;
-        msg.msg_control = cbuf.as_mut_ptr() as *mut libc::c_void;
-        msg.msg_controllen = space as _;
+        let msg = message(&mut iov, &mut cbuf);
         let cmsg = libc::CMSG_FIRSTHDR(&msg);
         (*cmsg).cmsg_level = libc::SOL_SOCKET;
         (*cmsg).cmsg_type = libc::SCM_RIGHTS;
@@ -251,11 +259,7 @@ fn recv_fds(from: &UnixStream) -> io::Result<(i32, Vec<OwnedFd>)> {
     // SAFETY: the buffers outlive the call; descriptors are taken only from a SCM_RIGHTS
     // header the kernel filled in, each now owned by this process.
     unsafe {
-        let mut msg: libc::msghdr = std::mem::zeroed();
-        msg.msg_iov = &mut iov;
-        msg.msg_iovlen = 1;
-        msg.msg_control = cbuf.as_mut_ptr() as *mut libc::c_void;
-        msg.msg_controllen = space as _;
+        let mut msg = message(&mut iov, &mut cbuf);
         let n = libc::recvmsg(from.as_raw_fd(), &mut msg, libc::MSG_CMSG_CLOEXEC);
         check(n as libc::c_int, "recvmsg")?;
         if n as usize != data.len() {
