@@ -41,11 +41,10 @@ def image_features(raw):
     raw = raw.float()
     b, _, h, wd = raw.shape
     height = raw[:, 0:1] / 255.0
-    cls = raw[:, 1:2]
-    feats = [height, (cls == 1).float(), (cls == 2).float(), (cls == 3).float()]
+    masks = (raw[:, 1:2] == torch.tensor([1.0, 2.0, 3.0]).view(1, 3, 1, 1)).float()
     xs = torch.linspace(-1.0, 1.0, wd).view(1, 1, 1, wd).expand(b, 1, h, wd)
     ys = torch.linspace(-1.0, 1.0, h).view(1, 1, h, 1).expand(b, 1, h, wd)
-    return torch.cat(feats + [xs, ys], 1)
+    return torch.cat([height, masks, xs, ys], 1)
 
 
 def spatial_soft_argmax(x):
@@ -53,35 +52,33 @@ def spatial_soft_argmax(x):
     p = torch.softmax(x.reshape(b, c, h * wd), dim=-1)
     xs = torch.linspace(-1.0, 1.0, wd).view(1, wd).expand(h, wd).reshape(h * wd)
     ys = torch.linspace(-1.0, 1.0, h).view(h, 1).expand(h, wd).reshape(h * wd)
-    return torch.cat([(p * xs).sum(-1), (p * ys).sum(-1)], 1)
+    return (p.unsqueeze(2) * torch.stack([xs, ys])).sum(-1).transpose(1, 2).reshape(b, 2 * c)
 
 
 def object_cloud(x, edges):
     """From the stem input (image_features): mask area, mean (x, y, height), top height and
     the (x, y, height) covariance of the object's pixels, second moments scaled by 10; with
     edges also where the pixels end on x and y: mean -/+ sqrt(3 var), then the outermost
-    pixels' coordinates (min x, max x, min y, max y), all zero with no object in view."""
+    pixels' coordinates (min x, max x, min y, max y), all zero with no object in view.
+    Each kind of moment is one reduction over stacked channels, as in layers.rs."""
     b, _, h, wd = x.shape
-    height, mask, xs, ys = x[:, 0:1], x[:, 1:2], x[:, 4:5], x[:, 5:6]
+    mask = x[:, 1:2]
     count = mask.sum((1, 2, 3))
-    n = count + 1e-6
-    mean = lambda t: (mask * t).sum((1, 2, 3)) / n
-    mx, my, mh = mean(xs), mean(ys), mean(height)
-    dx, dy, dh = xs - mx.view(b, 1, 1, 1), ys - my.view(b, 1, 1, 1), height - mh.view(b, 1, 1, 1)
-    cov = lambda a, c: mean(a * c) * 10.0
-    top = (mask * height).amax((1, 2, 3))
-    area = count * (10.0 / (h * wd))
-    vx, vy = mean(dx * dx), mean(dy * dy)
-    out = [area, mx, my, mh, top, vx * 10.0, cov(dx, dy), vy * 10.0,
-           cov(dx, dh), cov(dy, dh), cov(dh, dh)]
+    n = (count + 1e-6).unsqueeze(1)
+    values = x[:, [4, 5, 0]]
+    means = (mask * values).sum((2, 3)) / n
+    d = values - means.view(b, 3, 1, 1)
+    moments = (mask * (d[:, [0, 0, 1, 0, 1, 2]] * d[:, [0, 1, 1, 2, 2, 2]])).sum((2, 3)) / n
+    signs = torch.tensor([-1.0, 1.0, -1.0, 1.0]).view(1, 4, 1, 1)
+    extremes = (mask * torch.cat([x[:, 0:1], x[:, [4, 4, 5, 5]] * signs + 2.0], 1)).amax((2, 3))
+    out = [(count * (10.0 / (h * wd))).unsqueeze(1), means, extremes[:, 0:1], moments * 10.0]
     if edges:
-        seen = (count > 0).float()
-        sx, sy = torch.sqrt(vx * 3.0 + 1e-12), torch.sqrt(vy * 3.0 + 1e-12)
-        most = lambda t: (mask * (t + 2.0)).amax((1, 2, 3)) - 2.0
-        least = lambda t: -most(-t)
-        out += [e * seen for e in [mx - sx, mx + sx, my - sy, my + sy,
-                                   least(xs), most(xs), least(ys), most(ys)]]
-    return torch.stack(out, 1)
+        seen = (count > 0).float().unsqueeze(1)
+        spread = torch.sqrt(moments[:, [0, 2]] * 3.0 + 1e-12)
+        centre = means[:, 0:2]
+        out += [torch.stack([centre - spread, centre + spread], 2).reshape(b, 4) * seen,
+                (extremes[:, 1:5] - 2.0) * signs.view(1, 4) * seen]
+    return torch.cat(out, 1)
 
 
 def stem(w, p, raw, edges):

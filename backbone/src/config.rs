@@ -36,6 +36,11 @@ pub struct ModelConfig {
     pub cloud_edges: bool,
 }
 
+/// A convolution's output length: input `n`, kernel `k`, stride `s`, padding `p`.
+fn conv_out(n: i64, k: i64, s: i64, p: i64) -> i64 {
+    (n + 2 * p - k) / s + 1
+}
+
 impl ModelConfig {
     /// The default: small enough to train on two CPU cores in minutes.
     pub fn small() -> ModelConfig {
@@ -68,10 +73,14 @@ impl ModelConfig {
 
     /// Patch grid `(rows, cols)` the stem turns one image into.
     pub fn patch_grid(&self) -> (i64, i64) {
-        let conv = |n: i64, k: i64, s: i64, p: i64| (n + 2 * p - k) / s + 1;
-        let h = conv(conv(conv(self.image_height, 5, 2, 2), 3, 2, 1), 3, 3, 0);
-        let w = conv(conv(conv(self.image_width, 5, 2, 2), 3, 2, 1), 3, 3, 0);
-        (h, w)
+        let (h, w) = self.mid_grid();
+        (conv_out(h, 3, 3, 0), conv_out(w, 3, 3, 0))
+    }
+
+    /// The stem's mid-level feature maps `(rows, cols)`, after its first two convolutions.
+    pub fn mid_grid(&self) -> (i64, i64) {
+        let mid = |n| conv_out(conv_out(n, 5, 2, 2), 3, 2, 1);
+        (mid(self.image_height), mid(self.image_width))
     }
 
     /// Width of an action head's hidden layer.

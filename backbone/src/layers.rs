@@ -10,21 +10,8 @@ use crate::config::ModelConfig;
 /// Raw camera images `[B, 2, H, W]` (height 0–255, class id) to stem input `[B, 6, H, W]`:
 /// height, object mask, tool mask, goal mask, x and y coordinates in [-1, 1].
 pub fn image_features(raw: &Tensor) -> Tensor {
-    let raw = raw.to_kind(Kind::Float);
-    let (b, h, w) = (raw.size()[0], raw.size()[2], raw.size()[3]);
-    let height = raw.narrow(1, 0, 1) / 255.0;
-    let class = raw.narrow(1, 1, 1);
-    let obj = class.eq(1.0).to_kind(Kind::Float);
-    let tool = class.eq(2.0).to_kind(Kind::Float);
-    let goal = class.eq(3.0).to_kind(Kind::Float);
-    let opts = (Kind::Float, raw.device());
-    let xs = Tensor::linspace(-1.0, 1.0, w, opts)
-        .view([1, 1, 1, w])
-        .expand([b, 1, h, w], false);
-    let ys = Tensor::linspace(-1.0, 1.0, h, opts)
-        .view([1, 1, h, 1])
-        .expand([b, 1, h, w], false);
-    Tensor::cat(&[height, obj, tool, goal, xs, ys], 1)
+    let (h, w) = (raw.size()[2], raw.size()[3]);
+    FixedFeatures::new(h, w, raw.device()).image(raw)
 }
 
 /// Features of [`object_cloud`] without edges.
@@ -47,56 +34,110 @@ const CLOUD_MOMENT_SCALE: f64 = 10.0;
 /// a difference of two edges the transformer can then read linearly, where from the means
 /// and covariances it would have to learn a square root and which side is long.
 pub fn object_cloud(features: &Tensor, edges: bool) -> Tensor {
-    let (b, h, w) = (features.size()[0], features.size()[2], features.size()[3]);
-    let channel = |c: i64| features.narrow(1, c, 1);
-    let (height, mask, xs, ys) = (channel(0), channel(1), channel(4), channel(5));
-    let sum = |t: &Tensor| t.sum_dim_intlist([1i64, 2, 3].as_slice(), false, Kind::Float);
-    let count = sum(&mask);
-    let n = &count + 1e-6;
-    let mean = |t: &Tensor| sum(&(&mask * t)) / &n;
-    let (mx, my, mh) = (mean(&xs), mean(&ys), mean(&height));
-    let dx = &xs - mx.view([b, 1, 1, 1]);
-    let dy = &ys - my.view([b, 1, 1, 1]);
-    let dh = &height - mh.view([b, 1, 1, 1]);
-    let cov = |a: &Tensor, c: &Tensor| mean(&(a * c)) * CLOUD_MOMENT_SCALE;
-    // The variances along x and y serve the covariance and the edges alike.
-    let (vx, vy) = (mean(&(&dx * &dx)), mean(&(&dy * &dy)));
-    let top = (&mask * &height).amax([1i64, 2, 3].as_slice(), false);
-    let area = &count * (CLOUD_MOMENT_SCALE / (h * w) as f64);
-    let mut out = vec![
-        area,
-        mx.shallow_clone(),
-        my.shallow_clone(),
-        mh,
-        top,
-        &vx * CLOUD_MOMENT_SCALE,
-        cov(&dx, &dy),
-        &vy * CLOUD_MOMENT_SCALE,
-        cov(&dx, &dh),
-        cov(&dy, &dh),
-        cov(&dh, &dh),
-    ];
-    if edges {
-        let seen = count.gt(0.0).to_kind(Kind::Float);
-        let spread = |v: &Tensor| (v * 3.0 + 1e-12).sqrt();
-        let (sx, sy) = (spread(&vx), spread(&vy));
-        // Coordinates lie in [-1, 1]: shifted by 2 they are positive on the object and 0 off it.
-        let most = |t: &Tensor| (&mask * (t + 2.0)).amax([1i64, 2, 3].as_slice(), false) - 2.0;
-        let least = |t: &Tensor| most(&t.neg()).neg();
-        for edge in [
-            &mx - &sx,
-            &mx + &sx,
-            &my - &sy,
-            &my + &sy,
-            least(&xs),
-            most(&xs),
-            least(&ys),
-            most(&ys),
-        ] {
-            out.push(edge * &seen);
+    let (h, w) = (features.size()[2], features.size()[3]);
+    FixedFeatures::new(h, w, features.device()).cloud(features, edges)
+}
+
+/// The weightless part of the stem, with its constants made once: [`image_features`] and
+/// [`object_cloud`] for one image size.
+///
+/// Every moment of a kind is taken in one reduction over stacked channels (three means, six
+/// second moments, five extremes). That sums each channel's pixels in the same order as one
+/// reduction per moment would, so the numbers are bit for bit those of the op-by-op form (a
+/// test holds it) in a fifth of the calls, which is what an inference at batch 1 pays for.
+#[derive(Debug)]
+pub struct FixedFeatures {
+    /// `[1, 2, H, W]`: each pixel's x and y in [-1, 1], as `linspace` spaces them.
+    grid: Tensor,
+    /// `[1, 3, 1, 1]`: the class ids of the object, tool and goal masks.
+    classes: Tensor,
+    /// Channels of the stem input: (x, y, height); the left and right factors of the
+    /// second moments xx, xy, yy, xh, yh, hh (of the centred values); x, x, y, y.
+    values: Tensor,
+    left: Tensor,
+    right: Tensor,
+    coords: Tensor,
+    /// `[1, 4, 1, 1]`: −1, 1, −1, 1, to take the least x and y as the most of their negations.
+    signs: Tensor,
+    /// The x and y variances among the second moments.
+    variances: Tensor,
+}
+
+impl FixedFeatures {
+    pub fn new(h: i64, w: i64, device: tch::Device) -> FixedFeatures {
+        let opts = (Kind::Float, device);
+        let xs = Tensor::linspace(-1.0, 1.0, w, opts)
+            .view([1, 1, 1, w])
+            .expand([1, 1, h, w], false);
+        let ys = Tensor::linspace(-1.0, 1.0, h, opts)
+            .view([1, 1, h, 1])
+            .expand([1, 1, h, w], false);
+        let index = |i: &[i64]| Tensor::from_slice(i).to_device(device);
+        FixedFeatures {
+            grid: Tensor::cat(&[xs, ys], 1),
+            classes: Tensor::from_slice(&[1f32, 2.0, 3.0])
+                .view([1, 3, 1, 1])
+                .to_device(device),
+            values: index(&[4, 5, 0]),
+            left: index(&[0, 0, 1, 0, 1, 2]),
+            right: index(&[0, 1, 1, 2, 2, 2]),
+            coords: index(&[4, 4, 5, 5]),
+            signs: Tensor::from_slice(&[-1f32, 1.0, -1.0, 1.0])
+                .view([1, 4, 1, 1])
+                .to_device(device),
+            variances: index(&[0, 2]),
         }
     }
-    Tensor::stack(&out, 1)
+
+    /// [`image_features`].
+    pub fn image(&self, raw: &Tensor) -> Tensor {
+        let raw = raw.to_kind(Kind::Float);
+        let (b, h, w) = (raw.size()[0], raw.size()[2], raw.size()[3]);
+        let height = raw.narrow(1, 0, 1) / 255.0;
+        let masks = raw
+            .narrow(1, 1, 1)
+            .eq_tensor(&self.classes)
+            .to_kind(Kind::Float);
+        Tensor::cat(&[height, masks, self.grid.expand([b, 2, h, w], false)], 1)
+    }
+
+    /// [`object_cloud`].
+    pub fn cloud(&self, features: &Tensor, edges: bool) -> Tensor {
+        let (b, h, w) = (features.size()[0], features.size()[2], features.size()[3]);
+        let per_channel = |t: &Tensor| t.sum_dim_intlist([2i64, 3].as_slice(), false, Kind::Float);
+        let mask = features.narrow(1, 1, 1);
+        let count = mask.sum_dim_intlist([1i64, 2, 3].as_slice(), false, Kind::Float);
+        let n = (&count + 1e-6).unsqueeze(1);
+        let values = features.index_select(1, &self.values);
+        let means = per_channel(&(&mask * &values)) / &n;
+        let centred = &values - means.view([b, 3, 1, 1]);
+        let products = centred.index_select(1, &self.left) * centred.index_select(1, &self.right);
+        let moments = per_channel(&(&mask * products)) / &n;
+        // The top height, then x, y and their negations shifted by 2 (positive on the object,
+        // 0 off it): [h, −x, x, −y, y].
+        let coords = features.index_select(1, &self.coords) * &self.signs + 2.0;
+        let extremes = (&mask * Tensor::cat(&[features.narrow(1, 0, 1), coords], 1))
+            .amax([2i64, 3].as_slice(), false);
+        let area = (&count * (CLOUD_MOMENT_SCALE / (h * w) as f64)).unsqueeze(1);
+        let mut out = vec![
+            area,
+            means.shallow_clone(),
+            extremes.narrow(1, 0, 1),
+            &moments * CLOUD_MOMENT_SCALE,
+        ];
+        if edges {
+            let seen = count.gt(0.0).to_kind(Kind::Float).unsqueeze(1);
+            // The mean ∓ √3 σ along x, then y: [x−, x+, y−, y+].
+            let spread = (moments.index_select(1, &self.variances) * 3.0 + 1e-12).sqrt();
+            let centre = means.narrow(1, 0, 2);
+            let ends = Tensor::stack(&[&centre - &spread, &centre + &spread], 2).view([b, 4]);
+            // The shift and the negation undone: [least x, most x, least y, most y].
+            let outermost = (extremes.narrow(1, 1, 4) - 2.0) * self.signs.view([1, 4]);
+            out.push(ends * &seen);
+            out.push(outermost * &seen);
+        }
+        Tensor::cat(&out, 1)
+    }
 }
 
 /// Conv stem: one camera image to patch tokens with a learned positional embedding, plus
@@ -115,13 +156,20 @@ pub struct ImageStem {
     keypoint_scale: Tensor,
     /// Whether the cloud token carries the object's edges.
     edges: bool,
+    fixed: FixedFeatures,
+    /// The soft-argmax's positions on the mid-level maps.
+    soft_grid: Tensor,
 }
 
 /// Spatial soft-argmax: `[B, C, H, W]` feature maps → `[B, 2C]` expected (x, y) in [-1, 1].
 pub fn spatial_soft_argmax(x: &Tensor) -> Tensor {
-    let (b, c, h, w) = x.size4().expect("[B, C, H, W]");
-    let opts = (Kind::Float, x.device());
-    let p = x.view([b, c, h * w]).softmax(-1, Kind::Float);
+    let (_, _, h, w) = x.size4().expect("[B, C, H, W]");
+    spatial_soft_argmax_on(x, &soft_argmax_grid(h, w, x.device()))
+}
+
+/// `[2, H·W]`: the x, then the y, of each position of an `H × W` map, in [-1, 1].
+fn soft_argmax_grid(h: i64, w: i64, device: tch::Device) -> Tensor {
+    let opts = (Kind::Float, device);
     let xs = Tensor::linspace(-1.0, 1.0, w, opts)
         .view([1, w])
         .expand([h, w], false)
@@ -130,9 +178,17 @@ pub fn spatial_soft_argmax(x: &Tensor) -> Tensor {
         .view([h, 1])
         .expand([h, w], false)
         .reshape([h * w]);
-    let ex = (&p * xs).sum_dim_intlist(-1, false, Kind::Float);
-    let ey = (&p * ys).sum_dim_intlist(-1, false, Kind::Float);
-    Tensor::cat(&[ex, ey], 1)
+    Tensor::stack(&[xs, ys], 0)
+}
+
+/// [`spatial_soft_argmax`] with its grid made once: both coordinates in one reduction.
+fn spatial_soft_argmax_on(x: &Tensor, grid: &Tensor) -> Tensor {
+    let (b, c, h, w) = x.size4().expect("[B, C, H, W]");
+    let p = x.view([b, c, h * w]).softmax(-1, Kind::Float);
+    (p.unsqueeze(2) * grid)
+        .sum_dim_intlist(-1, false, Kind::Float)
+        .transpose(1, 2)
+        .reshape([b, 2 * c])
 }
 
 impl ImageStem {
@@ -163,6 +219,11 @@ impl ImageStem {
                 Default::default(),
             ),
             edges: cfg.cloud_edges,
+            fixed: FixedFeatures::new(cfg.image_height, cfg.image_width, p.device()),
+            soft_grid: {
+                let (h, w) = cfg.mid_grid();
+                soft_argmax_grid(h, w, p.device())
+            },
             keypoint_scale: p.var("keypoint_scale", &[1, c2, 1, 1], nn::Init::Const(10.0)),
         }
     }
@@ -170,12 +231,15 @@ impl ImageStem {
     /// `[B, 2, H, W]` raw image → `[B, P + 2, D]`: patch tokens, the keypoint token, the
     /// object-cloud token.
     pub fn forward(&self, raw: &Tensor) -> Tensor {
-        let features = image_features(raw);
+        let features = self.fixed.image(raw);
         let x = self.conv1.forward(&features).relu();
         let mid = self.conv2.forward(&x);
         let keypoints = self
             .keypoints
-            .forward(&spatial_soft_argmax(&(&mid * &self.keypoint_scale)))
+            .forward(&spatial_soft_argmax_on(
+                &(&mid * &self.keypoint_scale),
+                &self.soft_grid,
+            ))
             .unsqueeze(1);
         let patches = self
             .conv3
@@ -185,7 +249,7 @@ impl ImageStem {
             + &self.pos;
         let cloud = self
             .cloud
-            .forward(&object_cloud(&features, self.edges))
+            .forward(&self.fixed.cloud(&features, self.edges))
             .unsqueeze(1);
         Tensor::cat(&[patches, keypoints, cloud], 1)
     }

@@ -45,6 +45,9 @@ pub fn flush_denormals() {
 }
 
 #[cfg(test)]
+mod layers_exact;
+
+#[cfg(test)]
 mod tests {
     use super::*;
     use tch::{Device, Tensor};

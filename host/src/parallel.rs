@@ -41,18 +41,30 @@ pub fn map<T: Sync, R: Send>(
 
 /// [`map`] over owned items (e.g. `&mut` borrows, which cannot be shared), results in
 /// input order. One item, or one thread, runs on the caller's thread.
-pub fn map_owned<T: Send, R: Send>(items: Vec<T>, threads: usize, f: impl Fn(T) -> R + Sync) -> Vec<R> {
+pub fn map_owned<T: Send, R: Send>(
+    items: Vec<T>,
+    threads: usize,
+    f: impl Fn(T) -> R + Sync,
+) -> Vec<R> {
     let n = items.len();
     if n <= 1 || threads <= 1 {
         return items.into_iter().map(f).collect();
     }
-    let slots: Vec<std::sync::Mutex<Option<T>>> =
-        items.into_iter().map(|t| std::sync::Mutex::new(Some(t))).collect();
+    let slots: Vec<std::sync::Mutex<Option<T>>> = items
+        .into_iter()
+        .map(|t| std::sync::Mutex::new(Some(t)))
+        .collect();
     let taken: Vec<usize> = (0..n).collect();
     map(
         &taken,
         threads,
-        |&i| f(slots[i].lock().unwrap().take().expect("each item is taken once")),
+        |&i| {
+            f(slots[i]
+                .lock()
+                .unwrap()
+                .take()
+                .expect("each item is taken once"))
+        },
         || {},
     )
 }

@@ -276,7 +276,11 @@ fn a_render_equals_every_ray_through_the_whole_world_pixel_for_pixel() {
             let mut c = Cell::new(&object, &cell::flat_scene(&object, yaw, Corner::BottomLeft));
             let g = *c.geometry();
             let top = geom::top_point(&c.view().object);
-            let above_pack = [g.pack_tote.center[0] + 0.05, g.pack_tote.center[1] - 0.03, 0.3];
+            let above_pack = [
+                g.pack_tote.center[0] + 0.05,
+                g.pack_tote.center[1] - 0.03,
+                0.3,
+            ];
             let legs: [([f32; 3], i8, usize); 5] = [
                 ([top[0], top[1], top[2] + 0.1], -1, 60),
                 (geom::sub(top, [0.0, 0.0, 0.01]), 1, 80),

@@ -122,8 +122,16 @@ fn isolated_and_in_process_plugins_give_the_same_report() {
     let (d, task) = setup();
     let a = d.path().join("isolated");
     let b = d.path().join("in-process");
-    assert!(run(d.path(), &task, &a, &["--isolate"], "none").status.success());
-    assert!(run(d.path(), &task, &b, &["--isolate", "none"], "none").status.success());
+    assert!(
+        run(d.path(), &task, &a, &["--isolate"], "none")
+            .status
+            .success()
+    );
+    assert!(
+        run(d.path(), &task, &b, &["--isolate", "none"], "none")
+            .status
+            .success()
+    );
     assert_eq!(episodes(&report(&a)), episodes(&report(&b)));
     assert_eq!(report(&a)["task_completion"], 1.0);
 }
@@ -132,10 +140,20 @@ fn isolated_and_in_process_plugins_give_the_same_report() {
 fn an_in_process_hang_stops_the_run_with_its_report_and_resume_completes_it() {
     let (d, task) = setup();
     let whole = d.path().join("whole");
-    assert!(run(d.path(), &task, &whole, &["--isolate", "none"], "none").status.success());
+    assert!(
+        run(d.path(), &task, &whole, &["--isolate", "none"], "none")
+            .status
+            .success()
+    );
 
     let out = d.path().join("stopped");
-    let o = run(d.path(), &task, &out, &["--isolate", "none", "--plugin-timeout", "1"], "hang");
+    let o = run(
+        d.path(),
+        &task,
+        &out,
+        &["--isolate", "none", "--plugin-timeout", "1"],
+        "hang",
+    );
     assert_eq!(o.status.code(), Some(4), "{}", stderr(&o));
     let err = stderr(&o);
     assert!(
@@ -147,7 +165,13 @@ fn an_in_process_hang_stops_the_run_with_its_report_and_resume_completes_it() {
     assert!(stopped["episodes"].as_u64().unwrap() < 4);
 
     // The plugin mended, the run continues where it stopped.
-    let o = run(d.path(), &task, &out, &["--isolate", "none", "--resume"], "none");
+    let o = run(
+        d.path(),
+        &task,
+        &out,
+        &["--isolate", "none", "--resume"],
+        "none",
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(episodes(&report(&out)), episodes(&report(&whole)));
     assert!(report(&out).get("stopped").is_none());
@@ -177,7 +201,10 @@ fn a_killed_eval_resumes_to_the_uninterrupted_report() {
         if lines >= 3 {
             break;
         }
-        assert!(start.elapsed() < Duration::from_secs(60), "no episodes logged");
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "no episodes logged"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
     child.kill().unwrap();

@@ -146,7 +146,11 @@ fn backdrop(cell: &Cell, tote: &ToteView) -> Backdrop {
     let mut toi = Vec::with_capacity(HEIGHT * WIDTH);
     for row in 0..HEIGHT {
         for col in 0..WIDTH {
-            toi.push(query.cast_ray(&ray_at(tote, row, col), MAX_TOI, true).map(|(_, t)| t));
+            toi.push(
+                query
+                    .cast_ray(&ray_at(tote, row, col), MAX_TOI, true)
+                    .map(|(_, t)| t),
+            );
         }
     }
     Backdrop(toi)
@@ -170,7 +174,9 @@ pub fn render(cell: &Cell, tote: &ToteView) -> Image {
         .map(|t| t.map(|t| (t, class::BACKGROUND)))
         .collect();
     let h = cell.handles;
-    let query = cell.world.query_pipeline_with_filter(QueryFilter::default());
+    let query = cell
+        .world
+        .query_pipeline_with_filter(QueryFilter::default());
     let mut near_moving = vec![false; HEIGHT * WIDTH];
     for handle in [h.object, h.cup, h.rod] {
         let Some(leaf) = query.bvh().leaf_node(handle.into_raw_parts().0) else {
@@ -181,8 +187,14 @@ pub fn render(cell: &Cell, tote: &ToteView) -> Image {
         // and a pixel more on each side, so that no ray grazing its edge is missed.
         let col_of = |x: f32| (x - tote.center[0]) / PIXEL + WIDTH as f32 * 0.5 - 0.5;
         let row_of = |y: f32| (tote.center[1] - y) / PIXEL + HEIGHT as f32 * 0.5 - 0.5;
-        let (c0, c1) = (col_of(aabb.mins.x).floor() - 1.0, col_of(aabb.maxs.x).ceil() + 1.0);
-        let (r0, r1) = (row_of(aabb.maxs.y).floor() - 1.0, row_of(aabb.mins.y).ceil() + 1.0);
+        let (c0, c1) = (
+            col_of(aabb.mins.x).floor() - 1.0,
+            col_of(aabb.maxs.x).ceil() + 1.0,
+        );
+        let (r0, r1) = (
+            row_of(aabb.maxs.y).floor() - 1.0,
+            row_of(aabb.mins.y).ceil() + 1.0,
+        );
         if !(c1 >= 0.0 && r1 >= 0.0 && c0 <= (WIDTH - 1) as f32 && r0 <= (HEIGHT - 1) as f32) {
             continue;
         }

@@ -15,6 +15,8 @@ pub struct BatchArgs {
 fn parse_batch(s: &str) -> Result<usize, String> {
     match s.parse::<usize>() {
         Ok(n) if n >= 1 => Ok(n),
-        _ => Err(format!("`{s}`: the batch is a whole number of episodes, at least 1")),
+        _ => Err(format!(
+            "`{s}`: the batch is a whole number of episodes, at least 1"
+        )),
     }
 }

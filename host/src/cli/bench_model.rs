@@ -78,8 +78,16 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     let mut inference = Vec::new();
     for (i, &b) in args.batches.iter().enumerate() {
-        let iters = if i == 0 { args.iters } else { (args.iters / 4).max(20) };
-        let (p50, p99) = time_inference(&model, &Observation::synthetic(&cfg, b).to_device(device), iters);
+        let iters = if i == 0 {
+            args.iters
+        } else {
+            (args.iters / 4).max(20)
+        };
+        let (p50, p99) = time_inference(
+            &model,
+            &Observation::synthetic(&cfg, b).to_device(device),
+            iters,
+        );
         inference.push((b, p50, p99));
     }
     let (_, p50, p99) = inference[0];

@@ -7,9 +7,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use super::PluginArgs;
 use crate::cell::{Catalogue, ObjectKind};
-use crate::eval::model::{LoopOverrides, LoopSettings, bind, closed_loop, progress_plot};
 use crate::episode::run_expert;
 use crate::eval::log::{EpisodeLog, Logged, read_log};
+use crate::eval::model::{LoopOverrides, LoopSettings, bind, closed_loop, progress_plot};
 use crate::eval::{Comparison, EpisodeEntry, Report, plan, segment_names};
 use crate::fsutil::{create_dir, write_atomic};
 use crate::task::Task;
@@ -209,8 +209,11 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let report = match args.policy {
         Policy::Expert => {
             let log_path = args.out.join("episodes/expert.jsonl");
-            let log = EpisodeLog::open(&log_path, run_of(serde_json::json!("expert")), args.resume)?;
-            stop_on_hang(&args.out, &log_path, "expert", &task.name, args.seed, &names);
+            let log =
+                EpisodeLog::open(&log_path, run_of(serde_json::json!("expert")), args.resume)?;
+            stop_on_hang(
+                &args.out, &log_path, "expert", &task.name, args.seed, &names,
+            );
             let pending: Vec<usize> = (0..episodes.len())
                 .filter(|i| !log.done().contains_key(&(first_index + i)))
                 .collect();
@@ -286,10 +289,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                     .map(|i| first_index + i)
                     .filter(|i| !log.done().contains_key(i))
                     .collect();
-                let bar = progress_bar(
-                    pending.len() as u64,
-                    &format!("eval {}", model.kind.name()),
-                );
+                let bar =
+                    progress_bar(pending.len() as u64, &format!("eval {}", model.kind.name()));
                 let mut logged = Vec::new();
                 let timing = crate::eval::run_model_episodes(
                     &sequence,
@@ -413,8 +414,11 @@ fn finished(
     log: &EpisodeLog,
     new: Vec<(Logged, anyhow::Result<()>)>,
 ) -> anyhow::Result<Vec<EpisodeEntry>> {
-    let mut all: std::collections::BTreeMap<usize, EpisodeEntry> =
-        log.done().iter().map(|(i, l)| (*i, l.entry.clone())).collect();
+    let mut all: std::collections::BTreeMap<usize, EpisodeEntry> = log
+        .done()
+        .iter()
+        .map(|(i, l)| (*i, l.entry.clone()))
+        .collect();
     for (l, written) in new {
         written?;
         all.insert(l.index, l.entry);

@@ -2,7 +2,9 @@
 
 use std::path::PathBuf;
 
-use crate::plugins::{Isolation, Limits, Placement, Plugin, Registry, default_plugin_dir, watchdog};
+use crate::plugins::{
+    Isolation, Limits, Placement, Plugin, Registry, default_plugin_dir, watchdog,
+};
 use crate::task::Task;
 
 #[derive(Debug, Clone, clap::Args)]
@@ -39,9 +41,13 @@ pub struct PluginArgs {
 }
 
 fn parse_timeout(s: &str) -> Result<f64, String> {
-    let v: f64 = s.parse().map_err(|_| format!("`{s}` is not a number of seconds"))?;
+    let v: f64 = s
+        .parse()
+        .map_err(|_| format!("`{s}` is not a number of seconds"))?;
     if !(v > 0.0 && v.is_finite()) {
-        return Err(format!("`{s}`: the time-out must be a positive number of seconds"));
+        return Err(format!(
+            "`{s}`: the time-out must be a positive number of seconds"
+        ));
     }
     Ok(v)
 }

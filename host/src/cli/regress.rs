@@ -11,8 +11,8 @@ use super::PluginArgs;
 use super::eval::progress_bar;
 use crate::cell::Catalogue;
 use crate::eval::log::{EpisodeLog, Logged};
-use crate::eval::{EpisodeEntry, PlannedEpisode};
 use crate::eval::model::{LoopOverrides, LoopSettings, bind};
+use crate::eval::{EpisodeEntry, PlannedEpisode};
 use crate::fsutil::{create_dir, write_atomic};
 use crate::task::Task;
 
@@ -253,7 +253,11 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 "shard": shard.to_string(),
                 "camera_noise": args.camera.camera_noise.to_string(),
             });
-            Some(EpisodeLog::open(&out.join("episodes/regress.jsonl"), run, args.resume)?)
+            Some(EpisodeLog::open(
+                &out.join("episodes/regress.jsonl"),
+                run,
+                args.resume,
+            )?)
         }
         None => None,
     };
@@ -330,12 +334,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             .collect();
         verdicts.insert(
             name.clone(),
-            SkillVerdict::new(
-                episodes as u32,
-                successes,
-                floor.min_success,
-                failures,
-            ),
+            SkillVerdict::new(episodes as u32, successes, floor.min_success, failures),
         );
     }
     let report = RegressReport {

@@ -73,7 +73,11 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 segments: p.segments(),
                 threshold: p.descriptor.threshold,
                 summary: p.descriptor.summary.to_string(),
-                runs: if p.isolated() { "isolated" } else { "in-process" },
+                runs: if p.isolated() {
+                    "isolated"
+                } else {
+                    "in-process"
+                },
                 trained: trained(p.name()),
                 head: model.as_ref().map(|m| {
                     if m.policy == "single-head" {

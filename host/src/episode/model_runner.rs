@@ -150,7 +150,10 @@ impl ModelPolicy<'_> {
             }
             Tensor::from_slice(&data).view([b, 2, cell::HEIGHT as i64, cell::WIDTH as i64])
         };
-        let proprio: Vec<f32> = looks.iter().flat_map(|l| l.proprio.iter().copied()).collect();
+        let proprio: Vec<f32> = looks
+            .iter()
+            .flat_map(|l| l.proprio.iter().copied())
+            .collect();
         let goal: Vec<i64> = looks.iter().flat_map(|l| l.goal.iter().copied()).collect();
         let obs = Observation {
             pick: images(true),
@@ -186,7 +189,10 @@ impl ModelPolicy<'_> {
             .enumerate()
             .map(|(row, (episode, look))| episode.choose(look, &trunk, row))
             .collect();
-        let heads: Vec<_> = choices.iter().map(|c| c.as_ref().ok().map(|c| c.head)).collect();
+        let heads: Vec<_> = choices
+            .iter()
+            .map(|c| c.as_ref().ok().map(|c| c.head))
+            .collect();
         let chunks = self.forward_heads(&trunk, &heads);
         choices.into_iter().zip(chunks).collect()
     }
@@ -200,14 +206,17 @@ impl ModelPolicy<'_> {
         distinct.sort_unstable();
         distinct.dedup();
         for head in distinct {
-            let rows: Vec<usize> = (0..heads.len()).filter(|&r| heads[r] == Some(head)).collect();
+            let rows: Vec<usize> = (0..heads.len())
+                .filter(|&r| heads[r] == Some(head))
+                .collect();
             let tokens = if rows.len() == heads.len() {
                 trunk.tokens.shallow_clone()
             } else {
                 let index: Vec<i64> = rows.iter().map(|&r| r as i64).collect();
-                trunk
-                    .tokens
-                    .index_select(0, &Tensor::from_slice(&index).to_device(trunk.tokens.device()))
+                trunk.tokens.index_select(
+                    0,
+                    &Tensor::from_slice(&index).to_device(trunk.tokens.device()),
+                )
             };
             let (values, w) = rows_of(&tch::no_grad(|| self.model.head_chunk(head, &tokens)));
             for (i, &r) in rows.iter().enumerate() {
@@ -397,9 +406,12 @@ impl<'s, 'p> ModelEpisode<'s, 'p> {
             let view = self.cell.view();
             let stage = self.scorer.update(&view, &mut self.skills, &mut self.out)?;
             if stage == n
-                && self
-                    .scorer
-                    .hold(&view, &mut self.skills[n - 1], self.spec.hold_steps, &mut self.out)?
+                && self.scorer.hold(
+                    &view,
+                    &mut self.skills[n - 1],
+                    self.spec.hold_steps,
+                    &mut self.out,
+                )?
             {
                 return Ok(false);
             }
@@ -449,7 +461,13 @@ impl<'s, 'p> ModelEpisode<'s, 'p> {
     /// an error ends the episode (hand it to [`finish`](Self::finish)).
     fn choose(&mut self, look: &Look, trunk: &Trunk, row: usize) -> Result<Choice, Stop> {
         self.policy
-            .choose(&look.view, &trunk.progress, row, self.sequence, &mut self.selector)
+            .choose(
+                &look.view,
+                &trunk.progress,
+                row,
+                self.sequence,
+                &mut self.selector,
+            )
             .map_err(Stop::Failed)
     }
 

@@ -207,7 +207,10 @@ impl SkillRun<'_, '_> {
                 record_step(r, cell, spec, record);
             }
             if let Some(f) = cell.fault() {
-                return Err(Stop::Failed(format!("{} during `{}`", f, out.skills[k].name)));
+                return Err(Stop::Failed(format!(
+                    "{} during `{}`",
+                    f, out.skills[k].name
+                )));
             }
         }
     }
@@ -227,9 +230,7 @@ pub(super) fn hold(
         let view = cell.view();
         // It acts unless this step completes the hold, which only its test holding can.
         skill.prefetch_act(&view, scorer.completes_on_success(spec.hold_steps));
-        if scorer
-            .hold(&view, skill, spec.hold_steps, out)?
-        {
+        if scorer.hold(&view, skill, spec.hold_steps, out)? {
             return Ok(());
         }
         if cell.steps() >= spec.step_limit {

@@ -168,7 +168,9 @@ pub fn run(
     loop {
         let cells = Instant::now();
         // Start whole blocks while there is room; each episode runs to its first inference.
-        while next_block < blocks.len() && (active.is_empty() || active.len() + batch <= in_flight(batch)) {
+        while next_block < blocks.len()
+            && (active.is_empty() || active.len() + batch <= in_flight(batch))
+        {
             let block = blocks[next_block];
             next_block += 1;
             for index in block * batch..((block + 1) * batch).min(planned.len()) {
@@ -222,7 +224,11 @@ pub fn run(
         let mut first = 0;
         while first < active.len() {
             let block = active[first].block;
-            let end = first + active[first..].iter().take_while(|s| s.block == block).count();
+            let end = first
+                + active[first..]
+                    .iter()
+                    .take_while(|s| s.block == block)
+                    .count();
             timing.passes += 1;
             timing.inferences += end - first;
             let episodes = active[first..end].iter_mut().map(|s| &mut s.episode);

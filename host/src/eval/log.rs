@@ -92,8 +92,8 @@ impl EpisodeLog {
 
 /// The episodes of the log at `path`, refusing a log of another run.
 fn read_same_run(path: &Path, run: &serde_json::Value) -> anyhow::Result<BTreeMap<usize, Logged>> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("episode log {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("episode log {}", path.display()))?;
     let mut lines = text.lines();
     let header: Header = lines
         .next()
@@ -125,8 +125,8 @@ fn read_entries<'a>(lines: impl Iterator<Item = &'a str>) -> BTreeMap<usize, Log
 /// The episodes in the log at `path`, whatever run it is (for a report written as the run
 /// stops).
 pub fn read_log(path: &Path) -> anyhow::Result<Vec<Logged>> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("episode log {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("episode log {}", path.display()))?;
     Ok(read_entries(text.lines().skip(1)).into_values().collect())
 }
 
@@ -185,13 +185,19 @@ mod tests {
         }
         drop(log);
         // A kill mid-line.
-        let mut f = std::fs::OpenOptions::new().append(true).open(&path).unwrap();
+        let mut f = std::fs::OpenOptions::new()
+            .append(true)
+            .open(&path)
+            .unwrap();
         f.write_all(b"{\"index\":1,\"entr").unwrap();
         let log = EpisodeLog::open(&path, run.clone(), true).unwrap();
         assert_eq!(log.done().keys().copied().collect::<Vec<_>>(), vec![0, 2]);
         assert_eq!(log.done()[&2].entry, entry(2));
         let other = serde_json::json!({"seed": 2, "task": "t"});
-        let err = EpisodeLog::open(&path, other, true).err().unwrap().to_string();
+        let err = EpisodeLog::open(&path, other, true)
+            .err()
+            .unwrap()
+            .to_string();
         assert!(err.contains("seed differs"), "{err}");
         // Without --resume the log starts again.
         let log = EpisodeLog::open(&path, run, false).unwrap();

@@ -180,18 +180,22 @@ impl Registry {
 /// be used. An error is only for a host that cannot start children at all.
 fn load_isolated(path: &Path, limits: Limits) -> anyhow::Result<Result<Plugin, String>> {
     let zygote = isolate::zygote()?;
-    Ok(
-        match ChildPool::open(zygote, path.to_path_buf(), limits) {
-            Ok((pool, Hello::Plugin { api_version, descriptor })) => Ok(Plugin {
-                path: path.to_path_buf(),
+    Ok(match ChildPool::open(zygote, path.to_path_buf(), limits) {
+        Ok((
+            pool,
+            Hello::Plugin {
                 api_version,
-                backend: Backend::Isolated(pool),
                 descriptor,
-            }),
-            Ok((_, Hello::Refused(reason))) => Err(reason),
-            Err(reason) => Err(format!("failed while loading: {reason}")),
-        },
-    )
+            },
+        )) => Ok(Plugin {
+            path: path.to_path_buf(),
+            api_version,
+            backend: Backend::Isolated(pool),
+            descriptor,
+        }),
+        Ok((_, Hello::Refused(reason))) => Err(reason),
+        Err(reason) => Err(format!("failed while loading: {reason}")),
+    })
 }
 
 /// Load one plugin file into this process, or say in one line why not.

@@ -77,7 +77,9 @@ impl ChildPool {
             limits,
             idle: Mutex::new(Vec::new()),
         });
-        let mut child = pool.spawn().map_err(|e| format!("could not start its process: {e}"))?;
+        let mut child = pool
+            .spawn()
+            .map_err(|e| format!("could not start its process: {e}"))?;
         let hello = pool.hello(&mut child).map_err(|f| f.message)?;
         if let Hello::Plugin { descriptor, .. } = &hello {
             *pool.name.lock().unwrap() = descriptor.name.to_string();
@@ -97,7 +99,12 @@ impl ChildPool {
         s.socket.set_read_timeout(Some(self.limits.timeout))?;
         let tail = Arc::new(Mutex::new(VecDeque::new()));
         let lines = tail.clone();
-        let file = self.path.file_name().unwrap_or_default().to_string_lossy().to_string();
+        let file = self
+            .path
+            .file_name()
+            .unwrap_or_default()
+            .to_string_lossy()
+            .to_string();
         let forwarder = std::thread::spawn(move || {
             for line in BufReader::new(s.stderr).lines() {
                 let Ok(line) = line else { break };
@@ -227,7 +234,14 @@ impl ChildPool {
                 || t.starts_with("stack backtrace")
                 || t.starts_with("at "))
         };
-        child.tail.lock().unwrap().iter().rev().find(informative).cloned()
+        child
+            .tail
+            .lock()
+            .unwrap()
+            .iter()
+            .rev()
+            .find(informative)
+            .cloned()
     }
 
     /// End a child that is no longer wanted: closing its socket ends its loop.
@@ -245,7 +259,11 @@ impl ChildPool {
             Some(c) => c,
             None => {
                 let mut c = self.spawn().map_err(|e| {
-                    self.fault(FaultKind::Crashed, "new", format!("could not start its process: {e}"))
+                    self.fault(
+                        FaultKind::Crashed,
+                        "new",
+                        format!("could not start its process: {e}"),
+                    )
                 })?;
                 match self.hello(&mut c)? {
                     Hello::Plugin { .. } => c,
@@ -376,7 +394,11 @@ impl RemoteSkill {
         call: &'static str,
     ) -> Result<Vec<u8>, PluginFault> {
         follow_caller(child);
-        if request.send(&mut child.socket).and_then(|()| child.socket.flush()).is_err() {
+        if request
+            .send(&mut child.socket)
+            .and_then(|()| child.socket.flush())
+            .is_err()
+        {
             return Err(self.pool.died(child, call));
         }
         self.pool.receive(child, call)
@@ -412,7 +434,9 @@ impl RemoteSkill {
             let (results, acted) = self.decode(&reply, "success", |r| {
                 let success = r.result(|r| r.bool())?;
                 let n = r.u32()?;
-                let segments = (0..n).map(|_| r.result(|r| r.bool())).collect::<wire::Got<_>>()?;
+                let segments = (0..n)
+                    .map(|_| r.result(|r| r.bool()))
+                    .collect::<wire::Got<_>>()?;
                 let acted = with_act && r.bool()?;
                 Ok(((success, segments), acted))
             })?;
@@ -453,7 +477,10 @@ impl RemoteSkill {
         get: impl FnOnce(&mut Reader) -> wire::Got<T>,
     ) -> Result<T, PluginFault> {
         let mut r = Reader::new(reply);
-        let value = r.u8().and_then(|_| r.result(get)).and_then(|v| r.end().map(|()| v));
+        let value = r
+            .u8()
+            .and_then(|_| r.result(get))
+            .and_then(|v| r.end().map(|()| v));
         match value {
             Ok(Ok(v)) => Ok(v),
             Ok(Err(e)) => Err(self.pool.fault(FaultKind::Error, call, e.to_string())),
@@ -465,7 +492,11 @@ impl RemoteSkill {
     }
 
     pub fn descriptor(&mut self) -> Result<SkillDescriptor, PluginFault> {
-        self.call(Writer::frame(Request::Descriptor as u8), "descriptor", |r| r.descriptor())
+        self.call(
+            Writer::frame(Request::Descriptor as u8),
+            "descriptor",
+            |r| r.descriptor(),
+        )
     }
 
     pub fn sample_scene(
@@ -500,7 +531,11 @@ impl RemoteSkill {
     }
 
     pub fn act(&mut self, view: &CellView) -> Result<ExpertStep, PluginFault> {
-        if self.tests.as_ref().is_some_and(|t| t.view == *view && t.with_act) {
+        if self
+            .tests
+            .as_ref()
+            .is_some_and(|t| t.view == *view && t.with_act)
+        {
             self.settle_tests()?;
             if self.tests.take().is_some_and(|t| t.acted) {
                 return self.read_act();
@@ -532,7 +567,11 @@ impl RemoteSkill {
     }
 
     fn prefetch(&mut self, view: &CellView, act: Option<bool>) {
-        if self.tests.as_ref().is_some_and(|t| t.view == *view || t.results.is_none()) {
+        if self
+            .tests
+            .as_ref()
+            .is_some_and(|t| t.view == *view || t.results.is_none())
+        {
             return;
         }
         let Some(child) = self.child.as_mut() else {
@@ -567,7 +606,11 @@ impl RemoteSkill {
             }
         }
         self.settle_tests()?;
-        Ok(self.tests.as_ref().and_then(|t| t.results.as_ref()).expect("settled"))
+        Ok(self
+            .tests
+            .as_ref()
+            .and_then(|t| t.results.as_ref())
+            .expect("settled"))
     }
 
     pub fn success(&mut self, view: &CellView) -> Result<bool, PluginFault> {

@@ -92,8 +92,7 @@ fn serve(path: &Path, socket: UnixStream) -> std::io::Result<()> {
         let mut r = Reader::new(&frame);
         let bad = |e: String| std::io::Error::new(std::io::ErrorKind::InvalidData, e);
         let tag = r.u8().map_err(bad)?;
-        let request =
-            Request::from_u8(tag).ok_or_else(|| bad(format!("unknown request {tag}")))?;
+        let request = Request::from_u8(tag).ok_or_else(|| bad(format!("unknown request {tag}")))?;
         let mut w = Writer::frame(tag);
         // Each call's fault comes back as the skill's error, as it would in process.
         let err = |f: crate::plugins::PluginFault| SkillError::Invalid(f.message.into());
@@ -104,9 +103,10 @@ fn serve(path: &Path, socket: UnixStream) -> std::io::Result<()> {
                 w.result(r, |_, ()| {});
             }
             Request::Descriptor => {
-                let d = skill.as_mut().ok_or_else(no_instance).and_then(|s| {
-                    s.descriptor().map_err(err)
-                });
+                let d = skill
+                    .as_mut()
+                    .ok_or_else(no_instance)
+                    .and_then(|s| s.descriptor().map_err(err));
                 w.result(d, |w, d| w.descriptor(&d));
             }
             Request::SampleScene => {
@@ -114,16 +114,18 @@ fn serve(path: &Path, socket: UnixStream) -> std::io::Result<()> {
                 let object = r.object_spec().map_err(bad)?;
                 let cell = r.geometry().map_err(bad)?;
                 let goal = r.corner().map_err(bad)?;
-                let s = skill.as_mut().ok_or_else(no_instance).and_then(|s| {
-                    s.sample_scene(seed, &object, &cell, goal).map_err(err)
-                });
+                let s = skill
+                    .as_mut()
+                    .ok_or_else(no_instance)
+                    .and_then(|s| s.sample_scene(seed, &object, &cell, goal).map_err(err));
                 w.result(s, |w, s| w.scene(&s));
             }
             Request::SetContext => {
                 let c = r.context().map_err(bad)?;
-                let s = skill.as_mut().ok_or_else(no_instance).and_then(|s| {
-                    s.set_context(&c).map_err(err)
-                });
+                let s = skill
+                    .as_mut()
+                    .ok_or_else(no_instance)
+                    .and_then(|s| s.set_context(&c).map_err(err));
                 w.result(s, |_, ()| {});
             }
             Request::Reset => {

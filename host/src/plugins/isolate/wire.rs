@@ -38,9 +38,18 @@ pub enum Request {
 impl Request {
     pub fn from_u8(b: u8) -> Option<Request> {
         use Request::*;
-        [New, Descriptor, SampleScene, SetContext, Reset, Act, Tests, TestsAct]
-            .into_iter()
-            .find(|r| *r as u8 == b)
+        [
+            New,
+            Descriptor,
+            SampleScene,
+            SetContext,
+            Reset,
+            Act,
+            Tests,
+            TestsAct,
+        ]
+        .into_iter()
+        .find(|r| *r as u8 == b)
     }
 }
 
@@ -216,7 +225,10 @@ impl<'a> Reader<'a> {
 
     fn take(&mut self, n: usize) -> Got<&'a [u8]> {
         if self.bytes.len() < n {
-            return Err(format!("a frame ended {} bytes early", n - self.bytes.len()));
+            return Err(format!(
+                "a frame ended {} bytes early",
+                n - self.bytes.len()
+            ));
         }
         let (head, rest) = self.bytes.split_at(n);
         self.bytes = rest;
@@ -260,7 +272,10 @@ impl<'a> Reader<'a> {
         if self.bytes.is_empty() {
             Ok(())
         } else {
-            Err(format!("{} bytes after the frame's value", self.bytes.len()))
+            Err(format!(
+                "{} bytes after the frame's value",
+                self.bytes.len()
+            ))
         }
     }
 
@@ -469,7 +484,9 @@ mod tests {
         let mut buf = Vec::new();
         w.send(&mut buf).unwrap();
         let mut frame = Vec::new();
-        read_frame(&mut buf.as_slice(), &mut frame).unwrap().unwrap();
+        read_frame(&mut buf.as_slice(), &mut frame)
+            .unwrap()
+            .unwrap();
         let mut r = Reader::new(&frame);
         assert_eq!(r.u8().unwrap(), Request::Act as u8);
         assert_eq!(r.view().unwrap(), v);

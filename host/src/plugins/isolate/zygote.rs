@@ -91,9 +91,8 @@ impl Zygote {
         msg.extend_from_slice(&memory.to_le_bytes());
         control.write_all(&msg)?;
         let (pid, fds) = recv_fds(&control)?;
-        let [socket, stderr] = <[OwnedFd; 2]>::try_from(fds).map_err(|_| {
-            io::Error::new(io::ErrorKind::InvalidData, "the zygote sent no child")
-        })?;
+        let [socket, stderr] = <[OwnedFd; 2]>::try_from(fds)
+            .map_err(|_| io::Error::new(io::ErrorKind::InvalidData, "the zygote sent no child"))?;
         Ok(Spawned {
             pid,
             socket: UnixStream::from(socket),
@@ -132,7 +131,10 @@ fn zygote_main(mut control: UnixStream) -> ! {
         let served = match tag[0] {
             SPAWN => serve_spawn(&mut control),
             REAP => serve_reap(&mut control),
-            _ => Err(io::Error::new(io::ErrorKind::InvalidData, "unknown request")),
+            _ => Err(io::Error::new(
+                io::ErrorKind::InvalidData,
+                "unknown request",
+            )),
         };
         if served.is_err() {
             // SAFETY: as above.
@@ -232,11 +234,7 @@ fn send_fds(to: &UnixStream, pid: i32, fds: &[RawFd]) -> io::Result<()> {
         (*cmsg).cmsg_level = libc::SOL_SOCKET;
         (*cmsg).cmsg_type = libc::SCM_RIGHTS;
         (*cmsg).cmsg_len = libc::CMSG_LEN(fd_bytes) as _;
-        std::ptr::copy_nonoverlapping(
-            fds.as_ptr(),
-            libc::CMSG_DATA(cmsg) as *mut RawFd,
-            fds.len(),
-        );
+        std::ptr::copy_nonoverlapping(fds.as_ptr(), libc::CMSG_DATA(cmsg) as *mut RawFd, fds.len());
         check(
             libc::sendmsg(to.as_raw_fd(), &msg, 0) as libc::c_int,
             "sendmsg",
