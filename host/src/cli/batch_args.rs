@@ -8,7 +8,7 @@ pub struct BatchArgs {
     /// each episode alone, exactly as before batching; a larger batch may round differently
     /// in the forward pass (results are fixed by the seed and the batch, whatever the shard
     /// or a resumed run holds).
-    #[arg(long = "batch", value_name = "N", default_value_t = 32, value_parser = parse_batch)]
+    #[arg(long = "batch", value_name = "N", default_value_t = 8, value_parser = parse_batch)]
     pub size: usize,
 }
 

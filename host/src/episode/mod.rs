@@ -10,14 +10,15 @@ mod score;
 mod stop;
 
 pub use self::ensemble::ChunkBuffer;
+pub(crate) use self::model_runner::{Choice, Look, ModelEpisode, Tick};
 pub use self::model_runner::{Inference, ModelPolicy, Seen, run_model, run_model_observed};
-pub(crate) use self::model_runner::{ModelEpisode, Tick};
 pub use self::perturb::{Perturbation, Perturber};
 pub use self::record::{
     ACTION_DIM, FinalObject, Outcome, PROPRIO_DIM, Recording, SkillOutcome, StepRecord,
     action_vector, from_tool_frame, proprio, to_tool_frame,
 };
 pub use self::runner::{EpisodeSpec, run_expert};
+pub(crate) use self::stop::Stop;
 
 /// A seed for episode `index` of `(object, goal)` derived from the run's seed, so that
 /// adding objects or goals does not change the other episodes.

@@ -399,21 +399,70 @@ impl<'s, 'p> ModelEpisode<'s, 'p> {
         }
     }
 
+    /// Whether the model looks at `step`.
+    fn inference_due(&self, step: u64) -> bool {
+        self.last_inference
+            .is_none_or(|t| step - t >= self.policy.infer_every as u64)
+    }
+
     /// `Ok(true)`: an inference is due; `Ok(false)`: the task is complete.
+    ///
+    /// Nothing the model does depends on the skills' tests, and while no skill acts its
+    /// tests read the view alone: so the cell is stepped first through every step up to
+    /// the next inference (the chunk already holds their actions), and their views are
+    /// then scored in order, each skill's tests of them asked in one exchange (one a chunk
+    /// rather than one a step, for a skill in its own process). An episode that ends on
+    /// one of those views ends there, as scoring step by step would have it; the steps the
+    /// cell ran past it are not counted.
     fn run_until_inference(&mut self) -> Result<bool, Stop> {
-        let n = self.skills.len();
+        let mut views = vec![self.cell.view()];
+        let mut fault = None;
         loop {
-            let view = self.cell.view();
-            let stage = self.scorer.update(&view, &mut self.skills, &mut self.out)?;
-            if stage == n
-                && self.scorer.hold(
-                    &view,
+            let step = views.last().expect("one view").step;
+            if step >= self.spec.step_limit || self.inference_due(step) {
+                break;
+            }
+            if let Err(stop) = self.act() {
+                fault = Some(stop);
+                break;
+            }
+            views.push(self.cell.view());
+        }
+        for skill in &mut self.skills[self.scorer.stage()..] {
+            skill.prefetch_tests_many(&views);
+        }
+        let n = self.skills.len();
+        for view in &views {
+            let ended = |out: &mut Outcome| {
+                out.total_steps = view.step;
+                out.final_object = Some(FinalObject::of(view));
+            };
+            let stage = match self.scorer.update(view, &mut self.skills, &mut self.out) {
+                Ok(stage) => stage,
+                Err(f) => {
+                    ended(&mut self.out);
+                    return Err(Stop::Plugin(f));
+                }
+            };
+            let held = match stage == n {
+                false => Ok(false),
+                true => self.scorer.hold(
+                    view,
                     &mut self.skills[n - 1],
                     self.spec.hold_steps,
                     &mut self.out,
-                )?
-            {
-                return Ok(false);
+                ),
+            };
+            match held {
+                Ok(true) => {
+                    ended(&mut self.out);
+                    return Ok(false);
+                }
+                Ok(false) => {}
+                Err(f) => {
+                    ended(&mut self.out);
+                    return Err(Stop::Plugin(f));
+                }
             }
             if view.step >= self.spec.step_limit {
                 let at = if stage < n {
@@ -426,15 +475,13 @@ impl<'s, 'p> ModelEpisode<'s, 'p> {
                     self.spec.step_limit
                 )));
             }
-            let step = view.step;
-            if self
-                .last_inference
-                .is_none_or(|t| step - t >= self.policy.infer_every as u64)
-            {
+            if self.inference_due(view.step) {
                 return Ok(true);
             }
-            self.act()?;
         }
+        // Every view was scored and none ended the episode: the cell failed in the step
+        // after the last one.
+        Err(fault.expect("the steps stopped short of an inference only on a fault"))
     }
 
     /// Run this step's action of the chunks.
@@ -505,8 +552,11 @@ impl<'s, 'p> ModelEpisode<'s, 'p> {
         if let Err(stop) = result {
             stop.record(&mut self.out);
         }
-        // Where the object ends is read however the episode ended.
-        self.out.final_object = Some(FinalObject::of(&self.cell.view()));
+        // Where the object ends is read however the episode ended (on a view scored ahead
+        // of the cell, where the episode ended on that view).
+        if self.out.final_object.is_none() {
+            self.out.final_object = Some(FinalObject::of(&self.cell.view()));
+        }
         (self.out, self.log)
     }
 }

@@ -4,7 +4,8 @@
 //!
 //! A tick has two phases that never overlap, so the cores are never oversubscribed: the
 //! cells (physics, cameras, the plugins' tests) step on the episode workers, one per core,
-//! then libtorch runs the forward passes on its own pool. A block is `batch` consecutive
+//! then the blocks' forward passes run side by side, one per core with one libtorch thread
+//! each (a lone pass runs on libtorch's own threads). A block is `batch` consecutive
 //! episodes of the run's plan, and its episodes share their forward passes from start to
 //! end, so an episode's course depends on its block alone: a shard or a resumed run gives
 //! the whole run's episodes exactly. With `batch` 1 every episode runs as it did before
@@ -12,10 +13,12 @@
 //! in the forward pass, so its results are deterministic for a given seed and batch, not
 //! identical to batch 1's.
 
+use std::ops::Range;
 use std::time::{Duration, Instant};
 
 use crate::cell::CameraNoise;
-use crate::episode::{Inference, ModelEpisode, ModelPolicy, Outcome, Tick};
+
+use crate::episode::{Choice, Inference, Look, ModelEpisode, ModelPolicy, Outcome, Stop, Tick};
 use crate::eval::PlannedEpisode;
 use crate::eval::video::EpisodeVideo;
 use crate::plugins::Plugin;
@@ -95,8 +98,106 @@ impl std::fmt::Display for Timing {
     }
 }
 
-/// Episodes in flight at once, in whole blocks (at least two): enough to keep both phases
-/// busy as blocks thin out, few enough that the cells stay small in memory.
+/// A reference shared by the model phase's threads.
+struct Shared<'a, T>(&'a T);
+
+// SAFETY: the threads only start episodes through it (which read the policy's settings,
+// not its model) and run forward passes under `no_grad`, which read the model's weights
+// and write none: libtorch tensors (their data and their atomic reference
+// counts) may be read from several threads at once, as serving one module from several
+// threads does (tch's `CModule` is `Sync` for that reason). `Tensor` is not `Sync` only
+// because in general it may be written.
+unsafe impl<T> Sync for Shared<'_, T> {}
+
+impl<'a, T> Shared<'a, T> {
+    /// The reference (a method, so that a closure captures the wrapper and not its field).
+    fn get(&self) -> &'a T {
+        self.0
+    }
+}
+
+/// What [`ModelPolicy::decide`] gives one episode.
+type Decided = (Result<Choice, Stop>, Vec<f32>);
+
+/// The forward passes of one tick, one per block (`passes`: each block's rows of `active`),
+/// results in row order. Two or more run side by side, a core each with one libtorch
+/// thread: at the few dozen rows of a pass libtorch's threads mostly wait on each other,
+/// and spin on into the cells' phase. A lone pass runs on libtorch's threads. A pass gives
+/// the same numbers either way, so the choice never changes a result.
+fn decide_passes(
+    policy: &ModelPolicy,
+    active: &mut [Slot],
+    looks: &[Look],
+    passes: &[Range<usize>],
+    workers: usize,
+) -> Vec<Decided> {
+    let decide = |slots: &mut [Slot], looks: &[Look]| {
+        policy.decide(slots.iter_mut().map(|s| &mut s.episode), looks)
+    };
+    if passes.len() < 2 || workers < 2 {
+        return passes
+            .iter()
+            .flat_map(|p| decide(&mut active[p.clone()], &looks[p.clone()]))
+            .collect();
+    }
+    // Each pass's rows apart; the largest passes first, each to the least loaded core.
+    let mut rows: Vec<Option<&mut [Slot]>> = Vec::with_capacity(passes.len());
+    let mut rest = active;
+    for p in passes {
+        let (these, more) = rest.split_at_mut(p.len());
+        rows.push(Some(these));
+        rest = more;
+    }
+    let mut order: Vec<usize> = (0..passes.len()).collect();
+    order.sort_by_key(|&i| std::cmp::Reverse(passes[i].len()));
+    // Per core: its rows in all, and its passes (each numbered, with its rows).
+    type Passes<'a, 's, 'p> = Vec<(usize, &'a mut [Slot<'s, 'p>])>;
+    let mut cores: Vec<(usize, Passes)> = (0..workers).map(|_| (0, Vec::new())).collect();
+    for i in order {
+        let core = cores
+            .iter_mut()
+            .min_by_key(|c| c.0)
+            .expect("two cores or more");
+        core.0 += passes[i].len();
+        core.1.push((i, rows[i].take().expect("each pass once")));
+    }
+    let threads = tch::get_num_threads();
+    let shared = Shared(policy);
+    let mut decided: Vec<Option<Vec<Decided>>> = (0..passes.len()).map(|_| None).collect();
+    std::thread::scope(|s| {
+        let handles: Vec<_> = cores
+            .into_iter()
+            .filter(|c| !c.1.is_empty())
+            .map(|(_, work)| {
+                let shared = &shared;
+                s.spawn(move || {
+                    tch::set_num_threads(1);
+                    work.into_iter()
+                        .map(|(i, slots)| {
+                            let looks = &looks[passes[i].clone()];
+                            let episodes = slots.iter_mut().map(|s| &mut s.episode);
+                            (i, shared.get().decide(episodes, looks))
+                        })
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        for h in handles {
+            for (i, d) in h.join().expect("a forward pass panicked") {
+                decided[i] = Some(d);
+            }
+        }
+    });
+    tch::set_num_threads(threads);
+    decided
+        .into_iter()
+        .flat_map(|d| d.expect("every pass ran"))
+        .collect()
+}
+
+/// Episodes in flight at once, in whole blocks (at least two): enough to keep every core
+/// busy as blocks thin out (each tick's passes share the cores), few enough that the cells
+/// stay small in memory.
 fn in_flight(batch: usize) -> usize {
     (2 * batch).max(48)
 }
@@ -167,44 +268,56 @@ pub fn run(
     let mut active: Vec<Slot> = Vec::new();
     loop {
         let cells = Instant::now();
-        // Start whole blocks while there is room; each episode runs to its first inference.
-        while next_block < blocks.len()
-            && (active.is_empty() || active.len() + batch <= in_flight(batch))
-        {
+        // Start whole blocks while there is room, side by side on the workers (a start
+        // instantiates the skills, which for isolated plugins may mean starting processes);
+        // each episode runs to its first inference.
+        let mut starting = Vec::new();
+        let mut load = vec![0usize; workers.max(1)];
+        let lanes = load.len();
+        for s in &active {
+            load[s.worker % lanes] += 1;
+        }
+        let mut room = active.len();
+        while next_block < blocks.len() && (room == 0 || room + batch <= in_flight(batch)) {
             let block = blocks[next_block];
             next_block += 1;
             for index in block * batch..((block + 1) * batch).min(planned.len()) {
                 let e = &planned[index];
-                let episode = match ModelEpisode::start(sequence, policy, &specs[&index]) {
-                    Ok(ep) => ep,
-                    Err(outcome) => {
-                        done(index, outcome, Vec::new(), None)?;
-                        continue;
-                    }
-                };
                 let video = (index < videos && is_wanted.contains(&index)).then(|| {
                     let title = format!("{} {} seed {}", e.object.name(), e.goal.name(), e.seed);
                     EpisodeVideo::new(skills.clone(), policy.selector.thresholds().to_vec(), title)
                 });
                 // The worker with the fewest episodes in flight, the first of equals.
-                let worker = (0..workers)
-                    .min_by_key(|&w| active.iter().filter(|s| s.worker == w).count())
-                    .unwrap_or(0);
-                let mut slot = Slot {
-                    index,
-                    block,
-                    worker,
-                    episode,
-                    video,
-                    video_error: None,
-                };
-                match slot.episode.advance() {
-                    Tick::Infer => active.push(slot),
-                    Tick::Done(result) => {
-                        let (i, o, l, v) = finish(slot, result);
-                        done(i, o, l, v)?
-                    }
+                let worker = (0..load.len()).min_by_key(|&w| load[w]).unwrap_or(0);
+                load[worker] += 1;
+                room += 1;
+                starting.push((index, block, worker, video));
+            }
+        }
+        let on: Vec<usize> = starting.iter().map(|s| s.2).collect();
+        let shared = Shared(policy);
+        let started_slots = on_workers(starting, &on, workers, |(index, block, worker, video)| {
+            let episode = ModelEpisode::start(sequence, shared.get(), &specs[&index])
+                .map_err(|outcome| (index, outcome))?;
+            let mut slot = Slot {
+                index,
+                block,
+                worker,
+                episode,
+                video,
+                video_error: None,
+            };
+            let tick = slot.episode.advance();
+            Ok((slot, tick))
+        });
+        for started in started_slots {
+            match started {
+                Ok((slot, Tick::Infer)) => active.push(slot),
+                Ok((slot, Tick::Done(result))) => {
+                    let (i, o, l, v) = finish(slot, result);
+                    done(i, o, l, v)?
                 }
+                Err((index, outcome)) => done(index, outcome, Vec::new(), None)?,
             }
         }
         if active.is_empty() {
@@ -220,7 +333,7 @@ pub fn run(
         // The model's phase, block by block: one pass of the backbone and ρ, ProGSS's
         // choice for each episode, then one pass of each head some episode chose.
         let model = Instant::now();
-        let mut decided = Vec::with_capacity(active.len());
+        let mut passes = Vec::new();
         let mut first = 0;
         while first < active.len() {
             let block = active[first].block;
@@ -229,12 +342,12 @@ pub fn run(
                     .iter()
                     .take_while(|s| s.block == block)
                     .count();
-            timing.passes += 1;
-            timing.inferences += end - first;
-            let episodes = active[first..end].iter_mut().map(|s| &mut s.episode);
-            decided.extend(policy.decide(episodes, &looks[first..end]));
+            passes.push(first..end);
             first = end;
         }
+        timing.passes += passes.len();
+        timing.inferences += active.len();
+        let decided = decide_passes(policy, &mut active, &looks, &passes, workers);
         timing.model += model.elapsed();
         let cells = Instant::now();
         // The cells' phase again: each episode takes its chunk and steps to its next inference.

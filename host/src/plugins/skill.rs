@@ -286,6 +286,15 @@ impl SkillHandle {
         }
     }
 
+    /// Ask an isolated skill for the tests of each of `views` in one exchange, ahead of the
+    /// calls that read them (see `RemoteSkill::prefetch_tests_many` for when a caller may);
+    /// nothing for a skill in process.
+    pub fn prefetch_tests_many(&mut self, views: &[CellView]) {
+        if let SkillObject::Remote(s) = &mut self.skill {
+            s.prefetch_tests_many(views);
+        }
+    }
+
     /// For an isolated skill, ask for `view`'s tests and the `act` that follows them in one
     /// exchange (see `RemoteSkill::prefetch_act` for when a caller may); nothing in process.
     pub fn prefetch_act(&mut self, view: &CellView, unless_success: bool) {

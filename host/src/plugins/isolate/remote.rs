@@ -294,44 +294,37 @@ fn follow_caller(child: &mut Child) {
     let cpu = unsafe { libc::sched_getcpu() };
     if cpu != child.cpu {
         pin_with_caller(child.pid);
-        // SAFETY: as above; the caller may have been pinned just now.
-        child.cpu = unsafe { libc::sched_getcpu() };
+        child.cpu = cpu;
     }
 }
 
-/// Put child `pid` on the core of the calling thread, pinning the thread to the core it is
-/// on when it is free to move. Each call is a wake-up of the other side: on the reference
-/// VM one across cores costs about 50 µs, one on the same core about 4 µs
-/// (docs/experiments.md), which is most of what isolating a plugin costs.
+/// Put child `pid` on the core the calling thread is on now. Each call is a wake-up of the
+/// other side: on the reference VM one across cores costs about 50 µs, one on the same core
+/// about 4 µs (docs/experiments.md), which is most of what isolating a plugin costs. The
+/// caller itself is left free: a pinned thread would pass its one core on to every thread
+/// it starts (the episode workers, the model's threads).
 fn pin_with_caller(pid: i32) {
-    // SAFETY: plain scheduler calls on a zeroed set, this thread (0) and a child of ours.
+    // SAFETY: plain scheduler calls on a zeroed set and a child of ours.
     unsafe {
-        let mut set: libc::cpu_set_t = std::mem::zeroed();
-        let size = std::mem::size_of::<libc::cpu_set_t>();
-        if libc::sched_getaffinity(0, size, &mut set) != 0 {
+        let cpu = libc::sched_getcpu();
+        if cpu < 0 {
             return;
         }
-        if libc::CPU_COUNT(&set) > 1 {
-            let cpu = libc::sched_getcpu();
-            if cpu < 0 {
-                return;
-            }
-            libc::CPU_ZERO(&mut set);
-            libc::CPU_SET(cpu as usize, &mut set);
-            libc::sched_setaffinity(0, size, &set);
-        }
-        libc::sched_setaffinity(pid, size, &set);
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(cpu as usize, &mut set);
+        libc::sched_setaffinity(pid, std::mem::size_of::<libc::cpu_set_t>(), &set);
     }
 }
 
-/// Pin the calling thread to the `i`-th core it may run on (modulo their number): what a
-/// pool of workers that talk to isolated plugins does, so that each has a core of its own.
+/// Pin the calling thread to the `i`-th core the process may run on (modulo their number):
+/// what a pool of workers that talk to isolated plugins does, so that each has a core of
+/// its own. The cores are the main thread's, which is never pinned.
 pub fn pin_worker(i: usize) {
-    // SAFETY: as in `pin_with_caller`.
+    // SAFETY: as in `pin_with_caller`; the main thread's id is the process's.
     unsafe {
         let mut set: libc::cpu_set_t = std::mem::zeroed();
         let size = std::mem::size_of::<libc::cpu_set_t>();
-        if libc::sched_getaffinity(0, size, &mut set) != 0 {
+        if libc::sched_getaffinity(libc::getpid(), size, &mut set) != 0 {
             return;
         }
         let cpus: Vec<usize> = (0..libc::CPU_SETSIZE as usize)
@@ -349,17 +342,31 @@ pub fn pin_worker(i: usize) {
 /// What a skill's tests said about one view: its success, and each segment's.
 type TestResults = (Result<bool, SkillError>, Vec<Result<bool, SkillError>>);
 
-/// The results of one [`Request::Tests`] or [`Request::TestsAct`], for the view they were
-/// asked on.
+/// The results of one [`Request::Tests`], [`Request::TestsAct`] or [`Request::TestsMany`],
+/// for the views they were asked on.
 struct Tests {
-    view: CellView,
+    /// One view, but for a `TestsMany`.
+    views: Vec<CellView>,
     /// Whether the request was a `TestsAct` (its reply then carries whether it acted).
     with_act: bool,
-    /// `None` while the request is in flight.
-    results: Option<TestResults>,
+    /// Whether the request was a `TestsMany` (its reply then counts its views).
+    many: bool,
+    /// One for each view; `None` while the request is in flight.
+    results: Option<Vec<TestResults>>,
     /// The child acted on the view after its tests: the reply is the next frame, which
     /// [`RemoteSkill::act`] reads.
     acted: bool,
+}
+
+impl Tests {
+    fn covers(&self, view: &CellView) -> bool {
+        self.views.iter().any(|v| v == view)
+    }
+
+    /// Whether it was asked on `view` alone (as a `TestsAct` on `view` is).
+    fn only(&self, view: &CellView) -> bool {
+        self.views.len() == 1 && self.views[0] == *view
+    }
 }
 
 /// One instance of a skill, in its own child.
@@ -430,15 +437,27 @@ impl RemoteSkill {
             let mut child = self.child.take().ok_or_else(|| self.gone("success"))?;
             let reply = self.pool.receive(&mut child, "success")?;
             self.child = Some(child);
-            let with_act = t.with_act;
+            let (with_act, many, asked) = (t.with_act, t.many, t.views.len());
             let (results, acted) = self.decode(&reply, "success", |r| {
-                let success = r.result(|r| r.bool())?;
-                let n = r.u32()?;
-                let segments = (0..n)
-                    .map(|_| r.result(|r| r.bool()))
-                    .collect::<wire::Got<_>>()?;
+                let one = |r: &mut Reader| -> wire::Got<TestResults> {
+                    let success = r.result(|r| r.bool())?;
+                    let n = r.u32()?;
+                    let segments = (0..n)
+                        .map(|_| r.result(|r| r.bool()))
+                        .collect::<wire::Got<_>>()?;
+                    Ok((success, segments))
+                };
+                let results = if many {
+                    let n = r.u32()? as usize;
+                    if n != asked {
+                        return Err(format!("{n} views' tests for the {asked} asked"));
+                    }
+                    (0..n).map(|_| one(r)).collect::<wire::Got<Vec<_>>>()?
+                } else {
+                    vec![one(r)?]
+                };
                 let acted = with_act && r.bool()?;
-                Ok(((success, segments), acted))
+                Ok((results, acted))
             })?;
             let t = self.tests.as_mut().expect("checked");
             t.results = Some(results);
@@ -534,7 +553,7 @@ impl RemoteSkill {
         if self
             .tests
             .as_ref()
-            .is_some_and(|t| t.view == *view && t.with_act)
+            .is_some_and(|t| t.only(view) && t.with_act)
         {
             self.settle_tests()?;
             if self.tests.take().is_some_and(|t| t.acted) {
@@ -566,17 +585,50 @@ impl RemoteSkill {
         self.prefetch(view, Some(unless_success));
     }
 
-    fn prefetch(&mut self, view: &CellView, act: Option<bool>) {
-        if self
-            .tests
-            .as_ref()
-            .is_some_and(|t| t.view == *view || t.results.is_none())
+    /// Ask for the tests of every view in `views` in one request, without waiting for them:
+    /// the views of a model's steps up to its next inference, which the scorer then reads
+    /// one by one. While no `act` runs a skill's tests read the view alone, so asking them
+    /// ahead gives what asking step by step would, in one exchange instead of one a step.
+    /// Nothing is sent while another reply is in flight, or when the views already asked
+    /// cover these.
+    pub fn prefetch_tests_many(&mut self, views: &[CellView]) {
+        let covered = |t: &Tests| t.results.is_none() || views.iter().all(|v| t.covers(v));
+        if views.is_empty()
+            || views.len() > wire::MAX_VIEWS as usize
+            || self.tests.as_ref().is_some_and(covered)
         {
             return;
         }
         let Some(child) = self.child.as_mut() else {
             return;
         };
+        follow_caller(child);
+        let mut w = Writer::frame(Request::TestsMany as u8);
+        w.u32(views.len() as u32);
+        for v in views {
+            w.view(v);
+        }
+        self.tests = w.send(&mut child.socket).is_ok().then(|| Tests {
+            views: views.to_vec(),
+            with_act: false,
+            many: true,
+            results: None,
+            acted: false,
+        });
+    }
+
+    fn prefetch(&mut self, view: &CellView, act: Option<bool>) {
+        if self
+            .tests
+            .as_ref()
+            .is_some_and(|t| t.covers(view) || t.results.is_none())
+        {
+            return;
+        }
+        let Some(child) = self.child.as_mut() else {
+            return;
+        };
+        follow_caller(child);
         let mut w = match act {
             None => Writer::frame(Request::Tests as u8),
             Some(_) => Writer::frame(Request::TestsAct as u8),
@@ -585,9 +637,10 @@ impl RemoteSkill {
         if let Some(unless_success) = act {
             w.bool(unless_success);
         }
-        self.tests = w.send(&mut child.socket).is_ok().then_some(Tests {
-            view: *view,
+        self.tests = w.send(&mut child.socket).is_ok().then(|| Tests {
+            views: vec![*view],
             with_act: act.is_some(),
+            many: false,
             results: None,
             acted: false,
         });
@@ -595,7 +648,7 @@ impl RemoteSkill {
 
     /// The tests of `view`, from the cache when they were asked for already.
     fn tests(&mut self, view: &CellView) -> Result<&TestResults, PluginFault> {
-        if self.tests.as_ref().is_none_or(|t| t.view != *view) {
+        if self.tests.as_ref().is_none_or(|t| !t.covers(view)) {
             self.settle()?;
             self.tests = None;
             self.prefetch_tests(view);
@@ -606,11 +659,9 @@ impl RemoteSkill {
             }
         }
         self.settle_tests()?;
-        Ok(self
-            .tests
-            .as_ref()
-            .and_then(|t| t.results.as_ref())
-            .expect("settled"))
+        let t = self.tests.as_ref().expect("asked");
+        let i = t.views.iter().position(|v| v == view).expect("covered");
+        Ok(&t.results.as_ref().expect("settled")[i])
     }
 
     pub fn success(&mut self, view: &CellView) -> Result<bool, PluginFault> {

@@ -85,6 +85,7 @@ fn serve(path: &Path, socket: UnixStream) -> std::io::Result<()> {
     hello.send(&mut out)?;
     let Ok(plugin) = plugin else { return Ok(()) };
 
+    let segments = plugin.descriptor.segments.len() as u32;
     let mut skill: Option<SkillHandle> = None;
     let mut frame = Vec::new();
     let no_instance = || SkillError::Invalid("no instance: the host sent no `new`".into());
@@ -151,14 +152,8 @@ fn serve(path: &Path, socket: UnixStream) -> std::io::Result<()> {
                     None => w.result::<()>(Err(no_instance()), |_, ()| {}),
                     Some(s) => {
                         w.u8(wire::OK);
-                        let success = s.success(&v).map_err(err);
+                        let success = write_tests(&mut w, s, &v, segments);
                         let go = !unless_success || matches!(success, Ok(false));
-                        w.result(success, |w, b| w.bool(b));
-                        let n = plugin.descriptor.segments.len() as u32;
-                        w.u32(n);
-                        for j in 0..n {
-                            w.result(s.segment_success(&v, j).map_err(err), |w, b| w.bool(b));
-                        }
                         if request == Request::TestsAct {
                             w.bool(go);
                             if go {
@@ -172,9 +167,47 @@ fn serve(path: &Path, socket: UnixStream) -> std::io::Result<()> {
                     }
                 }
             }
+            Request::TestsMany => {
+                let n = r.u32().map_err(bad)?;
+                if n > wire::MAX_VIEWS {
+                    return Err(bad(format!("{n} views in one request")));
+                }
+                let views = (0..n)
+                    .map(|_| r.view())
+                    .collect::<wire::Got<Vec<_>>>()
+                    .map_err(bad)?;
+                match skill.as_mut() {
+                    None => w.result::<()>(Err(no_instance()), |_, ()| {}),
+                    Some(s) => {
+                        w.u8(wire::OK);
+                        w.u32(n);
+                        for v in &views {
+                            let _ = write_tests(&mut w, s, v, segments);
+                        }
+                    }
+                }
+            }
         }
         w.send(&mut out)?;
         out.flush()?;
     }
     Ok(())
+}
+
+/// One view's tests as a `Tests` reply carries them: the success test's result, then the
+/// number of segments and each one's. Returns the success test's result.
+fn write_tests(
+    w: &mut Writer,
+    s: &mut SkillHandle,
+    v: &skill_api::CellView,
+    segments: u32,
+) -> Result<bool, SkillError> {
+    let err = |f: crate::plugins::PluginFault| SkillError::Invalid(f.message.into());
+    let success = s.success(v).map_err(err);
+    w.result(success.clone(), |w, b| w.bool(b));
+    w.u32(segments);
+    for j in 0..segments {
+        w.result(s.segment_success(v, j).map_err(err), |w, b| w.bool(b));
+    }
+    success
 }

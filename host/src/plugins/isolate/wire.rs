@@ -33,7 +33,14 @@ pub enum Request {
     /// [`Tests`](Request::Tests), then `act` on the same view unless (when asked so) the
     /// success test held: the one exchange of an expert's control step.
     TestsAct = 8,
+    /// [`Tests`](Request::Tests) on each of several views in turn (at most
+    /// [`MAX_VIEWS`]): the views of a model's steps up to its next inference, scored at
+    /// once, so that a chunk's steps cost one exchange.
+    TestsMany = 9,
 }
+
+/// Most views one [`Request::TestsMany`] carries.
+pub const MAX_VIEWS: u32 = 1024;
 
 impl Request {
     pub fn from_u8(b: u8) -> Option<Request> {
@@ -47,6 +54,7 @@ impl Request {
             Act,
             Tests,
             TestsAct,
+            TestsMany,
         ]
         .into_iter()
         .find(|r| *r as u8 == b)
