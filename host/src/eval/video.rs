@@ -197,20 +197,44 @@ impl EpisodeVideo {
                 .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
             enc.set_repeat(gif::Repeat::Infinite)
                 .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            // Consecutive frames differ in the moving parts of the views and in the text, so
+            // each frame after the first is only the rectangle that changed, drawn over the
+            // last (`Keep`): the same animation, a fraction of the pixels to compress.
+            let mut last: Option<([u8; 3], u8)> = None;
+            let mut previous: Option<Vec<u8>> = None;
+            let (w, h) = (FRAME_W, self.height);
             for rgb in &self.frames {
                 let indexed: Vec<u8> = rgb
                     .chunks_exact(3)
-                    .map(|p| index([p[0], p[1], p[2]]))
+                    .map(|p| {
+                        let c = [p[0], p[1], p[2]];
+                        // Runs of one colour are the rule: look up a new one only.
+                        match last {
+                            Some((l, i)) if l == c => i,
+                            _ => {
+                                let i = index(c);
+                                last = Some((c, i));
+                                i
+                            }
+                        }
+                    })
                     .collect();
-                let mut frame = gif::Frame::from_indexed_pixels(
-                    FRAME_W as u16,
-                    self.height as u16,
-                    indexed,
-                    None,
-                );
+                let (x0, y0, x1, y1) = match &previous {
+                    None => (0, 0, w, h),
+                    Some(p) => changed(p, &indexed, w, h),
+                };
+                let sub: Vec<u8> = (y0..y1)
+                    .flat_map(|y| indexed[y * w + x0..y * w + x1].iter().copied())
+                    .collect();
+                let mut frame =
+                    gif::Frame::from_indexed_pixels((x1 - x0) as u16, (y1 - y0) as u16, sub, None);
+                frame.left = x0 as u16;
+                frame.top = y0 as u16;
+                frame.dispose = gif::DisposalMethod::Keep;
                 frame.delay = frame_ms / 10;
                 enc.write_frame(&frame)
                     .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+                previous = Some(indexed);
             }
         }
         crate::fsutil::write_atomic(path, &bytes)?;
@@ -218,9 +242,92 @@ impl EpisodeVideo {
     }
 }
 
+/// The rectangle `(x0, y0, x1, y1)` (ends excluded) holding every pixel where `b` differs
+/// from `a`, both `w × h`; one pixel at the origin when none does (a frame still has to say
+/// how long it shows).
+fn changed(a: &[u8], b: &[u8], w: usize, h: usize) -> (usize, usize, usize, usize) {
+    let (mut x0, mut y0, mut x1, mut y1) = (w, h, 0, 0);
+    for y in 0..h {
+        let (ra, rb) = (&a[y * w..(y + 1) * w], &b[y * w..(y + 1) * w]);
+        if ra == rb {
+            continue;
+        }
+        let first = ra
+            .iter()
+            .zip(rb)
+            .position(|(p, q)| p != q)
+            .expect("rows differ");
+        let end = w - ra
+            .iter()
+            .rev()
+            .zip(rb.iter().rev())
+            .position(|(p, q)| p != q)
+            .expect("rows differ");
+        (x0, x1) = (x0.min(first), x1.max(end));
+        (y0, y1) = (y0.min(y), y + 1);
+    }
+    if x1 == 0 {
+        (0, 0, 1, 1)
+    } else {
+        (x0, y0, x1, y1)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_changed_rectangle_holds_every_difference() {
+        let (w, h) = (7, 5);
+        let a = vec![0u8; w * h];
+        let mut b = a.clone();
+        assert_eq!(changed(&a, &b, w, h), (0, 0, 1, 1));
+        b[w + 5] = 1;
+        b[3 * w + 2] = 1;
+        assert_eq!(changed(&a, &b, w, h), (2, 1, 6, 4));
+    }
+
+    #[test]
+    fn the_gif_shows_every_frame_as_drawn() {
+        // Frames of palette colours: a background, a block that moves, one frame unchanged.
+        let pal = palette();
+        let mut video = EpisodeVideo::new(vec!["pick".into()], vec![0.9], "test".into());
+        let (w, h) = (FRAME_W, video.height);
+        for (i, x) in [10usize, 30, 30, 200].into_iter().enumerate() {
+            let mut rgb = vec![0u8; w * h * 3];
+            for (p, px) in rgb.chunks_exact_mut(3).enumerate() {
+                let inside = (x..x + 20).contains(&(p % w)) && (40..60).contains(&(p / w));
+                px.copy_from_slice(&pal[if inside { 5 + i } else { 100 }]);
+            }
+            video.frames.push(rgb);
+        }
+        let dir = std::env::temp_dir().join(format!("must-gif-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("v.gif");
+        assert_eq!(video.write(&path, 100).unwrap(), 4);
+        let mut options = gif::DecodeOptions::new();
+        options.set_color_output(gif::ColorOutput::Indexed);
+        let mut decoder = options
+            .read_info(std::fs::File::open(&path).unwrap())
+            .unwrap();
+        let mut canvas = vec![0u8; w * h];
+        let mut shown = 0;
+        while let Some(f) = decoder.read_next_frame().unwrap() {
+            let (left, top, fw) = (f.left as usize, f.top as usize, f.width as usize);
+            for (k, &c) in f.buffer.iter().enumerate() {
+                canvas[(top + k / fw) * w + left + k % fw] = c;
+            }
+            let expected: Vec<u8> = video.frames[shown]
+                .chunks_exact(3)
+                .map(|p| pal.iter().position(|q| q == p).unwrap() as u8)
+                .collect();
+            assert!(canvas == expected, "frame {shown} differs");
+            shown += 1;
+        }
+        assert_eq!(shown, 4);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn the_palette_is_full_and_holds_every_camera_level() {
