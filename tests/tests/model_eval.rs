@@ -18,6 +18,37 @@ fn short_task(dir: &std::path::Path, goals: &str, step_limit: u32) -> std::path:
     task
 }
 
+/// `must eval` of `model` on `task` (paths as the command takes them): two episodes a goal
+/// on seed 1000, no animations or plots, into `out` with `extra` options. Its report.
+fn quiet_eval(task: &str, model: &str, out: &std::path::Path, extra: &[&str]) -> serde_json::Value {
+    let args = [
+        &[
+            "eval",
+            "--task",
+            task,
+            "--policy",
+            "model",
+            "--model",
+            model,
+            "--episodes-per-goal",
+            "2",
+            "--seed",
+            "1000",
+            "--videos",
+            "0",
+            "--plots",
+            "0",
+            "--out",
+            out.to_str().unwrap(),
+        ][..],
+        extra,
+    ]
+    .concat();
+    let o = must(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap()
+}
+
 #[test]
 fn a_model_eval_reports_choices_progress_and_where_the_object_ended() {
     let d = tempfile::tempdir().unwrap();
@@ -178,28 +209,7 @@ fn html_references_only_files_that_exist_and_animations_decode(
 fn the_shipped_must_completes_most_fixed_main_job_episodes() {
     let d = tempfile::tempdir().unwrap();
     let out = d.path().join("eval");
-    let o = must(&[
-        "eval",
-        "--task",
-        "tasks/pick-n-pack.toml",
-        "--policy",
-        "model",
-        "--model",
-        "models/default",
-        "--episodes-per-goal",
-        "2",
-        "--seed",
-        "1000",
-        "--videos",
-        "0",
-        "--plots",
-        "0",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let report = quiet_eval("tasks/pick-n-pack.toml", "models/default", &out, &[]);
     let done = report["episode_results"]
         .as_array()
         .unwrap()
@@ -223,34 +233,10 @@ fn a_resumed_model_eval_gives_the_uninterrupted_report_at_the_default_batch() {
     let task = short_task(d.path(), "\"top-left\", \"bottom-right\"", 300);
     let model = repo_root().join("models/default");
     let eval = |out: &std::path::Path, extra: &[&str]| {
-        let args = [
-            &[
-                "eval",
-                "--task",
-                task.to_str().unwrap(),
-                "--policy",
-                "model",
-                "--model",
-                model.to_str().unwrap(),
-                "--episodes-per-goal",
-                "2",
-                "--seed",
-                "1000",
-                "--videos",
-                "0",
-                "--plots",
-                "0",
-                "--out",
-                out.to_str().unwrap(),
-            ][..],
-            extra,
-        ]
-        .concat();
-        let o = must(&args);
-        assert!(o.status.success(), "{}", stderr(&o));
+        quiet_eval(task.to_str().unwrap(), model.to_str().unwrap(), out, extra)
     };
     let whole = d.path().join("whole");
-    eval(&whole, &[]);
+    let uninterrupted = eval(&whole, &[]);
     // A run killed with its first episodes logged: keep the header and two of four.
     let cut = d.path().join("cut");
     std::fs::create_dir_all(cut.join("episodes")).unwrap();
@@ -258,9 +244,5 @@ fn a_resumed_model_eval_gives_the_uninterrupted_report_at_the_default_batch() {
     let kept: Vec<&str> = log.lines().take(3).collect();
     assert_eq!(kept.len(), 3, "a header and episodes: {log}");
     std::fs::write(cut.join("episodes/model-0.jsonl"), kept.join("\n") + "\n").unwrap();
-    eval(&cut, &["--resume"]);
-    let report = |dir: &std::path::Path| -> serde_json::Value {
-        serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap()).unwrap()
-    };
-    assert_eq!(report(&cut), report(&whole));
+    assert_eq!(eval(&cut, &["--resume"]), uninterrupted);
 }

@@ -437,33 +437,30 @@ impl<'s, 'p> ModelEpisode<'s, 'p> {
                 out.total_steps = view.step;
                 out.final_object = Some(FinalObject::of(view));
             };
-            let stage = match self.scorer.update(view, &mut self.skills, &mut self.out) {
-                Ok(stage) => stage,
-                Err(f) => {
-                    ended(&mut self.out);
-                    return Err(Stop::Plugin(f));
-                }
-            };
-            let held = match stage == n {
-                false => Ok(false),
-                true => self.scorer.hold(
-                    view,
-                    &mut self.skills[n - 1],
-                    self.spec.hold_steps,
-                    &mut self.out,
-                ),
-            };
-            match held {
-                Ok(true) => {
+            let scored = self
+                .scorer
+                .update(view, &mut self.skills, &mut self.out)
+                .and_then(|stage| {
+                    let held = stage == n
+                        && self.scorer.hold(
+                            view,
+                            &mut self.skills[n - 1],
+                            self.spec.hold_steps,
+                            &mut self.out,
+                        )?;
+                    Ok((stage, held))
+                });
+            let stage = match scored {
+                Ok((_, true)) => {
                     ended(&mut self.out);
                     return Ok(false);
                 }
-                Ok(false) => {}
+                Ok((stage, false)) => stage,
                 Err(f) => {
                     ended(&mut self.out);
                     return Err(Stop::Plugin(f));
                 }
-            }
+            };
             if view.step >= self.spec.step_limit {
                 let at = if stage < n {
                     format!("in `{}`", self.sequence[stage].name())

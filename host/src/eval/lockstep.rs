@@ -272,13 +272,14 @@ pub fn run(
         // instantiates the skills, which for isolated plugins may mean starting processes);
         // each episode runs to its first inference.
         let mut starting = Vec::new();
-        let mut load = vec![0usize; workers.max(1)];
-        let lanes = load.len();
+        let lanes = workers.max(1);
+        let mut load = vec![0usize; lanes];
         for s in &active {
             load[s.worker % lanes] += 1;
         }
-        let mut room = active.len();
-        while next_block < blocks.len() && (room == 0 || room + batch <= in_flight(batch)) {
+        // Room for another block: none in flight, or a whole block more fits.
+        let room = |flying: usize| flying == 0 || flying + batch <= in_flight(batch);
+        while next_block < blocks.len() && room(active.len() + starting.len()) {
             let block = blocks[next_block];
             next_block += 1;
             for index in block * batch..((block + 1) * batch).min(planned.len()) {
@@ -288,9 +289,8 @@ pub fn run(
                     EpisodeVideo::new(skills.clone(), policy.selector.thresholds().to_vec(), title)
                 });
                 // The worker with the fewest episodes in flight, the first of equals.
-                let worker = (0..load.len()).min_by_key(|&w| load[w]).unwrap_or(0);
+                let worker = (0..lanes).min_by_key(|&w| load[w]).unwrap_or(0);
                 load[worker] += 1;
-                room += 1;
                 starting.push((index, block, worker, video));
             }
         }

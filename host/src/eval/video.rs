@@ -181,15 +181,24 @@ impl EpisodeVideo {
         let pal = palette();
         let flat: Vec<u8> = pal.iter().flatten().copied().collect();
         let mut nearest: HashMap<[u8; 3], u8> = HashMap::new();
+        // Runs of one colour are the rule: the last pixel's index first, then the map.
+        let mut last: Option<([u8; 3], u8)> = None;
         let mut index = |c: [u8; 3]| -> u8 {
-            *nearest.entry(c).or_insert_with(|| {
+            if let Some((l, i)) = last
+                && l == c
+            {
+                return i;
+            }
+            let i = *nearest.entry(c).or_insert_with(|| {
                 let d = |p: &[u8; 3]| {
                     (0..3)
                         .map(|i| (p[i] as i32 - c[i] as i32).pow(2))
                         .sum::<i32>()
                 };
                 (0..pal.len()).min_by_key(|&i| d(&pal[i])).unwrap_or(0) as u8
-            })
+            });
+            last = Some((c, i));
+            i
         };
         let mut bytes = Vec::new();
         {
@@ -200,24 +209,12 @@ impl EpisodeVideo {
             // Consecutive frames differ in the moving parts of the views and in the text, so
             // each frame after the first is only the rectangle that changed, drawn over the
             // last (`Keep`): the same animation, a fraction of the pixels to compress.
-            let mut last: Option<([u8; 3], u8)> = None;
             let mut previous: Option<Vec<u8>> = None;
             let (w, h) = (FRAME_W, self.height);
             for rgb in &self.frames {
                 let indexed: Vec<u8> = rgb
                     .chunks_exact(3)
-                    .map(|p| {
-                        let c = [p[0], p[1], p[2]];
-                        // Runs of one colour are the rule: look up a new one only.
-                        match last {
-                            Some((l, i)) if l == c => i,
-                            _ => {
-                                let i = index(c);
-                                last = Some((c, i));
-                                i
-                            }
-                        }
-                    })
+                    .map(|p| index([p[0], p[1], p[2]]))
                     .collect();
                 let (x0, y0, x1, y1) = match &previous {
                     None => (0, 0, w, h),

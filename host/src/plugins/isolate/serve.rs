@@ -95,11 +95,9 @@ fn serve(path: &Path, socket: UnixStream) -> std::io::Result<()> {
         let tag = r.u8().map_err(bad)?;
         let request = Request::from_u8(tag).ok_or_else(|| bad(format!("unknown request {tag}")))?;
         let mut w = Writer::frame(tag);
-        // Each call's fault comes back as the skill's error, as it would in process.
-        let err = |f: crate::plugins::PluginFault| SkillError::Invalid(f.message.into());
         match request {
             Request::New => {
-                let made = plugin.instantiate_local().map_err(err);
+                let made = plugin.instantiate_local().map_err(skill_error);
                 let r = made.map(|h| skill = Some(h));
                 w.result(r, |_, ()| {});
             }
@@ -107,7 +105,7 @@ fn serve(path: &Path, socket: UnixStream) -> std::io::Result<()> {
                 let d = skill
                     .as_mut()
                     .ok_or_else(no_instance)
-                    .and_then(|s| s.descriptor().map_err(err));
+                    .and_then(|s| s.descriptor().map_err(skill_error));
                 w.result(d, |w, d| w.descriptor(&d));
             }
             Request::SampleScene => {
@@ -115,10 +113,10 @@ fn serve(path: &Path, socket: UnixStream) -> std::io::Result<()> {
                 let object = r.object_spec().map_err(bad)?;
                 let cell = r.geometry().map_err(bad)?;
                 let goal = r.corner().map_err(bad)?;
-                let s = skill
-                    .as_mut()
-                    .ok_or_else(no_instance)
-                    .and_then(|s| s.sample_scene(seed, &object, &cell, goal).map_err(err));
+                let s = skill.as_mut().ok_or_else(no_instance).and_then(|s| {
+                    s.sample_scene(seed, &object, &cell, goal)
+                        .map_err(skill_error)
+                });
                 w.result(s, |w, s| w.scene(&s));
             }
             Request::SetContext => {
@@ -126,7 +124,7 @@ fn serve(path: &Path, socket: UnixStream) -> std::io::Result<()> {
                 let s = skill
                     .as_mut()
                     .ok_or_else(no_instance)
-                    .and_then(|s| s.set_context(&c).map_err(err));
+                    .and_then(|s| s.set_context(&c).map_err(skill_error));
                 w.result(s, |_, ()| {});
             }
             Request::Reset => {
@@ -134,7 +132,7 @@ fn serve(path: &Path, socket: UnixStream) -> std::io::Result<()> {
                 let s = skill
                     .as_mut()
                     .ok_or_else(no_instance)
-                    .and_then(|s| s.reset(&v).map_err(err));
+                    .and_then(|s| s.reset(&v).map_err(skill_error));
                 w.result(s, |_, ()| {});
             }
             Request::Act => {
@@ -142,7 +140,7 @@ fn serve(path: &Path, socket: UnixStream) -> std::io::Result<()> {
                 let s = skill
                     .as_mut()
                     .ok_or_else(no_instance)
-                    .and_then(|s| s.act(&v).map_err(err));
+                    .and_then(|s| s.act(&v).map_err(skill_error));
                 w.result(s, |w, s| w.expert_step(&s));
             }
             Request::Tests | Request::TestsAct => {
@@ -161,7 +159,7 @@ fn serve(path: &Path, socket: UnixStream) -> std::io::Result<()> {
                                 // death in `act` is named as one.
                                 w.send(&mut out)?;
                                 w = Writer::frame(Request::Act as u8);
-                                w.result(s.act(&v).map_err(err), |w, a| w.expert_step(&a));
+                                w.result(s.act(&v).map_err(skill_error), |w, a| w.expert_step(&a));
                             }
                         }
                     }
@@ -194,6 +192,11 @@ fn serve(path: &Path, socket: UnixStream) -> std::io::Result<()> {
     Ok(())
 }
 
+/// A call's fault as the skill's error, as it would come back in process.
+fn skill_error(f: crate::plugins::PluginFault) -> SkillError {
+    SkillError::Invalid(f.message.into())
+}
+
 /// One view's tests as a `Tests` reply carries them: the success test's result, then the
 /// number of segments and each one's. Returns the success test's result.
 fn write_tests(
@@ -202,12 +205,13 @@ fn write_tests(
     v: &skill_api::CellView,
     segments: u32,
 ) -> Result<bool, SkillError> {
-    let err = |f: crate::plugins::PluginFault| SkillError::Invalid(f.message.into());
-    let success = s.success(v).map_err(err);
+    let success = s.success(v).map_err(skill_error);
     w.result(success.clone(), |w, b| w.bool(b));
     w.u32(segments);
     for j in 0..segments {
-        w.result(s.segment_success(v, j).map_err(err), |w, b| w.bool(b));
+        w.result(s.segment_success(v, j).map_err(skill_error), |w, b| {
+            w.bool(b)
+        });
     }
     success
 }
