@@ -44,6 +44,27 @@ pub fn flush_denormals() {
     }
 }
 
+/// Keep the memory libtorch frees for its next tensors rather than handing it back to the
+/// kernel at once. glibc serves an allocation above its `mmap` threshold (128 KiB at
+/// first) with a fresh mapping and unmaps it on free, and trims the top of its heaps as
+/// soon as 128 KiB lie free there: a forward pass at batch 16 allocates activations of
+/// several hundred KiB each, so every pass faulted in and zeroed its pages anew. Here
+/// allocations up to 32 MiB (glibc's largest threshold) come from the heaps, and a heap
+/// keeps up to 256 MiB free before it is trimmed. Inference at batch 16 went from 15–17
+/// to 9–11 ms a pass, at batch 64 from 48–51 to 30–39 ms (docs/experiments.md); training
+/// and batch 1 did not change beyond the noise, nor can any result, as only where the
+/// bytes live does. Call it first thing in `main`. Each setting alone was slower: fixing
+/// one disables glibc's adjustment of the other.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes the allocator's thresholds; it is called before any
+    // thread but the main one exists.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 256 << 20);
+    }
+}
+
 #[cfg(test)]
 mod layers_exact;
 

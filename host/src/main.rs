@@ -10,6 +10,7 @@ fn main() -> ExitCode {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
+    backbone::keep_freed_memory();
     backbone::flush_denormals();
     match must::cli::run() {
         Ok(code) => code,
