@@ -48,7 +48,8 @@ fn main() -> anyhow::Result<()> {
             .squeeze_dim(1);
         let err = (&got - &want).abs().mean(Kind::Float).double_value(&[]);
         let done = want.ge(theta);
-        let missed = (&done.logical_and(&got.lt(theta)))
+        let missed = done
+            .logical_and(&got.lt(theta))
             .sum(Kind::Float)
             .double_value(&[]);
         println!(

@@ -104,6 +104,14 @@ impl Task {
     }
 }
 
+/// The instruction for a goal corner, as a user would say it.
+pub fn instruction(goal: skill_api::Corner) -> String {
+    format!(
+        "pack the object into the {} corner",
+        goal.name().replace('-', " ")
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -158,12 +166,4 @@ mod tests {
         let e = parse("name = [").unwrap_err().to_string();
         assert!(e.starts_with("task file t.toml:"), "{e}");
     }
-}
-
-/// The instruction for a goal corner, as a user would say it.
-pub fn instruction(goal: skill_api::Corner) -> String {
-    format!(
-        "pack the object into the {} corner",
-        goal.name().replace('-', " ")
-    )
 }

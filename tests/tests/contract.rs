@@ -61,10 +61,12 @@ fn a_plugin_built_against_the_frozen_1_0_contract_loads_and_runs() {
     };
     assert_eq!(api("legacy"), "1.0");
     assert_eq!(api("pick"), skill_api::API_VERSION.to_string());
-    assert!(
-        skill_api::API_VERSION.minor > 0,
-        "the contract has grown since 1.0"
-    );
+    const {
+        assert!(
+            skill_api::API_VERSION.minor > 0,
+            "the contract has grown since 1.0"
+        )
+    };
 
     let completion = expert_completion(&task(dir.path(), "legacy"), p, &dir.path().join("r"));
     assert_eq!(completion, 1.0);

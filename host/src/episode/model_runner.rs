@@ -364,13 +364,13 @@ impl<'s, 'p> ModelEpisode<'s, 'p> {
         sequence: &'s [&'s Plugin],
         policy: &'p ModelPolicy<'p>,
         spec: &'s EpisodeSpec<'s>,
-    ) -> Result<ModelEpisode<'s, 'p>, Outcome> {
+    ) -> Result<ModelEpisode<'s, 'p>, Box<Outcome>> {
         let mut out = Outcome::start(spec.seed, &spec.object.name, spec.goal, sequence);
         let (skills, cell) = match super::runner::start(sequence, spec) {
             Ok(started) => started,
             Err(f) => {
                 Stop::Plugin(f).record(&mut out);
-                return Err(out);
+                return Err(Box::new(out));
             }
         };
         let scorer = Scorer::from_stage(0, cell.steps());
@@ -577,7 +577,7 @@ pub fn run_model_observed(
 ) -> (Outcome, Vec<Inference>) {
     let mut episode = match ModelEpisode::start(sequence, policy, spec) {
         Ok(e) => e,
-        Err(out) => return (out, Vec::new()),
+        Err(out) => return (*out, Vec::new()),
     };
     let mut tick = episode.advance();
     loop {

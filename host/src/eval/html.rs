@@ -118,20 +118,20 @@ pub fn html(report: &Report) -> String {
             .map(|(k, v)| (k.clone(), v.clone()))
             .collect()
     }));
-    if let Some(c) = report.comparisons.first() {
-        if let (Some(a), Some(b), Some(s)) = (
+    if let Some(c) = report.comparisons.first()
+        && let (Some(a), Some(b), Some(s)) = (
             c.mean_execution_steps,
             c.baseline_mean_execution_steps,
             c.speedup,
-        ) {
-            let _ = write!(
-                h,
-                "<p>On the {} episodes both completed: {a:.0} against {b:.0} execution steps ({} than {}).</p>",
-                c.both_completed,
-                super::Comparison::speed_words(s),
-                esc(short(&c.baseline))
-            );
-        }
+        )
+    {
+        let _ = write!(
+            h,
+            "<p>On the {} episodes both completed: {a:.0} against {b:.0} execution steps ({} than {}).</p>",
+            c.both_completed,
+            super::Comparison::speed_words(s),
+            esc(short(&c.baseline))
+        );
     }
     h.push_str("<h2>Failed episodes</h2>");
     for p in &policies {

@@ -282,8 +282,9 @@ pub fn run(
         while next_block < blocks.len() && room(active.len() + starting.len()) {
             let block = blocks[next_block];
             next_block += 1;
-            for index in block * batch..((block + 1) * batch).min(planned.len()) {
-                let e = &planned[index];
+            let first = block * batch;
+            let end = (first + batch).min(planned.len());
+            for (index, e) in (first..).zip(&planned[first..end]) {
                 let video = (index < videos && is_wanted.contains(&index)).then(|| {
                     let title = format!("{} {} seed {}", e.object.name(), e.goal.name(), e.seed);
                     EpisodeVideo::new(skills.clone(), policy.selector.thresholds().to_vec(), title)
@@ -317,7 +318,7 @@ pub fn run(
                     let (i, o, l, v) = finish(slot, result);
                     done(i, o, l, v)?
                 }
-                Err((index, outcome)) => done(index, outcome, Vec::new(), None)?,
+                Err((index, outcome)) => done(index, *outcome, Vec::new(), None)?,
             }
         }
         if active.is_empty() {

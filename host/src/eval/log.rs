@@ -156,7 +156,7 @@ mod tests {
             seed,
             object: "long-box".into(),
             goal: "top-left".into(),
-            completed: seed % 2 == 0,
+            completed: seed.is_multiple_of(2),
             execution_steps: Some(300),
             total_steps: 400,
             skills_completed: vec!["pick".into()],

@@ -77,17 +77,18 @@ impl LoopSettings {
 /// trained the head (a changed expert or success test makes a head stale).
 fn check_head(file: &ModelFile, dir: &Path, p: &Plugin, model: &Model) -> anyhow::Result<()> {
     p.check_head_shape(&model.config, &dir.display().to_string())?;
-    if let Some(entry) = file.heads.get(p.name()) {
-        if !entry.skill_version.is_empty() && entry.skill_version != p.version() {
-            anyhow::bail!(
-                "{}: the head of `{}` was trained on version {} of the skill, but the plugin is version {}; finetune it against this version (must finetune --skill {}) or load the plugin it was trained with",
-                dir.display(),
-                p.name(),
-                entry.skill_version,
-                p.version(),
-                p.name()
-            );
-        }
+    if let Some(entry) = file.heads.get(p.name())
+        && !entry.skill_version.is_empty()
+        && entry.skill_version != p.version()
+    {
+        anyhow::bail!(
+            "{}: the head of `{}` was trained on version {} of the skill, but the plugin is version {}; finetune it against this version (must finetune --skill {}) or load the plugin it was trained with",
+            dir.display(),
+            p.name(),
+            entry.skill_version,
+            p.version(),
+            p.name()
+        );
     }
     Ok(())
 }
