@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Reproduce the shipped models from scratch: collect the demonstrations (DART-style
+# Rebuild the shipped models from scratch (since the stems' fixed features changed, a close
+# copy rather than byte for byte: README, "Speed"): collect the demonstrations (DART-style
 # perturbed, so that they show recoveries), train the four-skill MuST (models/base) on both
 # cores, then the single-head baseline (models/single-head) on the same data for the same
 # steps, then expand models/base with the fifth skill into models/default
