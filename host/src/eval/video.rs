@@ -299,9 +299,8 @@ mod tests {
             }
             video.frames.push(rgb);
         }
-        let dir = std::env::temp_dir().join(format!("must-gif-test-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("v.gif");
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("v.gif");
         assert_eq!(video.write(&path, 100).unwrap(), 4);
         let mut options = gif::DecodeOptions::new();
         options.set_color_output(gif::ColorOutput::Indexed);
@@ -323,7 +322,6 @@ mod tests {
             shown += 1;
         }
         assert_eq!(shown, 4);
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
