@@ -117,6 +117,49 @@ fn an_isolated_call_past_the_time_out_fails_its_episode() {
     );
 }
 
+/// With `--isolate all` an episode's skills share one child: a crash or a hang of the
+/// fixture while the host waits on `push`'s reply in that child is still named as the
+/// fixture's, in the call it was in.
+#[test]
+fn a_fault_in_a_shared_child_names_the_plugin_that_was_in_a_call() {
+    for (mode, how, extra) in [
+        ("segfault", "killed by signal 11 (SIGSEGV)", "5"),
+        ("hang", "within 1 s", "1"),
+    ] {
+        let (d, _) = setup();
+        let task = d.path().join("shared.toml");
+        std::fs::write(
+            &task,
+            "name='s'\nsequence=['faulty','push']\ngoals=['top-left','top-right']\nobjects=['long-box']\nstep_limit=80\nhold_steps=1\n",
+        )
+        .unwrap();
+        let out = d.path().join(format!("eval-{mode}"));
+        let o = run(
+            d.path(),
+            &task,
+            &out,
+            &["--isolate", "all", "--plugin-timeout", extra],
+            mode,
+        );
+        assert_eq!(o.status.code(), Some(3), "{mode}: {}", stderr(&o));
+        let r = report(&out);
+        assert_eq!(r["episodes"], 4);
+        assert_eq!(r["plugin_faults"], 2, "{mode}");
+        for e in episodes(&r) {
+            if e["goal"] == "top-right" {
+                let why = e["failure"].as_str().unwrap();
+                assert!(
+                    why.contains("libfaulty.so") && why.contains("in act") && why.contains(how),
+                    "{mode}: {why}"
+                );
+                assert!(why.contains("share"), "{mode}: {why}");
+            } else {
+                assert_ne!(e["plugin_fault"], true, "{mode}: {e}");
+            }
+        }
+    }
+}
+
 #[test]
 fn isolated_and_in_process_plugins_give_the_same_report() {
     let (d, task) = setup();

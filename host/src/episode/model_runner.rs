@@ -14,7 +14,7 @@ use super::runner::EpisodeSpec;
 use super::score::Scorer;
 use super::stop::Stop;
 use crate::cell::{self, Camera, Cell, EpisodeCameras, Image};
-use crate::plugins::Plugin;
+use crate::plugins::{Plugin, SkillHandle};
 use crate::progss::Selector;
 use crate::task::instruction;
 
@@ -428,9 +428,7 @@ impl<'s, 'p> ModelEpisode<'s, 'p> {
             }
             views.push(self.cell.view());
         }
-        for skill in &mut self.skills[self.scorer.stage()..] {
-            skill.prefetch_tests_many(&views);
-        }
+        SkillHandle::prefetch_tests_many_of(&mut self.skills[self.scorer.stage()..], &views);
         let n = self.skills.len();
         for view in &views {
             let ended = |out: &mut Outcome| {

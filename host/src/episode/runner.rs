@@ -110,10 +110,7 @@ pub(super) fn start(
     sequence: &[&Plugin],
     spec: &EpisodeSpec,
 ) -> Result<(Vec<SkillHandle>, Cell), PluginFault> {
-    let mut skills: Vec<SkillHandle> = sequence
-        .iter()
-        .map(|p| p.instantiate())
-        .collect::<Result<_, _>>()?;
+    let mut skills = crate::plugins::instantiate_all(sequence)?;
     let context = skill_api::Context {
         object_mass: spec.object.mass,
         object_friction: spec.object.friction,

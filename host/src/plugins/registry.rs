@@ -133,20 +133,32 @@ impl Registry {
             seen.push(key);
             new
         });
+        let isolated: Vec<bool> = files
+            .iter()
+            .map(|path| {
+                let builtin = path
+                    .canonicalize()
+                    .ok()
+                    .and_then(|p| p.parent().map(Path::to_path_buf))
+                    .is_some_and(|p| Some(&p) == builtin_dir.as_ref());
+                match placement.isolation {
+                    Isolation::None => false,
+                    Isolation::External => !builtin,
+                    Isolation::All => true,
+                }
+            })
+            .collect();
+        let out_of_process: Vec<PathBuf> = files
+            .iter()
+            .zip(&isolated)
+            .filter(|(_, i)| **i)
+            .map(|(p, _)| p.clone())
+            .collect();
+        let mut opened = load_isolated(&out_of_process, placement.limits)?.into_iter();
         let mut reg = Registry::default();
-        for path in files {
-            let builtin = path
-                .canonicalize()
-                .ok()
-                .and_then(|p| p.parent().map(Path::to_path_buf))
-                .is_some_and(|p| Some(&p) == builtin_dir.as_ref());
-            let isolated = match placement.isolation {
-                Isolation::None => false,
-                Isolation::External => !builtin,
-                Isolation::All => true,
-            };
+        for (path, isolated) in files.into_iter().zip(isolated) {
             let loaded = if isolated {
-                load_isolated(&path, placement.limits)?
+                opened.next().expect("one result a file")
             } else {
                 load(&path)
             };
@@ -176,26 +188,35 @@ impl Registry {
     }
 }
 
-/// Open one plugin file in a child process of its own, or say in one line why it cannot
-/// be used. An error is only for a host that cannot start children at all.
-fn load_isolated(path: &Path, limits: Limits) -> anyhow::Result<Result<Plugin, String>> {
+/// Open plugin files in child processes (see [`ChildPool::open_all`]): each a plugin, or
+/// the reason in one line why it cannot be used. An error is only for a host that cannot
+/// start children at all.
+fn load_isolated(paths: &[PathBuf], limits: Limits) -> anyhow::Result<Vec<Result<Plugin, String>>> {
+    if paths.is_empty() {
+        return Ok(Vec::new());
+    }
     let zygote = isolate::zygote()?;
-    Ok(match ChildPool::open(zygote, path.to_path_buf(), limits) {
-        Ok((
-            pool,
-            Hello::Plugin {
+    let opened = ChildPool::open_all(zygote, paths, limits);
+    Ok(paths
+        .iter()
+        .zip(opened)
+        .map(|(path, opened)| match opened {
+            Ok((
+                pool,
+                Hello::Plugin {
+                    api_version,
+                    descriptor,
+                },
+            )) => Ok(Plugin {
+                path: path.to_path_buf(),
                 api_version,
+                backend: Backend::Isolated(pool),
                 descriptor,
-            },
-        )) => Ok(Plugin {
-            path: path.to_path_buf(),
-            api_version,
-            backend: Backend::Isolated(pool),
-            descriptor,
-        }),
-        Ok((_, Hello::Refused(reason))) => Err(reason),
-        Err(reason) => Err(format!("failed while loading: {reason}")),
-    })
+            }),
+            Ok((_, Hello::Refused(reason))) => Err(reason),
+            Err(reason) => Err(format!("failed while loading: {reason}")),
+        })
+        .collect())
 }
 
 /// Load one plugin file into this process, or say in one line why not.

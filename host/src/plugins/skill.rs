@@ -45,7 +45,7 @@ macro_rules! dispatch {
     }};
 }
 
-use super::isolate::{ChildPool, RemoteSkill};
+use super::isolate::{ChildPool, RemoteSkill, instantiate_group};
 use super::registry::validate;
 use super::watchdog;
 
@@ -54,7 +54,7 @@ use super::watchdog;
 pub(crate) enum Backend {
     /// Loaded into the host's process.
     Local(Module),
-    /// In child processes, one per live instance.
+    /// In child processes, one per episode for the episode's isolated plugins.
     Isolated(Arc<ChildPool>),
 }
 
@@ -118,14 +118,8 @@ impl Plugin {
 
     /// A fresh instance of the skill, in process or in a child of its own.
     pub fn instantiate(&self) -> Result<SkillHandle, PluginFault> {
-        match &self.backend {
-            Backend::Local(_) => self.instantiate_local(),
-            Backend::Isolated(pool) => Ok(SkillHandle {
-                skill: SkillObject::Remote(pool.instantiate()?),
-                name: self.name().to_string(),
-                path: self.path.clone(),
-            }),
-        }
+        let mut one = instantiate_all(&[self])?;
+        Ok(one.pop().expect("one plugin, one instance"))
     }
 
     /// A fresh instance in this process (what a child serving the plugin makes).
@@ -141,6 +135,30 @@ impl Plugin {
             kind: FaultKind::Error,
         })
     }
+}
+
+/// A fresh instance of each plugin of `sequence` (an episode's), in order: the in-process
+/// ones here, the isolated ones together in one child (see [`super::isolate`]).
+pub fn instantiate_all(sequence: &[&Plugin]) -> Result<Vec<SkillHandle>, PluginFault> {
+    let pools: Vec<Arc<ChildPool>> = sequence
+        .iter()
+        .filter_map(|p| match &p.backend {
+            Backend::Isolated(pool) => Some(pool.clone()),
+            Backend::Local(_) => None,
+        })
+        .collect();
+    let mut remote = instantiate_group(&pools)?.into_iter();
+    sequence
+        .iter()
+        .map(|p| match &p.backend {
+            Backend::Local(_) => p.instantiate_local(),
+            Backend::Isolated(_) => Ok(SkillHandle {
+                skill: SkillObject::Remote(remote.next().expect("one instance a pool")),
+                name: p.name().to_string(),
+                path: p.path.clone(),
+            }),
+        })
+        .collect()
 }
 
 /// How a call into a plugin failed.
@@ -292,6 +310,25 @@ impl SkillHandle {
     pub fn prefetch_tests_many(&mut self, views: &[CellView]) {
         if let SkillObject::Remote(s) = &mut self.skill {
             s.prefetch_tests_many(views);
+        }
+    }
+
+    /// [`prefetch_tests_many`](Self::prefetch_tests_many) for each of `skills` (an episode's),
+    /// the isolated ones that share a child in one exchange with it.
+    pub fn prefetch_tests_many_of(skills: &mut [SkillHandle], views: &[CellView]) {
+        let mut remote: Vec<&mut RemoteSkill> = skills
+            .iter_mut()
+            .filter_map(|h| match &mut h.skill {
+                SkillObject::Remote(s) => Some(s),
+                _ => None,
+            })
+            .collect();
+        while let Some(first) = remote.pop() {
+            let (mut group, rest): (Vec<_>, Vec<_>) =
+                remote.into_iter().partition(|s| s.shares_child_with(first));
+            remote = rest;
+            group.push(first);
+            RemoteSkill::prefetch_tests_group(&mut group, views);
         }
     }
 

@@ -1,13 +1,17 @@
-//! Plugins out of process: each instance of an isolated plugin runs in a child process,
-//! so that a crash, an abort, a hang or a runaway allocation in it fails its own episode,
-//! never the host's run.
+//! Plugins out of process: an episode's isolated plugins run in a child process of its
+//! own, so that a crash, an abort, a hang or a runaway allocation in one of them fails that
+//! episode, never the host's run.
 //!
 //! - [`zygote`] starts children quickly and safely (a fork server taken while the host is
 //!   single-threaded);
 //! - [`serve`] is the child's side: the plugin-host mode of the `must` process;
-//! - [`remote`] is the host's side, a drop-in for an in-process skill;
+//! - [`child`] is a child as the host sees it: its process, a connection for each of its
+//!   plugins, and the faults that name the plugin;
+//! - [`remote`] keeps the children and gives [`RemoteSkill`], a drop-in for an in-process
+//!   skill;
 //! - [`wire`] is the bytes between them.
 
+mod child;
 mod remote;
 mod serve;
 pub mod wire;
@@ -15,7 +19,8 @@ mod zygote;
 
 use std::sync::{Arc, OnceLock};
 
-pub use self::remote::{ChildPool, Hello, Limits, RemoteSkill, pin_worker};
+pub use self::child::{Hello, pin_worker};
+pub use self::remote::{ChildPool, Limits, RemoteSkill, instantiate_group};
 pub use self::zygote::describe_status;
 
 /// Which plugins run out of process.

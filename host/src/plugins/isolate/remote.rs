@@ -1,9 +1,12 @@
-//! The host's side of a plugin child: calls with a deadline, and a death or a time-out turned
-//! into a [`PluginFault`] that names the file, the call and the signal.
+//! The host's side of isolated plugins: the pools that start and keep children, and
+//! [`RemoteSkill`], an instance in a child, a drop-in for an in-process skill.
+//!
+//! An episode's isolated skills share one child, each over a connection of its own: a
+//! model's chunk then wakes one process, not one per skill, and the children an eval
+//! starts are one per episode in flight rather than one per skill instance. A fault in any
+//! of them fails that episode, which the others of the episode would have failed with
+//! anyway; the page the child writes before each call names the plugin that did it.
 
-use std::collections::VecDeque;
-use std::io::{BufRead, BufReader, ErrorKind, Write};
-use std::os::unix::net::UnixStream;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -13,12 +16,10 @@ use skill_api::{
     SkillError,
 };
 
+use super::child::{Child, Hello, Member, Process};
 use super::wire::{self, Reader, Request, Writer};
-use super::zygote::{Zygote, describe_status};
+use super::zygote::{MAX_MEMBERS, Zygote};
 use crate::plugins::{FaultKind, PluginFault};
-
-/// Lines of a child's stderr kept for the reason of its death.
-const TAIL_LINES: usize = 40;
 
 /// How isolated plugins are run.
 #[derive(Clone, Copy, Debug)]
@@ -29,318 +30,222 @@ pub struct Limits {
     pub memory: u64,
 }
 
-/// One running child.
-struct Child {
-    pid: i32,
-    socket: UnixStream,
-    /// The same socket, buffered for reading: a reply frame in one system call.
-    replies: BufReader<UnixStream>,
-    tail: Arc<Mutex<VecDeque<String>>>,
-    /// The stderr forwarder, which ends when the child's stderr closes.
-    forwarder: Option<std::thread::JoinHandle<()>>,
-    /// The core it is pinned to, with the thread that last called it (-1: none yet).
-    cpu: i32,
-}
-
-/// The children of one plugin file: idle ones wait here between episodes.
+/// One isolated plugin file: checked once in a child of its own when it is opened; its
+/// instances then live in the children of [`instantiate_group`].
 pub struct ChildPool {
     pub path: PathBuf,
     /// The skill's name once known (for faults and forwarded output).
     name: Mutex<String>,
     zygote: Arc<Zygote>,
     limits: Limits,
-    idle: Mutex<Vec<Child>>,
-}
-
-/// What a child said when it started.
-pub enum Hello {
-    Plugin {
-        api_version: skill_api::ApiVersion,
-        descriptor: SkillDescriptor,
-    },
-    /// The file is not a usable plugin: why.
-    Refused(String),
 }
 
 impl ChildPool {
-    /// Start the first child of `path` and read its hello: the pool and what it said, or
-    /// why no child could say anything (it crashed while loading, or hung).
+    /// Start a child for `path` and read its hello: the pool and what it said, or why no
+    /// child could say anything (it crashed while loading, or hung).
     pub fn open(
         zygote: Arc<Zygote>,
         path: PathBuf,
         limits: Limits,
     ) -> Result<(Arc<ChildPool>, Hello), String> {
-        let pool = Arc::new(ChildPool {
-            name: Mutex::new(String::new()),
-            path,
-            zygote,
-            limits,
-            idle: Mutex::new(Vec::new()),
-        });
-        let mut child = pool
-            .spawn()
+        let member = Member {
+            path: path.clone(),
+            name: String::new(),
+        };
+        let mut children = Process::spawn(&zygote, limits, vec![member])
             .map_err(|e| format!("could not start its process: {e}"))?;
-        let hello = pool.hello(&mut child).map_err(|f| f.message)?;
-        if let Hello::Plugin { descriptor, .. } = &hello {
-            *pool.name.lock().unwrap() = descriptor.name.to_string();
-            pool.idle.lock().unwrap().push(child);
-        } else {
-            pool.retire(child);
-        }
-        Ok((pool, hello))
+        let hello = children[0].hello().map_err(|f| f.message)?;
+        Ok((Self::opened(&zygote, path, limits, &hello), hello))
     }
 
-    fn name(&self) -> String {
-        self.name.lock().unwrap().clone()
-    }
-
-    fn spawn(&self) -> std::io::Result<Child> {
-        let s = self.zygote.spawn(&self.path, self.limits.memory)?;
-        s.socket.set_read_timeout(Some(self.limits.timeout))?;
-        let tail = Arc::new(Mutex::new(VecDeque::new()));
-        let lines = tail.clone();
-        let file = self
-            .path
-            .file_name()
-            .unwrap_or_default()
-            .to_string_lossy()
-            .to_string();
-        let forwarder = std::thread::spawn(move || {
-            for line in BufReader::new(s.stderr).lines() {
-                let Ok(line) = line else { break };
-                eprintln!("[{file}] {line}");
-                let mut t = lines.lock().unwrap();
-                if t.len() == TAIL_LINES {
-                    t.pop_front();
-                }
-                t.push_back(line);
+    /// [`open`](Self::open) for each of `paths`, checked together in one child when all of
+    /// them load there (a process start, rather than one each); should that child die or
+    /// hang, each file is opened again in a child of its own, which names the one at fault.
+    pub fn open_all(
+        zygote: Arc<Zygote>,
+        paths: &[PathBuf],
+        limits: Limits,
+    ) -> Vec<Result<(Arc<ChildPool>, Hello), String>> {
+        let mut opened = Vec::with_capacity(paths.len());
+        for part in paths.chunks(MAX_MEMBERS) {
+            let together = (part.len() > 1)
+                .then(|| Self::open_together(&zygote, part, limits))
+                .flatten();
+            match together {
+                Some(hellos) => opened.extend(part.iter().zip(hellos).map(|(path, hello)| {
+                    let pool = Self::opened(&zygote, path.clone(), limits, &hello);
+                    Ok((pool, hello))
+                })),
+                None => opened.extend(
+                    part.iter()
+                        .map(|p| Self::open(zygote.clone(), p.clone(), limits)),
+                ),
             }
-        });
-        Ok(Child {
-            pid: s.pid,
-            replies: BufReader::new(s.socket.try_clone()?),
-            socket: s.socket,
-            tail,
-            forwarder: Some(forwarder),
-            cpu: -1,
+        }
+        opened
+    }
+
+    /// Every file's hello from one child, or `None` if it could not say them all.
+    fn open_together(
+        zygote: &Arc<Zygote>,
+        paths: &[PathBuf],
+        limits: Limits,
+    ) -> Option<Vec<Hello>> {
+        let members = paths
+            .iter()
+            .map(|path| Member {
+                path: path.clone(),
+                name: String::new(),
+            })
+            .collect();
+        let mut children = Process::spawn(zygote, limits, members).ok()?;
+        children.iter_mut().map(|c| c.hello().ok()).collect()
+    }
+
+    fn opened(
+        zygote: &Arc<Zygote>,
+        path: PathBuf,
+        limits: Limits,
+        hello: &Hello,
+    ) -> Arc<ChildPool> {
+        let name = match hello {
+            Hello::Plugin { descriptor, .. } => descriptor.name.to_string(),
+            Hello::Refused(_) => String::new(),
+        };
+        Arc::new(ChildPool {
+            name: Mutex::new(name),
+            path,
+            zygote: zygote.clone(),
+            limits,
         })
     }
 
-    fn hello(&self, child: &mut Child) -> Result<Hello, PluginFault> {
-        let reply = self.receive(child, "loading")?;
-        let mut r = Reader::new(&reply);
-        let parsed = (|| -> wire::Got<Hello> {
-            r.u8()?;
-            match r.u8()? {
-                wire::OK => {
-                    let api_version = skill_api::ApiVersion {
-                        major: r.u32()?,
-                        minor: r.u32()?,
-                    };
-                    Ok(Hello::Plugin {
-                        api_version,
-                        descriptor: r.descriptor()?,
-                    })
-                }
-                _ => Ok(Hello::Refused(r.str()?)),
-            }
-        })();
-        parsed.map_err(|e| self.garbled(child, "loading", e))
-    }
-
-    /// Read one reply frame within the time-out.
-    fn receive(&self, child: &mut Child, call: &'static str) -> Result<Vec<u8>, PluginFault> {
-        let mut frame = Vec::new();
-        match wire::read_frame(&mut child.replies, &mut frame) {
-            Ok(Some(())) => Ok(frame),
-            Ok(None) => Err(self.died(child, call)),
-            Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => {
-                Err(self.timed_out(child, call))
-            }
-            Err(e) if e.kind() == ErrorKind::InvalidData => {
-                Err(self.garbled(child, call, e.to_string()))
-            }
-            Err(_) => Err(self.died(child, call)),
+    fn member(&self) -> Member {
+        Member {
+            path: self.path.clone(),
+            name: self.name.lock().unwrap().clone(),
         }
     }
+}
 
+/// The children serving one sequence of plugin files, idle between episodes.
+struct GroupPool {
+    members: Vec<Member>,
+    idle: Mutex<Vec<Vec<Child>>>,
+}
+
+/// Every sequence's pool, so that an episode takes the child an earlier one left.
+static GROUPS: Mutex<Vec<Arc<GroupPool>>> = Mutex::new(Vec::new());
+
+/// Where an episode's connections go back when its skills are dropped: the group's idle
+/// children once every one is back in a state to serve the next episode.
+struct Slot {
+    group: Arc<GroupPool>,
+    back: Mutex<Vec<Option<Child>>>,
+}
+
+impl Drop for Slot {
+    fn drop(&mut self) {
+        let back = std::mem::take(self.back.get_mut().unwrap());
+        if back.iter().all(Option::is_some) {
+            let children = back.into_iter().map(|c| c.expect("checked")).collect();
+            self.group.idle.lock().unwrap().push(children);
+        }
+        // Otherwise dropping the rest closes their sockets, which ends the child.
+    }
+}
+
+/// Fresh instances of the isolated plugins `pools` (an episode's, in sequence order),
+/// served by as few children as they take (one, up to 16 plugins): an idle child told
+/// `new` on each connection, or a new one.
+pub fn instantiate_group(pools: &[Arc<ChildPool>]) -> Result<Vec<RemoteSkill>, PluginFault> {
+    let mut skills = Vec::with_capacity(pools.len());
+    for part in pools.chunks(MAX_MEMBERS) {
+        skills.extend(instantiate_one_child(part)?);
+    }
+    Ok(skills)
+}
+
+fn instantiate_one_child(pools: &[Arc<ChildPool>]) -> Result<Vec<RemoteSkill>, PluginFault> {
+    let members: Vec<Member> = pools.iter().map(|p| p.member()).collect();
+    let group = {
+        let mut groups = GROUPS.lock().unwrap();
+        match groups.iter().find(|g| g.members == members) {
+            Some(g) => g.clone(),
+            None => {
+                let g = Arc::new(GroupPool {
+                    members: members.clone(),
+                    idle: Mutex::new(Vec::new()),
+                });
+                groups.push(g.clone());
+                g
+            }
+        }
+    };
+    let idle = group.idle.lock().unwrap().pop();
+    let mut children = match idle {
+        Some(c) => c,
+        None => {
+            let (zygote, limits) = (&pools[0].zygote, pools[0].limits);
+            let mut children = Process::spawn(zygote, limits, members.clone()).map_err(|e| {
+                pools[0].fault(
+                    FaultKind::Crashed,
+                    "new",
+                    format!("could not start its process: {e}"),
+                )
+            })?;
+            for c in &mut children {
+                if let Hello::Refused(why) = c.hello()? {
+                    return Err(c.fault(FaultKind::Crashed, "new", why));
+                }
+            }
+            children
+        }
+    };
+    let slot = Arc::new(Slot {
+        group,
+        back: Mutex::new((0..children.len()).map(|_| None).collect()),
+    });
+    let mut skills = Vec::with_capacity(children.len());
+    for mut child in children.drain(..) {
+        let reply = child.exchange(Writer::frame(Request::New as u8), "new")?;
+        let mut skill = RemoteSkill {
+            process: child.process.clone(),
+            index: child.index,
+            child: Some(child),
+            tests: None,
+            slot: slot.clone(),
+        };
+        skill.decode(&reply, "new", |_| Ok(()))?;
+        skills.push(skill);
+    }
+    Ok(skills)
+}
+
+impl ChildPool {
     fn fault(&self, kind: FaultKind, call: &'static str, message: String) -> PluginFault {
         PluginFault {
-            skill: self.name(),
+            skill: self.name.lock().unwrap().clone(),
             path: self.path.clone(),
             call,
             message,
             kind,
         }
     }
-
-    /// The child ended: reap it and say how, with the last thing it printed.
-    fn died(&self, child: &mut Child, call: &'static str) -> PluginFault {
-        let status = self.zygote.reap(child.pid);
-        let tail = self.tail_of(child);
-        let how = match status {
-            Ok(s) => describe_status(s),
-            Err(e) => format!("its process was lost ({e})"),
-        };
-        let message = match tail {
-            Some(t) => format!("the plugin's process died: {how}; it printed `{t}`"),
-            None => format!("the plugin's process died: {how}"),
-        };
-        self.fault(FaultKind::Crashed, call, message)
-    }
-
-    fn timed_out(&self, child: &mut Child, call: &'static str) -> PluginFault {
-        // SAFETY: signalling a process this host started (through the zygote).
-        unsafe { libc::kill(child.pid, libc::SIGKILL) };
-        let _ = self.zygote.reap(child.pid);
-        let secs = self.limits.timeout.as_secs_f64();
-        self.fault(
-            FaultKind::TimedOut,
-            call,
-            format!("did not return within {secs} s (--plugin-timeout); its process was killed"),
-        )
-    }
-
-    fn garbled(&self, child: &mut Child, call: &'static str, e: String) -> PluginFault {
-        // SAFETY: as in `timed_out`.
-        unsafe { libc::kill(child.pid, libc::SIGKILL) };
-        let _ = self.zygote.reap(child.pid);
-        self.fault(
-            FaultKind::Crashed,
-            call,
-            format!("its process sent a malformed reply ({e}) and was killed"),
-        )
-    }
-
-    /// Join the child's stderr forwarder (its pipe is closed once it is dead) and give its
-    /// last line.
-    fn tail_of(&self, child: &mut Child) -> Option<String> {
-        if let Some(f) = child.forwarder.take() {
-            // A grandchild the plugin started could hold the pipe open: do not wait on it.
-            for _ in 0..200 {
-                if f.is_finished() {
-                    let _ = f.join();
-                    break;
-                }
-                std::thread::sleep(Duration::from_millis(1));
-            }
-        }
-        // The message, not the backtrace lines or notes after it.
-        let informative = |l: &&String| {
-            let t = l.trim_start();
-            !(t.is_empty()
-                || l.starts_with(char::is_whitespace)
-                || t.starts_with("note:")
-                || t.starts_with("stack backtrace")
-                || t.starts_with("at "))
-        };
-        child
-            .tail
-            .lock()
-            .unwrap()
-            .iter()
-            .rev()
-            .find(informative)
-            .cloned()
-    }
-
-    /// End a child that is no longer wanted: closing its socket ends its loop.
-    fn retire(&self, child: Child) {
-        let pid = child.pid;
-        drop(child.socket);
-        drop(child.replies);
-        let _ = self.zygote.reap(pid);
-    }
-
-    /// A fresh instance: an idle child told `new`, or a new child.
-    pub fn instantiate(self: &Arc<Self>) -> Result<RemoteSkill, PluginFault> {
-        let idle = self.idle.lock().unwrap().pop();
-        let mut child = match idle {
-            Some(c) => c,
-            None => {
-                let mut c = self.spawn().map_err(|e| {
-                    self.fault(
-                        FaultKind::Crashed,
-                        "new",
-                        format!("could not start its process: {e}"),
-                    )
-                })?;
-                match self.hello(&mut c)? {
-                    Hello::Plugin { .. } => c,
-                    Hello::Refused(why) => {
-                        self.retire(c);
-                        return Err(self.fault(FaultKind::Crashed, "new", why));
-                    }
-                }
-            }
-        };
-        let mut skill = RemoteSkill {
-            pool: self.clone(),
-            child: None,
-            tests: None,
-        };
-        let reply = skill.exchange(&mut child, Writer::frame(Request::New as u8), "new")?;
-        skill.child = Some(child);
-        skill.decode(&reply, "new", |_| Ok(()))?;
-        Ok(skill)
-    }
-}
-
-/// Keep `child` on the calling thread's core: an episode can be stepped by another worker
-/// than the one that started it (a core of its own each), and a call across cores costs
-/// ten times one within a core. Checking is a vDSO read; moving, one system call.
-fn follow_caller(child: &mut Child) {
-    // SAFETY: reads the calling thread's current CPU.
-    let cpu = unsafe { libc::sched_getcpu() };
-    if cpu != child.cpu {
-        pin_with_caller(child.pid);
-        child.cpu = cpu;
-    }
-}
-
-/// Put child `pid` on the core the calling thread is on now. Each call is a wake-up of the
-/// other side: on the reference VM one across cores costs about 50 µs, one on the same core
-/// about 4 µs (docs/experiments.md), which is most of what isolating a plugin costs. The
-/// caller itself is left free: a pinned thread would pass its one core on to every thread
-/// it starts (the episode workers, the model's threads).
-fn pin_with_caller(pid: i32) {
-    // SAFETY: plain scheduler calls on a zeroed set and a child of ours.
-    unsafe {
-        let cpu = libc::sched_getcpu();
-        if cpu < 0 {
-            return;
-        }
-        let mut set: libc::cpu_set_t = std::mem::zeroed();
-        libc::CPU_SET(cpu as usize, &mut set);
-        libc::sched_setaffinity(pid, std::mem::size_of::<libc::cpu_set_t>(), &set);
-    }
-}
-
-/// Pin the calling thread to the `i`-th core the process may run on (modulo their number):
-/// what a pool of workers that talk to isolated plugins does, so that each has a core of
-/// its own. The cores are the main thread's, which is never pinned.
-pub fn pin_worker(i: usize) {
-    // SAFETY: as in `pin_with_caller`; the main thread's id is the process's.
-    unsafe {
-        let mut set: libc::cpu_set_t = std::mem::zeroed();
-        let size = std::mem::size_of::<libc::cpu_set_t>();
-        if libc::sched_getaffinity(libc::getpid(), size, &mut set) != 0 {
-            return;
-        }
-        let cpus: Vec<usize> = (0..libc::CPU_SETSIZE as usize)
-            .filter(|&c| libc::CPU_ISSET(c, &set))
-            .collect();
-        if cpus.len() < 2 {
-            return;
-        }
-        libc::CPU_ZERO(&mut set);
-        libc::CPU_SET(cpus[i % cpus.len()], &mut set);
-        libc::sched_setaffinity(0, size, &set);
-    }
 }
 
 /// What a skill's tests said about one view: its success, and each segment's.
 type TestResults = (Result<bool, SkillError>, Vec<Result<bool, SkillError>>);
+
+/// One view's tests as a reply carries them (see `serve::write_tests`).
+fn read_tests(r: &mut Reader) -> wire::Got<TestResults> {
+    let success = r.result(|r| r.bool())?;
+    let n = r.u32()?;
+    let segments = (0..n)
+        .map(|_| r.result(|r| r.bool()))
+        .collect::<wire::Got<_>>()?;
+    Ok((success, segments))
+}
 
 /// The results of one [`Request::Tests`], [`Request::TestsAct`] or [`Request::TestsMany`],
 /// for the views they were asked on.
@@ -369,54 +274,46 @@ impl Tests {
     }
 }
 
-/// One instance of a skill, in its own child.
+/// One instance of a skill, in a child (which may serve the episode's other isolated
+/// skills too, each over its own connection).
 pub struct RemoteSkill {
-    pool: Arc<ChildPool>,
+    process: Arc<Process>,
+    /// Which of the process's plugins this is.
+    index: usize,
     /// `None` once the child has died or was killed: every later call fails at once.
     child: Option<Child>,
     tests: Option<Tests>,
+    slot: Arc<Slot>,
 }
 
 impl Drop for RemoteSkill {
     fn drop(&mut self) {
-        if let Some(child) = self.child.take() {
+        if self.child.is_some() {
             // A reply still in flight would answer the next episode's first call.
-            self.child = Some(child);
             if self.settle().is_err() || self.tests.as_ref().is_some_and(|t| t.acted) {
                 return;
             }
             if let Some(child) = self.child.take() {
-                self.pool.idle.lock().unwrap().push(child);
+                self.slot.back.lock().unwrap()[self.index] = Some(child);
             }
         }
     }
 }
 
 impl RemoteSkill {
-    /// Send a request and wait for its reply; the child is consumed when it fails.
-    fn exchange(
-        &self,
-        child: &mut Child,
-        mut request: Writer,
-        call: &'static str,
-    ) -> Result<Vec<u8>, PluginFault> {
-        follow_caller(child);
-        if request
-            .send(&mut child.socket)
-            .and_then(|()| child.socket.flush())
-            .is_err()
-        {
-            return Err(self.pool.died(child, call));
-        }
-        self.pool.receive(child, call)
+    fn fault(&self, kind: FaultKind, call: &'static str, message: String) -> PluginFault {
+        self.process.fault(self.index, kind, call, message)
     }
 
+    /// A call after the child was lost: the fault that ended it.
     fn gone(&self, call: &'static str) -> PluginFault {
-        self.pool.fault(
-            FaultKind::Crashed,
-            call,
-            "the plugin's process died earlier in this episode".into(),
-        )
+        self.process.ended().unwrap_or_else(|| {
+            self.fault(
+                FaultKind::Crashed,
+                call,
+                "the plugin's process died earlier in this episode".into(),
+            )
+        })
     }
 
     /// Wait for a tests reply still in flight, so that the next reply read is this call's.
@@ -435,18 +332,11 @@ impl RemoteSkill {
             && t.results.is_none()
         {
             let mut child = self.child.take().ok_or_else(|| self.gone("success"))?;
-            let reply = self.pool.receive(&mut child, "success")?;
+            let reply = child.receive("success")?;
             self.child = Some(child);
             let (with_act, many, asked) = (t.with_act, t.many, t.views.len());
             let (results, acted) = self.decode(&reply, "success", |r| {
-                let one = |r: &mut Reader| -> wire::Got<TestResults> {
-                    let success = r.result(|r| r.bool())?;
-                    let n = r.u32()?;
-                    let segments = (0..n)
-                        .map(|_| r.result(|r| r.bool()))
-                        .collect::<wire::Got<_>>()?;
-                    Ok((success, segments))
-                };
+                let one = read_tests;
                 let results = if many {
                     let n = r.u32()? as usize;
                     if n != asked {
@@ -469,7 +359,7 @@ impl RemoteSkill {
     /// The reply to the `act` a `TestsAct` ran.
     fn read_act(&mut self) -> Result<ExpertStep, PluginFault> {
         let mut child = self.child.take().ok_or_else(|| self.gone("act"))?;
-        let reply = self.pool.receive(&mut child, "act")?;
+        let reply = child.receive("act")?;
         self.child = Some(child);
         self.decode(&reply, "act", |r| r.expert_step())
     }
@@ -483,7 +373,7 @@ impl RemoteSkill {
     ) -> Result<T, PluginFault> {
         self.settle()?;
         let mut child = self.child.take().ok_or_else(|| self.gone(call))?;
-        let reply = self.exchange(&mut child, request, call)?;
+        let reply = child.exchange(request, call)?;
         self.child = Some(child);
         self.decode(&reply, call, get)
     }
@@ -502,10 +392,10 @@ impl RemoteSkill {
             .and_then(|v| r.end().map(|()| v));
         match value {
             Ok(Ok(v)) => Ok(v),
-            Ok(Err(e)) => Err(self.pool.fault(FaultKind::Error, call, e.to_string())),
+            Ok(Err(e)) => Err(self.fault(FaultKind::Error, call, e.to_string())),
             Err(e) => {
-                let mut child = self.child.take().expect("a reply came from a child");
-                Err(self.pool.garbled(&mut child, call, e))
+                let child = self.child.take().expect("a reply came from a child");
+                Err(child.garbled(call, e))
             }
         }
     }
@@ -602,19 +492,107 @@ impl RemoteSkill {
         let Some(child) = self.child.as_mut() else {
             return;
         };
-        follow_caller(child);
         let mut w = Writer::frame(Request::TestsMany as u8);
         w.u32(views.len() as u32);
         for v in views {
             w.view(v);
         }
-        self.tests = w.send(&mut child.socket).is_ok().then(|| Tests {
+        self.tests = child.send(&mut w).then(|| Tests {
             views: views.to_vec(),
             with_act: false,
             many: true,
             results: None,
             acted: false,
         });
+    }
+
+    /// Whether this skill and `other` are served by one child.
+    pub fn shares_child_with(&self, other: &RemoteSkill) -> bool {
+        Arc::ptr_eq(&self.process, &other.process)
+    }
+
+    /// [`prefetch_tests_many`](Self::prefetch_tests_many) for several skills served by one
+    /// child (see [`shares_child_with`](Self::shares_child_with)), in one exchange: one
+    /// request on the first one's connection and one reply with every skill's results,
+    /// read at once (the caller reads them next). A fault is left for the calls that read
+    /// the tests, which find the child gone and say why.
+    pub fn prefetch_tests_group(skills: &mut [&mut RemoteSkill], views: &[CellView]) {
+        let idle = |s: &RemoteSkill| {
+            s.child.is_some()
+                && s.tests
+                    .as_ref()
+                    .is_none_or(|t| t.results.is_some() && !t.acted)
+        };
+        let covered = |s: &RemoteSkill| {
+            s.tests
+                .as_ref()
+                .is_some_and(|t| views.iter().all(|v| t.covers(v)))
+        };
+        if skills.len() < 2
+            || views.is_empty()
+            || views.len() > wire::MAX_VIEWS as usize
+            || !skills.iter().all(|s| idle(s) && !covered(s))
+        {
+            for s in skills {
+                s.prefetch_tests_many(views);
+            }
+            return;
+        }
+        let mut w = Writer::frame(Request::TestsGroup as u8);
+        w.u32(skills.len() as u32);
+        for s in skills.iter() {
+            w.u32(s.index as u32);
+        }
+        w.u32(views.len() as u32);
+        for v in views {
+            w.view(v);
+        }
+        let first = &mut skills[0];
+        let mut child = first.child.take().expect("checked idle");
+        let Ok(reply) = child.exchange(w, "success") else {
+            return;
+        };
+        first.child = Some(child);
+        let asked = views.len();
+        let mut r = Reader::new(&reply);
+        let parsed = (|| -> wire::Got<Vec<Option<Vec<TestResults>>>> {
+            r.u8()?;
+            if r.u8()? != wire::OK {
+                return Err("a group's tests refused".into());
+            }
+            let got = (0..skills.len())
+                .map(|_| {
+                    Ok(r.result(|r| {
+                        let n = r.u32()? as usize;
+                        if n != asked {
+                            return Err(format!("{n} views' tests for the {asked} asked"));
+                        }
+                        (0..n).map(|_| read_tests(r)).collect::<wire::Got<Vec<_>>>()
+                    })?
+                    .ok())
+                })
+                .collect::<wire::Got<Vec<_>>>()?;
+            r.end()?;
+            Ok(got)
+        })();
+        match parsed {
+            Ok(got) => {
+                for (s, results) in skills.iter_mut().zip(got) {
+                    // A skill whose part was refused is asked alone, and refused again.
+                    s.tests = results.map(|results| Tests {
+                        views: views.to_vec(),
+                        with_act: false,
+                        many: true,
+                        results: Some(results),
+                        acted: false,
+                    });
+                }
+            }
+            Err(e) => {
+                let child = skills[0].child.take().expect("a reply came from a child");
+                let _ = child.garbled("success", e);
+            }
+        }
     }
 
     fn prefetch(&mut self, view: &CellView, act: Option<bool>) {
@@ -628,7 +606,6 @@ impl RemoteSkill {
         let Some(child) = self.child.as_mut() else {
             return;
         };
-        follow_caller(child);
         let mut w = match act {
             None => Writer::frame(Request::Tests as u8),
             Some(_) => Writer::frame(Request::TestsAct as u8),
@@ -637,7 +614,7 @@ impl RemoteSkill {
         if let Some(unless_success) = act {
             w.bool(unless_success);
         }
-        self.tests = w.send(&mut child.socket).is_ok().then(|| Tests {
+        self.tests = child.send(&mut w).then(|| Tests {
             views: vec![*view],
             with_act: act.is_some(),
             many: false,
@@ -654,8 +631,8 @@ impl RemoteSkill {
             self.prefetch_tests(view);
             if self.tests.is_none() {
                 // The request could not be sent: the child is gone.
-                let mut child = self.child.take().ok_or_else(|| self.gone("success"))?;
-                return Err(self.pool.died(&mut child, "success"));
+                let child = self.child.take().ok_or_else(|| self.gone("success"))?;
+                return Err(child.died("success"));
             }
         }
         self.settle_tests()?;
@@ -665,19 +642,22 @@ impl RemoteSkill {
     }
 
     pub fn success(&mut self, view: &CellView) -> Result<bool, PluginFault> {
-        let pool = self.pool.clone();
+        let (process, index) = (self.process.clone(), self.index);
         match &self.tests(view)?.0 {
             Ok(b) => Ok(*b),
-            Err(e) => Err(pool.fault(FaultKind::Error, "success", e.to_string())),
+            Err(e) => Err(process.fault(index, FaultKind::Error, "success", e.to_string())),
         }
     }
 
     pub fn segment_success(&mut self, view: &CellView, segment: u32) -> Result<bool, PluginFault> {
-        let pool = self.pool.clone();
+        let (process, index) = (self.process.clone(), self.index);
         match self.tests(view)?.1.get(segment as usize) {
             Some(Ok(b)) => Ok(*b),
-            Some(Err(e)) => Err(pool.fault(FaultKind::Error, "segment_success", e.to_string())),
-            None => Err(pool.fault(
+            Some(Err(e)) => {
+                Err(process.fault(index, FaultKind::Error, "segment_success", e.to_string()))
+            }
+            None => Err(process.fault(
+                index,
                 FaultKind::Error,
                 "segment_success",
                 format!("segment {segment} does not exist"),

@@ -37,6 +37,11 @@ pub enum Request {
     /// [`MAX_VIEWS`]): the views of a model's steps up to its next inference, scored at
     /// once, so that a chunk's steps cost one exchange.
     TestsMany = 9,
+    /// [`TestsMany`](Request::TestsMany) for several of the child's plugins at once, sent
+    /// on the first one's connection: their indices, then the views. The reply holds each
+    /// plugin's results in turn, so that a model's chunk costs one exchange with the
+    /// episode's child, whatever the number of its isolated skills.
+    TestsGroup = 10,
 }
 
 /// Most views one [`Request::TestsMany`] carries.
@@ -55,9 +60,24 @@ impl Request {
             Tests,
             TestsAct,
             TestsMany,
+            TestsGroup,
         ]
         .into_iter()
         .find(|r| *r as u8 == b)
+    }
+
+    /// The contract call a request makes first, as a fault names it.
+    pub fn call(self) -> &'static str {
+        use Request::*;
+        match self {
+            New => "new",
+            Descriptor => "descriptor",
+            SampleScene => "sample_scene",
+            SetContext => "set_context",
+            Reset => "reset",
+            Act => "act",
+            Tests | TestsAct | TestsMany | TestsGroup => "success",
+        }
     }
 }
 

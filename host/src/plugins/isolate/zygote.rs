@@ -4,13 +4,14 @@
 //! (libtorch's static initialisers register its operators), which would dwarf an expert
 //! episode. So, as browsers and Android do, the host forks one *zygote* early, while it is
 //! still single-threaded; the zygote is the `must` process itself, already loaded, and forks
-//! one child per plugin instance it is asked for. A child is therefore the `must` binary in
-//! its plugin-host mode ([`super::serve`]) and starts in a few milliseconds. Forking from a
-//! single-threaded process is what makes the children safe: no lock can be held by a thread
-//! that does not exist in them.
+//! one child for each set of plugins it is asked for (an episode's isolated skills). A
+//! child is therefore the `must` binary in its plugin-host mode ([`super::serve`]) and
+//! starts in a few milliseconds. Forking from a single-threaded process is what makes the
+//! children safe: no lock can be held by a thread that does not exist in them.
 //!
-//! The zygote hands the host each child's socket and stderr pipe over its control socket
-//! (`SCM_RIGHTS`), and reaps children for the host, which is not their parent.
+//! The zygote hands the host each child's sockets, stderr pipe and call page over its
+//! control socket (`SCM_RIGHTS`), and reaps children for the host, which is not their
+//! parent.
 
 use std::io::{self, Read, Write};
 use std::os::fd::{AsRawFd, FromRawFd, OwnedFd, RawFd};
@@ -22,12 +23,89 @@ use std::time::{Duration, Instant};
 const SPAWN: u8 = 1;
 const REAP: u8 = 2;
 
-/// A child the zygote started: its pid, the socket the host talks to it over, and the read
-/// end of its stderr.
+/// Most plugins one child serves (an episode's isolated skills).
+pub const MAX_MEMBERS: usize = 16;
+
+/// Bytes of the page a child says which of its plugins is in a call on.
+const PAGE: usize = 4096;
+
+/// A child the zygote started: its pid, one socket for each plugin it serves (the host
+/// talks to each over its own), the read end of its stderr, and the page it writes which
+/// plugin it is calling into.
 pub struct Spawned {
     pub pid: i32,
-    pub socket: UnixStream,
+    pub sockets: Vec<UnixStream>,
     pub stderr: std::fs::File,
+    pub page: CallPage,
+}
+
+/// The page shared with a child on which it writes, before each call into a plugin, which
+/// of its plugins it calls and for which request (and clears after): so that when a child
+/// that serves several plugins dies or hangs, the host can name the one that did it.
+pub struct CallPage {
+    words: *const std::sync::atomic::AtomicU32,
+}
+
+// SAFETY: the page is only read, through atomics, and unmapped once, on drop.
+unsafe impl Send for CallPage {}
+unsafe impl Sync for CallPage {}
+
+impl CallPage {
+    /// Map a page the host only reads.
+    fn map(fd: &OwnedFd, writable: bool) -> io::Result<CallPage> {
+        let prot = if writable {
+            libc::PROT_READ | libc::PROT_WRITE
+        } else {
+            libc::PROT_READ
+        };
+        // SAFETY: mapping a whole page of a memfd this process holds.
+        let p = unsafe {
+            libc::mmap(
+                std::ptr::null_mut(),
+                PAGE,
+                prot,
+                libc::MAP_SHARED,
+                fd.as_raw_fd(),
+                0,
+            )
+        };
+        if p == libc::MAP_FAILED {
+            return Err(io::Error::last_os_error());
+        }
+        Ok(CallPage {
+            words: p as *const std::sync::atomic::AtomicU32,
+        })
+    }
+
+    fn word(&self, i: usize) -> &std::sync::atomic::AtomicU32 {
+        // SAFETY: the page holds far more than two words and lives as long as `self`.
+        unsafe { &*self.words.add(i) }
+    }
+
+    /// Which plugin (its index among the child's) is in a call, and the request's tag.
+    pub fn in_call(&self) -> Option<(usize, u8)> {
+        use std::sync::atomic::Ordering::Acquire;
+        let tag = self.word(1).load(Acquire) as u8;
+        match self.word(0).load(Acquire) {
+            0 => None,
+            m => Some((m as usize - 1, tag)),
+        }
+    }
+
+    /// (The child.) Say that plugin `member` is in a call for request `tag`, or none.
+    pub fn enter(&self, member: Option<usize>, tag: u8) {
+        use std::sync::atomic::Ordering::Release;
+        self.word(1).store(tag as u32, Release);
+        self.word(0)
+            .store(member.map_or(0, |m| m as u32 + 1), Release);
+    }
+}
+
+impl Drop for CallPage {
+    fn drop(&mut self) {
+        // SAFETY: unmapping the page `map` mapped.
+        unsafe { libc::munmap(self.words as *mut libc::c_void, PAGE) };
+    }
 }
 
 /// The host's end of the zygote.
@@ -80,23 +158,38 @@ impl Zygote {
         })
     }
 
-    /// A new child serving the plugin at `path`, its address space limited to its image at
-    /// start plus `memory` bytes (0: unlimited).
-    pub fn spawn(&self, path: &Path, memory: u64) -> io::Result<Spawned> {
+    /// A new child serving the plugins at `paths` (at most [`MAX_MEMBERS`], a file may come
+    /// more than once), one socket each, its address space limited to its image at start
+    /// plus `memory` bytes (0: unlimited).
+    pub fn spawn(&self, paths: &[&Path], memory: u64) -> io::Result<Spawned> {
+        assert!(
+            (1..=MAX_MEMBERS).contains(&paths.len()),
+            "a child serves 1 to 16 plugins"
+        );
         let mut control = self.control.lock().unwrap_or_else(|e| e.into_inner());
-        let path = path.as_os_str().as_encoded_bytes();
         let mut msg = vec![SPAWN];
-        msg.extend_from_slice(&(path.len() as u32).to_le_bytes());
-        msg.extend_from_slice(path);
+        msg.extend_from_slice(&(paths.len() as u32).to_le_bytes());
+        for path in paths {
+            let path = path.as_os_str().as_encoded_bytes();
+            msg.extend_from_slice(&(path.len() as u32).to_le_bytes());
+            msg.extend_from_slice(path);
+        }
         msg.extend_from_slice(&memory.to_le_bytes());
         control.write_all(&msg)?;
-        let (pid, fds) = recv_fds(&control)?;
-        let [socket, stderr] = <[OwnedFd; 2]>::try_from(fds)
-            .map_err(|_| io::Error::new(io::ErrorKind::InvalidData, "the zygote sent no child"))?;
+        let (pid, mut fds) = recv_fds(&control)?;
+        if fds.len() != paths.len() + 2 {
+            return Err(io::Error::new(
+                io::ErrorKind::InvalidData,
+                "the zygote sent no child",
+            ));
+        }
+        let page = CallPage::map(&fds.pop().expect("counted"), false)?;
+        let stderr = std::fs::File::from(fds.pop().expect("counted"));
         Ok(Spawned {
             pid,
-            socket: UnixStream::from(socket),
-            stderr: std::fs::File::from(stderr),
+            sockets: fds.into_iter().map(UnixStream::from).collect(),
+            stderr,
+            page,
         })
     }
 
@@ -143,38 +236,76 @@ fn zygote_main(mut control: UnixStream) -> ! {
     }
 }
 
+fn read_u32(control: &mut UnixStream) -> io::Result<u32> {
+    let mut b = [0u8; 4];
+    control.read_exact(&mut b)?;
+    Ok(u32::from_le_bytes(b))
+}
+
 fn serve_spawn(control: &mut UnixStream) -> io::Result<()> {
-    let mut len = [0u8; 4];
-    control.read_exact(&mut len)?;
-    let mut path = vec![0u8; u32::from_le_bytes(len) as usize];
-    control.read_exact(&mut path)?;
+    let n = read_u32(control)? as usize;
+    if !(1..=MAX_MEMBERS).contains(&n) {
+        return Err(io::Error::new(io::ErrorKind::InvalidData, "member count"));
+    }
+    let mut paths = Vec::with_capacity(n);
+    for _ in 0..n {
+        let mut path = vec![0u8; read_u32(control)? as usize];
+        control.read_exact(&mut path)?;
+        // SAFETY: the bytes came from `as_encoded_bytes` of an `OsStr` in the host.
+        paths.push(PathBuf::from(unsafe {
+            std::ffi::OsString::from_encoded_bytes_unchecked(path)
+        }));
+    }
     let mut memory = [0u8; 8];
     control.read_exact(&mut memory)?;
     let memory = u64::from_le_bytes(memory);
-    // SAFETY: the bytes came from `as_encoded_bytes` of an `OsStr` in the host.
-    let path = PathBuf::from(unsafe { std::ffi::OsString::from_encoded_bytes_unchecked(path) });
 
-    let (host_end, child_end) = UnixStream::pair()?;
+    let (host_ends, child_ends): (Vec<_>, Vec<_>) = (0..n)
+        .map(|_| UnixStream::pair())
+        .collect::<io::Result<Vec<_>>>()?
+        .into_iter()
+        .unzip();
     let mut pipe = [0 as RawFd; 2];
     // SAFETY: `pipe` has room for the two descriptors.
     check(unsafe { libc::pipe(pipe.as_mut_ptr()) }, "pipe")?;
     // SAFETY: the descriptors were just made and are owned by nobody else.
     let (err_r, err_w) = unsafe { (OwnedFd::from_raw_fd(pipe[0]), OwnedFd::from_raw_fd(pipe[1])) };
+    // SAFETY: a plain call; the name is a C string.
+    let page_fd = check(
+        unsafe { libc::memfd_create(c"must-plugin-call".as_ptr(), libc::MFD_CLOEXEC) },
+        "memfd_create",
+    )?;
+    // SAFETY: the descriptor was just made and is owned by nobody else.
+    let page_fd = unsafe { OwnedFd::from_raw_fd(page_fd) };
+    // SAFETY: sizing the memfd this process owns.
+    check(
+        unsafe { libc::ftruncate(page_fd.as_raw_fd(), PAGE as libc::off_t) },
+        "ftruncate",
+    )?;
     // SAFETY: the zygote is single-threaded.
     let pid = check(unsafe { libc::fork() }, "fork")?;
     if pid == 0 {
-        drop(host_end);
+        drop(host_ends);
         drop(err_r);
         // The control socket is the zygote's; a child holding it would keep it open.
         // SAFETY: closing a descriptor this process owns and never uses again.
         unsafe { libc::close(control.as_raw_fd()) };
-        let code = super::serve::child_main(&path, child_end, err_w, memory);
+        let code = match CallPage::map(&page_fd, true) {
+            Ok(page) => {
+                drop(page_fd);
+                super::serve::child_main(&paths, child_ends, err_w, memory, page)
+            }
+            Err(_) => 1,
+        };
         // SAFETY: leaving without the host's exit handlers.
         unsafe { libc::_exit(code) }
     }
-    drop(child_end);
+    drop(child_ends);
     drop(err_w);
-    send_fds(control, pid, &[host_end.as_raw_fd(), err_r.as_raw_fd()])
+    let mut fds: Vec<RawFd> = host_ends.iter().map(|s| s.as_raw_fd()).collect();
+    fds.push(err_r.as_raw_fd());
+    fds.push(page_fd.as_raw_fd());
+    send_fds(control, pid, &fds)
 }
 
 fn serve_reap(control: &mut UnixStream) -> io::Result<()> {
@@ -250,8 +381,9 @@ fn recv_fds(from: &UnixStream) -> io::Result<(i32, Vec<OwnedFd>)> {
         iov_base: data.as_mut_ptr() as *mut libc::c_void,
         iov_len: data.len(),
     };
-    // SAFETY: as in `send_fds`; room for up to four descriptors.
-    let space = unsafe { libc::CMSG_SPACE(4 * std::mem::size_of::<RawFd>() as u32) } as usize;
+    // SAFETY: as in `send_fds`; room for the most descriptors a spawn sends.
+    let most = (MAX_MEMBERS + 2) * std::mem::size_of::<RawFd>();
+    let space = unsafe { libc::CMSG_SPACE(most as u32) } as usize;
     let mut cbuf = vec![0u8; space];
     let mut fds = Vec::new();
     // SAFETY: the buffers outlive the call; descriptors are taken only from a SCM_RIGHTS
