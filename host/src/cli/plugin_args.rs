@@ -34,8 +34,9 @@ pub struct PluginArgs {
     /// it finished.
     #[arg(long, value_name = "SECS", default_value_t = 5.0, value_parser = parse_timeout)]
     pub plugin_timeout: f64,
-    /// Memory an isolated plugin's child may take beyond its image at start, in MiB
-    /// (0: unlimited). An allocation past it fails in the child, which then dies alone.
+    /// Memory the child serving an episode's isolated plugins may take beyond its image at
+    /// start, in MiB (0: unlimited). An allocation past it fails in the child, which then
+    /// dies alone, failing that episode.
     #[arg(long, value_name = "MIB", default_value_t = 1024)]
     pub plugin_memory: u64,
 }
