@@ -113,8 +113,7 @@ impl Process {
                     let Ok(line) = line else { break };
                     // Whose line it is, as far as the page still tells (read after the fact).
                     let who = match page.in_call() {
-                        Some((m, _)) if files.len() > 1 && m < files.len() => files[m].clone(),
-                        _ if files.len() == 1 => files[0].clone(),
+                        Some((m, _)) if m < files.len() => files[m].clone(),
                         _ => files.join(", "),
                     };
                     eprintln!("[{who}] {line}");

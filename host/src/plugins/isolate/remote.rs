@@ -34,8 +34,8 @@ pub struct Limits {
 /// instances then live in the children of [`instantiate_group`].
 pub struct ChildPool {
     pub path: PathBuf,
-    /// The skill's name once known (for faults and forwarded output).
-    name: Mutex<String>,
+    /// The skill's name, from its hello (empty for a file that is not a usable plugin).
+    name: String,
     zygote: Arc<Zygote>,
     limits: Limits,
 }
@@ -113,17 +113,27 @@ impl ChildPool {
             Hello::Refused(_) => String::new(),
         };
         Arc::new(ChildPool {
-            name: Mutex::new(name),
+            name,
             path,
             zygote: zygote.clone(),
             limits,
         })
     }
 
+    fn fault(&self, kind: FaultKind, call: &'static str, message: String) -> PluginFault {
+        PluginFault {
+            skill: self.name.clone(),
+            path: self.path.clone(),
+            call,
+            message,
+            kind,
+        }
+    }
+
     fn member(&self) -> Member {
         Member {
             path: self.path.clone(),
-            name: self.name.lock().unwrap().clone(),
+            name: self.name.clone(),
         }
     }
 }
@@ -222,18 +232,6 @@ fn instantiate_one_child(pools: &[Arc<ChildPool>]) -> Result<Vec<RemoteSkill>, P
     Ok(skills)
 }
 
-impl ChildPool {
-    fn fault(&self, kind: FaultKind, call: &'static str, message: String) -> PluginFault {
-        PluginFault {
-            skill: self.name.lock().unwrap().clone(),
-            path: self.path.clone(),
-            call,
-            message,
-            kind,
-        }
-    }
-}
-
 /// What a skill's tests said about one view: its success, and each segment's.
 type TestResults = (Result<bool, SkillError>, Vec<Result<bool, SkillError>>);
 
@@ -245,6 +243,16 @@ fn read_tests(r: &mut Reader) -> wire::Got<TestResults> {
         .map(|_| r.result(|r| r.bool()))
         .collect::<wire::Got<_>>()?;
     Ok((success, segments))
+}
+
+/// The tests of `asked` views as a `TestsMany` reply (or a part of a `TestsGroup` one)
+/// carries them: their count, then each view's.
+fn read_tests_many(r: &mut Reader, asked: usize) -> wire::Got<Vec<TestResults>> {
+    let n = r.u32()? as usize;
+    if n != asked {
+        return Err(format!("{n} views' tests for the {asked} asked"));
+    }
+    (0..n).map(|_| read_tests(r)).collect()
 }
 
 /// The results of one [`Request::Tests`], [`Request::TestsAct`] or [`Request::TestsMany`],
@@ -336,15 +344,10 @@ impl RemoteSkill {
             self.child = Some(child);
             let (with_act, many, asked) = (t.with_act, t.many, t.views.len());
             let (results, acted) = self.decode(&reply, "success", |r| {
-                let one = read_tests;
                 let results = if many {
-                    let n = r.u32()? as usize;
-                    if n != asked {
-                        return Err(format!("{n} views' tests for the {asked} asked"));
-                    }
-                    (0..n).map(|_| one(r)).collect::<wire::Got<Vec<_>>>()?
+                    read_tests_many(r, asked)?
                 } else {
-                    vec![one(r)?]
+                    vec![read_tests(r)?]
                 };
                 let acted = with_act && r.bool()?;
                 Ok((results, acted))
@@ -561,16 +564,7 @@ impl RemoteSkill {
                 return Err("a group's tests refused".into());
             }
             let got = (0..skills.len())
-                .map(|_| {
-                    Ok(r.result(|r| {
-                        let n = r.u32()? as usize;
-                        if n != asked {
-                            return Err(format!("{n} views' tests for the {asked} asked"));
-                        }
-                        (0..n).map(|_| read_tests(r)).collect::<wire::Got<Vec<_>>>()
-                    })?
-                    .ok())
-                })
+                .map(|_| Ok(r.result(|r| read_tests_many(r, asked))?.ok()))
                 .collect::<wire::Got<Vec<_>>>()?;
             r.end()?;
             Ok(got)

@@ -181,7 +181,6 @@ fn answer(members: &mut [Member], i: usize, frame: &[u8], page: &CallPage) -> st
     let skill = &mut m.skill;
     page.enter(Some(i), tag);
     let segments = plugin.descriptor.segments.len() as u32;
-    let no_instance = || SkillError::Invalid("no instance: the host sent no `new`".into());
     let mut w = Writer::frame(tag);
     match request {
         Request::New => {
@@ -255,23 +254,10 @@ fn answer(members: &mut [Member], i: usize, frame: &[u8], page: &CallPage) -> st
             }
         }
         Request::TestsMany => {
-            let n = r.u32().map_err(bad)?;
-            if n > wire::MAX_VIEWS {
-                return Err(bad(format!("{n} views in one request")));
-            }
-            let views = (0..n)
-                .map(|_| r.view())
-                .collect::<wire::Got<Vec<_>>>()
-                .map_err(bad)?;
+            let views = read_views(&mut r)?;
             match skill.as_mut() {
                 None => w.result::<()>(Err(no_instance()), |_, ()| {}),
-                Some(s) => {
-                    w.u8(wire::OK);
-                    w.u32(n);
-                    for v in &views {
-                        let _ = write_tests(&mut w, s, v, segments);
-                    }
-                }
+                Some(s) => write_tests_many(&mut w, s, &views, segments),
             }
         }
         Request::TestsGroup => unreachable!("answered above"),
@@ -301,14 +287,7 @@ fn answer_group(
     if let Some(m) = asked.iter().find(|&&m| m >= members.len()) {
         return Err(bad(format!("no plugin {m} in this child")));
     }
-    let v = r.u32().map_err(bad)?;
-    if v > wire::MAX_VIEWS {
-        return Err(bad(format!("{v} views in one request")));
-    }
-    let views = (0..v)
-        .map(|_| r.view())
-        .collect::<wire::Got<Vec<_>>>()
-        .map_err(bad)?;
+    let views = read_views(r)?;
     let mut w = Writer::frame(Request::TestsGroup as u8);
     w.u8(wire::OK);
     for &m in &asked {
@@ -318,19 +297,10 @@ fn answer_group(
             .as_ref()
             .map_or(0, |p| p.descriptor.segments.len() as u32);
         match member.skill.as_mut() {
-            None => w.result::<()>(
-                Err(SkillError::Invalid(
-                    "no instance: the host sent no `new`".into(),
-                )),
-                |_, ()| {},
-            ),
+            None => w.result::<()>(Err(no_instance()), |_, ()| {}),
             Some(s) => {
                 page.enter(Some(m), Request::TestsGroup as u8);
-                w.u8(wire::OK);
-                w.u32(v);
-                for view in &views {
-                    let _ = write_tests(&mut w, s, view, segments);
-                }
+                write_tests_many(&mut w, s, &views, segments);
             }
         }
     }
@@ -338,6 +308,38 @@ fn answer_group(
     let out = &mut members[i].out;
     w.send(out)?;
     out.flush()
+}
+
+fn no_instance() -> SkillError {
+    SkillError::Invalid("no instance: the host sent no `new`".into())
+}
+
+/// The views of a `TestsMany` or `TestsGroup` request: their count, then each.
+fn read_views(r: &mut Reader) -> std::io::Result<Vec<skill_api::CellView>> {
+    let bad = |e: String| std::io::Error::new(std::io::ErrorKind::InvalidData, e);
+    let n = r.u32().map_err(bad)?;
+    if n > wire::MAX_VIEWS {
+        return Err(bad(format!("{n} views in one request")));
+    }
+    (0..n)
+        .map(|_| r.view())
+        .collect::<wire::Got<Vec<_>>>()
+        .map_err(bad)
+}
+
+/// Each view's tests as a `TestsMany` reply (or a plugin's part of a `TestsGroup` one)
+/// carries them: `OK`, their count, then each view's.
+fn write_tests_many(
+    w: &mut Writer,
+    s: &mut SkillHandle,
+    views: &[skill_api::CellView],
+    segments: u32,
+) {
+    w.u8(wire::OK);
+    w.u32(views.len() as u32);
+    for v in views {
+        let _ = write_tests(w, s, v, segments);
+    }
 }
 
 /// A call's fault as the skill's error, as it would come back in process.

@@ -51,7 +51,7 @@ unsafe impl Send for CallPage {}
 unsafe impl Sync for CallPage {}
 
 impl CallPage {
-    /// Map a page the host only reads.
+    /// Map the page of memfd `fd`: writable for the child, read-only for the host.
     fn map(fd: &OwnedFd, writable: bool) -> io::Result<CallPage> {
         let prot = if writable {
             libc::PROT_READ | libc::PROT_WRITE
