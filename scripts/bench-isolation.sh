@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # What running plugins out of process costs: episodes per second in process (--isolate
 # none) against every plugin isolated (--isolate all), for the experts (160 episodes of
-# pick-n-pack) and for the shipped MuST (the main job's 40 episodes). Each run twice,
-# alternating; the faster of each pair counts. Reports are compared episode for episode.
+# pick-n-pack) and for the shipped MuST (the main job's 40 episodes). Each run ROUNDS
+# times (default 4), alternating; the fastest of each counts, since on a shared VM a run
+# is only ever slowed by its neighbours. Reports are compared episode for episode.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -22,11 +23,11 @@ model=(--task tasks/pick-n-pack.toml --policy model --model models/default
        --episodes-per-goal 10 --seed 1000 --videos 0 --plots 0)
 declare -A t
 for what in expert model; do
-    for iso in none all none all; do
+    for _ in $(seq "${ROUNDS:-4}"); do for iso in none all; do
         declare -n args=$what
         s=$(time_run "${args[@]}" --isolate "$iso" --out "$out/$what-$iso")
         t[$what-$iso]="${t[$what-$iso]:-} $s"
-    done
+    done; done
     python3 - "$out/$what-none/report.json" "$out/$what-all/report.json" <<'PY'
 import json, sys
 a, b = (json.load(open(p))["episode_results"] for p in sys.argv[1:])

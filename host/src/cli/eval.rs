@@ -241,6 +241,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             if args.models.is_empty() {
                 anyhow::bail!("--policy model needs --model DIR");
             }
+            // The children of isolated plugins start while the model loads.
+            let in_flight = crate::eval::episodes_in_flight(args.batch.size);
+            crate::plugins::prestart(&sequence, episodes.len().min(in_flight));
             backbone::init_threads();
             let device = args.device.resolve()?;
             let mut reports = Vec::new();

@@ -54,8 +54,9 @@ impl Slot<'_, '_> {
 }
 
 /// Each episode on its own worker when plugins run out of process (their children follow
-/// the worker's core, and moving them every tick would cost more than an even load gains);
-/// on whichever worker is free otherwise.
+/// the worker's core, and moving them every phase would cost more than an even load gains;
+/// [`rebalance`] evens the workers' counts between ticks); on whichever worker is free
+/// otherwise.
 fn on_workers<T: Send, R: Send>(
     items: Vec<T>,
     on: &[usize],
@@ -198,7 +199,37 @@ fn decide_passes(
 /// Episodes in flight at once, in whole blocks (at least two): enough to keep every core
 /// busy as blocks thin out (each tick's passes share the cores), few enough that the cells
 /// stay small in memory.
-fn in_flight(batch: usize) -> usize {
+/// Even out the episodes in flight over the workers, moving as few as it takes (the last
+/// ones of the busiest worker): episodes end at different ticks, and a worker left with
+/// most of those still running would step them while the other cores wait. A moved
+/// episode's isolated children follow it to its new worker's core on their next call.
+fn rebalance(active: &mut [Slot], lanes: usize) {
+    let mut load = vec![0usize; lanes];
+    for s in active.iter() {
+        load[s.worker % lanes] += 1;
+    }
+    loop {
+        let busiest = (0..lanes).max_by_key(|&w| (load[w], std::cmp::Reverse(w)));
+        let idlest = (0..lanes).min_by_key(|&w| (load[w], w));
+        let (Some(hi), Some(lo)) = (busiest, idlest) else {
+            return;
+        };
+        if load[hi] <= load[lo] + 1 {
+            return;
+        }
+        let moved = active
+            .iter_mut()
+            .rev()
+            .find(|s| s.worker % lanes == hi)
+            .expect("the busiest worker has an episode");
+        moved.worker = lo;
+        load[hi] -= 1;
+        load[lo] += 1;
+    }
+}
+
+/// How many episodes a run keeps in flight at once for blocks of `batch`.
+pub fn in_flight(batch: usize) -> usize {
     (2 * batch).max(48)
 }
 
@@ -326,6 +357,7 @@ pub fn run(
             timing.wall = started.elapsed();
             return Ok(timing);
         }
+        rebalance(&mut active, lanes);
         // The cells' phase: every episode renders what it sees.
         let on: Vec<usize> = active.iter().map(|s| s.worker).collect();
         let slots: Vec<&mut Slot> = active.iter_mut().collect();

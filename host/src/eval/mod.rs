@@ -9,7 +9,7 @@ mod report;
 pub mod video;
 
 pub use self::html::html;
-pub use self::lockstep::{Timing, run as run_model_episodes};
+pub use self::lockstep::{Timing, in_flight as episodes_in_flight, run as run_model_episodes};
 pub use self::merge::merge_reports;
 pub use self::report::{
     ClosedLoop, Comparison, EpisodeEntry, Figure, Report, SegmentNames, Summary, summarize,

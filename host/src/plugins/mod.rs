@@ -8,4 +8,4 @@ pub mod watchdog;
 
 pub use self::isolate::{Isolation, Limits};
 pub use self::registry::{LoadError, Placement, Registry, default_plugin_dir, load};
-pub use self::skill::{FaultKind, Plugin, PluginFault, SkillHandle, instantiate_all};
+pub use self::skill::{FaultKind, Plugin, PluginFault, SkillHandle, instantiate_all, prestart};

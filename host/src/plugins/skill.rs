@@ -45,7 +45,7 @@ macro_rules! dispatch {
     }};
 }
 
-use super::isolate::{ChildPool, RemoteSkill, instantiate_group};
+use super::isolate::{ChildPool, RemoteSkill, instantiate_group, prestart_group};
 use super::registry::validate;
 use super::watchdog;
 
@@ -137,17 +137,28 @@ impl Plugin {
     }
 }
 
-/// A fresh instance of each plugin of `sequence` (an episode's), in order: the in-process
-/// ones here, the isolated ones together in one child (see [`super::isolate`]).
-pub fn instantiate_all(sequence: &[&Plugin]) -> Result<Vec<SkillHandle>, PluginFault> {
-    let pools: Vec<Arc<ChildPool>> = sequence
+/// The child pools of `sequence`'s isolated plugins, in order.
+fn isolated_pools(sequence: &[&Plugin]) -> Vec<Arc<ChildPool>> {
+    sequence
         .iter()
         .filter_map(|p| match &p.backend {
             Backend::Isolated(pool) => Some(pool.clone()),
             Backend::Local(_) => None,
         })
-        .collect();
-    let mut remote = instantiate_group(&pools)?.into_iter();
+        .collect()
+}
+
+/// Start in the background the children that the first `episodes` episodes of `sequence`
+/// will take (nothing when none of its plugins is isolated); see
+/// [`super::isolate::prestart_group`].
+pub fn prestart(sequence: &[&Plugin], episodes: usize) {
+    prestart_group(&isolated_pools(sequence), episodes);
+}
+
+/// A fresh instance of each plugin of `sequence` (an episode's), in order: the in-process
+/// ones here, the isolated ones together in one child (see [`super::isolate`]).
+pub fn instantiate_all(sequence: &[&Plugin]) -> Result<Vec<SkillHandle>, PluginFault> {
+    let mut remote = instantiate_group(&isolated_pools(sequence))?.into_iter();
     sequence
         .iter()
         .map(|p| match &p.backend {

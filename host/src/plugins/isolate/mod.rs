@@ -20,7 +20,7 @@ mod zygote;
 use std::sync::{Arc, OnceLock};
 
 pub use self::child::{Hello, pin_worker};
-pub use self::remote::{ChildPool, Limits, RemoteSkill, instantiate_group};
+pub use self::remote::{ChildPool, Limits, RemoteSkill, instantiate_group, prestart_group};
 pub use self::zygote::describe_status;
 
 /// Which plugins run out of process.

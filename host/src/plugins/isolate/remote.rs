@@ -176,41 +176,69 @@ pub fn instantiate_group(pools: &[Arc<ChildPool>]) -> Result<Vec<RemoteSkill>, P
     Ok(skills)
 }
 
-fn instantiate_one_child(pools: &[Arc<ChildPool>]) -> Result<Vec<RemoteSkill>, PluginFault> {
-    let members: Vec<Member> = pools.iter().map(|p| p.member()).collect();
-    let group = {
-        let mut groups = GROUPS.lock().unwrap();
-        match groups.iter().find(|g| g.members == members) {
-            Some(g) => g.clone(),
-            None => {
-                let g = Arc::new(GroupPool {
-                    members: members.clone(),
-                    idle: Mutex::new(Vec::new()),
-                });
-                groups.push(g.clone());
-                g
+/// The pool of the children serving the sequence of plugins `members`.
+fn group_of(members: &[Member]) -> Arc<GroupPool> {
+    let mut groups = GROUPS.lock().unwrap();
+    if let Some(g) = groups.iter().find(|g| g.members == members) {
+        return g.clone();
+    }
+    let g = Arc::new(GroupPool {
+        members: members.to_vec(),
+        idle: Mutex::new(Vec::new()),
+    });
+    groups.push(g.clone());
+    g
+}
+
+/// A new child serving `pools`, each plugin loaded and its hello read.
+fn spawn_child(pools: &[Arc<ChildPool>], members: Vec<Member>) -> Result<Vec<Child>, PluginFault> {
+    let (zygote, limits) = (&pools[0].zygote, pools[0].limits);
+    let mut children = Process::spawn(zygote, limits, members).map_err(|e| {
+        pools[0].fault(
+            FaultKind::Crashed,
+            "new",
+            format!("could not start its process: {e}"),
+        )
+    })?;
+    for c in &mut children {
+        if let Hello::Refused(why) = c.hello()? {
+            return Err(c.fault(FaultKind::Crashed, "new", why));
+        }
+    }
+    Ok(children)
+}
+
+/// Start, on a thread of their own, the children `episodes` episodes of the isolated
+/// plugins `pools` will take, and leave them idle for those episodes: a run calls this
+/// before loading its model, so that the starts overlap the load instead of the episodes'
+/// first ticks. A child that fails to start is dropped here; the episode that would have
+/// taken it starts its own and reports the fault.
+pub fn prestart_group(pools: &[Arc<ChildPool>], episodes: usize) {
+    if pools.is_empty() || episodes == 0 {
+        return;
+    }
+    let pools = pools.to_vec();
+    std::thread::spawn(move || {
+        for part in pools.chunks(MAX_MEMBERS) {
+            let members: Vec<Member> = part.iter().map(|p| p.member()).collect();
+            let group = group_of(&members);
+            for _ in 0..episodes {
+                match spawn_child(part, members.clone()) {
+                    Ok(children) => group.idle.lock().unwrap().push(children),
+                    Err(_) => return,
+                }
             }
         }
-    };
+    });
+}
+
+fn instantiate_one_child(pools: &[Arc<ChildPool>]) -> Result<Vec<RemoteSkill>, PluginFault> {
+    let members: Vec<Member> = pools.iter().map(|p| p.member()).collect();
+    let group = group_of(&members);
     let idle = group.idle.lock().unwrap().pop();
     let mut children = match idle {
         Some(c) => c,
-        None => {
-            let (zygote, limits) = (&pools[0].zygote, pools[0].limits);
-            let mut children = Process::spawn(zygote, limits, members.clone()).map_err(|e| {
-                pools[0].fault(
-                    FaultKind::Crashed,
-                    "new",
-                    format!("could not start its process: {e}"),
-                )
-            })?;
-            for c in &mut children {
-                if let Hello::Refused(why) = c.hello()? {
-                    return Err(c.fault(FaultKind::Crashed, "new", why));
-                }
-            }
-            children
-        }
+        None => spawn_child(pools, members)?,
     };
     let slot = Arc::new(Slot {
         group,
