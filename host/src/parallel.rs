@@ -69,38 +69,49 @@ pub fn map_owned<T: Send, R: Send>(
     )
 }
 
-/// [`map_owned`] with item `i` on worker `worker[i] % threads`, in input order there:
-/// for work that should stay where it ran before (an episode whose isolated plugins' children
-/// share its worker's core). Results in input order.
+/// [`map_owned`] with item `i` first queued on worker `worker[i] % threads`, for work that
+/// should stay where it ran before (an episode whose isolated plugins' children share its
+/// worker's core). A worker whose queue runs dry takes the last item of the fullest other
+/// queue, so that no core waits while another has work; `f` is told which worker ran the
+/// item, so that the caller can keep it there. Results in input order.
 pub fn map_owned_on<T: Send, R: Send>(
     items: Vec<T>,
     worker: &[usize],
     threads: usize,
-    f: impl Fn(T) -> R + Sync,
+    f: impl Fn(T, usize) -> R + Sync,
 ) -> Vec<R> {
+    use std::collections::VecDeque;
+    use std::sync::Mutex;
     let n = items.len();
     let threads = threads.max(1);
     if threads == 1 {
-        return items.into_iter().map(f).collect();
+        return items.into_iter().map(|t| f(t, 0)).collect();
     }
-    let mut queues: Vec<Vec<(usize, T)>> = (0..threads).map(|_| Vec::new()).collect();
+    let mut queues: Vec<VecDeque<(usize, T)>> = (0..threads).map(|_| VecDeque::new()).collect();
     for (i, item) in items.into_iter().enumerate() {
-        queues[worker[i] % threads].push((i, item));
+        queues[worker[i] % threads].push_back((i, item));
     }
-    let results: std::sync::Mutex<Vec<Option<R>>> =
-        std::sync::Mutex::new((0..n).map(|_| None).collect());
+    let queues: Vec<Mutex<VecDeque<(usize, T)>>> = queues.into_iter().map(Mutex::new).collect();
+    // Worker `w`'s next item: its own queue's first, else the fullest other queue's last.
+    let next = |w: usize| -> Option<(usize, T)> {
+        if let Some(item) = queues[w].lock().unwrap().pop_front() {
+            return Some(item);
+        }
+        let fullest = (0..threads)
+            .filter(|&o| o != w)
+            .max_by_key(|&o| queues[o].lock().unwrap().len())?;
+        queues[fullest].lock().unwrap().pop_back()
+    };
+    let results: Mutex<Vec<Option<R>>> = Mutex::new((0..n).map(|_| None).collect());
     std::thread::scope(|s| {
-        for (w, queue) in queues.into_iter().enumerate() {
-            if queue.is_empty() {
-                continue;
-            }
-            let (results, f) = (&results, &f);
+        for w in 0..threads.min(n) {
+            let (results, f, next) = (&results, &f, &next);
             s.spawn(move || {
                 if crate::plugins::isolate::in_use() {
                     crate::plugins::isolate::pin_worker(w);
                 }
-                for (i, item) in queue {
-                    let r = f(item);
+                while let Some((i, item)) = next(w) {
+                    let r = f(item, w);
                     results.lock().unwrap()[i] = Some(r);
                 }
             });

@@ -428,8 +428,11 @@ impl<'s, 'p> ModelEpisode<'s, 'p> {
             }
             views.push(self.cell.view());
         }
-        SkillHandle::prefetch_tests_many_of(&mut self.skills[self.scorer.stage()..], &views);
         let n = self.skills.len();
+        // The skills not yet done, or the last one while the goal is held (its test is read
+        // at every view of the hold window).
+        let from = self.scorer.stage().min(n - 1);
+        SkillHandle::prefetch_tests_many_of(&mut self.skills[from..], &views);
         for view in &views {
             let ended = |out: &mut Outcome| {
                 out.total_steps = view.step;

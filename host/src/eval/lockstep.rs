@@ -54,19 +54,20 @@ impl Slot<'_, '_> {
 }
 
 /// Each episode on its own worker when plugins run out of process (their children follow
-/// the worker's core, and moving them every phase would cost more than an even load gains;
-/// [`rebalance`] evens the workers' counts between ticks); on whichever worker is free
-/// otherwise.
+/// the worker's core, and moving them every phase would cost more than an even load gains:
+/// a worker takes another's episode only when its own are done, and keeps it after); on
+/// whichever worker is free otherwise. `f` is told the worker the episode is on now.
 fn on_workers<T: Send, R: Send>(
     items: Vec<T>,
     on: &[usize],
     workers: usize,
-    f: impl Fn(T) -> R + Sync,
+    f: impl Fn(T, usize) -> R + Sync,
 ) -> Vec<R> {
     if crate::plugins::isolate::in_use() {
         crate::parallel::map_owned_on(items, on, workers, f)
     } else {
-        crate::parallel::map_owned(items, workers, f)
+        let items: Vec<(T, usize)> = items.into_iter().zip(on.iter().copied()).collect();
+        crate::parallel::map_owned(items, workers, |(t, w)| f(t, w))
     }
 }
 
@@ -328,20 +329,25 @@ pub fn run(
         }
         let on: Vec<usize> = starting.iter().map(|s| s.2).collect();
         let shared = Shared(policy);
-        let started_slots = on_workers(starting, &on, workers, |(index, block, worker, video)| {
-            let episode = ModelEpisode::start(sequence, shared.get(), &specs[&index])
-                .map_err(|outcome| (index, outcome))?;
-            let mut slot = Slot {
-                index,
-                block,
-                worker,
-                episode,
-                video,
-                video_error: None,
-            };
-            let tick = slot.episode.advance();
-            Ok((slot, tick))
-        });
+        let started_slots = on_workers(
+            starting,
+            &on,
+            workers,
+            |(index, block, _, video), worker| {
+                let episode = ModelEpisode::start(sequence, shared.get(), &specs[&index])
+                    .map_err(|outcome| (index, outcome))?;
+                let mut slot = Slot {
+                    index,
+                    block,
+                    worker,
+                    episode,
+                    video,
+                    video_error: None,
+                };
+                let tick = slot.episode.advance();
+                Ok((slot, tick))
+            },
+        );
         for started in started_slots {
             match started {
                 Ok((slot, Tick::Infer)) => active.push(slot),
@@ -361,7 +367,10 @@ pub fn run(
         // The cells' phase: every episode renders what it sees.
         let on: Vec<usize> = active.iter().map(|s| s.worker).collect();
         let slots: Vec<&mut Slot> = active.iter_mut().collect();
-        let looks = on_workers(slots, &on, workers, |s| s.episode.look());
+        let looks = on_workers(slots, &on, workers, |s, worker| {
+            s.worker = worker;
+            s.episode.look()
+        });
         timing.cells += cells.elapsed();
         // The model's phase, block by block: one pass of the backbone and ρ, ProGSS's
         // choice for each episode, then one pass of each head some episode chose.
@@ -384,14 +393,21 @@ pub fn run(
         timing.model += model.elapsed();
         let cells = Instant::now();
         // The cells' phase again: each episode takes its chunk and steps to its next inference.
+        let on: Vec<usize> = active.iter().map(|s| s.worker).collect();
         let work: Vec<_> = active.iter_mut().zip(looks).zip(decided).collect();
-        let ticks = on_workers(work, &on, workers, |((s, look), (choice, chunk))| {
-            let mut observe = Slot::observe(&mut s.video, &mut s.video_error);
-            match choice {
-                Ok(choice) => s.episode.infer(look, choice, &chunk, &mut observe),
-                Err(stop) => Tick::Done(Err(stop)),
-            }
-        });
+        let ticks = on_workers(
+            work,
+            &on,
+            workers,
+            |((s, look), (choice, chunk)), worker| {
+                s.worker = worker;
+                let mut observe = Slot::observe(&mut s.video, &mut s.video_error);
+                match choice {
+                    Ok(choice) => s.episode.infer(look, choice, &chunk, &mut observe),
+                    Err(stop) => Tick::Done(Err(stop)),
+                }
+            },
+        );
         // Episodes that ended leave their block, in order; the others wait for the next tick.
         let mut kept = Vec::with_capacity(active.len());
         for (slot, tick) in active.into_iter().zip(ticks) {
