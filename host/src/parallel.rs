@@ -14,13 +14,9 @@ pub fn map<T: Sync, R: Send>(
     let mut slots: Vec<Option<R>> = (0..items.len()).map(|_| None).collect();
     let results = std::sync::Mutex::new(&mut slots);
     std::thread::scope(|s| {
-        for w in 0..threads.clamp(1, items.len().max(1)) {
+        for _ in 0..threads.clamp(1, items.len().max(1)) {
             let (next, results, f, progress) = (&next, &results, &f, &progress);
             s.spawn(move || {
-                // A worker and the children of its isolated plugins share one core.
-                if crate::plugins::isolate::in_use() {
-                    crate::plugins::isolate::pin_worker(w);
-                }
                 loop {
                     let i = next.fetch_add(1, Ordering::Relaxed);
                     if i >= items.len() {
@@ -107,9 +103,6 @@ pub fn map_owned_on<T: Send, R: Send>(
         for w in 0..threads.min(n) {
             let (results, f, next) = (&results, &f, &next);
             s.spawn(move || {
-                if crate::plugins::isolate::in_use() {
-                    crate::plugins::isolate::pin_worker(w);
-                }
                 while let Some((i, item)) = next(w) {
                     let r = f(item, w);
                     results.lock().unwrap()[i] = Some(r);

@@ -262,8 +262,9 @@ impl Process {
     }
 
     /// Keep the child on the calling thread's core: an episode can be stepped by another
-    /// worker than the one that started it (a core of its own each), and a call across
-    /// cores costs ten times one within a core. Checking is a vDSO read; moving, one
+    /// worker than the one that started it, the scheduler moves the workers (they are not
+    /// pinned: a pinned worker waits out its core's stalls, docs/experiments.md), and a
+    /// call across cores costs ten times one within a core. Checking is a vDSO read; moving, one
     /// system call.
     fn follow_caller(&self) {
         // SAFETY: reads the calling thread's current CPU.
@@ -362,28 +363,5 @@ fn pin_with_caller(pid: i32) {
         let mut set: libc::cpu_set_t = std::mem::zeroed();
         libc::CPU_SET(cpu as usize, &mut set);
         libc::sched_setaffinity(pid, std::mem::size_of::<libc::cpu_set_t>(), &set);
-    }
-}
-
-/// Pin the calling thread to the `i`-th core the process may run on (modulo their number):
-/// what a pool of workers that talk to isolated plugins does, so that each has a core of
-/// its own. The cores are the main thread's, which is never pinned.
-pub fn pin_worker(i: usize) {
-    // SAFETY: as in `pin_with_caller`; the main thread's id is the process's.
-    unsafe {
-        let mut set: libc::cpu_set_t = std::mem::zeroed();
-        let size = std::mem::size_of::<libc::cpu_set_t>();
-        if libc::sched_getaffinity(libc::getpid(), size, &mut set) != 0 {
-            return;
-        }
-        let cpus: Vec<usize> = (0..libc::CPU_SETSIZE as usize)
-            .filter(|&c| libc::CPU_ISSET(c, &set))
-            .collect();
-        if cpus.len() < 2 {
-            return;
-        }
-        libc::CPU_ZERO(&mut set);
-        libc::CPU_SET(cpus[i % cpus.len()], &mut set);
-        libc::sched_setaffinity(0, size, &set);
     }
 }

@@ -19,7 +19,7 @@ mod zygote;
 
 use std::sync::{Arc, OnceLock};
 
-pub use self::child::{Hello, pin_worker};
+pub use self::child::Hello;
 pub use self::remote::{ChildPool, Limits, RemoteSkill, instantiate_group, prestart_group};
 pub use self::zygote::describe_status;
 
@@ -36,7 +36,7 @@ pub enum Isolation {
     All,
 }
 
-/// Whether any plugin of this run is isolated (workers then pin themselves to cores).
+/// Whether any plugin of this run is isolated (its episodes then keep their workers).
 pub fn in_use() -> bool {
     ZYGOTE.get().is_some()
 }
