@@ -124,3 +124,51 @@ pub fn cores() -> usize {
         .map(|n| n.get())
         .unwrap_or(1)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::{Condvar, Mutex};
+    use std::time::Duration;
+
+    #[test]
+    fn map_owned_on_gives_every_result_in_input_order() {
+        let items: Vec<usize> = (0..50).collect();
+        let on: Vec<usize> = (0..50).map(|i| i % 3).collect();
+        let out = map_owned_on(items, &on, 2, |i, w| (i * 10, w));
+        assert_eq!(
+            out.iter().map(|r| r.0).collect::<Vec<_>>(),
+            (0..50).map(|i| i * 10).collect::<Vec<_>>()
+        );
+        assert!(out.iter().all(|r| r.1 < 2));
+    }
+
+    #[test]
+    fn a_worker_with_nothing_queued_takes_the_other_workers_last_item() {
+        // Every item queued on worker 0, whose first item waits until another worker has
+        // run one: only a worker that takes from worker 0's queue can let it go on.
+        let (lock, ran) = (Mutex::new(None::<(usize, usize)>), Condvar::new());
+        let on = vec![0; 6];
+        let out = map_owned_on((0..6).collect(), &on, 2, |i, w| {
+            if i == 0 {
+                let g = lock.lock().unwrap();
+                let (g, timeout) = ran
+                    .wait_timeout_while(g, Duration::from_secs(30), |r| r.is_none())
+                    .unwrap();
+                assert!(
+                    !timeout.timed_out(),
+                    "no worker took an item queued on worker 0"
+                );
+                return g.expect("woken with an item");
+            }
+            if w == 1 {
+                lock.lock().unwrap().get_or_insert((i, w));
+                ran.notify_all();
+            }
+            (i, w)
+        });
+        // The first item taken from worker 0's queue is its last.
+        assert_eq!(out[0], (5, 1));
+        assert_eq!(out[5], (5, 1));
+    }
+}
