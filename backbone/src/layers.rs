@@ -145,20 +145,20 @@ impl FixedFeatures {
 /// image position), which hands the transformer where things are, not only what they are.
 #[derive(Debug)]
 pub struct ImageStem {
-    conv1: nn::Conv2D,
-    conv2: nn::Conv2D,
-    conv3: nn::Conv2D,
-    pos: Tensor,
-    keypoints: nn::Linear,
-    cloud: nn::Linear,
+    pub(crate) conv1: nn::Conv2D,
+    pub(crate) conv2: nn::Conv2D,
+    pub(crate) conv3: nn::Conv2D,
+    pub(crate) pos: Tensor,
+    pub(crate) keypoints: nn::Linear,
+    pub(crate) cloud: nn::Linear,
     /// Per-channel sharpness of the soft-argmax; starts high so that positions carry signal
     /// from the first step (a near-uniform softmax would put every keypoint at the centre).
-    keypoint_scale: Tensor,
+    pub(crate) keypoint_scale: Tensor,
     /// Whether the cloud token carries the object's edges.
-    edges: bool,
-    fixed: FixedFeatures,
+    pub(crate) edges: bool,
+    pub(crate) fixed: FixedFeatures,
     /// The soft-argmax's positions on the mid-level maps.
-    soft_grid: Tensor,
+    pub(crate) soft_grid: Tensor,
 }
 
 /// Spatial soft-argmax: `[B, C, H, W]` feature maps → `[B, 2C]` expected (x, y) in [-1, 1].
@@ -258,9 +258,9 @@ impl ImageStem {
 /// Multi-head self-attention with an additive mask.
 #[derive(Debug)]
 pub struct Attention {
-    qkv: nn::Linear,
-    proj: nn::Linear,
-    heads: i64,
+    pub(crate) qkv: nn::Linear,
+    pub(crate) proj: nn::Linear,
+    pub(crate) heads: i64,
 }
 
 impl Attention {
@@ -291,11 +291,11 @@ impl Attention {
 /// Pre-LayerNorm transformer block.
 #[derive(Debug)]
 pub struct Block {
-    ln1: nn::LayerNorm,
-    attn: Attention,
-    ln2: nn::LayerNorm,
-    fc1: nn::Linear,
-    fc2: nn::Linear,
+    pub(crate) ln1: nn::LayerNorm,
+    pub(crate) attn: Attention,
+    pub(crate) ln2: nn::LayerNorm,
+    pub(crate) fc1: nn::Linear,
+    pub(crate) fc2: nn::Linear,
 }
 
 impl Block {

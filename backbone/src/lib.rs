@@ -6,6 +6,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod layers;
 pub mod model;
+pub mod native;
 
 pub use crate::checkpoint::{
     CheckpointError, ClosedLoopDefaults, HeadEntry, Made, ModelFile, Normalization, Origin,

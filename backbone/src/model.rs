@@ -51,16 +51,16 @@ impl Observation {
 /// Tokenizers and transformer; outputs the readout tokens every head reads.
 #[derive(Debug)]
 pub struct Backbone {
-    pick_stem: ImageStem,
-    pack_stem: ImageStem,
-    proprio: nn::Linear,
-    proprio_pos: Tensor,
-    words: nn::Embedding,
-    words_pos: Tensor,
-    readouts: Tensor,
-    layers: Vec<Block>,
-    ln: nn::LayerNorm,
-    mask: Tensor,
+    pub(crate) pick_stem: ImageStem,
+    pub(crate) pack_stem: ImageStem,
+    pub(crate) proprio: nn::Linear,
+    pub(crate) proprio_pos: Tensor,
+    pub(crate) words: nn::Embedding,
+    pub(crate) words_pos: Tensor,
+    pub(crate) readouts: Tensor,
+    pub(crate) layers: Vec<Block>,
+    pub(crate) ln: nn::LayerNorm,
+    pub(crate) mask: Tensor,
 }
 
 impl Backbone {

@@ -58,6 +58,22 @@ fn time_inference(model: &Model, obs: &Observation, iters: usize) -> (f64, f64) 
     (percentile(&times, 0.5), percentile(&times, 0.99))
 }
 
+/// p50 of `f` over `iters` calls, in ms, after a warm-up.
+fn time_p50(iters: usize, mut f: impl FnMut() -> Tensor) -> f64 {
+    for _ in 0..20 {
+        let _ = f();
+    }
+    let mut times: Vec<f64> = (0..iters)
+        .map(|_| {
+            let t = Instant::now();
+            let _ = f().double_value(&[0, 0, 0]);
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    percentile(&times, 0.5)
+}
+
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     tch::set_num_threads(args.threads);
     tch::manual_seed(0);
@@ -91,6 +107,14 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         inference.push((b, p50, p99));
     }
     let (_, p50, p99) = inference[0];
+    // The backbone alone at batch 1, tch against the experimental plain-Rust forward (one
+    // thread, no libtorch call).
+    let one = Observation::synthetic(&cfg, 1);
+    let native = backbone::native::NativeBackbone::of(&model.backbone.module, &cfg);
+    let backbone_tch = time_p50(args.iters, || {
+        tch::no_grad(|| model.backbone.module.forward_tokens(&one.to_device(device)))
+    });
+    let backbone_native = time_p50(args.iters, || native.forward_tokens(&one));
 
     // Training: what one MuST step does — backbone, one head, progress head; L1 losses;
     // backward; Adam on each part.
@@ -142,7 +166,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         .collect();
     if args.json {
         println!(
-            "{{\"impl\": \"rust-tch\", \"p50_ms\": {p50:.4}, \"p99_ms\": {p99:.4}, \"train_samples_per_sec\": {samples_per_sec:.1}, \"inference\": {{{}}}, \"threads\": {}, \"device\": \"{}\"}}",
+            "{{\"impl\": \"rust-tch\", \"p50_ms\": {p50:.4}, \"p99_ms\": {p99:.4}, \"train_samples_per_sec\": {samples_per_sec:.1}, \"inference\": {{{}}}, \"backbone_batch1_p50_ms\": {{\"tch\": {backbone_tch:.4}, \"native\": {backbone_native:.4}}}, \"threads\": {}, \"device\": \"{}\"}}",
             per_batch.join(", "),
             args.threads,
             super::device_name(device)
@@ -156,6 +180,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 *b as f64 / p50 * 1e3
             );
         }
+        println!(
+            "backbone alone (batch 1): tch p50 {backbone_tch:.3} ms, plain Rust (experimental, one thread) p50 {backbone_native:.3} ms"
+        );
         println!(
             "training (batch {}): {samples_per_sec:.0} samples/s",
             args.batch_size
