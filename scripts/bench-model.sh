@@ -8,7 +8,8 @@
 # usage: scripts/bench-model.sh [--json] [MODEL_DIR]   (default: models/default)
 # With --json the last line is one JSON object: {"rust": {...}, "pytorch_eager": {...},
 # "pytorch_compiled": {...}}, each with p50_ms, p99_ms (batch 1), train_samples_per_sec and
-# inference (per batch size).
+# inference (per batch size); "rust" also has native_inference, the experimental plain-Rust
+# forward (backbone::native, one thread) at each batch size.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -33,13 +34,17 @@ for b in r["inference"]:
     for q in ("p50_ms", "p99_ms"):
         rv, ev, cv = r["inference"][b][q], eager["inference"][b][q], compiled["inference"][b][q]
         print(f"{'batch ' + b + ' ' + q.replace('_ms', ''):24}{rv:>11.3f} ms{ev:>13.3f} ms{cv:>15.3f} ms{ev / rv:>11.2f}x{cv / rv:>14.2f}x")
+native = r.get("native_inference", {})
+for b in native:
+    nv, cv = native[b]["p50_ms"], compiled["inference"][b]["p50_ms"]
+    print(f"{'plain Rust, batch ' + b + ' p50':24}{nv:>11.3f} ms (experimental, one thread){'':>13}compiled/plain {cv / nv:.2f}x")
 rt, et, ct = r["train_samples_per_sec"], eager["train_samples_per_sec"], compiled["train_samples_per_sec"]
 print(f"{'training, samples/s':24}{rt:>14.0f}{et:>16.0f}{ct:>18.0f}{rt / et:>11.2f}x{rt / ct:>14.2f}x")
 print(f"(training: rust/pytorch; inference: pytorch/rust; above 1 means rust is faster)")
 c = compiled["compile_s"]
 print(f"torch.compile took {c['inference']:.0f} s for the three inference shapes and {c['training']:.0f} s for training (cold cache)")
 if as_json:
-    keep = lambda d: {k: d[k] for k in ("p50_ms", "p99_ms", "train_samples_per_sec", "inference") if k in d}
+    keep = lambda d: {k: d[k] for k in ("p50_ms", "p99_ms", "train_samples_per_sec", "inference", "native_inference") if k in d}
     out = {"rust": keep(r), "pytorch_eager": keep(eager), "pytorch_compiled": keep(compiled)}
     out["pytorch_compiled"]["compile_s"] = c
     out["threads"] = r["threads"]

@@ -343,12 +343,12 @@ pub fn blockwise_mask(task: i64, obs: i64, readout: i64) -> Tensor {
 /// Multi-head attention pooling: a learned probe attends over the readout tokens.
 #[derive(Debug)]
 pub struct AttentionPool {
-    probe: Tensor,
-    q: nn::Linear,
-    kv: nn::Linear,
-    proj: nn::Linear,
-    ln: nn::LayerNorm,
-    heads: i64,
+    pub(crate) probe: Tensor,
+    pub(crate) q: nn::Linear,
+    pub(crate) kv: nn::Linear,
+    pub(crate) proj: nn::Linear,
+    pub(crate) ln: nn::LayerNorm,
+    pub(crate) heads: i64,
 }
 
 impl AttentionPool {

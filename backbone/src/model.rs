@@ -121,11 +121,11 @@ impl Backbone {
 /// than read it off linearly.
 #[derive(Debug)]
 pub struct ActionHead {
-    pool: AttentionPool,
-    hidden: nn::Linear,
-    out: nn::Linear,
-    chunk_len: i64,
-    action_dim: i64,
+    pub(crate) pool: AttentionPool,
+    pub(crate) hidden: nn::Linear,
+    pub(crate) out: nn::Linear,
+    pub(crate) chunk_len: i64,
+    pub(crate) action_dim: i64,
     /// What the pool attends over: every output token of the backbone, or (as the heads
     /// trained with the backbone do) its readout tokens. The weights are the same shapes
     /// either way; an added skill's head reads every token (see [`ProgressOutput`]).
@@ -178,8 +178,8 @@ impl ActionHead {
 /// The progress head: attention pooling, then one output in [0, 1] per skill.
 #[derive(Debug)]
 pub struct ProgressHead {
-    pool: AttentionPool,
-    out: nn::Linear,
+    pub(crate) pool: AttentionPool,
+    pub(crate) out: nn::Linear,
 }
 
 impl ProgressHead {
@@ -207,9 +207,9 @@ impl ProgressHead {
 /// tokens still carry what the readouts dropped, such as where the object lies in the tote.
 #[derive(Debug)]
 pub struct ProgressOutput {
-    pool: AttentionPool,
-    hidden: nn::Linear,
-    out: nn::Linear,
+    pub(crate) pool: AttentionPool,
+    pub(crate) hidden: nn::Linear,
+    pub(crate) out: nn::Linear,
 }
 
 impl ProgressOutput {

@@ -41,37 +41,21 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * p).round() as usize]
 }
 
-/// p50 and p99 of one forward pass over `obs`, in ms, after a warm-up.
-fn time_inference(model: &Model, obs: &Observation, iters: usize) -> (f64, f64) {
+/// p50 and p99 of one forward pass `forward`, in ms, after a warm-up.
+fn time_inference(iters: usize, forward: impl Fn() -> backbone::Outputs) -> (f64, f64) {
     for _ in 0..20 {
-        tch::no_grad(|| model.forward_all(obs));
+        forward();
     }
     let mut times = Vec::with_capacity(iters);
     for _ in 0..iters {
         let t = Instant::now();
-        let out = tch::no_grad(|| model.forward_all(obs));
+        let out = forward();
         // Read a value so the work is done before the clock stops.
         let _ = out.chunks[0].double_value(&[0, 0, 0]);
         times.push(t.elapsed().as_secs_f64() * 1e3);
     }
     times.sort_by(f64::total_cmp);
     (percentile(&times, 0.5), percentile(&times, 0.99))
-}
-
-/// p50 of `f` over `iters` calls, in ms, after a warm-up.
-fn time_p50(iters: usize, mut f: impl FnMut() -> Tensor) -> f64 {
-    for _ in 0..20 {
-        let _ = f();
-    }
-    let mut times: Vec<f64> = (0..iters)
-        .map(|_| {
-            let t = Instant::now();
-            let _ = f().double_value(&[0, 0, 0]);
-            t.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
-    times.sort_by(f64::total_cmp);
-    percentile(&times, 0.5)
 }
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
@@ -92,29 +76,26 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     if args.batches.is_empty() || args.batches.iter().any(|&b| b < 1) {
         anyhow::bail!("--batches: every batch size must be at least 1");
     }
+    // The same inference by the experimental plain-Rust forward (one thread, no libtorch
+    // call; the inputs and outputs are still tensors), CPU only.
+    let native = (device == tch::Device::Cpu).then(|| backbone::native::NativeModel::of(&model));
     let mut inference = Vec::new();
+    let mut native_inference = Vec::new();
     for (i, &b) in args.batches.iter().enumerate() {
         let iters = if i == 0 {
             args.iters
         } else {
             (args.iters / 4).max(20)
         };
-        let (p50, p99) = time_inference(
-            &model,
-            &Observation::synthetic(&cfg, b).to_device(device),
-            iters,
-        );
+        let obs = Observation::synthetic(&cfg, b).to_device(device);
+        let (p50, p99) = time_inference(iters, || tch::no_grad(|| model.forward_all(&obs)));
         inference.push((b, p50, p99));
+        if let Some(native) = &native {
+            let (p50, p99) = time_inference(iters, || native.forward_all(&obs));
+            native_inference.push((b, p50, p99));
+        }
     }
     let (_, p50, p99) = inference[0];
-    // The backbone alone at batch 1, tch against the experimental plain-Rust forward (one
-    // thread, no libtorch call).
-    let one = Observation::synthetic(&cfg, 1);
-    let native = backbone::native::NativeBackbone::of(&model.backbone.module, &cfg);
-    let backbone_tch = time_p50(args.iters, || {
-        tch::no_grad(|| model.backbone.module.forward_tokens(&one.to_device(device)))
-    });
-    let backbone_native = time_p50(args.iters, || native.forward_tokens(&one));
 
     // Training: what one MuST step does — backbone, one head, progress head; L1 losses;
     // backward; Adam on each part.
@@ -155,19 +136,23 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     let samples_per_sec =
         (args.train_steps as i64 * args.batch_size) as f64 / t.elapsed().as_secs_f64();
-    let per_batch: Vec<String> = inference
-        .iter()
-        .map(|(b, p50, p99)| {
-            format!(
-                "\"{b}\": {{\"p50_ms\": {p50:.4}, \"p99_ms\": {p99:.4}, \"samples_per_sec\": {:.1}}}",
-                *b as f64 / p50 * 1e3
-            )
-        })
-        .collect();
+    let per_batch = |figures: &[(i64, f64, f64)]| -> String {
+        let v: Vec<String> = figures
+            .iter()
+            .map(|(b, p50, p99)| {
+                format!(
+                    "\"{b}\": {{\"p50_ms\": {p50:.4}, \"p99_ms\": {p99:.4}, \"samples_per_sec\": {:.1}}}",
+                    *b as f64 / p50 * 1e3
+                )
+            })
+            .collect();
+        v.join(", ")
+    };
     if args.json {
         println!(
-            "{{\"impl\": \"rust-tch\", \"p50_ms\": {p50:.4}, \"p99_ms\": {p99:.4}, \"train_samples_per_sec\": {samples_per_sec:.1}, \"inference\": {{{}}}, \"backbone_batch1_p50_ms\": {{\"tch\": {backbone_tch:.4}, \"native\": {backbone_native:.4}}}, \"threads\": {}, \"device\": \"{}\"}}",
-            per_batch.join(", "),
+            "{{\"impl\": \"rust-tch\", \"p50_ms\": {p50:.4}, \"p99_ms\": {p99:.4}, \"train_samples_per_sec\": {samples_per_sec:.1}, \"inference\": {{{}}}, \"native_inference\": {{{}}}, \"threads\": {}, \"device\": \"{}\"}}",
+            per_batch(&inference),
+            per_batch(&native_inference),
             args.threads,
             super::device_name(device)
         );
@@ -180,9 +165,12 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 *b as f64 / p50 * 1e3
             );
         }
-        println!(
-            "backbone alone (batch 1): tch p50 {backbone_tch:.3} ms, plain Rust (experimental, one thread) p50 {backbone_native:.3} ms"
-        );
+        for (b, p50, p99) in &native_inference {
+            println!(
+                "the same in plain Rust (experimental, one thread; batch {b}): p50 {p50:.3} ms, p99 {p99:.3} ms, {:.0} samples/s",
+                *b as f64 / p50 * 1e3
+            );
+        }
         println!(
             "training (batch {}): {samples_per_sec:.0} samples/s",
             args.batch_size

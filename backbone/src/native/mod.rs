@@ -13,17 +13,50 @@ use crate::config::ModelConfig;
 use crate::layers::{Block, ImageStem};
 use crate::model::{Backbone, Observation};
 
+mod heads;
+
+pub use self::heads::NativeModel;
+
 /// A tensor's values, row-major.
-fn values(t: &Tensor) -> Vec<f32> {
+pub(crate) fn values(t: &Tensor) -> Vec<f32> {
     let t = t.detach().to_kind(Kind::Float).contiguous().view([-1]);
     Vec::<f32>::try_from(&t).expect("a float tensor")
 }
 
+/// `a · b`, summed in 16 lanes so that it vectorises.
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut lanes = [0f32; 16];
+    let (ca, cb) = (a.chunks_exact(16), b.chunks_exact(16));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(a, b)| a * b)
+        .sum();
+    for (a, b) in ca.zip(cb) {
+        for i in 0..16 {
+            lanes[i] += a[i] * b[i];
+        }
+    }
+    lanes.iter().sum::<f32>() + tail
+}
+
 /// `y[m, n] = x[m, k] · w[n, k]ᵀ + b[n]` (a linear layer's weights as libtorch keeps them).
-fn linear(x: &[f32], m: usize, w: &Linear, y: &mut Vec<f32>) {
+pub(crate) fn linear(x: &[f32], m: usize, w: &Linear, y: &mut Vec<f32>) {
     let (k, n) = (w.inputs, w.outputs);
     debug_assert_eq!(x.len(), m * k);
     y.clear();
+    if m == 1 {
+        // One row: a dot product per output, reading the weights once and in order
+        // (a matrix product would copy them into its packed layout first).
+        y.extend(
+            w.weight
+                .chunks_exact(k)
+                .zip(&w.bias)
+                .map(|(row, b)| dot(row, x) + b),
+        );
+        return;
+    }
     for _ in 0..m {
         y.extend_from_slice(&w.bias);
     }
@@ -49,7 +82,7 @@ fn linear(x: &[f32], m: usize, w: &Linear, y: &mut Vec<f32>) {
 }
 
 #[derive(Debug, Clone)]
-struct Linear {
+pub(crate) struct Linear {
     weight: Vec<f32>,
     bias: Vec<f32>,
     inputs: usize,
@@ -57,7 +90,7 @@ struct Linear {
 }
 
 impl Linear {
-    fn of(l: &tch::nn::Linear) -> Linear {
+    pub(crate) fn of(l: &tch::nn::Linear) -> Linear {
         let size = l.ws.size();
         Linear {
             weight: values(&l.ws),
@@ -165,13 +198,13 @@ impl Conv {
 }
 
 #[derive(Debug, Clone)]
-struct LayerNorm {
+pub(crate) struct LayerNorm {
     weight: Vec<f32>,
     bias: Vec<f32>,
 }
 
 impl LayerNorm {
-    fn of(l: &tch::nn::LayerNorm) -> LayerNorm {
+    pub(crate) fn of(l: &tch::nn::LayerNorm) -> LayerNorm {
         let d = l.normalized_shape[0] as usize;
         LayerNorm {
             weight: l.ws.as_ref().map(values).unwrap_or(vec![1.0; d]),
@@ -180,7 +213,7 @@ impl LayerNorm {
     }
 
     /// Each row of `x` `[m, d]` normalised (ε 1e-5, as `nn::layer_norm` has it).
-    fn forward(&self, x: &[f32], y: &mut Vec<f32>) {
+    pub(crate) fn forward(&self, x: &[f32], y: &mut Vec<f32>) {
         let d = self.weight.len();
         y.clear();
         for row in x.chunks_exact(d) {
@@ -364,7 +397,7 @@ impl Stem {
 
 /// GELU, `x Φ(x)`, with the error function to 1.5e-7 (Abramowitz and Stegun 7.1.26), a
 /// fifth of what `erff` costs.
-fn gelu(x: f32) -> f32 {
+pub(crate) fn gelu(x: f32) -> f32 {
     let z = x.abs() * std::f32::consts::FRAC_1_SQRT_2;
     let t = 1.0 / (1.0 + 0.327_591_1 * z);
     let poly = t
@@ -527,16 +560,24 @@ impl NativeBackbone {
     /// [`Backbone::forward_tokens`]: every output token `[B, T, D]`, after the last
     /// LayerNorm.
     pub fn forward_tokens(&self, obs: &Observation) -> Tensor {
+        let b = obs.proprio.size()[0];
+        let (t, d) = (self.visible.len() as i64, self.dim as i64);
+        Tensor::from_slice(&self.tokens(obs)).view([b, t, d])
+    }
+
+    /// The tokens of [`forward_tokens`](Self::forward_tokens), row-major.
+    pub(crate) fn tokens(&self, obs: &Observation) -> Vec<f32> {
         let b = obs.proprio.size()[0] as usize;
-        let d = self.dim;
         let pick = values(&obs.pick);
         let pack = values(&obs.pack);
         let proprio = values(&obs.proprio);
         let goal = Vec::<i64>::try_from(&obs.goal.contiguous().view([-1])).expect("token ids");
-        let t = self.visible.len();
-        SCRATCH
-            .with_borrow_mut(|s| self.forward_rows(b, &pick, &pack, &proprio, &goal, s))
-            .view([b as i64, t as i64, d as i64])
+        SCRATCH.with_borrow_mut(|s| self.forward_rows(b, &pick, &pack, &proprio, &goal, s))
+    }
+
+    /// Tokens per sample and their width.
+    pub(crate) fn shape(&self) -> (usize, usize) {
+        (self.visible.len(), self.dim)
     }
 
     fn forward_rows(
@@ -547,7 +588,7 @@ impl NativeBackbone {
         proprio: &[f32],
         goal: &[i64],
         s: &mut Scratch,
-    ) -> Tensor {
+    ) -> Vec<f32> {
         let (d, hw) = (self.dim, self.height * self.width);
         let goal_len = goal.len() / b;
         let t = self.visible.len();
@@ -576,7 +617,7 @@ impl NativeBackbone {
             self.ln.forward(&x, &mut y);
             out.extend_from_slice(&y);
         }
-        Tensor::from_slice(&out)
+        out
     }
 }
 
@@ -604,6 +645,33 @@ mod tests {
             assert_eq!(got.size(), want.size());
             let diff = (&got - &want).abs().max().double_value(&[]);
             assert!(diff < 1e-4, "batch {b}: largest difference {diff}");
+        }
+    }
+
+    #[test]
+    fn the_native_model_matches_forward_all_to_rounding() {
+        tch::manual_seed(11);
+        let cfg = ModelConfig::small();
+        let skills = ["flip", "pick", "pack"].map(String::from).to_vec();
+        let mut model =
+            crate::Model::new(cfg.clone(), crate::PolicyKind::Must, skills, Device::Cpu);
+        // An added skill: its head reads every token, its progress is an output of its own.
+        model.add_skill("center");
+        let native = NativeModel::of(&model);
+        for b in [1, 2] {
+            let obs = Observation::synthetic(&cfg, b);
+            let want = tch::no_grad(|| model.forward_all(&obs));
+            let got = native.forward_all(&obs);
+            let (w, g) = (want.progress.unwrap(), got.progress.unwrap());
+            assert_eq!(g.size(), w.size());
+            let diff = (&g - &w).abs().max().double_value(&[]);
+            assert!(diff < 1e-4, "batch {b}: progress differs by {diff}");
+            assert_eq!(got.chunks.len(), want.chunks.len());
+            for (g, w) in got.chunks.iter().zip(&want.chunks) {
+                assert_eq!(g.size(), w.size());
+                let diff = (g - w).abs().max().double_value(&[]);
+                assert!(diff < 1e-4, "batch {b}: a chunk differs by {diff}");
+            }
         }
     }
 }

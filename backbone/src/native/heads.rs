@@ -1,0 +1,197 @@
+//! The heads in plain Rust: attention pooling, the action heads, the progress head and the
+//! progress outputs of added skills; and [`NativeModel`], the whole model's inference.
+
+use tch::Tensor;
+
+use super::{LayerNorm, Linear, NativeBackbone, gelu, linear, values};
+use crate::layers::AttentionPool;
+use crate::model::{ActionHead, HeadInput, Model, Observation, Outputs};
+
+/// [`AttentionPool`]: a learned probe attends over a sample's tokens.
+#[derive(Debug, Clone)]
+struct Pool {
+    /// The probe's query, `q(probe)`: a constant of the weights, made once.
+    query: Vec<f32>,
+    kv: Linear,
+    proj: Linear,
+    ln: LayerNorm,
+    heads: usize,
+}
+
+impl Pool {
+    fn of(p: &AttentionPool) -> Pool {
+        let q = Linear::of(&p.q);
+        let mut query = Vec::new();
+        linear(&values(&p.probe), 1, &q, &mut query);
+        Pool {
+            query,
+            kv: Linear::of(&p.kv),
+            proj: Linear::of(&p.proj),
+            ln: LayerNorm::of(&p.ln),
+            heads: p.heads as usize,
+        }
+    }
+
+    /// One sample's tokens `[r, D]` → the pooled token `[D]`.
+    fn forward(&self, x: &[f32]) -> Vec<f32> {
+        let d = self.query.len();
+        let r = x.len() / d;
+        let dh = d / self.heads;
+        let mut kv = Vec::new();
+        linear(x, r, &self.kv, &mut kv);
+        let scale = 1.0 / (dh as f32).sqrt();
+        let mut out = vec![0f32; d];
+        let mut att = vec![0f32; r];
+        for h in 0..self.heads {
+            let q = &self.query[h * dh..][..dh];
+            for (j, a) in att.iter_mut().enumerate() {
+                let k = &kv[j * 2 * d + h * dh..][..dh];
+                *a = q.iter().zip(k).map(|(q, k)| q * k).sum::<f32>() * scale;
+            }
+            let most = att.iter().fold(f32::NEG_INFINITY, |m, &a| m.max(a));
+            let mut sum = 0.0;
+            for a in &mut att {
+                *a = (*a - most).exp();
+                sum += *a;
+            }
+            let o = &mut out[h * dh..][..dh];
+            for (j, a) in att.iter().enumerate() {
+                let v = &kv[j * 2 * d + d + h * dh..][..dh];
+                let p = a / sum;
+                o.iter_mut().zip(v).for_each(|(o, v)| *o += p * v);
+            }
+        }
+        let mut projected = Vec::new();
+        linear(&out, 1, &self.proj, &mut projected);
+        let mut pooled = Vec::new();
+        self.ln.forward(&projected, &mut pooled);
+        pooled
+    }
+}
+
+/// A pooled token through a hidden GELU layer and an output layer.
+fn dense(pooled: &[f32], hidden: Option<&Linear>, out: &Linear) -> Vec<f32> {
+    let mut h = Vec::new();
+    let input = match hidden {
+        Some(l) => {
+            linear(pooled, 1, l, &mut h);
+            h.iter_mut().for_each(|v| *v = gelu(*v));
+            &h[..]
+        }
+        None => pooled,
+    };
+    let mut y = Vec::new();
+    linear(input, 1, out, &mut y);
+    y
+}
+
+#[derive(Debug, Clone)]
+struct Head {
+    pool: Pool,
+    hidden: Linear,
+    out: Linear,
+    reads: HeadInput,
+    shape: [i64; 2],
+}
+
+impl Head {
+    fn of(h: &ActionHead) -> Head {
+        Head {
+            pool: Pool::of(&h.pool),
+            hidden: Linear::of(&h.hidden),
+            out: Linear::of(&h.out),
+            reads: h.reads,
+            shape: [h.chunk_len, h.action_dim],
+        }
+    }
+}
+
+/// A pool, maybe a hidden layer, and an output layer read through a sigmoid.
+#[derive(Debug, Clone)]
+struct Progress {
+    pool: Pool,
+    hidden: Option<Linear>,
+    out: Linear,
+    /// Every token (an added skill's own output) or the readouts (the shared head).
+    tokens: bool,
+}
+
+/// [`Model`]'s inference in plain Rust (experimental): [`Model::forward_all`]'s outputs.
+#[derive(Debug, Clone)]
+pub struct NativeModel {
+    backbone: NativeBackbone,
+    readouts: usize,
+    progress: Vec<Progress>,
+    heads: Vec<Head>,
+}
+
+impl NativeModel {
+    pub fn of(model: &Model) -> NativeModel {
+        let mut progress = Vec::new();
+        if let Some(p) = &model.progress {
+            progress.push(Progress {
+                pool: Pool::of(&p.module.pool),
+                hidden: None,
+                out: Linear::of(&p.module.out),
+                tokens: false,
+            });
+        }
+        for (_, p) in &model.progress_outputs {
+            progress.push(Progress {
+                pool: Pool::of(&p.module.pool),
+                hidden: Some(Linear::of(&p.module.hidden)),
+                out: Linear::of(&p.module.out),
+                tokens: true,
+            });
+        }
+        NativeModel {
+            backbone: NativeBackbone::of(&model.backbone.module, &model.config),
+            readouts: model.config.readouts as usize,
+            progress,
+            heads: model
+                .heads
+                .iter()
+                .map(|(_, h)| Head::of(&h.module))
+                .collect(),
+        }
+    }
+
+    /// [`Model::forward_all`]: the backbone, the progress (absent for a single-head model)
+    /// and every head's chunk.
+    pub fn forward_all(&self, obs: &Observation) -> Outputs {
+        let tokens = self.backbone.tokens(obs);
+        let (t, d) = self.backbone.shape();
+        let b = tokens.len() / (t * d);
+        let mut progress = Vec::new();
+        let mut chunks: Vec<Vec<f32>> = vec![Vec::new(); self.heads.len()];
+        for sample in tokens.chunks_exact(t * d) {
+            let readouts = &sample[(t - self.readouts) * d..];
+            for p in &self.progress {
+                let pooled = p.pool.forward(if p.tokens { sample } else { readouts });
+                let y = dense(&pooled, p.hidden.as_ref(), &p.out);
+                progress.extend(y.iter().map(|v| 1.0 / (1.0 + (-v).exp())));
+            }
+            for (head, chunk) in self.heads.iter().zip(&mut chunks) {
+                let input = match head.reads {
+                    HeadInput::Tokens => sample,
+                    HeadInput::Readouts => readouts,
+                };
+                chunk.extend(dense(
+                    &head.pool.forward(input),
+                    Some(&head.hidden),
+                    &head.out,
+                ));
+            }
+        }
+        let b = b as i64;
+        Outputs {
+            progress: (!self.progress.is_empty())
+                .then(|| Tensor::from_slice(&progress).view([b, -1])),
+            chunks: chunks
+                .iter()
+                .zip(&self.heads)
+                .map(|(c, h)| Tensor::from_slice(c).view([b, h.shape[0], h.shape[1]]))
+                .collect(),
+        }
+    }
+}
