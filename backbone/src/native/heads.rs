@@ -195,3 +195,58 @@ impl NativeModel {
         }
     }
 }
+
+impl NativeModel {
+    /// [`Backbone::forward_tokens`](crate::Backbone::forward_tokens).
+    pub fn forward_tokens(&self, obs: &Observation) -> Tensor {
+        self.backbone.forward_tokens(obs)
+    }
+
+    /// [`Model::progress_upto`]: the shared head's columns, then as many added skills' own
+    /// outputs as `columns` takes; `None` for a single-head model.
+    pub fn progress_upto(&self, tokens: &Tensor, columns: usize) -> Option<Tensor> {
+        let first = self.progress.first()?;
+        let shared = if first.tokens { 0 } else { first.out.outputs };
+        let own = columns.saturating_sub(shared);
+        let parts: Vec<&Progress> = self
+            .progress
+            .iter()
+            .filter(|p| !p.tokens)
+            .chain(self.progress.iter().filter(|p| p.tokens).take(own))
+            .collect();
+        let (t, d) = self.backbone.shape();
+        let values = values(tokens);
+        let b = values.len() / (t * d);
+        let mut out = Vec::new();
+        for sample in values.chunks_exact(t * d) {
+            let readouts = &sample[(t - self.readouts) * d..];
+            for p in &parts {
+                let pooled = p.pool.forward(if p.tokens { sample } else { readouts });
+                let y = dense(&pooled, p.hidden.as_ref(), &p.out);
+                out.extend(y.iter().map(|v| 1.0 / (1.0 + (-v).exp())));
+            }
+        }
+        Some(Tensor::from_slice(&out).view([b as i64, -1]))
+    }
+
+    /// [`Model::head_chunk`]: head `index`'s normalised chunks `[B, H, A]`.
+    pub fn head_chunk(&self, index: usize, tokens: &Tensor) -> Tensor {
+        let head = &self.heads[index];
+        let (t, d) = self.backbone.shape();
+        let values = values(tokens);
+        let b = values.len() / (t * d);
+        let mut out = Vec::new();
+        for sample in values.chunks_exact(t * d) {
+            let input = match head.reads {
+                HeadInput::Tokens => sample,
+                HeadInput::Readouts => &sample[(t - self.readouts) * d..],
+            };
+            out.extend(dense(
+                &head.pool.forward(input),
+                Some(&head.hidden),
+                &head.out,
+            ));
+        }
+        Tensor::from_slice(&out).view([b as i64, head.shape[0], head.shape[1]])
+    }
+}

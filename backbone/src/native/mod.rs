@@ -672,6 +672,23 @@ mod tests {
                 let diff = (g - w).abs().max().double_value(&[]);
                 assert!(diff < 1e-4, "batch {b}: a chunk differs by {diff}");
             }
+            // The pieces eval runs: the tokens, some progress columns, one head.
+            let tokens = native.forward_tokens(&obs);
+            let want_tokens = tch::no_grad(|| model.backbone.module.forward_tokens(&obs));
+            for columns in [2, 4] {
+                let g = native.progress_upto(&tokens, columns).unwrap();
+                let w = tch::no_grad(|| model.progress_upto(&want_tokens, columns)).unwrap();
+                assert_eq!(g.size(), w.size(), "{columns} columns");
+                assert!((&g - &w).abs().max().double_value(&[]) < 1e-4);
+            }
+            for head in [0, 3] {
+                let g = native.head_chunk(head, &tokens);
+                let w = tch::no_grad(|| model.head_chunk(head, &want_tokens));
+                assert!(
+                    (&g - &w).abs().max().double_value(&[]) < 1e-4,
+                    "head {head}"
+                );
+            }
         }
     }
 }
