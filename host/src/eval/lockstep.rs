@@ -29,8 +29,8 @@ struct Slot<'s, 'p> {
     /// Its number in the run, and its block's.
     index: usize,
     block: usize,
-    /// The worker that steps it, every tick (its isolated plugins' children share that
-    /// worker's core).
+    /// The worker that stepped it last, which steps it again unless the load moves it (its
+    /// isolated plugins' children follow that worker's core).
     worker: usize,
     episode: ModelEpisode<'s, 'p>,
     video: Option<EpisodeVideo>,
@@ -197,9 +197,6 @@ fn decide_passes(
         .collect()
 }
 
-/// Episodes in flight at once, in whole blocks (at least two): enough to keep every core
-/// busy as blocks thin out (each tick's passes share the cores), few enough that the cells
-/// stay small in memory.
 /// Even out the episodes in flight over the workers, moving as few as it takes (the last
 /// ones of the busiest worker): episodes end at different ticks, and a worker left with
 /// most of those still running would step them while the other cores wait. A moved
@@ -229,7 +226,9 @@ fn rebalance(active: &mut [Slot], lanes: usize) {
     }
 }
 
-/// How many episodes a run keeps in flight at once for blocks of `batch`.
+/// Episodes in flight at once, in whole blocks (at least two): enough to keep every core
+/// busy as blocks thin out (each tick's passes share the cores), few enough that the cells
+/// stay small in memory.
 pub fn in_flight(batch: usize) -> usize {
     (2 * batch).max(48)
 }
