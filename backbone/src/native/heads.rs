@@ -160,43 +160,19 @@ impl NativeModel {
     /// and every head's chunk.
     pub fn forward_all(&self, obs: &Observation) -> Outputs {
         let tokens = self.backbone.tokens(obs);
-        let (t, d) = self.backbone.shape();
-        let b = tokens.len() / (t * d);
-        let mut progress = Vec::new();
-        let mut chunks: Vec<Vec<f32>> = vec![Vec::new(); self.heads.len()];
-        for sample in tokens.chunks_exact(t * d) {
-            let readouts = &sample[(t - self.readouts) * d..];
-            for p in &self.progress {
-                let pooled = p.pool.forward(if p.tokens { sample } else { readouts });
-                let y = dense(&pooled, p.hidden.as_ref(), &p.out);
-                progress.extend(y.iter().map(|v| 1.0 / (1.0 + (-v).exp())));
-            }
-            for (head, chunk) in self.heads.iter().zip(&mut chunks) {
-                let input = match head.reads {
-                    HeadInput::Tokens => sample,
-                    HeadInput::Readouts => readouts,
-                };
-                chunk.extend(dense(
-                    &head.pool.forward(input),
-                    Some(&head.hidden),
-                    &head.out,
-                ));
-            }
-        }
-        let b = b as i64;
+        let b = self.samples(&tokens).count() as i64;
+        let every: Vec<&Progress> = self.progress.iter().collect();
         Outputs {
-            progress: (!self.progress.is_empty())
-                .then(|| Tensor::from_slice(&progress).view([b, -1])),
-            chunks: chunks
+            progress: (!every.is_empty())
+                .then(|| Tensor::from_slice(&self.progress_rows(&tokens, &every)).view([b, -1])),
+            chunks: self
+                .heads
                 .iter()
-                .zip(&self.heads)
-                .map(|(c, h)| Tensor::from_slice(c).view([b, h.shape[0], h.shape[1]]))
+                .map(|h| self.chunk_rows(h, &tokens))
                 .collect(),
         }
     }
-}
 
-impl NativeModel {
     /// [`Backbone::forward_tokens`](crate::Backbone::forward_tokens).
     pub fn forward_tokens(&self, obs: &Observation) -> Tensor {
         self.backbone.forward_tokens(obs)
@@ -214,32 +190,46 @@ impl NativeModel {
             .filter(|p| !p.tokens)
             .chain(self.progress.iter().filter(|p| p.tokens).take(own))
             .collect();
-        let (t, d) = self.backbone.shape();
         let values = values(tokens);
-        let b = values.len() / (t * d);
+        let b = self.samples(&values).count() as i64;
+        Some(Tensor::from_slice(&self.progress_rows(&values, &parts)).view([b, -1]))
+    }
+
+    /// [`Model::head_chunk`]: head `index`'s normalised chunks `[B, H, A]`.
+    pub fn head_chunk(&self, index: usize, tokens: &Tensor) -> Tensor {
+        self.chunk_rows(&self.heads[index], &values(tokens))
+    }
+
+    /// Each sample of `tokens` (`[B, T, D]`, row-major): its every token and its readouts.
+    fn samples<'t>(&self, tokens: &'t [f32]) -> impl Iterator<Item = (&'t [f32], &'t [f32])> {
+        let (t, d) = self.backbone.shape();
+        let readouts = self.readouts;
+        tokens
+            .chunks_exact(t * d)
+            .map(move |sample| (sample, &sample[(t - readouts) * d..]))
+    }
+
+    /// The outputs of `parts`, in turn, for each sample: `[B, columns]`, row-major.
+    fn progress_rows(&self, tokens: &[f32], parts: &[&Progress]) -> Vec<f32> {
         let mut out = Vec::new();
-        for sample in values.chunks_exact(t * d) {
-            let readouts = &sample[(t - self.readouts) * d..];
-            for p in &parts {
+        for (sample, readouts) in self.samples(tokens) {
+            for p in parts {
                 let pooled = p.pool.forward(if p.tokens { sample } else { readouts });
                 let y = dense(&pooled, p.hidden.as_ref(), &p.out);
                 out.extend(y.iter().map(|v| 1.0 / (1.0 + (-v).exp())));
             }
         }
-        Some(Tensor::from_slice(&out).view([b as i64, -1]))
+        out
     }
 
-    /// [`Model::head_chunk`]: head `index`'s normalised chunks `[B, H, A]`.
-    pub fn head_chunk(&self, index: usize, tokens: &Tensor) -> Tensor {
-        let head = &self.heads[index];
-        let (t, d) = self.backbone.shape();
-        let values = values(tokens);
-        let b = values.len() / (t * d);
+    /// `head`'s normalised chunks `[B, H, A]` for the samples of `tokens`.
+    fn chunk_rows(&self, head: &Head, tokens: &[f32]) -> Tensor {
+        let b = self.samples(tokens).count() as i64;
         let mut out = Vec::new();
-        for sample in values.chunks_exact(t * d) {
+        for (sample, readouts) in self.samples(tokens) {
             let input = match head.reads {
                 HeadInput::Tokens => sample,
-                HeadInput::Readouts => &sample[(t - self.readouts) * d..],
+                HeadInput::Readouts => readouts,
             };
             out.extend(dense(
                 &head.pool.forward(input),
@@ -247,6 +237,6 @@ impl NativeModel {
                 &head.out,
             ));
         }
-        Tensor::from_slice(&out).view([b as i64, head.shape[0], head.shape[1]])
+        Tensor::from_slice(&out).view([b, head.shape[0], head.shape[1]])
     }
 }

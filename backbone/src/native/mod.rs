@@ -18,7 +18,7 @@ mod heads;
 pub use self::heads::NativeModel;
 
 /// A tensor's values, row-major.
-pub(crate) fn values(t: &Tensor) -> Vec<f32> {
+fn values(t: &Tensor) -> Vec<f32> {
     let t = t.detach().to_kind(Kind::Float).contiguous().view([-1]);
     Vec::<f32>::try_from(&t).expect("a float tensor")
 }
@@ -42,7 +42,7 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// `y[m, n] = x[m, k] · w[n, k]ᵀ + b[n]` (a linear layer's weights as libtorch keeps them).
-pub(crate) fn linear(x: &[f32], m: usize, w: &Linear, y: &mut Vec<f32>) {
+fn linear(x: &[f32], m: usize, w: &Linear, y: &mut Vec<f32>) {
     let (k, n) = (w.inputs, w.outputs);
     debug_assert_eq!(x.len(), m * k);
     y.clear();
@@ -82,23 +82,27 @@ pub(crate) fn linear(x: &[f32], m: usize, w: &Linear, y: &mut Vec<f32>) {
 }
 
 #[derive(Debug, Clone)]
-pub(crate) struct Linear {
+struct Linear {
     weight: Vec<f32>,
     bias: Vec<f32>,
     inputs: usize,
     outputs: usize,
 }
 
+/// A layer's weights `[out, ...]` and its bias (zeros where it has none), row-major.
+fn weight_and_bias(ws: &Tensor, bs: &Option<Tensor>) -> (Vec<f32>, Vec<f32>) {
+    let outputs = ws.size()[0] as usize;
+    let bias = bs.as_ref().map_or_else(|| vec![0.0; outputs], values);
+    (values(ws), bias)
+}
+
 impl Linear {
-    pub(crate) fn of(l: &tch::nn::Linear) -> Linear {
+    fn of(l: &tch::nn::Linear) -> Linear {
         let size = l.ws.size();
+        let (weight, bias) = weight_and_bias(&l.ws, &l.bs);
         Linear {
-            weight: values(&l.ws),
-            bias: l
-                .bs
-                .as_ref()
-                .map(values)
-                .unwrap_or(vec![0.0; size[0] as usize]),
+            weight,
+            bias,
             inputs: size[1] as usize,
             outputs: size[0] as usize,
         }
@@ -120,13 +124,10 @@ struct Conv {
 impl Conv {
     fn of(c: &tch::nn::Conv2D, stride: usize, padding: usize) -> Conv {
         let size = c.ws.size();
+        let (weight, bias) = weight_and_bias(&c.ws, &c.bs);
         Conv {
-            weight: values(&c.ws),
-            bias: c
-                .bs
-                .as_ref()
-                .map(values)
-                .unwrap_or(vec![0.0; size[0] as usize]),
+            weight,
+            bias,
             inputs: size[1] as usize,
             outputs: size[0] as usize,
             kernel: size[2] as usize,
@@ -198,13 +199,13 @@ impl Conv {
 }
 
 #[derive(Debug, Clone)]
-pub(crate) struct LayerNorm {
+struct LayerNorm {
     weight: Vec<f32>,
     bias: Vec<f32>,
 }
 
 impl LayerNorm {
-    pub(crate) fn of(l: &tch::nn::LayerNorm) -> LayerNorm {
+    fn of(l: &tch::nn::LayerNorm) -> LayerNorm {
         let d = l.normalized_shape[0] as usize;
         LayerNorm {
             weight: l.ws.as_ref().map(values).unwrap_or(vec![1.0; d]),
@@ -213,7 +214,7 @@ impl LayerNorm {
     }
 
     /// Each row of `x` `[m, d]` normalised (ε 1e-5, as `nn::layer_norm` has it).
-    pub(crate) fn forward(&self, x: &[f32], y: &mut Vec<f32>) {
+    fn forward(&self, x: &[f32], y: &mut Vec<f32>) {
         let d = self.weight.len();
         y.clear();
         for row in x.chunks_exact(d) {
@@ -240,6 +241,11 @@ struct Stem {
     cloud: Linear,
     keypoint_scale: Vec<f32>,
     edges: bool,
+    /// The stem input's x and y channels `[2, H, W]`, and the mid-level maps' x (per
+    /// column) and y (per row): fixed by the image size, made once.
+    coords: Vec<f32>,
+    mid_xs: Vec<f32>,
+    mid_ys: Vec<f32>,
 }
 
 /// Scratch buffers a forward pass reuses.
@@ -266,8 +272,18 @@ fn grid(i: usize, n: usize) -> f32 {
 }
 
 impl Stem {
-    fn of(s: &ImageStem) -> Stem {
+    fn of(s: &ImageStem, cfg: &ModelConfig) -> Stem {
+        let linspace =
+            |n: i64| -> Vec<f32> { (0..n as usize).map(|i| grid(i, n as usize)).collect() };
+        let (h, w) = (cfg.image_height as usize, cfg.image_width as usize);
+        let (xs, ys) = (linspace(cfg.image_width), linspace(cfg.image_height));
+        let mut coords: Vec<f32> = (0..h).flat_map(|_| xs.iter().copied()).collect();
+        coords.extend(ys.iter().flat_map(|&y| std::iter::repeat_n(y, w)));
+        let (mid_h, mid_w) = cfg.mid_grid();
         Stem {
+            coords,
+            mid_xs: linspace(mid_w),
+            mid_ys: linspace(mid_h),
             conv1: Conv::of(&s.conv1, 2, 2),
             conv2: Conv::of(&s.conv2, 2, 1),
             conv3: Conv::of(&s.conv3, 3, 0),
@@ -289,12 +305,7 @@ impl Stem {
         for class in [1.0, 2.0, 3.0] {
             f.extend(raw[hw..2 * hw].iter().map(|&v| (v == class) as u8 as f32));
         }
-        for _ in 0..h {
-            f.extend((0..w).map(|j| grid(j, w)));
-        }
-        for i in 0..h {
-            f.extend(std::iter::repeat_n(grid(i, h), w));
-        }
+        f.extend_from_slice(&self.coords);
         let cloud = self.cloud_features(&s.features, h, w);
 
         self.conv1.forward(&s.features, h, w, &mut s.col, &mut s.a);
@@ -314,8 +325,8 @@ impl Stem {
                 for j in 0..w2 {
                     let e = (map[i * w2 + j] * scale - most).exp();
                     sum += e;
-                    sx += e * grid(j, w2);
-                    sy += e * grid(i, h2);
+                    sx += e * self.mid_xs[j];
+                    sy += e * self.mid_ys[i];
                 }
             }
             kp[c] = sx / sum;
@@ -397,7 +408,7 @@ impl Stem {
 
 /// GELU, `x Φ(x)`, with the error function to 1.5e-7 (Abramowitz and Stegun 7.1.26), a
 /// fifth of what `erff` costs.
-pub(crate) fn gelu(x: f32) -> f32 {
+fn gelu(x: f32) -> f32 {
     let z = x.abs() * std::f32::consts::FRAC_1_SQRT_2;
     let t = 1.0 / (1.0 + 0.327_591_1 * z);
     let poly = t
@@ -541,8 +552,8 @@ impl NativeBackbone {
             })
             .collect();
         NativeBackbone {
-            pick: Stem::of(&b.pick_stem),
-            pack: Stem::of(&b.pack_stem),
+            pick: Stem::of(&b.pick_stem, cfg),
+            pack: Stem::of(&b.pack_stem, cfg),
             proprio: Linear::of(&b.proprio),
             proprio_pos: values(&b.proprio_pos),
             words: values(&b.words.ws),
@@ -566,7 +577,7 @@ impl NativeBackbone {
     }
 
     /// The tokens of [`forward_tokens`](Self::forward_tokens), row-major.
-    pub(crate) fn tokens(&self, obs: &Observation) -> Vec<f32> {
+    fn tokens(&self, obs: &Observation) -> Vec<f32> {
         let b = obs.proprio.size()[0] as usize;
         let pick = values(&obs.pick);
         let pack = values(&obs.pack);
@@ -576,7 +587,7 @@ impl NativeBackbone {
     }
 
     /// Tokens per sample and their width.
-    pub(crate) fn shape(&self) -> (usize, usize) {
+    fn shape(&self) -> (usize, usize) {
         (self.visible.len(), self.dim)
     }
 
