@@ -3,7 +3,7 @@
 
 use tch::Tensor;
 
-use super::{LayerNorm, Linear, NativeBackbone, gelu, linear, values};
+use super::{LayerNorm, Linear, NativeBackbone, Row, gelu, linear, values};
 use crate::layers::AttentionPool;
 use crate::model::{ActionHead, HeadInput, Model, Observation, Outputs};
 
@@ -165,10 +165,15 @@ impl NativeModel {
         Outputs {
             progress: (!every.is_empty())
                 .then(|| Tensor::from_slice(&self.progress_rows(&tokens, &every)).view([b, -1])),
-            chunks: self
-                .heads
-                .iter()
-                .map(|h| self.chunk_rows(h, &tokens))
+            chunks: (0..self.heads.len())
+                .map(|h| {
+                    let shape = self.heads[h].shape;
+                    let chunks: Vec<f32> = self
+                        .samples(&tokens)
+                        .flat_map(|(sample, _)| self.chunk_of(h, sample))
+                        .collect();
+                    Tensor::from_slice(&chunks).view([b, shape[0], shape[1]])
+                })
                 .collect(),
         }
     }
@@ -181,6 +186,33 @@ impl NativeModel {
     /// [`Model::progress_upto`]: the shared head's columns, then as many added skills' own
     /// outputs as `columns` takes; `None` for a single-head model.
     pub fn progress_upto(&self, tokens: &Tensor, columns: usize) -> Option<Tensor> {
+        let values = values(tokens);
+        let b = self.samples(&values).count() as i64;
+        let rows = self.progress_of(&values, columns)?;
+        Some(Tensor::from_slice(&rows).view([b, -1]))
+    }
+
+    /// [`Model::head_chunk`]: head `index`'s normalised chunks `[B, H, A]`.
+    pub fn head_chunk(&self, index: usize, tokens: &Tensor) -> Tensor {
+        let head = &self.heads[index];
+        let values = values(tokens);
+        let b = self.samples(&values).count() as i64;
+        let chunks: Vec<f32> = self
+            .samples(&values)
+            .flat_map(|(sample, _)| self.chunk_of(index, sample))
+            .collect();
+        Tensor::from_slice(&chunks).view([b, head.shape[0], head.shape[1]])
+    }
+
+    /// Every output token of each row, `[B, T, D]` row-major (see
+    /// [`NativeBackbone::tokens_of`]).
+    pub fn tokens_of(&self, rows: &[Row]) -> Vec<f32> {
+        self.backbone.tokens_of(rows)
+    }
+
+    /// [`progress_upto`](Self::progress_upto) of tokens `[B, T, D]`: `[B, columns']`
+    /// row-major, `None` for a single-head model.
+    pub fn progress_of(&self, tokens: &[f32], columns: usize) -> Option<Vec<f32>> {
         let first = self.progress.first()?;
         let shared = if first.tokens { 0 } else { first.out.outputs };
         let own = columns.saturating_sub(shared);
@@ -190,14 +222,24 @@ impl NativeModel {
             .filter(|p| !p.tokens)
             .chain(self.progress.iter().filter(|p| p.tokens).take(own))
             .collect();
-        let values = values(tokens);
-        let b = self.samples(&values).count() as i64;
-        Some(Tensor::from_slice(&self.progress_rows(&values, &parts)).view([b, -1]))
+        Some(self.progress_rows(tokens, &parts))
     }
 
-    /// [`Model::head_chunk`]: head `index`'s normalised chunks `[B, H, A]`.
-    pub fn head_chunk(&self, index: usize, tokens: &Tensor) -> Tensor {
-        self.chunk_rows(&self.heads[index], &values(tokens))
+    /// Head `index`'s normalised chunk `H·A` for one sample's tokens `[T, D]`.
+    pub fn chunk_of(&self, index: usize, sample: &[f32]) -> Vec<f32> {
+        let head = &self.heads[index];
+        let (t, d) = self.backbone.shape();
+        let input = match head.reads {
+            HeadInput::Tokens => sample,
+            HeadInput::Readouts => &sample[(t - self.readouts) * d..],
+        };
+        dense(&head.pool.forward(input), Some(&head.hidden), &head.out)
+    }
+
+    /// Values in one sample's tokens, `T·D`.
+    pub fn sample_len(&self) -> usize {
+        let (t, d) = self.backbone.shape();
+        t * d
     }
 
     /// Each sample of `tokens` (`[B, T, D]`, row-major): its every token and its readouts.
@@ -220,23 +262,5 @@ impl NativeModel {
             }
         }
         out
-    }
-
-    /// `head`'s normalised chunks `[B, H, A]` for the samples of `tokens`.
-    fn chunk_rows(&self, head: &Head, tokens: &[f32]) -> Tensor {
-        let b = self.samples(tokens).count() as i64;
-        let mut out = Vec::new();
-        for (sample, readouts) in self.samples(tokens) {
-            let input = match head.reads {
-                HeadInput::Tokens => sample,
-                HeadInput::Readouts => readouts,
-            };
-            out.extend(dense(
-                &head.pool.forward(input),
-                Some(&head.hidden),
-                &head.out,
-            ));
-        }
-        Tensor::from_slice(&out).view([b, head.shape[0], head.shape[1]])
     }
 }

@@ -296,13 +296,13 @@ impl Stem {
     }
 
     /// One raw image `[2, h, w]` (height, class id) → its `P + 2` tokens, appended to `out`.
-    fn forward(&self, raw: &[f32], h: usize, w: usize, s: &mut Scratch, out: &mut Vec<f32>) {
+    fn forward(&self, raw: &[u8], h: usize, w: usize, s: &mut Scratch, out: &mut Vec<f32>) {
         let hw = h * w;
         // The stem input: height, the object, tool and goal masks, x and y.
         let f = &mut s.features;
         f.clear();
-        f.extend(raw[..hw].iter().map(|v| v / 255.0));
-        for class in [1.0, 2.0, 3.0] {
+        f.extend(raw[..hw].iter().map(|&v| v as f32 / 255.0));
+        for class in [1, 2, 3] {
             f.extend(raw[hw..2 * hw].iter().map(|&v| (v == class) as u8 as f32));
         }
         f.extend_from_slice(&self.coords);
@@ -442,76 +442,85 @@ impl Layer {
         }
     }
 
-    /// `x` `[t, d]` in place; token `i` attends to the first `visible[i]` tokens.
-    fn forward(&self, x: &mut [f32], t: usize, visible: &[usize], s: &mut Scratch) {
-        let d = x.len() / t;
+    /// `x` `[samples · t, d]` in place; within a sample, token `i` attends to the first
+    /// `visible[i]` tokens. The linear layers take every sample's tokens in one product;
+    /// each output row is summed in the same order whatever the other rows, so a sample's
+    /// result does not depend on the batch it is in.
+    fn forward(&self, x: &mut [f32], samples: usize, visible: &[usize], s: &mut Scratch) {
+        let t = visible.len();
+        let rows = samples * t;
+        let d = x.len() / rows;
         let (heads, dh) = (self.heads, d / self.heads);
         self.ln1.forward(x, &mut s.a);
-        linear(&s.a, t, &self.qkv, &mut s.b);
+        linear(&s.a, rows, &self.qkv, &mut s.b);
         let scale = 1.0 / (dh as f32).sqrt();
         s.c.clear();
-        s.c.resize(t * d, 0.0);
+        s.c.resize(rows * d, 0.0);
         let mut att = vec![0f32; t * t];
-        for hd in 0..heads {
-            let (q, k, v) = (hd * dh, d + hd * dh, 2 * d + hd * dh);
-            // SAFETY: q, k and v are [t, dh] views of qkv [t, 3d] (row stride 3d); att is
-            // [t, t]; the head's output a [t, dh] view of c [t, d] (row stride d).
-            unsafe {
-                matrixmultiply::sgemm(
-                    t,
-                    dh,
-                    t,
-                    scale,
-                    s.b.as_ptr().add(q),
-                    3 * d as isize,
-                    1,
-                    s.b.as_ptr().add(k),
-                    1,
-                    3 * d as isize,
-                    0.0,
-                    att.as_mut_ptr(),
-                    t as isize,
-                    1,
-                );
-            }
-            // Each row's softmax over the tokens it may see; the others weigh nothing.
-            for (i, row) in att.chunks_exact_mut(t).enumerate() {
-                let keys = visible[i];
-                let most = row[..keys].iter().fold(f32::NEG_INFINITY, |m, &a| m.max(a));
-                let mut sum = 0.0;
-                for a in &mut row[..keys] {
-                    *a = (*a - most).exp();
-                    sum += *a;
+        for sample in 0..samples {
+            let (qkv, out) = (sample * t * 3 * d, sample * t * d);
+            for hd in 0..heads {
+                let (q, k, v) = (qkv + hd * dh, qkv + d + hd * dh, qkv + 2 * d + hd * dh);
+                // SAFETY: q, k and v are [t, dh] views of the sample's qkv [t, 3d] (row
+                // stride 3d); att is [t, t]; the head's output a [t, dh] view of the
+                // sample's c [t, d] (row stride d).
+                unsafe {
+                    matrixmultiply::sgemm(
+                        t,
+                        dh,
+                        t,
+                        scale,
+                        s.b.as_ptr().add(q),
+                        3 * d as isize,
+                        1,
+                        s.b.as_ptr().add(k),
+                        1,
+                        3 * d as isize,
+                        0.0,
+                        att.as_mut_ptr(),
+                        t as isize,
+                        1,
+                    );
                 }
-                let inv = 1.0 / sum;
-                row[..keys].iter_mut().for_each(|a| *a *= inv);
-                row[keys..].iter_mut().for_each(|a| *a = 0.0);
-            }
-            unsafe {
-                matrixmultiply::sgemm(
-                    t,
-                    t,
-                    dh,
-                    1.0,
-                    att.as_ptr(),
-                    t as isize,
-                    1,
-                    s.b.as_ptr().add(v),
-                    3 * d as isize,
-                    1,
-                    0.0,
-                    s.c.as_mut_ptr().add(hd * dh),
-                    d as isize,
-                    1,
-                );
+                // Each row's softmax over the tokens it may see; the others weigh nothing.
+                for (i, row) in att.chunks_exact_mut(t).enumerate() {
+                    let keys = visible[i];
+                    let most = row[..keys].iter().fold(f32::NEG_INFINITY, |m, &a| m.max(a));
+                    let mut sum = 0.0;
+                    for a in &mut row[..keys] {
+                        *a = (*a - most).exp();
+                        sum += *a;
+                    }
+                    let inv = 1.0 / sum;
+                    row[..keys].iter_mut().for_each(|a| *a *= inv);
+                    row[keys..].iter_mut().for_each(|a| *a = 0.0);
+                }
+                unsafe {
+                    matrixmultiply::sgemm(
+                        t,
+                        t,
+                        dh,
+                        1.0,
+                        att.as_ptr(),
+                        t as isize,
+                        1,
+                        s.b.as_ptr().add(v),
+                        3 * d as isize,
+                        1,
+                        0.0,
+                        s.c.as_mut_ptr().add(out + hd * dh),
+                        d as isize,
+                        1,
+                    );
+                }
             }
         }
-        linear(&s.c, t, &self.proj, &mut s.a);
+        linear(&s.c, rows, &self.proj, &mut s.a);
         x.iter_mut().zip(&s.a).for_each(|(x, a)| *x += a);
         self.ln2.forward(x, &mut s.a);
-        linear(&s.a, t, &self.fc1, &mut s.b);
+        linear(&s.a, rows, &self.fc1, &mut s.b);
         s.b.iter_mut().for_each(|v| *v = gelu(*v));
-        linear(&s.b, t, &self.fc2, &mut s.a);
+        linear(&s.b, rows, &self.fc2, &mut s.a);
         x.iter_mut().zip(&s.a).for_each(|(x, a)| *x += a);
     }
 }
@@ -579,63 +588,80 @@ impl NativeBackbone {
     /// The tokens of [`forward_tokens`](Self::forward_tokens), row-major.
     fn tokens(&self, obs: &Observation) -> Vec<f32> {
         let b = obs.proprio.size()[0] as usize;
-        let pick = values(&obs.pick);
-        let pack = values(&obs.pack);
+        let bytes = |t: &Tensor| {
+            Vec::<u8>::try_from(&t.to_kind(Kind::Uint8).contiguous().view([-1]))
+                .expect("byte images")
+        };
+        let (pick, pack) = (bytes(&obs.pick), bytes(&obs.pack));
         let proprio = values(&obs.proprio);
         let goal = Vec::<i64>::try_from(&obs.goal.contiguous().view([-1])).expect("token ids");
-        SCRATCH.with_borrow_mut(|s| self.forward_rows(b, &pick, &pack, &proprio, &goal, s))
+        let (image, p, g) = (pick.len() / b, proprio.len() / b, goal.len() / b);
+        let rows: Vec<Row> = (0..b)
+            .map(|i| Row {
+                pick: &pick[i * image..][..image],
+                pack: &pack[i * image..][..image],
+                proprio: &proprio[i * p..][..p],
+                goal: &goal[i * g..][..g],
+            })
+            .collect();
+        self.tokens_of(&rows)
     }
 
     /// Tokens per sample and their width.
-    fn shape(&self) -> (usize, usize) {
+    pub fn shape(&self) -> (usize, usize) {
         (self.visible.len(), self.dim)
     }
 
-    fn forward_rows(
-        &self,
-        b: usize,
-        pick: &[f32],
-        pack: &[f32],
-        proprio: &[f32],
-        goal: &[i64],
-        s: &mut Scratch,
-    ) -> Vec<f32> {
+    /// Every output token of each row, `[B, T, D]` row-major. A row's tokens are the same,
+    /// bit for bit, whichever rows it is computed with.
+    pub fn tokens_of(&self, rows: &[Row]) -> Vec<f32> {
+        let mut s = SCRATCH.lock().map(|mut p| p.pop()).ok().flatten().unwrap_or_default();
+        let tokens = self.forward_rows(rows, &mut s);
+        if let Ok(mut pool) = SCRATCH.lock() {
+            pool.push(s);
+        }
+        tokens
+    }
+
+    fn forward_rows(&self, rows: &[Row], s: &mut Scratch) -> Vec<f32> {
         let (d, hw) = (self.dim, self.height * self.width);
-        let goal_len = goal.len() / b;
         let t = self.visible.len();
-        let mut out = Vec::with_capacity(b * t * d);
-        let mut x = Vec::with_capacity(t * d);
+        let mut x = Vec::with_capacity(rows.len() * t * d);
         let mut y = Vec::with_capacity(t * d);
-        for i in 0..b {
-            x.clear();
-            for (k, &w) in goal[i * goal_len..][..goal_len].iter().enumerate() {
+        for row in rows {
+            for (k, &w) in row.goal.iter().enumerate() {
                 let w = w as usize;
                 x.extend((0..d).map(|c| self.words[w * d + c] + self.words_pos[k * d + c]));
             }
             let (h, wd) = (self.height, self.width);
-            self.pick
-                .forward(&pick[i * 2 * hw..][..2 * hw], h, wd, s, &mut x);
-            self.pack
-                .forward(&pack[i * 2 * hw..][..2 * hw], h, wd, s, &mut x);
-            let p = proprio.len() / b;
-            linear(&proprio[i * p..][..p], 1, &self.proprio, &mut y);
+            self.pick.forward(&row.pick[..2 * hw], h, wd, s, &mut x);
+            self.pack.forward(&row.pack[..2 * hw], h, wd, s, &mut x);
+            linear(row.proprio, 1, &self.proprio, &mut y);
             x.extend(y.iter().zip(&self.proprio_pos).map(|(a, b)| a + b));
             x.extend_from_slice(&self.readouts);
-            debug_assert_eq!(x.len(), t * d);
-            for layer in &self.layers {
-                layer.forward(&mut x, t, &self.visible, s);
-            }
-            self.ln.forward(&x, &mut y);
-            out.extend_from_slice(&y);
         }
-        out
+        debug_assert_eq!(x.len(), rows.len() * t * d);
+        for layer in &self.layers {
+            layer.forward(&mut x, rows.len(), &self.visible, s);
+        }
+        self.ln.forward(&x, &mut y);
+        y
     }
 }
 
-thread_local! {
-    /// Each thread's buffers, kept from one forward pass to the next.
-    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::new(Scratch::default());
+/// One sample's inputs as the host holds them: both cameras' images `[2, H, W]` (height,
+/// class id), the normalised proprio and the instruction's token ids.
+#[derive(Clone, Copy, Debug)]
+pub struct Row<'a> {
+    pub pick: &'a [u8],
+    pub pack: &'a [u8],
+    pub proprio: &'a [f32],
+    pub goal: &'a [i64],
 }
+
+/// Buffers kept from one forward pass to the next, one set per pass running at once (a
+/// pool rather than per thread: eval runs its passes on threads that live one tick).
+static SCRATCH: std::sync::Mutex<Vec<Scratch>> = std::sync::Mutex::new(Vec::new());
 
 #[cfg(test)]
 mod tests {
@@ -656,6 +682,31 @@ mod tests {
             assert_eq!(got.size(), want.size());
             let diff = (&got - &want).abs().max().double_value(&[]);
             assert!(diff < 1e-4, "batch {b}: largest difference {diff}");
+        }
+    }
+
+    #[test]
+    fn a_rows_tokens_do_not_depend_on_the_rows_beside_it() {
+        tch::manual_seed(5);
+        let cfg = ModelConfig::small();
+        let vs = nn::VarStore::new(Device::Cpu);
+        let native = NativeBackbone::of(&Backbone::new(vs.root(), &cfg), &cfg);
+        let obs = Observation::synthetic(&cfg, 3);
+        let together = native.tokens(&obs);
+        let per_row = together.len() / 3;
+        for i in 0..3 {
+            let alone = native.tokens(&Observation {
+                pick: obs.pick.narrow(0, i, 1),
+                pack: obs.pack.narrow(0, i, 1),
+                proprio: obs.proprio.narrow(0, i, 1),
+                goal: obs.goal.narrow(0, i, 1),
+            });
+            let beside = &together[i as usize * per_row..][..per_row];
+            // Bit for bit: a batched evaluation must give each episode batch 1's numbers.
+            assert!(
+                alone.iter().zip(beside).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "row {i} differs when computed with the others"
+            );
         }
     }
 

@@ -1,5 +1,7 @@
-//! `--batch`: how many consecutive model episodes form a block that steps in lockstep,
-//! sharing each forward pass.
+//! `--batch` and `--inference`: how many consecutive model episodes form a block that
+//! steps in lockstep, sharing each forward pass, and what computes that pass.
+
+pub use crate::eval::Engine;
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct BatchArgs {
@@ -10,6 +12,12 @@ pub struct BatchArgs {
     /// or a resumed run holds).
     #[arg(long = "batch", value_name = "N", default_value_t = 8, value_parser = parse_batch)]
     pub size: usize,
+    /// What computes the model's inferences: `native` (plain Rust on the CPU, whose every
+    /// episode's numbers are the same at any batch), `libtorch` (tch; the path of the
+    /// reports from before, on the CPU or a GPU), `auto` (native on the CPU, libtorch on a
+    /// GPU).
+    #[arg(long, value_enum, value_name = "ENGINE", default_value_t = Engine::Auto)]
+    pub inference: Engine,
 }
 
 fn parse_batch(s: &str) -> Result<usize, String> {

@@ -246,6 +246,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             crate::plugins::prestart(&sequence, episodes.len().min(in_flight));
             backbone::init_threads();
             let device = args.device.resolve()?;
+            let engine = args.batch.inference.resolve(device)?;
             let mut reports = Vec::new();
             for (m, dir) in args.models.iter().enumerate() {
                 let (model, file) = backbone::load(dir, device)?;
@@ -265,7 +266,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                             skill_hysteresis: args.skill_hysteresis.clone(),
                         },
                     ),
-                )?;
+                )?
+                .with_inference(engine);
                 let label = format!("{} ({})", model.kind.name(), dir.display());
                 let lp = closed_loop(&policy, &sequence);
                 let log_path = args.out.join(format!("episodes/model-{m}.jsonl"));
@@ -273,6 +275,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                     &log_path,
                     run_of(serde_json::json!({
                         "batch": args.batch.size,
+                        "inference": engine.name(),
                         "model": dir.display().to_string(),
                         "model_file": serde_json::to_value(&file)?,
                         "closed_loop": serde_json::to_value(&lp)?,

@@ -189,7 +189,9 @@ fn suite(task: &Task, object: &crate::cell::ObjectKind, n: u32, seed: u64) -> Ve
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let registry = args.plugins.load_all()?;
     backbone::init_threads();
-    let (model, file) = backbone::load(&args.model, args.device.resolve()?)?;
+    let device = args.device.resolve()?;
+    let engine = args.batch.inference.resolve(device)?;
+    let (model, file) = backbone::load(&args.model, device)?;
     if model.kind != backbone::PolicyKind::Must {
         anyhow::bail!(
             "{}: a {} model has no per-skill heads to regress",
@@ -250,6 +252,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 "suites": suites.iter().map(|(n, _, k)| format!("{n}:{k}")).collect::<Vec<_>>(),
                 "seed": args.seed,
                 "batch": args.batch.size,
+                "inference": engine.name(),
                 "shard": shard.to_string(),
                 "camera_noise": args.camera.camera_noise.to_string(),
             });
@@ -279,7 +282,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             &sequence,
             &registry.plugins,
             settings.clone(),
-        )?;
+        )?
+        .with_inference(engine);
         let planned = suite(&task, &object, n, args.seed);
         let first = offset - n as usize;
         let mut entries: BTreeMap<usize, EpisodeEntry> = BTreeMap::new();

@@ -3,6 +3,7 @@
 //! ProGSS picks the skill and that skill's head gives the next chunk; a single-head model
 //! has no selector. The plugins' success tests only score the episode; they never steer it.
 
+use backbone::native::{NativeModel, Row};
 use backbone::{Model, Normalization, Observation, PolicyKind, tokenize};
 use serde::Serialize;
 use skill_api::{Action, CellView, Pose};
@@ -32,6 +33,9 @@ pub struct ModelPolicy<'a> {
     /// Temporal ensembling of overlapping chunks (see [`ChunkBuffer`]): the decay per step of
     /// an older prediction's weight, or `None` to run the newest chunk alone.
     pub ensemble: Option<f32>,
+    /// The model's inference in plain Rust, which the closed loop runs in place of
+    /// libtorch when present (see [`ModelPolicy::with_inference`]).
+    pub native: Option<NativeModel>,
 }
 
 /// One inference of an episode, for the report and the progress plots.
@@ -95,8 +99,15 @@ pub(crate) struct Steering<'p> {
 /// The first half of a forward pass: the backbone's output tokens (which stay with the
 /// thread that runs the model) and ρ as plain numbers, row-major `[B, N]` (MuST).
 struct Trunk {
-    tokens: Tensor,
+    tokens: Tokens,
     progress: Option<(Vec<f32>, usize)>,
+}
+
+/// The backbone's output tokens `[B, T, D]`, where the pass that made them keeps them.
+enum Tokens {
+    Libtorch(Tensor),
+    /// Row-major, `T·D` values a row.
+    Native(Vec<f32>),
 }
 
 /// What ProGSS made of one row's ρ: the head to run and the log's view of the choice.
@@ -141,6 +152,27 @@ impl ModelPolicy<'_> {
     /// chosen heads then run in [`forward_heads`](Self::forward_heads). Only the progress
     /// columns the task reads are computed.
     fn forward_trunk(&self, looks: &[&Look]) -> Trunk {
+        let columns = self.progress_columns.iter().max().map_or(0, |c| c + 1);
+        if let Some(native) = &self.native {
+            let rows: Vec<Row> = looks
+                .iter()
+                .map(|l| Row {
+                    pick: &l.pick.data,
+                    pack: &l.pack.data,
+                    proprio: &l.proprio,
+                    goal: &l.goal,
+                })
+                .collect();
+            let tokens = native.tokens_of(&rows);
+            let progress = native.progress_of(&tokens, columns).map(|p| {
+                let w = p.len() / looks.len().max(1);
+                (p, w)
+            });
+            return Trunk {
+                tokens: Tokens::Native(tokens),
+                progress,
+            };
+        }
         let cfg = &self.model.config;
         let b = looks.len() as i64;
         let images = |pick: bool| {
@@ -162,14 +194,13 @@ impl ModelPolicy<'_> {
             goal: Tensor::from_slice(&goal).view([b, cfg.goal_tokens]),
         }
         .to_device(self.model.device());
-        let columns = self.progress_columns.iter().max().map_or(0, |c| c + 1);
         let (tokens, progress) = tch::no_grad(|| {
             let tokens = self.model.backbone.module.forward_tokens(&obs);
             let progress = self.model.progress_upto(&tokens, columns);
             (tokens, progress)
         });
         Trunk {
-            tokens,
+            tokens: Tokens::Libtorch(tokens),
             progress: progress.as_ref().map(rows_of),
         }
     }
@@ -201,6 +232,22 @@ impl ModelPolicy<'_> {
     /// normalised chunk `H·A` (empty where `None`). Rows that chose the same head share
     /// one pass of it; the heads no row chose do not run.
     fn forward_heads(&self, trunk: &Trunk, heads: &[Option<usize>]) -> Vec<Vec<f32>> {
+        let all = match (&trunk.tokens, &self.native) {
+            (Tokens::Native(tokens), Some(native)) => {
+                let len = native.sample_len();
+                return heads
+                    .iter()
+                    .enumerate()
+                    .map(|(r, head)| {
+                        head.map_or_else(Vec::new, |h| {
+                            native.chunk_of(h, &tokens[r * len..][..len])
+                        })
+                    })
+                    .collect();
+            }
+            (Tokens::Libtorch(tokens), _) => tokens,
+            (Tokens::Native(_), None) => unreachable!("native tokens come from the native model"),
+        };
         let mut chunks = vec![Vec::new(); heads.len()];
         let mut distinct: Vec<usize> = heads.iter().flatten().copied().collect();
         distinct.sort_unstable();
@@ -210,13 +257,10 @@ impl ModelPolicy<'_> {
                 .filter(|&r| heads[r] == Some(head))
                 .collect();
             let tokens = if rows.len() == heads.len() {
-                trunk.tokens.shallow_clone()
+                all.shallow_clone()
             } else {
                 let index: Vec<i64> = rows.iter().map(|&r| r as i64).collect();
-                trunk.tokens.index_select(
-                    0,
-                    &Tensor::from_slice(&index).to_device(trunk.tokens.device()),
-                )
+                all.index_select(0, &Tensor::from_slice(&index).to_device(all.device()))
             };
             let (values, w) = rows_of(&tch::no_grad(|| self.model.head_chunk(head, &tokens)));
             for (i, &r) in rows.iter().enumerate() {

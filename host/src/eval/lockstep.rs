@@ -197,6 +197,39 @@ fn decide_passes(
         .collect()
 }
 
+/// The rows of each block in `active` (consecutive), one pass each.
+fn block_passes(active: &[Slot]) -> Vec<Range<usize>> {
+    let mut passes = Vec::new();
+    let mut first = 0;
+    while first < active.len() {
+        let block = active[first].block;
+        let end = first
+            + active[first..]
+                .iter()
+                .take_while(|s| s.block == block)
+                .count();
+        passes.push(first..end);
+        first = end;
+    }
+    passes
+}
+
+/// `0..rows` cut into at most `parts` consecutive ranges of sizes differing by one at most.
+fn even_parts(rows: usize, parts: usize) -> Vec<Range<usize>> {
+    let parts = parts.clamp(1, rows.max(1));
+    let (size, extra) = (rows / parts, rows % parts);
+    let mut start = 0;
+    (0..parts)
+        .map(|i| {
+            let end = start + size + usize::from(i < extra);
+            let r = start..end;
+            start = end;
+            r
+        })
+        .filter(|r| !r.is_empty())
+        .collect()
+}
+
 /// Even out the episodes in flight over the workers, moving as few as it takes (the last
 /// ones of the busiest worker): episodes end at different ticks, and a worker left with
 /// most of those still running would step them while the other cores wait. A moved
@@ -374,18 +407,13 @@ pub fn run(
         // The model's phase, block by block: one pass of the backbone and ρ, ProGSS's
         // choice for each episode, then one pass of each head some episode chose.
         let model = Instant::now();
-        let mut passes = Vec::new();
-        let mut first = 0;
-        while first < active.len() {
-            let block = active[first].block;
-            let end = first
-                + active[first..]
-                    .iter()
-                    .take_while(|s| s.block == block)
-                    .count();
-            passes.push(first..end);
-            first = end;
-        }
+        let passes = if policy.native.is_some() {
+            // A row's numbers do not depend on the rows beside it here, so the tick's rows
+            // are cut evenly over the cores, whatever their blocks.
+            even_parts(active.len(), workers)
+        } else {
+            block_passes(&active)
+        };
         timing.passes += passes.len();
         timing.inferences += active.len();
         let decided = decide_passes(policy, &mut active, &looks, &passes, workers);

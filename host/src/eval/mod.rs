@@ -9,6 +9,7 @@ mod report;
 pub mod video;
 
 pub use self::html::html;
+pub use self::model::Engine;
 pub use self::lockstep::{Timing, in_flight as episodes_in_flight, run as run_model_episodes};
 pub use self::merge::merge_reports;
 pub use self::report::{

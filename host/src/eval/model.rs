@@ -26,6 +26,49 @@ pub struct LoopSettings {
     pub skill_hysteresis: Vec<(String, f32)>,
 }
 
+/// What computes a closed loop's inferences (`--inference`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Engine {
+    /// Plain Rust on the CPU, libtorch on a GPU.
+    Auto,
+    /// Plain Rust (`backbone::native`), CPU only.
+    Native,
+    /// libtorch, through tch.
+    Libtorch,
+}
+
+impl Engine {
+    /// The engine `self` comes to for a model on `device`, as reports name it.
+    pub fn resolve(self, device: tch::Device) -> anyhow::Result<Engine> {
+        match (self, device) {
+            (Engine::Auto, tch::Device::Cpu) => Ok(Engine::Native),
+            (Engine::Auto, _) => Ok(Engine::Libtorch),
+            (Engine::Native, tch::Device::Cpu) | (Engine::Libtorch, _) => Ok(self),
+            (Engine::Native, d) => anyhow::bail!(
+                "--inference native runs on the CPU only, and the model is on {}; use --inference libtorch or --device cpu",
+                crate::cli::device_name(d)
+            ),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Engine::Auto => "auto",
+            Engine::Native => "native",
+            Engine::Libtorch => "libtorch",
+        }
+    }
+}
+
+impl ModelPolicy<'_> {
+    /// The policy with its inferences computed by `engine` (resolved, not `Auto`).
+    pub fn with_inference(mut self, engine: Engine) -> Self {
+        self.native = (engine == Engine::Native)
+            .then(|| backbone::native::NativeModel::of(self.model));
+        self
+    }
+}
+
 /// Chunk interval of the shipped models, and of any model that records none: a new chunk
 /// every 10 steps measured far better than every 50 (README, "Results").
 pub const SHIPPED_INFER_EVERY: usize = 10;
@@ -218,6 +261,7 @@ pub fn bind<'a>(
             .with_segments(segment_bounds),
         infer_every,
         ensemble,
+        native: None,
     })
 }
 
