@@ -3,7 +3,8 @@
 
 use tch::Tensor;
 
-use super::{LayerNorm, Linear, NativeBackbone, Row, gelu, linear, values};
+use super::kernels;
+use super::{LayerNorm, Linear, NativeBackbone, Row, values};
 use crate::layers::AttentionPool;
 use crate::model::{ActionHead, HeadInput, Model, Observation, Outputs};
 
@@ -22,7 +23,7 @@ impl Pool {
     fn of(p: &AttentionPool) -> Pool {
         let q = Linear::of(&p.q);
         let mut query = Vec::new();
-        linear(&values(&p.probe), 1, &q, &mut query);
+        q.forward(&values(&p.probe), 1, &mut query);
         Pool {
             query,
             kv: Linear::of(&p.kv),
@@ -38,7 +39,7 @@ impl Pool {
         let r = x.len() / d;
         let dh = d / self.heads;
         let mut kv = Vec::new();
-        linear(x, r, &self.kv, &mut kv);
+        self.kv.forward(x, r, &mut kv);
         let scale = 1.0 / (dh as f32).sqrt();
         let mut out = vec![0f32; d];
         let mut att = vec![0f32; r];
@@ -48,21 +49,15 @@ impl Pool {
                 let k = &kv[j * 2 * d + h * dh..][..dh];
                 *a = q.iter().zip(k).map(|(q, k)| q * k).sum::<f32>() * scale;
             }
-            let most = att.iter().fold(f32::NEG_INFINITY, |m, &a| m.max(a));
-            let mut sum = 0.0;
-            for a in &mut att {
-                *a = (*a - most).exp();
-                sum += *a;
-            }
+            kernels::softmax(&mut att);
             let o = &mut out[h * dh..][..dh];
-            for (j, a) in att.iter().enumerate() {
+            for (j, &p) in att.iter().enumerate() {
                 let v = &kv[j * 2 * d + d + h * dh..][..dh];
-                let p = a / sum;
                 o.iter_mut().zip(v).for_each(|(o, v)| *o += p * v);
             }
         }
         let mut projected = Vec::new();
-        linear(&out, 1, &self.proj, &mut projected);
+        self.proj.forward(&out, 1, &mut projected);
         let mut pooled = Vec::new();
         self.ln.forward(&projected, &mut pooled);
         pooled
@@ -74,14 +69,14 @@ fn dense(pooled: &[f32], hidden: Option<&Linear>, out: &Linear) -> Vec<f32> {
     let mut h = Vec::new();
     let input = match hidden {
         Some(l) => {
-            linear(pooled, 1, l, &mut h);
-            h.iter_mut().for_each(|v| *v = gelu(*v));
+            l.forward(pooled, 1, &mut h);
+            kernels::gelu_all(&mut h);
             &h[..]
         }
         None => pooled,
     };
     let mut y = Vec::new();
-    linear(input, 1, out, &mut y);
+    out.forward(input, 1, &mut y);
     y
 }
 
@@ -257,8 +252,9 @@ impl NativeModel {
         for (sample, readouts) in self.samples(tokens) {
             for p in parts {
                 let pooled = p.pool.forward(if p.tokens { sample } else { readouts });
-                let y = dense(&pooled, p.hidden.as_ref(), &p.out);
-                out.extend(y.iter().map(|v| 1.0 / (1.0 + (-v).exp())));
+                let mut y = dense(&pooled, p.hidden.as_ref(), &p.out);
+                kernels::sigmoid_all(&mut y);
+                out.extend(y);
             }
         }
         out

@@ -10,83 +10,21 @@
 use tch::{Kind, Tensor};
 
 use crate::config::ModelConfig;
-use crate::layers::{Block, ImageStem};
+use crate::layers::Block;
 use crate::model::{Backbone, Observation};
 
 mod heads;
+mod kernels;
+mod stem;
 
 pub use self::heads::NativeModel;
+use self::kernels::Packed;
+use self::stem::Stem;
 
 /// A tensor's values, row-major.
 fn values(t: &Tensor) -> Vec<f32> {
     let t = t.detach().to_kind(Kind::Float).contiguous().view([-1]);
     Vec::<f32>::try_from(&t).expect("a float tensor")
-}
-
-/// `a · b`, summed in 16 lanes so that it vectorises.
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut lanes = [0f32; 16];
-    let (ca, cb) = (a.chunks_exact(16), b.chunks_exact(16));
-    let tail: f32 = ca
-        .remainder()
-        .iter()
-        .zip(cb.remainder())
-        .map(|(a, b)| a * b)
-        .sum();
-    for (a, b) in ca.zip(cb) {
-        for i in 0..16 {
-            lanes[i] += a[i] * b[i];
-        }
-    }
-    lanes.iter().sum::<f32>() + tail
-}
-
-/// `y[m, n] = x[m, k] · w[n, k]ᵀ + b[n]` (a linear layer's weights as libtorch keeps them).
-fn linear(x: &[f32], m: usize, w: &Linear, y: &mut Vec<f32>) {
-    let (k, n) = (w.inputs, w.outputs);
-    debug_assert_eq!(x.len(), m * k);
-    y.clear();
-    if m == 1 {
-        // One row: a dot product per output, reading the weights once and in order
-        // (a matrix product would copy them into its packed layout first).
-        y.extend(
-            w.weight
-                .chunks_exact(k)
-                .zip(&w.bias)
-                .map(|(row, b)| dot(row, x) + b),
-        );
-        return;
-    }
-    for _ in 0..m {
-        y.extend_from_slice(&w.bias);
-    }
-    // SAFETY: the slices hold m·k, n·k and m·n values with the strides given.
-    unsafe {
-        matrixmultiply::sgemm(
-            m,
-            k,
-            n,
-            1.0,
-            x.as_ptr(),
-            k as isize,
-            1,
-            w.weight.as_ptr(),
-            1,
-            k as isize,
-            1.0,
-            y.as_mut_ptr(),
-            n as isize,
-            1,
-        );
-    }
-}
-
-#[derive(Debug, Clone)]
-struct Linear {
-    weight: Vec<f32>,
-    bias: Vec<f32>,
-    inputs: usize,
-    outputs: usize,
 }
 
 /// A layer's weights `[out, ...]` and its bias (zeros where it has none), row-major.
@@ -96,105 +34,14 @@ fn weight_and_bias(ws: &Tensor, bs: &Option<Tensor>) -> (Vec<f32>, Vec<f32>) {
     (values(ws), bias)
 }
 
-impl Linear {
-    fn of(l: &tch::nn::Linear) -> Linear {
+/// A linear layer, its weights packed for the kernel.
+type Linear = Packed;
+
+impl Packed {
+    fn of(l: &tch::nn::Linear) -> Packed {
         let size = l.ws.size();
         let (weight, bias) = weight_and_bias(&l.ws, &l.bs);
-        Linear {
-            weight,
-            bias,
-            inputs: size[1] as usize,
-            outputs: size[0] as usize,
-        }
-    }
-}
-
-#[derive(Debug, Clone)]
-struct Conv {
-    /// `[out, in·k·k]`.
-    weight: Vec<f32>,
-    bias: Vec<f32>,
-    inputs: usize,
-    outputs: usize,
-    kernel: usize,
-    stride: usize,
-    padding: usize,
-}
-
-impl Conv {
-    fn of(c: &tch::nn::Conv2D, stride: usize, padding: usize) -> Conv {
-        let size = c.ws.size();
-        let (weight, bias) = weight_and_bias(&c.ws, &c.bs);
-        Conv {
-            weight,
-            bias,
-            inputs: size[1] as usize,
-            outputs: size[0] as usize,
-            kernel: size[2] as usize,
-            stride,
-            padding,
-        }
-    }
-
-    fn out_size(&self, n: usize) -> usize {
-        (n + 2 * self.padding - self.kernel) / self.stride + 1
-    }
-
-    /// `x` `[in, h, w]` → `[out, ho, wo]`, by unfolding the input (`col`) and one product.
-    fn forward(&self, x: &[f32], h: usize, w: usize, col: &mut Vec<f32>, y: &mut Vec<f32>) {
-        let (k, s, p) = (self.kernel, self.stride, self.padding);
-        let (ho, wo) = (self.out_size(h), self.out_size(w));
-        let rows = self.inputs * k * k;
-        col.clear();
-        col.resize(rows * ho * wo, 0.0);
-        // The output columns whose input column lies inside the image, for each kernel column.
-        let inside = |kx: usize| {
-            let first = (p.saturating_sub(kx)).div_ceil(s);
-            let last = (w + p - kx).saturating_sub(1) / s; // ix = ox·s + kx − p ≤ w − 1
-            (first, (last + 1).min(wo))
-        };
-        for c in 0..self.inputs {
-            for ky in 0..k {
-                for kx in 0..k {
-                    let (first, end) = inside(kx);
-                    let row = &mut col[((c * k + ky) * k + kx) * ho * wo..][..ho * wo];
-                    for oy in 0..ho {
-                        let iy = (oy * s + ky) as isize - p as isize;
-                        if iy < 0 || iy >= h as isize {
-                            continue;
-                        }
-                        let src = &x[(c * h + iy as usize) * w..][..w];
-                        let dst = &mut row[oy * wo..][..wo];
-                        for ox in first..end {
-                            dst[ox] = src[ox * s + kx - p];
-                        }
-                    }
-                }
-            }
-        }
-        y.clear();
-        for &b in &self.bias {
-            y.extend(std::iter::repeat_n(b, ho * wo));
-        }
-        // SAFETY: weight [out, rows], col [rows, ho·wo], y [out, ho·wo], row-major.
-        unsafe {
-            matrixmultiply::sgemm(
-                self.outputs,
-                rows,
-                ho * wo,
-                1.0,
-                self.weight.as_ptr(),
-                rows as isize,
-                1,
-                col.as_ptr(),
-                (ho * wo) as isize,
-                1,
-                1.0,
-                y.as_mut_ptr(),
-                (ho * wo) as isize,
-                1,
-            );
-        }
+        Packed::new(&weight, bias, size[1] as usize, size[0] as usize)
     }
 }
 
@@ -215,37 +62,10 @@ impl LayerNorm {
 
     /// Each row of `x` `[m, d]` normalised (ε 1e-5, as `nn::layer_norm` has it).
     fn forward(&self, x: &[f32], y: &mut Vec<f32>) {
-        let d = self.weight.len();
         y.clear();
-        for row in x.chunks_exact(d) {
-            let mean = row.iter().sum::<f32>() / d as f32;
-            let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
-            let inv = 1.0 / (var + 1e-5).sqrt();
-            y.extend(
-                row.iter()
-                    .zip(self.weight.iter().zip(&self.bias))
-                    .map(|(v, (g, b))| (v - mean) * inv * g + b),
-            );
-        }
+        y.resize(x.len(), 0.0);
+        kernels::layer_norm(x, &self.weight, &self.bias, y);
     }
-}
-
-#[derive(Debug, Clone)]
-struct Stem {
-    conv1: Conv,
-    conv2: Conv,
-    conv3: Conv,
-    /// `[P, D]`.
-    pos: Vec<f32>,
-    keypoints: Linear,
-    cloud: Linear,
-    keypoint_scale: Vec<f32>,
-    edges: bool,
-    /// The stem input's x and y channels `[2, H, W]`, and the mid-level maps' x (per
-    /// column) and y (per row): fixed by the image size, made once.
-    coords: Vec<f32>,
-    mid_xs: Vec<f32>,
-    mid_ys: Vec<f32>,
 }
 
 /// Scratch buffers a forward pass reuses.
@@ -256,166 +76,7 @@ struct Scratch {
     a: Vec<f32>,
     b: Vec<f32>,
     c: Vec<f32>,
-}
-
-/// `linspace(-1, 1, n)`'s `i`-th value.
-fn grid(i: usize, n: usize) -> f32 {
-    if n == 1 {
-        return -1.0;
-    }
-    let step = 2.0 / (n - 1) as f32;
-    if i < n / 2 {
-        -1.0 + step * i as f32
-    } else {
-        1.0 - step * (n - 1 - i) as f32
-    }
-}
-
-impl Stem {
-    fn of(s: &ImageStem, cfg: &ModelConfig) -> Stem {
-        let linspace =
-            |n: i64| -> Vec<f32> { (0..n as usize).map(|i| grid(i, n as usize)).collect() };
-        let (h, w) = (cfg.image_height as usize, cfg.image_width as usize);
-        let (xs, ys) = (linspace(cfg.image_width), linspace(cfg.image_height));
-        let mut coords: Vec<f32> = (0..h).flat_map(|_| xs.iter().copied()).collect();
-        coords.extend(ys.iter().flat_map(|&y| std::iter::repeat_n(y, w)));
-        let (mid_h, mid_w) = cfg.mid_grid();
-        Stem {
-            coords,
-            mid_xs: linspace(mid_w),
-            mid_ys: linspace(mid_h),
-            conv1: Conv::of(&s.conv1, 2, 2),
-            conv2: Conv::of(&s.conv2, 2, 1),
-            conv3: Conv::of(&s.conv3, 3, 0),
-            pos: values(&s.pos),
-            keypoints: Linear::of(&s.keypoints),
-            cloud: Linear::of(&s.cloud),
-            keypoint_scale: values(&s.keypoint_scale),
-            edges: s.edges,
-        }
-    }
-
-    /// One raw image `[2, h, w]` (height, class id) → its `P + 2` tokens, appended to `out`.
-    fn forward(&self, raw: &[u8], h: usize, w: usize, s: &mut Scratch, out: &mut Vec<f32>) {
-        let hw = h * w;
-        // The stem input: height, the object, tool and goal masks, x and y.
-        let f = &mut s.features;
-        f.clear();
-        f.extend(raw[..hw].iter().map(|&v| v as f32 / 255.0));
-        for class in [1, 2, 3] {
-            f.extend(raw[hw..2 * hw].iter().map(|&v| (v == class) as u8 as f32));
-        }
-        f.extend_from_slice(&self.coords);
-        let cloud = self.cloud_features(&s.features, h, w);
-
-        self.conv1.forward(&s.features, h, w, &mut s.col, &mut s.a);
-        s.a.iter_mut().for_each(|v| *v = v.max(0.0));
-        let (h1, w1) = (self.conv1.out_size(h), self.conv1.out_size(w));
-        self.conv2.forward(&s.a, h1, w1, &mut s.col, &mut s.b);
-        let (h2, w2) = (self.conv2.out_size(h1), self.conv2.out_size(w1));
-        // The keypoint token: each mid-level map's soft-argmax, all x then all y.
-        let c2 = self.conv2.outputs;
-        let mut kp = vec![0f32; 2 * c2];
-        for c in 0..c2 {
-            let map = &s.b[c * h2 * w2..][..h2 * w2];
-            let scale = self.keypoint_scale[c];
-            let most = map.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v * scale));
-            let (mut sum, mut sx, mut sy) = (0f32, 0f32, 0f32);
-            for i in 0..h2 {
-                for j in 0..w2 {
-                    let e = (map[i * w2 + j] * scale - most).exp();
-                    sum += e;
-                    sx += e * self.mid_xs[j];
-                    sy += e * self.mid_ys[i];
-                }
-            }
-            kp[c] = sx / sum;
-            kp[c2 + c] = sy / sum;
-        }
-        s.b.iter_mut().for_each(|v| *v = v.max(0.0));
-        self.conv3.forward(&s.b, h2, w2, &mut s.col, &mut s.c);
-        // Patches: the last maps read position by position, plus their embedding.
-        let (d, p) = (
-            self.conv3.outputs,
-            self.conv3.out_size(h2) * self.conv3.out_size(w2),
-        );
-        for t in 0..p {
-            out.extend((0..d).map(|c| s.c[c * p + t] + self.pos[t * d + c]));
-        }
-        let mut token = Vec::with_capacity(d);
-        linear(&kp, 1, &self.keypoints, &mut token);
-        out.extend_from_slice(&token);
-        linear(&cloud, 1, &self.cloud, &mut token);
-        out.extend_from_slice(&token);
-    }
-
-    /// [`crate::layers::object_cloud`] of one image's stem input `[6, h, w]`.
-    fn cloud_features(&self, f: &[f32], h: usize, w: usize) -> Vec<f32> {
-        let hw = h * w;
-        let ch = |c: usize| &f[c * hw..][..hw];
-        let (height, mask, xs, ys) = (ch(0), ch(1), ch(4), ch(5));
-        let count: f32 = mask.iter().sum();
-        let n = count + 1e-6;
-        let vals = [xs, ys, height];
-        let means: Vec<f32> = vals
-            .iter()
-            .map(|v| mask.iter().zip(*v).map(|(m, v)| m * v).sum::<f32>() / n)
-            .collect();
-        let pairs = [(0, 0), (0, 1), (1, 1), (0, 2), (1, 2), (2, 2)];
-        let moments: Vec<f32> = pairs
-            .iter()
-            .map(|&(l, r)| {
-                (0..hw)
-                    .map(|i| mask[i] * ((vals[l][i] - means[l]) * (vals[r][i] - means[r])))
-                    .sum::<f32>()
-                    / n
-            })
-            .collect();
-        // The top height, then −x, x, −y, y shifted by 2 (positive on the object, 0 off it).
-        let mut extremes = [0f32; 5];
-        for i in 0..hw {
-            let m = mask[i];
-            let row = [
-                height[i],
-                -xs[i] + 2.0,
-                xs[i] + 2.0,
-                -ys[i] + 2.0,
-                ys[i] + 2.0,
-            ];
-            for (e, v) in extremes.iter_mut().zip(row) {
-                *e = e.max(m * v);
-            }
-        }
-        let mut out = vec![count * (10.0 / hw as f32)];
-        out.extend_from_slice(&means);
-        out.push(extremes[0]);
-        out.extend(moments.iter().map(|m| m * 10.0));
-        if self.edges {
-            let seen = (count > 0.0) as u8 as f32;
-            for (axis, var) in [(0, moments[0]), (1, moments[2])] {
-                let spread = (var * 3.0 + 1e-12).sqrt();
-                out.push((means[axis] - spread) * seen);
-                out.push((means[axis] + spread) * seen);
-            }
-            let signs = [-1.0, 1.0, -1.0, 1.0];
-            for (e, sign) in extremes[1..].iter().zip(signs) {
-                out.push((e - 2.0) * sign * seen);
-            }
-        }
-        out
-    }
-}
-
-/// GELU, `x Φ(x)`, with the error function to 1.5e-7 (Abramowitz and Stegun 7.1.26), a
-/// fifth of what `erff` costs.
-fn gelu(x: f32) -> f32 {
-    let z = x.abs() * std::f32::consts::FRAC_1_SQRT_2;
-    let t = 1.0 / (1.0 + 0.327_591_1 * z);
-    let poly = t
-        * (0.254_829_6
-            + t * (-0.284_496_74 + t * (1.421_413_7 + t * (-1.453_152_1 + t * 1.061_405_4))));
-    let erf = 1.0 - poly * (-z * z).exp();
-    0.5 * x * (1.0 + erf.copysign(x))
+    attention: kernels::AttentionScratch,
 }
 
 #[derive(Debug, Clone)]
@@ -452,75 +113,23 @@ impl Layer {
         let d = x.len() / rows;
         let (heads, dh) = (self.heads, d / self.heads);
         self.ln1.forward(x, &mut s.a);
-        linear(&s.a, rows, &self.qkv, &mut s.b);
-        let scale = 1.0 / (dh as f32).sqrt();
+        self.qkv.forward(&s.a, rows, &mut s.b);
         s.c.clear();
         s.c.resize(rows * d, 0.0);
-        let mut att = vec![0f32; t * t];
         for sample in 0..samples {
-            let (qkv, out) = (sample * t * 3 * d, sample * t * d);
+            let qkv = &s.b[sample * t * 3 * d..][..t * 3 * d];
+            let out = &mut s.c[sample * t * d..][..t * d];
             for hd in 0..heads {
-                let (q, k, v) = (qkv + hd * dh, qkv + d + hd * dh, qkv + 2 * d + hd * dh);
-                // SAFETY: q, k and v are [t, dh] views of the sample's qkv [t, 3d] (row
-                // stride 3d); att is [t, t]; the head's output a [t, dh] view of the
-                // sample's c [t, d] (row stride d).
-                unsafe {
-                    matrixmultiply::sgemm(
-                        t,
-                        dh,
-                        t,
-                        scale,
-                        s.b.as_ptr().add(q),
-                        3 * d as isize,
-                        1,
-                        s.b.as_ptr().add(k),
-                        1,
-                        3 * d as isize,
-                        0.0,
-                        att.as_mut_ptr(),
-                        t as isize,
-                        1,
-                    );
-                }
-                // Each row's softmax over the tokens it may see; the others weigh nothing.
-                for (i, row) in att.chunks_exact_mut(t).enumerate() {
-                    let keys = visible[i];
-                    let most = row[..keys].iter().fold(f32::NEG_INFINITY, |m, &a| m.max(a));
-                    let mut sum = 0.0;
-                    for a in &mut row[..keys] {
-                        *a = (*a - most).exp();
-                        sum += *a;
-                    }
-                    let inv = 1.0 / sum;
-                    row[..keys].iter_mut().for_each(|a| *a *= inv);
-                    row[keys..].iter_mut().for_each(|a| *a = 0.0);
-                }
-                unsafe {
-                    matrixmultiply::sgemm(
-                        t,
-                        t,
-                        dh,
-                        1.0,
-                        att.as_ptr(),
-                        t as isize,
-                        1,
-                        s.b.as_ptr().add(v),
-                        3 * d as isize,
-                        1,
-                        0.0,
-                        s.c.as_mut_ptr().add(out + hd * dh),
-                        d as isize,
-                        1,
-                    );
-                }
+                let at = (hd * dh, d + hd * dh, 2 * d + hd * dh);
+                kernels::attend(qkv, at, 3 * d, dh, visible, &mut s.attention, &mut out[hd * dh..], d);
             }
         }
-        linear(&s.c, rows, &self.proj, &mut s.a);
+        self.proj.forward(&s.c, rows, &mut s.a);
         x.iter_mut().zip(&s.a).for_each(|(x, a)| *x += a);
         self.ln2.forward(x, &mut s.a);
-        linear(&s.a, rows, &self.fc1, &mut s.b);
-        s.b.iter_mut().for_each(|v| *v = gelu(*v));
-        linear(&s.b, rows, &self.fc2, &mut s.a);
+        self.fc1.forward(&s.a, rows, &mut s.b);
+        kernels::gelu_all(&mut s.b);
+        self.fc2.forward(&s.b, rows, &mut s.a);
         x.iter_mut().zip(&s.a).for_each(|(x, a)| *x += a);
     }
 }
@@ -636,7 +245,7 @@ impl NativeBackbone {
             let (h, wd) = (self.height, self.width);
             self.pick.forward(&row.pick[..2 * hw], h, wd, s, &mut x);
             self.pack.forward(&row.pack[..2 * hw], h, wd, s, &mut x);
-            linear(row.proprio, 1, &self.proprio, &mut y);
+            self.proprio.forward(row.proprio, 1, &mut y);
             x.extend(y.iter().zip(&self.proprio_pos).map(|(a, b)| a + b));
             x.extend_from_slice(&self.readouts);
         }
@@ -682,6 +291,27 @@ mod tests {
             assert_eq!(got.size(), want.size());
             let diff = (&got - &want).abs().max().double_value(&[]);
             assert!(diff < 1e-4, "batch {b}: largest difference {diff}");
+        }
+    }
+
+    #[test]
+    fn the_native_forward_matches_the_shipped_models() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
+        for name in ["default", "single-head"] {
+            let (model, _) = crate::load(&root.join(name), Device::Cpu).expect("a shipped model");
+            let native = NativeModel::of(&model);
+            tch::manual_seed(3);
+            let obs = Observation::synthetic(&model.config, 4);
+            let want = tch::no_grad(|| model.forward_all(&obs));
+            let got = native.forward_all(&obs);
+            if let (Some(g), Some(w)) = (&got.progress, &want.progress) {
+                let diff = (g - w).abs().max().double_value(&[]);
+                assert!(diff < 1e-4, "{name}: progress differs by {diff}");
+            }
+            for (g, w) in got.chunks.iter().zip(&want.chunks) {
+                let diff = (g - w).abs().max().double_value(&[]);
+                assert!(diff < 1e-4, "{name}: a chunk differs by {diff}");
+            }
         }
     }
 
