@@ -51,7 +51,8 @@ impl Packed {
 /// 16-lane multiply-adds in flight) and 4 otherwise (eight of 8 lanes).
 #[multiversion(targets("x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx2+fma", "x86_64+avx2+fma"))]
 fn gemm(x: &[f32], k: usize, panels: &[f32], bias: &[f32], n: usize, y: &mut [f32]) {
-    if multiversion::target::selected_target!().supports_feature_str("avx512f") {
+    const WIDE: bool = multiversion::target::selected_target!().supports_feature_str("avx512f");
+    if WIDE {
         gemm_rows::<8>(x, k, panels, bias, n, y);
     } else {
         gemm_rows::<4>(x, k, panels, bias, n, y);
@@ -152,8 +153,10 @@ pub(super) fn exp(x: f32) -> f32 {
         .mul_add(r, 0.166_666_65)
         .mul_add(r, 0.5);
     let p = (p * r).mul_add(r, r) + 1.0;
-    // n is an integer in [-126, 127] here; its bits as the exponent give 2ⁿ.
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    // n, an integer in [-126, 127] here, sits in t's low mantissa bits: moved into the
+    // exponent it gives 2ⁿ (integer operations that vectorise, where a cast would not).
+    let bits = t.to_bits().wrapping_sub(SHIFTER.to_bits()).wrapping_add(127);
+    let scale = f32::from_bits(bits << 23);
     p * scale
 }
 

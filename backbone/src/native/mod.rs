@@ -72,6 +72,9 @@ impl LayerNorm {
 #[derive(Debug, Default)]
 struct Scratch {
     features: Vec<f32>,
+    /// One image's height and object mask, channel by channel.
+    heights: Vec<f32>,
+    mask: Vec<f32>,
     col: Vec<f32>,
     a: Vec<f32>,
     b: Vec<f32>,

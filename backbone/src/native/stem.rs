@@ -171,7 +171,11 @@ impl Stem {
         for (&v, &c) in height.iter().zip(class) {
             f.extend([v as f32 / 255.0, (c == 1) as u8 as f32, (c == 2) as u8 as f32, (c == 3) as u8 as f32]);
         }
-        let cloud = self.cloud_features(&s.features, hw);
+        s.heights.clear();
+        s.heights.extend(height.iter().map(|&v| v as f32 / 255.0));
+        s.mask.clear();
+        s.mask.extend(class.iter().map(|&c| (c == 1) as u8 as f32));
+        let cloud = self.cloud_features(&s.heights, &s.mask);
 
         self.conv1.forward(&s.features, h, w, &mut s.col, &mut s.a);
         s.a.iter_mut()
@@ -196,41 +200,10 @@ impl Stem {
         out.extend_from_slice(&token);
     }
 
-    /// [`crate::layers::object_cloud`] of one image, from its varying stem input channels
-    /// `[h·w, 4]` (height first, the object's mask second).
-    fn cloud_features(&self, f: &[f32], hw: usize) -> Vec<f32> {
-        let height = |i: usize| f[i * 4];
-        let mask = |i: usize| f[i * 4 + 1];
-        let (xs, ys) = (&self.xs, &self.ys);
-        let count: f32 = (0..hw).map(mask).sum();
-        let n = count + 1e-6;
-        let value = |v: usize, i: usize| match v {
-            0 => xs[i],
-            1 => ys[i],
-            _ => height(i),
-        };
-        let means: Vec<f32> = (0..3)
-            .map(|v| (0..hw).map(|i| mask(i) * value(v, i)).sum::<f32>() / n)
-            .collect();
-        let pairs = [(0, 0), (0, 1), (1, 1), (0, 2), (1, 2), (2, 2)];
-        let moments: Vec<f32> = pairs
-            .iter()
-            .map(|&(l, r)| {
-                (0..hw)
-                    .map(|i| mask(i) * ((value(l, i) - means[l]) * (value(r, i) - means[r])))
-                    .sum::<f32>()
-                    / n
-            })
-            .collect();
-        // The top height, then −x, x, −y, y shifted by 2 (positive on the object, 0 off it).
-        let mut extremes = [0f32; 5];
-        for i in 0..hw {
-            let m = mask(i);
-            let row = [height(i), -xs[i] + 2.0, xs[i] + 2.0, -ys[i] + 2.0, ys[i] + 2.0];
-            for (e, v) in extremes.iter_mut().zip(row) {
-                *e = e.max(m * v);
-            }
-        }
+    /// [`crate::layers::object_cloud`] of one image, from its height and object mask.
+    fn cloud_features(&self, height: &[f32], mask: &[f32]) -> Vec<f32> {
+        let hw = height.len();
+        let (count, means, moments, extremes) = cloud_moments(mask, height, &self.xs, &self.ys);
         let mut out = vec![count * (10.0 / hw as f32)];
         out.extend_from_slice(&means);
         out.push(extremes[0]);
@@ -249,6 +222,67 @@ impl Stem {
         }
         out
     }
+}
+
+/// Lanes of the cloud's sums (a fixed order: the same image gives the same bits).
+const LANES: usize = 16;
+
+/// `f(i)` summed over `0..n` in [`LANES`] lanes.
+#[inline(always)]
+fn lane_sum(n: usize, f: impl Fn(usize) -> f32) -> f32 {
+    let mut lanes = [0f32; LANES];
+    let whole = n - n % LANES;
+    for base in (0..whole).step_by(LANES) {
+        for (j, lane) in lanes.iter_mut().enumerate() {
+            *lane += f(base + j);
+        }
+    }
+    let tail: f32 = (whole..n).map(&f).sum();
+    lanes.iter().sum::<f32>() + tail
+}
+
+/// The object's pixel count, the means of (x, y, height) over its pixels, their second
+/// moments xx, xy, yy, xh, yh, hh (centred), and the extremes [h, 2−x, 2+x, 2−y, 2+y] (0
+/// where no pixel is the object's).
+#[multiversion(targets("x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx2+fma", "x86_64+avx2+fma"))]
+fn cloud_moments(
+    mask: &[f32],
+    height: &[f32],
+    xs: &[f32],
+    ys: &[f32],
+) -> (f32, [f32; 3], [f32; 6], [f32; 5]) {
+    let hw = mask.len();
+    let (mask, height, xs, ys) = (&mask[..hw], &height[..hw], &xs[..hw], &ys[..hw]);
+    let count = lane_sum(hw, |i| mask[i]);
+    let n = count + 1e-6;
+    let vals = [xs, ys, height];
+    let means = vals.map(|v| lane_sum(hw, |i| mask[i] * v[i]) / n);
+    let pairs = [(0, 0), (0, 1), (1, 1), (0, 2), (1, 2), (2, 2)];
+    let moments = pairs.map(|(l, r)| {
+        let (a, b, ma, mb) = (vals[l], vals[r], means[l], means[r]);
+        lane_sum(hw, |i| mask[i] * ((a[i] - ma) * (b[i] - mb))) / n
+    });
+    let mut extremes = [0f32; 5];
+    let mut lanes = [[0f32; LANES]; 5];
+    let whole = hw - hw % LANES;
+    let row = |i: usize| [height[i], -xs[i] + 2.0, xs[i] + 2.0, -ys[i] + 2.0, ys[i] + 2.0];
+    for base in (0..whole).step_by(LANES) {
+        for j in 0..LANES {
+            let (m, v) = (mask[base + j], row(base + j));
+            for (lane, v) in lanes.iter_mut().zip(v) {
+                lane[j] = lane[j].max(m * v);
+            }
+        }
+    }
+    for i in whole..hw {
+        for (e, v) in extremes.iter_mut().zip(row(i)) {
+            *e = e.max(mask[i] * v);
+        }
+    }
+    for (e, lane) in extremes.iter_mut().zip(&lanes) {
+        *e = lane.iter().fold(*e, |a, &b| a.max(b));
+    }
+    (count, means, moments, extremes)
 }
 
 /// Each channel's soft-argmax over a map `[h·w, c]` (channels-last) scaled by `scale[c]`:
