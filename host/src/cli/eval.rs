@@ -248,6 +248,12 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             let device = args.device.resolve()?;
             let engine = args.batch.inference.resolve(device)?;
             let mut reports = Vec::new();
+            // Animations are encoded on threads of their own while the episodes run on (a
+            // long episode's takes a quarter of a second); their episodes' lines go to the
+            // log once every file is written, so that a stopped run never logs an episode
+            // whose animation is missing (`--resume` runs it again).
+            let mut unwritten = Vec::new();
+            let mut logs = Vec::new();
             for (m, dir) in args.models.iter().enumerate() {
                 let (model, file) = backbone::load(dir, device)?;
                 let policy = bind(
@@ -298,6 +304,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 let bar =
                     progress_bar(pending.len() as u64, &format!("eval {}", model.kind.name()));
                 let mut logged = Vec::new();
+                let mut drawing = Vec::new();
                 let timing = crate::eval::run_model_episodes(
                     &sequence,
                     &policy,
@@ -308,26 +315,30 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                     args.videos,
                     args.batch.size,
                     |i, o, inferences, video| {
-                        // Each episode's animation is written as it finishes, like its line.
-                        let frames = match video {
-                            Some(video) => {
-                                create_dir(&args.out.join("videos"))?;
-                                let file = video_file(i, o.goal.name());
-                                Some(video.write(&args.out.join(&file), 100)?)
-                            }
-                            None => None,
-                        };
-                        let l = Logged {
+                        let mut l = Logged {
                             index: i,
                             entry: EpisodeEntry::of(&o, inferences, &names),
-                            frames,
+                            frames: None,
                         };
-                        let written = log.append(&l);
-                        logged.push((l, written));
+                        match video {
+                            Some(video) => {
+                                create_dir(&args.out.join("videos"))?;
+                                let path = args.out.join(video_file(i, o.goal.name()));
+                                l.frames = Some(video.frames());
+                                let writer = std::thread::spawn(move || video.write(&path, 100));
+                                drawing.push((l.clone(), writer));
+                                logged.push((l, Ok(())));
+                            }
+                            None => {
+                                let written = log.append(&l);
+                                logged.push((l, written));
+                            }
+                        }
                         bar.inc(1);
                         Ok(())
                     },
                 )?;
+                unwritten.extend(drawing.into_iter().map(|(l, writer)| (m, l, writer)));
                 bar.finish_and_clear();
                 eprintln!("{label}: {timing}");
                 let done: Vec<Logged> = {
@@ -383,6 +394,21 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 figures.sort_by_key(|f| (f.episode, f.frames.is_none()));
                 report.figures = figures;
                 reports.push(report);
+                logs.push(log);
+            }
+            for (m, mut l, writer) in unwritten {
+                let written = writer
+                    .join()
+                    .unwrap_or_else(|_| Err(anyhow::anyhow!("drawing it panicked")));
+                // An animation that could not be drawn costs the animation, never the episode.
+                if let Err(e) = written {
+                    eprintln!("warning: episode {}'s animation: {e:#}", l.index);
+                    l.frames = None;
+                    reports[m]
+                        .figures
+                        .retain(|f| f.episode != l.index || f.frames.is_none());
+                }
+                logs[m].append(&l)?;
             }
             let mut main = reports.remove(0);
             plugin_faults += reports.iter().map(|r| r.plugin_faults).sum::<usize>();

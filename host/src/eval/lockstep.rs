@@ -39,20 +39,13 @@ struct Slot<'s, 'p> {
     worker: usize,
     episode: ModelEpisode<'s, 'p>,
     video: Option<EpisodeVideo>,
-    /// Why its animation could not be drawn, if a frame failed.
-    video_error: Option<String>,
 }
 
 impl Slot<'_, '_> {
-    fn observe<'a>(
-        video: &'a mut Option<EpisodeVideo>,
-        error: &'a mut Option<String>,
-    ) -> impl FnMut(&crate::episode::Seen) + 'a {
+    fn observe(video: &mut Option<EpisodeVideo>) -> impl FnMut(&crate::episode::Seen) + '_ {
         move |seen| {
-            if let Some(v) = video.as_mut()
-                && let Err(e) = v.push(seen)
-            {
-                error.get_or_insert(e.to_string());
+            if let Some(v) = video.as_mut() {
+                v.push(seen);
             }
         }
     }
@@ -263,7 +256,7 @@ fn tick_native(policy: &ModelPolicy, active: &mut [Slot], workers: usize) -> (Ve
             .zip(decided)
             .zip(rows)
             .map(|(((s, look), (choice, chunk)), row)| {
-                let mut observe = Slot::observe(&mut s.video, &mut s.video_error);
+                let mut observe = Slot::observe(&mut s.video);
                 let tick = match choice {
                     Ok(choice) => s.episode.infer(look, choice, &chunk, &mut observe),
                     Err(stop) => Tick::Done(Err(stop)),
@@ -374,15 +367,7 @@ pub fn run(
     let workers = crate::parallel::cores();
     let finish = |slot: Slot, result| {
         let (outcome, log) = slot.episode.finish(result);
-        // A frame that could not be drawn costs the animation, never the episode.
-        let video = match slot.video_error {
-            Some(err) => {
-                eprintln!("warning: episode {}'s animation: {err}", slot.index);
-                None
-            }
-            None => slot.video,
-        };
-        (slot.index, outcome, log, video)
+        (slot.index, outcome, log, slot.video)
     };
     let mut done = |i: usize, o: Outcome, l: Vec<Inference>, v: Option<EpisodeVideo>| {
         if is_wanted.contains(&i) {
@@ -437,7 +422,6 @@ pub fn run(
                     worker,
                     episode,
                     video,
-                    video_error: None,
                 };
                 let tick = slot.episode.advance();
                 Ok((slot, tick))
@@ -494,7 +478,7 @@ pub fn run(
                 workers,
                 |((s, look), (choice, chunk)), worker| {
                     s.worker = worker;
-                    let mut observe = Slot::observe(&mut s.video, &mut s.video_error);
+                    let mut observe = Slot::observe(&mut s.video);
                     match choice {
                         Ok(choice) => s.episode.infer(look, choice, &chunk, &mut observe),
                         Err(stop) => Tick::Done(Err(stop)),

@@ -3,13 +3,17 @@
 //! the skill ProGSS chose and each skill's ρ against its θ drawn under them, written as
 //! an animated GIF (the `gif` crate) on a fixed palette, so that encoding is a table
 //! look-up rather than a per-frame colour quantisation.
+//!
+//! An episode only keeps what each frame shows (its two images and the inference, 12 KB);
+//! the frames are drawn and encoded when the animation is written, which `eval` does on a
+//! thread of its own, off the episode's path.
 
 use std::collections::HashMap;
 use std::path::Path;
 
 use plotters::prelude::*;
 
-use crate::cell::{HEIGHT, WIDTH, class};
+use crate::cell::{HEIGHT, Image, WIDTH, class};
 use crate::episode::{Inference, Seen};
 use crate::plot::{FAMILY, PALETTE, register_font};
 
@@ -21,13 +25,20 @@ const VIEW_H: usize = HEIGHT * SCALE;
 pub const FRAME_W: usize = 2 * VIEW_W + GAP;
 const LINE: usize = 16;
 
-/// The frames of one episode, drawn as they come and encoded at the end.
+/// The frames of one episode, kept as what they show and drawn when written.
 pub struct EpisodeVideo {
     skills: Vec<String>,
     thresholds: Vec<f32>,
     title: String,
     height: usize,
-    frames: Vec<Vec<u8>>,
+    shots: Vec<Shot>,
+}
+
+/// What one frame shows.
+struct Shot {
+    pick: Image,
+    pack: Image,
+    inference: Inference,
 }
 
 /// Levels of brightness per mask class in the palette.
@@ -79,19 +90,28 @@ impl EpisodeVideo {
             thresholds,
             title,
             height,
-            frames: Vec::new(),
+            shots: Vec::new(),
         }
     }
 
     pub fn frames(&self) -> usize {
-        self.frames.len()
+        self.shots.len()
     }
 
-    /// Draw one frame.
-    pub fn push(&mut self, seen: &Seen) -> anyhow::Result<()> {
+    /// Keep one frame's content.
+    pub fn push(&mut self, seen: &Seen) {
+        self.shots.push(Shot {
+            pick: seen.pick.clone(),
+            pack: seen.pack.clone(),
+            inference: seen.inference.clone(),
+        });
+    }
+
+    /// Draw one frame, RGB.
+    fn draw(&self, shot: &Shot) -> anyhow::Result<Vec<u8>> {
         let (w, h) = (FRAME_W, self.height);
         let mut rgb = vec![0u8; w * h * 3];
-        for (k, img) in [seen.pick, seen.pack].into_iter().enumerate() {
+        for (k, img) in [&shot.pick, &shot.pack].into_iter().enumerate() {
             let x0 = k * (VIEW_W + GAP);
             for row in 0..HEIGHT {
                 for col in 0..WIDTH {
@@ -108,9 +128,8 @@ impl EpisodeVideo {
                 }
             }
         }
-        self.annotate(&mut rgb, seen.inference)?;
-        self.frames.push(rgb);
-        Ok(())
+        self.annotate(&mut rgb, &shot.inference)?;
+        Ok(rgb)
     }
 
     /// The text and bars under the views.
@@ -175,68 +194,83 @@ impl EpisodeVideo {
         Ok(())
     }
 
-    /// Encode the frames as a looping GIF at `path` (written atomically); returns the
-    /// number of frames.
+    /// Draw the frames and encode them as a looping GIF at `path` (written atomically);
+    /// returns the number of frames.
     pub fn write(&self, path: &Path, frame_ms: u16) -> anyhow::Result<usize> {
-        let pal = palette();
-        let flat: Vec<u8> = pal.iter().flatten().copied().collect();
-        let mut nearest: HashMap<[u8; 3], u8> = HashMap::new();
-        // Runs of one colour are the rule: the last pixel's index first, then the map.
-        let mut last: Option<([u8; 3], u8)> = None;
-        let mut index = |c: [u8; 3]| -> u8 {
-            if let Some((l, i)) = last
-                && l == c
-            {
-                return i;
-            }
-            let i = *nearest.entry(c).or_insert_with(|| {
-                let d = |p: &[u8; 3]| {
-                    (0..3)
-                        .map(|i| (p[i] as i32 - c[i] as i32).pow(2))
-                        .sum::<i32>()
-                };
-                (0..pal.len()).min_by_key(|&i| d(&pal[i])).unwrap_or(0) as u8
-            });
-            last = Some((c, i));
-            i
-        };
-        let mut bytes = Vec::new();
-        {
-            let mut enc = gif::Encoder::new(&mut bytes, FRAME_W as u16, self.height as u16, &flat)
-                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-            enc.set_repeat(gif::Repeat::Infinite)
-                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-            // Consecutive frames differ in the moving parts of the views and in the text, so
-            // each frame after the first is only the rectangle that changed, drawn over the
-            // last (`Keep`): the same animation, a fraction of the pixels to compress.
-            let mut previous: Option<Vec<u8>> = None;
-            let (w, h) = (FRAME_W, self.height);
-            for rgb in &self.frames {
-                let indexed: Vec<u8> = rgb
-                    .chunks_exact(3)
-                    .map(|p| index([p[0], p[1], p[2]]))
-                    .collect();
-                let (x0, y0, x1, y1) = match &previous {
-                    None => (0, 0, w, h),
-                    Some(p) => changed(p, &indexed, w, h),
-                };
-                let sub: Vec<u8> = (y0..y1)
-                    .flat_map(|y| indexed[y * w + x0..y * w + x1].iter().copied())
-                    .collect();
-                let mut frame =
-                    gif::Frame::from_indexed_pixels((x1 - x0) as u16, (y1 - y0) as u16, sub, None);
-                frame.left = x0 as u16;
-                frame.top = y0 as u16;
-                frame.dispose = gif::DisposalMethod::Keep;
-                frame.delay = frame_ms / 10;
-                enc.write_frame(&frame)
-                    .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-                previous = Some(indexed);
-            }
-        }
-        crate::fsutil::write_atomic(path, &bytes)?;
-        Ok(self.frames.len())
+        let frames = self.shots.iter().map(|s| self.draw(s));
+        encode(frames, FRAME_W, self.height, path, frame_ms)
     }
+}
+
+/// RGB frames `w × h` as a looping GIF at `path` (written atomically); the number of
+/// frames.
+fn encode(
+    frames: impl IntoIterator<Item = anyhow::Result<Vec<u8>>>,
+    w: usize,
+    h: usize,
+    path: &Path,
+    frame_ms: u16,
+) -> anyhow::Result<usize> {
+    let pal = palette();
+    let flat: Vec<u8> = pal.iter().flatten().copied().collect();
+    let mut nearest: HashMap<[u8; 3], u8> = HashMap::new();
+    // Runs of one colour are the rule: the last pixel's index first, then the map.
+    let mut last: Option<([u8; 3], u8)> = None;
+    let mut index = |c: [u8; 3]| -> u8 {
+        if let Some((l, i)) = last
+            && l == c
+        {
+            return i;
+        }
+        let i = *nearest.entry(c).or_insert_with(|| {
+            let d = |p: &[u8; 3]| {
+                (0..3)
+                    .map(|i| (p[i] as i32 - c[i] as i32).pow(2))
+                    .sum::<i32>()
+            };
+            (0..pal.len()).min_by_key(|&i| d(&pal[i])).unwrap_or(0) as u8
+        });
+        last = Some((c, i));
+        i
+    };
+    let mut bytes = Vec::new();
+    let mut count = 0;
+    {
+        let mut enc = gif::Encoder::new(&mut bytes, w as u16, h as u16, &flat)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        enc.set_repeat(gif::Repeat::Infinite)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        // Consecutive frames differ in the moving parts of the views and in the text, so
+        // each frame after the first is only the rectangle that changed, drawn over the
+        // last (`Keep`): the same animation, a fraction of the pixels to compress.
+        let mut previous: Option<Vec<u8>> = None;
+        for rgb in frames {
+            let rgb = rgb?;
+            let indexed: Vec<u8> = rgb
+                .chunks_exact(3)
+                .map(|p| index([p[0], p[1], p[2]]))
+                .collect();
+            let (x0, y0, x1, y1) = match &previous {
+                None => (0, 0, w, h),
+                Some(p) => changed(p, &indexed, w, h),
+            };
+            let sub: Vec<u8> = (y0..y1)
+                .flat_map(|y| indexed[y * w + x0..y * w + x1].iter().copied())
+                .collect();
+            let mut frame =
+                gif::Frame::from_indexed_pixels((x1 - x0) as u16, (y1 - y0) as u16, sub, None);
+            frame.left = x0 as u16;
+            frame.top = y0 as u16;
+            frame.dispose = gif::DisposalMethod::Keep;
+            frame.delay = frame_ms / 10;
+            enc.write_frame(&frame)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            previous = Some(indexed);
+            count += 1;
+        }
+    }
+    crate::fsutil::write_atomic(path, &bytes)?;
+    Ok(count)
 }
 
 /// The rectangle `(x0, y0, x1, y1)` (ends excluded) holding every pixel where `b` differs
@@ -289,19 +323,20 @@ mod tests {
     fn the_gif_shows_every_frame_as_drawn() {
         // Frames of palette colours: a background, a block that moves, one frame unchanged.
         let pal = palette();
-        let mut video = EpisodeVideo::new(vec!["pick".into()], vec![0.9], "test".into());
+        let video = EpisodeVideo::new(vec!["pick".into()], vec![0.9], "test".into());
         let (w, h) = (FRAME_W, video.height);
+        let mut frames = Vec::new();
         for (i, x) in [10usize, 30, 30, 200].into_iter().enumerate() {
             let mut rgb = vec![0u8; w * h * 3];
             for (p, px) in rgb.chunks_exact_mut(3).enumerate() {
                 let inside = (x..x + 20).contains(&(p % w)) && (40..60).contains(&(p / w));
                 px.copy_from_slice(&pal[if inside { 5 + i } else { 100 }]);
             }
-            video.frames.push(rgb);
+            frames.push(rgb);
         }
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("v.gif");
-        assert_eq!(video.write(&path, 100).unwrap(), 4);
+        assert_eq!(encode(frames.iter().cloned().map(Ok), w, h, &path, 100).unwrap(), 4);
         let mut options = gif::DecodeOptions::new();
         options.set_color_output(gif::ColorOutput::Indexed);
         let mut decoder = options
@@ -314,7 +349,7 @@ mod tests {
             for (k, &c) in f.buffer.iter().enumerate() {
                 canvas[(top + k / fw) * w + left + k % fw] = c;
             }
-            let expected: Vec<u8> = video.frames[shown]
+            let expected: Vec<u8> = frames[shown]
                 .chunks_exact(3)
                 .map(|p| pal.iter().position(|q| q == p).unwrap() as u8)
                 .collect();
