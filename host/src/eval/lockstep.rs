@@ -99,7 +99,7 @@ impl std::fmt::Display for Timing {
 }
 
 /// A reference shared by the model phase's threads.
-struct Shared<'a, T>(&'a T);
+pub(super) struct Shared<'a, T>(pub(super) &'a T);
 
 // SAFETY: the threads only start episodes through it (which read the policy's settings,
 // not its model) and run forward passes under `no_grad`, which read the model's weights
@@ -111,7 +111,7 @@ unsafe impl<T> Sync for Shared<'_, T> {}
 
 impl<'a, T> Shared<'a, T> {
     /// The reference (a method, so that a closure captures the wrapper and not its field).
-    fn get(&self) -> &'a T {
+    pub(super) fn get(&self) -> &'a T {
         self.0
     }
 }
@@ -345,6 +345,12 @@ pub fn run(
     batch: usize,
     mut on_done: impl FnMut(usize, Outcome, Vec<Inference>, Option<EpisodeVideo>) -> anyhow::Result<()>,
 ) -> anyhow::Result<Timing> {
+    if policy.native.is_some() && !crate::plugins::isolate::in_use() {
+        let flying = wanted.len().min(in_flight(batch));
+        return super::free::run(
+            sequence, policy, task, planned, wanted, camera, videos, flying, on_done,
+        );
+    }
     let started = Instant::now();
     let batch = batch.max(1);
     let mut timing = Timing {

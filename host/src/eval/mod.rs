@@ -1,5 +1,6 @@
 //! Closed-loop evaluation over goals × objects × episodes, and its reports.
 
+mod free;
 mod html;
 mod lockstep;
 pub mod log;
@@ -9,9 +10,9 @@ mod report;
 pub mod video;
 
 pub use self::html::html;
-pub use self::model::Engine;
 pub use self::lockstep::{Timing, in_flight as episodes_in_flight, run as run_model_episodes};
 pub use self::merge::merge_reports;
+pub use self::model::Engine;
 pub use self::report::{
     ClosedLoop, Comparison, EpisodeEntry, Figure, Report, SegmentNames, Summary, summarize,
 };

@@ -63,8 +63,8 @@ impl Engine {
 impl ModelPolicy<'_> {
     /// The policy with its inferences computed by `engine` (resolved, not `Auto`).
     pub fn with_inference(mut self, engine: Engine) -> Self {
-        self.native = (engine == Engine::Native)
-            .then(|| backbone::native::NativeModel::of(self.model));
+        self.native =
+            (engine == Engine::Native).then(|| backbone::native::NativeModel::of(self.model));
         self
     }
 }

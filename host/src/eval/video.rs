@@ -336,7 +336,10 @@ mod tests {
         }
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("v.gif");
-        assert_eq!(encode(frames.iter().cloned().map(Ok), w, h, &path, 100).unwrap(), 4);
+        assert_eq!(
+            encode(frames.iter().cloned().map(Ok), w, h, &path, 100).unwrap(),
+            4
+        );
         let mut options = gif::DecodeOptions::new();
         options.set_color_output(gif::ColorOutput::Indexed);
         let mut decoder = options
