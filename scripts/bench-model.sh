@@ -1,15 +1,16 @@
 #!/usr/bin/env bash
 # The Rust model against the PyTorch reference on the same checkpoint, shapes and threads,
 # in one run: inference latency (p50/p99) at batch 1, 16 and 64, and training samples/s at
-# batch 64, for Rust (tch), PyTorch eager and PyTorch compiled (torch.compile: inference in
-# mode "max-autotune-no-cudagraphs", training in the default mode; the compile time is
-# printed apart and is in none of the per-call figures). Takes about 4 minutes, most of it
-# compiling.
+# batch 64, for Rust, PyTorch eager and PyTorch compiled (torch.compile: inference in mode
+# "max-autotune-no-cudagraphs", training in the default mode; the compile time is printed
+# apart and is in none of the per-call figures). Rust's inference is timed under both of its
+# engines: plain Rust (backbone::native, what eval and regress run on a CPU; its figures are
+# "rust"'s) and libtorch through tch; Rust's training is libtorch's. Takes about 4 minutes,
+# most of it compiling.
 # usage: scripts/bench-model.sh [--json] [MODEL_DIR]   (default: models/default)
 # With --json the last line is one JSON object: {"rust": {...}, "pytorch_eager": {...},
 # "pytorch_compiled": {...}}, each with p50_ms, p99_ms (batch 1), train_samples_per_sec and
-# inference (per batch size); "rust" also has native_inference, the experimental plain-Rust
-# forward (backbone::native, one thread) at each batch size.
+# inference (per batch size); "rust" also has engine and libtorch_inference.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -29,22 +30,20 @@ py=$(cd backbone/reference && TORCHINDUCTOR_CACHE_DIR="$cache" "$MUST_PYTHON" be
 import json, sys
 r, p, as_json = json.loads(sys.argv[1]), json.loads(sys.argv[2]), sys.argv[3]
 eager, compiled = p["pytorch_eager"], p["pytorch_compiled"]
-print(f"{'':24}{'rust (tch)':>14}{'pytorch eager':>16}{'pytorch compiled':>18}{'eager/rust':>12}{'compiled/rust':>15}")
+lt = r["libtorch_inference"]
+print(f"{'':24}{'rust':>14}{'rust (tch)':>14}{'pytorch eager':>16}{'pytorch compiled':>18}{'compiled/rust':>15}{'eager/rust':>12}")
 for b in r["inference"]:
     for q in ("p50_ms", "p99_ms"):
-        rv, ev, cv = r["inference"][b][q], eager["inference"][b][q], compiled["inference"][b][q]
-        print(f"{'batch ' + b + ' ' + q.replace('_ms', ''):24}{rv:>11.3f} ms{ev:>13.3f} ms{cv:>15.3f} ms{ev / rv:>11.2f}x{cv / rv:>14.2f}x")
-native = r.get("native_inference", {})
-for b in native:
-    nv, cv = native[b]["p50_ms"], compiled["inference"][b]["p50_ms"]
-    print(f"{'plain Rust, batch ' + b + ' p50':24}{nv:>11.3f} ms (experimental, one thread){'':>13}compiled/plain {cv / nv:.2f}x")
+        rv, tv = r["inference"][b][q], lt[b][q]
+        ev, cv = eager["inference"][b][q], compiled["inference"][b][q]
+        print(f"{'batch ' + b + ' ' + q.replace('_ms', ''):24}{rv:>11.3f} ms{tv:>11.3f} ms{ev:>13.3f} ms{cv:>15.3f} ms{cv / rv:>14.2f}x{ev / rv:>11.2f}x")
 rt, et, ct = r["train_samples_per_sec"], eager["train_samples_per_sec"], compiled["train_samples_per_sec"]
-print(f"{'training, samples/s':24}{rt:>14.0f}{et:>16.0f}{ct:>18.0f}{rt / et:>11.2f}x{rt / ct:>14.2f}x")
-print(f"(training: rust/pytorch; inference: pytorch/rust; above 1 means rust is faster)")
+print(f"{'training, samples/s':24}{rt:>14.0f}{'(the same)':>14}{et:>16.0f}{ct:>18.0f}{rt / ct:>14.2f}x{rt / et:>11.2f}x")
+print(f"(rust: {r['engine']} inference, libtorch training, {r['threads']} threads; ratios for training are rust/pytorch, for inference pytorch/rust: above 1 means rust is faster)")
 c = compiled["compile_s"]
 print(f"torch.compile took {c['inference']:.0f} s for the three inference shapes and {c['training']:.0f} s for training (cold cache)")
 if as_json:
-    keep = lambda d: {k: d[k] for k in ("p50_ms", "p99_ms", "train_samples_per_sec", "inference", "native_inference") if k in d}
+    keep = lambda d: {k: d[k] for k in ("p50_ms", "p99_ms", "train_samples_per_sec", "inference", "engine", "libtorch_inference") if k in d}
     out = {"rust": keep(r), "pytorch_eager": keep(eager), "pytorch_compiled": keep(compiled)}
     out["pytorch_compiled"]["compile_s"] = c
     out["threads"] = r["threads"]

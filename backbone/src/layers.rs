@@ -159,6 +159,16 @@ pub struct ImageStem {
     pub(crate) fixed: FixedFeatures,
     /// The soft-argmax's positions on the mid-level maps.
     pub(crate) soft_grid: Tensor,
+    /// Whether the convolutions run on channels-last images (see
+    /// [`Backbone::set_channels_last`](crate::Backbone::set_channels_last)).
+    pub(crate) channels_last: bool,
+}
+
+/// `x` `[B, C, H, W]` with the same values laid out channels-last (tch has no memory-format
+/// call; a permuted contiguous copy, permuted back, is that layout, and oneDNN's
+/// convolutions follow their input's).
+fn to_channels_last(x: &Tensor) -> Tensor {
+    x.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
 }
 
 /// Spatial soft-argmax: `[B, C, H, W]` feature maps → `[B, 2C]` expected (x, y) in [-1, 1].
@@ -225,6 +235,7 @@ impl ImageStem {
                 soft_argmax_grid(h, w, p.device())
             },
             keypoint_scale: p.var("keypoint_scale", &[1, c2, 1, 1], nn::Init::Const(10.0)),
+            channels_last: false,
         }
     }
 
@@ -232,7 +243,12 @@ impl ImageStem {
     /// object-cloud token.
     pub fn forward(&self, raw: &Tensor) -> Tensor {
         let features = self.fixed.image(raw);
-        let x = self.conv1.forward(&features).relu();
+        let x = if self.channels_last {
+            self.conv1.forward(&to_channels_last(&features))
+        } else {
+            self.conv1.forward(&features)
+        }
+        .relu();
         let mid = self.conv2.forward(&x);
         let keypoints = self
             .keypoints

@@ -87,6 +87,15 @@ impl Backbone {
         }
     }
 
+    /// Run the stems' convolutions on channels-last images: the same function, rounded
+    /// differently, and about a quarter faster to train on a CPU (oneDNN's backward passes
+    /// are quicker in that layout). Training turns it on for a backbone it trains;
+    /// inference keeps the default layout, so that its numbers stay those of earlier builds.
+    pub fn set_channels_last(&mut self, on: bool) {
+        self.pick_stem.channels_last = on;
+        self.pack_stem.channels_last = on;
+    }
+
     /// Observation → readout tokens `[B, R, D]`.
     pub fn forward(&self, obs: &Observation) -> Tensor {
         self.readouts_of(&self.forward_tokens(obs))

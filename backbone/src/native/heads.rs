@@ -231,6 +231,11 @@ impl NativeModel {
         dense(&head.pool.forward(input), Some(&head.hidden), &head.out)
     }
 
+    /// How many action heads the model has.
+    pub fn heads(&self) -> usize {
+        self.heads.len()
+    }
+
     /// Values in one sample's tokens, `T·D`.
     pub fn sample_len(&self) -> usize {
         let (t, d) = self.backbone.shape();

@@ -49,7 +49,10 @@ impl Packed {
 /// input order by fused multiply-adds, a block of rows at a time and then one at a time
 /// (the same arithmetic either way). The block is 8 rows with AVX-512 (eight chains of
 /// 16-lane multiply-adds in flight) and 4 otherwise (eight of 8 lanes).
-#[multiversion(targets("x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx2+fma", "x86_64+avx2+fma"))]
+#[multiversion(targets(
+    "x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx2+fma",
+    "x86_64+avx2+fma"
+))]
 fn gemm(x: &[f32], k: usize, panels: &[f32], bias: &[f32], n: usize, y: &mut [f32]) {
     const WIDE: bool = multiversion::target::selected_target!().supports_feature_str("avx512f");
     if WIDE {
@@ -107,7 +110,9 @@ fn gemm_rows<const R: usize>(
                 for (kk, &a) in row.iter().enumerate() {
                     for (g, acc) in acc.iter_mut().enumerate() {
                         // SAFETY: four whole panels of k rows each.
-                        let wk = unsafe { w.get_unchecked((g * k + kk) * PANEL..(g * k + kk + 1) * PANEL) };
+                        let wk = unsafe {
+                            w.get_unchecked((g * k + kk) * PANEL..(g * k + kk + 1) * PANEL)
+                        };
                         for j in 0..PANEL {
                             acc[j] = a.mul_add(wk[j], acc[j]);
                         }
@@ -115,7 +120,10 @@ fn gemm_rows<const R: usize>(
                 }
             } else {
                 for (g, acc) in acc.iter_mut().take(panels_here).enumerate() {
-                    for (&a, wk) in row.iter().zip(w[g * k * PANEL..][..k * PANEL].chunks_exact(PANEL)) {
+                    for (&a, wk) in row
+                        .iter()
+                        .zip(w[g * k * PANEL..][..k * PANEL].chunks_exact(PANEL))
+                    {
                         for j in 0..PANEL {
                             acc[j] = a.mul_add(wk[j], acc[j]);
                         }
@@ -155,7 +163,10 @@ pub(super) fn exp(x: f32) -> f32 {
     let p = (p * r).mul_add(r, r) + 1.0;
     // n, an integer in [-126, 127] here, sits in t's low mantissa bits: moved into the
     // exponent it gives 2ⁿ (integer operations that vectorise, where a cast would not).
-    let bits = t.to_bits().wrapping_sub(SHIFTER.to_bits()).wrapping_add(127);
+    let bits = t
+        .to_bits()
+        .wrapping_sub(SHIFTER.to_bits())
+        .wrapping_add(127);
     let scale = f32::from_bits(bits << 23);
     p * scale
 }
@@ -175,7 +186,10 @@ pub(super) fn gelu(x: f32) -> f32 {
 }
 
 /// [`gelu`] of each value, in place.
-#[multiversion(targets("x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx2+fma", "x86_64+avx2+fma"))]
+#[multiversion(targets(
+    "x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx2+fma",
+    "x86_64+avx2+fma"
+))]
 pub(super) fn gelu_all(v: &mut [f32]) {
     for x in v {
         *x = gelu(*x);
@@ -183,7 +197,10 @@ pub(super) fn gelu_all(v: &mut [f32]) {
 }
 
 /// `1 / (1 + e⁻ˣ)` of each value, in place.
-#[multiversion(targets("x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx2+fma", "x86_64+avx2+fma"))]
+#[multiversion(targets(
+    "x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx2+fma",
+    "x86_64+avx2+fma"
+))]
 pub(super) fn sigmoid_all(v: &mut [f32]) {
     for x in v {
         *x = 1.0 / (1.0 + exp(-*x));
@@ -191,7 +208,10 @@ pub(super) fn sigmoid_all(v: &mut [f32]) {
 }
 
 /// The softmax of `v`'s values, in place.
-#[multiversion(targets("x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx2+fma", "x86_64+avx2+fma"))]
+#[multiversion(targets(
+    "x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx2+fma",
+    "x86_64+avx2+fma"
+))]
 pub(super) fn softmax(v: &mut [f32]) {
     let most = max(v);
     for a in v.iter_mut() {
@@ -239,7 +259,10 @@ fn max(v: &[f32]) -> f32 {
 
 /// Each row `[d]` of `x` normalised (ε 1e-5, as `nn::layer_norm` has it), scaled by
 /// `weight` and shifted by `bias`, into `y`.
-#[multiversion(targets("x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx2+fma", "x86_64+avx2+fma"))]
+#[multiversion(targets(
+    "x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx2+fma",
+    "x86_64+avx2+fma"
+))]
 pub(super) fn layer_norm(x: &[f32], weight: &[f32], bias: &[f32], y: &mut [f32]) {
     let d = weight.len();
     for (row, out) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
@@ -314,7 +337,12 @@ pub(super) struct AttentionScratch {
 }
 
 /// Weights `[outputs, inputs]`, read by `weight(o, i)`, into [`Packed`]'s panel layout.
-fn pack(panels: &mut Vec<f32>, inputs: usize, outputs: usize, weight: impl Fn(usize, usize) -> f32) {
+fn pack(
+    panels: &mut Vec<f32>,
+    inputs: usize,
+    outputs: usize,
+    weight: impl Fn(usize, usize) -> f32,
+) {
     panels.clear();
     panels.resize(outputs.div_ceil(PANEL) * inputs * PANEL, 0.0);
     for o in 0..outputs {
@@ -344,11 +372,15 @@ mod tests {
     #[test]
     fn the_packed_product_is_the_plain_one_and_rows_do_not_mix() {
         let (k, n) = (37, 21);
-        let w: Vec<f32> = (0..k * n).map(|i| ((i * 7) % 13) as f32 * 0.1 - 0.6).collect();
+        let w: Vec<f32> = (0..k * n)
+            .map(|i| ((i * 7) % 13) as f32 * 0.1 - 0.6)
+            .collect();
         let b: Vec<f32> = (0..n).map(|i| i as f32 * 0.01).collect();
         let packed = Packed::new(&w, b.clone(), k, n);
         let m = 7;
-        let x: Vec<f32> = (0..m * k).map(|i| ((i * 5) % 11) as f32 * 0.2 - 1.0).collect();
+        let x: Vec<f32> = (0..m * k)
+            .map(|i| ((i * 5) % 11) as f32 * 0.2 - 1.0)
+            .collect();
         let mut y = Vec::new();
         packed.forward(&x, m, &mut y);
         for r in 0..m {

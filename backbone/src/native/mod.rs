@@ -124,7 +124,16 @@ impl Layer {
             let out = &mut s.c[sample * t * d..][..t * d];
             for hd in 0..heads {
                 let at = (hd * dh, d + hd * dh, 2 * d + hd * dh);
-                kernels::attend(qkv, at, 3 * d, dh, visible, &mut s.attention, &mut out[hd * dh..], d);
+                kernels::attend(
+                    qkv,
+                    at,
+                    3 * d,
+                    dh,
+                    visible,
+                    &mut s.attention,
+                    &mut out[hd * dh..],
+                    d,
+                );
             }
         }
         self.proj.forward(&s.c, rows, &mut s.a);
@@ -199,24 +208,7 @@ impl NativeBackbone {
 
     /// The tokens of [`forward_tokens`](Self::forward_tokens), row-major.
     fn tokens(&self, obs: &Observation) -> Vec<f32> {
-        let b = obs.proprio.size()[0] as usize;
-        let bytes = |t: &Tensor| {
-            Vec::<u8>::try_from(&t.to_kind(Kind::Uint8).contiguous().view([-1]))
-                .expect("byte images")
-        };
-        let (pick, pack) = (bytes(&obs.pick), bytes(&obs.pack));
-        let proprio = values(&obs.proprio);
-        let goal = Vec::<i64>::try_from(&obs.goal.contiguous().view([-1])).expect("token ids");
-        let (image, p, g) = (pick.len() / b, proprio.len() / b, goal.len() / b);
-        let rows: Vec<Row> = (0..b)
-            .map(|i| Row {
-                pick: &pick[i * image..][..image],
-                pack: &pack[i * image..][..image],
-                proprio: &proprio[i * p..][..p],
-                goal: &goal[i * g..][..g],
-            })
-            .collect();
-        self.tokens_of(&rows)
+        self.tokens_of(&HostRows::of(obs).rows())
     }
 
     /// Tokens per sample and their width.
@@ -227,7 +219,12 @@ impl NativeBackbone {
     /// Every output token of each row, `[B, T, D]` row-major. A row's tokens are the same,
     /// bit for bit, whichever rows it is computed with.
     pub fn tokens_of(&self, rows: &[Row]) -> Vec<f32> {
-        let mut s = SCRATCH.lock().map(|mut p| p.pop()).ok().flatten().unwrap_or_default();
+        let mut s = SCRATCH
+            .lock()
+            .map(|mut p| p.pop())
+            .ok()
+            .flatten()
+            .unwrap_or_default();
         let tokens = self.forward_rows(rows, &mut s);
         if let Ok(mut pool) = SCRATCH.lock() {
             pool.push(s);
@@ -269,6 +266,49 @@ pub struct Row<'a> {
     pub pack: &'a [u8],
     pub proprio: &'a [f32],
     pub goal: &'a [i64],
+}
+
+/// An observation's tensors as the host holds them (byte images, values, token ids), to
+/// lend out as [`Row`]s.
+pub struct HostRows {
+    samples: usize,
+    pick: Vec<u8>,
+    pack: Vec<u8>,
+    proprio: Vec<f32>,
+    goal: Vec<i64>,
+}
+
+impl HostRows {
+    pub fn of(obs: &Observation) -> HostRows {
+        let bytes = |t: &Tensor| {
+            Vec::<u8>::try_from(&t.to_kind(Kind::Uint8).contiguous().view([-1]))
+                .expect("byte images")
+        };
+        HostRows {
+            samples: obs.proprio.size()[0] as usize,
+            pick: bytes(&obs.pick),
+            pack: bytes(&obs.pack),
+            proprio: values(&obs.proprio),
+            goal: Vec::<i64>::try_from(&obs.goal.contiguous().view([-1])).expect("token ids"),
+        }
+    }
+
+    pub fn rows(&self) -> Vec<Row<'_>> {
+        let b = self.samples.max(1);
+        let (image, p, g) = (
+            self.pick.len() / b,
+            self.proprio.len() / b,
+            self.goal.len() / b,
+        );
+        (0..self.samples)
+            .map(|i| Row {
+                pick: &self.pick[i * image..][..image],
+                pack: &self.pack[i * image..][..image],
+                proprio: &self.proprio[i * p..][..p],
+                goal: &self.goal[i * g..][..g],
+            })
+            .collect()
+    }
 }
 
 /// Buffers kept from one forward pass to the next, one set per pass running at once (a
@@ -337,7 +377,10 @@ mod tests {
             let beside = &together[i as usize * per_row..][..per_row];
             // Bit for bit: a batched evaluation must give each episode batch 1's numbers.
             assert!(
-                alone.iter().zip(beside).all(|(a, b)| a.to_bits() == b.to_bits()),
+                alone
+                    .iter()
+                    .zip(beside)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
                 "row {i} differs when computed with the others"
             );
         }

@@ -132,11 +132,15 @@ fn grid(i: usize, n: usize) -> f32 {
 
 impl Stem {
     pub fn of(s: &ImageStem, cfg: &ModelConfig) -> Stem {
-        let linspace = |n: i64| -> Vec<f32> { (0..n as usize).map(|i| grid(i, n as usize)).collect() };
+        let linspace =
+            |n: i64| -> Vec<f32> { (0..n as usize).map(|i| grid(i, n as usize)).collect() };
         let (h, w) = (cfg.image_height as usize, cfg.image_width as usize);
         let (col_x, row_y) = (linspace(cfg.image_width), linspace(cfg.image_height));
         let xs: Vec<f32> = (0..h).flat_map(|_| col_x.iter().copied()).collect();
-        let ys: Vec<f32> = row_y.iter().flat_map(|&y| std::iter::repeat_n(y, w)).collect();
+        let ys: Vec<f32> = row_y
+            .iter()
+            .flat_map(|&y| std::iter::repeat_n(y, w))
+            .collect();
         // The first convolution over the x and y channels alone, with its bias: the same
         // for every image.
         let fixed = Conv::of(&s.conv1, 2, 2, 4..6, true);
@@ -169,7 +173,12 @@ impl Stem {
         let f = &mut s.features;
         f.clear();
         for (&v, &c) in height.iter().zip(class) {
-            f.extend([v as f32 / 255.0, (c == 1) as u8 as f32, (c == 2) as u8 as f32, (c == 3) as u8 as f32]);
+            f.extend([
+                v as f32 / 255.0,
+                (c == 1) as u8 as f32,
+                (c == 2) as u8 as f32,
+                (c == 3) as u8 as f32,
+            ]);
         }
         s.heights.clear();
         s.heights.extend(height.iter().map(|&v| v as f32 / 255.0));
@@ -187,7 +196,13 @@ impl Stem {
         let c2 = self.conv2.packed.outputs;
         // The keypoint token: each mid-level map's soft-argmax, all x then all y.
         let mut kp = vec![0f32; 2 * c2];
-        soft_argmax(&s.b, &self.keypoint_scale, &self.mid_xs, &self.mid_ys[..h2], &mut kp);
+        soft_argmax(
+            &s.b,
+            &self.keypoint_scale,
+            &self.mid_xs,
+            &self.mid_ys[..h2],
+            &mut kp,
+        );
         debug_assert_eq!(self.mid_xs.len(), w2);
         s.b.iter_mut().for_each(|v| *v = v.max(0.0));
         self.conv3.forward(&s.b, h2, w2, &mut s.col, &mut s.c);
@@ -244,7 +259,10 @@ fn lane_sum(n: usize, f: impl Fn(usize) -> f32) -> f32 {
 /// The object's pixel count, the means of (x, y, height) over its pixels, their second
 /// moments xx, xy, yy, xh, yh, hh (centred), and the extremes [h, 2−x, 2+x, 2−y, 2+y] (0
 /// where no pixel is the object's).
-#[multiversion(targets("x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx2+fma", "x86_64+avx2+fma"))]
+#[multiversion(targets(
+    "x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx2+fma",
+    "x86_64+avx2+fma"
+))]
 fn cloud_moments(
     mask: &[f32],
     height: &[f32],
@@ -265,7 +283,15 @@ fn cloud_moments(
     let mut extremes = [0f32; 5];
     let mut lanes = [[0f32; LANES]; 5];
     let whole = hw - hw % LANES;
-    let row = |i: usize| [height[i], -xs[i] + 2.0, xs[i] + 2.0, -ys[i] + 2.0, ys[i] + 2.0];
+    let row = |i: usize| {
+        [
+            height[i],
+            -xs[i] + 2.0,
+            xs[i] + 2.0,
+            -ys[i] + 2.0,
+            ys[i] + 2.0,
+        ]
+    };
     for base in (0..whole).step_by(LANES) {
         for j in 0..LANES {
             let (m, v) = (mask[base + j], row(base + j));
@@ -287,7 +313,10 @@ fn cloud_moments(
 
 /// Each channel's soft-argmax over a map `[h·w, c]` (channels-last) scaled by `scale[c]`:
 /// `kp[c]` its expected x, `kp[c + C]` its expected y.
-#[multiversion(targets("x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx2+fma", "x86_64+avx2+fma"))]
+#[multiversion(targets(
+    "x86_64+avx512f+avx512vl+avx512bw+avx512dq+avx2+fma",
+    "x86_64+avx2+fma"
+))]
 fn soft_argmax(map: &[f32], scale: &[f32], xs: &[f32], ys: &[f32], kp: &mut [f32]) {
     let c = scale.len();
     let w = xs.len();

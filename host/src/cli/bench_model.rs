@@ -1,12 +1,17 @@
 //! `must bench-model`: inference latency (backbone + every head + progress) at each of a
 //! few batch sizes, and training samples per second, on synthetic inputs of the model's
-//! shapes. The same measurement of the PyTorch reference, eager and compiled, is
-//! `backbone/reference/bench.py`; `scripts/bench-model.sh` runs both and prints the ratios.
+//! shapes. Inference is timed under both engines: the plain-Rust one that `eval` and
+//! `regress` use on a CPU (`--inference native`, from the host's byte images, the rows
+//! shared over `--threads` threads) and libtorch (`--inference libtorch`, from tensors);
+//! training is libtorch's. The same measurement of the PyTorch reference, eager and
+//! compiled, is `backbone/reference/bench.py`; `scripts/bench-model.sh` runs both and
+//! prints the ratios.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
 
+use backbone::native::{HostRows, NativeModel, Row};
 use backbone::{Model, ModelConfig, Observation, PolicyKind};
 use tch::{Kind, Tensor, nn, nn::OptimizerConfig};
 
@@ -27,7 +32,8 @@ pub struct Args {
     pub train_steps: usize,
     #[arg(long, default_value_t = 64)]
     pub batch_size: i64,
-    /// libtorch threads.
+    /// Threads: libtorch's pool, and the plain-Rust engine's (a pass's rows shared
+    /// evenly, as eval shares its episodes over the cores).
     #[arg(long, default_value_t = 2)]
     pub threads: i32,
     /// Print one JSON line instead of text.
@@ -41,28 +47,56 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * p).round() as usize]
 }
 
-/// p50 and p99 of one forward pass `forward`, in ms, after a warm-up.
-fn time_inference(iters: usize, forward: impl Fn() -> backbone::Outputs) -> (f64, f64) {
+/// p50 and p99 of one forward pass `forward`, in ms, after a warm-up; `forward` returns a
+/// value of its output, read so that the work is done before the clock stops.
+fn time_inference(iters: usize, forward: impl Fn() -> f32) -> (f64, f64) {
     for _ in 0..20 {
-        forward();
+        std::hint::black_box(forward());
     }
     let mut times = Vec::with_capacity(iters);
     for _ in 0..iters {
         let t = Instant::now();
-        let out = forward();
-        // Read a value so the work is done before the clock stops.
-        let _ = out.chunks[0].double_value(&[0, 0, 0]);
+        std::hint::black_box(forward());
         times.push(t.elapsed().as_secs_f64() * 1e3);
     }
     times.sort_by(f64::total_cmp);
     (percentile(&times, 0.5), percentile(&times, 0.99))
 }
 
+/// What the plain-Rust engine computes for eval's rows: each row's tokens, its progress and
+/// every head's chunk, the rows cut into `threads` even parts run side by side (a row's
+/// numbers do not depend on the rows beside it). Returns one output value.
+fn native_outputs(native: &NativeModel, rows: &[Row], threads: usize) -> f32 {
+    let part = |rows: &[Row]| -> f32 {
+        let tokens = native.tokens_of(rows);
+        let progress = native.progress_of(&tokens, usize::MAX).unwrap_or_default();
+        let mut last = progress.last().copied().unwrap_or(0.0);
+        for sample in tokens.chunks_exact(native.sample_len()) {
+            for h in 0..native.heads() {
+                last += native.chunk_of(h, sample)[0];
+            }
+        }
+        last
+    };
+    let size = rows.len().div_ceil(threads.max(1));
+    let mut parts = rows.chunks(size.max(1));
+    let Some(first) = parts.next() else {
+        return 0.0;
+    };
+    std::thread::scope(|s| {
+        let others: Vec<_> = parts.map(|p| s.spawn(move || part(p))).collect();
+        others
+            .into_iter()
+            .map(|h| h.join().expect("a native forward pass panicked"))
+            .fold(part(first), |a, b| a + b)
+    })
+}
+
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     tch::set_num_threads(args.threads);
     tch::manual_seed(0);
     let device = args.device.resolve()?;
-    let model = match &args.model {
+    let mut model = match &args.model {
         Some(dir) => backbone::load(dir, device)?.0,
         None => {
             let skills = ["flip", "pick", "pack", "push"]
@@ -76,10 +110,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     if args.batches.is_empty() || args.batches.iter().any(|&b| b < 1) {
         anyhow::bail!("--batches: every batch size must be at least 1");
     }
-    // The same inference by the experimental plain-Rust forward (one thread, no libtorch
-    // call; the inputs and outputs are still tensors), CPU only.
-    let native = (device == tch::Device::Cpu).then(|| backbone::native::NativeModel::of(&model));
-    let mut inference = Vec::new();
+    // The plain-Rust engine where it is eval's (a CPU), from the host's byte images.
+    let native = (device == tch::Device::Cpu).then(|| NativeModel::of(&model));
+    let mut libtorch = Vec::new();
     let mut native_inference = Vec::new();
     for (i, &b) in args.batches.iter().enumerate() {
         let iters = if i == 0 {
@@ -87,14 +120,27 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         } else {
             (args.iters / 4).max(20)
         };
-        let obs = Observation::synthetic(&cfg, b).to_device(device);
-        let (p50, p99) = time_inference(iters, || tch::no_grad(|| model.forward_all(&obs)));
-        inference.push((b, p50, p99));
+        let obs = Observation::synthetic(&cfg, b);
         if let Some(native) = &native {
-            let (p50, p99) = time_inference(iters, || native.forward_all(&obs));
+            let inputs = HostRows::of(&obs);
+            let rows = inputs.rows();
+            let threads = args.threads.max(1) as usize;
+            let (p50, p99) = time_inference(iters, || native_outputs(native, &rows, threads));
             native_inference.push((b, p50, p99));
         }
+        let obs = obs.to_device(device);
+        let (p50, p99) = time_inference(iters, || {
+            let out = tch::no_grad(|| model.forward_all(&obs));
+            out.chunks[0].double_value(&[0, 0, 0]) as f32
+        });
+        libtorch.push((b, p50, p99));
     }
+    // The headline figures are the engine eval runs here.
+    let inference = if native_inference.is_empty() {
+        &libtorch
+    } else {
+        &native_inference
+    };
     let (_, p50, p99) = inference[0];
 
     // Training: what one MuST step does — backbone, one head, progress head; L1 losses;
@@ -114,6 +160,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         opts.push(nn::Adam::default().build(&p.vs, 1e-4)?);
     }
     opts.push(nn::Adam::default().build(&model.heads[0].1.vs, 1e-4)?);
+    // As `must train` runs a backbone it trains.
+    model.backbone.module.set_channels_last(true);
     let mut step = || {
         let r = model.backbone.module.forward(&batch);
         let mut loss = (model.heads[0].1.module.forward(&r) - &target)
@@ -148,31 +196,36 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             .collect();
         v.join(", ")
     };
+    let engine = if native_inference.is_empty() {
+        "libtorch"
+    } else {
+        "native"
+    };
     if args.json {
         println!(
-            "{{\"impl\": \"rust-tch\", \"p50_ms\": {p50:.4}, \"p99_ms\": {p99:.4}, \"train_samples_per_sec\": {samples_per_sec:.1}, \"inference\": {{{}}}, \"native_inference\": {{{}}}, \"threads\": {}, \"device\": \"{}\"}}",
-            per_batch(&inference),
-            per_batch(&native_inference),
+            "{{\"impl\": \"rust\", \"engine\": \"{engine}\", \"p50_ms\": {p50:.4}, \"p99_ms\": {p99:.4}, \"train_samples_per_sec\": {samples_per_sec:.1}, \"inference\": {{{}}}, \"libtorch_inference\": {{{}}}, \"threads\": {}, \"device\": \"{}\"}}",
+            per_batch(inference),
+            per_batch(&libtorch),
             args.threads,
             super::device_name(device)
         );
     } else {
-        println!("on {}", super::device_name(device));
-        for (b, p50, p99) in &inference {
-            println!(
-                "inference (batch {b}, backbone + {} heads + progress): p50 {p50:.3} ms, p99 {p99:.3} ms, {:.0} samples/s",
-                model.heads.len(),
-                *b as f64 / p50 * 1e3
-            );
-        }
-        for (b, p50, p99) in &native_inference {
-            println!(
-                "the same in plain Rust (experimental, one thread; batch {b}): p50 {p50:.3} ms, p99 {p99:.3} ms, {:.0} samples/s",
-                *b as f64 / p50 * 1e3
-            );
+        println!(
+            "on {}, {} threads",
+            super::device_name(device),
+            args.threads
+        );
+        let heads = model.heads.len();
+        for (name, figures) in [("plain Rust", &native_inference), ("libtorch", &libtorch)] {
+            for (b, p50, p99) in figures {
+                println!(
+                    "inference (batch {b}, backbone + {heads} heads + progress, {name}): p50 {p50:.3} ms, p99 {p99:.3} ms, {:.0} samples/s",
+                    *b as f64 / p50 * 1e3
+                );
+            }
         }
         println!(
-            "training (batch {}): {samples_per_sec:.0} samples/s",
+            "training (batch {}, libtorch): {samples_per_sec:.0} samples/s",
             args.batch_size
         );
     }

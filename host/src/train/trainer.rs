@@ -198,7 +198,10 @@ pub fn train(
     mut tick: impl FnMut(u64, &LossPoint),
 ) -> anyhow::Result<(Model, Vec<LossPoint>)> {
     let device = opts.device;
-    let (model, start, resumed_from) = start_or_resume(ds, samples, opts)?;
+    let (mut model, start, resumed_from) = start_or_resume(ds, samples, opts)?;
+    // Faster backward passes through the stems; the saved model infers in the default
+    // layout (Backbone::set_channels_last).
+    model.backbone.module.set_channels_last(true);
     // A checkpoint killed between its weights and its average resumes with the average
     // restarted from the weights: a little worse, never wrong.
     let mut ema = opts.ema.map(|decay| {
