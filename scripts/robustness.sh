@@ -3,8 +3,9 @@
 # 10, a chunk every 10 steps as shipped) under each level of camera noise, MuST beside the
 # single-head baseline, on held-out seeds (SEED, default 1000: never used in training or
 # tuning). Prints one markdown table; each level's reports are in out/robustness/LEVEL.
-#   bash scripts/robustness.sh            # about 15 minutes on two cores
+#   bash scripts/robustness.sh            # about 80 s on two cores
 #   SEED=3000 LEVELS="none realistic" bash scripts/robustness.sh
+#   EVAL_ARGS="--inference libtorch --batch 1" bash scripts/robustness.sh   # libtorch, one episode at a time
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -15,10 +16,10 @@ rate() { "$MUST_PYTHON" -c 'import json,sys; r=json.load(open(sys.argv[1])); b=r
 echo "| camera (\`--camera-noise\`), seed $seed | MuST | single-head |"
 echo "| --- | --- | --- |"
 for level in $levels; do
-    out="out/robustness/seed$seed-$level"
+    out="out/robustness/seed$seed-$level${EVAL_ARGS:+-$(printf %s "$EVAL_ARGS" | tr -c 'a-z0-9' -)}"
     rm -rf "$out"
     ./target/release/must eval --task tasks/pick-n-pack.toml --policy model \
         --model models/default --model models/single-head --episodes-per-goal 10 \
-        --seed "$seed" --camera-noise "$level" --videos 0 --plots 0 --out "$out" > /dev/null
+        --seed "$seed" --camera-noise "$level" --videos 0 --plots 0 ${EVAL_ARGS:-} --out "$out" > /dev/null
     echo "| \`$level\` | $(rate "$out/report.json") |"
 done

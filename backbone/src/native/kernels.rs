@@ -62,6 +62,9 @@ fn gemm(x: &[f32], k: usize, panels: &[f32], bias: &[f32], n: usize, y: &mut [f3
     }
 }
 
+// Indexed loops over the R × 16 accumulator keep it in registers; the iterator form
+// clippy suggests made a batch-16 pass 6.1 -> 9.6 ms (measured).
+#[allow(clippy::needless_range_loop)]
 #[inline(always)]
 fn gemm_rows<const R: usize>(
     x: &[f32],

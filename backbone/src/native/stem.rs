@@ -300,9 +300,9 @@ fn cloud_moments(
             }
         }
     }
-    for i in whole..hw {
+    for (i, &m) in (whole..hw).zip(&mask[whole..hw]) {
         for (e, v) in extremes.iter_mut().zip(row(i)) {
-            *e = e.max(mask[i] * v);
+            *e = e.max(m * v);
         }
     }
     for (e, lane) in extremes.iter_mut().zip(&lanes) {

@@ -5,11 +5,12 @@ pub use crate::eval::Engine;
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct BatchArgs {
-    /// Model episodes in a block: the run's episodes go in blocks of N consecutive ones,
-    /// each block's episodes stepping side by side and sharing every forward pass. 1 runs
-    /// each episode alone, exactly as before batching; a larger batch may round differently
-    /// in the forward pass (results are fixed by the seed and the batch, whatever the shard
-    /// or a resumed run holds).
+    /// Under libtorch, model episodes in a block: the run's episodes go in blocks of N
+    /// consecutive ones, each block's episodes stepping side by side and sharing every
+    /// forward pass. 1 runs each episode alone, exactly as before batching; a larger batch
+    /// may round differently in the forward pass (results are fixed by the seed and the
+    /// batch, whatever the shard or a resumed run holds). Under the plain-Rust engine no
+    /// result depends on it: the episodes in flight are max(2N, 48).
     #[arg(long = "batch", value_name = "N", default_value_t = 8, value_parser = parse_batch)]
     pub size: usize,
     /// What computes the model's inferences: `native` (plain Rust on the CPU, whose every

@@ -1,4 +1,4 @@
-//! Model episodes at their own pace, under the plain-Rust engine with plugins in process.
+//! Model episodes at their own pace, under the plain-Rust engine.
 //!
 //! A row's numbers do not depend on the rows beside it under that engine, so nothing an
 //! episode does depends on which episodes share its forward passes, or when. The episodes
@@ -29,8 +29,8 @@ use super::lockstep::{Shared, Timing};
 enum Job<'s, 'p> {
     /// Not started yet: its number in the run, and its animation if it has one.
     Start(usize, Option<EpisodeVideo>),
-    /// Due for its next inference.
-    Next(Running<'s, 'p>),
+    /// Due for its next inference (boxed: an episode in flight is large, a start small).
+    Next(Box<Running<'s, 'p>>),
 }
 
 struct Running<'s, 'p> {
@@ -157,7 +157,7 @@ pub fn run(
                     match work {
                         Ok(r) => queue.push(Job::Next(r)),
                         Err(done) => {
-                            if finished.send(done).is_err() {
+                            if finished.send(*done).is_err() {
                                 return;
                             }
                         }
@@ -215,19 +215,19 @@ fn work<'s, 'p>(
     policy: &'p ModelPolicy<'p>,
     specs: &'s std::collections::BTreeMap<usize, EpisodeSpec<'s>>,
     model: &mut Duration,
-) -> Result<Running<'s, 'p>, Finished> {
+) -> Result<Box<Running<'s, 'p>>, Box<Finished>> {
     let (mut r, tick) = match job {
         Job::Start(index, video) => match ModelEpisode::start(sequence, policy, &specs[&index]) {
             Ok(episode) => {
-                let mut r = Running {
+                let mut r = Box::new(Running {
                     index,
                     episode,
                     video,
-                };
+                });
                 let tick = r.episode.advance();
                 (r, tick)
             }
-            Err(outcome) => return Err((index, *outcome, Vec::new(), video)),
+            Err(outcome) => return Err(Box::new((index, *outcome, Vec::new(), video))),
         },
         Job::Next(mut r) => {
             let look = r.episode.look();
@@ -253,7 +253,7 @@ fn work<'s, 'p>(
         Tick::Infer => Ok(r),
         Tick::Done(result) => {
             let (outcome, log) = r.episode.finish(result);
-            Err((r.index, outcome, log, r.video.take()))
+            Err(Box::new((r.index, outcome, log, r.video.take())))
         }
     }
 }

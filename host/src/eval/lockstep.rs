@@ -14,9 +14,8 @@
 //! seed and batch, not identical to batch 1's.
 //!
 //! Under the plain-Rust engine (the default on the CPU) a row's numbers do not depend on
-//! the rows beside it, so every batch gives the same reports, and each worker takes its
-//! episodes through a whole tick — cells, one pass over their rows, cells — without
-//! waiting for the other workers between the phases.
+//! the rows beside it, so no episode needs its block: they run at their own pace from one
+//! queue instead ([`super::free`]).
 
 use std::ops::Range;
 use std::time::{Duration, Instant};
@@ -212,80 +211,6 @@ fn block_passes(active: &[Slot]) -> Vec<Range<usize>> {
     passes
 }
 
-/// Where a native tick's time went: the workers' time in forward passes and in the cells,
-/// each averaged over the workers that ran, and the passes run.
-#[derive(Default)]
-struct Split {
-    passes: usize,
-    model: Duration,
-    cells: Duration,
-}
-
-/// One tick of the episodes in flight under the plain-Rust engine. Each worker takes its
-/// episodes through the whole tick on its own: they render what they see, one forward pass
-/// serves all their inferences, and each takes its chunk and steps to its next inference.
-/// A row's numbers do not depend on the rows beside it here, so which episodes share a
-/// pass changes no result, and the workers need not wait for each other between phases.
-fn tick_native(policy: &ModelPolicy, active: &mut [Slot], workers: usize) -> (Vec<Tick>, Split) {
-    let lanes = workers.max(1);
-    let mut groups: Vec<Vec<(usize, &mut Slot)>> = (0..lanes).map(|_| Vec::new()).collect();
-    for (i, s) in active.iter_mut().enumerate() {
-        groups[s.worker % lanes].push((i, s));
-    }
-    let groups: Vec<_> = groups.into_iter().filter(|g| !g.is_empty()).collect();
-    let on: Vec<usize> = groups.iter().map(|g| g[0].1.worker % lanes).collect();
-    let shared = Shared(policy);
-    let done = on_workers(groups, &on, workers, |group, worker| {
-        let started = Instant::now();
-        let (rows, mut slots): (Vec<usize>, Vec<&mut Slot>) = group.into_iter().unzip();
-        let looks: Vec<Look> = slots
-            .iter_mut()
-            .map(|s| {
-                s.worker = worker;
-                s.episode.look()
-            })
-            .collect();
-        let model = Instant::now();
-        let decided = shared
-            .get()
-            .decide(slots.iter_mut().map(|s| &mut s.episode), &looks);
-        let model = model.elapsed();
-        let ticks: Vec<(usize, Tick)> = slots
-            .into_iter()
-            .zip(looks)
-            .zip(decided)
-            .zip(rows)
-            .map(|(((s, look), (choice, chunk)), row)| {
-                let mut observe = Slot::observe(&mut s.video);
-                let tick = match choice {
-                    Ok(choice) => s.episode.infer(look, choice, &chunk, &mut observe),
-                    Err(stop) => Tick::Done(Err(stop)),
-                };
-                (row, tick)
-            })
-            .collect();
-        (ticks, model, started.elapsed() - model)
-    });
-    let mut split = Split {
-        passes: done.len(),
-        ..Split::default()
-    };
-    let ran = done.len().max(1) as u32;
-    let mut ticks: Vec<Option<Tick>> = (0..active.len()).map(|_| None).collect();
-    for (group, model, cells) in done {
-        split.model += model / ran;
-        split.cells += cells / ran;
-        for (row, tick) in group {
-            ticks[row] = Some(tick);
-        }
-    }
-    let ticks = ticks
-        .into_iter()
-        .map(|t| t.expect("every episode in flight ticked"))
-        .collect();
-    (ticks, split)
-}
-
 /// Even out the episodes in flight over the workers, moving as few as it takes (the last
 /// ones of the busiest worker): episodes end at different ticks, and a worker left with
 /// most of those still running would step them while the other cores wait. A moved
@@ -345,7 +270,8 @@ pub fn run(
     batch: usize,
     mut on_done: impl FnMut(usize, Outcome, Vec<Inference>, Option<EpisodeVideo>) -> anyhow::Result<()>,
 ) -> anyhow::Result<Timing> {
-    if policy.native.is_some() && !crate::plugins::isolate::in_use() {
+    if policy.native.is_some() {
+        // No forward pass shared, no block needed (module docs).
         let flying = wanted.len().min(in_flight(batch));
         return super::free::run(
             sequence, policy, task, planned, wanted, camera, videos, flying, on_done,
@@ -450,50 +376,40 @@ pub fn run(
         }
         rebalance(&mut active, lanes);
         timing.inferences += active.len();
-        let ticks = if policy.native.is_some() {
-            timing.cells += cells.elapsed();
-            let (ticks, split) = tick_native(policy, &mut active, workers);
-            timing.passes += split.passes;
-            timing.model += split.model;
-            timing.cells += split.cells;
-            ticks
-        } else {
-            // The cells' phase: every episode renders what it sees.
-            let on: Vec<usize> = active.iter().map(|s| s.worker).collect();
-            let slots: Vec<&mut Slot> = active.iter_mut().collect();
-            let looks = on_workers(slots, &on, workers, |s, worker| {
+        // The cells' phase: every episode renders what it sees.
+        let on: Vec<usize> = active.iter().map(|s| s.worker).collect();
+        let slots: Vec<&mut Slot> = active.iter_mut().collect();
+        let looks = on_workers(slots, &on, workers, |s, worker| {
+            s.worker = worker;
+            s.episode.look()
+        });
+        timing.cells += cells.elapsed();
+        // The model's phase, block by block: one pass of the backbone and ρ, ProGSS's
+        // choice for each episode, then one pass of each head some episode chose.
+        let model = Instant::now();
+        let passes = block_passes(&active);
+        timing.passes += passes.len();
+        let decided = decide_passes(policy, &mut active, &looks, &passes, workers);
+        timing.model += model.elapsed();
+        let cells = Instant::now();
+        // The cells' phase again: each episode takes its chunk and steps to its next
+        // inference.
+        let on: Vec<usize> = active.iter().map(|s| s.worker).collect();
+        let work: Vec<_> = active.iter_mut().zip(looks).zip(decided).collect();
+        let ticks = on_workers(
+            work,
+            &on,
+            workers,
+            |((s, look), (choice, chunk)), worker| {
                 s.worker = worker;
-                s.episode.look()
-            });
-            timing.cells += cells.elapsed();
-            // The model's phase, block by block: one pass of the backbone and ρ, ProGSS's
-            // choice for each episode, then one pass of each head some episode chose.
-            let model = Instant::now();
-            let passes = block_passes(&active);
-            timing.passes += passes.len();
-            let decided = decide_passes(policy, &mut active, &looks, &passes, workers);
-            timing.model += model.elapsed();
-            let cells = Instant::now();
-            // The cells' phase again: each episode takes its chunk and steps to its next
-            // inference.
-            let on: Vec<usize> = active.iter().map(|s| s.worker).collect();
-            let work: Vec<_> = active.iter_mut().zip(looks).zip(decided).collect();
-            let ticks = on_workers(
-                work,
-                &on,
-                workers,
-                |((s, look), (choice, chunk)), worker| {
-                    s.worker = worker;
-                    let mut observe = Slot::observe(&mut s.video);
-                    match choice {
-                        Ok(choice) => s.episode.infer(look, choice, &chunk, &mut observe),
-                        Err(stop) => Tick::Done(Err(stop)),
-                    }
-                },
-            );
-            timing.cells += cells.elapsed();
-            ticks
-        };
+                let mut observe = Slot::observe(&mut s.video);
+                match choice {
+                    Ok(choice) => s.episode.infer(look, choice, &chunk, &mut observe),
+                    Err(stop) => Tick::Done(Err(stop)),
+                }
+            },
+        );
+        timing.cells += cells.elapsed();
         // Episodes that ended leave their block, in order; the others wait for the next tick.
         let mut kept = Vec::with_capacity(active.len());
         for (slot, tick) in active.into_iter().zip(ticks) {
