@@ -246,3 +246,32 @@ fn a_resumed_model_eval_gives_the_uninterrupted_report_at_the_default_batch() {
     std::fs::write(cut.join("episodes/model-0.jsonl"), kept.join("\n") + "\n").unwrap();
     assert_eq!(eval(&cut, &["--resume"]), uninterrupted);
 }
+
+/// Under the plain-Rust engine (the default on a CPU) a row's numbers do not depend on the
+/// rows beside it and episodes run from one queue, handed on in plan order: every batch
+/// setting gives the same report and the same episodes in the log, line for line.
+#[test]
+fn the_plain_rust_engine_gives_every_batch_the_same_report_and_log() {
+    let d = tempfile::tempdir().unwrap();
+    let task = short_task(d.path(), "\"top-left\", \"bottom-right\"", 300);
+    let model = repo_root().join("models/default");
+    let run = |name: &str, batch: &str| {
+        let out = d.path().join(name);
+        let extra = ["--inference", "native", "--batch", batch];
+        let report = quiet_eval(
+            task.to_str().unwrap(),
+            model.to_str().unwrap(),
+            &out,
+            &extra,
+        );
+        let log = std::fs::read_to_string(out.join("episodes/model-0.jsonl")).unwrap();
+        // The header records the options the run was given (the batch among them).
+        let episodes: Vec<String> = log.lines().skip(1).map(str::to_string).collect();
+        (report, episodes)
+    };
+    let (one, one_log) = run("one", "1");
+    let (three, three_log) = run("three", "3");
+    assert_eq!(one_log.len(), 4, "every episode logged: {one_log:?}");
+    assert_eq!(one, three);
+    assert_eq!(one_log, three_log);
+}
