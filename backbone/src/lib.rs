@@ -100,6 +100,21 @@ mod tests {
         assert!(p.min().double_value(&[]) >= 0.0 && p.max().double_value(&[]) <= 1.0);
     }
 
+    /// Training's layout (channels-last stems) computes the same function as inference's.
+    #[test]
+    fn the_training_layout_gives_the_inference_layouts_tokens() {
+        tch::manual_seed(3);
+        let cfg = ModelConfig::small();
+        let skills: Vec<String> = ["flip", "pick"].iter().map(|s| s.to_string()).collect();
+        let mut m = Model::new(cfg.clone(), PolicyKind::Must, skills, Device::Cpu);
+        let obs = batch(&cfg, 5);
+        let plain = tch::no_grad(|| m.backbone.module.forward_tokens(&obs));
+        m.backbone.module.set_channels_last(true);
+        let training = tch::no_grad(|| m.backbone.module.forward_tokens(&obs));
+        let gap = (plain - training).abs().max().double_value(&[]);
+        assert!(gap < 1e-5, "largest difference {gap}");
+    }
+
     #[test]
     fn the_cloud_finds_an_axis_aligned_objects_edges() {
         // A 10 x 6 pixel object in a 48 x 60 image (rows 20..26, columns 30..40).
