@@ -256,6 +256,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             let mut logs = Vec::new();
             for (m, dir) in args.models.iter().enumerate() {
                 let (model, file) = backbone::load(dir, device)?;
+                let native = engine.native_of(&model);
                 let policy = bind(
                     &model,
                     &file,
@@ -273,7 +274,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                         },
                     ),
                 )?
-                .with_inference(engine);
+                .with_native(native.as_ref());
                 let label = format!("{} ({})", model.kind.name(), dir.display());
                 let lp = closed_loop(&policy, &sequence);
                 let log_path = args.out.join(format!("episodes/model-{m}.jsonl"));

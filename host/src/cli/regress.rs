@@ -192,6 +192,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let device = args.device.resolve()?;
     let engine = args.batch.inference.resolve(device)?;
     let (model, file) = backbone::load(&args.model, device)?;
+    let native = engine.native_of(&model);
     if model.kind != backbone::PolicyKind::Must {
         anyhow::bail!(
             "{}: a {} model has no per-skill heads to regress",
@@ -283,7 +284,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             &registry.plugins,
             settings.clone(),
         )?
-        .with_inference(engine);
+        .with_native(native.as_ref());
         let planned = suite(&task, &object, n, args.seed);
         let first = offset - n as usize;
         let mut entries: BTreeMap<usize, EpisodeEntry> = BTreeMap::new();

@@ -34,8 +34,8 @@ pub struct ModelPolicy<'a> {
     /// an older prediction's weight, or `None` to run the newest chunk alone.
     pub ensemble: Option<f32>,
     /// The model's inference in plain Rust, which the closed loop runs in place of
-    /// libtorch when present (see [`ModelPolicy::with_inference`]).
-    pub native: Option<NativeModel>,
+    /// libtorch when present (see [`ModelPolicy::with_native`]).
+    pub native: Option<&'a NativeModel>,
 }
 
 /// One inference of an episode, for the report and the progress plots.
@@ -153,7 +153,7 @@ impl ModelPolicy<'_> {
     /// columns the task reads are computed.
     fn forward_trunk(&self, looks: &[&Look]) -> Trunk {
         let columns = self.progress_columns.iter().max().map_or(0, |c| c + 1);
-        if let Some(native) = &self.native {
+        if let Some(native) = self.native {
             let rows: Vec<Row> = looks
                 .iter()
                 .map(|l| Row {
@@ -232,7 +232,7 @@ impl ModelPolicy<'_> {
     /// normalised chunk `H·A` (empty where `None`). Rows that chose the same head share
     /// one pass of it; the heads no row chose do not run.
     fn forward_heads(&self, trunk: &Trunk, heads: &[Option<usize>]) -> Vec<Vec<f32>> {
-        let all = match (&trunk.tokens, &self.native) {
+        let all = match (&trunk.tokens, self.native) {
             (Tokens::Native(tokens), Some(native)) => {
                 let len = native.sample_len();
                 return heads

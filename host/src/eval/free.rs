@@ -23,7 +23,7 @@ use crate::eval::video::EpisodeVideo;
 use crate::plugins::Plugin;
 use crate::task::Task;
 
-use super::lockstep::{Shared, Timing};
+use super::lockstep::{Shared, Timing, animation};
 
 /// An episode waiting for a worker.
 enum Job<'s, 'p> {
@@ -98,10 +98,6 @@ pub fn run(
     mut on_done: impl FnMut(usize, Outcome, Vec<Inference>, Option<EpisodeVideo>) -> anyhow::Result<()>,
 ) -> anyhow::Result<Timing> {
     let started = Instant::now();
-    let skills: Vec<String> = match policy.model.kind {
-        backbone::PolicyKind::Must => sequence.iter().map(|p| p.name().to_string()).collect(),
-        backbone::PolicyKind::SingleHead => Vec::new(),
-    };
     let specs: std::collections::BTreeMap<usize, EpisodeSpec> = wanted
         .iter()
         .map(|&i| (i, planned[i].spec(task, camera)))
@@ -115,11 +111,7 @@ pub fn run(
     let (finished, arrivals) = mpsc::channel::<Finished>();
     let shared = Shared(policy);
     let job = |index: usize| {
-        let video = (index < videos).then(|| {
-            let e = &planned[index];
-            let title = format!("{} {} seed {}", e.object.name(), e.goal.name(), e.seed);
-            EpisodeVideo::new(skills.clone(), policy.selector.thresholds().to_vec(), title)
-        });
+        let video = (index < videos).then(|| animation(sequence, policy, &planned[index]));
         Job::Start(index, video)
     };
     let mut next = wanted.iter().copied();

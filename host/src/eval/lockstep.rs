@@ -105,7 +105,8 @@ pub(super) struct Shared<'a, T>(pub(super) &'a T);
 // and write none: libtorch tensors (their data and their atomic reference
 // counts) may be read from several threads at once, as serving one module from several
 // threads does (tch's `CModule` is `Sync` for that reason). `Tensor` is not `Sync` only
-// because in general it may be written.
+// because in general it may be written. The plain-Rust model is plain data, read only
+// (its scratch buffers are a pool behind a mutex).
 unsafe impl<T> Sync for Shared<'_, T> {}
 
 impl<'a, T> Shared<'a, T> {
@@ -240,6 +241,21 @@ fn rebalance(active: &mut [Slot], lanes: usize) {
     }
 }
 
+/// The empty animation of episode `e` under `policy`: its title, and the skills whose ρ it
+/// plots (none for a single-head model) against their θ.
+pub(super) fn animation(
+    sequence: &[&Plugin],
+    policy: &ModelPolicy,
+    e: &PlannedEpisode,
+) -> EpisodeVideo {
+    let skills: Vec<String> = match policy.model.kind {
+        backbone::PolicyKind::Must => sequence.iter().map(|p| p.name().to_string()).collect(),
+        backbone::PolicyKind::SingleHead => Vec::new(),
+    };
+    let title = format!("{} {} seed {}", e.object.name(), e.goal.name(), e.seed);
+    EpisodeVideo::new(skills, policy.selector.thresholds().to_vec(), title)
+}
+
 /// Episodes in flight at once, in whole blocks (at least two): enough to keep every core
 /// busy as blocks thin out (each tick's passes share the cores), few enough that the cells
 /// stay small in memory.
@@ -283,10 +299,6 @@ pub fn run(
         episodes: wanted.len(),
         ..Timing::default()
     };
-    let skills: Vec<String> = match policy.model.kind {
-        backbone::PolicyKind::Must => sequence.iter().map(|p| p.name().to_string()).collect(),
-        backbone::PolicyKind::SingleHead => Vec::new(),
-    };
     let is_wanted: std::collections::BTreeSet<usize> = wanted.iter().copied().collect();
     let mut blocks: Vec<usize> = wanted.iter().map(|&i| i / batch).collect();
     blocks.sort_unstable();
@@ -329,10 +341,8 @@ pub fn run(
             let first = block * batch;
             let end = (first + batch).min(planned.len());
             for (index, e) in (first..).zip(&planned[first..end]) {
-                let video = (index < videos && is_wanted.contains(&index)).then(|| {
-                    let title = format!("{} {} seed {}", e.object.name(), e.goal.name(), e.seed);
-                    EpisodeVideo::new(skills.clone(), policy.selector.thresholds().to_vec(), title)
-                });
+                let video = (index < videos && is_wanted.contains(&index))
+                    .then(|| animation(sequence, policy, e));
                 // The worker with the fewest episodes in flight, the first of equals.
                 let worker = (0..lanes).min_by_key(|&w| load[w]).unwrap_or(0);
                 load[worker] += 1;

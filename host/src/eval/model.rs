@@ -51,6 +51,12 @@ impl Engine {
         }
     }
 
+    /// The model's plain-Rust form where this (resolved) engine runs it, for
+    /// [`ModelPolicy::with_native`]: made once a model, however many policies bind it.
+    pub fn native_of(self, model: &Model) -> Option<backbone::native::NativeModel> {
+        (self == Engine::Native).then(|| backbone::native::NativeModel::of(model))
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             Engine::Auto => "auto",
@@ -60,11 +66,11 @@ impl Engine {
     }
 }
 
-impl ModelPolicy<'_> {
-    /// The policy with its inferences computed by `engine` (resolved, not `Auto`).
-    pub fn with_inference(mut self, engine: Engine) -> Self {
-        self.native =
-            (engine == Engine::Native).then(|| backbone::native::NativeModel::of(self.model));
+impl<'a> ModelPolicy<'a> {
+    /// The policy with its inferences computed in plain Rust by `native` (of the policy's
+    /// model, [`Engine::native_of`]), or by libtorch where `None`.
+    pub fn with_native(mut self, native: Option<&'a backbone::native::NativeModel>) -> Self {
+        self.native = native;
         self
     }
 }
