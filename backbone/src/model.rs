@@ -472,6 +472,52 @@ impl Model {
         }
     }
 
+    /// A model of the same layout holding copies of these weights (not shared with them):
+    /// a data-parallel training worker's own model.
+    pub fn replica(&self) -> Model {
+        let device = self.device();
+        let own: Vec<String> = self
+            .progress_outputs
+            .iter()
+            .map(|(n, _)| n.clone())
+            .collect();
+        let mut copy = match self.kind {
+            PolicyKind::Must => {
+                let shared = self.skills[..self.skills.len() - own.len()].to_vec();
+                Model::with_own_progress(self.config.clone(), shared, &own, device)
+            }
+            PolicyKind::SingleHead => {
+                Model::new(self.config.clone(), self.kind, self.skills.clone(), device)
+            }
+        };
+        copy.backbone.module.pick_stem.channels_last = self.backbone.module.pick_stem.channels_last;
+        copy.backbone.module.pack_stem.channels_last = self.backbone.module.pack_stem.channels_last;
+        for ((_, mine), (_, theirs)) in copy.heads.iter_mut().zip(&self.heads) {
+            mine.module.reads = theirs.module.reads;
+        }
+        let sources = self.named_parts();
+        for ((name, dst), (_, src)) in copy.named_parts_mut().into_iter().zip(sources) {
+            dst.copy(src)
+                .unwrap_or_else(|e| panic!("a replica's {name} has another layout: {e}"));
+        }
+        copy
+    }
+
+    /// [`named_parts`](Self::named_parts), each store mutable.
+    pub fn named_parts_mut(&mut self) -> Vec<(String, &mut nn::VarStore)> {
+        let mut v = vec![("backbone".to_string(), &mut self.backbone.vs)];
+        if let Some(p) = &mut self.progress {
+            v.push(("progress".to_string(), &mut p.vs));
+        }
+        for (n, p) in &mut self.progress_outputs {
+            v.push((format!("progress/{n}"), &mut p.vs));
+        }
+        for (n, h) in &mut self.heads {
+            v.push((format!("heads/{n}"), &mut h.vs));
+        }
+        v
+    }
+
     /// Every variable of every part, with its part prefix, e.g. `heads/pick:out.weight`.
     pub fn named_parts(&self) -> Vec<(String, &nn::VarStore)> {
         let mut v = vec![("backbone".to_string(), &self.backbone.vs)];

@@ -52,6 +52,7 @@ fn opts(policy: PolicyKind, out: PathBuf, steps: u64) -> TrainOptions {
         chunk_decay: None,
         mixed_batches: false,
         device: tch::Device::Cpu,
+        replicas: 1,
     }
 }
 
@@ -66,14 +67,19 @@ fn a_few_steps_lower_the_loss_for_both_policies() {
         "{push:?}"
     );
     assert_eq!(samples.segment_bounds.len(), 1, "only push has segments");
-    for (policy, mixed) in [
-        (PolicyKind::Must, false),
-        (PolicyKind::Must, true),
-        (PolicyKind::SingleHead, false),
+    // One model, and the batch cut into data-parallel shares (`must train --threads 2`).
+    for (policy, mixed, replicas) in [
+        (PolicyKind::Must, false, 1),
+        (PolicyKind::Must, true, 1),
+        (PolicyKind::SingleHead, false, 1),
+        (PolicyKind::Must, false, 2),
+        (PolicyKind::Must, true, 2),
+        (PolicyKind::SingleHead, false, 2),
     ] {
         let o = TrainOptions {
             mixed_batches: mixed,
             device: tch::Device::Cpu,
+            replicas,
             ..opts(policy, d.path().join("m"), 40)
         };
         let (_, losses) = train(&ds, &samples, &o, |_, _| {}).unwrap();
@@ -83,10 +89,39 @@ fn a_few_steps_lower_the_loss_for_both_policies() {
         let (first, last) = (mean(&losses[..8]), mean(&losses[32..]));
         assert!(
             last < first * 0.9,
-            "{} (mixed batches: {mixed}): loss {first:.3} → {last:.3}",
+            "{} (mixed batches: {mixed}, {replicas} shares): loss {first:.3} → {last:.3}",
             policy.name()
         );
     }
+}
+
+#[test]
+fn data_parallel_training_repeats_exactly_and_starts_where_one_model_does() {
+    let (d, ds, samples) = tiny_samples();
+    let run = |replicas| {
+        let o = TrainOptions {
+            replicas,
+            ..opts(PolicyKind::Must, d.path().join("m"), 6)
+        };
+        let (model, losses) = train(&ds, &samples, &o, |_, _| {}).unwrap();
+        (backbone::fingerprint(&model.backbone.vs), losses)
+    };
+    let (one, one_losses) = run(1);
+    let (two, two_losses) = run(2);
+    let (again, again_losses) = run(2);
+    assert_eq!(two, again, "a seed and a share count fix the weights");
+    let values = |l: &[must::train::LossPoint]| -> Vec<(f64, f64)> {
+        l.iter().map(|p| (p.action, p.progress)).collect()
+    };
+    assert_eq!(values(&two_losses), values(&again_losses));
+    // The first step's weights are the same, so its loss is, up to rounding; the shares'
+    // gradients round differently, so the weights then part.
+    let (a, b) = (one_losses[0], two_losses[0]);
+    assert!(
+        (a.action - b.action).abs() < 1e-5 && (a.progress - b.progress).abs() < 1e-5,
+        "{a:?} against {b:?}"
+    );
+    assert_ne!(one, two);
 }
 
 #[test]

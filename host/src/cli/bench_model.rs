@@ -15,6 +15,8 @@ use backbone::native::{HostRows, NativeModel, Row};
 use backbone::{Model, ModelConfig, Observation, PolicyKind};
 use tch::{Kind, Tensor, nn, nn::OptimizerConfig};
 
+use crate::train::{self, DataParallel, Share};
+
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// Model folder (default: a freshly initialised MuST model with four skills).
@@ -143,8 +145,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     };
     let (_, p50, p99) = inference[0];
 
-    // Training: what one MuST step does — backbone, one head, progress head; L1 losses;
-    // backward; Adam on each part.
+    // Training: what one `must train` step does — backbone, one head, progress head;
+    // chunk-weighted L1 losses; backward; Adam on each part — with the batch cut into as
+    // many data-parallel shares as `must train --threads` cuts it (train::parallel).
     let batch = Observation::synthetic(&cfg, args.batch_size).to_device(device);
     let target = Tensor::randn(
         [args.batch_size, cfg.chunk_len, cfg.action_dim],
@@ -162,25 +165,50 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     opts.push(nn::Adam::default().build(&model.heads[0].1.vs, 1e-4)?);
     // As `must train` runs a backbone it trains.
     model.backbone.module.set_channels_last(true);
-    let mut step = || {
-        let r = model.backbone.module.forward(&batch);
-        let mut loss = (model.heads[0].1.module.forward(&r) - &target)
-            .abs()
-            .mean(Kind::Float);
-        if let Some(p) = &model.progress {
-            loss += (p.module.forward(&r) - &labels).abs().mean(Kind::Float);
-        }
+    let weights = train::chunk_weights(cfg.chunk_len, None).to_device(device);
+    let replicas = if device == tch::Device::Cpu {
+        args.threads.max(1) as usize
+    } else {
+        1
+    };
+    let mut parallel = DataParallel::new(&model, replicas, &weights);
+    let rows: Vec<i64> = (0..args.batch_size).collect();
+    let shares = |progress: bool| -> Vec<Share> {
+        train::cut_batch(&[(0, rows.clone())], replicas)
+            .into_iter()
+            .map(|parts| {
+                let (start, n) = (parts[0].1[0], parts[0].1.len() as i64);
+                let rows = |t: &Tensor| t.narrow(0, start, n);
+                Share {
+                    obs: Observation {
+                        pick: rows(&batch.pick),
+                        pack: rows(&batch.pack),
+                        proprio: rows(&batch.proprio),
+                        goal: rows(&batch.goal),
+                    },
+                    target: rows(&target),
+                    labels: progress.then(|| rows(&labels)),
+                    parts: vec![(0, n)],
+                    batch_rows: args.batch_size,
+                    one_head: true,
+                }
+            })
+            .collect()
+    };
+    let progress = model.progress.is_some();
+    let mut step = || -> anyhow::Result<f64> {
         opts.iter_mut().for_each(|o| o.zero_grad());
-        loss.backward();
+        let (action, progress) = parallel.backward(&model, shares(progress))?;
         opts.iter_mut().for_each(|o| o.step());
-        loss.double_value(&[])
+        parallel.sync();
+        Ok(action + progress)
     };
     for _ in 0..3 {
-        step();
+        step()?;
     }
     let t = Instant::now();
     for _ in 0..args.train_steps {
-        step();
+        step()?;
     }
     let samples_per_sec =
         (args.train_steps as i64 * args.batch_size) as f64 / t.elapsed().as_secs_f64();
@@ -203,7 +231,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     };
     if args.json {
         println!(
-            "{{\"impl\": \"rust\", \"engine\": \"{engine}\", \"p50_ms\": {p50:.4}, \"p99_ms\": {p99:.4}, \"train_samples_per_sec\": {samples_per_sec:.1}, \"inference\": {{{}}}, \"libtorch_inference\": {{{}}}, \"threads\": {}, \"device\": \"{}\"}}",
+            "{{\"impl\": \"rust\", \"engine\": \"{engine}\", \"p50_ms\": {p50:.4}, \"p99_ms\": {p99:.4}, \"train_samples_per_sec\": {samples_per_sec:.1}, \"train_replicas\": {replicas}, \"inference\": {{{}}}, \"libtorch_inference\": {{{}}}, \"threads\": {}, \"device\": \"{}\"}}",
             per_batch(inference),
             per_batch(&libtorch),
             args.threads,
@@ -225,7 +253,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             }
         }
         println!(
-            "training (batch {}, libtorch): {samples_per_sec:.0} samples/s",
+            "training (batch {}, libtorch, {replicas} data-parallel shares): {samples_per_sec:.0} samples/s",
             args.batch_size
         );
     }

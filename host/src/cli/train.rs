@@ -47,8 +47,10 @@ pub struct Args {
     /// Write a checkpoint every this many steps (0: never).
     #[arg(long, default_value_t = 500)]
     pub checkpoint_every: u64,
-    /// libtorch threads (default: the machine's cores). Results are reproducible for a
-    /// given seed and thread count.
+    /// Threads (default: the machine's cores). On a CPU each step's batch is cut into one
+    /// share per thread, each run on its own replica of the model with libtorch on one
+    /// thread; the gradients are summed. Results are reproducible for a given seed and
+    /// thread count.
     #[arg(long)]
     pub threads: Option<i32>,
     /// Continue from the newest complete checkpoint of this run (weights and step; the
@@ -170,11 +172,16 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         anyhow::bail!("{}: the dataset has no samples", args.data.display());
     }
     eprintln!(
-        "{} samples from {} episodes, loaded in {:.1}s; training on {} with {threads} threads",
+        "{} samples from {} episodes, loaded in {:.1}s; training on {} with {threads} threads{}",
         samples.len(),
         ds.manifest.episodes.len(),
         t0.elapsed().as_secs_f64(),
-        super::device_name(device)
+        super::device_name(device),
+        if device == tch::Device::Cpu && threads > 1 {
+            format!(" ({threads} data-parallel shares a batch)")
+        } else {
+            String::new()
+        }
     );
     let opts = TrainOptions {
         policy,
@@ -190,6 +197,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         chunk_decay: (args.chunk_decay > 0.0).then_some(args.chunk_decay),
         mixed_batches: args.mixed_batches,
         device,
+        replicas: threads,
     };
     let bar = ProgressBar::new(args.steps);
     bar.set_style(

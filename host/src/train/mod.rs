@@ -2,10 +2,12 @@
 
 mod batches;
 mod ema;
+mod parallel;
 mod samples;
 mod trainer;
 
 pub use self::batches::batch_indices;
+pub use self::parallel::{DataParallel, Share, cut as cut_batch, share_losses};
 pub use self::samples::{
     Samples, load as load_samples, load_normalized as load_samples_normalized,
 };

@@ -11,10 +11,11 @@ use backbone::{
     HeadEntry, Made, Model, ModelConfig, ModelFile, Observation, Origin, PolicyKind, ProgressEntry,
     ProgressPart, TrainingInfo, fingerprint,
 };
-use tch::{Device, Kind, Tensor, nn, nn::OptimizerConfig};
+use tch::{Device, Tensor, nn, nn::OptimizerConfig};
 
 use super::batches::{Batch, Batches};
 use super::ema::Ema;
+use super::parallel::{DataParallel, Share, cut};
 use super::samples::Samples;
 use crate::dataset::Dataset;
 
@@ -41,6 +42,9 @@ pub struct TrainOptions {
     pub mixed_batches: bool,
     /// Where the model trains (`--device`).
     pub device: Device,
+    /// Shares each step's batch is cut into on a CPU, each run on its own thread and
+    /// model replica (`parallel`); one runs the whole batch on the model. CUDA runs one.
+    pub replicas: usize,
 }
 
 /// Where a checkpoint keeps the weight average, beside the raw weights it resumes from.
@@ -223,6 +227,12 @@ pub fn train(
         .collect::<Result<Vec<_>, _>>()?;
     let batches = Batches::new(samples, &model.skills, opts);
     let weights = chunk_weights(model.config.chunk_len, opts.chunk_decay).to_device(device);
+    let replicas = if device == Device::Cpu {
+        opts.replicas
+    } else {
+        1
+    };
+    let mut parallel = DataParallel::new(&model, replicas, &weights);
     let mut losses = Vec::new();
     // Fault injection for the tests: die as a kill would, after this many steps, so that a
     // killed run is reproduced exactly rather than raced against.
@@ -233,8 +243,7 @@ pub fn train(
     for step in start..opts.steps {
         let lr = learning_rate(opts.learning_rate, step, opts.steps);
         let batch = batches.at(step);
-        let (action_loss, progress_loss) = batch_losses(&model, samples, &batch, &weights, device);
-        let loss = &action_loss + &progress_loss;
+        let shares = shares_of(&model, samples, &batch, parallel.replicas(), device);
         backbone_opt.zero_grad();
         for (head, _) in &batch.parts {
             head_opts[*head].zero_grad();
@@ -242,7 +251,7 @@ pub fn train(
         if let Some(o) = progress_opt.as_mut() {
             o.zero_grad();
         }
-        loss.backward();
+        let (action, progress) = parallel.backward(&model, shares)?;
         backbone_opt.set_lr(lr);
         backbone_opt.step();
         for (head, _) in &batch.parts {
@@ -253,10 +262,11 @@ pub fn train(
             o.set_lr(lr);
             o.step();
         }
+        parallel.sync();
         let point = LossPoint {
             step,
-            action: action_loss.double_value(&[]),
-            progress: progress_loss.double_value(&[]),
+            action,
+            progress,
         };
         // A non-finite loss has already poisoned the weights it updated: stop, and leave
         // the last checkpoint as it was.
@@ -357,56 +367,34 @@ fn differing_option(a: &TrainingInfo, b: &TrainingInfo) -> Option<(&'static str,
         .map(|(first, _)| first)
 }
 
-/// The action and progress losses of one batch.
-fn batch_losses(
+/// A step's batch cut into `n` shares (see [`parallel::cut`](super::parallel::cut)), each
+/// with its rows' inputs and targets on `device`.
+fn shares_of(
     model: &Model,
     samples: &Samples,
     batch: &Batch,
-    weights: &Tensor,
+    n: usize,
     device: Device,
-) -> (Tensor, Tensor) {
-    let idx = Tensor::from_slice(
-        &batch
-            .parts
-            .iter()
-            .flat_map(|(_, rows)| rows.iter().copied())
-            .collect::<Vec<_>>(),
-    );
-    let obs = observation(samples, &idx, device);
-    let target = batch.chunks.index_select(0, &idx).to_device(device);
-    let readouts = model.backbone.module.forward(&obs);
-    // One head (alternation, single-head) keeps the plain mean: the same arithmetic as
-    // before mixed batches, so those runs still give their shipped weights bit for bit.
-    let action_loss = if let [(head, _)] = batch.parts.as_slice() {
-        let pred = model.heads[*head].1.module.forward(&readouts);
-        ((pred - target).abs() * weights).mean(Kind::Float)
-    } else {
-        // Each head sees its own rows; the sum over heads, divided by the whole batch, is
-        // the batch's mean loss.
-        let mut offset = 0;
-        let mut sum = Tensor::zeros([], (Kind::Float, device));
-        for (head, rows) in &batch.parts {
-            let n = rows.len() as i64;
-            let pred = model.heads[*head]
-                .1
-                .module
-                .forward(&readouts.narrow(0, offset, n));
-            let err = (pred - target.narrow(0, offset, n)).abs() * weights;
-            sum += err.sum(Kind::Float);
-            offset += n;
-        }
-        sum / target.numel() as f64
-    };
-    let progress_loss = match &model.progress {
-        Some(p) => {
-            let labels = samples.progress.index_select(0, &idx).to_device(device);
-            (p.module.forward(&readouts) - labels)
-                .abs()
-                .mean(Kind::Float)
-        }
-        None => Tensor::zeros([], (Kind::Float, device)),
-    };
-    (action_loss, progress_loss)
+) -> Vec<Share> {
+    let batch_rows = batch.parts.iter().map(|(_, r)| r.len() as i64).sum();
+    cut(&batch.parts, n)
+        .into_iter()
+        .map(|parts| {
+            let rows: Vec<i64> = parts.iter().flat_map(|(_, r)| r.iter().copied()).collect();
+            let idx = Tensor::from_slice(&rows);
+            Share {
+                obs: observation(samples, &idx, device),
+                target: batch.chunks.index_select(0, &idx).to_device(device),
+                labels: model
+                    .progress
+                    .as_ref()
+                    .map(|_| samples.progress.index_select(0, &idx).to_device(device)),
+                parts: parts.iter().map(|(h, r)| (*h, r.len() as i64)).collect(),
+                batch_rows,
+                one_head: batch.parts.len() == 1,
+            }
+        })
+        .collect()
 }
 
 /// `<out>.ckpt/step-N`: the raw weights, and the average in its `ema/` folder.
