@@ -7,12 +7,14 @@ training in the default mode (the forward pass and losses compiled, backward thr
 compiled graph, Adam as eager). Compile time is timed apart, never in the per-call figures.
 
 usage: bench.py MODEL_DIR [--threads 2] [--iters 300] [--train-steps 40] [--batch-size 64]
-                          [--batches 1,16,64] [--no-compile]
+                          [--batches 1,16,64] [--no-compile] [--train-rounds 1] [--wait]
 Prints one JSON line: {"pytorch_eager": {...}, "pytorch_compiled": {...}}.
 """
 
 import argparse
 import json
+import statistics
+import sys
 import time
 
 import torch
@@ -112,13 +114,11 @@ def measure(cfg, meta, w, a, compiled):
         inference[str(b)] = {"p50_ms": round(p50, 4), "p99_ms": round(p99, 4),
                              "samples_per_sec": round(b / p50 * 1e3, 1)}
     step, train_compile_s = trainer(cfg, meta, w, a.batch_size, compiled)
-    sps = time_training(step, a.train_steps, a.batch_size)
     first = inference[str(a.batches[0])]
-    out = {"p50_ms": first["p50_ms"], "p99_ms": first["p99_ms"], "train_samples_per_sec": round(sps, 1),
-           "inference": inference, "threads": a.threads}
+    out = {"p50_ms": first["p50_ms"], "p99_ms": first["p99_ms"], "inference": inference, "threads": a.threads}
     if compiled:
         out["compile_s"] = {"inference": round(compile_s, 1), "training": round(train_compile_s, 1)}
-    return out
+    return out, step
 
 
 def main():
@@ -130,6 +130,8 @@ def main():
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--batches", default="1,16,64", help="inference batch sizes, the first one reported as p50_ms")
     ap.add_argument("--no-compile", action="store_true")
+    ap.add_argument("--train-rounds", type=int, default=1, help="training timed this many times; the median is reported")
+    ap.add_argument("--wait", action="store_true", help="before each training round, print {\"ready\": N} and wait for a line on stdin")
     a = ap.parse_args()
     a.batches = [int(b) for b in a.batches.split(",")]
     torch.set_num_threads(a.threads)
@@ -137,10 +139,25 @@ def main():
     torch.set_flush_denormal(True)
     torch.manual_seed(0)
     cfg, meta, w = must_ref.load(a.model)
-    result = {"pytorch_eager": measure(cfg, meta, w, a, compiled=False)}
+    result, steps = {}, {}
+    result["pytorch_eager"], steps["pytorch_eager"] = measure(cfg, meta, w, a, compiled=False)
     if not a.no_compile:
         torch.manual_seed(0)
-        result["pytorch_compiled"] = measure(cfg, meta, w, a, compiled=True)
+        result["pytorch_compiled"], steps["pytorch_compiled"] = measure(cfg, meta, w, a, compiled=True)
+    # Training is timed in rounds (eager, then compiled, in each); with --wait each round
+    # waits for a line on stdin after saying it is ready, so that the caller can run its own
+    # rounds in between and a slow minute of a shared machine falls on both sides.
+    rounds = {k: [] for k in steps}
+    for r in range(a.train_rounds):
+        if a.wait:
+            print(json.dumps({"ready": r}), flush=True)
+            if not sys.stdin.readline():
+                break
+        for k, step in steps.items():
+            rounds[k].append(round(time_training(step, a.train_steps, a.batch_size), 1))
+    for k, sps in rounds.items():
+        result[k]["train_samples_per_sec"] = statistics.median(sps)
+        result[k]["train_rounds"] = sps
     print(json.dumps(result))
 
 

@@ -41,6 +41,10 @@ pub struct Args {
     /// Print one JSON line instead of text.
     #[arg(long)]
     pub json: bool,
+    /// Time training alone (`scripts/bench-model.sh` alternates such rounds with
+    /// PyTorch's).
+    #[arg(long)]
+    pub training_only: bool,
     #[command(flatten)]
     pub device: super::DeviceArgs,
 }
@@ -108,6 +112,20 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             Model::new(ModelConfig::small(), PolicyKind::Must, skills, device)
         }
     };
+    if args.training_only {
+        let (samples_per_sec, replicas) = training(&mut model, &args, device)?;
+        if args.json {
+            println!(
+                "{{\"impl\": \"rust\", \"train_samples_per_sec\": {samples_per_sec:.1}, \"train_replicas\": {replicas}}}"
+            );
+        } else {
+            println!(
+                "training (batch {}, libtorch, {replicas} data-parallel shares): {samples_per_sec:.0} samples/s",
+                args.batch_size
+            );
+        }
+        return Ok(ExitCode::SUCCESS);
+    }
     let cfg = model.config.clone();
     if args.batches.is_empty() || args.batches.iter().any(|&b| b < 1) {
         anyhow::bail!("--batches: every batch size must be at least 1");
@@ -145,73 +163,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     };
     let (_, p50, p99) = inference[0];
 
-    // Training: what one `must train` step does — backbone, one head, progress head;
-    // chunk-weighted L1 losses; backward; Adam on each part — with the batch cut into as
-    // many data-parallel shares as `must train --threads` cuts it (train::parallel).
-    let batch = Observation::synthetic(&cfg, args.batch_size).to_device(device);
-    let target = Tensor::randn(
-        [args.batch_size, cfg.chunk_len, cfg.action_dim],
-        (Kind::Float, device),
-    );
-    // The core progress head's outputs (a skill added by `must expand` has its own).
-    let n = model.progress.as_ref().map_or(0, |p| {
-        tch::no_grad(|| p.module.forward(&model.backbone.module.forward(&batch))).size()[1]
-    });
-    let labels = Tensor::rand([args.batch_size, n.max(1)], (Kind::Float, device));
-    let mut opts = vec![nn::Adam::default().build(&model.backbone.vs, 1e-4)?];
-    if let Some(p) = &model.progress {
-        opts.push(nn::Adam::default().build(&p.vs, 1e-4)?);
-    }
-    opts.push(nn::Adam::default().build(&model.heads[0].1.vs, 1e-4)?);
-    // As `must train` runs a backbone it trains.
-    model.backbone.module.set_channels_last(true);
-    let weights = train::chunk_weights(cfg.chunk_len, None).to_device(device);
-    let replicas = if device == tch::Device::Cpu {
-        args.threads.max(1) as usize
-    } else {
-        1
-    };
-    let mut parallel = DataParallel::new(&model, replicas, &weights);
-    let rows: Vec<i64> = (0..args.batch_size).collect();
-    let shares = |progress: bool| -> Vec<Share> {
-        train::cut_batch(&[(0, rows.clone())], replicas)
-            .into_iter()
-            .map(|parts| {
-                let (start, n) = (parts[0].1[0], parts[0].1.len() as i64);
-                let rows = |t: &Tensor| t.narrow(0, start, n);
-                Share {
-                    obs: Observation {
-                        pick: rows(&batch.pick),
-                        pack: rows(&batch.pack),
-                        proprio: rows(&batch.proprio),
-                        goal: rows(&batch.goal),
-                    },
-                    target: rows(&target),
-                    labels: progress.then(|| rows(&labels)),
-                    parts: vec![(0, n)],
-                    batch_rows: args.batch_size,
-                    one_head: true,
-                }
-            })
-            .collect()
-    };
-    let progress = model.progress.is_some();
-    let mut step = || -> anyhow::Result<f64> {
-        opts.iter_mut().for_each(|o| o.zero_grad());
-        let (action, progress) = parallel.backward(&model, shares(progress))?;
-        opts.iter_mut().for_each(|o| o.step());
-        parallel.sync();
-        Ok(action + progress)
-    };
-    for _ in 0..3 {
-        step()?;
-    }
-    let t = Instant::now();
-    for _ in 0..args.train_steps {
-        step()?;
-    }
-    let samples_per_sec =
-        (args.train_steps as i64 * args.batch_size) as f64 / t.elapsed().as_secs_f64();
+    let (samples_per_sec, replicas) = training(&mut model, &args, device)?;
     let per_batch = |figures: &[(i64, f64, f64)]| -> String {
         let v: Vec<String> = figures
             .iter()
@@ -258,4 +210,77 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         );
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// Training samples per second (and the data-parallel shares a step was cut into): what one
+/// `must train` step does — backbone, one head, progress head; chunk-weighted L1 losses;
+/// backward; Adam on each part — with the batch cut into as many shares as `must train
+/// --threads` cuts it (train::parallel).
+fn training(model: &mut Model, args: &Args, device: tch::Device) -> anyhow::Result<(f64, usize)> {
+    let cfg = model.config.clone();
+    let batch = Observation::synthetic(&cfg, args.batch_size).to_device(device);
+    let target = Tensor::randn(
+        [args.batch_size, cfg.chunk_len, cfg.action_dim],
+        (Kind::Float, device),
+    );
+    // The core progress head's outputs (a skill added by `must expand` has its own).
+    let n = model.progress.as_ref().map_or(0, |p| {
+        tch::no_grad(|| p.module.forward(&model.backbone.module.forward(&batch))).size()[1]
+    });
+    let labels = Tensor::rand([args.batch_size, n.max(1)], (Kind::Float, device));
+    let mut opts = vec![nn::Adam::default().build(&model.backbone.vs, 1e-4)?];
+    if let Some(p) = &model.progress {
+        opts.push(nn::Adam::default().build(&p.vs, 1e-4)?);
+    }
+    opts.push(nn::Adam::default().build(&model.heads[0].1.vs, 1e-4)?);
+    // As `must train` runs a backbone it trains.
+    model.backbone.module.set_channels_last(true);
+    let weights = train::chunk_weights(cfg.chunk_len, None).to_device(device);
+    let replicas = if device == tch::Device::Cpu {
+        args.threads.max(1) as usize
+    } else {
+        1
+    };
+    let mut parallel = DataParallel::new(model, replicas, &weights);
+    let rows: Vec<i64> = (0..args.batch_size).collect();
+    let shares = |progress: bool| -> Vec<Share> {
+        train::cut_batch(&[(0, rows.clone())], replicas)
+            .into_iter()
+            .map(|parts| {
+                let (start, n) = (parts[0].1[0], parts[0].1.len() as i64);
+                let rows = |t: &Tensor| t.narrow(0, start, n);
+                Share {
+                    obs: Observation {
+                        pick: rows(&batch.pick),
+                        pack: rows(&batch.pack),
+                        proprio: rows(&batch.proprio),
+                        goal: rows(&batch.goal),
+                    },
+                    target: rows(&target),
+                    labels: progress.then(|| rows(&labels)),
+                    parts: vec![(0, n)],
+                    batch_rows: args.batch_size,
+                    one_head: true,
+                }
+            })
+            .collect()
+    };
+    let progress = model.progress.is_some();
+    let mut step = || -> anyhow::Result<f64> {
+        opts.iter_mut().for_each(|o| o.zero_grad());
+        let (action, progress) = parallel.backward(model, shares(progress))?;
+        opts.iter_mut().for_each(|o| o.step());
+        parallel.sync();
+        Ok(action + progress)
+    };
+    for _ in 0..3 {
+        step()?;
+    }
+    let t = Instant::now();
+    for _ in 0..args.train_steps {
+        step()?;
+    }
+    let samples_per_sec =
+        (args.train_steps as i64 * args.batch_size) as f64 / t.elapsed().as_secs_f64();
+    Ok((samples_per_sec, replicas))
 }

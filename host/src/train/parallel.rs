@@ -147,13 +147,16 @@ pub struct DataParallel {
     /// The trained model's parameters, in [`parameters`] order.
     params: Vec<Tensor>,
     weights: Tensor,
+    /// libtorch's threads before, given back when this is dropped.
+    threads: i32,
 }
 
 impl DataParallel {
     /// `replicas` shares a step (at least one: the model itself), libtorch on one thread
-    /// each. `model` must not change layout while this lives.
+    /// each while this lives. `model` must not change layout meanwhile.
     pub fn new(model: &Model, replicas: usize, weights: &Tensor) -> DataParallel {
         let replicas = replicas.max(1);
+        let threads = tch::get_num_threads();
         if replicas > 1 {
             // Each share's thread is one core's worth; libtorch's own pool would
             // oversubscribe them.
@@ -200,10 +203,22 @@ impl DataParallel {
                 }
             })
             .collect();
+        let params = parameters(model);
+        if replicas > 1 {
+            // Every trained parameter gets a gradient (zeros) now, since a head that only a
+            // later share of a step trains has its replica's gradient added to the model's,
+            // and there must be one to add to.
+            let mut zero = Tensor::zeros([], (Kind::Float, model.device()));
+            for p in params.iter().filter(|p| p.requires_grad()) {
+                zero += (p * 0.0).sum(Kind::Float);
+            }
+            zero.backward();
+        }
         DataParallel {
             workers,
-            params: parameters(model),
+            params,
             weights: weights.shallow_clone(),
+            threads,
         }
     }
 
@@ -217,7 +232,12 @@ impl DataParallel {
     /// gradients are added to `model`'s, in share order. Returns the batch's action and
     /// progress losses (the shares' sums).
     pub fn backward(&mut self, model: &Model, shares: Vec<Share>) -> anyhow::Result<(f64, f64)> {
-        assert_eq!(shares.len(), self.replicas(), "one share per replica");
+        // A batch smaller than the replicas leaves the last ones out of the step.
+        assert!(
+            (1..=self.replicas()).contains(&shares.len()),
+            "one share per replica at most"
+        );
+        let used = shares.len() - 1;
         let mut shares = shares.into_iter();
         let first = shares.next().expect("at least one share");
         for (worker, share) in self.workers.iter().zip(shares) {
@@ -230,7 +250,7 @@ impl DataParallel {
             }
         }
         let (mut action, mut progress) = backward(model, &first, &self.weights);
-        for (i, worker) in self.workers.iter().enumerate() {
+        for (i, worker) in self.workers[..used].iter().enumerate() {
             let (a, p) = worker
                 .done
                 .recv()
@@ -240,7 +260,7 @@ impl DataParallel {
             progress += p;
         }
         tch::no_grad(|| {
-            for worker in &self.workers {
+            for worker in &self.workers[..used] {
                 for (mine, theirs) in self.params.iter().zip(&worker.params) {
                     let (mut g, theirs) = (mine.grad(), theirs.grad());
                     if g.defined() && theirs.defined() {
@@ -252,7 +272,8 @@ impl DataParallel {
         Ok((action, progress))
     }
 
-    /// Copy the trained model's weights into every replica (after its optimisers stepped).
+    /// Copy the trained model's weights into every replica (after its optimisers stepped;
+    /// every replica, as the next step's may use one the last did not).
     pub fn sync(&mut self) {
         tch::no_grad(|| {
             for worker in &mut self.workers {
@@ -273,6 +294,7 @@ impl Drop for DataParallel {
                 let _ = t.join();
             }
         }
+        tch::set_num_threads(self.threads);
     }
 }
 
@@ -303,13 +325,16 @@ mod tests {
             .collect()
     }
 
-    /// The losses and gradients of one step over `parts` (a `(head, rows)` run per head of
-    /// a batch of 8), cut into `replicas` shares.
+    /// The losses and gradients of one step over `parts` (a `(head, rows)` run per head,
+    /// rows of 8 synthetic samples), cut into `replicas` shares.
     fn step(
-        model: &Model,
+        base: &Model,
         parts: &[(usize, Vec<i64>)],
         replicas: usize,
     ) -> ((f64, f64), Vec<Tensor>) {
+        // A fresh copy, with no gradients yet: a head that only a later share trains must
+        // still get its gradient.
+        let model = &base.replica();
         tch::manual_seed(7);
         let cfg = &model.config;
         let obs = Observation::synthetic(cfg, 8);
@@ -319,6 +344,7 @@ mod tests {
         );
         let labels = Tensor::rand([8, 4], (Kind::Float, tch::Device::Cpu));
         let weights = super::super::chunk_weights(cfg.chunk_len, Some(20.0));
+        let batch_rows = parts.iter().map(|(_, r)| r.len() as i64).sum();
         let shares = cut(parts, replicas)
             .into_iter()
             .map(|runs| {
@@ -335,14 +361,11 @@ mod tests {
                     target: pick(&target),
                     labels: Some(pick(&labels)),
                     parts: runs.iter().map(|(h, r)| (*h, r.len() as i64)).collect(),
-                    batch_rows: 8,
+                    batch_rows,
                     one_head: parts.len() == 1,
                 }
             })
             .collect();
-        for p in parameters(model).iter_mut() {
-            p.zero_grad();
-        }
         let mut parallel = DataParallel::new(model, replicas, &weights);
         let losses = parallel.backward(model, shares).unwrap();
         (losses, gradients(model))
@@ -380,6 +403,13 @@ mod tests {
                 assert!(g.iter().zip(&g2).all(|(a, b)| a.equal(b)));
             }
         }
+        // A batch of one row on two replicas: one share, the whole batch's step exactly (on
+        // as many libtorch threads: the data-parallel steps run on one).
+        tch::set_num_threads(1);
+        let one = vec![(2, vec![5])];
+        let ((whole, g1), (split, g2)) = (step(&model, &one, 1), step(&model, &one, 2));
+        assert_eq!(whole, split);
+        assert!(g1.iter().zip(&g2).all(|(a, b)| a.equal(b)));
     }
 
     #[test]
