@@ -171,6 +171,31 @@ fn to_channels_last(x: &Tensor) -> Tensor {
     x.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
 }
 
+/// The patch tokens `[B, P, D]` of `conv`, whose stride is its kernel's size (no padding),
+/// on channels-last maps `x` `[B, C, H, W]`, as one matrix product over the patches: the
+/// same function as the convolution and its tokens' flatten, rounded differently, and in
+/// training (forward and backward, one thread, batch 32) about 3 ms against 4.3–5.4 ms of
+/// oneDNN's convolution (`docs/experiments.md`). Patches cut the maps row by row, as the
+/// convolution's outputs are flattened.
+fn patches_of(x: &Tensor, conv: &nn::Conv2D) -> Tensor {
+    let (b, c, h, w) = x.size4().expect("[B, C, H, W]");
+    let (d, k) = (conv.ws.size()[0], conv.ws.size()[2]);
+    let (gh, gw) = (h / k, w / k);
+    // [B, H, W, C] is the maps' memory order, so this permute is free; the convolution
+    // leaves the last rows and columns that make no whole patch, and so does the narrow.
+    let patches = x
+        .permute([0, 2, 3, 1])
+        .narrow(1, 0, gh * k)
+        .narrow(2, 0, gw * k)
+        .reshape([b, gh, k, gw, k, c])
+        .permute([0, 1, 3, 2, 4, 5])
+        .reshape([b * gh * gw, k * k * c]);
+    let weights = conv.ws.permute([0, 2, 3, 1]).reshape([d, k * k * c]);
+    patches
+        .linear(&weights, conv.bs.as_ref())
+        .view([b, gh * gw, d])
+}
+
 /// Spatial soft-argmax: `[B, C, H, W]` feature maps → `[B, 2C]` expected (x, y) in [-1, 1].
 pub fn spatial_soft_argmax(x: &Tensor) -> Tensor {
     let (_, _, h, w) = x.size4().expect("[B, C, H, W]");
@@ -257,12 +282,14 @@ impl ImageStem {
                 &self.soft_grid,
             ))
             .unsqueeze(1);
-        let patches = self
-            .conv3
-            .forward(&mid.relu())
-            .flatten(2, 3)
-            .transpose(1, 2)
-            + &self.pos;
+        let patches = if self.channels_last {
+            patches_of(&mid.relu(), &self.conv3)
+        } else {
+            self.conv3
+                .forward(&mid.relu())
+                .flatten(2, 3)
+                .transpose(1, 2)
+        } + &self.pos;
         let cloud = self
             .cloud
             .forward(&self.fixed.cloud(&features, self.edges))

@@ -87,9 +87,10 @@ impl Backbone {
         }
     }
 
-    /// Run the stems' convolutions on channels-last images: the same function, rounded
-    /// differently, and about a quarter faster to train on a CPU (oneDNN's backward passes
-    /// are quicker in that layout). Training turns it on for a backbone it trains;
+    /// Run the stems' convolutions on channels-last images, the last one as one matrix
+    /// product over its patches: the same function, rounded differently, and faster to
+    /// train on a CPU (oneDNN's backward passes are quicker in that layout, and a product
+    /// beats its strided convolution). Training turns it on for a backbone it trains;
     /// inference keeps the default layout, so that its numbers stay those of earlier builds.
     pub fn set_channels_last(&mut self, on: bool) {
         self.pick_stem.channels_last = on;
