@@ -16,7 +16,9 @@ cargo build --release --workspace
 # same data, tuning seeds, 51/80 with it and 35/80 without for seed 0, 38/80 and 37/80 for
 # seed 1; docs/experiments.md). EPISODES and POLICIES only pick what to (re)make.
 # --threads 2 is not tuning: results are reproducible for a seed and a thread count, and
-# the shipped models were trained on two.
+# the shipped models were trained on two (as one model over two libtorch threads; this build
+# cuts each batch into two data-parallel shares, the same gradient rounded differently, so
+# it gives a close copy of them).
 episodes="${EPISODES:-1000}"
 # POLICIES=must trains MuST alone (e.g. to try a recipe before the baseline).
 policies="${POLICIES:-must single-head}"
