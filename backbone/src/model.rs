@@ -38,6 +38,16 @@ impl Observation {
         }
     }
 
+    /// The rows `idx` of every input.
+    pub fn index_select(&self, idx: &Tensor) -> Observation {
+        Observation {
+            pick: self.pick.index_select(0, idx),
+            pack: self.pack.index_select(0, idx),
+            proprio: self.proprio.index_select(0, idx),
+            goal: self.goal.index_select(0, idx),
+        }
+    }
+
     pub fn to_device(&self, device: Device) -> Observation {
         Observation {
             pick: self.pick.to_device(device),

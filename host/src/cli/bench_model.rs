@@ -15,7 +15,7 @@ use backbone::native::{HostRows, NativeModel, Row};
 use backbone::{Model, ModelConfig, Observation, PolicyKind};
 use tch::{Kind, Tensor, nn, nn::OptimizerConfig};
 
-use crate::train::{self, DataParallel, Share};
+use crate::train::{self, DataParallel};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -236,39 +236,23 @@ fn training(model: &mut Model, args: &Args, device: tch::Device) -> anyhow::Resu
     // As `must train` runs a backbone it trains.
     model.backbone.module.set_channels_last(true);
     let weights = train::chunk_weights(cfg.chunk_len, None).to_device(device);
-    let replicas = if device == tch::Device::Cpu {
-        args.threads.max(1) as usize
-    } else {
-        1
-    };
-    let mut parallel = DataParallel::new(model, replicas, &weights);
+    let mut parallel = DataParallel::new(model, args.threads.max(1) as usize, &weights);
+    let replicas = parallel.replicas();
     let rows: Vec<i64> = (0..args.batch_size).collect();
-    let shares = |progress: bool| -> Vec<Share> {
-        train::cut_batch(&[(0, rows.clone())], replicas)
-            .into_iter()
-            .map(|parts| {
-                let (start, n) = (parts[0].1[0], parts[0].1.len() as i64);
-                let rows = |t: &Tensor| t.narrow(0, start, n);
-                Share {
-                    obs: Observation {
-                        pick: rows(&batch.pick),
-                        pack: rows(&batch.pack),
-                        proprio: rows(&batch.proprio),
-                        goal: rows(&batch.goal),
-                    },
-                    target: rows(&target),
-                    labels: progress.then(|| rows(&labels)),
-                    parts: vec![(0, n)],
-                    batch_rows: args.batch_size,
-                    one_head: true,
-                }
-            })
-            .collect()
-    };
     let progress = model.progress.is_some();
+    let shares = || {
+        train::shares_of(&[(0, rows.clone())], replicas, |idx| {
+            let take = |t: &Tensor| t.index_select(0, idx);
+            (
+                batch.index_select(idx),
+                take(&target),
+                progress.then(|| take(&labels)),
+            )
+        })
+    };
     let mut step = || -> anyhow::Result<f64> {
         opts.iter_mut().for_each(|o| o.zero_grad());
-        let (action, progress) = parallel.backward(model, shares(progress))?;
+        let (action, progress) = parallel.backward(model, shares())?;
         opts.iter_mut().for_each(|o| o.step());
         parallel.sync();
         Ok(action + progress)

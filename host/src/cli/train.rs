@@ -177,10 +177,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         ds.manifest.episodes.len(),
         t0.elapsed().as_secs_f64(),
         super::device_name(device),
-        if device == tch::Device::Cpu && threads > 1 {
-            format!(" ({threads} data-parallel shares a batch)")
-        } else {
-            String::new()
+        match crate::train::replicas_on(device, threads) {
+            1 => String::new(),
+            n => format!(" ({n} data-parallel shares a batch)"),
         }
     );
     let opts = TrainOptions {

@@ -7,7 +7,7 @@ mod samples;
 mod trainer;
 
 pub use self::batches::batch_indices;
-pub use self::parallel::{DataParallel, Share, cut as cut_batch, share_losses};
+pub use self::parallel::{DataParallel, Share, replicas_on, share_losses, shares_of};
 pub use self::samples::{
     Samples, load as load_samples, load_normalized as load_samples_normalized,
 };

@@ -66,6 +66,41 @@ pub fn cut<T: Copy>(parts: &[(usize, Vec<T>)], shares: usize) -> Vec<Vec<(usize,
     out
 }
 
+/// A step's batch, its runs of rows `(head, rows)`, cut into `n` shares ([`cut`]); `take`
+/// gives a share's inputs, action targets and progress labels from its rows' indices.
+pub fn shares_of(
+    parts: &[(usize, Vec<i64>)],
+    n: usize,
+    mut take: impl FnMut(&Tensor) -> (Observation, Tensor, Option<Tensor>),
+) -> Vec<Share> {
+    let batch_rows = parts.iter().map(|(_, r)| r.len() as i64).sum();
+    cut(parts, n)
+        .into_iter()
+        .map(|runs| {
+            let rows: Vec<i64> = runs.iter().flat_map(|(_, r)| r.iter().copied()).collect();
+            let (obs, target, labels) = take(&Tensor::from_slice(&rows));
+            Share {
+                obs,
+                target,
+                labels,
+                parts: runs.iter().map(|(h, r)| (*h, r.len() as i64)).collect(),
+                batch_rows,
+                one_head: parts.len() == 1,
+            }
+        })
+        .collect()
+}
+
+/// How many shares a step on `device` is cut into when `wanted` are asked for: on a CPU
+/// that many (at least one), elsewhere one (a GPU runs the whole batch at once).
+pub fn replicas_on(device: tch::Device, wanted: usize) -> usize {
+    if device == tch::Device::Cpu {
+        wanted.max(1)
+    } else {
+        1
+    }
+}
+
 /// A share's action and progress losses, scaled so that the shares' sum is the batch's
 /// mean (unscaled when the share is the whole batch). `weights` `[1, H, 1]` weigh a chunk's
 /// steps ([`chunk_weights`](super::chunk_weights)).
@@ -152,10 +187,11 @@ pub struct DataParallel {
 }
 
 impl DataParallel {
-    /// `replicas` shares a step (at least one: the model itself), libtorch on one thread
-    /// each while this lives. `model` must not change layout meanwhile.
+    /// `replicas` shares a step on a CPU (at least one: the model itself; see
+    /// [`replicas_on`]), libtorch on one thread each while this lives. `model` must not
+    /// change layout meanwhile.
     pub fn new(model: &Model, replicas: usize, weights: &Tensor) -> DataParallel {
-        let replicas = replicas.max(1);
+        let replicas = replicas_on(model.device(), replicas);
         let threads = tch::get_num_threads();
         if replicas > 1 {
             // Each share's thread is one core's worth; libtorch's own pool would
@@ -344,28 +380,10 @@ mod tests {
         );
         let labels = Tensor::rand([8, 4], (Kind::Float, tch::Device::Cpu));
         let weights = super::super::chunk_weights(cfg.chunk_len, Some(20.0));
-        let batch_rows = parts.iter().map(|(_, r)| r.len() as i64).sum();
-        let shares = cut(parts, replicas)
-            .into_iter()
-            .map(|runs| {
-                let idx: Vec<i64> = runs.iter().flat_map(|(_, r)| r.iter().copied()).collect();
-                let idx = Tensor::from_slice(&idx);
-                let pick = |t: &Tensor| t.index_select(0, &idx);
-                Share {
-                    obs: Observation {
-                        pick: pick(&obs.pick),
-                        pack: pick(&obs.pack),
-                        proprio: pick(&obs.proprio),
-                        goal: pick(&obs.goal),
-                    },
-                    target: pick(&target),
-                    labels: Some(pick(&labels)),
-                    parts: runs.iter().map(|(h, r)| (*h, r.len() as i64)).collect(),
-                    batch_rows,
-                    one_head: parts.len() == 1,
-                }
-            })
-            .collect();
+        let shares = shares_of(parts, replicas, |idx| {
+            let rows = |t: &Tensor| t.index_select(0, idx);
+            (obs.index_select(idx), rows(&target), Some(rows(&labels)))
+        });
         let mut parallel = DataParallel::new(model, replicas, &weights);
         let losses = parallel.backward(model, shares).unwrap();
         (losses, gradients(model))

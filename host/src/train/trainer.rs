@@ -13,9 +13,9 @@ use backbone::{
 };
 use tch::{Device, Tensor, nn, nn::OptimizerConfig};
 
-use super::batches::{Batch, Batches};
+use super::batches::Batches;
 use super::ema::Ema;
-use super::parallel::{DataParallel, Share, cut};
+use super::parallel::{DataParallel, shares_of};
 use super::samples::Samples;
 use crate::dataset::Dataset;
 
@@ -108,10 +108,10 @@ pub fn chunk_weights(chunk_len: i64, decay: Option<f64>) -> Tensor {
 
 fn observation(samples: &Samples, idx: &Tensor, device: Device) -> Observation {
     Observation {
-        pick: samples.pick.index_select(0, idx).to_device(device),
-        pack: samples.pack.index_select(0, idx).to_device(device),
-        proprio: samples.proprio.index_select(0, idx).to_device(device),
-        goal: samples.goal.index_select(0, idx).to_device(device),
+        pick: rows_of(&samples.pick, idx, device),
+        pack: rows_of(&samples.pack, idx, device),
+        proprio: rows_of(&samples.proprio, idx, device),
+        goal: rows_of(&samples.goal, idx, device),
     }
 }
 
@@ -227,12 +227,7 @@ pub fn train(
         .collect::<Result<Vec<_>, _>>()?;
     let batches = Batches::new(samples, &model.skills, opts);
     let weights = chunk_weights(model.config.chunk_len, opts.chunk_decay).to_device(device);
-    let replicas = if device == Device::Cpu {
-        opts.replicas
-    } else {
-        1
-    };
-    let mut parallel = DataParallel::new(&model, replicas, &weights);
+    let mut parallel = DataParallel::new(&model, opts.replicas, &weights);
     let mut losses = Vec::new();
     // Fault injection for the tests: die as a kill would, after this many steps, so that a
     // killed run is reproduced exactly rather than raced against.
@@ -243,7 +238,17 @@ pub fn train(
     for step in start..opts.steps {
         let lr = learning_rate(opts.learning_rate, step, opts.steps);
         let batch = batches.at(step);
-        let shares = shares_of(&model, samples, &batch, parallel.replicas(), device);
+        let shares = shares_of(&batch.parts, parallel.replicas(), |idx| {
+            let labels = model
+                .progress
+                .as_ref()
+                .map(|_| rows_of(&samples.progress, idx, device));
+            (
+                observation(samples, idx, device),
+                rows_of(batch.chunks, idx, device),
+                labels,
+            )
+        });
         backbone_opt.zero_grad();
         for (head, _) in &batch.parts {
             head_opts[*head].zero_grad();
@@ -367,34 +372,9 @@ fn differing_option(a: &TrainingInfo, b: &TrainingInfo) -> Option<(&'static str,
         .map(|(first, _)| first)
 }
 
-/// A step's batch cut into `n` shares (see [`parallel::cut`](super::parallel::cut)), each
-/// with its rows' inputs and targets on `device`.
-fn shares_of(
-    model: &Model,
-    samples: &Samples,
-    batch: &Batch,
-    n: usize,
-    device: Device,
-) -> Vec<Share> {
-    let batch_rows = batch.parts.iter().map(|(_, r)| r.len() as i64).sum();
-    cut(&batch.parts, n)
-        .into_iter()
-        .map(|parts| {
-            let rows: Vec<i64> = parts.iter().flat_map(|(_, r)| r.iter().copied()).collect();
-            let idx = Tensor::from_slice(&rows);
-            Share {
-                obs: observation(samples, &idx, device),
-                target: batch.chunks.index_select(0, &idx).to_device(device),
-                labels: model
-                    .progress
-                    .as_ref()
-                    .map(|_| samples.progress.index_select(0, &idx).to_device(device)),
-                parts: parts.iter().map(|(h, r)| (*h, r.len() as i64)).collect(),
-                batch_rows,
-                one_head: batch.parts.len() == 1,
-            }
-        })
-        .collect()
+/// The rows `idx` of `t`, on `device`.
+fn rows_of(t: &Tensor, idx: &Tensor, device: Device) -> Tensor {
+    t.index_select(0, idx).to_device(device)
 }
 
 /// `<out>.ckpt/step-N`: the raw weights, and the average in its `ema/` folder.
