@@ -117,10 +117,25 @@ def attention(w, p, x, mask, heads):
     return linear(w, p + "proj.", (att @ v).transpose(1, 2).reshape(b, t, d))
 
 
-def backbone(cfg, w, pick, pack, proprio, goal):
+GOAL_POOL = 12
+GOAL_CLASS = 3
+
+
+def goal_features(img):
+    """A goal image [B, 2, H, W] -> [B, G]: the share of goal-patch pixels per 12-pixel square."""
+    mask = (img[:, 1] == GOAL_CLASS).float().unsqueeze(1)
+    return F.avg_pool2d(mask, GOAL_POOL, GOAL_POOL).flatten(1)
+
+
+def backbone(cfg, w, pick, pack, proprio, goal, goal_image=None):
     p = "backbone."
     b = proprio.shape[0]
     task = F.embedding(goal, w[p + "words.weight"]) + w[p + "words_pos"]
+    if cfg.get("goal_image", False):
+        n = (cfg["image_height"] // GOAL_POOL) * (cfg["image_width"] // GOAL_POOL)
+        features = torch.zeros(b, n) if goal_image is None else goal_features(goal_image)
+        token = linear(w, p + "goal_image.", features) + w[p + "goal_image_pos"]
+        task = torch.cat([task, token.unsqueeze(1)], 1)
     edges = cfg.get("cloud_edges", False)
     obs_pick = stem(w, p + "pick_stem.", pick, edges)
     obs_pack = stem(w, p + "pack_stem.", pack, edges)
@@ -156,13 +171,13 @@ def head_chunk(cfg, w, name, r):
     return out.view(out.shape[0], cfg["chunk_len"], cfg["action_dim"])
 
 
-def forward(cfg, meta, w, pick, pack, proprio, goal):
+def forward(cfg, meta, w, pick, pack, proprio, goal, goal_image=None):
     """Return (readouts, progress or None, {head: chunk}).
 
     Heads and progress outputs trained with the backbone read its readout tokens; a skill
     added by `must expand` has a progress output of its own (pool, GELU hidden layer, one
     output) and a head, both reading every output token."""
-    tokens = backbone(cfg, w, pick, pack, proprio, goal)
+    tokens = backbone(cfg, w, pick, pack, proprio, goal, goal_image)
     r = tokens[:, -cfg["readouts"]:]
     progress = None
     if meta["policy"] == "must":

@@ -1,7 +1,7 @@
 """Compare the PyTorch reference with outputs the Rust model wrote.
 
 usage: parity.py MODEL_DIR IO_FILE [TOLERANCE]
-IO_FILE holds the inputs (pick, pack, proprio, goal) and the Rust outputs (readouts,
+IO_FILE holds the inputs (pick, pack, proprio, goal, and goal_image for a model with it) and the Rust outputs (readouts,
 progress, chunk.<head>). Prints the largest absolute difference; exits 1 above tolerance.
 """
 
@@ -20,7 +20,7 @@ def main():
     cfg, meta, w = must_ref.load(model_dir)
     io = load_file(io_file)
     with torch.no_grad():
-        r, progress, chunks = must_ref.forward(cfg, meta, w, io["pick"], io["pack"], io["proprio"], io["goal"])
+        r, progress, chunks = must_ref.forward(cfg, meta, w, io["pick"], io["pack"], io["proprio"], io["goal"], io.get("goal_image"))
     diffs = {"readouts": (r - io["readouts"]).abs().max().item()}
     if progress is not None:
         diffs["progress"] = (progress - io["progress"]).abs().max().item()

@@ -202,6 +202,10 @@ pub struct TrainingInfo {
     /// (`--mixed-batches`); absent: batches alternate between skills.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub mixed_batches: bool,
+    /// Share of training rows whose goal was the goal image rather than the instruction
+    /// (`--goal-image-rate`, drawn per row and step); absent: instructions only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub goal_image_rate: Option<f64>,
 }
 
 /// The contents of `model.toml`.

@@ -34,6 +34,11 @@ pub struct ModelConfig {
     /// axis (see `layers::object_cloud`). Models saved before it existed have none.
     #[serde(default)]
     pub cloud_edges: bool,
+    /// The goal can be given as a goal image (the packing tote with the goal corner
+    /// marked) as well as an instruction: one more task token, read from the image's goal
+    /// mask (see `layers::goal_features`). Models saved before it existed have none.
+    #[serde(default)]
+    pub goal_image: bool,
 }
 
 /// A convolution's output length: input `n`, kernel `k`, stride `s`, padding `p`.
@@ -58,6 +63,7 @@ impl ModelConfig {
             chunk_len: 50,
             action_dim: 7,
             cloud_edges: true,
+            goal_image: true,
         }
     }
 
@@ -83,6 +89,12 @@ impl ModelConfig {
         (mid(self.image_height), mid(self.image_width))
     }
 
+    /// Numbers [`goal_features`](crate::layers::goal_features) makes of a goal image.
+    pub fn goal_features(&self) -> i64 {
+        let pool = crate::layers::GOAL_POOL;
+        (self.image_height / pool) * (self.image_width / pool)
+    }
+
     /// Width of an action head's hidden layer.
     pub fn head_hidden(&self) -> i64 {
         self.mlp_ratio * 2 * self.dim
@@ -93,9 +105,10 @@ impl ModelConfig {
         h * w
     }
 
-    /// Token layout: `[goal | pick patches, pack patches, proprio | readouts]`.
+    /// Token layout: `[instruction, goal image | pick patches, pack patches, proprio |
+    /// readouts]`.
     pub fn task_tokens(&self) -> i64 {
-        self.goal_tokens
+        self.goal_tokens + self.goal_image as i64
     }
 
     /// Per camera its patches, a keypoint token and an object-cloud token, then one proprio
@@ -150,7 +163,7 @@ mod tests {
     fn small_config_tokens() {
         let c = ModelConfig::small();
         assert_eq!(c.patch_grid(), (4, 5));
-        assert_eq!(c.total_tokens(), 8 + 45 + 4);
+        assert_eq!(c.total_tokens(), 8 + 1 + 45 + 4);
         assert!(c.validate().is_ok());
     }
 

@@ -14,6 +14,26 @@ pub fn image_features(raw: &Tensor) -> Tensor {
     FixedFeatures::new(h, w, raw.device()).image(raw)
 }
 
+/// Side, in pixels, of the squares [`goal_features`] averages the goal mask over.
+pub const GOAL_POOL: i64 = 12;
+/// The class id of the goal patch in a goal image.
+pub const GOAL_CLASS: i64 = 3;
+
+/// A goal image `[B, 2, H, W]` (the packing tote with the goal corner marked) → `[B, G]`:
+/// the share of goal-patch pixels in each [`GOAL_POOL`]-pixel square, row-major (G = 20 for
+/// the cell's 48 × 60 images). Only the mask is read: the empty tote's height is the same in
+/// every goal image, so the mark is all it tells. A goal image with no mark (all zeros, what
+/// an instruction-only observation passes) gives zeros.
+pub fn goal_features(raw: &Tensor) -> Tensor {
+    let b = raw.size()[0];
+    raw.select(1, 1)
+        .eq(GOAL_CLASS)
+        .to_kind(Kind::Float)
+        .unsqueeze(1)
+        .avg_pool2d([GOAL_POOL, GOAL_POOL], [GOAL_POOL, GOAL_POOL], [0, 0], false, true, None)
+        .view([b, -1])
+}
+
 /// Features of [`object_cloud`] without edges.
 pub const CLOUD_FEATURES: i64 = 11;
 /// Features [`object_cloud`] adds with edges.

@@ -196,6 +196,7 @@ mod tests {
         ));
         let mut other = Observation::synthetic(&cfg, 2);
         other.goal = obs.goal.shallow_clone();
+        other.goal_image = obs.goal_image.as_ref().map(|g| g.shallow_clone());
         let moved = tokens(&m, &other);
         assert!(
             part(&after, 0, task).equal(&part(&moved, 0, task)),
@@ -230,6 +231,7 @@ mod tests {
                 ema: None,
                 chunk_decay: None,
                 mixed_batches: false,
+                goal_image_rate: None,
             },
             segment_bounds: Default::default(),
             closed_loop: None,

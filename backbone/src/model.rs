@@ -5,7 +5,7 @@
 use tch::{Device, Kind, Tensor, nn, nn::Module};
 
 use crate::config::{ModelConfig, VOCAB};
-use crate::layers::{AttentionPool, Block, ImageStem, blockwise_mask};
+use crate::layers::{AttentionPool, Block, ImageStem, blockwise_mask, goal_features};
 
 /// One batch of observations.
 #[derive(Debug)]
@@ -15,8 +15,11 @@ pub struct Observation {
     pub pack: Tensor,
     /// `[B, proprio_dim]`.
     pub proprio: Tensor,
-    /// `[B, goal_tokens]` instruction token ids.
+    /// `[B, goal_tokens]` instruction token ids (all `<pad>` when the goal is an image).
     pub goal: Tensor,
+    /// `[B, 2, H, W]` goal images, for a model with the goal-image path (all zeros where the
+    /// goal is an instruction); `None` is every row an instruction.
+    pub goal_image: Option<Tensor>,
 }
 
 impl Observation {
@@ -35,6 +38,7 @@ impl Observation {
             pack: img(),
             proprio: Tensor::randn([b, cfg.proprio_dim], (Kind::Float, Device::Cpu)),
             goal: Tensor::randint(10, [b, cfg.goal_tokens], (Kind::Int64, Device::Cpu)),
+            goal_image: cfg.goal_image.then(img),
         }
     }
 
@@ -45,6 +49,7 @@ impl Observation {
             pack: self.pack.index_select(0, idx),
             proprio: self.proprio.index_select(0, idx),
             goal: self.goal.index_select(0, idx),
+            goal_image: self.goal_image.as_ref().map(|g| g.index_select(0, idx)),
         }
     }
 
@@ -54,6 +59,7 @@ impl Observation {
             pack: self.pack.to_device(device),
             proprio: self.proprio.to_device(device),
             goal: self.goal.to_device(device),
+            goal_image: self.goal_image.as_ref().map(|g| g.to_device(device)),
         }
     }
 }
@@ -67,6 +73,9 @@ pub struct Backbone {
     pub(crate) proprio_pos: Tensor,
     pub(crate) words: nn::Embedding,
     pub(crate) words_pos: Tensor,
+    /// The goal image's token: its [`goal_features`] through a linear layer, plus a
+    /// position (None in models without the goal-image path).
+    pub(crate) goal_image: Option<(nn::Linear, Tensor)>,
     pub(crate) readouts: Tensor,
     pub(crate) layers: Vec<Block>,
     pub(crate) ln: nn::LayerNorm,
@@ -87,6 +96,12 @@ impl Backbone {
             proprio_pos: p.var("proprio_pos", &[1, d], init),
             words: nn::embedding(&p / "words", VOCAB.len() as i64, d, Default::default()),
             words_pos: p.var("words_pos", &[cfg.goal_tokens, d], init),
+            goal_image: cfg.goal_image.then(|| {
+                (
+                    nn::linear(&p / "goal_image", cfg.goal_features(), d, Default::default()),
+                    p.var("goal_image_pos", &[1, d], init),
+                )
+            }),
             readouts: p.var("readouts", &[cfg.readouts, d], init),
             layers: (0..cfg.layers)
                 .map(|i| Block::new(&p / "layers" / i, cfg))
@@ -122,7 +137,18 @@ impl Backbone {
     /// last LayerNorm.
     pub fn forward_tokens(&self, obs: &Observation) -> Tensor {
         let b = obs.proprio.size()[0];
-        let task = self.words.forward(&obs.goal) + &self.words_pos;
+        let mut task = self.words.forward(&obs.goal) + &self.words_pos;
+        if let Some((linear, pos)) = &self.goal_image {
+            let features = match &obs.goal_image {
+                Some(img) => goal_features(img),
+                None => Tensor::zeros(
+                    [b, linear.ws.size()[1]],
+                    (Kind::Float, obs.proprio.device()),
+                ),
+            };
+            let token = (linear.forward(&features) + pos).unsqueeze(1);
+            task = Tensor::cat(&[task, token], 1);
+        }
         let pick = self.pick_stem.forward(&obs.pick);
         let pack = self.pack_stem.forward(&obs.pack);
         let proprio = (self.proprio.forward(&obs.proprio.to_kind(Kind::Float)) + &self.proprio_pos)

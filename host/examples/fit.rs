@@ -27,6 +27,7 @@ fn main() -> anyhow::Result<()> {
             pack: s.pack.index_select(0, &idx_t).to_kind(Kind::Float),
             proprio: s.proprio.index_select(0, &idx_t),
             goal: s.goal.index_select(0, &idx_t),
+            goal_image: None,
         };
         let out = tch::no_grad(|| model.forward_all(&obs));
         let head = if out.chunks.len() > 1 { k } else { 0 };

@@ -34,6 +34,7 @@ fn main() -> anyhow::Result<()> {
             pack: s.pack.index_select(0, &idx_t),
             proprio: s.proprio.index_select(0, &idx_t),
             goal: s.goal.index_select(0, &idx_t),
+            goal_image: None,
         };
         let out = tch::no_grad(|| model.forward_all(&obs));
         let got = out

@@ -104,6 +104,32 @@ impl Task {
     }
 }
 
+/// How a model is told the goal (paper §V-A: language- or image-conditioned).
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum GoalMode {
+    /// The instruction, e.g. "pack the object into the top left corner".
+    #[default]
+    Language,
+    /// The goal image: the empty packing tote with the goal corner's quarter marked.
+    Image,
+}
+
+impl GoalMode {
+    pub fn is_language(&self) -> bool {
+        *self == GoalMode::Language
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            GoalMode::Language => "language",
+            GoalMode::Image => "image",
+        }
+    }
+}
+
 /// The instruction for a goal corner, as a user would say it.
 pub fn instruction(goal: skill_api::Corner) -> String {
     format!(

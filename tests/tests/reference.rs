@@ -34,6 +34,7 @@ fn inputs(cfg: &ModelConfig, b: i64, seed: i64) -> Observation {
         pack,
         proprio: Tensor::randn([b, cfg.proprio_dim], (Kind::Float, Device::Cpu)),
         goal: Tensor::randint(10, [b, cfg.goal_tokens], (Kind::Int64, Device::Cpu)),
+        goal_image: cfg.goal_image.then(img),
     }
 }
 
@@ -50,6 +51,9 @@ fn check(model_dir: &Path, seed: i64) {
         ("goal".into(), obs.goal.shallow_clone()),
         ("readouts".into(), r),
     ];
+    if let Some(g) = &obs.goal_image {
+        tensors.push(("goal_image".into(), g.shallow_clone()));
+    }
     if let Some(p) = out.progress {
         tensors.push(("progress".into(), p));
     }
@@ -108,6 +112,7 @@ fn random_model(kind: PolicyKind, seed: i64) -> tempfile::TempDir {
             ema: None,
             chunk_decay: None,
             mixed_batches: false,
+            goal_image_rate: None,
         },
         segment_bounds: Default::default(),
         closed_loop: None,

@@ -51,6 +51,7 @@ fn opts(policy: PolicyKind, out: PathBuf, steps: u64) -> TrainOptions {
         ema: None,
         chunk_decay: None,
         mixed_batches: false,
+        goal_image_rate: 0.5,
         device: tch::Device::Cpu,
         replicas: 1,
     }

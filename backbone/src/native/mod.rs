@@ -156,6 +156,8 @@ pub struct NativeBackbone {
     /// `[vocabulary, D]`.
     words: Vec<f32>,
     words_pos: Vec<f32>,
+    /// The goal image's linear layer and position (models with the goal-image path).
+    goal_image: Option<(Linear, Vec<f32>)>,
     readouts: Vec<f32>,
     layers: Vec<Layer>,
     ln: LayerNorm,
@@ -188,6 +190,10 @@ impl NativeBackbone {
             proprio_pos: values(&b.proprio_pos),
             words: values(&b.words.ws),
             words_pos: values(&b.words_pos),
+            goal_image: b
+                .goal_image
+                .as_ref()
+                .map(|(linear, pos)| (Linear::of(linear), values(pos))),
             readouts: values(&b.readouts),
             layers: b.layers.iter().map(Layer::of).collect(),
             ln: LayerNorm::of(&b.ln),
@@ -243,6 +249,11 @@ impl NativeBackbone {
                 x.extend((0..d).map(|c| self.words[w * d + c] + self.words_pos[k * d + c]));
             }
             let (h, wd) = (self.height, self.width);
+            if let Some((linear, pos)) = &self.goal_image {
+                goal_features(row.goal_image, h, wd, &mut s.features);
+                linear.forward(&s.features, 1, &mut y);
+                x.extend(y.iter().zip(pos).map(|(a, b)| a + b));
+            }
             self.pick.forward(&row.pick[..2 * hw], h, wd, s, &mut x);
             self.pack.forward(&row.pack[..2 * hw], h, wd, s, &mut x);
             self.proprio.forward(row.proprio, 1, &mut y);
@@ -258,14 +269,40 @@ impl NativeBackbone {
     }
 }
 
+/// [`layers::goal_features`](crate::layers::goal_features) of one goal image `[2, H, W]`
+/// into `out` (zeros for `None`, an instruction-only row): the share of goal-patch pixels in
+/// each pooled square, row-major.
+fn goal_features(image: Option<&[u8]>, h: usize, w: usize, out: &mut Vec<f32>) {
+    let pool = crate::layers::GOAL_POOL as usize;
+    let (rows, cols) = (h / pool, w / pool);
+    out.clear();
+    out.resize(rows * cols, 0.0);
+    let Some(image) = image else { return };
+    let mask = &image[h * w..][..h * w];
+    for (i, v) in out.iter_mut().enumerate() {
+        let (r, c) = (i / cols, i % cols);
+        let mut count = 0u32;
+        for y in r * pool..(r + 1) * pool {
+            let line = &mask[y * w + c * pool..][..pool];
+            count += line
+                .iter()
+                .filter(|&&m| m as i64 == crate::layers::GOAL_CLASS)
+                .count() as u32;
+        }
+        *v = count as f32 / (pool * pool) as f32;
+    }
+}
+
 /// One sample's inputs as the host holds them: both cameras' images `[2, H, W]` (height,
-/// class id), the normalised proprio and the instruction's token ids.
+/// class id), the normalised proprio, the instruction's token ids and, where the goal is an
+/// image, that image `[2, H, W]`.
 #[derive(Clone, Copy, Debug)]
 pub struct Row<'a> {
     pub pick: &'a [u8],
     pub pack: &'a [u8],
     pub proprio: &'a [f32],
     pub goal: &'a [i64],
+    pub goal_image: Option<&'a [u8]>,
 }
 
 /// An observation's tensors as the host holds them (byte images, values, token ids), to
@@ -276,6 +313,7 @@ pub struct HostRows {
     pack: Vec<u8>,
     proprio: Vec<f32>,
     goal: Vec<i64>,
+    goal_image: Option<Vec<u8>>,
 }
 
 impl HostRows {
@@ -290,6 +328,7 @@ impl HostRows {
             pack: bytes(&obs.pack),
             proprio: values(&obs.proprio),
             goal: Vec::<i64>::try_from(&obs.goal.contiguous().view([-1])).expect("token ids"),
+            goal_image: obs.goal_image.as_ref().map(bytes),
         }
     }
 
@@ -306,6 +345,7 @@ impl HostRows {
                 pack: &self.pack[i * image..][..image],
                 proprio: &self.proprio[i * p..][..p],
                 goal: &self.goal[i * g..][..g],
+                goal_image: self.goal_image.as_ref().map(|v| &v[i * image..][..image]),
             })
             .collect()
     }
@@ -373,6 +413,7 @@ mod tests {
                 pack: obs.pack.narrow(0, i, 1),
                 proprio: obs.proprio.narrow(0, i, 1),
                 goal: obs.goal.narrow(0, i, 1),
+                goal_image: obs.goal_image.as_ref().map(|g| g.narrow(0, i, 1)),
             });
             let beside = &together[i as usize * per_row..][..per_row];
             // Bit for bit: a batched evaluation must give each episode batch 1's numbers.

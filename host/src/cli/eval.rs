@@ -12,7 +12,7 @@ use crate::eval::log::{EpisodeLog, Logged, read_log};
 use crate::eval::model::{LoopOverrides, LoopSettings, bind, closed_loop, progress_plot};
 use crate::eval::{Comparison, EpisodeEntry, Report, plan, segment_names};
 use crate::fsutil::{create_dir, write_atomic};
-use crate::task::Task;
+use crate::task::{GoalMode, Task};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Policy {
@@ -69,6 +69,10 @@ pub struct Args {
     /// may be given several times.
     #[arg(long = "skill-hysteresis", value_name = "SKILL=MARGIN", value_parser = parse_threshold)]
     pub skill_hysteresis: Vec<(String, f32)>,
+    /// How the models are told the goal: the instruction, or the goal image (the empty
+    /// packing tote with the goal corner marked; a model trained with goal images only).
+    #[arg(long, value_enum, default_value_t = GoalMode::Language)]
+    pub goal_mode: GoalMode,
     /// Progress plots to draw (for the first episodes), per MuST model.
     #[arg(long, default_value_t = 4)]
     pub plots: usize,
@@ -153,8 +157,8 @@ pub fn print_summary(report: &Report) {
     println!("{}", report.policy);
     print!("{}", report.table());
     println!(
-        "task completion {:.1}% over {} episodes",
-        report.task_completion * 100.0,
+        "task completion {} over {} episodes (Wilson 95% interval)",
+        crate::eval::stats::rate_words(report.task_completion, report.task_interval()),
         report.episodes
     );
 }
@@ -176,6 +180,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             (args.hysteresis.is_some(), "--hysteresis"),
             (!args.thresholds.is_empty(), "--threshold"),
             (!args.skill_hysteresis.is_empty(), "--skill-hysteresis"),
+            (args.goal_mode != GoalMode::Language, "--goal-mode"),
         ];
         if let Some((_, flag)) = model_flags.iter().find(|(given, _)| *given) {
             anyhow::bail!(
@@ -274,7 +279,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                         },
                     ),
                 )?
-                .with_native(native.as_ref());
+                .with_native(native.as_ref())
+                .with_goal_mode(args.goal_mode, dir)?;
                 let label = format!("{} ({})", model.kind.name(), dir.display());
                 let lp = closed_loop(&policy, &sequence);
                 let log_path = args.out.join(format!("episodes/model-{m}.jsonl"));
@@ -508,6 +514,10 @@ pub fn write_report(report: &Report, out: &std::path::Path) -> anyhow::Result<()
             ),
             _ => println!("no episode was completed by both"),
         }
+        println!(
+            "task completion against {}: p = {:.3} (two-sided Fisher exact test)",
+            c.baseline, c.task_completion_p
+        );
     }
     let json = serde_json::to_string_pretty(report)?;
     write_atomic(&out.join("report.json"), json.as_bytes())?;

@@ -36,6 +36,11 @@ pub struct Args {
     pub shard: Option<crate::shard::Shard>,
     #[command(flatten)]
     pub camera: super::CameraArgs,
+    /// An earlier model of the same backbone (e.g. the one `expand` or `finetune` started
+    /// from): run it on the same episodes, and fail a skill whose success is significantly
+    /// below that model's (one-sided Fisher exact test, p < 0.05), whatever its floor.
+    #[arg(long, value_name = "OLD_MODEL")]
+    pub against: Option<PathBuf>,
     /// Folder for report.json (default: none written).
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
@@ -63,7 +68,29 @@ pub struct SkillVerdict {
     /// Why each failed episode failed, by its seed.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub failures: Vec<String>,
+    /// The Wilson 95% interval of `rate`.
+    #[serde(default)]
+    pub interval: [f64; 2],
+    /// `--against`: the old model on the same episodes, and whether this one is worse.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub against: Option<Against>,
 }
+
+/// A skill's suite run by the old model of `--against`.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Against {
+    pub model: String,
+    pub successes: u32,
+    pub episodes: u32,
+    /// One-sided Fisher exact test that this model's success is below the old one's.
+    pub p: f64,
+    /// p < 0.05: the skill was forgotten (the verdict fails).
+    pub worse: bool,
+}
+
+/// The significance level of `--against`.
+pub const FORGETTING_P: f64 = 0.05;
 
 impl SkillVerdict {
     fn new(episodes: u32, successes: u32, floor: f32, failures: Vec<String>) -> SkillVerdict {
@@ -79,7 +106,29 @@ impl SkillVerdict {
             floor,
             passed: rate >= floor,
             failures,
+            interval: crate::eval::stats::wilson(successes as usize, episodes as usize),
+            against: None,
         }
+    }
+
+    /// Compare with the old model's run of the same episodes: fail when significantly worse.
+    fn against(mut self, model: &str, old: &SkillVerdict) -> SkillVerdict {
+        let p = crate::eval::stats::fisher_less(
+            self.successes as usize,
+            self.episodes as usize,
+            old.successes as usize,
+            old.episodes as usize,
+        );
+        let worse = p < FORGETTING_P;
+        self.passed &= !worse;
+        self.against = Some(Against {
+            model: model.to_string(),
+            successes: old.successes,
+            episodes: old.episodes,
+            p,
+            worse,
+        });
+        self
     }
 }
 
@@ -145,18 +194,39 @@ impl RegressReport {
 
     /// The verdict table, and the exit status: 0 when every skill passed, 1 otherwise.
     pub fn print(&self) -> ExitCode {
+        let against = self.skills.values().find_map(|v| v.against.as_ref());
         println!(
-            "{:<10} {:>8} {:>9} {:>6} {:>6}  verdict",
-            "skill", "episodes", "successes", "rate", "floor"
+            "{:<10} {:>8} {:>9} {:>6} {:>9} {:>6}{}  verdict",
+            "skill",
+            "episodes",
+            "successes",
+            "rate",
+            "95% CI",
+            "floor",
+            if against.is_some() { "        old      p" } else { "" }
         );
         for (name, v) in &self.skills {
+            let old = v.against.as_ref().map_or(String::new(), |a| {
+                format!(" {:>10} {:>6.3}", format!("{}/{}", a.successes, a.episodes), a.p)
+            });
+            let verdict = match &v.against {
+                Some(a) if a.worse => "FAIL (worse than the old model)",
+                _ if !v.passed => "FAIL",
+                _ => "pass",
+            };
             println!(
-                "{name:<10} {:>8} {:>9} {:>5.0}% {:>5.0}%  {}",
+                "{name:<10} {:>8} {:>9} {:>5.0}% {:>9} {:>5.0}%{old}  {verdict}",
                 v.episodes,
                 v.successes,
                 v.rate * 100.0,
+                format!("{:.0}–{:.0}%", v.interval[0] * 100.0, v.interval[1] * 100.0),
                 v.floor * 100.0,
-                if v.passed { "pass" } else { "FAIL" }
+            );
+        }
+        if let Some(a) = against {
+            println!(
+                "against {}: the same episodes; a skill fails when one-sided Fisher p < {FORGETTING_P}",
+                a.model
             );
         }
         if self.skills.values().all(|v| v.passed) {
@@ -243,104 +313,57 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     let total: usize = suites.iter().map(|s| s.2 as usize).sum();
     let part = shard.range(total);
-    // Each finished episode is logged as it finishes (with --out), for --resume.
-    let log = match &args.out {
-        Some(out) => {
-            let run = serde_json::json!({
-                "command": "regress",
-                "model": args.model.display().to_string(),
-                "model_file": serde_json::to_value(&file)?,
-                "suites": suites.iter().map(|(n, _, k)| format!("{n}:{k}")).collect::<Vec<_>>(),
-                "seed": args.seed,
-                "batch": args.batch.size,
-                "inference": engine.name(),
-                "shard": shard.to_string(),
-                "camera_noise": args.camera.camera_noise.to_string(),
-            });
-            Some(EpisodeLog::open(
-                &out.join("episodes/regress.jsonl"),
-                run,
-                args.resume,
-            )?)
-        }
-        None => None,
+    // Each finished episode is logged as it finishes (with --out), for --resume; the old
+    // model of --against has a log of its own.
+    let open_log = |dir: &std::path::Path, file: &backbone::ModelFile, name: &str| {
+        let Some(out) = &args.out else {
+            return Ok(None);
+        };
+        let run = serde_json::json!({
+            "command": "regress",
+            "model": dir.display().to_string(),
+            "model_file": serde_json::to_value(file)?,
+            "suites": suites.iter().map(|(n, _, k)| format!("{n}:{k}")).collect::<Vec<_>>(),
+            "seed": args.seed,
+            "batch": args.batch.size,
+            "inference": engine.name(),
+            "shard": shard.to_string(),
+            "camera_noise": args.camera.camera_noise.to_string(),
+        });
+        EpisodeLog::open(&out.join(format!("episodes/{name}.jsonl")), run, args.resume).map(Some)
     };
-    let mut faults = 0;
-    let mut verdicts = BTreeMap::new();
-    let mut offset = 0usize;
-    for (name, plugin, n) in suites {
-        // This suite's episodes within the shard's part of the run.
-        let within = |i: usize| i.clamp(offset, offset + n as usize) - offset;
-        let mine = within(part.start)..within(part.end);
-        offset += n as usize;
-        let floor = plugin.descriptor.regression;
-        let task = Task::solo(plugin);
-        let sequence = vec![plugin];
-        let policy = bind(
-            &model,
-            &file,
-            &args.model,
-            &sequence,
-            &registry.plugins,
-            settings.clone(),
-        )?
-        .with_native(native.as_ref());
-        let planned = suite(&task, &object, n, args.seed);
-        let first = offset - n as usize;
-        let mut entries: BTreeMap<usize, EpisodeEntry> = BTreeMap::new();
-        let mut pending = Vec::new();
-        for i in mine.clone() {
-            match log.as_ref().and_then(|l| l.done().get(&(first + i))) {
-                Some(l) => {
-                    entries.insert(i, l.entry.clone());
-                }
-                None => pending.push(i),
-            }
-        }
-        let bar = progress_bar(pending.len() as u64, &format!("regress {name}"));
-        let names = crate::eval::segment_names(&sequence);
-        crate::eval::run_model_episodes(
-            &sequence,
-            &policy,
-            &task,
-            &planned,
-            &pending,
-            args.camera.camera_noise,
-            0,
-            args.batch.size,
-            |i, o, _, _| {
-                let entry = EpisodeEntry::of(&o, Vec::new(), &names);
-                if let Some(log) = &log {
-                    log.append(&Logged {
-                        index: first + i,
-                        entry: entry.clone(),
-                        frames: None,
-                    })?;
-                }
-                entries.insert(i, entry);
-                bar.inc(1);
-                Ok(())
-            },
-        )?;
-        bar.finish_and_clear();
-        let episodes = entries.len();
-        faults += entries.values().filter(|e| e.plugin_fault).count();
-        let successes = entries.values().filter(|e| e.completed).count() as u32;
-        let failures = entries
-            .values()
-            .filter(|e| !e.completed)
-            .map(|e| {
-                format!(
-                    "seed {}: {}",
-                    e.seed,
-                    e.failure.as_deref().unwrap_or("did not finish")
-                )
+    let run = Suites {
+        suites: &suites,
+        part: part.clone(),
+        registry: &registry,
+        object: &object,
+        seed: args.seed,
+        camera: args.camera.camera_noise,
+        batch: args.batch.size,
+        settings: &settings,
+    };
+    let log = open_log(&args.model, &file, "regress")?;
+    let (mut verdicts, mut faults) =
+        run.run(&model, &file, &args.model, native.as_ref(), log.as_ref())?;
+    if let Some(old_dir) = &args.against {
+        let (old, old_file) = backbone::load(old_dir, device)?;
+        check_against(&model, &file, &args.model, &old, &old_file, old_dir, &suites)?;
+        let old_native = engine.native_of(&old);
+        let log = open_log(old_dir, &old_file, "regress-against")?;
+        let (old_verdicts, old_faults) =
+            run.run(&old, &old_file, old_dir, old_native.as_ref(), log.as_ref())?;
+        faults += old_faults;
+        let label = old_dir.display().to_string();
+        verdicts = verdicts
+            .into_iter()
+            .map(|(name, v)| {
+                let v = match old_verdicts.get(&name) {
+                    Some(o) => v.against(&label, o),
+                    None => v,
+                };
+                (name, v)
             })
             .collect();
-        verdicts.insert(
-            name.clone(),
-            SkillVerdict::new(episodes as u32, successes, floor.min_success, failures),
-        );
     }
     let report = RegressReport {
         model: args.model.display().to_string(),
@@ -368,4 +391,146 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::SUCCESS);
     }
     Ok(status)
+}
+
+/// What every model of one `regress` run is checked on: the same suites, episodes and
+/// closed-loop settings.
+struct Suites<'a> {
+    suites: &'a [(&'a String, &'a crate::plugins::Plugin, u32)],
+    part: std::ops::Range<usize>,
+    registry: &'a crate::plugins::Registry,
+    object: &'a crate::cell::ObjectKind,
+    seed: u64,
+    camera: crate::cell::CameraNoise,
+    batch: usize,
+    settings: &'a LoopSettings,
+}
+
+impl Suites<'_> {
+    /// Run `model`'s heads through every suite's part of this run (the episodes `log`
+    /// holds are kept): each skill's verdict, and the episodes lost to plugin faults.
+    fn run(
+        &self,
+        model: &backbone::Model,
+        file: &backbone::ModelFile,
+        dir: &std::path::Path,
+        native: Option<&backbone::native::NativeModel>,
+        log: Option<&EpisodeLog>,
+    ) -> anyhow::Result<(BTreeMap<String, SkillVerdict>, usize)> {
+        let mut faults = 0;
+        let mut verdicts = BTreeMap::new();
+        let mut offset = 0usize;
+        for &(name, plugin, n) in self.suites {
+            // This suite's episodes within the shard's part of the run.
+            let within = |i: usize| i.clamp(offset, offset + n as usize) - offset;
+            let mine = within(self.part.start)..within(self.part.end);
+            offset += n as usize;
+            let floor = plugin.descriptor.regression;
+            let task = Task::solo(plugin);
+            let sequence = vec![plugin];
+            let policy = bind(
+                model,
+                file,
+                dir,
+                &sequence,
+                &self.registry.plugins,
+                self.settings.clone(),
+            )?
+            .with_native(native);
+            let planned = suite(&task, self.object, n, self.seed);
+            let first = offset - n as usize;
+            let mut entries: BTreeMap<usize, EpisodeEntry> = BTreeMap::new();
+            let mut pending = Vec::new();
+            for i in mine.clone() {
+                match log.and_then(|l| l.done().get(&(first + i))) {
+                    Some(l) => {
+                        entries.insert(i, l.entry.clone());
+                    }
+                    None => pending.push(i),
+                }
+            }
+            let bar = progress_bar(pending.len() as u64, &format!("regress {name} ({})", dir.display()));
+            let names = crate::eval::segment_names(&sequence);
+            crate::eval::run_model_episodes(
+                &sequence,
+                &policy,
+                &task,
+                &planned,
+                &pending,
+                self.camera,
+                0,
+                self.batch,
+                |i, o, _, _| {
+                    let entry = EpisodeEntry::of(&o, Vec::new(), &names);
+                    if let Some(log) = log {
+                        log.append(&Logged {
+                            index: first + i,
+                            entry: entry.clone(),
+                            frames: None,
+                        })?;
+                    }
+                    entries.insert(i, entry);
+                    bar.inc(1);
+                    Ok(())
+                },
+            )?;
+            bar.finish_and_clear();
+            let episodes = entries.len();
+            faults += entries.values().filter(|e| e.plugin_fault).count();
+            let successes = entries.values().filter(|e| e.completed).count() as u32;
+            let failures = entries
+                .values()
+                .filter(|e| !e.completed)
+                .map(|e| {
+                    format!(
+                        "seed {}: {}",
+                        e.seed,
+                        e.failure.as_deref().unwrap_or("did not finish")
+                    )
+                })
+                .collect();
+            verdicts.insert(
+                name.clone(),
+                SkillVerdict::new(episodes as u32, successes, floor.min_success, failures),
+            );
+        }
+        Ok((verdicts, faults))
+    }
+}
+
+/// `--against`: the old model must be of the same backbone and have every checked skill.
+fn check_against(
+    model: &backbone::Model,
+    file: &backbone::ModelFile,
+    dir: &std::path::Path,
+    old: &backbone::Model,
+    old_file: &backbone::ModelFile,
+    old_dir: &std::path::Path,
+    suites: &[(&String, &crate::plugins::Plugin, u32)],
+) -> anyhow::Result<()> {
+    if old.kind != backbone::PolicyKind::Must {
+        anyhow::bail!(
+            "--against {}: a {} model has no per-skill heads to compare",
+            old_dir.display(),
+            old.kind.name()
+        );
+    }
+    if old_file.backbone_fingerprint != file.backbone_fingerprint || old.config != model.config {
+        anyhow::bail!(
+            "--against {}: another backbone than {}'s (fingerprint {} against {}); --against compares a model with the one it was expanded or fine-tuned from",
+            old_dir.display(),
+            dir.display(),
+            old_file.backbone_fingerprint,
+            file.backbone_fingerprint
+        );
+    }
+    for (name, _, _) in suites {
+        if old.head_index(name).is_none() {
+            anyhow::bail!(
+                "--against {}: it has no head for skill `{name}`",
+                old_dir.display()
+            );
+        }
+    }
+    Ok(())
 }

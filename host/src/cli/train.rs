@@ -76,6 +76,11 @@ pub struct Args {
     /// gain (docs/experiments.md).
     #[arg(long, help_heading = EXPERIMENTAL)]
     pub mixed_batches: bool,
+    /// Share of training rows that see their goal as the goal image (the packing tote
+    /// with the goal corner marked) instead of the instruction, drawn per row and step, so
+    /// that one model takes either (`eval --goal-mode`). 0 trains on instructions alone.
+    #[arg(long, value_name = "SHARE", default_value_t = 0.5)]
+    pub goal_image_rate: f64,
     #[command(flatten)]
     pub device: super::DeviceArgs,
     #[command(flatten)]
@@ -105,6 +110,12 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         anyhow::bail!(
             "{} holds checkpoints of an earlier run; pass --resume to continue it, or remove it",
             ckpt.display()
+        );
+    }
+    if !(0.0..=1.0).contains(&args.goal_image_rate) {
+        anyhow::bail!(
+            "--goal-image-rate {} must lie between 0 and 1",
+            args.goal_image_rate
         );
     }
     let ds = Dataset::open(&args.data)?;
@@ -195,6 +206,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         ema: (args.ema > 0.0).then_some(args.ema),
         chunk_decay: (args.chunk_decay > 0.0).then_some(args.chunk_decay),
         mixed_batches: args.mixed_batches,
+        goal_image_rate: args.goal_image_rate,
         device,
         replicas: threads,
     };

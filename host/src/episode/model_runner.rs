@@ -17,7 +17,7 @@ use super::stop::Stop;
 use crate::cell::{self, Camera, Cell, EpisodeCameras, Image};
 use crate::plugins::{Plugin, SkillHandle};
 use crate::progss::Selector;
-use crate::task::instruction;
+use crate::task::{GoalMode, instruction};
 
 /// A model bound to a task's sequence.
 pub struct ModelPolicy<'a> {
@@ -36,6 +36,8 @@ pub struct ModelPolicy<'a> {
     /// The model's inference in plain Rust, which the closed loop runs in place of
     /// libtorch when present (see [`ModelPolicy::with_native`]).
     pub native: Option<&'a NativeModel>,
+    /// How the goal is given to the model (an image only to a model with that path).
+    pub goal_mode: GoalMode,
 }
 
 /// One inference of an episode, for the report and the progress plots.
@@ -93,6 +95,7 @@ pub(crate) struct Steering<'p> {
     progress_columns: &'p [usize],
     infer_every: usize,
     goal_tokens: usize,
+    goal_mode: GoalMode,
     action_dim: usize,
 }
 
@@ -133,9 +136,24 @@ pub(crate) struct Look {
     pub pack: Image,
     proprio: Vec<f32>,
     goal: Vec<i64>,
+    /// The goal image, when the goal is given as one.
+    goal_image: Option<Image>,
 }
 
 impl ModelPolicy<'_> {
+    /// Give the goal as `mode`; a goal image only to a model with that path (`dir` names
+    /// the model in the refusal).
+    pub fn with_goal_mode(mut self, mode: GoalMode, dir: &std::path::Path) -> anyhow::Result<Self> {
+        if mode == GoalMode::Image && !self.model.config.goal_image {
+            anyhow::bail!(
+                "{}: --goal-mode image: this model has no goal-image path (it was trained on instructions alone; retrain it with `must train`)",
+                dir.display()
+            );
+        }
+        self.goal_mode = mode;
+        Ok(self)
+    }
+
     pub(crate) fn steering(&self) -> Steering<'_> {
         Steering {
             normalization: self.normalization,
@@ -144,6 +162,7 @@ impl ModelPolicy<'_> {
             progress_columns: &self.progress_columns,
             infer_every: self.infer_every,
             goal_tokens: self.model.config.goal_tokens as usize,
+            goal_mode: self.goal_mode,
             action_dim: self.model.config.action_dim as usize,
         }
     }
@@ -161,6 +180,7 @@ impl ModelPolicy<'_> {
                     pack: &l.pack.data,
                     proprio: &l.proprio,
                     goal: &l.goal,
+                    goal_image: l.goal_image.as_ref().map(|g| &g.data[..]),
                 })
                 .collect();
             let tokens = native.tokens_of(&rows);
@@ -187,11 +207,21 @@ impl ModelPolicy<'_> {
             .flat_map(|l| l.proprio.iter().copied())
             .collect();
         let goal: Vec<i64> = looks.iter().flat_map(|l| l.goal.iter().copied()).collect();
+        // Every look of a run gives its goal the same way.
+        let goal_image = looks[0].goal_image.is_some().then(|| {
+            let data: Vec<u8> = looks
+                .iter()
+                .flat_map(|l| l.goal_image.as_ref().map_or(&[][..], |g| &g.data[..]))
+                .copied()
+                .collect();
+            Tensor::from_slice(&data).view([b, 2, cell::HEIGHT as i64, cell::WIDTH as i64])
+        });
         let obs = Observation {
             pick: images(true),
             pack: images(false),
             proprio: Tensor::from_slice(&proprio).view([b, cfg.proprio_dim]),
             goal: Tensor::from_slice(&goal).view([b, cfg.goal_tokens]),
+            goal_image,
         }
         .to_device(self.model.device());
         let (tokens, progress) = tch::no_grad(|| {
@@ -272,8 +302,14 @@ impl ModelPolicy<'_> {
 }
 
 impl Steering<'_> {
-    /// What the cameras see, then what the policy makes of it.
-    pub(crate) fn look(&self, cell: &Cell, cameras: &EpisodeCameras) -> Look {
+    /// What the cameras see, then what the policy makes of it. `goal_image` is the
+    /// episode's goal image when the goal is given as one.
+    pub(crate) fn look(
+        &self,
+        cell: &Cell,
+        cameras: &EpisodeCameras,
+        goal_image: Option<&Image>,
+    ) -> Look {
         let view = cell.view();
         let g = cell.geometry();
         let look = |camera, tote| {
@@ -286,7 +322,12 @@ impl Steering<'_> {
             pick: look(Camera::Pick, &g.pick_tote),
             pack: look(Camera::Pack, &g.pack_tote),
             proprio: self.normalization.proprio(&proprio(&view)).to_vec(),
-            goal: tokenize(&instruction(view.goal), self.goal_tokens),
+            // A goal given as an image leaves the instruction all `<pad>`, as in training.
+            goal: match self.goal_mode {
+                GoalMode::Language => tokenize(&instruction(view.goal), self.goal_tokens),
+                GoalMode::Image => vec![0; self.goal_tokens],
+            },
+            goal_image: goal_image.cloned(),
             view,
         }
     }
@@ -387,6 +428,8 @@ pub(crate) struct ModelEpisode<'s, 'p> {
     cell: Cell,
     scorer: Scorer,
     cameras: EpisodeCameras,
+    /// The goal image the model is shown (rendered once: the goal does not move).
+    goal_image: Option<Image>,
     chunks: ChunkBuffer,
     selector: Selector,
     last_inference: Option<u64>,
@@ -418,6 +461,8 @@ impl<'s, 'p> ModelEpisode<'s, 'p> {
             }
         };
         let scorer = Scorer::from_stage(0, cell.steps());
+        let goal_image =
+            (policy.goal_mode == GoalMode::Image).then(|| cell::goal_image(&cell, spec.goal));
         Ok(ModelEpisode {
             sequence,
             policy: policy.steering(),
@@ -426,6 +471,7 @@ impl<'s, 'p> ModelEpisode<'s, 'p> {
             cell,
             scorer,
             cameras: spec.cameras(),
+            goal_image,
             chunks: ChunkBuffer::new(policy.ensemble),
             selector: policy.selector.clone(),
             last_inference: None,
@@ -543,7 +589,8 @@ impl<'s, 'p> ModelEpisode<'s, 'p> {
 
     /// What the model sees now (when [`advance`](Self::advance) said to infer).
     pub fn look(&self) -> Look {
-        self.policy.look(&self.cell, &self.cameras)
+        self.policy
+            .look(&self.cell, &self.cameras, self.goal_image.as_ref())
     }
 
     /// ProGSS's choice of head from row `row` of the trunk's ρ for [`look`](Self::look);

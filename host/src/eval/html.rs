@@ -42,11 +42,14 @@ fn table(policies: &[&Report], groups: &dyn Fn(&Report) -> Vec<(String, Summary)
         for (_, f) in &cols {
             for p in &per {
                 let m = &p[row].1;
+                let k = (f(m) * m.episodes as f64).round() as usize;
+                let [lo, hi] = super::stats::wilson(k, m.episodes);
                 let _ = write!(
                     t,
-                    "<td>{}/{}</td>",
-                    (f(m) * m.episodes as f64).round(),
-                    m.episodes
+                    "<td title=\"Wilson 95% interval\">{k}/{} <small>{:.0}–{:.0}%</small></td>",
+                    m.episodes,
+                    lo * 100.0,
+                    hi * 100.0
                 );
             }
         }
@@ -92,9 +95,9 @@ pub fn html(report: &Report) -> String {
     for p in &policies {
         let _ = write!(
             h,
-            "<li><b>{}</b>: task completion {:.1}%",
+            "<li><b>{}</b>: task completion {} (Wilson 95% interval)",
             esc(&p.policy),
-            p.task_completion * 100.0
+            super::stats::rate_words(p.task_completion, p.task_interval())
         );
         if let Some(lp) = &p.closed_loop {
             let _ = write!(h, "; a {}", esc(&lp.describe()));
@@ -118,6 +121,23 @@ pub fn html(report: &Report) -> String {
             .map(|(k, v)| (k.clone(), v.clone()))
             .collect()
     }));
+    for c in &report.comparisons {
+        let _ = write!(
+            h,
+            "<p>Against {}: task completion p = {:.3} (two-sided Fisher exact test on the same episodes)",
+            esc(short(&c.baseline)),
+            c.task_completion_p
+        );
+        let skills: Vec<String> = c
+            .skills_p
+            .iter()
+            .map(|(k, p)| format!("{} {p:.3}", esc(k)))
+            .collect();
+        if !skills.is_empty() {
+            let _ = write!(h, "; per skill: {}", skills.join(", "));
+        }
+        h.push_str(".</p>");
+    }
     if let Some(c) = report.comparisons.first()
         && let (Some(a), Some(b), Some(s)) = (
             c.mean_execution_steps,

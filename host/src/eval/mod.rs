@@ -8,6 +8,7 @@ mod merge;
 pub mod model;
 mod report;
 pub mod video;
+pub mod stats;
 
 pub use self::html::html;
 pub use self::lockstep::{Timing, in_flight as episodes_in_flight, run as run_model_episodes};

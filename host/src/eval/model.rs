@@ -268,6 +268,7 @@ pub fn bind<'a>(
         infer_every,
         ensemble,
         native: None,
+        goal_mode: crate::task::GoalMode::Language,
     })
 }
 
@@ -276,6 +277,7 @@ pub fn bind<'a>(
 pub fn closed_loop(policy: &ModelPolicy, sequence: &[&Plugin]) -> ClosedLoop {
     let must = policy.model.kind == PolicyKind::Must;
     ClosedLoop {
+        goal_mode: policy.goal_mode,
         infer_every: policy.infer_every,
         ensemble: policy.ensemble,
         hysteresis: must.then(|| policy.selector.hysteresis()),

@@ -5,6 +5,9 @@ use std::fmt::Write as _;
 
 use serde::{Deserialize, Serialize};
 
+use super::stats;
+use crate::task::GoalMode;
+
 use crate::episode::{FinalObject, Inference, Outcome};
 use crate::shard::Shard;
 
@@ -22,6 +25,30 @@ pub struct Summary {
     pub segments: BTreeMap<String, f64>,
     /// Mean execution steps over the completed episodes (None when none completed).
     pub mean_execution_steps: Option<f64>,
+    /// The Wilson 95% interval of each rate above: `task`, each skill, each
+    /// `skill/segment` (see [`stats::wilson`]).
+    #[serde(default)]
+    pub intervals: BTreeMap<String, [f64; 2]>,
+}
+
+/// Successes among `n` at `rate` (rates are counts over `n`).
+fn count(rate: f64, n: usize) -> usize {
+    (rate * n as f64).round() as usize
+}
+
+/// The Wilson intervals of a group's rates, keyed as [`Summary::intervals`].
+fn intervals_of(
+    n: usize,
+    task: f64,
+    skills: &BTreeMap<String, f64>,
+    segments: &BTreeMap<String, f64>,
+) -> BTreeMap<String, [f64; 2]> {
+    let mut out = BTreeMap::new();
+    out.insert("task".to_string(), stats::wilson(count(task, n), n));
+    for (k, r) in skills.iter().chain(segments) {
+        out.insert(k.clone(), stats::wilson(count(*r, n), n));
+    }
+    out
 }
 
 /// One episode in the report.
@@ -76,6 +103,9 @@ pub struct Report {
     pub skills_own_test: BTreeMap<String, f64>,
     pub segments: BTreeMap<String, f64>,
     pub mean_execution_steps: Option<f64>,
+    /// The Wilson 95% interval of each rate: `task`, each skill, each `skill/segment`.
+    #[serde(default)]
+    pub intervals: BTreeMap<String, [f64; 2]>,
     pub per_goal: BTreeMap<String, Summary>,
     pub per_object: BTreeMap<String, Summary>,
     /// The task's skills in sequence order, with their segments: the table's columns.
@@ -119,6 +149,9 @@ pub struct ClosedLoop {
     /// ProGSS hysteresis of the skills that have one of their own.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub skill_hysteresis: BTreeMap<String, f32>,
+    /// How the goal was given (absent: the instruction).
+    #[serde(default, skip_serializing_if = "GoalMode::is_language")]
+    pub goal_mode: GoalMode,
 }
 
 /// A file beside the report that shows one episode.
@@ -143,6 +176,16 @@ pub struct Comparison {
     pub baseline_mean_execution_steps: Option<f64>,
     /// 1 − ours/baseline: how much faster (positive) this policy is.
     pub speedup: Option<f64>,
+    /// Two-sided Fisher exact test of the two task completions on these episodes.
+    #[serde(default = "one")]
+    pub task_completion_p: f64,
+    /// The same per skill (and `skill/segment`).
+    #[serde(default)]
+    pub skills_p: BTreeMap<String, f64>,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 impl Comparison {
@@ -167,12 +210,25 @@ impl Comparison {
             (n > 0).then(|| pairs.iter().map(f).sum::<f64>() / n as f64)
         };
         let (a, b) = (mean(&|p| p.0), mean(&|p| p.1));
+        let (n1, n2) = (ours.episodes, base.episodes);
+        let p = |x: f64, y: f64| stats::fisher_two_sided(count(x, n1), n1, count(y, n2), n2);
+        let skills_p = ours
+            .skills
+            .iter()
+            .chain(&ours.segments)
+            .filter_map(|(k, &x)| {
+                let y = base.skills.get(k).or_else(|| base.segments.get(k))?;
+                Some((k.clone(), p(x, *y)))
+            })
+            .collect();
         Comparison {
             baseline: base.policy.clone(),
             both_completed: n,
             mean_execution_steps: a,
             baseline_mean_execution_steps: b,
             speedup: a.zip(b).map(|(a, b)| 1.0 - a / b),
+            task_completion_p: p(ours.task_completion, base.task_completion),
+            skills_p,
         }
     }
 }
@@ -204,9 +260,11 @@ pub fn summarize(entries: &[&EpisodeEntry], segment_names: &SegmentNames) -> Sum
         .filter_map(|e| e.execution_steps)
         .map(|s| s as f64)
         .collect();
+    let task_completion = rate(&|e| e.completed);
     Summary {
         episodes: entries.len(),
-        task_completion: rate(&|e| e.completed),
+        task_completion,
+        intervals: intervals_of(entries.len(), task_completion, &skills, &segments),
         skills,
         skills_own_test,
         segments,
@@ -283,7 +341,13 @@ impl Report {
             skills_own_test: self.skills_own_test.clone(),
             segments: self.segments.clone(),
             mean_execution_steps: self.mean_execution_steps,
+            intervals: self.intervals.clone(),
         }
+    }
+
+    /// The Wilson 95% interval of the task completion.
+    pub fn task_interval(&self) -> [f64; 2] {
+        stats::wilson(count(self.task_completion, self.episodes), self.episodes)
     }
 
     /// Record the camera noise of the run, on this report and its baselines.
@@ -357,6 +421,7 @@ impl Report {
             skills_own_test: total.skills_own_test,
             segments: total.segments,
             mean_execution_steps: total.mean_execution_steps,
+            intervals: total.intervals,
             per_goal: group(&|e| e.goal.clone()),
             per_object: group(&|e| e.object.clone()),
             sequence: names.clone(),
@@ -400,7 +465,7 @@ impl Report {
         for (c, _) in &cols {
             let _ = write!(out, " {c:>width$}");
         }
-        let _ = writeln!(out, " {:>width$} {:>10}", "task", "exec steps");
+        let _ = writeln!(out, " {:>width$} {:>9} {:>10}", "task", "95% CI", "exec steps");
         let row = |label: &str, m: &Summary, out: &mut String| {
             let _ = write!(out, "{label:<14}");
             for (_, f) in &cols {
@@ -414,14 +479,16 @@ impl Report {
                 .mean_execution_steps
                 .map(|s| format!("{s:.0}"))
                 .unwrap_or_else(|| "-".into());
+            let [lo, hi] = stats::wilson(count(m.task_completion, m.episodes), m.episodes);
             let _ = writeln!(
                 out,
-                " {:>width$} {:>10}",
+                " {:>width$} {:>9} {:>10}",
                 format!(
                     "{}/{}",
                     (m.task_completion * m.episodes as f64).round(),
                     m.episodes
                 ),
+                format!("{:.0}–{:.0}%", lo * 100.0, hi * 100.0),
                 exec
             );
         };
@@ -441,17 +508,47 @@ impl Report {
     /// The report for people: the table and the failures.
     pub fn markdown(&self) -> String {
         let mut md = format!(
-            "# Evaluation: {} on {}\n\npolicy `{}`, {} episodes, seed {}; task completion {:.1}%\n\n```\n{}```\n",
+            "# Evaluation: {} on {}\n\npolicy `{}`, {} episodes, seed {}; task completion {} (Wilson 95% interval)\n\n```\n{}```\n",
             self.policy,
             self.task,
             self.policy,
             self.episodes,
             self.seed,
-            self.task_completion * 100.0,
+            stats::rate_words(self.task_completion, self.task_interval()),
             self.table()
         );
         if let Some(lp) = &self.closed_loop {
             let _ = writeln!(md, "\nA {}.", lp.describe());
+        }
+        md.push_str("\n## Rates with their Wilson 95% intervals\n\n| rate | successes | % | 95% interval |\n| --- | --- | --- | --- |\n");
+        let mut rates: Vec<(String, f64)> = vec![("task".into(), self.task_completion)];
+        for (name, segs) in &self.sequence {
+            rates.push((name.clone(), self.skills[name]));
+            if segs.len() > 1 {
+                for s in segs {
+                    let key = format!("{name}/{s}");
+                    rates.push((key.clone(), self.segments[&key]));
+                }
+            }
+        }
+        for (name, rate) in rates {
+            let k = count(rate, self.episodes);
+            let [lo, hi] = stats::wilson(k, self.episodes);
+            let _ = writeln!(
+                md,
+                "| {name} | {k}/{} | {:.1} | {:.1}–{:.1} |",
+                self.episodes,
+                rate * 100.0,
+                lo * 100.0,
+                hi * 100.0
+            );
+        }
+        for c in &self.comparisons {
+            let _ = writeln!(
+                md,
+                "\nAgainst `{}` on the same episodes: task completion p = {:.3} (two-sided Fisher exact test).",
+                c.baseline, c.task_completion_p
+            );
         }
         let failures: Vec<&EpisodeEntry> = self
             .episode_results

@@ -4,10 +4,10 @@
 //! fine-tuning run the backbone over each frame once and train the new parts from this
 //! cache: each step then costs a head's forward and backward pass, not the backbone's.
 
-use backbone::{Model, Observation};
+use backbone::Model;
 use tch::{Kind, Tensor};
 
-use crate::train::Samples;
+use crate::train::{GoalDraw, Samples, observation};
 
 /// Frames per backbone pass while filling the cache.
 const CACHE_BATCH: i64 = 256;
@@ -40,13 +40,15 @@ impl FeatureCache {
             let mut start = 0;
             while start < n {
                 let len = CACHE_BATCH.min(n - start);
-                let obs = Observation {
-                    pick: samples.pick.narrow(0, start, len),
-                    pack: samples.pack.narrow(0, start, len),
-                    proprio: samples.proprio.narrow(0, start, len),
-                    goal: samples.goal.narrow(0, start, len),
-                }
-                .to_device(device);
+                let idx = Tensor::arange_start(start, start + len, (Kind::Int64, tch::Device::Cpu));
+                // A model that takes goal images sees each frame's goal one way, drawn
+                // once per frame: half the cache as images, half as instructions.
+                let draw = model.config.goal_image.then_some(GoalDraw {
+                    seed: 0,
+                    step: 0,
+                    rate: 0.5,
+                });
+                let obs = observation(samples, &idx, tch::Device::Cpu, draw).to_device(device);
                 let t = model.backbone.module.forward_tokens(&obs);
                 let r = model.backbone.module.readouts_of(&t);
                 if let Some(p) = &model.progress {

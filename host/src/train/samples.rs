@@ -16,6 +16,10 @@ pub struct Samples {
     /// Standardised proprio (see [`Normalization::proprio`]).
     pub proprio: Tensor,
     pub goal: Tensor,
+    /// `[E, 2, H, W]`: each episode's goal image, as recorded.
+    pub goal_images: Tensor,
+    /// `[S]`: the episode each sample is from (a row of `goal_images`).
+    pub episode_of: Tensor,
     /// `[S, N]` progress labels.
     pub progress: Tensor,
     /// `[S, H, A]` normalised chunks, in the tool's frame at the sample, that stop at the end of the acting skill (then repeat
@@ -89,12 +93,22 @@ pub fn load_normalized(
     let img = Image::LEN;
     let (mut pick, mut pack, mut proprio, mut goal, mut progress) =
         (vec![], vec![], vec![], vec![], vec![]);
+    let (mut goal_images, mut episode_of) = (Vec::with_capacity(episodes.len() * img), vec![]);
     let (mut skill_chunks, mut task_chunks) = (vec![], vec![]);
     let mut by_skill = vec![Vec::new(); n_skills];
     let mut s = 0i64;
     let clean_images = !ds.manifest.camera_noise.is_exact();
     for (i, ep) in episodes.iter().enumerate() {
         let t = ep.actions.len();
+        if ep.goal_image.len() != img {
+            anyhow::bail!(
+                "{}: episode {} has a goal image of {} bytes, not the cell's {img}",
+                ds.dir.display(),
+                ds.manifest.episodes[i].file,
+                ep.goal_image.len()
+            );
+        }
+        goal_images.extend_from_slice(&ep.goal_image);
         let tokens = tokenize(
             &ds.manifest.episodes[i].instruction,
             cfg.goal_tokens as usize,
@@ -150,6 +164,7 @@ pub fn load_normalized(
                 task_chunks.extend(to_tool_frame(a, here));
             }
             by_skill[skill as usize].push(s);
+            episode_of.push(i as i64);
             s += 1;
         }
     }
@@ -177,6 +192,8 @@ pub fn load_normalized(
         goal: Tensor::from_slice(&goal)
             .view([s, cfg.goal_tokens])
             .to_kind(Kind::Int64),
+        goal_images: Tensor::from_slice(&goal_images).view([episodes.len() as i64, 2, ih, iw]),
+        episode_of: Tensor::from_slice(&episode_of),
         progress: Tensor::from_slice(&progress).view([s, n_skills as i64]),
         skill_chunks: Tensor::from_slice(&skill_chunks).view([s, cfg.chunk_len, cfg.action_dim]),
         task_chunks: Tensor::from_slice(&task_chunks).view([s, cfg.chunk_len, cfg.action_dim]),

@@ -40,6 +40,10 @@ pub struct TrainOptions {
     /// MuST: every batch holds every skill (shares by `skill_weights`) and every head is
     /// updated every step, instead of batches that alternate between skills.
     pub mixed_batches: bool,
+    /// Share of rows whose goal is given as the goal image (the instruction then all
+    /// `<pad>`) rather than as the instruction (the goal image then blank), drawn per row
+    /// and step from the seed. Only a model with the goal-image path reads it.
+    pub goal_image_rate: f64,
     /// Where the model trains (`--device`).
     pub device: Device,
     /// Shares each step's batch is cut into on a CPU, each run on its own thread and
@@ -106,12 +110,56 @@ pub fn chunk_weights(chunk_len: i64, decay: Option<f64>) -> Tensor {
     Tensor::from_slice(&w).view([1, chunk_len, 1])
 }
 
-fn observation(samples: &Samples, idx: &Tensor, device: Device) -> Observation {
-    Observation {
+/// The observation of rows `idx` at `step`. For a model with the goal-image path each row's
+/// goal is given one way, drawn from the seed, the step and the row alone (so a step's shares
+/// and a resumed run draw the same): as the goal image with the instruction all `<pad>`, or
+/// as the instruction with the goal image blank.
+pub fn observation(
+    samples: &Samples,
+    idx: &Tensor,
+    device: Device,
+    goal: Option<GoalDraw>,
+) -> Observation {
+    let mut obs = Observation {
         pick: rows_of(&samples.pick, idx, device),
         pack: rows_of(&samples.pack, idx, device),
         proprio: rows_of(&samples.proprio, idx, device),
         goal: rows_of(&samples.goal, idx, device),
+        goal_image: None,
+    };
+    if let Some(draw) = goal {
+        let rows = Vec::<i64>::try_from(idx).unwrap_or_default();
+        let image: Vec<bool> = rows.iter().map(|&r| draw.is_image(r)).collect();
+        let image = Tensor::from_slice(&image).to_device(device);
+        let episodes = samples.episode_of.index_select(0, idx);
+        let images = rows_of(&samples.goal_images, &episodes, device);
+        obs.goal = obs.goal.masked_fill(&image.unsqueeze(1), 0);
+        obs.goal_image = Some(images * image.to_kind(tch::Kind::Uint8).view([-1, 1, 1, 1]));
+    }
+    obs
+}
+
+/// Which rows of one step see their goal as the goal image.
+#[derive(Clone, Copy, Debug)]
+pub struct GoalDraw {
+    pub seed: u64,
+    pub step: u64,
+    pub rate: f64,
+}
+
+impl GoalDraw {
+    /// Whether sample `row` sees the goal image at this step (splitmix64 of seed, step, row).
+    pub fn is_image(&self, row: i64) -> bool {
+        let mut z = self
+            .seed
+            .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            .wrapping_add(self.step.wrapping_mul(0xBF58_476D_1CE4_E5B9))
+            .wrapping_add(row as u64)
+            .wrapping_add(0x9E37_79B9_7F4A_7C15);
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        ((z >> 11) as f64 / (1u64 << 53) as f64) < self.rate
     }
 }
 
@@ -173,6 +221,7 @@ pub fn model_file(
             ema: opts.ema,
             chunk_decay: opts.chunk_decay,
             mixed_batches: opts.mixed_batches,
+            goal_image_rate: model.config.goal_image.then_some(opts.goal_image_rate),
         },
         segment_bounds: samples.segment_bounds.clone(),
         closed_loop: Some(crate::eval::model::shipped_closed_loop()),
@@ -238,13 +287,18 @@ pub fn train(
     for step in start..opts.steps {
         let lr = learning_rate(opts.learning_rate, step, opts.steps);
         let batch = batches.at(step);
+        let goal_draw = model.config.goal_image.then_some(GoalDraw {
+            seed: opts.seed,
+            step,
+            rate: opts.goal_image_rate,
+        });
         let shares = shares_of(&batch.parts, parallel.replicas(), |idx| {
             let labels = model
                 .progress
                 .as_ref()
                 .map(|_| rows_of(&samples.progress, idx, device));
             (
-                observation(samples, idx, device),
+                observation(samples, idx, device, goal_draw),
                 rows_of(batch.chunks, idx, device),
                 labels,
             )
@@ -363,6 +417,7 @@ fn differing_option(a: &TrainingInfo, b: &TrainingInfo) -> Option<(&'static str,
             ("skill weights", format!("{:?}", t.skill_weights)),
             ("chunk decay", format!("{:?}", t.chunk_decay)),
             ("batch mixing", t.mixed_batches.to_string()),
+            ("goal image rate", format!("{:?}", t.goal_image_rate)),
         ]
     };
     options(a)
