@@ -5,6 +5,7 @@ mod bench;
 mod bench_model;
 mod camera_args;
 mod collect;
+mod compare;
 mod device_args;
 mod eval;
 mod expand;
@@ -49,6 +50,8 @@ pub enum Command {
     Finetune(expand::FinetuneArgs),
     /// Run each trained skill alone, closed loop, against its plugin's regression floor.
     Regress(regress::Args),
+    /// Pool eval reports (seed sets, training draws) into one table with intervals and tests.
+    Compare(compare::Args),
     /// Join the shards of a sharded collect, eval or regress into the whole run's output.
     Merge(merge::Args),
     /// Write a new skill plugin crate that builds outside this repository.
@@ -72,6 +75,7 @@ pub fn run() -> anyhow::Result<ExitCode> {
         Command::Expand(a) => expand::run_expand(a),
         Command::Finetune(a) => expand::run_finetune(a),
         Command::Regress(a) => regress::run(a),
+        Command::Compare(a) => compare::run(a),
         Command::Merge(a) => merge::run(a),
         Command::NewSkill(a) => new_skill::run(a),
         Command::Inspect(a) => inspect::run(a),

@@ -1,5 +1,6 @@
 //! Closed-loop evaluation over goals × objects × episodes, and its reports.
 
+mod compare;
 mod free;
 mod html;
 mod lockstep;
@@ -7,9 +8,10 @@ pub mod log;
 mod merge;
 pub mod model;
 mod report;
-pub mod video;
 pub mod stats;
+pub mod video;
 
+pub use self::compare::{Comparison as Pooled, compare};
 pub use self::html::html;
 pub use self::lockstep::{Timing, in_flight as episodes_in_flight, run as run_model_episodes};
 pub use self::merge::merge_reports;

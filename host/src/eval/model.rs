@@ -79,12 +79,21 @@ impl<'a> ModelPolicy<'a> {
 /// every 10 steps measured far better than every 50 (README, "Results").
 pub const SHIPPED_INFER_EVERY: usize = 10;
 
+/// ProGSS hysteresis of the models trained now: a skill before the running one is taken up
+/// again only when its ρ falls below θ − 0.4. With the paper's rule (0) a four-box model
+/// handed control back and forth between pack and push (and flip and pick) whenever the
+/// earlier skill's ρ dipped just under θ, and the re-run pack lifted the object the push
+/// held: 65% of 80 tuning episodes at 0, 80% at 0.1, 86% at 0.4 and beyond
+/// (docs/experiments.md). A knocked-back object still drops ρ far below θ − 0.4.
+pub const SHIPPED_HYSTERESIS: f32 = 0.4;
+
 /// The closed-loop settings a model trained now ships with, and that a model recording
-/// none runs with: a chunk every [`SHIPPED_INFER_EVERY`] steps, the paper's ProGSS rule.
+/// none runs with: a chunk every [`SHIPPED_INFER_EVERY`] steps, ProGSS with
+/// [`SHIPPED_HYSTERESIS`].
 pub fn shipped_closed_loop() -> backbone::ClosedLoopDefaults {
     backbone::ClosedLoopDefaults {
         infer_every: SHIPPED_INFER_EVERY,
-        hysteresis: 0.0,
+        hysteresis: SHIPPED_HYSTERESIS,
         ensemble: None,
         thresholds: Default::default(),
         skill_hysteresis: Default::default(),
