@@ -34,6 +34,7 @@ fn regress(skill: &str) {
             perturbation: must::episode::Perturbation::NONE,
             redo: 0.0,
             camera: must::cell::CameraNoise::EXACT,
+            scene: None,
         };
         let out = run_expert(&[plugin], &spec, None);
         if out.completed {
@@ -95,6 +96,7 @@ fn the_experts_chain_through_pick_n_pack_for_every_training_box() {
             perturbation: must::episode::Perturbation::NONE,
             redo: 0.0,
             camera: must::cell::CameraNoise::EXACT,
+            scene: None,
         };
         let out = run_expert(&seq, &spec, None);
         assert!(out.completed, "{}: {:?}", object.name(), out.failure);

@@ -81,6 +81,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                         perturbation: crate::episode::Perturbation::NONE,
                         redo: 0.0,
                         camera: crate::cell::CameraNoise::EXACT,
+                        scene: None,
                     };
                     steps += run_expert(&seq, &spec, None).total_steps;
                 }

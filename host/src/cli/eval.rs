@@ -526,6 +526,16 @@ pub fn write_report(report: &Report, out: &std::path::Path) -> anyhow::Result<()
         &out.join("report.html"),
         crate::eval::html(report).as_bytes(),
     )?;
+    // Where each skill took over in the first policy's episodes, for `regress --starts`.
+    let mut handovers = String::new();
+    for h in report.episode_results.iter().flat_map(|e| &e.handovers) {
+        handovers.push_str(&serde_json::to_string(h)?);
+        handovers.push('\n');
+    }
+    write_atomic(
+        &out.join(crate::episode::handover::HANDOVERS_FILE),
+        handovers.as_bytes(),
+    )?;
     println!("wrote {}", out.join("report.json").display());
     Ok(())
 }

@@ -36,6 +36,12 @@ pub struct Args {
     pub shard: Option<crate::shard::Shard>,
     #[command(flatten)]
     pub camera: super::CameraArgs,
+    /// Also start each skill from where it really took over in recorded task episodes:
+    /// an `eval` output folder or its `handovers.jsonl` (repeatable). Each skill's suite
+    /// then runs its sampler's episodes and as many hand-overs to it again (cycling through
+    /// them, in file order), and its verdict is over both.
+    #[arg(long = "starts", value_name = "PATH")]
+    pub starts: Vec<PathBuf>,
     /// An earlier model of the same backbone (e.g. the one `expand` or `finetune` started
     /// from): run it on the same episodes, and fail a skill whose success is significantly
     /// below that model's (one-sided Fisher exact test, p < 0.05), whatever its floor.
@@ -71,6 +77,11 @@ pub struct SkillVerdict {
     /// The Wilson 95% interval of `rate`.
     #[serde(default)]
     pub interval: [f64; 2],
+    /// Of `episodes` and `successes`, those started from recorded hand-overs (`--starts`).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub handover_episodes: u32,
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub handover_successes: u32,
     /// `--against`: the old model on the same episodes, and whether this one is worse.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub against: Option<Against>,
@@ -87,6 +98,10 @@ pub struct Against {
     pub p: f64,
     /// p < 0.05: the skill was forgotten (the verdict fails).
     pub worse: bool,
+}
+
+fn is_zero(n: &u32) -> bool {
+    *n == 0
 }
 
 /// The significance level of `--against`.
@@ -107,8 +122,17 @@ impl SkillVerdict {
             passed: rate >= floor,
             failures,
             interval: crate::eval::stats::wilson(successes as usize, episodes as usize),
+            handover_episodes: 0,
+            handover_successes: 0,
             against: None,
         }
+    }
+
+    /// Say how many of the episodes and successes started from recorded hand-overs.
+    fn with_handovers(mut self, episodes: u32, successes: u32) -> SkillVerdict {
+        self.handover_episodes = episodes;
+        self.handover_successes = successes;
+        self
     }
 
     /// Compare with the old model's run of the same episodes: fail when significantly worse.
@@ -162,7 +186,8 @@ impl RegressReport {
             .collect::<anyhow::Result<Vec<_>>>()?;
         let order = crate::shard::complete_set(&shards)?;
         let (first, first_name) = &parts[order[0]];
-        let mut skills: BTreeMap<String, (u32, u32, f32, Vec<String>)> = BTreeMap::new();
+        let mut skills: BTreeMap<String, (u32, u32, f32, Vec<String>, [u32; 2])> =
+            BTreeMap::new();
         for &k in &order {
             let (r, name) = &parts[k];
             if r.model != first.model
@@ -174,10 +199,12 @@ impl RegressReport {
             for (skill, v) in &r.skills {
                 let e = skills
                     .entry(skill.clone())
-                    .or_insert((0, 0, v.floor, Vec::new()));
+                    .or_insert((0, 0, v.floor, Vec::new(), [0, 0]));
                 e.0 += v.episodes;
                 e.1 += v.successes;
                 e.3.extend(v.failures.iter().cloned());
+                e.4[0] += v.handover_episodes;
+                e.4[1] += v.handover_successes;
             }
         }
         Ok(RegressReport {
@@ -185,7 +212,9 @@ impl RegressReport {
             seed: first.seed,
             skills: skills
                 .into_iter()
-                .map(|(n, (eps, ok, floor, fails))| (n, SkillVerdict::new(eps, ok, floor, fails)))
+                .map(|(n, (eps, ok, floor, fails, [he, hs]))| {
+                    (n, SkillVerdict::new(eps, ok, floor, fails).with_handovers(he, hs))
+                })
                 .collect(),
             shard: None,
             camera_noise: first.camera_noise.clone(),
@@ -223,6 +252,15 @@ impl RegressReport {
                 v.floor * 100.0,
             );
         }
+        let replayed: Vec<String> = self
+            .skills
+            .iter()
+            .filter(|(_, v)| v.handover_episodes > 0)
+            .map(|(n, v)| format!("{n} {}/{}", v.handover_successes, v.handover_episodes))
+            .collect();
+        if !replayed.is_empty() {
+            println!("of which from recorded hand-overs: {}", replayed.join(", "));
+        }
         if let Some(a) = against {
             println!(
                 "against {}: the same episodes; a skill fails when one-sided Fisher p < {FORGETTING_P}",
@@ -251,6 +289,7 @@ fn suite(task: &Task, object: &crate::cell::ObjectKind, n: u32, seed: u64) -> Ve
                 ),
                 object: object.clone(),
                 goal,
+                scene: None,
             }
         })
         .collect()
@@ -302,6 +341,27 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             .max(1);
         suites.push((name, plugin, n));
     }
+    // The recorded hand-overs each suite replays after its sampled episodes.
+    let mut recorded = Vec::new();
+    for path in &args.starts {
+        recorded.extend(crate::episode::handover::read(path)?);
+    }
+    let mut starts: BTreeMap<String, Vec<crate::episode::Handover>> = BTreeMap::new();
+    for suite in &mut suites {
+        let name = suite.0;
+        let mine: Vec<_> = recorded.iter().filter(|h| &h.skill == name).collect();
+        if !args.starts.is_empty() && mine.is_empty() {
+            eprintln!("--starts: no recorded hand-over to `{name}`; its suite runs its sampler's episodes alone");
+        }
+        for h in &mine {
+            catalogue
+                .get(&h.object)
+                .map_err(|e| anyhow::anyhow!("--starts: a hand-over to `{name}`: {e}"))?;
+        }
+        let replays: Vec<_> = mine.iter().cycle().take(if mine.is_empty() { 0 } else { suite.2 as usize }).map(|h| (*h).clone()).collect();
+        suite.2 += replays.len() as u32;
+        starts.insert(name.clone(), replays);
+    }
     let shard = args.shard.unwrap_or(crate::shard::Shard::WHOLE);
     if !shard.is_whole() && args.out.is_none() {
         anyhow::bail!(
@@ -334,6 +394,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     };
     let run = Suites {
         suites: &suites,
+        starts: &starts,
+        catalogue: &catalogue,
         part: part.clone(),
         registry: &registry,
         object: &object,
@@ -396,7 +458,10 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
 /// What every model of one `regress` run is checked on: the same suites, episodes and
 /// closed-loop settings.
 struct Suites<'a> {
+    /// Each skill, its plugin and its episodes: sampled, then `starts`' replays.
     suites: &'a [(&'a String, &'a crate::plugins::Plugin, u32)],
+    starts: &'a BTreeMap<String, Vec<crate::episode::Handover>>,
+    catalogue: &'a Catalogue,
     part: std::ops::Range<usize>,
     registry: &'a crate::plugins::Registry,
     object: &'a crate::cell::ObjectKind,
@@ -437,7 +502,19 @@ impl Suites<'_> {
                 self.settings.clone(),
             )?
             .with_native(native);
-            let planned = suite(&task, self.object, n, self.seed);
+            let replays = self.starts.get(name.as_str()).map_or(&[][..], |r| &r[..]);
+            let sampled = n - replays.len() as u32;
+            let mut planned = suite(&task, self.object, sampled, self.seed);
+            for (i, h) in replays.iter().enumerate() {
+                let object = self.catalogue.get(&h.object).cloned().map_err(|e| anyhow::anyhow!("{e}"))?;
+                let scene = h.scene().map_err(|e| anyhow::anyhow!("--starts: {e}"))?;
+                planned.push(PlannedEpisode {
+                    seed: crate::eval::episode_seed(self.seed ^ 0x5EED_0A0E, &h.object, scene.goal, i as u64),
+                    object,
+                    goal: scene.goal,
+                    scene: Some(scene),
+                });
+            }
             let first = offset - n as usize;
             let mut entries: BTreeMap<usize, EpisodeEntry> = BTreeMap::new();
             let mut pending = Vec::new();
@@ -478,20 +555,26 @@ impl Suites<'_> {
             let episodes = entries.len();
             faults += entries.values().filter(|e| e.plugin_fault).count();
             let successes = entries.values().filter(|e| e.completed).count() as u32;
+            let replayed = |i: &usize| *i >= sampled as usize;
             let failures = entries
-                .values()
-                .filter(|e| !e.completed)
-                .map(|e| {
+                .iter()
+                .filter(|(_, e)| !e.completed)
+                .map(|(i, e)| {
                     format!(
-                        "seed {}: {}",
+                        "seed {}{}: {}",
                         e.seed,
+                        if replayed(i) { " (hand-over)" } else { "" },
                         e.failure.as_deref().unwrap_or("did not finish")
                     )
                 })
                 .collect();
+            let handover_episodes = entries.keys().filter(|i| replayed(i)).count() as u32;
+            let handover_successes =
+                entries.iter().filter(|(i, e)| replayed(i) && e.completed).count() as u32;
             verdicts.insert(
                 name.clone(),
-                SkillVerdict::new(episodes as u32, successes, floor.min_success, failures),
+                SkillVerdict::new(episodes as u32, successes, floor.min_success, failures)
+                    .with_handovers(handover_episodes, handover_successes),
             );
         }
         Ok((verdicts, faults))

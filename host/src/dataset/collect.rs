@@ -110,6 +110,7 @@ pub fn collect(
                 perturbation,
                 redo,
                 camera,
+                scene: None,
             };
             let mut rec = Recording::default();
             let outcome = run_expert(sequence, &spec, Some(&mut rec));

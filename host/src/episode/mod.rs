@@ -1,6 +1,7 @@
 //! Episodes in the cell: running the experts through a task, and what gets recorded.
 
 mod ensemble;
+pub mod handover;
 mod model_runner;
 mod perturb;
 mod record;
@@ -10,6 +11,7 @@ mod score;
 mod stop;
 
 pub use self::ensemble::ChunkBuffer;
+pub use self::handover::Handover;
 pub(crate) use self::model_runner::{Choice, Look, ModelEpisode, Tick};
 pub use self::model_runner::{Inference, ModelPolicy, Seen, run_model, run_model_observed};
 pub use self::perturb::{Perturbation, Perturber};

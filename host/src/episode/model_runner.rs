@@ -621,6 +621,12 @@ impl<'s, 'p> ModelEpisode<'s, 'p> {
             Ok(i) => i,
             Err(reason) => return Tick::Done(Err(Stop::Failed(reason))),
         };
+        if let Some(name) = &i.inference.chosen
+            && self.out.handovers.iter().all(|h| &h.skill != name)
+        {
+            let object = &self.spec.object.name;
+            self.out.handovers.push(super::Handover::of(name, &view, object));
+        }
         self.chunks.push(view.step, i.head, i.actions);
         observe(&Seen {
             view: &view,

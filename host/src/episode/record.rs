@@ -188,6 +188,8 @@ pub struct Outcome {
     pub plugin_fault: bool,
     /// Where the object was when the episode ended (model episodes).
     pub final_object: Option<FinalObject>,
+    /// Each skill's first start in the episode, in order.
+    pub handovers: Vec<super::Handover>,
 }
 
 impl Outcome {
@@ -221,6 +223,7 @@ impl Outcome {
                     segments: vec![false; p.descriptor.segments.len()],
                 })
                 .collect(),
+            handovers: Vec::new(),
             completed: false,
             execution_steps: None,
             total_steps: 0,

@@ -31,6 +31,8 @@ pub struct EpisodeSpec<'a> {
     pub redo: f32,
     /// What the tote cameras do to their images (recorded and observed alike).
     pub camera: CameraNoise,
+    /// A fixed start (a recorded hand-over) in place of the first skill's sampled scene.
+    pub scene: Option<skill_api::SceneSpec>,
 }
 
 impl EpisodeSpec<'_> {
@@ -86,6 +88,13 @@ fn drive(
     // Each skill's expert in turn, from where the scorer says the task stands.
     while scorer.stage() <= last {
         let k = scorer.stage();
+        if out.handovers.iter().all(|h| h.skill != sequence[k].name()) {
+            out.handovers.push(super::Handover::of(
+                sequence[k].name(),
+                &cell.view(),
+                &spec.object.name,
+            ));
+        }
         let mut run = SkillRun {
             k,
             limit: sequence[k].descriptor.step_limit as u64,
@@ -118,7 +127,10 @@ pub(super) fn start(
     for skill in &mut skills {
         skill.set_context(&context)?;
     }
-    let scene = skills[0].sample_scene(spec.seed, spec.object, &cell::geometry(), spec.goal)?;
+    let scene = match spec.scene {
+        Some(scene) => scene,
+        None => skills[0].sample_scene(spec.seed, spec.object, &cell::geometry(), spec.goal)?,
+    };
     let cell = Cell::new(spec.object, &scene);
     Ok((skills, cell))
 }

@@ -252,6 +252,7 @@ mod tests {
             plugin_fault: false,
             final_object: None,
             inferences: Vec::new(),
+            handovers: Vec::new(),
         }
     }
 

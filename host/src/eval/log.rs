@@ -166,6 +166,7 @@ mod tests {
             plugin_fault: false,
             final_object: None,
             inferences: vec![],
+            handovers: vec![],
         }
     }
 

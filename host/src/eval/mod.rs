@@ -34,6 +34,8 @@ pub struct PlannedEpisode {
     pub seed: u64,
     pub object: ObjectKind,
     pub goal: Corner,
+    /// A fixed start (a recorded hand-over) in place of the first skill's sampled scene.
+    pub scene: Option<skill_api::SceneSpec>,
 }
 
 impl PlannedEpisode {
@@ -49,6 +51,7 @@ impl PlannedEpisode {
             perturbation: crate::episode::Perturbation::NONE,
             redo: 0.0,
             camera,
+            scene: self.scene,
         }
     }
 }
@@ -63,6 +66,7 @@ pub fn plan(task: &Task, objects: &[ObjectKind], per_goal: u64, seed: u64) -> Ve
                     seed: episode_seed(seed, object.name(), goal, i),
                     object: object.clone(),
                     goal,
+                    scene: None,
                 });
             }
         }

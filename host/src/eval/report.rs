@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use super::stats;
 use crate::task::GoalMode;
 
-use crate::episode::{FinalObject, Inference, Outcome};
+use crate::episode::{FinalObject, Handover, Inference, Outcome};
 use crate::shard::Shard;
 
 /// Rates over a group of episodes.
@@ -77,6 +77,9 @@ pub struct EpisodeEntry {
     /// Model policies: every inference's chosen skill and ρ.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub inferences: Vec<Inference>,
+    /// Where each skill took over (`regress --starts` replays them).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub handovers: Vec<Handover>,
 }
 
 /// One column of the paper-style table: its header and how a group's summary fills it.
@@ -301,6 +304,7 @@ impl EpisodeEntry {
             plugin_fault: o.plugin_fault,
             final_object: o.final_object,
             inferences,
+            handovers: o.handovers.clone(),
         }
     }
 }
