@@ -49,6 +49,7 @@ fn main() -> anyhow::Result<()> {
         perturbation: must::episode::Perturbation::NONE,
         redo: 0.0,
         camera: must::cell::CameraNoise::EXACT,
+        scene: None,
     };
     let scene = seq[0]
         .instantiate()

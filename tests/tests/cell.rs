@@ -265,6 +265,29 @@ fn cameras_see_the_object_and_the_goal_image_marks_the_corner() {
     assert_ne!(goal.class_at(cell::HEIGHT - 8, 8), cell::class::GOAL);
 }
 
+/// What the model reads of a goal image: the goal corner's squares lit, the far ones dark.
+#[test]
+fn the_goal_images_features_light_the_goal_corner() {
+    let c = Cell::new(&long_box(), &flat_scene());
+    for corner in Corner::ALL {
+        let img = cell::goal_image(&c, corner);
+        let t = tch::Tensor::from_slice(&img.data).view([1, 2, cell::HEIGHT as i64, cell::WIDTH as i64]);
+        let f = Vec::<f32>::try_from(backbone::layers::goal_features(&t).view([-1])).unwrap();
+        assert_eq!(f.len(), 20);
+        // 4 rows × 5 columns of 12-pixel squares; row 0 is the tote's +y (top) edge.
+        let (top, left) = match corner {
+            Corner::TopLeft => (true, true),
+            Corner::TopRight => (true, false),
+            Corner::BottomLeft => (false, true),
+            Corner::BottomRight => (false, false),
+        };
+        let near = (if top { 0 } else { 3 }) * 5 + if left { 0 } else { 4 };
+        let far = (if top { 3 } else { 0 }) * 5 + if left { 4 } else { 0 };
+        assert!(f[near] > 0.5, "{corner:?}: {f:?}");
+        assert_eq!(f[far], 0.0, "{corner:?}: {f:?}");
+    }
+}
+
 #[test]
 fn a_render_equals_every_ray_through_the_whole_world_pixel_for_pixel() {
     // Every object, several yaws: reach it, hold it, carry it over the pack tote, let go.

@@ -233,3 +233,46 @@ fn a_dataset_with_a_bad_skill_index_or_a_nan_is_refused_naming_the_episode() {
         );
     }
 }
+
+#[test]
+fn a_goal_image_for_a_model_without_its_path_is_refused_naming_the_model() {
+    let task = repo_root().join("tasks/pick-n-pack.toml");
+    let model = repo_root().join("models/single-head");
+    let model_s = model.to_str().unwrap();
+    let o = eval_with_task(
+        &task,
+        &["--policy", "model", "--model", model_s, "--goal-mode", "image"],
+    );
+    let e = one_error(&o);
+    assert!(e.contains("models/single-head") && e.contains("goal-image"), "{e}");
+    let o = eval_with_task(&task, &["--goal-mode", "image"]);
+    assert!(one_error(&o).contains("--goal-mode"));
+}
+
+#[test]
+fn regress_against_a_model_of_another_backbone_or_skills_is_refused() {
+    let model = repo_root().join("models/default");
+    for (against, says) in [("models/single-head", "single-head"), ("models/base", "no head")] {
+        let o = must(&[
+            "regress",
+            "--model",
+            model.to_str().unwrap(),
+            "--against",
+            repo_root().join(against).to_str().unwrap(),
+            "--skill",
+            "center",
+            "--episodes",
+            "1",
+        ]);
+        let e = one_error(&o);
+        assert!(e.contains(against) && e.contains(says), "{e}");
+    }
+    let o = must(&[
+        "regress",
+        "--model",
+        model.to_str().unwrap(),
+        "--starts",
+        "/nonexistent/handovers.jsonl",
+    ]);
+    assert!(one_error(&o).contains("/nonexistent/handovers.jsonl"));
+}

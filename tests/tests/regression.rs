@@ -157,3 +157,106 @@ fn a_damaged_head_fails_its_own_suite_and_no_other() {
         assert_eq!(v["passed"], name != "pick", "{name}: {v}");
     }
 }
+
+/// A head that regressed below its old model: `--against` fails it by Fisher's test even
+/// where its floor would pass, and the old model run against itself fails nothing.
+#[test]
+fn regress_against_the_old_model_fails_a_skill_significantly_worse_and_no_other() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = must_tests::repo_root().join("models/default");
+    let model = dir.path().join("damaged");
+    must_tests::copy_tree(&src, &model);
+    let head = model.join("heads/push.safetensors");
+    let zeroed: Vec<(String, tch::Tensor)> = tch::Tensor::read_safetensors(&head)
+        .unwrap()
+        .into_iter()
+        .map(|(n, t)| (n, t.zeros_like()))
+        .collect();
+    tch::Tensor::write_safetensors(&zeroed, &head).unwrap();
+    let run = |model: &std::path::Path, out: &str| {
+        let out = dir.path().join(out);
+        let o = must_tests::must(&[
+            "regress",
+            "--model",
+            model.to_str().unwrap(),
+            "--against",
+            src.to_str().unwrap(),
+            "--skill",
+            "pick",
+            "--skill",
+            "push",
+            "--episodes",
+            "12",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        let text = std::fs::read_to_string(out.join("report.json"))
+            .unwrap_or_else(|e| panic!("no report ({e}): {}", must_tests::stderr(&o)));
+        let report: serde_json::Value = serde_json::from_str(&text).unwrap();
+        (o.status.code(), report)
+    };
+    let (code, report) = run(&model, "damaged");
+    assert_eq!(code, Some(1), "{report}");
+    let push = &report["skills"]["push"];
+    assert_eq!(push["against"]["worse"], true, "{push}");
+    assert!(push["against"]["p"].as_f64().unwrap() < 0.05, "{push}");
+    assert_eq!(report["skills"]["pick"]["against"]["worse"], false);
+    assert_eq!(report["skills"]["pick"]["passed"], true);
+    let (code, report) = run(&src, "same");
+    assert_eq!(code, Some(0), "{report}");
+    for (name, v) in report["skills"].as_object().unwrap() {
+        assert_eq!(v["against"]["p"], 1.0, "{name}: {v}");
+    }
+}
+
+/// `--starts` replays an eval's hand-overs after the sampled episodes, and counts them.
+#[test]
+fn regress_replays_recorded_hand_overs() {
+    let dir = tempfile::tempdir().unwrap();
+    let eval = dir.path().join("eval");
+    let o = must_tests::must(&[
+        "eval",
+        "--task",
+        must_tests::repo_root().join("tasks/pick-n-pack.toml").to_str().unwrap(),
+        "--policy",
+        "model",
+        "--model",
+        must_tests::repo_root().join("models/default").to_str().unwrap(),
+        "--episodes-per-goal",
+        "1",
+        "--videos",
+        "0",
+        "--plots",
+        "0",
+        "--out",
+        eval.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", must_tests::stderr(&o));
+    let handovers = std::fs::read_to_string(eval.join("handovers.jsonl")).unwrap();
+    let skills: Vec<String> = handovers
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["skill"].to_string())
+        .collect();
+    // Four episodes, each handing over to flip (its start), pick, pack and push once.
+    assert_eq!(skills.len(), 16, "{handovers}");
+    let out = dir.path().join("r");
+    let o = must_tests::must(&[
+        "regress",
+        "--model",
+        must_tests::repo_root().join("models/default").to_str().unwrap(),
+        "--skill",
+        "push",
+        "--episodes",
+        "3",
+        "--starts",
+        eval.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let text = std::fs::read_to_string(out.join("report.json"))
+        .unwrap_or_else(|e| panic!("no report ({e}): {}", must_tests::stderr(&o)));
+    let report: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let push = &report["skills"]["push"];
+    assert_eq!(push["episodes"], 6, "{push}");
+    assert_eq!(push["handover_episodes"], 3, "{push}");
+}

@@ -378,6 +378,29 @@ mod tests {
     }
 
     #[test]
+    fn an_instruction_only_row_and_a_goal_image_row_match_the_tch_forward() {
+        tch::manual_seed(9);
+        let cfg = ModelConfig::small();
+        assert!(cfg.goal_image);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let backbone = Backbone::new(vs.root(), &cfg);
+        let native = NativeBackbone::of(&backbone, &cfg);
+        let mut obs = Observation::synthetic(&cfg, 2);
+        let with_image = tch::no_grad(|| backbone.forward_tokens(&obs));
+        obs.goal_image = None;
+        let without = tch::no_grad(|| backbone.forward_tokens(&obs));
+        // The goal image is read: the task tokens differ with and without it.
+        let task = cfg.task_tokens();
+        assert!(!with_image.narrow(1, 0, task).allclose(&without.narrow(1, 0, task), 1e-4, 1e-4, false));
+        let diff = (native.forward_tokens(&obs) - &without).abs().max().double_value(&[]);
+        assert!(diff < 1e-4, "largest difference {diff}");
+        // A blank goal image is the same as none.
+        obs.goal_image = Some(Tensor::zeros([2, 2, cfg.image_height, cfg.image_width], (Kind::Uint8, Device::Cpu)));
+        let blank = tch::no_grad(|| backbone.forward_tokens(&obs));
+        assert!(blank.equal(&without));
+    }
+
+    #[test]
     fn the_native_forward_matches_the_shipped_models() {
         let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
         for name in ["default", "single-head"] {

@@ -368,6 +368,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             "--shard needs --out: a shard's verdict is made by `must merge` over the parts' reports"
         );
     }
+    if args.against.is_some() && !shard.is_whole() {
+        anyhow::bail!("--against compares whole runs; it cannot be given with --shard");
+    }
     if args.resume && args.out.is_none() {
         anyhow::bail!("--resume needs --out: the episode log it continues is kept there");
     }
@@ -412,8 +415,18 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         check_against(&model, &file, &args.model, &old, &old_file, old_dir, &suites)?;
         let old_native = engine.native_of(&old);
         let log = open_log(old_dir, &old_file, "regress-against")?;
+        // The old model runs the suites of the skills it has.
+        let shared: Vec<_> = suites
+            .iter()
+            .filter(|(name, _, _)| old.head_index(name).is_some())
+            .copied()
+            .collect();
+        let old_run = Suites {
+            suites: &shared,
+            ..run.clone()
+        };
         let (old_verdicts, old_faults) =
-            run.run(&old, &old_file, old_dir, old_native.as_ref(), log.as_ref())?;
+            old_run.run(&old, &old_file, old_dir, old_native.as_ref(), log.as_ref())?;
         faults += old_faults;
         let label = old_dir.display().to_string();
         verdicts = verdicts
@@ -457,6 +470,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
 
 /// What every model of one `regress` run is checked on: the same suites, episodes and
 /// closed-loop settings.
+#[derive(Clone)]
 struct Suites<'a> {
     /// Each skill, its plugin and its episodes: sampled, then `starts`' replays.
     suites: &'a [(&'a String, &'a crate::plugins::Plugin, u32)],
@@ -607,13 +621,25 @@ fn check_against(
             file.backbone_fingerprint
         );
     }
-    for (name, _, _) in suites {
-        if old.head_index(name).is_none() {
-            anyhow::bail!(
-                "--against {}: it has no head for skill `{name}`",
-                old_dir.display()
-            );
-        }
+    // A skill added since (by `expand`) has nothing to be compared with; a model that
+    // shares no checked skill is not an earlier version of this one.
+    let missing: Vec<&str> = suites
+        .iter()
+        .filter(|(name, _, _)| old.head_index(name).is_none())
+        .map(|(name, _, _)| name.as_str())
+        .collect();
+    if missing.len() == suites.len() {
+        anyhow::bail!(
+            "--against {}: it has no head for {}",
+            old_dir.display(),
+            missing.iter().map(|s| format!("`{s}`")).collect::<Vec<_>>().join(", ")
+        );
+    }
+    for name in missing {
+        eprintln!(
+            "--against {}: no head for `{name}` (added since); it is held to its floor alone",
+            old_dir.display()
+        );
     }
     Ok(())
 }

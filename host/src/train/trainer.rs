@@ -485,6 +485,19 @@ mod tests {
     use super::*;
 
     #[test]
+    fn goal_draws_repeat_and_give_the_rate() {
+        let draw = |rate, step| GoalDraw { seed: 3, step, rate };
+        let rows = 0..4000i64;
+        let share = rows.clone().filter(|&r| draw(0.5, 7).is_image(r)).count() as f64 / 4000.0;
+        assert!((share - 0.5).abs() < 0.03, "{share}");
+        assert!(rows.clone().all(|r| !draw(0.0, 7).is_image(r)));
+        assert!(rows.clone().all(|r| draw(1.0, 7).is_image(r)));
+        // The same row, step and seed draw the same; another step draws afresh.
+        assert!(rows.clone().all(|r| draw(0.5, 7).is_image(r) == draw(0.5, 7).is_image(r)));
+        assert!(rows.clone().any(|r| draw(0.5, 7).is_image(r) != draw(0.5, 8).is_image(r)));
+    }
+
+    #[test]
     fn chunk_weights_keep_the_loss_scale_and_fall_along_the_chunk() {
         let flat: Vec<f32> = chunk_weights(4, None).flatten(0, -1).try_into().unwrap();
         assert_eq!(flat, [1.0; 4]);
