@@ -276,3 +276,72 @@ fn regress_against_a_model_of_another_backbone_or_skills_is_refused() {
     ]);
     assert!(one_error(&o).contains("/nonexistent/handovers.jsonl"));
 }
+
+#[test]
+fn out_of_range_numbers_are_usage_errors_not_panics() {
+    let task = repo_root().join("tasks/pick-n-pack.toml");
+    for (flags, says) in [
+        (&["--plugin-timeout", "1e20"][..], "--plugin-timeout"),
+        (&["--plugin-memory", "99999999999999"][..], "--plugin-memory"),
+        (&["--episodes-per-goal", "0"][..], "--episodes-per-goal"),
+    ] {
+        let o = eval_with_task(&task, flags);
+        let e = one_error(&o);
+        assert!(e.contains(says), "{flags:?}: {e}");
+    }
+}
+
+#[test]
+fn a_manifest_with_a_zero_stride_or_another_image_shape_is_refused() {
+    for (field, value, says) in [
+        ("obs_stride", serde_json::json!(0), "obs_stride"),
+        ("image_shape", serde_json::json!([2, 40, 60]), "image_shape"),
+    ] {
+        let d = tempfile::tempdir().unwrap();
+        let data = collect_dataset(d.path(), "1", "5");
+        let manifest = data.join("dataset.json");
+        let mut json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&manifest).unwrap()).unwrap();
+        json[field] = value;
+        std::fs::write(&manifest, serde_json::to_string(&json).unwrap()).unwrap();
+        let o = must(&[
+            "train",
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            d.path().join("m").to_str().unwrap(),
+            "--steps",
+            "2",
+        ]);
+        let e = one_error(&o);
+        assert!(e.contains("dataset.json") && e.contains(says), "{e}");
+    }
+}
+
+/// A model with an outside skill can be trained from scratch: the isolated plugin's zygote
+/// starts before any thread (it was refused as "a bug in must").
+#[test]
+fn train_runs_with_an_outside_plugin_folder() {
+    let d = tempfile::tempdir().unwrap();
+    let data = collect_dataset(d.path(), "1", "5");
+    let plugins = d.path().join("plugins");
+    std::fs::create_dir_all(&plugins).unwrap();
+    // The dataset's skills from a folder of their own: outside skills, isolated by default.
+    for skill in ["flip", "pick", "pack", "push"] {
+        let name = format!("must_skill_{skill}");
+        must_tests::copy_lib(&name, &plugins, &format!("lib{name}.so"));
+    }
+    let o = must(&[
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--no-default-plugins",
+        "--plugins",
+        plugins.to_str().unwrap(),
+        "--out",
+        d.path().join("m").to_str().unwrap(),
+        "--steps",
+        "2",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+}

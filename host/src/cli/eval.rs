@@ -164,6 +164,9 @@ pub fn print_summary(report: &Report) {
 }
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    if args.episodes_per_goal == 0 {
+        anyhow::bail!("--episodes-per-goal must be at least 1");
+    }
     let catalogue = Catalogue::builtin();
     let task = Task::load(&args.task, &catalogue)?;
     let objects = resolve_objects(&args.objects, &task, &catalogue)?;

@@ -37,14 +37,39 @@ pub struct PluginArgs {
     /// Memory the child serving an episode's isolated plugins may take beyond its image at
     /// start, in MiB (0: unlimited). An allocation past it fails in the child, which then
     /// dies alone, failing that episode.
-    #[arg(long, value_name = "MIB", default_value_t = 1024)]
+    #[arg(long, value_name = "MIB", default_value_t = 1024, value_parser = parse_memory)]
     pub plugin_memory: u64,
 }
+
+/// The most `--plugin-memory` can be: one TiB in MiB, far past any machine's memory and
+/// well inside a byte count's range.
+const MAX_PLUGIN_MEMORY_MIB: u64 = 1 << 20;
+
+fn parse_memory(s: &str) -> Result<u64, String> {
+    let v: u64 = s
+        .parse()
+        .map_err(|_| format!("`{s}` is not a whole number of MiB"))?;
+    if v > MAX_PLUGIN_MEMORY_MIB {
+        return Err(format!(
+            "`{s}` MiB is more than {MAX_PLUGIN_MEMORY_MIB} MiB (1 TiB); 0 means unlimited"
+        ));
+    }
+    Ok(v)
+}
+
+/// The longest `--plugin-timeout`: a day. Beyond it a plugin call is a hang all the same,
+/// and a longer duration overflows the clock's arithmetic.
+const MAX_PLUGIN_TIMEOUT_S: f64 = 86_400.0;
 
 fn parse_timeout(s: &str) -> Result<f64, String> {
     let v: f64 = s
         .parse()
         .map_err(|_| format!("`{s}` is not a number of seconds"))?;
+    if v > MAX_PLUGIN_TIMEOUT_S && v.is_finite() {
+        return Err(format!(
+            "`{s}`: the time-out may be at most {MAX_PLUGIN_TIMEOUT_S} seconds (a day)"
+        ));
+    }
     if !(v > 0.0 && v.is_finite()) {
         return Err(format!(
             "`{s}`: the time-out must be a positive number of seconds"

@@ -88,6 +88,9 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    // Plugins first: isolating one forks a zygote, which must happen before libtorch or
+    // this command starts a thread.
+    let reg = args.plugins.discover()?;
     let device = args.device.resolve()?;
     let threads = match args.threads {
         Some(n) if n >= 1 => {
@@ -120,7 +123,6 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     let ds = Dataset::open(&args.data)?;
     // The dataset must come from the skills that are loaded now, at the same versions.
-    let reg = args.plugins.discover()?;
     let current: Vec<(String, String)> = ds
         .manifest
         .skills

@@ -380,6 +380,20 @@ impl Dataset {
         if manifest.episodes.is_empty() {
             anyhow::bail!("{}: the dataset has no episodes", dir.display());
         }
+        if manifest.obs_stride == 0 {
+            anyhow::bail!(
+                "{}: obs_stride is 0; images are recorded every obs_stride steps, at least 1",
+                path.display()
+            );
+        }
+        if manifest.image_shape != [CHANNELS, HEIGHT, WIDTH] {
+            anyhow::bail!(
+                "{}: image_shape {:?} is not this cell's camera image {:?}",
+                path.display(),
+                manifest.image_shape,
+                [CHANNELS, HEIGHT, WIDTH]
+            );
+        }
         for e in &manifest.episodes {
             let file = dir.join(&e.file);
             let bytes = std::fs::read(&file).map_err(|err| {
