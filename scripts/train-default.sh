@@ -10,9 +10,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
 cargo build --release --workspace
-# Every command below runs at its defaults, which are the shipped recipe (half of each
-# batch's rows see the goal as the goal image, half as the instruction: --goal-image-rate
-# 0.5): DART-style
+# Every command below runs at its defaults, which are the shipped recipe: DART-style
 # perturbed demonstrations (collect --perturb 0.6), 15 000 steps of batch 64 at a peak rate
 # of 3e-3, a chunk's first steps weighted most in the loss (--chunk-decay 20: MuST on the
 # same data, tuning seeds, 51/80 with it and 35/80 without for seed 0, 38/80 and 37/80 for
@@ -22,21 +20,16 @@ cargo build --release --workspace
 # cuts each batch into two data-parallel shares, the same gradient rounded differently, so
 # it gives a close copy of them).
 episodes="${EPISODES:-1000}"
-# The four training boxes of the paper's Table III (the bottles stay unseen); episodes cycle
-# through them, then the goals.
-objects="${OBJECTS:-cracker-box,liquid-box,long-box,oil-tin}"
 # POLICIES=must trains MuST alone (e.g. to try a recipe before the baseline).
 policies="${POLICIES:-must single-head}"
-data=data/pick-n-pack-4box-${episodes}p
+data=data/pick-n-pack-${episodes}p
 models="${MODELS:-models}"
 rm -rf "$data"
 start=$(date +%s)
-./target/release/must collect --task tasks/pick-n-pack.toml --objects "$objects" \
-    --episodes "$episodes" --seed 1 --out "$data"
+./target/release/must collect --task tasks/pick-n-pack.toml --episodes "$episodes" --seed 1 --out "$data"
 train() {
     rm -rf "$2" "$2.ckpt"
-    ./target/release/must train --data "$data" --out "$2" --policy "$1" --threads 2 \
-        --seed "${TRAIN_SEED:-0}" > "$2.log" 2>&1
+    ./target/release/must train --data "$data" --out "$2" --policy "$1" --threads 2 > "$2.log" 2>&1
     rm -rf "$2.ckpt"
     echo "$1: $(( $(date +%s) - start )) s since the collection began"
 }

@@ -110,10 +110,15 @@ fn regress_model(
     model: &std::path::Path,
     out: &std::path::Path,
 ) -> (Option<i32>, serde_json::Value) {
+    // The shipped suites: each skill from its sampler, then from where it took over in
+    // the shipped model's recorded task episodes.
+    let starts = must_tests::repo_root().join("tasks/handovers/shipped-default.jsonl");
     let o = must_tests::must(&[
         "regress",
         "--model",
         model.to_str().unwrap(),
+        "--starts",
+        starts.to_str().unwrap(),
         "--out",
         out.to_str().unwrap(),
     ]);
@@ -133,6 +138,7 @@ fn every_skill_of_the_shipped_model_meets_its_floor_closed_loop() {
     for (name, v) in skills {
         assert_eq!(v["passed"], true, "{name}: {v}");
         assert!(v["episodes"].as_u64().unwrap() >= 8, "{name}: {v}");
+        assert!(v["handover_episodes"].as_u64().unwrap() >= 8, "{name}: {v}");
     }
     assert_eq!(code, Some(0));
 }
@@ -205,7 +211,8 @@ fn regress_against_the_old_model_fails_a_skill_significantly_worse_and_no_other(
     let (code, report) = run(&src, "same");
     assert_eq!(code, Some(0), "{report}");
     for (name, v) in report["skills"].as_object().unwrap() {
-        assert_eq!(v["against"]["p"], 1.0, "{name}: {v}");
+        assert_eq!(v["against"]["worse"], false, "{name}: {v}");
+        assert_eq!(v["against"]["successes"], v["successes"], "{name}: {v}");
     }
 }
 

@@ -373,7 +373,13 @@ fn start_or_resume(
 ) -> anyhow::Result<(Model, u64, Option<PathBuf>)> {
     let skills: Vec<String> = ds.manifest.skills.iter().map(|s| s.name.clone()).collect();
     tch::manual_seed(opts.seed as i64);
-    let fresh = Model::new(ModelConfig::small(), opts.policy, skills, opts.device);
+    // The goal-image path only where some rows are given goal images: at rate 0 the model
+    // is the instruction-only one the shipped models are.
+    let config = ModelConfig {
+        goal_image: opts.goal_image_rate > 0.0,
+        ..ModelConfig::small()
+    };
+    let fresh = Model::new(config, opts.policy, skills, opts.device);
     let Some(dir) = latest_checkpoint(&opts.out).filter(|_| opts.resume) else {
         return Ok((fresh, 0, None));
     };
