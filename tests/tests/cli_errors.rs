@@ -152,7 +152,21 @@ fn an_unknown_flag_is_a_usage_error() {
 
 #[test]
 fn every_command_has_help() {
-    for cmd in ["skills", "collect", "eval", "inspect", "bench"] {
+    for cmd in [
+        "skills",
+        "collect",
+        "train",
+        "eval",
+        "expand",
+        "finetune",
+        "regress",
+        "compare",
+        "merge",
+        "new-skill",
+        "inspect",
+        "bench-model",
+        "bench",
+    ] {
         let o = must(&[cmd, "--help"]);
         assert!(o.status.success(), "{cmd} --help");
         assert!(stdout(&o).contains("Usage"), "{cmd}");
@@ -188,6 +202,15 @@ fn train_never_replaces_a_model_nor_walks_into_an_old_runs_checkpoints() {
     let e = one_error(&train(&fresh));
     assert!(e.contains("n.ckpt") && e.contains("--resume"), "{e}");
     assert!(!fresh.exists());
+    // A finished model is never retrained by --resume either.
+    std::fs::remove_dir(d.path().join("n.ckpt")).unwrap();
+    assert!(train(&fresh).status.success());
+    let before = std::fs::read(fresh.join("model.toml")).unwrap();
+    let mut resumed: Vec<&str> = vec!["train", "--data", data.to_str().unwrap(), "--out"];
+    resumed.extend([fresh.to_str().unwrap(), "--steps", "2", "--batch-size", "4", "--resume"]);
+    let e = one_error(&must(&resumed));
+    assert!(e.contains(fresh.to_str().unwrap()) && e.contains("finished"), "{e}");
+    assert_eq!(std::fs::read(fresh.join("model.toml")).unwrap(), before);
 }
 
 /// Rewrite one tensor of a dataset's first episode with Python (keeping its metadata).

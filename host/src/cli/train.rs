@@ -110,6 +110,12 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             args.out.display()
         );
     }
+    if args.resume && args.out.join(backbone::checkpoint::MODEL_FILE).exists() {
+        anyhow::bail!(
+            "{} is a finished model; --resume continues a run that was stopped, and must train never replaces a model",
+            args.out.display()
+        );
+    }
     let ckpt = crate::train::checkpoint_root(&args.out);
     if ckpt.exists() && !args.resume {
         anyhow::bail!(
