@@ -37,10 +37,24 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             .iter()
             .map(|d| Ok((parse::<Report>(d)?, d.display().to_string())))
             .collect::<anyhow::Result<Vec<_>>>()?;
+        // A shard that stopped holds only the episodes it finished: the whole run's report
+        // cannot be made of it until it is resumed.
+        for (report, name) in &parts {
+            if let Some(why) = &report.stopped {
+                anyhow::bail!(
+                    "{name}: this shard stopped before its last episode ({why}); finish it with `eval --resume`, then merge"
+                );
+            }
+        }
         let whole = merge_reports(&parts)?;
         create_dir(&args.out)?;
         copy_plots(&args.shards, &args.out)?;
         super::eval::write_report(&whole, &args.out)?;
+        // The whole run's exit status: episodes lost to plugin faults say so, as eval does.
+        let faults = whole.plugin_faults + whole.baselines.iter().map(|b| b.plugin_faults).sum::<usize>();
+        if faults > 0 {
+            return Ok(super::eval::fault_status(faults));
+        }
         return Ok(ExitCode::SUCCESS);
     }
     let parts = args
