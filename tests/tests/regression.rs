@@ -143,20 +143,25 @@ fn every_skill_of_the_shipped_model_meets_its_floor_closed_loop() {
     assert_eq!(code, Some(0));
 }
 
-#[test]
-fn a_damaged_head_fails_its_own_suite_and_no_other() {
-    let dir = tempfile::tempdir().unwrap();
-    let src = must_tests::repo_root().join("models/default");
-    let model = dir.path().join("damaged");
-    must_tests::copy_tree(&src, &model);
-    // Pick's head weights zeroed: it now always predicts the mean action.
-    let head = model.join("heads/pick.safetensors");
+/// A copy of the model in `src` at `to` with `skill`'s head weights zeroed.
+fn damaged_copy(src: &std::path::Path, to: &std::path::Path, skill: &str) {
+    must_tests::copy_tree(src, to);
+    let head = to.join(format!("heads/{skill}.safetensors"));
     let zeroed: Vec<(String, tch::Tensor)> = tch::Tensor::read_safetensors(&head)
         .unwrap()
         .into_iter()
         .map(|(n, t)| (n, t.zeros_like()))
         .collect();
     tch::Tensor::write_safetensors(&zeroed, &head).unwrap();
+}
+
+#[test]
+fn a_damaged_head_fails_its_own_suite_and_no_other() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = must_tests::repo_root().join("models/default");
+    let model = dir.path().join("damaged");
+    // Pick's head weights zeroed: it now always predicts the mean action.
+    damaged_copy(&src, &model, "pick");
     let (code, report) = regress_model(&model, &dir.path().join("r"));
     assert_eq!(code, Some(1), "{report}");
     for (name, v) in report["skills"].as_object().unwrap() {
@@ -171,14 +176,7 @@ fn regress_against_the_old_model_fails_a_skill_significantly_worse_and_no_other(
     let dir = tempfile::tempdir().unwrap();
     let src = must_tests::repo_root().join("models/default");
     let model = dir.path().join("damaged");
-    must_tests::copy_tree(&src, &model);
-    let head = model.join("heads/push.safetensors");
-    let zeroed: Vec<(String, tch::Tensor)> = tch::Tensor::read_safetensors(&head)
-        .unwrap()
-        .into_iter()
-        .map(|(n, t)| (n, t.zeros_like()))
-        .collect();
-    tch::Tensor::write_safetensors(&zeroed, &head).unwrap();
+    damaged_copy(&src, &model, "push");
     let run = |model: &std::path::Path, out: &str| {
         let out = dir.path().join(out);
         let o = must_tests::must(&[
