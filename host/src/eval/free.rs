@@ -109,7 +109,7 @@ pub fn run(
     };
     let spent = Mutex::new(Spent::default());
     let (finished, arrivals) = mpsc::channel::<Finished>();
-    let shared = Shared(policy);
+    let shared = Shared::new(policy);
     let job = |index: usize| {
         let video = (index < videos).then(|| animation(sequence, policy, &planned[index]));
         Job::Start(index, video)

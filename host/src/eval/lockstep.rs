@@ -97,8 +97,9 @@ impl std::fmt::Display for Timing {
     }
 }
 
-/// A reference shared by the model phase's threads.
-pub(super) struct Shared<'a, T>(pub(super) &'a T);
+/// The model policy, shared by the model phase's threads. Only a [`ModelPolicy`] can be
+/// wrapped: `Sync` is promised for what its threads do with it, not for any type.
+pub(super) struct Shared<'a, 'p>(&'a ModelPolicy<'p>);
 
 // SAFETY: the threads only start episodes through it (which read the policy's settings,
 // not its model) and run forward passes under `no_grad`, which read the model's weights
@@ -106,12 +107,17 @@ pub(super) struct Shared<'a, T>(pub(super) &'a T);
 // counts) may be read from several threads at once, as serving one module from several
 // threads does (tch's `CModule` is `Sync` for that reason). `Tensor` is not `Sync` only
 // because in general it may be written. The plain-Rust model is plain data, read only
-// (its scratch buffers are a pool behind a mutex).
-unsafe impl<T> Sync for Shared<'_, T> {}
+// (its scratch buffers are a pool behind a mutex). Nothing reachable from a `ModelPolicy`
+// has interior mutability besides those tensors and that mutex.
+unsafe impl Sync for Shared<'_, '_> {}
 
-impl<'a, T> Shared<'a, T> {
+impl<'a, 'p> Shared<'a, 'p> {
+    pub(super) fn new(policy: &'a ModelPolicy<'p>) -> Self {
+        Shared(policy)
+    }
+
     /// The reference (a method, so that a closure captures the wrapper and not its field).
-    pub(super) fn get(&self) -> &'a T {
+    pub(super) fn get(&self) -> &'a ModelPolicy<'p> {
         self.0
     }
 }
@@ -162,7 +168,7 @@ fn decide_passes(
         core.1.push((i, rows[i].take().expect("each pass once")));
     }
     let threads = tch::get_num_threads();
-    let shared = Shared(policy);
+    let shared = Shared::new(policy);
     let mut decided: Vec<Option<Vec<Decided>>> = (0..passes.len()).map(|_| None).collect();
     std::thread::scope(|s| {
         let handles: Vec<_> = cores
@@ -350,7 +356,7 @@ pub fn run(
             }
         }
         let on: Vec<usize> = starting.iter().map(|s| s.2).collect();
-        let shared = Shared(policy);
+        let shared = Shared::new(policy);
         let started_slots = on_workers(
             starting,
             &on,
