@@ -30,7 +30,14 @@ pub fn goal_features(raw: &Tensor) -> Tensor {
         .eq(GOAL_CLASS)
         .to_kind(Kind::Float)
         .unsqueeze(1)
-        .avg_pool2d([GOAL_POOL, GOAL_POOL], [GOAL_POOL, GOAL_POOL], [0, 0], false, true, None)
+        .avg_pool2d(
+            [GOAL_POOL, GOAL_POOL],
+            [GOAL_POOL, GOAL_POOL],
+            [0, 0],
+            false,
+            true,
+            None,
+        )
         .view([b, -1])
 }
 

@@ -98,7 +98,12 @@ impl Backbone {
             words_pos: p.var("words_pos", &[cfg.goal_tokens, d], init),
             goal_image: cfg.goal_image.then(|| {
                 (
-                    nn::linear(&p / "goal_image", cfg.goal_features(), d, Default::default()),
+                    nn::linear(
+                        &p / "goal_image",
+                        cfg.goal_features(),
+                        d,
+                        Default::default(),
+                    ),
                     p.var("goal_image_pos", &[1, d], init),
                 )
             }),

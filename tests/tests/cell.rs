@@ -271,7 +271,12 @@ fn the_goal_images_features_light_the_goal_corner() {
     let c = Cell::new(&long_box(), &flat_scene());
     for corner in Corner::ALL {
         let img = cell::goal_image(&c, corner);
-        let t = tch::Tensor::from_slice(&img.data).view([1, 2, cell::HEIGHT as i64, cell::WIDTH as i64]);
+        let t = tch::Tensor::from_slice(&img.data).view([
+            1,
+            2,
+            cell::HEIGHT as i64,
+            cell::WIDTH as i64,
+        ]);
         let f = Vec::<f32>::try_from(backbone::layers::goal_features(&t).view([-1])).unwrap();
         assert_eq!(f.len(), 20);
         // 4 rows × 5 columns of 12-pixel squares; row 0 is the tote's +y (top) edge.

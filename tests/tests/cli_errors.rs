@@ -207,9 +207,19 @@ fn train_never_replaces_a_model_nor_walks_into_an_old_runs_checkpoints() {
     assert!(train(&fresh).status.success());
     let before = std::fs::read(fresh.join("model.toml")).unwrap();
     let mut resumed: Vec<&str> = vec!["train", "--data", data.to_str().unwrap(), "--out"];
-    resumed.extend([fresh.to_str().unwrap(), "--steps", "2", "--batch-size", "4", "--resume"]);
+    resumed.extend([
+        fresh.to_str().unwrap(),
+        "--steps",
+        "2",
+        "--batch-size",
+        "4",
+        "--resume",
+    ]);
     let e = one_error(&must(&resumed));
-    assert!(e.contains(fresh.to_str().unwrap()) && e.contains("finished"), "{e}");
+    assert!(
+        e.contains(fresh.to_str().unwrap()) && e.contains("finished"),
+        "{e}"
+    );
     assert_eq!(std::fs::read(fresh.join("model.toml")).unwrap(), before);
 }
 
@@ -264,10 +274,20 @@ fn a_goal_image_for_a_model_without_its_path_is_refused_naming_the_model() {
     let model_s = model.to_str().unwrap();
     let o = eval_with_task(
         &task,
-        &["--policy", "model", "--model", model_s, "--goal-mode", "image"],
+        &[
+            "--policy",
+            "model",
+            "--model",
+            model_s,
+            "--goal-mode",
+            "image",
+        ],
     );
     let e = one_error(&o);
-    assert!(e.contains("models/single-head") && e.contains("goal-image"), "{e}");
+    assert!(
+        e.contains("models/single-head") && e.contains("goal-image"),
+        "{e}"
+    );
     let o = eval_with_task(&task, &["--goal-mode", "image"]);
     assert!(one_error(&o).contains("--goal-mode"));
 }
@@ -275,7 +295,10 @@ fn a_goal_image_for_a_model_without_its_path_is_refused_naming_the_model() {
 #[test]
 fn regress_against_a_model_of_another_backbone_or_skills_is_refused() {
     let model = repo_root().join("models/default");
-    for (against, says) in [("models/single-head", "single-head"), ("models/base", "no head")] {
+    for (against, says) in [
+        ("models/single-head", "single-head"),
+        ("models/base", "no head"),
+    ] {
         let o = must(&[
             "regress",
             "--model",
@@ -305,7 +328,10 @@ fn out_of_range_numbers_are_usage_errors_not_panics() {
     let task = repo_root().join("tasks/pick-n-pack.toml");
     for (flags, says) in [
         (&["--plugin-timeout", "1e20"][..], "--plugin-timeout"),
-        (&["--plugin-memory", "99999999999999"][..], "--plugin-memory"),
+        (
+            &["--plugin-memory", "99999999999999"][..],
+            "--plugin-memory",
+        ),
         (&["--episodes-per-goal", "0"][..], "--episodes-per-goal"),
     ] {
         let o = eval_with_task(&task, flags);

@@ -222,11 +222,17 @@ fn regress_replays_recorded_hand_overs() {
     let o = must_tests::must(&[
         "eval",
         "--task",
-        must_tests::repo_root().join("tasks/pick-n-pack.toml").to_str().unwrap(),
+        must_tests::repo_root()
+            .join("tasks/pick-n-pack.toml")
+            .to_str()
+            .unwrap(),
         "--policy",
         "model",
         "--model",
-        must_tests::repo_root().join("models/default").to_str().unwrap(),
+        must_tests::repo_root()
+            .join("models/default")
+            .to_str()
+            .unwrap(),
         "--episodes-per-goal",
         "1",
         "--videos",
@@ -248,7 +254,10 @@ fn regress_replays_recorded_hand_overs() {
     let o = must_tests::must(&[
         "regress",
         "--model",
-        must_tests::repo_root().join("models/default").to_str().unwrap(),
+        must_tests::repo_root()
+            .join("models/default")
+            .to_str()
+            .unwrap(),
         "--skill",
         "push",
         "--episodes",

@@ -318,7 +318,13 @@ fn merge_refuses_a_stopped_shard_and_keeps_the_fault_status() {
         "31",
     ];
     for i in 0..2 {
-        run_ok(&[&base[..], &["--shard", &format!("{i}/2"), "--out", &p(&format!("e{i}"))]].concat());
+        run_ok(
+            &[
+                &base[..],
+                &["--shard", &format!("{i}/2"), "--out", &p(&format!("e{i}"))],
+            ]
+            .concat(),
+        );
     }
     let edit = |shard: &str, f: &dyn Fn(&mut serde_json::Value)| {
         let path = d.path().join(shard).join("report.json");
@@ -326,12 +332,19 @@ fn merge_refuses_a_stopped_shard_and_keeps_the_fault_status() {
         f(&mut v);
         std::fs::write(&path, serde_json::to_string(&v).unwrap()).unwrap();
     };
-    edit("e1", &|v| v["episode_results"][0]["plugin_fault"] = serde_json::json!(true));
+    edit("e1", &|v| {
+        v["episode_results"][0]["plugin_fault"] = serde_json::json!(true)
+    });
     let o = must_tests::must(&["merge", "--out", &p("merged"), &p("e0"), &p("e1")]);
     assert_eq!(o.status.code(), Some(3), "{}", must_tests::stderr(&o));
-    edit("e0", &|v| v["stopped"] = serde_json::json!("a plugin call hung"));
+    edit("e0", &|v| {
+        v["stopped"] = serde_json::json!("a plugin call hung")
+    });
     let o = must_tests::must(&["merge", "--out", &p("merged2"), &p("e0"), &p("e1")]);
     assert_eq!(o.status.code(), Some(2));
     let e = must_tests::error_lines(&o);
-    assert!(e.len() == 1 && e[0].contains("e0") && e[0].contains("stopped"), "{e:?}");
+    assert!(
+        e.len() == 1 && e[0].contains("e0") && e[0].contains("stopped"),
+        "{e:?}"
+    );
 }

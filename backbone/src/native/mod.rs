@@ -391,11 +391,22 @@ mod tests {
         let without = tch::no_grad(|| backbone.forward_tokens(&obs));
         // The goal image is read: the task tokens differ with and without it.
         let task = cfg.task_tokens();
-        assert!(!with_image.narrow(1, 0, task).allclose(&without.narrow(1, 0, task), 1e-4, 1e-4, false));
-        let diff = (native.forward_tokens(&obs) - &without).abs().max().double_value(&[]);
+        assert!(!with_image.narrow(1, 0, task).allclose(
+            &without.narrow(1, 0, task),
+            1e-4,
+            1e-4,
+            false
+        ));
+        let diff = (native.forward_tokens(&obs) - &without)
+            .abs()
+            .max()
+            .double_value(&[]);
         assert!(diff < 1e-4, "largest difference {diff}");
         // A blank goal image is the same as none.
-        obs.goal_image = Some(Tensor::zeros([2, 2, cfg.image_height, cfg.image_width], (Kind::Uint8, Device::Cpu)));
+        obs.goal_image = Some(Tensor::zeros(
+            [2, 2, cfg.image_height, cfg.image_width],
+            (Kind::Uint8, Device::Cpu),
+        ));
         let blank = tch::no_grad(|| backbone.forward_tokens(&obs));
         assert!(blank.equal(&without));
     }

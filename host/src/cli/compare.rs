@@ -23,12 +23,15 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         .reports
         .iter()
         .map(|p| {
-            let file = if p.is_dir() { p.join("report.json") } else { p.clone() };
+            let file = if p.is_dir() {
+                p.join("report.json")
+            } else {
+                p.clone()
+            };
             let text = std::fs::read_to_string(&file)
                 .map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
-            serde_json::from_str::<Report>(&text).map_err(|e| {
-                anyhow::anyhow!("{}: not a `must eval` report: {e}", file.display())
-            })
+            serde_json::from_str::<Report>(&text)
+                .map_err(|e| anyhow::anyhow!("{}: not a `must eval` report: {e}", file.display()))
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
     let c = crate::eval::compare(&reports);

@@ -51,7 +51,12 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         copy_plots(&args.shards, &args.out)?;
         super::eval::write_report(&whole, &args.out)?;
         // The whole run's exit status: episodes lost to plugin faults say so, as eval does.
-        let faults = whole.plugin_faults + whole.baselines.iter().map(|b| b.plugin_faults).sum::<usize>();
+        let faults = whole.plugin_faults
+            + whole
+                .baselines
+                .iter()
+                .map(|b| b.plugin_faults)
+                .sum::<usize>();
         if faults > 0 {
             return Ok(super::eval::fault_status(faults));
         }

@@ -186,8 +186,7 @@ impl RegressReport {
             .collect::<anyhow::Result<Vec<_>>>()?;
         let order = crate::shard::complete_set(&shards)?;
         let (first, first_name) = &parts[order[0]];
-        let mut skills: BTreeMap<String, (u32, u32, f32, Vec<String>, [u32; 2])> =
-            BTreeMap::new();
+        let mut skills: BTreeMap<String, (u32, u32, f32, Vec<String>, [u32; 2])> = BTreeMap::new();
         for &k in &order {
             let (r, name) = &parts[k];
             if r.model != first.model
@@ -213,7 +212,10 @@ impl RegressReport {
             skills: skills
                 .into_iter()
                 .map(|(n, (eps, ok, floor, fails, [he, hs]))| {
-                    (n, SkillVerdict::new(eps, ok, floor, fails).with_handovers(he, hs))
+                    (
+                        n,
+                        SkillVerdict::new(eps, ok, floor, fails).with_handovers(he, hs),
+                    )
                 })
                 .collect(),
             shard: None,
@@ -232,11 +234,19 @@ impl RegressReport {
             "rate",
             "95% CI",
             "floor",
-            if against.is_some() { "        old      p" } else { "" }
+            if against.is_some() {
+                "        old      p"
+            } else {
+                ""
+            }
         );
         for (name, v) in &self.skills {
             let old = v.against.as_ref().map_or(String::new(), |a| {
-                format!(" {:>10} {:>6.3}", format!("{}/{}", a.successes, a.episodes), a.p)
+                format!(
+                    " {:>10} {:>6.3}",
+                    format!("{}/{}", a.successes, a.episodes),
+                    a.p
+                )
             });
             let verdict = match &v.against {
                 Some(a) if a.worse => "FAIL (worse than the old model)",
@@ -346,19 +356,37 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     for path in &args.starts {
         recorded.extend(crate::episode::handover::read(path)?);
     }
-    let mut starts: BTreeMap<String, Vec<crate::episode::Handover>> = BTreeMap::new();
+    // Per skill, its replays as planned episodes (made once, for every model of the run).
+    let mut starts: BTreeMap<String, Vec<PlannedEpisode>> = BTreeMap::new();
     for suite in &mut suites {
         let name = suite.0;
         let mine: Vec<_> = recorded.iter().filter(|h| &h.skill == name).collect();
         if !args.starts.is_empty() && mine.is_empty() {
-            eprintln!("--starts: no recorded hand-over to `{name}`; its suite runs its sampler's episodes alone");
+            eprintln!(
+                "--starts: no recorded hand-over to `{name}`; its suite runs its sampler's episodes alone"
+            );
         }
-        for h in &mine {
-            catalogue
-                .get(&h.object)
-                .map_err(|e| anyhow::anyhow!("--starts: a hand-over to `{name}`: {e}"))?;
-        }
-        let replays: Vec<_> = mine.iter().cycle().take(if mine.is_empty() { 0 } else { suite.2 as usize }).map(|h| (*h).clone()).collect();
+        let replays = mine
+            .iter()
+            .cycle()
+            .take(suite.2 as usize)
+            .enumerate()
+            .map(|(i, h)| {
+                let object = catalogue
+                    .get(&h.object)
+                    .cloned()
+                    .map_err(|e| anyhow::anyhow!("--starts: a hand-over to `{name}`: {e}"))?;
+                // Checked when the file was read.
+                let scene = h.scene().map_err(|e| anyhow::anyhow!("--starts: {e}"))?;
+                let seed = args.seed ^ 0x5EED_0A0E;
+                Ok(PlannedEpisode {
+                    seed: crate::eval::episode_seed(seed, &h.object, scene.goal, i as u64),
+                    object,
+                    goal: scene.goal,
+                    scene: Some(scene),
+                })
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
         suite.2 += replays.len() as u32;
         starts.insert(name.clone(), replays);
     }
@@ -393,12 +421,16 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             "shard": shard.to_string(),
             "camera_noise": args.camera.camera_noise.to_string(),
         });
-        EpisodeLog::open(&out.join(format!("episodes/{name}.jsonl")), run, args.resume).map(Some)
+        EpisodeLog::open(
+            &out.join(format!("episodes/{name}.jsonl")),
+            run,
+            args.resume,
+        )
+        .map(Some)
     };
     let run = Suites {
         suites: &suites,
         starts: &starts,
-        catalogue: &catalogue,
         part: part.clone(),
         registry: &registry,
         object: &object,
@@ -412,7 +444,15 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         run.run(&model, &file, &args.model, native.as_ref(), log.as_ref())?;
     if let Some(old_dir) = &args.against {
         let (old, old_file) = backbone::load(old_dir, device)?;
-        check_against(&model, &file, &args.model, &old, &old_file, old_dir, &suites)?;
+        check_against(
+            &model,
+            &file,
+            &args.model,
+            &old,
+            &old_file,
+            old_dir,
+            &suites,
+        )?;
         let old_native = engine.native_of(&old);
         let log = open_log(old_dir, &old_file, "regress-against")?;
         // The old model runs the suites of the skills it has.
@@ -474,8 +514,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
 struct Suites<'a> {
     /// Each skill, its plugin and its episodes: sampled, then `starts`' replays.
     suites: &'a [(&'a String, &'a crate::plugins::Plugin, u32)],
-    starts: &'a BTreeMap<String, Vec<crate::episode::Handover>>,
-    catalogue: &'a Catalogue,
+    starts: &'a BTreeMap<String, Vec<PlannedEpisode>>,
     part: std::ops::Range<usize>,
     registry: &'a crate::plugins::Registry,
     object: &'a crate::cell::ObjectKind,
@@ -519,16 +558,7 @@ impl Suites<'_> {
             let replays = self.starts.get(name.as_str()).map_or(&[][..], |r| &r[..]);
             let sampled = n - replays.len() as u32;
             let mut planned = suite(&task, self.object, sampled, self.seed);
-            for (i, h) in replays.iter().enumerate() {
-                let object = self.catalogue.get(&h.object).cloned().map_err(|e| anyhow::anyhow!("{e}"))?;
-                let scene = h.scene().map_err(|e| anyhow::anyhow!("--starts: {e}"))?;
-                planned.push(PlannedEpisode {
-                    seed: crate::eval::episode_seed(self.seed ^ 0x5EED_0A0E, &h.object, scene.goal, i as u64),
-                    object,
-                    goal: scene.goal,
-                    scene: Some(scene),
-                });
-            }
+            planned.extend(replays.iter().cloned());
             let first = offset - n as usize;
             let mut entries: BTreeMap<usize, EpisodeEntry> = BTreeMap::new();
             let mut pending = Vec::new();
@@ -540,7 +570,10 @@ impl Suites<'_> {
                     None => pending.push(i),
                 }
             }
-            let bar = progress_bar(pending.len() as u64, &format!("regress {name} ({})", dir.display()));
+            let bar = progress_bar(
+                pending.len() as u64,
+                &format!("regress {name} ({})", dir.display()),
+            );
             let names = crate::eval::segment_names(&sequence);
             crate::eval::run_model_episodes(
                 &sequence,
@@ -583,8 +616,10 @@ impl Suites<'_> {
                 })
                 .collect();
             let handover_episodes = entries.keys().filter(|i| replayed(i)).count() as u32;
-            let handover_successes =
-                entries.iter().filter(|(i, e)| replayed(i) && e.completed).count() as u32;
+            let handover_successes = entries
+                .iter()
+                .filter(|(i, e)| replayed(i) && e.completed)
+                .count() as u32;
             verdicts.insert(
                 name.clone(),
                 SkillVerdict::new(episodes as u32, successes, floor.min_success, failures)
@@ -632,7 +667,11 @@ fn check_against(
         anyhow::bail!(
             "--against {}: it has no head for {}",
             old_dir.display(),
-            missing.iter().map(|s| format!("`{s}`")).collect::<Vec<_>>().join(", ")
+            missing
+                .iter()
+                .map(|s| format!("`{s}`"))
+                .collect::<Vec<_>>()
+                .join(", ")
         );
     }
     for name in missing {

@@ -23,7 +23,9 @@ pub struct Handover {
 }
 
 fn flat(p: &Pose) -> [f32; 7] {
-    [p.pos[0], p.pos[1], p.pos[2], p.rot[0], p.rot[1], p.rot[2], p.rot[3]]
+    [
+        p.pos[0], p.pos[1], p.pos[2], p.rot[0], p.rot[1], p.rot[2], p.rot[3],
+    ]
 }
 
 fn pose(v: &[f32; 7]) -> Pose {
@@ -50,8 +52,8 @@ impl Handover {
     /// The start it gives the skill alone (the object at rest where it was), or why it
     /// cannot: a goal or a pose that is not one.
     pub fn scene(&self) -> Result<SceneSpec, String> {
-        let goal = Corner::from_name(&self.goal)
-            .ok_or_else(|| format!("unknown goal `{}`", self.goal))?;
+        let goal =
+            Corner::from_name(&self.goal).ok_or_else(|| format!("unknown goal `{}`", self.goal))?;
         let finite = self
             .object_pose
             .iter()
@@ -59,7 +61,9 @@ impl Handover {
             .all(|v| v.is_finite());
         let unit = |q: &[f32]| (q.iter().map(|x| x * x).sum::<f32>() - 1.0).abs() < 1e-3;
         if !finite || !unit(&self.object_pose[3..]) || !unit(&self.tool_pose[3..]) {
-            return Err("a pose that is not finite or whose rotation is not a unit quaternion".into());
+            return Err(
+                "a pose that is not finite or whose rotation is not a unit quaternion".into(),
+            );
         }
         Ok(SceneSpec {
             object_pose: pose(&self.object_pose),
@@ -85,11 +89,14 @@ pub fn read(path: &std::path::Path) -> anyhow::Result<Vec<Handover>> {
         .filter(|(_, l)| !l.trim().is_empty())
         .map(|(i, l)| {
             let h: Handover = serde_json::from_str(l).map_err(|e| {
-                anyhow::anyhow!("--starts {}: line {}: not a hand-over: {e}", file.display(), i + 1)
+                anyhow::anyhow!(
+                    "--starts {}: line {}: not a hand-over: {e}",
+                    file.display(),
+                    i + 1
+                )
             })?;
-            h.scene().map_err(|e| {
-                anyhow::anyhow!("--starts {}: line {}: {e}", file.display(), i + 1)
-            })?;
+            h.scene()
+                .map_err(|e| anyhow::anyhow!("--starts {}: line {}: {e}", file.display(), i + 1))?;
             Ok(h)
         })
         .collect()

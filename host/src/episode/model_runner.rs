@@ -625,7 +625,9 @@ impl<'s, 'p> ModelEpisode<'s, 'p> {
             && self.out.handovers.iter().all(|h| &h.skill != name)
         {
             let object = &self.spec.object.name;
-            self.out.handovers.push(super::Handover::of(name, &view, object));
+            self.out
+                .handovers
+                .push(super::Handover::of(name, &view, object));
         }
         self.chunks.push(view.step, i.head, i.actions);
         observe(&Seen {

@@ -264,14 +264,26 @@ mod tests {
     #[test]
     fn draws_and_seed_sets_pool_into_one_table() {
         let mut a = report("must (a)", 1, &[true, true, true, false], 400);
-        a.baselines
-            .push(report("single-head (s)", 1, &[true, false, false, false], 500));
+        a.baselines.push(report(
+            "single-head (s)",
+            1,
+            &[true, false, false, false],
+            500,
+        ));
         let mut b = report("must (b)", 1, &[true, true, true, true], 300);
-        b.baselines
-            .push(report("single-head (s)", 1, &[false, true, false, false], 600));
+        b.baselines.push(report(
+            "single-head (s)",
+            1,
+            &[false, true, false, false],
+            600,
+        ));
         let c = compare(&[a, b]);
         assert_eq!(c.models.len(), 3);
-        let s = c.models.iter().find(|m| m.model == "single-head (s)").unwrap();
+        let s = c
+            .models
+            .iter()
+            .find(|m| m.model == "single-head (s)")
+            .unwrap();
         assert_eq!((s.completed, s.episodes, s.seeds.len()), (2, 8, 2));
         let must = c.kinds.iter().find(|k| k.kind == "must").unwrap();
         assert_eq!((must.models, must.completed, must.episodes), (2, 7, 8));

@@ -469,7 +469,11 @@ impl Report {
         for (c, _) in &cols {
             let _ = write!(out, " {c:>width$}");
         }
-        let _ = writeln!(out, " {:>width$} {:>9} {:>10}", "task", "95% CI", "exec steps");
+        let _ = writeln!(
+            out,
+            " {:>width$} {:>9} {:>10}",
+            "task", "95% CI", "exec steps"
+        );
         let row = |label: &str, m: &Summary, out: &mut String| {
             let _ = write!(out, "{label:<14}");
             for (_, f) in &cols {

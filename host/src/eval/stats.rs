@@ -19,8 +19,16 @@ pub fn wilson(k: usize, n: usize) -> [f64; 2] {
     let centre = (p + z2 / (2.0 * n)) / (1.0 + z2 / n);
     let half = Z95 / (1.0 + z2 / n) * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt();
     // At 0 or n successes the bound is exactly 0 or 1 (rounding leaves it a hair inside).
-    let lo = if k == 0.0 { 0.0 } else { (centre - half).max(0.0) };
-    let hi = if k == n { 1.0 } else { (centre + half).min(1.0) };
+    let lo = if k == 0.0 {
+        0.0
+    } else {
+        (centre - half).max(0.0)
+    };
+    let hi = if k == n {
+        1.0
+    } else {
+        (centre + half).min(1.0)
+    };
     [lo, hi]
 }
 
@@ -100,7 +108,10 @@ mod tests {
         // 35 of 40: 74–95% (the figure); statsmodels' proportion_confint
         // (method="wilson") gives 0.7389, 0.9454.
         let [lo, hi] = wilson(35, 40);
-        assert!(close(lo, 0.7389, 5e-4) && close(hi, 0.9454, 5e-4), "{lo} {hi}");
+        assert!(
+            close(lo, 0.7389, 5e-4) && close(hi, 0.9454, 5e-4),
+            "{lo} {hi}"
+        );
         let [lo, hi] = wilson(0, 10);
         assert!(lo == 0.0 && close(hi, 0.2775, 5e-4), "{hi}");
         let [lo, hi] = wilson(10, 10);

@@ -12,8 +12,8 @@ pub use self::samples::{
     Samples, load as load_samples, load_normalized as load_samples_normalized,
 };
 pub use self::trainer::{
-    EMA_DIR, GoalDraw, LossPoint, TrainOptions, checkpoint_root, chunk_weights,
-    latest_checkpoint, learning_rate, model_file, observation, train,
+    EMA_DIR, GoalDraw, LossPoint, TrainOptions, checkpoint_root, chunk_weights, latest_checkpoint,
+    learning_rate, model_file, observation, train,
 };
 
 use std::path::Path;

@@ -148,17 +148,17 @@ pub struct GoalDraw {
 }
 
 impl GoalDraw {
-    /// Whether sample `row` sees the goal image at this step (splitmix64 of seed, step, row).
+    /// Whether sample `row` sees the goal image at this step (the workspace's SplitMix hash
+    /// of seed, step and row).
     pub fn is_image(&self, row: i64) -> bool {
-        let mut z = self
-            .seed
-            .wrapping_mul(0x9E37_79B9_7F4A_7C15)
-            .wrapping_add(self.step.wrapping_mul(0xBF58_476D_1CE4_E5B9))
-            .wrapping_add(row as u64)
-            .wrapping_add(0x9E37_79B9_7F4A_7C15);
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^= z >> 31;
+        use skill_api::prelude::SplitMix;
+        let z = SplitMix::mix(
+            self.seed
+                .wrapping_mul(SplitMix::GOLDEN)
+                .wrapping_add(self.step.wrapping_mul(0xBF58_476D_1CE4_E5B9))
+                .wrapping_add(row as u64)
+                .wrapping_add(SplitMix::GOLDEN),
+        );
         ((z >> 11) as f64 / (1u64 << 53) as f64) < self.rate
     }
 }
@@ -492,15 +492,25 @@ mod tests {
 
     #[test]
     fn goal_draws_repeat_and_give_the_rate() {
-        let draw = |rate, step| GoalDraw { seed: 3, step, rate };
+        let draw = |rate, step| GoalDraw {
+            seed: 3,
+            step,
+            rate,
+        };
         let rows = 0..4000i64;
         let share = rows.clone().filter(|&r| draw(0.5, 7).is_image(r)).count() as f64 / 4000.0;
         assert!((share - 0.5).abs() < 0.03, "{share}");
         assert!(rows.clone().all(|r| !draw(0.0, 7).is_image(r)));
         assert!(rows.clone().all(|r| draw(1.0, 7).is_image(r)));
         // The same row, step and seed draw the same; another step draws afresh.
-        assert!(rows.clone().all(|r| draw(0.5, 7).is_image(r) == draw(0.5, 7).is_image(r)));
-        assert!(rows.clone().any(|r| draw(0.5, 7).is_image(r) != draw(0.5, 8).is_image(r)));
+        assert!(
+            rows.clone()
+                .all(|r| draw(0.5, 7).is_image(r) == draw(0.5, 7).is_image(r))
+        );
+        assert!(
+            rows.clone()
+                .any(|r| draw(0.5, 7).is_image(r) != draw(0.5, 8).is_image(r))
+        );
     }
 
     #[test]
