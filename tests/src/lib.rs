@@ -30,18 +30,90 @@ pub fn lib_path(name: &str) -> PathBuf {
         "{} is missing: build the workspace first (scripts/test.sh does)",
         p.display()
     );
+    if let Some(skill) = name.strip_prefix("must_skill_") {
+        assert_fresh(&p, &[&format!("skills/{skill}"), "skill-api"]);
+    }
     p
 }
 
-/// The `must` binary.
+/// The crates the `must` binary is built from (the workspace's, beside the registry's).
+const HOST_CRATES: [&str; 4] = ["host", "backbone", "skill-api", "atomic-fs"];
+/// The plugins the `must` binary loads from its own folder.
+const BUILT_IN_SKILLS: [&str; 5] = ["flip", "pick", "pack", "push", "center"];
+
+/// The `must` binary, checked to be newer than its sources and the built-in plugins beside
+/// it newer than theirs. The binary lives in another package, so `CARGO_BIN_EXE_must` is not
+/// set for these tests and `cargo test -p must-tests` alone would not rebuild it: without the
+/// check, a stale binary from an earlier build would pass or fail tests of code it lacks.
 pub fn must_bin() -> PathBuf {
-    let p = build_dir().join("must");
-    assert!(
-        p.exists(),
-        "{} is missing: build the workspace first (scripts/test.sh does)",
-        p.display()
-    );
-    p
+    static CHECKED: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    CHECKED
+        .get_or_init(|| {
+            let p = build_dir().join("must");
+            assert!(
+                p.exists(),
+                "{} is missing: build the workspace first (scripts/test.sh does)",
+                p.display()
+            );
+            assert_fresh(&p, &HOST_CRATES);
+            for skill in BUILT_IN_SKILLS {
+                lib_path(&format!("must_skill_{skill}"));
+            }
+            p
+        })
+        .clone()
+}
+
+/// Panic unless `built` is newer than every file under the `src` folders of `crates`
+/// (paths from the repository root).
+pub fn assert_fresh(built: &Path, crates: &[&str]) {
+    let sources: Vec<PathBuf> = crates
+        .iter()
+        .map(|c| repo_root().join(c).join("src"))
+        .collect();
+    if let Some(source) = newer_source(built, &sources) {
+        panic!(
+            "{} is older than {}: build the workspace first (scripts/test.sh does)",
+            built.display(),
+            source.display()
+        );
+    }
+}
+
+/// A file under `source_dirs` modified after `built`, if there is one.
+fn newer_source(built: &Path, source_dirs: &[PathBuf]) -> Option<PathBuf> {
+    let built_at = modified(built);
+    source_dirs
+        .iter()
+        .filter_map(|d| newest_file(d))
+        .find(|(_, at)| *at > built_at)
+        .map(|(p, _)| p)
+}
+
+fn modified(p: &Path) -> std::time::SystemTime {
+    std::fs::metadata(p)
+        .and_then(|m| m.modified())
+        .unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+/// The most recently modified file under `dir` and when, if it has any.
+fn newest_file(dir: &Path) -> Option<(PathBuf, std::time::SystemTime)> {
+    let mut newest: Option<(PathBuf, std::time::SystemTime)> = None;
+    for e in std::fs::read_dir(dir).ok()? {
+        let p = e.expect("folder entry").path();
+        let found = if p.is_dir() {
+            newest_file(&p)
+        } else {
+            let at = modified(&p);
+            Some((p, at))
+        };
+        if let Some((p, at)) = found
+            && newest.as_ref().is_none_or(|(_, n)| at > *n)
+        {
+            newest = Some((p, at));
+        }
+    }
+    newest
 }
 
 /// Run `must` with `args` in the repository root.
@@ -138,5 +210,37 @@ pub fn copy_tree(from: &Path, to: &Path) {
         } else {
             std::fs::copy(&p, &dest).expect("copy file");
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::{Duration, SystemTime};
+
+    #[test]
+    fn a_build_older_than_a_source_file_is_found_stale() {
+        let d = tempfile::tempdir().unwrap();
+        let src = d.path().join("src/nested");
+        std::fs::create_dir_all(&src).unwrap();
+        let built = d.path().join("must");
+        std::fs::write(&built, b"binary").unwrap();
+        let source = src.join("lib.rs");
+        std::fs::write(&source, b"fn main() {}").unwrap();
+        let set = |p: &Path, t: SystemTime| {
+            std::fs::File::options()
+                .write(true)
+                .open(p)
+                .unwrap()
+                .set_modified(t)
+                .unwrap()
+        };
+        let now = SystemTime::now();
+        set(&source, now - Duration::from_secs(60));
+        set(&built, now);
+        let dirs = [d.path().join("src")];
+        assert_eq!(newer_source(&built, &dirs), None);
+        set(&source, now + Duration::from_secs(60));
+        assert_eq!(newer_source(&built, &dirs), Some(source));
     }
 }

@@ -170,8 +170,10 @@ fn expansion_adds_a_head_and_a_progress_output_and_changes_nothing_else() {
 
 #[test]
 fn a_task_without_the_added_skill_runs_episode_for_episode_as_before() {
-    // The shipped pair: models/default is models/base expanded with center.
+    // What `must expand` writes now, and the shipped pair (models/default is models/base
+    // expanded with center): both must leave the pick-n-pack episodes as they were.
     let dir = tempfile::tempdir().unwrap();
+    let fresh = small_expansion(dir.path());
     let report = |model: &str| -> serde_json::Value {
         let out = dir.path().join(model.replace('/', "_"));
         ok(&[
@@ -192,7 +194,7 @@ fn a_task_without_the_added_skill_runs_episode_for_episode_as_before() {
         let text = std::fs::read_to_string(out.join("report.json")).unwrap();
         serde_json::from_str(&text).unwrap()
     };
-    let (a, b) = (report("models/base"), report("models/default"));
+    let a = report("models/base");
     let episodes = a["episode_results"].as_array().unwrap();
     assert_eq!(episodes.len(), 4);
     assert!(
@@ -201,8 +203,11 @@ fn a_task_without_the_added_skill_runs_episode_for_episode_as_before() {
             .all(|e| !e["inferences"].as_array().unwrap().is_empty())
     );
     // Every inference's choice, ρ and action, and every outcome.
-    assert_eq!(a["episode_results"], b["episode_results"]);
-    assert_eq!(a["closed_loop"], b["closed_loop"]);
+    for expanded in [fresh.to_str().unwrap(), "models/default"] {
+        let b = report(expanded);
+        assert_eq!(a["episode_results"], b["episode_results"], "{expanded}");
+        assert_eq!(a["closed_loop"], b["closed_loop"], "{expanded}");
+    }
 }
 
 #[test]

@@ -421,10 +421,20 @@ mod tests {
             let obs = Observation::synthetic(&model.config, 4);
             let want = tch::no_grad(|| model.forward_all(&obs));
             let got = native.forward_all(&obs);
+            // Both engines must give the same outputs, not just agree where both give one:
+            // a progress head or a chunk that one side leaves out fails here.
+            assert_eq!(
+                got.progress.is_some(),
+                want.progress.is_some(),
+                "{name}: one engine has no progress output"
+            );
+            assert_eq!(want.progress.is_some(), name == "default", "{name}: progress head");
             if let (Some(g), Some(w)) = (&got.progress, &want.progress) {
                 let diff = (g - w).abs().max().double_value(&[]);
                 assert!(diff < 1e-4, "{name}: progress differs by {diff}");
             }
+            assert_eq!(got.chunks.len(), want.chunks.len(), "{name}: heads");
+            assert!(!want.chunks.is_empty(), "{name}: no heads");
             for (g, w) in got.chunks.iter().zip(&want.chunks) {
                 let diff = (g - w).abs().max().double_value(&[]);
                 assert!(diff < 1e-4, "{name}: a chunk differs by {diff}");

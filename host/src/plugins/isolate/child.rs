@@ -294,7 +294,7 @@ impl Child {
     /// Send a request without waiting for its reply; `false` when it could not be sent.
     pub fn send(&mut self, request: &mut Writer) -> bool {
         self.process.follow_caller();
-        request.send(&mut self.socket).is_ok()
+        request.send(&mut wire::NoSigPipe(&self.socket)).is_ok()
     }
 
     /// Send a request and wait for its reply.

@@ -6,6 +6,8 @@
 //! A frame is a `u32` length and that many bytes: a tag, then its payload.
 
 use std::io::{self, Read, Write};
+use std::os::fd::AsRawFd;
+use std::os::unix::net::UnixStream;
 
 use skill_api::{
     CellGeometry, CellView, Context, Corner, ExpertStep, HeadSpec, ObjectShape, ObjectSpec,
@@ -85,6 +87,40 @@ impl Request {
 pub const OK: u8 = 0;
 pub const PANICKED: u8 = 1;
 pub const INVALID: u8 = 2;
+
+/// Writes to a Unix socket with `MSG_NOSIGNAL`. A plain `write` to a socket whose other
+/// end has closed raises `SIGPIPE`, and the host keeps that signal at its default (so that
+/// `must eval ... | head` ends quietly): a child or zygote that died between two calls
+/// would then kill the host with no report. Sent this way, the write fails with `EPIPE`
+/// instead and the caller reports the plugin that went away.
+pub struct NoSigPipe<'a>(pub &'a UnixStream);
+
+impl Write for NoSigPipe<'_> {
+    fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+        loop {
+            // SAFETY: sending from a live buffer of `buf.len()` bytes on an open socket.
+            let n = unsafe {
+                libc::send(
+                    self.0.as_raw_fd(),
+                    buf.as_ptr() as *const libc::c_void,
+                    buf.len(),
+                    libc::MSG_NOSIGNAL,
+                )
+            };
+            if n >= 0 {
+                return Ok(n as usize);
+            }
+            let e = io::Error::last_os_error();
+            if e.kind() != io::ErrorKind::Interrupted {
+                return Err(e);
+            }
+        }
+    }
+
+    fn flush(&mut self) -> io::Result<()> {
+        Ok(())
+    }
+}
 
 /// A frame being written.
 #[derive(Default)]
@@ -537,5 +573,23 @@ mod tests {
         let mut huge = Vec::new();
         huge.extend_from_slice(&(MAX_FRAME + 1).to_le_bytes());
         assert!(read_frame(&mut huge.as_slice(), &mut Vec::new()).is_err());
+    }
+}
+
+#[cfg(test)]
+mod no_sigpipe_tests {
+    use super::*;
+
+    /// With `SIGPIPE` at its default, as the host has it, a plain write to a socket whose
+    /// peer is gone kills the process; through `NoSigPipe` it is an `EPIPE` error.
+    #[test]
+    fn a_write_to_a_closed_peer_is_an_error_not_a_signal() {
+        // SAFETY: setting one signal's disposition, as the host's `main` does.
+        unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
+        let (ours, theirs) = UnixStream::pair().unwrap();
+        drop(theirs);
+        let mut frame = Writer::frame(Request::Act as u8);
+        let e = frame.send(&mut NoSigPipe(&ours)).unwrap_err();
+        assert_eq!(e.kind(), io::ErrorKind::BrokenPipe);
     }
 }

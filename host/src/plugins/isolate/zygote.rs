@@ -20,6 +20,8 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
+use super::wire::NoSigPipe;
+
 const SPAWN: u8 = 1;
 const REAP: u8 = 2;
 
@@ -122,6 +124,23 @@ fn threads() -> Option<usize> {
         .and_then(|n| n.trim().parse().ok())
 }
 
+/// Whether a failure to start a child is for want of resources that may come back.
+fn is_transient(e: &io::Error) -> bool {
+    matches!(
+        e.raw_os_error(),
+        Some(libc::EAGAIN | libc::ENOMEM | libc::EMFILE | libc::ENFILE | libc::EINTR)
+    ) || e.kind() == io::ErrorKind::WouldBlock
+}
+
+/// `rc`, or the OS error it stands for with its errno kept (the zygote sends it to the host).
+fn os(rc: libc::c_int) -> io::Result<libc::c_int> {
+    if rc < 0 {
+        Err(io::Error::last_os_error())
+    } else {
+        Ok(rc)
+    }
+}
+
 fn check(rc: libc::c_int, what: &str) -> io::Result<libc::c_int> {
     if rc < 0 {
         Err(io::Error::new(
@@ -162,11 +181,27 @@ impl Zygote {
     /// more than once), one socket each, its address space limited to its image at start
     /// plus `memory` bytes (0: unlimited).
     pub fn spawn(&self, paths: &[&Path], memory: u64) -> io::Result<Spawned> {
+        // A fork or descriptor refused for want of resources is often gone a moment later
+        // (other processes ending, the kernel reclaiming): try a few times before failing
+        // the episode, about 0.3 s in all.
+        let mut wait = Duration::from_millis(10);
+        loop {
+            match self.spawn_once(paths, memory) {
+                Err(e) if is_transient(&e) && wait <= Duration::from_millis(160) => {
+                    std::thread::sleep(wait);
+                    wait *= 2;
+                }
+                done => return done,
+            }
+        }
+    }
+
+    fn spawn_once(&self, paths: &[&Path], memory: u64) -> io::Result<Spawned> {
         assert!(
             (1..=MAX_MEMBERS).contains(&paths.len()),
             "a child serves 1 to 16 plugins"
         );
-        let mut control = self.control.lock().unwrap_or_else(|e| e.into_inner());
+        let control = self.control.lock().unwrap_or_else(|e| e.into_inner());
         let mut msg = vec![SPAWN];
         msg.extend_from_slice(&(paths.len() as u32).to_le_bytes());
         for path in paths {
@@ -175,8 +210,12 @@ impl Zygote {
             msg.extend_from_slice(path);
         }
         msg.extend_from_slice(&memory.to_le_bytes());
-        control.write_all(&msg)?;
+        NoSigPipe(&control).write_all(&msg)?;
         let (pid, mut fds) = recv_fds(&control)?;
+        if pid < 0 {
+            // Kept as the raw OS error, so that `spawn` can tell a transient one.
+            return Err(io::Error::from_raw_os_error(-pid));
+        }
         if fds.len() != paths.len() + 2 {
             return Err(io::Error::new(
                 io::ErrorKind::InvalidData,
@@ -199,7 +238,7 @@ impl Zygote {
         let mut control = self.control.lock().unwrap_or_else(|e| e.into_inner());
         let mut msg = vec![REAP];
         msg.extend_from_slice(&pid.to_le_bytes());
-        control.write_all(&msg)?;
+        NoSigPipe(&control).write_all(&msg)?;
         let mut status = [0u8; 4];
         control.read_exact(&mut status)?;
         Ok(i32::from_le_bytes(status))
@@ -259,7 +298,22 @@ fn serve_spawn(control: &mut UnixStream) -> io::Result<()> {
     let mut memory = [0u8; 8];
     control.read_exact(&mut memory)?;
     let memory = u64::from_le_bytes(memory);
+    // The request is read whole, so a child that cannot be made (no process, descriptor or
+    // memory to spare right now) is an answer, not the zygote's end: the host may try
+    // again, and later episodes still get children.
+    match fork_child(control, &paths, memory) {
+        Ok(()) => Ok(()),
+        Err(e) => {
+            let errno = e.raw_os_error().unwrap_or(libc::EIO).max(1);
+            NoSigPipe(control).write_all(&(-errno).to_le_bytes())
+        }
+    }
+}
 
+/// Make the sockets, stderr pipe and call page of a child serving `paths`, fork it, and
+/// send its pid and descriptors on `control`.
+fn fork_child(control: &UnixStream, paths: &[PathBuf], memory: u64) -> io::Result<()> {
+    let n = paths.len();
     let (host_ends, child_ends): (Vec<_>, Vec<_>) = (0..n)
         .map(|_| UnixStream::pair())
         .collect::<io::Result<Vec<_>>>()?
@@ -267,23 +321,19 @@ fn serve_spawn(control: &mut UnixStream) -> io::Result<()> {
         .unzip();
     let mut pipe = [0 as RawFd; 2];
     // SAFETY: `pipe` has room for the two descriptors.
-    check(unsafe { libc::pipe(pipe.as_mut_ptr()) }, "pipe")?;
+    os(unsafe { libc::pipe(pipe.as_mut_ptr()) })?;
     // SAFETY: the descriptors were just made and are owned by nobody else.
     let (err_r, err_w) = unsafe { (OwnedFd::from_raw_fd(pipe[0]), OwnedFd::from_raw_fd(pipe[1])) };
     // SAFETY: a plain call; the name is a C string.
-    let page_fd = check(
-        unsafe { libc::memfd_create(c"must-plugin-call".as_ptr(), libc::MFD_CLOEXEC) },
-        "memfd_create",
-    )?;
+    let page_fd = os(unsafe {
+        libc::memfd_create(c"must-plugin-call".as_ptr(), libc::MFD_CLOEXEC)
+    })?;
     // SAFETY: the descriptor was just made and is owned by nobody else.
     let page_fd = unsafe { OwnedFd::from_raw_fd(page_fd) };
     // SAFETY: sizing the memfd this process owns.
-    check(
-        unsafe { libc::ftruncate(page_fd.as_raw_fd(), PAGE as libc::off_t) },
-        "ftruncate",
-    )?;
+    os(unsafe { libc::ftruncate(page_fd.as_raw_fd(), PAGE as libc::off_t) })?;
     // SAFETY: the zygote is single-threaded.
-    let pid = check(unsafe { libc::fork() }, "fork")?;
+    let pid = os(unsafe { libc::fork() })?;
     if pid == 0 {
         drop(host_ends);
         drop(err_r);
@@ -293,7 +343,7 @@ fn serve_spawn(control: &mut UnixStream) -> io::Result<()> {
         let code = match CallPage::map(&page_fd, true) {
             Ok(page) => {
                 drop(page_fd);
-                super::serve::child_main(&paths, child_ends, err_w, memory, page)
+                super::serve::child_main(paths, child_ends, err_w, memory, page)
             }
             Err(_) => 1,
         };
@@ -331,7 +381,7 @@ fn serve_reap(control: &mut UnixStream) -> io::Result<()> {
         }
         std::thread::sleep(Duration::from_millis(1));
     }
-    control.write_all(&status.to_le_bytes())
+    NoSigPipe(control).write_all(&status.to_le_bytes())
 }
 
 /// A message header over one data buffer and a control buffer (the pointers it holds are
@@ -367,7 +417,7 @@ fn send_fds(to: &UnixStream, pid: i32, fds: &[RawFd]) -> io::Result<()> {
         (*cmsg).cmsg_len = libc::CMSG_LEN(fd_bytes) as _;
         std::ptr::copy_nonoverlapping(fds.as_ptr(), libc::CMSG_DATA(cmsg) as *mut RawFd, fds.len());
         check(
-            libc::sendmsg(to.as_raw_fd(), &msg, 0) as libc::c_int,
+            libc::sendmsg(to.as_raw_fd(), &msg, libc::MSG_NOSIGNAL) as libc::c_int,
             "sendmsg",
         )?;
     }
@@ -438,5 +488,68 @@ fn signal_name(sig: i32) -> &'static str {
         libc::SIGTRAP => "SIGTRAP",
         libc::SIGSYS => "SIGSYS",
         _ => "signal",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The lowest descriptor number this process has free.
+    fn lowest_free_fd() -> libc::rlim_t {
+        // SAFETY: duplicating and closing a descriptor of this process.
+        unsafe {
+            let fd = libc::dup(0);
+            assert!(fd >= 0);
+            libc::close(fd);
+            fd as libc::rlim_t
+        }
+    }
+
+    /// A child that cannot be made for want of descriptors (as for want of processes or
+    /// memory) is an answer with its errno: the zygote goes on serving, where it used to
+    /// exit and leave every later episode with "the zygote went away". No child is forked
+    /// here: the zygote's side runs on a thread of this process, with this process's
+    /// descriptor limit lowered so that its first socket pair fails. (The limit is the
+    /// process's: nextest runs each test in a process of its own.)
+    #[test]
+    fn a_child_the_zygote_cannot_make_is_an_error_reply_and_the_zygote_goes_on() {
+        let (host, mut zygote_end) = UnixStream::pair().unwrap();
+        let zygote = Zygote {
+            control: Mutex::new(host),
+        };
+        let served = std::thread::spawn(move || {
+            let mut answered = 0;
+            loop {
+                let mut tag = [0u8; 1];
+                if zygote_end.read_exact(&mut tag).is_err() {
+                    return answered;
+                }
+                assert_eq!(tag[0], SPAWN);
+                serve_spawn(&mut zygote_end).expect("the zygote answers and goes on");
+                answered += 1;
+            }
+        });
+        let mut limit = libc::rlimit {
+            rlim_cur: 0,
+            rlim_max: 0,
+        };
+        // SAFETY: reading and setting this process's own limit.
+        unsafe {
+            assert_eq!(libc::getrlimit(libc::RLIMIT_NOFILE, &mut limit), 0);
+            let low = libc::rlimit {
+                rlim_cur: lowest_free_fd(),
+                rlim_max: limit.rlim_max,
+            };
+            assert_eq!(libc::setrlimit(libc::RLIMIT_NOFILE, &low), 0);
+        }
+        let got = zygote.spawn(&[Path::new("/nonexistent/libskill.so")], 0);
+        // SAFETY: as above.
+        unsafe { assert_eq!(libc::setrlimit(libc::RLIMIT_NOFILE, &limit), 0) };
+        let e = got.err().expect("no descriptors to make a child with");
+        assert_eq!(e.raw_os_error(), Some(libc::EMFILE), "{e}");
+        drop(zygote);
+        // Tried again after short waits, each try answered.
+        assert_eq!(served.join().unwrap(), 6);
     }
 }
