@@ -226,9 +226,11 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 .filter(|i| !log.done().contains_key(&(first_index + i)))
                 .collect();
             let bar = progress_bar(pending.len() as u64, "eval");
+            let cores = crate::parallel::cores();
+            crate::plugins::prestart(&sequence, pending.len(), cores);
             let logged = crate::parallel::map(
                 &pending,
-                crate::parallel::cores(),
+                cores,
                 |&i| {
                     let o = run_expert(&sequence, &episodes[i].spec(&task, camera), None);
                     let l = Logged {
@@ -251,7 +253,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             }
             // The children of isolated plugins start while the model loads.
             let in_flight = crate::eval::episodes_in_flight(args.batch.size);
-            crate::plugins::prestart(&sequence, episodes.len().min(in_flight));
+            crate::plugins::prestart(&sequence, episodes.len() * args.models.len(), in_flight);
             backbone::init_threads();
             let device = args.device.resolve()?;
             let engine = args.batch.inference.resolve(device)?;

@@ -148,11 +148,11 @@ fn isolated_pools(sequence: &[&Plugin]) -> Vec<Arc<ChildPool>> {
         .collect()
 }
 
-/// Start in the background the children that the first `episodes` episodes of `sequence`
-/// will take (nothing when none of its plugins is isolated); see
-/// [`super::isolate::prestart_group`].
-pub fn prestart(sequence: &[&Plugin], episodes: usize) {
-    prestart_group(&isolated_pools(sequence), episodes);
+/// Start in the background, at most `ahead` at a time, the children that the next
+/// `episodes` episodes of `sequence` will take (nothing when none of its plugins is
+/// isolated); see [`super::isolate::prestart_group`].
+pub fn prestart(sequence: &[&Plugin], episodes: usize, ahead: usize) {
+    prestart_group(&isolated_pools(sequence), episodes, ahead);
 }
 
 /// A fresh instance of each plugin of `sequence` (an episode's), in order: the in-process

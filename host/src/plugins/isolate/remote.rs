@@ -138,36 +138,21 @@ impl ChildPool {
     }
 }
 
-/// The children serving one sequence of plugin files, idle between episodes.
+/// The children started ahead for one sequence of plugin files, never used yet.
 struct GroupPool {
     members: Vec<Member>,
     idle: Mutex<Vec<Vec<Child>>>,
 }
 
-/// Every sequence's pool, so that an episode takes the child an earlier one left.
+/// Every sequence's pool, so that an episode takes a child started for it ahead.
 static GROUPS: Mutex<Vec<Arc<GroupPool>>> = Mutex::new(Vec::new());
 
-/// Where an episode's connections go back when its skills are dropped: the group's idle
-/// children once every one is back in a state to serve the next episode.
-struct Slot {
-    group: Arc<GroupPool>,
-    back: Mutex<Vec<Option<Child>>>,
-}
-
-impl Drop for Slot {
-    fn drop(&mut self) {
-        let back = std::mem::take(self.back.get_mut().unwrap());
-        if back.iter().all(Option::is_some) {
-            let children = back.into_iter().map(|c| c.expect("checked")).collect();
-            self.group.idle.lock().unwrap().push(children);
-        }
-        // Otherwise dropping the rest closes their sockets, which ends the child.
-    }
-}
-
 /// Fresh instances of the isolated plugins `pools` (an episode's, in sequence order),
-/// served by as few children as they take (one, up to 16 plugins): an idle child told
-/// `new` on each connection, or a new one.
+/// served by as few children as they take (one, up to 16 plugins): children of their own,
+/// started ahead by [`prestart_group`] or now, never ones an earlier episode used, so that
+/// nothing a plugin keeps in its statics, leaks or allocates carries from one episode
+/// into the next (its result would then depend on which episodes ran before it in that
+/// child, and its memory limit would be spent by them).
 pub fn instantiate_group(pools: &[Arc<ChildPool>]) -> Result<Vec<RemoteSkill>, PluginFault> {
     let mut skills = Vec::with_capacity(pools.len());
     for part in pools.chunks(MAX_MEMBERS) {
@@ -208,22 +193,31 @@ fn spawn_child(pools: &[Arc<ChildPool>], members: Vec<Member>) -> Result<Vec<Chi
     Ok(children)
 }
 
-/// Start, on a thread of their own, the children `episodes` episodes of the isolated
-/// plugins `pools` will take, and leave them idle for those episodes: a run calls this
-/// before loading its model, so that the starts overlap the load instead of the episodes'
-/// first ticks. A child that fails to start is dropped here; the episode that would have
-/// taken it starts its own and reports the fault.
-pub fn prestart_group(pools: &[Arc<ChildPool>], episodes: usize) {
-    if pools.is_empty() || episodes == 0 {
+/// Start, on a thread of their own, the children the next `episodes` episodes of the
+/// isolated plugins `pools` will take, keeping at most `ahead` of them idle: a run calls
+/// this before its first episode (and before loading its model, so that the starts overlap
+/// the load), and an episode then rarely waits for its child to start. A child that fails
+/// to start ends this; the episode that would have taken it starts its own and reports
+/// the fault.
+pub fn prestart_group(pools: &[Arc<ChildPool>], episodes: usize, ahead: usize) {
+    if pools.is_empty() || episodes == 0 || ahead == 0 {
         return;
     }
     let pools = pools.to_vec();
     std::thread::spawn(move || {
-        for part in pools.chunks(MAX_MEMBERS) {
-            let members: Vec<Member> = part.iter().map(|p| p.member()).collect();
-            let group = group_of(&members);
-            for _ in 0..episodes {
-                match spawn_child(part, members.clone()) {
+        let parts: Vec<(&[Arc<ChildPool>], Arc<GroupPool>)> = pools
+            .chunks(MAX_MEMBERS)
+            .map(|part| {
+                let members: Vec<Member> = part.iter().map(|p| p.member()).collect();
+                (part, group_of(&members))
+            })
+            .collect();
+        for _ in 0..episodes {
+            for (part, group) in &parts {
+                while group.idle.lock().unwrap().len() >= ahead {
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                match spawn_child(part, group.members.clone()) {
                     Ok(children) => group.idle.lock().unwrap().push(children),
                     Err(_) => return,
                 }
@@ -240,10 +234,6 @@ fn instantiate_one_child(pools: &[Arc<ChildPool>]) -> Result<Vec<RemoteSkill>, P
         Some(c) => c,
         None => spawn_child(pools, members)?,
     };
-    let slot = Arc::new(Slot {
-        group,
-        back: Mutex::new((0..children.len()).map(|_| None).collect()),
-    });
     let mut skills = Vec::with_capacity(children.len());
     for mut child in children.drain(..) {
         let reply = child.exchange(Writer::frame(Request::New as u8), "new")?;
@@ -252,7 +242,6 @@ fn instantiate_one_child(pools: &[Arc<ChildPool>]) -> Result<Vec<RemoteSkill>, P
             index: child.index,
             child: Some(child),
             tests: None,
-            slot: slot.clone(),
         };
         skill.decode(&reply, "new", |_| Ok(()))?;
         skills.push(skill);
@@ -319,21 +308,6 @@ pub struct RemoteSkill {
     /// `None` once the child has died or was killed: every later call fails at once.
     child: Option<Child>,
     tests: Option<Tests>,
-    slot: Arc<Slot>,
-}
-
-impl Drop for RemoteSkill {
-    fn drop(&mut self) {
-        if self.child.is_some() {
-            // A reply still in flight would answer the next episode's first call.
-            if self.settle().is_err() || self.tests.as_ref().is_some_and(|t| t.acted) {
-                return;
-            }
-            if let Some(child) = self.child.take() {
-                self.slot.back.lock().unwrap()[self.index] = Some(child);
-            }
-        }
-    }
 }
 
 impl RemoteSkill {
