@@ -243,7 +243,7 @@ fn instantiate_one_child(pools: &[Arc<ChildPool>]) -> Result<Vec<RemoteSkill>, P
             child: Some(child),
             tests: None,
         };
-        skill.decode(&reply, "new", |_| Ok(()))?;
+        skill.decode(&reply, "new", Request::New, |_| Ok(()))?;
         skills.push(skill);
     }
     Ok(skills)
@@ -345,7 +345,12 @@ impl RemoteSkill {
             let reply = child.receive("success")?;
             self.child = Some(child);
             let (with_act, many, asked) = (t.with_act, t.many, t.views.len());
-            let (results, acted) = self.decode(&reply, "success", |r| {
+            let asked_as = match (many, with_act) {
+                (true, _) => Request::TestsMany,
+                (false, true) => Request::TestsAct,
+                (false, false) => Request::Tests,
+            };
+            let (results, acted) = self.decode(&reply, "success", asked_as, |r| {
                 let results = if many {
                     read_tests_many(r, asked)?
                 } else {
@@ -366,7 +371,7 @@ impl RemoteSkill {
         let mut child = self.child.take().ok_or_else(|| self.gone("act"))?;
         let reply = child.receive("act")?;
         self.child = Some(child);
-        self.decode(&reply, "act", |r| r.expert_step())
+        self.decode(&reply, "act", Request::Act, |r| r.expert_step())
     }
 
     /// A call and its decoded value.
@@ -377,23 +382,28 @@ impl RemoteSkill {
         get: impl FnOnce(&mut Reader) -> wire::Got<T>,
     ) -> Result<T, PluginFault> {
         self.settle()?;
+        let asked = request.tag();
         let mut child = self.child.take().ok_or_else(|| self.gone(call))?;
         let reply = child.exchange(request, call)?;
         self.child = Some(child);
-        self.decode(&reply, call, get)
+        self.decode(&reply, call, asked, get)
     }
 
-    /// Decode a reply: `OK` and a value, or the skill's own error.
+    /// Decode a reply to `asked`: its tag, then `OK` and a value, or the skill's own error.
+    /// A reply tagged for another request (a child out of step with the host, or one that
+    /// writes what it likes) is garbled, not read as this one's.
     fn decode<T>(
         &mut self,
         reply: &[u8],
         call: &'static str,
+        asked: Request,
         get: impl FnOnce(&mut Reader) -> wire::Got<T>,
     ) -> Result<T, PluginFault> {
         let mut r = Reader::new(reply);
         let value = r
             .u8()
-            .and_then(|_| r.result(get))
+            .and_then(|tag| wire::expect_tag(tag, asked))
+            .and_then(|()| r.result(get))
             .and_then(|v| r.end().map(|()| v));
         match value {
             Ok(Ok(v)) => Ok(v),
@@ -561,7 +571,7 @@ impl RemoteSkill {
         let asked = views.len();
         let mut r = Reader::new(&reply);
         let parsed = (|| -> wire::Got<Vec<Option<Vec<TestResults>>>> {
-            r.u8()?;
+            wire::expect_tag(r.u8()?, Request::TestsGroup)?;
             if r.u8()? != wire::OK {
                 return Err("a group's tests refused".into());
             }

@@ -122,6 +122,18 @@ impl Write for NoSigPipe<'_> {
     }
 }
 
+/// `Ok` when a reply's `tag` is that of the request `asked`.
+pub fn expect_tag(tag: u8, asked: Request) -> Got<()> {
+    if tag == asked as u8 {
+        Ok(())
+    } else {
+        Err(format!(
+            "a reply tagged {tag} came to a {asked:?} request (tag {})",
+            asked as u8
+        ))
+    }
+}
+
 /// A frame being written.
 #[derive(Default)]
 pub struct Writer(pub Vec<u8>);
@@ -132,6 +144,11 @@ impl Writer {
         w.0.extend_from_slice(&[0; 4]);
         w.u8(tag);
         w
+    }
+
+    /// The request (or reply) tag it was made with.
+    pub fn tag(&self) -> Request {
+        Request::from_u8(self.0[4]).expect("frames are made with a request's tag")
     }
 
     /// Fill in the length and write the frame in one call.
@@ -591,5 +608,19 @@ mod no_sigpipe_tests {
         let mut frame = Writer::frame(Request::Act as u8);
         let e = frame.send(&mut NoSigPipe(&ours)).unwrap_err();
         assert_eq!(e.kind(), io::ErrorKind::BrokenPipe);
+    }
+}
+
+#[cfg(test)]
+mod tag_tests {
+    use super::*;
+
+    #[test]
+    fn a_reply_is_read_only_as_the_request_it_is_tagged_for() {
+        let reply = Writer::frame(Request::Descriptor as u8);
+        assert_eq!(reply.tag(), Request::Descriptor);
+        assert!(expect_tag(reply.0[4], Request::Descriptor).is_ok());
+        let e = expect_tag(reply.0[4], Request::Act).unwrap_err();
+        assert!(e.contains("Act request"), "{e}");
     }
 }
