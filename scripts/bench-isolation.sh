@@ -25,6 +25,7 @@ declare -A t
 for what in expert model; do
     for _ in $(seq "${ROUNDS:-4}"); do for iso in none all; do
         declare -n args=$what
+        rm -rf "${out:?}/$what-$iso"
         s=$(time_run "${args[@]}" --isolate "$iso" --out "$out/$what-$iso")
         t[$what-$iso]="${t[$what-$iso]:-} $s"
     done; done

@@ -26,6 +26,7 @@ for model in "$@"; do
     total=0
     for seed in $seeds; do
         out="out/$prefix-$name-$seed"
+        rm -rf "$out"
         # shellcheck disable=SC2086
         ./target/release/must eval --task tasks/pick-n-pack.toml --policy model --model "$model" \
             --episodes-per-goal 10 --seed "$seed" --infer-every 10 ${EVAL_FLAGS:-} --out "$out" \

@@ -9,6 +9,9 @@ cd "$(dirname "$0")/.."
 source scripts/env.sh
 cargo build --release --workspace
 ./target/release/must skills --model models/default
+# The main job's folder is this script's to rewrite (eval refuses an earlier run's folder),
+# unless the run is to continue it.
+case " $* " in *" --resume "*) ;; *) rm -rf out/model-eval-10 ;; esac
 ./target/release/must eval --task tasks/pick-n-pack.toml --policy model \
     --model models/default --model models/single-head \
     --episodes-per-goal 10 --seed 1000 --out out/model-eval-10 "$@"

@@ -13,6 +13,7 @@ out="${OUT:-models/default}"
 rm -rf "$out"
 ./target/release/must expand --model "$base" --skill center --task tasks/center-n-pack.toml \
     --out "$out" --seed "${SEED:-0}"
+rm -rf out/center-n-pack out/regress
 ./target/release/must eval --task tasks/center-n-pack.toml --policy model --model "$out" \
     --episodes-per-goal 10 --seed 1000 --out out/center-n-pack
 ./target/release/must regress --model "$out" --out out/regress

@@ -33,6 +33,7 @@ for policy in $policies; do
     trained+=(--model "$out")
 done
 for mode in language image; do
+    rm -rf "$models/eval-$mode-s$seed"
     ./target/release/must eval --task tasks/pick-n-pack.toml --policy model "${trained[@]}" \
         --objects "$objects,bottle-1,bottle-2" --goal-mode "$mode" --episodes-per-goal 10 \
         --seed 3000 --out "$models/eval-$mode-s$seed" --videos 0 --plots 0

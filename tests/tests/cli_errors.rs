@@ -394,3 +394,43 @@ fn train_runs_with_an_outside_plugin_folder() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
 }
+
+/// `eval` (and `regress --out`) into the folder of an earlier run is refused, naming it,
+/// and leaves that run as it was; `--resume` continues it.
+#[test]
+fn eval_never_writes_over_an_earlier_run() {
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("r");
+    let out_s = out.to_str().unwrap();
+    let eval = |extra: &[&str]| {
+        let mut args = vec![
+            "eval",
+            "--task",
+            "tasks/pick-n-pack.toml",
+            "--episodes-per-goal",
+            "1",
+            "--out",
+            out_s,
+        ];
+        args.extend_from_slice(extra);
+        must(&args)
+    };
+    assert!(eval(&[]).status.success());
+    let report = std::fs::read(out.join("report.json")).unwrap();
+    let e = one_error(&eval(&["--seed", "5"]));
+    assert!(e.contains(out_s) && e.contains("earlier run"), "{e}");
+    assert_eq!(std::fs::read(out.join("report.json")).unwrap(), report);
+    assert!(eval(&["--resume"]).status.success());
+    let e = one_error(&must(&[
+        "regress",
+        "--model",
+        "models/default",
+        "--skill",
+        "flip",
+        "--episodes",
+        "1",
+        "--out",
+        out_s,
+    ]));
+    assert!(e.contains("earlier run"), "{e}");
+}

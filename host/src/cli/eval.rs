@@ -172,6 +172,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let objects = resolve_objects(&args.objects, &task, &catalogue)?;
     let (reg, sequence) = args.plugins.load_for_task(&task)?;
     let sequence: Vec<&_> = sequence.iter().collect();
+    crate::eval::log::refuse_earlier_run(&args.out, args.resume)?;
     create_dir(&args.out)?;
 
     if args.policy == Policy::Expert {

@@ -402,6 +402,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     if args.resume && args.out.is_none() {
         anyhow::bail!("--resume needs --out: the episode log it continues is kept there");
     }
+    if let Some(out) = &args.out {
+        crate::eval::log::refuse_earlier_run(out, args.resume)?;
+    }
     let total: usize = suites.iter().map(|s| s.2 as usize).sum();
     let part = shard.range(total);
     // Each finished episode is logged as it finishes (with --out), for --resume; the old

@@ -124,6 +124,25 @@ fn read_entries<'a>(lines: impl Iterator<Item = &'a str>) -> BTreeMap<usize, Log
 
 /// The episodes in the log at `path`, whatever run it is (for a report written as the run
 /// stops).
+/// Refuse an output folder that holds an earlier run (a report or an episode log) unless
+/// the run continues it: writing over it would lose that run without a word, as `train`,
+/// `collect` and `expand` never do.
+pub fn refuse_earlier_run(out: &Path, resume: bool) -> anyhow::Result<()> {
+    if resume {
+        return Ok(());
+    }
+    for earlier in ["report.json", "episodes"] {
+        if out.join(earlier).exists() {
+            anyhow::bail!(
+                "{} holds an earlier run ({earlier}); choose another --out, remove it, or add \
+                 --resume to continue that run",
+                out.display()
+            );
+        }
+    }
+    Ok(())
+}
+
 pub fn read_log(path: &Path) -> anyhow::Result<Vec<Logged>> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("episode log {}", path.display()))?;
