@@ -5,6 +5,7 @@ pub mod cli;
 pub mod dataset;
 pub mod episode;
 pub mod eval;
+pub mod exit;
 pub mod frozen;
 /// Files and folders that appear whole or not at all (the workspace's one scheme).
 pub use atomic_fs as fsutil;

@@ -17,7 +17,7 @@ fn main() -> ExitCode {
         Err(err) => {
             // `{:#}` puts the whole cause chain on one line.
             eprintln!("error: {err:#}");
-            ExitCode::from(2)
+            ExitCode::from(must::exit::status_of(&err))
         }
     }
 }

@@ -287,7 +287,8 @@ fn finetuning_one_skill_changes_only_its_head_and_its_progress_row() {
 /// The one error line of a refused run, after checking its exit status is 2.
 fn refused(args: &[&str]) -> String {
     let o = must(args);
-    assert_eq!(o.status.code(), Some(2), "{}{}", stdout(&o), stderr(&o));
+    // A failure of the machine, not of the request: exit status 5.
+    assert_eq!(o.status.code(), Some(5), "{}{}", stdout(&o), stderr(&o));
     let errs = error_lines(&o);
     assert_eq!(errs.len(), 1, "{errs:?}");
     errs[0].clone()

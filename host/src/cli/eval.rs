@@ -439,7 +439,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
 }
 
 /// Exit status of a run in which some episodes failed through a plugin fault.
-pub const PLUGIN_FAULT_EXIT: u8 = 3;
+pub const PLUGIN_FAULT_EXIT: u8 = crate::exit::PLUGIN_FAULT;
 
 /// 0, or [`PLUGIN_FAULT_EXIT`] with a line saying so when `faults` episodes failed that way.
 pub fn fault_status(faults: usize) -> ExitCode {

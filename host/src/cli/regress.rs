@@ -280,7 +280,7 @@ impl RegressReport {
         if self.skills.values().all(|v| v.passed) {
             ExitCode::SUCCESS
         } else {
-            ExitCode::from(1)
+            ExitCode::from(crate::exit::REGRESSION)
         }
     }
 }

@@ -147,6 +147,6 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     Ok(if errors.is_empty() {
         ExitCode::SUCCESS
     } else {
-        ExitCode::from(2)
+        ExitCode::from(crate::exit::USAGE)
     })
 }

@@ -209,11 +209,12 @@ pub fn train_parts(
             progress: progress_loss.unwrap_or(0.0),
         };
         if !(point.action.is_finite() && point.progress.is_finite()) {
-            anyhow::bail!(
+            return Err(crate::exit::RuntimeFailure(format!(
                 "training diverged at step {step} (action loss {}, progress loss {})",
                 point.action,
                 point.progress
-            );
+            ))
+            .into());
         }
         losses.push(point);
         tick(step, &point);

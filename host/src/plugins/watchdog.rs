@@ -8,7 +8,7 @@ use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
 /// Exit status of a run stopped because an in-process plugin call hung.
-pub const HUNG_EXIT: u8 = 4;
+pub const HUNG_EXIT: u8 = crate::exit::HANG;
 
 /// One thread's call in flight.
 struct Slot {

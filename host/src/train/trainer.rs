@@ -330,13 +330,14 @@ pub fn train(
         // A non-finite loss has already poisoned the weights it updated: stop, and leave
         // the last checkpoint as it was.
         if !(point.action.is_finite() && point.progress.is_finite()) {
-            anyhow::bail!(
+            return Err(crate::exit::RuntimeFailure(format!(
                 "training diverged at step {step} (action loss {}, progress loss {}); the \
                  newest checkpoint in {} is from before it",
                 point.action,
                 point.progress,
                 checkpoint_root(&opts.out).display()
-            );
+            ))
+            .into());
         }
         if let Some(e) = ema.as_mut() {
             e.update();

@@ -1,0 +1,69 @@
+//! The exit statuses of `must`, one for each way a run can end, so that a script or CI can
+//! tell a mistake in what it asked for from a failure of the machine, a regression or a
+//! plugin at fault.
+
+use std::io;
+
+/// Done.
+pub const DONE: u8 = 0;
+/// `regress` found a skill below its floor (or worse than `--against`'s).
+pub const REGRESSION: u8 = 1;
+/// The request was wrong: a flag, a value, a file or folder to read or to write to.
+pub const USAGE: u8 = 2;
+/// Some episodes failed through a plugin fault (a panic, a refusal, a crash, a time-out).
+pub const PLUGIN_FAULT: u8 = 3;
+/// An in-process plugin call hung and the run stopped with what it had finished.
+pub const HANG: u8 = 4;
+/// The run itself failed where the request was good: the disk full or failing, memory
+/// exhausted, a training that diverged.
+pub const RUNTIME: u8 = 5;
+
+/// A failure of the run rather than of the request, for [`status_of`] to tell apart.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct RuntimeFailure(pub String);
+
+/// The exit status an error ends `must` with: [`RUNTIME`] when any cause in its chain is a
+/// [`RuntimeFailure`] or an I/O error of the machine (no room, no memory, a device error),
+/// [`USAGE`] otherwise.
+pub fn status_of(err: &anyhow::Error) -> u8 {
+    let runtime = err.chain().any(|cause| {
+        cause.is::<RuntimeFailure>()
+            || cause
+                .downcast_ref::<io::Error>()
+                .is_some_and(is_machine_failure)
+    });
+    if runtime { RUNTIME } else { USAGE }
+}
+
+fn is_machine_failure(e: &io::Error) -> bool {
+    matches!(
+        e.kind(),
+        io::ErrorKind::StorageFull | io::ErrorKind::QuotaExceeded | io::ErrorKind::FileTooLarge
+            | io::ErrorKind::OutOfMemory
+    ) || matches!(
+        e.raw_os_error(),
+        Some(libc::EIO | libc::ENOSPC | libc::EDQUOT | libc::EFBIG | libc::ENOMEM)
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use anyhow::Context;
+
+    #[test]
+    fn a_failure_of_the_machine_or_the_training_is_told_from_a_bad_request() {
+        let full = Err::<(), _>(io::Error::from_raw_os_error(libc::ENOSPC))
+            .context("writing models/x/backbone.safetensors")
+            .unwrap_err();
+        assert_eq!(status_of(&full), RUNTIME);
+        let diverged: anyhow::Error = RuntimeFailure("training diverged at step 3".into()).into();
+        assert_eq!(status_of(&diverged.context("training")), RUNTIME);
+        let missing = Err::<(), _>(io::Error::from(io::ErrorKind::NotFound))
+            .context("tasks/nope.toml")
+            .unwrap_err();
+        assert_eq!(status_of(&missing), USAGE);
+        assert_eq!(status_of(&anyhow::anyhow!("--episodes must be at least 1")), USAGE);
+    }
+}
