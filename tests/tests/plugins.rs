@@ -60,6 +60,56 @@ fn a_file_that_is_not_a_plugin_is_named_and_skipped() {
     assert!(stdout(&o).contains("flip"), "good plugins are still listed");
 }
 
+/// One bad file in a plugin folder stops no command that does not need it: it is a
+/// warning naming the file, and a task whose skill is missing names it among the files
+/// that could not be loaded.
+#[test]
+fn a_bad_file_in_a_plugin_folder_is_skipped_by_a_task_that_does_not_need_it() {
+    let d = dir();
+    std::fs::write(d.path().join("libjunk.so"), b"this is not an ELF file").unwrap();
+    let plugins = d.path().to_str().unwrap();
+    let out = d.path().join("eval");
+    let o = must(&[
+        "eval",
+        "--task",
+        "tasks/pick-n-pack.toml",
+        "--episodes-per-goal",
+        "1",
+        "--plugins",
+        plugins,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let warned = stderr(&o)
+        .lines()
+        .filter(|l| l.starts_with("warning:") && l.contains("libjunk.so"))
+        .count();
+    assert_eq!(warned, 1, "{}", stderr(&o));
+    let task = d.path().join("wave.toml");
+    std::fs::write(
+        &task,
+        "name='w'\nsequence=['wave']\ngoals=['top-left']\nobjects=['long-box']\nstep_limit=80\nhold_steps=1\n",
+    )
+    .unwrap();
+    let o = must(&[
+        "eval",
+        "--task",
+        task.to_str().unwrap(),
+        "--plugins",
+        plugins,
+        "--out",
+        d.path().join("eval-wave").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    let errs = error_lines(&o);
+    assert_eq!(errs.len(), 1, "{errs:?}");
+    assert!(
+        errs[0].contains("skill `wave`") && errs[0].contains("could not load") && errs[0].contains("libjunk.so"),
+        "{errs:?}"
+    );
+}
+
 #[test]
 fn a_plugin_of_another_api_major_is_refused_with_both_versions() {
     let d = dir();

@@ -101,11 +101,20 @@ impl PluginArgs {
         Ok(reg)
     }
 
-    /// Discover, and refuse if any plugin file failed (every failure printed, the last
-    /// one the error).
+    /// Discover, and go on with the plugins that loaded. A file that is not a usable plugin
+    /// (not a shared library, another API, a crash on loading) is a `warning:` line naming
+    /// it and why: one bad file in a folder does not stop a command that never needed it,
+    /// and a command that needs a skill no plugin gave names the files that failed (see
+    /// [`Registry::missing`]). Two files of one skill are refused (every such pair printed, the
+    /// last one the error): which of them would run is in doubt.
     pub fn load_all(&self) -> anyhow::Result<Registry> {
         let reg = self.discover()?;
-        if let Some((last, rest)) = reg.errors.split_last() {
+        let (duplicates, unusable): (Vec<_>, Vec<_>) =
+            reg.errors.iter().partition(|e| e.duplicate);
+        for e in unusable {
+            eprintln!("warning: {e} (skipped)");
+        }
+        if let Some((last, rest)) = duplicates.split_last() {
             for e in rest {
                 eprintln!("error: {e}");
             }
@@ -114,21 +123,16 @@ impl PluginArgs {
         Ok(reg)
     }
 
-    /// Discover, refuse if any plugin file failed, and resolve the task's sequence.
+    /// Discover (as [`load_all`](Self::load_all)) and resolve the task's sequence.
     pub fn load_for_task(&self, task: &Task) -> anyhow::Result<(Registry, Vec<Plugin>)> {
         let reg = self.load_all()?;
         let mut sequence = Vec::new();
         for name in &task.sequence {
             let p = reg.get(name).ok_or_else(|| {
-                let known: Vec<&str> = reg.plugins.iter().map(|p| p.name()).collect();
                 anyhow::anyhow!(
-                    "task file {}: skill `{name}` is not provided by any plugin (found: {})",
+                    "task file {}: {}",
                     task.path.display(),
-                    if known.is_empty() {
-                        "none".to_string()
-                    } else {
-                        known.join(", ")
-                    }
+                    reg.missing(name)
                 )
             })?;
             sequence.push(p.clone());
@@ -136,3 +140,4 @@ impl PluginArgs {
         Ok((reg, sequence))
     }
 }
+

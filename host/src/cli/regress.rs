@@ -338,7 +338,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     for name in &skills {
         let plugin = registry
             .get(name)
-            .ok_or_else(|| anyhow::anyhow!("--skill {name}: no plugin provides it"))?;
+            .ok_or_else(|| anyhow::anyhow!("--skill {name}: {}", registry.missing(name)))?;
         if model.head_index(name).is_none() {
             anyhow::bail!(
                 "--skill {name}: {} has no head for it (expand it first)",

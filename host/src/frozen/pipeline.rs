@@ -145,14 +145,10 @@ impl Drop for TempData {
 pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64) + Send) -> anyhow::Result<Summary> {
     let started = Instant::now();
     let file = backbone::read_model_file(req.model_dir)?;
-    let plugin = req.registry.get(req.skill).ok_or_else(|| {
-        let known: Vec<&str> = req.registry.plugins.iter().map(|p| p.name()).collect();
-        anyhow::anyhow!(
-            "--skill {}: no plugin provides it (found: {})",
-            req.skill,
-            known.join(", ")
-        )
-    })?;
+    let plugin = req
+        .registry
+        .get(req.skill)
+        .ok_or_else(|| anyhow::anyhow!("--skill {}: {}", req.skill, req.registry.missing(req.skill)))?;
     let catalogue = Catalogue::builtin();
     let task = req
         .task
@@ -175,8 +171,9 @@ pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64) + Send) -> anyhow
             for name in &task.sequence {
                 sequence.push(req.registry.get(name).ok_or_else(|| {
                     anyhow::anyhow!(
-                        "task file {}: skill `{name}` is not provided by any plugin",
-                        task.path.display()
+                        "task file {}: {}",
+                        task.path.display(),
+                        req.registry.missing(name)
                     )
                 })?);
             }

@@ -41,6 +41,9 @@ const BUILTIN_PREFIX: &str = "libmust_skill_";
 pub struct LoadError {
     pub path: PathBuf,
     pub reason: String,
+    /// The file is a usable plugin, but of a skill an earlier file already provides: which
+    /// one a command would run is then in doubt.
+    pub duplicate: bool,
 }
 
 impl std::fmt::Display for LoadError {
@@ -172,12 +175,17 @@ impl Registry {
                                 first.path.display()
                             ),
                             path,
+                            duplicate: true,
                         });
                     } else {
                         reg.plugins.push(plugin);
                     }
                 }
-                Err(reason) => reg.errors.push(LoadError { path, reason }),
+                Err(reason) => reg.errors.push(LoadError {
+                    path,
+                    reason,
+                    duplicate: false,
+                }),
             }
         }
         Ok(reg)
@@ -185,6 +193,30 @@ impl Registry {
 
     pub fn get(&self, name: &str) -> Option<&Plugin> {
         self.plugins.iter().find(|p| p.name() == name)
+    }
+
+    /// Why `name` is not here, in words: the skills that are, and the files that could not
+    /// be loaded (one of them may be the plugin meant).
+    pub fn missing(&self, name: &str) -> String {
+        let known: Vec<&str> = self.plugins.iter().map(|p| p.name()).collect();
+        let mut why = format!(
+            "skill `{name}` is not provided by any plugin (found: {})",
+            if known.is_empty() {
+                "none".to_string()
+            } else {
+                known.join(", ")
+            }
+        );
+        let failed: Vec<String> = self
+            .errors
+            .iter()
+            .filter(|e| !e.duplicate)
+            .map(|e| e.path.display().to_string())
+            .collect();
+        if !failed.is_empty() {
+            why.push_str(&format!("; could not load: {}", failed.join(", ")));
+        }
+        why
     }
 }
 
