@@ -270,8 +270,23 @@ fn a_dataset_with_a_bad_skill_index_or_a_nan_is_refused_naming_the_episode() {
 #[test]
 fn a_goal_image_for_a_model_without_its_path_is_refused_naming_the_model() {
     let task = repo_root().join("tasks/pick-n-pack.toml");
-    let model = repo_root().join("models/single-head");
+    // The shipped models have the path: a model trained on instructions alone has not.
+    let d = tempfile::tempdir().unwrap();
+    let data = collect_dataset(d.path(), "1", "2");
+    let model = d.path().join("instruction-only");
     let model_s = model.to_str().unwrap();
+    let trained = must(&[
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        model_s,
+        "--steps",
+        "2",
+        "--goal-image-rate",
+        "0",
+    ]);
+    assert!(trained.status.success(), "{}", stderr(&trained));
     let o = eval_with_task(
         &task,
         &[
@@ -285,7 +300,7 @@ fn a_goal_image_for_a_model_without_its_path_is_refused_naming_the_model() {
     );
     let e = one_error(&o);
     assert!(
-        e.contains("models/single-head") && e.contains("goal-image"),
+        e.contains(model_s) && e.contains("goal-image"),
         "{e}"
     );
     let o = eval_with_task(&task, &["--goal-mode", "image"]);

@@ -207,6 +207,19 @@ fn a_killed_run_keeps_its_last_checkpoint_and_resumes() {
     let o = must(&args(true).iter().map(String::as_str).collect::<Vec<_>>());
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stderr(&o).contains("resuming from"), "{}", stderr(&o));
+    // The loss history is the whole run's: every step, the first nine as the killed run
+    // logged them (the same seed and data give the same first steps as a run not killed).
+    let losses = must::train::read_loss_csv(&out).unwrap();
+    let steps: Vec<u64> = losses.iter().map(|p| p.step).collect();
+    assert_eq!(steps, (0..400).collect::<Vec<_>>());
+    let whole = d.path().join("whole");
+    let mut uninterrupted = args(false);
+    let at = uninterrupted.iter().position(|a| *a == out.to_str().unwrap()).unwrap();
+    uninterrupted[at] = whole.to_str().unwrap().into();
+    let o = must(&uninterrupted.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let whole_losses = must::train::read_loss_csv(&whole).unwrap();
+    assert_eq!(losses[..9], whole_losses[..9]);
     let (shipped, done) = backbone::load(&out, tch::Device::Cpu).unwrap();
     assert_eq!(done.training.step, 400);
     assert_eq!(done.training.ema, Some(0.99));

@@ -33,8 +33,8 @@ pub struct Args {
     pub out: PathBuf,
     #[arg(long, value_enum, default_value_t = Policy::Must)]
     pub policy: Policy,
-    /// Optimiser steps (the shipped models: 15 000).
-    #[arg(long, default_value_t = 15_000)]
+    /// Optimiser steps (the shipped models: 20 000).
+    #[arg(long, default_value_t = 20_000)]
     pub steps: u64,
     #[arg(long, default_value_t = 64)]
     pub batch_size: i64,
@@ -78,10 +78,9 @@ pub struct Args {
     pub mixed_batches: bool,
     /// Share of training rows that see their goal as the goal image (the packing tote
     /// with the goal corner marked) instead of the instruction, drawn per row and step, so
-    /// that one model takes either (`eval --goal-mode`). 0 (the shipped models) builds the
-    /// model without the goal-image path and trains on instructions alone;
-    /// scripts/train-four-boxes.sh uses 0.5.
-    #[arg(long, value_name = "SHARE", default_value_t = 0.0)]
+    /// that one model takes either (`eval --goal-mode`); the shipped models use 0.5. 0
+    /// builds the model without the goal-image path and trains on instructions alone.
+    #[arg(long, value_name = "SHARE", default_value_t = 0.5)]
     pub goal_image_rate: f64,
     #[command(flatten)]
     pub device: super::DeviceArgs,
@@ -244,6 +243,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     })?;
     bar.finish_and_clear();
     let secs = started.elapsed().as_secs_f64();
+    // A resumed run's history holds the steps before it too; its speed is of this run's.
+    let ran = losses.len() as u64 - first.map_or(0, |f| f.min(losses.len() as u64));
     let file = model_file(&model, &ds, &samples, &opts, args.steps);
     backbone::save(&model, &file, &args.out)?;
     write_loss_curve(&args.out, &losses)?;
@@ -256,7 +257,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         policy.name(),
         losses.len(),
         secs,
-        losses.len() as f64 * args.batch_size as f64 / secs,
+        ran as f64 * args.batch_size as f64 / secs,
         mean(&|p| p.action),
         mean(&|p| p.progress)
     );

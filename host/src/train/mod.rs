@@ -24,17 +24,27 @@ const LOSS_CSV_HEADER: &str = "step,action_l1,progress_l1";
 
 /// Write `loss.csv` and `loss.png` (action and progress L1 against the step; log scale).
 pub fn write_loss_curve(dir: &Path, losses: &[LossPoint]) -> anyhow::Result<()> {
+    crate::fsutil::write_atomic(&dir.join("loss.csv"), loss_csv(losses).as_bytes())?;
+    draw_loss_curve(dir, losses)
+}
+
+/// `losses` as the text of a `loss.csv`.
+pub fn loss_csv(losses: &[LossPoint]) -> String {
     let mut csv = format!("{LOSS_CSV_HEADER}\n");
     for p in losses {
         csv.push_str(&format!("{},{:.6},{:.6}\n", p.step, p.action, p.progress));
     }
-    crate::fsutil::write_atomic(&dir.join("loss.csv"), csv.as_bytes())?;
-    draw_loss_curve(dir, losses)
+    csv
 }
 
 /// The losses of a model folder's `loss.csv`, as [`write_loss_curve`] wrote them.
 pub fn read_loss_csv(dir: &Path) -> anyhow::Result<Vec<LossPoint>> {
-    let path = dir.join("loss.csv");
+    read_loss_file(&dir.join("loss.csv"))
+}
+
+/// The losses of a file in the form of `loss.csv`.
+pub fn read_loss_file(path: &Path) -> anyhow::Result<Vec<LossPoint>> {
+    let path = path.to_path_buf();
     let csv =
         std::fs::read_to_string(&path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let mut lines = csv.lines().enumerate();

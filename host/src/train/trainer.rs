@@ -55,7 +55,7 @@ pub struct TrainOptions {
 pub const EMA_DIR: &str = "ema";
 
 /// One logged step.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct LossPoint {
     pub step: u64,
     pub action: f64,
@@ -277,7 +277,12 @@ pub fn train(
     let batches = Batches::new(samples, &model.skills, opts);
     let weights = chunk_weights(model.config.chunk_len, opts.chunk_decay).to_device(device);
     let mut parallel = DataParallel::new(&model, opts.replicas, &weights);
-    let mut losses = Vec::new();
+    // A resumed run's loss history starts with the steps before its checkpoint, so that
+    // its `loss.csv` is the whole run's.
+    let mut losses = match &resumed_from {
+        Some(dir) => read_loss_history(dir, start)?,
+        None => Vec::new(),
+    };
     // Fault injection for the tests: die as a kill would, after this many steps, so that a
     // killed run is reproduced exactly rather than raced against.
     let abort_after: Option<u64> = std::env::var("MUST_FAULT_ABORT_AFTER_STEP")
@@ -351,7 +356,7 @@ pub fn train(
         if opts.checkpoint_every > 0
             && ((done % opts.checkpoint_every == 0 && done < opts.steps) || last)
         {
-            save_checkpoint(&model, ema.as_mut(), ds, samples, opts, done)?;
+            save_checkpoint(&model, ema.as_mut(), ds, samples, opts, done, &losses)?;
         }
         if abort_after == Some(done) {
             // No unwinding, no destructors: what is on disk is what a kill leaves.
@@ -447,8 +452,13 @@ fn save_checkpoint(
     samples: &Samples,
     opts: &TrainOptions,
     done: u64,
+    losses: &[LossPoint],
 ) -> anyhow::Result<()> {
     let dir = checkpoint_root(&opts.out).join(format!("step-{done:07}"));
+    // The loss history first (whole or not at all), then the checkpoint that resumes
+    // with it: a checkpoint never lacks its history.
+    crate::fsutil::create_dir(&checkpoint_root(&opts.out))?;
+    crate::fsutil::write_atomic(&loss_history_path(&dir), super::loss_csv(losses).as_bytes())?;
     // The raw weights are no average, whatever the run ships.
     let mut raw = model_file(model, ds, samples, opts, done);
     raw.training.ema = None;
@@ -467,6 +477,27 @@ fn save_checkpoint(
     Ok(())
 }
 
+/// Where the loss history of the checkpoint `dir` is kept: `loss-step-N.csv` beside it.
+fn loss_history_path(dir: &Path) -> PathBuf {
+    let name = dir.file_name().unwrap_or_default().to_string_lossy();
+    dir.with_file_name(format!("loss-{name}.csv"))
+}
+
+/// The losses of the steps before the checkpoint `dir` of step `step`.
+fn read_loss_history(dir: &Path, step: u64) -> anyhow::Result<Vec<LossPoint>> {
+    let path = loss_history_path(dir);
+    let losses = super::read_loss_file(&path)?;
+    let steps: Vec<u64> = losses.iter().map(|p| p.step).collect();
+    if steps != (0..step).collect::<Vec<_>>() {
+        anyhow::bail!(
+            "{}: the loss history of a step-{step} checkpoint must hold steps 0 to {}",
+            path.display(),
+            step.saturating_sub(1)
+        );
+    }
+    Ok(losses)
+}
+
 /// Keep the newest `keep` checkpoints of a run.
 fn prune_checkpoints(out: &Path, keep: usize) {
     let Ok(entries) = std::fs::read_dir(checkpoint_root(out)) else {
@@ -483,7 +514,8 @@ fn prune_checkpoints(out: &Path, keep: usize) {
     steps.sort();
     let n = steps.len().saturating_sub(keep);
     for old in steps.into_iter().take(n) {
-        let _ = std::fs::remove_dir_all(old);
+        let _ = std::fs::remove_dir_all(&old);
+        let _ = std::fs::remove_file(loss_history_path(&old));
     }
 }
 
