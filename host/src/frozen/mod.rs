@@ -40,6 +40,8 @@ pub struct FrozenOptions {
     pub steps: u64,
     pub batch_size: i64,
     pub learning_rate: f64,
+    /// The progress output's peak rate (the same schedule as the head's).
+    pub progress_learning_rate: f64,
     pub seed: u64,
 }
 
@@ -137,11 +139,14 @@ pub fn train_parts(
     let mut progress_opt = match targets.progress {
         ProgressTarget::Keep => None,
         ProgressTarget::Own(i) => {
-            Some(nn::Adam::default().build(&model.progress_outputs[i].1.vs, opts.learning_rate)?)
+            Some(nn::Adam::default().build(
+                &model.progress_outputs[i].1.vs,
+                opts.progress_learning_rate,
+            )?)
         }
         ProgressTarget::SharedRow(_) => Some(
             nn::Adam::default()
-                .build(&row.as_ref().expect("built above").vs, opts.learning_rate)?,
+                .build(&row.as_ref().expect("built above").vs, opts.progress_learning_rate)?,
         ),
     };
     // The head and the progress output draw their batches from streams of their own.
@@ -198,7 +203,7 @@ pub fn train_parts(
                 let loss = (got - want).abs().mean(Kind::Float);
                 opt.zero_grad();
                 loss.backward();
-                opt.set_lr(lr);
+                opt.set_lr(learning_rate(opts.progress_learning_rate, step, opts.steps));
                 opt.step();
                 Some(loss.double_value(&[]))
             }
