@@ -29,10 +29,10 @@ pub struct Optim {
     /// `expand` (a new head), 3e-4 for `finetune` (refining a trained one).
     #[arg(long)]
     pub lr: Option<f64>,
-    /// Peak learning rate of the progress output (same schedule). Default: 5e-4 for
-    /// `expand` (a new output pooling every token of the frozen backbone, which at 3e-3
-    /// stalled at an L1 of 0.13 on a backbone trained on four boxes and both goal modes, and
-    /// reached 0.02 at 5e-4: docs/experiments.md), `--lr` for `finetune`.
+    /// Peak learning rate of the progress output (same schedule). Default: `--lr` (the
+    /// shipped expansion). A new output pooling every token of a backbone trained on four
+    /// boxes and both goal modes stalled at 3e-3 (L1 0.13) and fits at 5e-4 (0.02):
+    /// docs/experiments.md.
     #[arg(long, value_name = "LR")]
     pub progress_lr: Option<f64>,
     /// Seed of the demonstrations' episodes, the new weights and the batches.
@@ -115,16 +115,9 @@ pub struct FinetuneArgs {
 /// Peak learning rates: a new head from scratch, and a trained one refined (at 3e-3 a
 /// fine-tuned center lost 2 of 40 regression episodes; at 3e-4 it kept within noise).
 pub const EXPAND_LR: f64 = 3e-3;
-/// The progress output's peak rate in `expand` (see `Optim::progress_lr`).
-pub const EXPAND_PROGRESS_LR: f64 = 5e-4;
 pub const FINETUNE_LR: f64 = 3e-4;
 
-fn options(
-    steps: u64,
-    optim: &Optim,
-    default_lr: f64,
-    default_progress_lr: Option<f64>,
-) -> anyhow::Result<FrozenOptions> {
+fn options(steps: u64, optim: &Optim, default_lr: f64) -> anyhow::Result<FrozenOptions> {
     if steps == 0 || optim.batch_size <= 0 {
         anyhow::bail!("--steps and --batch-size must be positive");
     }
@@ -132,7 +125,7 @@ fn options(
     if !(lr.is_finite() && lr > 0.0) {
         anyhow::bail!("--lr {lr}: must be a positive number");
     }
-    let progress_lr = optim.progress_lr.or(default_progress_lr).unwrap_or(lr);
+    let progress_lr = optim.progress_lr.unwrap_or(lr);
     if !(progress_lr.is_finite() && progress_lr > 0.0) {
         anyhow::bail!("--progress-lr {progress_lr}: must be a positive number");
     }
@@ -207,7 +200,7 @@ pub fn run_expand(args: ExpandArgs) -> anyhow::Result<ExitCode> {
         mode: Mode::Expand { force: args.force },
         task: Some(&args.task),
         demos,
-        opts: options(args.steps, &args.optim, EXPAND_LR, Some(EXPAND_PROGRESS_LR))?,
+        opts: options(args.steps, &args.optim, EXPAND_LR)?,
         registry: &registry,
         hysteresis: args.hysteresis,
         device: args.optim.device.resolve()?,
@@ -237,7 +230,7 @@ pub fn run_finetune(args: FinetuneArgs) -> anyhow::Result<ExitCode> {
         },
         task: args.task.as_deref(),
         demos,
-        opts: options(args.steps, &args.optim, FINETUNE_LR, None)?,
+        opts: options(args.steps, &args.optim, FINETUNE_LR)?,
         registry: &registry,
         hysteresis: 0.0,
         device: args.optim.device.resolve()?,

@@ -33,8 +33,8 @@ pub struct Args {
     pub out: PathBuf,
     #[arg(long, value_enum, default_value_t = Policy::Must)]
     pub policy: Policy,
-    /// Optimiser steps (the shipped models: 20 000).
-    #[arg(long, default_value_t = 20_000)]
+    /// Optimiser steps (the shipped models: 15 000).
+    #[arg(long, default_value_t = 15_000)]
     pub steps: u64,
     #[arg(long, default_value_t = 64)]
     pub batch_size: i64,
@@ -78,9 +78,10 @@ pub struct Args {
     pub mixed_batches: bool,
     /// Share of training rows that see their goal as the goal image (the packing tote
     /// with the goal corner marked) instead of the instruction, drawn per row and step, so
-    /// that one model takes either (`eval --goal-mode`); the shipped models use 0.5. 0
-    /// builds the model without the goal-image path and trains on instructions alone.
-    #[arg(long, value_name = "SHARE", default_value_t = 0.5)]
+    /// that one model takes either (`eval --goal-mode`). 0 (the shipped models) builds the
+    /// model without the goal-image path and trains on instructions alone;
+    /// scripts/train-four-boxes.sh uses 0.5.
+    #[arg(long, value_name = "SHARE", default_value_t = 0.0)]
     pub goal_image_rate: f64,
     #[command(flatten)]
     pub device: super::DeviceArgs,

@@ -20,7 +20,7 @@ const CORNER_GAP: f32 = 0.02;
 /// Gap the expert aims for: past the wall. The cell's tool yields where the held object
 /// meets a wall, so the slide stops there; a learned slide that falls a few centimetres
 /// short of this aim still ends at the wall, inside the tolerance.
-const AIM_GAP: f32 = -0.04;
+const AIM_GAP: f32 = -0.015;
 /// Gap at which a side counts as at its wall (the slide is over when both are).
 /// (The cell's tool stops the held object 2 mm short of a wall.)
 const AT_WALL: f32 = 0.004;
