@@ -102,7 +102,8 @@ fn swap_into_place(new: &Path, old: &Path) -> anyhow::Result<()> {
         }
     }
     let aside = sibling(old, "old");
-    std::fs::rename(old, &aside).map_err(|e| anyhow::anyhow!("replacing {}: {e}", old.display()))?;
+    std::fs::rename(old, &aside)
+        .map_err(|e| anyhow::anyhow!("replacing {}: {e}", old.display()))?;
     if let Err(e) = std::fs::rename(new, old) {
         let _ = std::fs::rename(&aside, old);
         anyhow::bail!("moving the folder into {}: {e}", old.display());

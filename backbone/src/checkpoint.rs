@@ -330,8 +330,9 @@ fn part_file(part: &str) -> String {
     format!("{part}.safetensors")
 }
 
-/// Load a part's weights, checking that names and shapes match exactly.
-fn load_part(vs: &mut nn::VarStore, file: &Path) -> Result<(), CheckpointError> {
+/// Load a part's weights from `file` into `vs`, checking that names and shapes match
+/// exactly (what [`load`] does for each of a model's files).
+pub fn load_part(vs: &mut nn::VarStore, file: &Path) -> Result<(), CheckpointError> {
     let tensors = Tensor::read_safetensors(file).map_err(|e| {
         err(
             file,

@@ -24,22 +24,43 @@ pub const RUNTIME: u8 = 5;
 pub struct RuntimeFailure(pub String);
 
 /// The exit status an error ends `must` with: [`RUNTIME`] when any cause in its chain is a
-/// [`RuntimeFailure`] or an I/O error of the machine (no room, no memory, a device error),
-/// [`USAGE`] otherwise.
+/// [`RuntimeFailure`] or an I/O error of the machine (no room, no memory, a device error;
+/// as an `io::Error` or in a message that kept its text), [`USAGE`] otherwise.
 pub fn status_of(err: &anyhow::Error) -> u8 {
     let runtime = err.chain().any(|cause| {
         cause.is::<RuntimeFailure>()
             || cause
                 .downcast_ref::<io::Error>()
                 .is_some_and(is_machine_failure)
+            || names_machine_failure(&cause.to_string())
     });
     if runtime { RUNTIME } else { USAGE }
+}
+
+/// The OS errors of a failing machine, as `io::Error` writes them in a message that kept only
+/// its text: "... (os error 28)", or `Os { code: 28, .. }` where a library printed it with
+/// `{:?}` (tch's safetensors writer does).
+const MACHINE_ERRNOS: [i32; 5] = [
+    libc::EIO,
+    libc::ENOSPC,
+    libc::EDQUOT,
+    libc::EFBIG,
+    libc::ENOMEM,
+];
+
+fn names_machine_failure(message: &str) -> bool {
+    MACHINE_ERRNOS.iter().any(|n| {
+        message.contains(&format!("(os error {n})"))
+            || message.contains(&format!("Os {{ code: {n},"))
+    })
 }
 
 fn is_machine_failure(e: &io::Error) -> bool {
     matches!(
         e.kind(),
-        io::ErrorKind::StorageFull | io::ErrorKind::QuotaExceeded | io::ErrorKind::FileTooLarge
+        io::ErrorKind::StorageFull
+            | io::ErrorKind::QuotaExceeded
+            | io::ErrorKind::FileTooLarge
             | io::ErrorKind::OutOfMemory
     ) || matches!(
         e.raw_os_error(),
@@ -58,12 +79,26 @@ mod tests {
             .context("writing models/x/backbone.safetensors")
             .unwrap_err();
         assert_eq!(status_of(&full), RUNTIME);
+        // The same, where a writer kept only the io error's text.
+        let text = anyhow::anyhow!(
+            "writing checkpoint m: {}",
+            io::Error::from_raw_os_error(libc::EFBIG)
+        );
+        assert_eq!(status_of(&text), RUNTIME);
+        let debug = anyhow::anyhow!(
+            "safetensors error m: IoError({:?})",
+            io::Error::from_raw_os_error(libc::EFBIG)
+        );
+        assert_eq!(status_of(&debug), RUNTIME);
         let diverged: anyhow::Error = RuntimeFailure("training diverged at step 3".into()).into();
         assert_eq!(status_of(&diverged.context("training")), RUNTIME);
         let missing = Err::<(), _>(io::Error::from(io::ErrorKind::NotFound))
             .context("tasks/nope.toml")
             .unwrap_err();
         assert_eq!(status_of(&missing), USAGE);
-        assert_eq!(status_of(&anyhow::anyhow!("--episodes must be at least 1")), USAGE);
+        assert_eq!(
+            status_of(&anyhow::anyhow!("--episodes must be at least 1")),
+            USAGE
+        );
     }
 }

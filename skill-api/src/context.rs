@@ -37,8 +37,14 @@ impl Default for Context {
 }
 
 impl Context {
-    /// The bytes of this context as they cross the boundary; valid while `self` lives.
-    pub fn as_bytes(&self) -> ContextBytes {
+    /// The bytes of this context as they cross the boundary.
+    ///
+    /// # Safety
+    ///
+    /// The result points into `self`: it must not be used (passed to a skill's
+    /// `set_context`, or read) once `self` is gone. A safe function cannot promise that for
+    /// a `Copy` value without a lifetime, which is why making one is `unsafe`.
+    pub unsafe fn as_bytes(&self) -> ContextBytes {
         ContextBytes {
             ptr: (self as *const Context).cast::<u8>(),
             len: std::mem::size_of::<Context>() as u32,
@@ -54,14 +60,44 @@ impl Context {
 /// A [`Context`] as it crosses the boundary: a pointer to the host's struct and its size
 /// in bytes. The layout of this type never changes, whatever `Context` grows to. Valid only
 /// during the call it is passed to.
+///
+/// Its fields are private and every way to make one is `unsafe` ([`Context::as_bytes`],
+/// [`ContextBytes::from_raw_parts`]): a skill's `set_context` is a safe method that reads
+/// through the pointer, so safe code must not be able to hand it a dangling or short one.
+/// (Visibility is not part of abi_stable's layout: plugins built when the fields were public
+/// load as before.)
+///
+/// ```compile_fail
+/// // Safe code cannot make one from an arbitrary pointer.
+/// let bytes = skill_api::ContextBytes { ptr: std::ptr::null(), len: 8 };
+/// ```
 #[repr(C)]
 #[derive(StableAbi, Clone, Copy, Debug)]
 pub struct ContextBytes {
-    pub ptr: *const u8,
-    pub len: u32,
+    ptr: *const u8,
+    len: u32,
 }
 
 impl ContextBytes {
+    /// The bytes at `ptr`, `len` of them.
+    ///
+    /// # Safety
+    ///
+    /// `ptr` must point to `len` readable bytes (the start of a [`Context`], or of the
+    /// shorter one an older host sends) for as long as the result is used.
+    pub unsafe fn from_raw_parts(ptr: *const u8, len: u32) -> ContextBytes {
+        ContextBytes { ptr, len }
+    }
+
+    /// How many bytes the host sent.
+    pub fn len(&self) -> u32 {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
     /// Copy the context out: the fields the host sent, defaults for the rest.
     ///
     /// # Safety
@@ -91,13 +127,12 @@ mod tests {
             object_mass: 0.25,
             object_friction: 0.8,
         };
-        let bytes = c.as_bytes();
+        // SAFETY: `c` outlives every use of `bytes`.
+        let bytes = unsafe { c.as_bytes() };
         assert_eq!(unsafe { bytes.read() }, c);
         // An older host that sent only the mass.
-        let short = ContextBytes {
-            ptr: bytes.ptr,
-            len: 4,
-        };
+        // SAFETY: the first 4 of `c`'s bytes, which outlive `short`.
+        let short = unsafe { ContextBytes::from_raw_parts(bytes.ptr, 4) };
         let back = unsafe { short.read() };
         assert_eq!(back.object_mass, 0.25);
         assert!(back.object_friction.is_nan());

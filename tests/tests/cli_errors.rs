@@ -299,10 +299,7 @@ fn a_goal_image_for_a_model_without_its_path_is_refused_naming_the_model() {
         ],
     );
     let e = one_error(&o);
-    assert!(
-        e.contains(model_s) && e.contains("goal-image"),
-        "{e}"
-    );
+    assert!(e.contains(model_s) && e.contains("goal-image"), "{e}");
     let o = eval_with_task(&task, &["--goal-mode", "image"]);
     assert!(one_error(&o).contains("--goal-mode"));
 }

@@ -287,8 +287,7 @@ fn finetuning_one_skill_changes_only_its_head_and_its_progress_row() {
 /// The one error line of a refused run, after checking its exit status is 2.
 fn refused(args: &[&str]) -> String {
     let o = must(args);
-    // A failure of the machine, not of the request: exit status 5.
-    assert_eq!(o.status.code(), Some(5), "{}{}", stdout(&o), stderr(&o));
+    assert_eq!(o.status.code(), Some(2), "{}{}", stdout(&o), stderr(&o));
     let errs = error_lines(&o);
     assert_eq!(errs.len(), 1, "{errs:?}");
     errs[0].clone()
@@ -448,7 +447,8 @@ fn a_write_that_runs_out_of_room_leaves_no_model_behind() {
         .current_dir(repo_root())
         .output()
         .unwrap();
-    assert_eq!(o.status.code(), Some(2), "{}{}", stdout(&o), stderr(&o));
+    // A failure of the machine, not of the request: exit status 5.
+    assert_eq!(o.status.code(), Some(5), "{}{}", stdout(&o), stderr(&o));
     let errs = error_lines(&o);
     assert_eq!(errs.len(), 1, "{errs:?}");
     assert!(errs[0].contains(out.to_str().unwrap()), "{errs:?}");

@@ -203,20 +203,35 @@ fn mutated_models_are_refused_in_one_line_and_never_panic() {
             .map_err(|e| e.to_string())
     });
     std::fs::write(&toml_path, &valid).unwrap();
-    // A whole load reads every tensor: the progress head's file is the smallest.
+    // Each of a model's files is read as `load` reads it (names and shapes checked against
+    // the architecture), into the loaded model's part: the progress head's file.
+    let (mut loaded, _) = backbone::load(&model, tch::Device::Cpu).unwrap();
+    let part = loaded.progress.as_mut().expect("MuST has a progress head");
     let weights = model.join("progress.safetensors");
     let valid = std::fs::read(&weights).unwrap();
     fuzz("safetensors", &valid, "progress.safetensors", |bytes| {
         std::fs::write(&weights, bytes).unwrap();
-        load(&model)
+        backbone::checkpoint::load_part(&mut part.vs, &weights).map_err(|e| e.to_string())
     });
+    // And whole loads of a few of them, every file and check as a user's run reads them.
+    let mut rng = SplitMix::new(11);
+    for _ in 0..200 {
+        std::fs::write(&weights, mutate(&valid, &mut rng)).unwrap();
+        if let Err(e) = catch_unwind(AssertUnwindSafe(|| load(&model))).expect("no panic") {
+            assert!(
+                !e.contains('\n') && e.contains("progress.safetensors"),
+                "{e}"
+            );
+        }
+    }
 }
 
 /// Replies a child may send: each kind of reply the host decodes, mutated.
 #[test]
 fn mutated_plugin_replies_are_refused_and_never_panic() {
-    let plugins = must::plugins::Registry::discover(&[], must::plugins::default_plugin_dir().as_deref())
-        .unwrap();
+    let plugins =
+        must::plugins::Registry::discover(&[], must::plugins::default_plugin_dir().as_deref())
+            .unwrap();
     let push = plugins.get("push").expect("the built-in push");
     let mut w = Writer::default();
     w.descriptor(&push.descriptor);
@@ -238,8 +253,8 @@ fn mutated_plugin_replies_are_refused_and_never_panic() {
     fuzz("frame", &view, "", |bytes| {
         let mut frame = Vec::new();
         let mut input = bytes;
-        while let Some(()) =
-            must::plugins::isolate::wire::read_frame(&mut input, &mut frame).map_err(|e| e.to_string())?
+        while let Some(()) = must::plugins::isolate::wire::read_frame(&mut input, &mut frame)
+            .map_err(|e| e.to_string())?
         {}
         Ok(())
     });

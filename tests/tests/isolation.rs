@@ -67,14 +67,22 @@ fn each_isolated_episode_runs_in_a_child_of_its_own() {
     let (d, task) = setup();
     let out = d.path().join("eval-statics");
     let mut args = eval_args(d.path(), &task, &out, &[]);
-    let per_goal = args.iter().position(|a| a == "--episodes-per-goal").unwrap() + 1;
+    let per_goal = args
+        .iter()
+        .position(|a| a == "--episodes-per-goal")
+        .unwrap()
+        + 1;
     args[per_goal] = "4".into();
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
     let o = must_with_env(&args, &[("MUST_FAULTY_MODE", "statics")]);
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let r = report(&out);
     assert_eq!(r["episodes"], 8);
-    assert_eq!(r["plugin_faults"].as_u64().unwrap_or(0), 0, "written only when some");
+    assert_eq!(
+        r["plugin_faults"].as_u64().unwrap_or(0),
+        0,
+        "written only when some"
+    );
     assert!(episodes(&r).iter().all(|e| e["completed"] == true));
 }
 

@@ -105,7 +105,9 @@ fn a_bad_file_in_a_plugin_folder_is_skipped_by_a_task_that_does_not_need_it() {
     let errs = error_lines(&o);
     assert_eq!(errs.len(), 1, "{errs:?}");
     assert!(
-        errs[0].contains("skill `wave`") && errs[0].contains("could not load") && errs[0].contains("libjunk.so"),
+        errs[0].contains("skill `wave`")
+            && errs[0].contains("could not load")
+            && errs[0].contains("libjunk.so"),
         "{errs:?}"
     );
 }

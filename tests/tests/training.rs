@@ -214,7 +214,10 @@ fn a_killed_run_keeps_its_last_checkpoint_and_resumes() {
     assert_eq!(steps, (0..400).collect::<Vec<_>>());
     let whole = d.path().join("whole");
     let mut uninterrupted = args(false);
-    let at = uninterrupted.iter().position(|a| *a == out.to_str().unwrap()).unwrap();
+    let at = uninterrupted
+        .iter()
+        .position(|a| *a == out.to_str().unwrap())
+        .unwrap();
     uninterrupted[at] = whole.to_str().unwrap().into();
     let o = must(&uninterrupted.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(o.status.success(), "{}", stderr(&o));

@@ -428,7 +428,11 @@ mod tests {
                 want.progress.is_some(),
                 "{name}: one engine has no progress output"
             );
-            assert_eq!(want.progress.is_some(), name == "default", "{name}: progress head");
+            assert_eq!(
+                want.progress.is_some(),
+                name == "default",
+                "{name}: progress head"
+            );
             if let (Some(g), Some(w)) = (&got.progress, &want.progress) {
                 let diff = (g - w).abs().max().double_value(&[]);
                 assert!(diff < 1e-4, "{name}: progress differs by {diff}");

@@ -109,8 +109,7 @@ impl PluginArgs {
     /// last one the error): which of them would run is in doubt.
     pub fn load_all(&self) -> anyhow::Result<Registry> {
         let reg = self.discover()?;
-        let (duplicates, unusable): (Vec<_>, Vec<_>) =
-            reg.errors.iter().partition(|e| e.duplicate);
+        let (duplicates, unusable): (Vec<_>, Vec<_>) = reg.errors.iter().partition(|e| e.duplicate);
         for e in unusable {
             eprintln!("warning: {e} (skipped)");
         }
@@ -129,15 +128,10 @@ impl PluginArgs {
         let mut sequence = Vec::new();
         for name in &task.sequence {
             let p = reg.get(name).ok_or_else(|| {
-                anyhow::anyhow!(
-                    "task file {}: {}",
-                    task.path.display(),
-                    reg.missing(name)
-                )
+                anyhow::anyhow!("task file {}: {}", task.path.display(), reg.missing(name))
             })?;
             sequence.push(p.clone());
         }
         Ok((reg, sequence))
     }
 }
-

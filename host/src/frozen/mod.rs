@@ -138,16 +138,14 @@ pub fn train_parts(
         nn::Adam::default().build(&model.heads[targets.head].1.vs, opts.learning_rate)?;
     let mut progress_opt = match targets.progress {
         ProgressTarget::Keep => None,
-        ProgressTarget::Own(i) => {
-            Some(nn::Adam::default().build(
-                &model.progress_outputs[i].1.vs,
-                opts.progress_learning_rate,
-            )?)
-        }
-        ProgressTarget::SharedRow(_) => Some(
+        ProgressTarget::Own(i) => Some(
             nn::Adam::default()
-                .build(&row.as_ref().expect("built above").vs, opts.progress_learning_rate)?,
+                .build(&model.progress_outputs[i].1.vs, opts.progress_learning_rate)?,
         ),
+        ProgressTarget::SharedRow(_) => Some(nn::Adam::default().build(
+            &row.as_ref().expect("built above").vs,
+            opts.progress_learning_rate,
+        )?),
     };
     // The head and the progress output draw their batches from streams of their own.
     let progress_seed = opts.seed ^ 0x5E_ED0F_9A0C;
@@ -216,8 +214,7 @@ pub fn train_parts(
         if !(point.action.is_finite() && point.progress.is_finite()) {
             return Err(crate::exit::RuntimeFailure(format!(
                 "training diverged at step {step} (action loss {}, progress loss {})",
-                point.action,
-                point.progress
+                point.action, point.progress
             ))
             .into());
         }

@@ -145,10 +145,9 @@ impl Drop for TempData {
 pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64) + Send) -> anyhow::Result<Summary> {
     let started = Instant::now();
     let file = backbone::read_model_file(req.model_dir)?;
-    let plugin = req
-        .registry
-        .get(req.skill)
-        .ok_or_else(|| anyhow::anyhow!("--skill {}: {}", req.skill, req.registry.missing(req.skill)))?;
+    let plugin = req.registry.get(req.skill).ok_or_else(|| {
+        anyhow::anyhow!("--skill {}: {}", req.skill, req.registry.missing(req.skill))
+    })?;
     let catalogue = Catalogue::builtin();
     let task = req
         .task

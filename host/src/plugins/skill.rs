@@ -284,7 +284,8 @@ impl SkillHandle {
             SkillObject::V1_0(_) => Ok(()),
             SkillObject::Current(s) => {
                 let _watched = watchdog::enter(&self.path, &self.name, "set_context");
-                s.set_context(context.as_bytes()).into_result()
+                // SAFETY: `context` is borrowed for this whole call, the bytes' only use.
+                s.set_context(unsafe { context.as_bytes() }).into_result()
             }
             SkillObject::Remote(s) => return s.set_context(context),
         };

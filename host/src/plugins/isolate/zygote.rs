@@ -325,9 +325,8 @@ fn fork_child(control: &UnixStream, paths: &[PathBuf], memory: u64) -> io::Resul
     // SAFETY: the descriptors were just made and are owned by nobody else.
     let (err_r, err_w) = unsafe { (OwnedFd::from_raw_fd(pipe[0]), OwnedFd::from_raw_fd(pipe[1])) };
     // SAFETY: a plain call; the name is a C string.
-    let page_fd = os(unsafe {
-        libc::memfd_create(c"must-plugin-call".as_ptr(), libc::MFD_CLOEXEC)
-    })?;
+    let page_fd =
+        os(unsafe { libc::memfd_create(c"must-plugin-call".as_ptr(), libc::MFD_CLOEXEC) })?;
     // SAFETY: the descriptor was just made and is owned by nobody else.
     let page_fd = unsafe { OwnedFd::from_raw_fd(page_fd) };
     // SAFETY: sizing the memfd this process owns.
