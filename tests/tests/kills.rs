@@ -198,3 +198,51 @@ fn a_killed_eval_leaves_no_report_or_a_whole_one() {
         whole,
     );
 }
+
+#[test]
+fn a_killed_finetune_leaves_no_model_or_a_whole_one() {
+    let d = tempfile::tempdir().unwrap();
+    let whole = |dir: &Path| -> Result<(), String> {
+        backbone::load(dir, tch::Device::Cpu)
+            .map(|_| ())
+            .map_err(|e| e.to_string())
+    };
+    let args = |out: &Path| -> Vec<String> {
+        [
+            "finetune",
+            "--model",
+            "models/default",
+            "--skill",
+            "center",
+            "--task",
+            "tasks/center-n-pack.toml",
+            "--with-progress",
+            "--episodes",
+            "4",
+            "--steps",
+            "40",
+            "--out",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .chain([out.to_str().unwrap().to_string()])
+        .collect()
+    };
+    for (i, ms) in DELAYS_MS.iter().enumerate() {
+        let out = d.path().join(format!("model-{i}"));
+        let a = args(&out);
+        run_killed(
+            &a.iter().map(String::as_str).collect::<Vec<_>>(),
+            Duration::from_millis(*ms),
+        );
+        none_or_whole(&out, "finetune", whole);
+    }
+    let out = d.path().join("model-finished");
+    let a = args(&out);
+    finished_is_whole(
+        &a.iter().map(String::as_str).collect::<Vec<_>>(),
+        &out,
+        "finetune",
+        whole,
+    );
+}
