@@ -246,3 +246,68 @@ fn a_killed_finetune_leaves_no_model_or_a_whole_one() {
         whole,
     );
 }
+
+#[test]
+fn a_killed_merge_leaves_no_dataset_or_a_whole_one() {
+    let d = tempfile::tempdir().unwrap();
+    let shards: Vec<String> = (0..2)
+        .map(|i| {
+            let out = d.path().join(format!("shard-{i}"));
+            let shard = format!("{i}/2");
+            let o = Command::new(must_bin())
+                .args([
+                    "collect",
+                    "--task",
+                    "tasks/pick-n-pack.toml",
+                    "--episodes",
+                    "6",
+                    "--shard",
+                    &shard,
+                    "--out",
+                    out.to_str().unwrap(),
+                ])
+                .current_dir(repo_root())
+                .output()
+                .unwrap();
+            assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+            out.to_str().unwrap().to_string()
+        })
+        .collect();
+    let whole = |dir: &Path| -> Result<(), String> {
+        let ds = Dataset::open(dir).map_err(|e| format!("{e:#}"))?;
+        if ds.manifest.episodes.len() != 6 {
+            return Err(format!("{} episodes", ds.manifest.episodes.len()));
+        }
+        for e in 0..ds.manifest.episodes.len() {
+            ds.episode(e).map_err(|e| format!("{e:#}"))?;
+        }
+        Ok(())
+    };
+    let args = |out: &Path| -> Vec<String> {
+        [
+            "merge".to_string(),
+            "--out".into(),
+            out.to_str().unwrap().into(),
+        ]
+        .into_iter()
+        .chain(shards.iter().cloned())
+        .collect()
+    };
+    for (i, ms) in DELAYS_MS.iter().enumerate() {
+        let out = d.path().join(format!("merged-{i}"));
+        let a = args(&out);
+        run_killed(
+            &a.iter().map(String::as_str).collect::<Vec<_>>(),
+            Duration::from_millis(*ms),
+        );
+        none_or_whole(&out, "merge", whole);
+    }
+    let out = d.path().join("merged-finished");
+    let a = args(&out);
+    finished_is_whole(
+        &a.iter().map(String::as_str).collect::<Vec<_>>(),
+        &out,
+        "merge",
+        whole,
+    );
+}
