@@ -15,6 +15,25 @@ fn one_error(o: &std::process::Output) -> String {
     errs[0].clone()
 }
 
+/// `must train` on `data` into `out` for two steps, with `extra` flags.
+fn train_two_steps(
+    data: &std::path::Path,
+    out: &std::path::Path,
+    extra: &[&str],
+) -> std::process::Output {
+    let mut args = vec![
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--steps",
+        "2",
+    ];
+    args.extend_from_slice(extra);
+    must(&args)
+}
+
 fn eval_with_task(task: &std::path::Path, extra: &[&str]) -> std::process::Output {
     let out = tempfile::tempdir().unwrap();
     let mut args = vec![
@@ -250,15 +269,7 @@ fn a_dataset_with_a_bad_skill_index_or_a_nan_is_refused_naming_the_episode() {
         let d = tempfile::tempdir().unwrap();
         let data = collect_dataset(d.path(), "1", "5");
         corrupt_first_episode(&data, edit);
-        let o = must(&[
-            "train",
-            "--data",
-            data.to_str().unwrap(),
-            "--out",
-            d.path().join("m").to_str().unwrap(),
-            "--steps",
-            "2",
-        ]);
+        let o = train_two_steps(&data, &d.path().join("m"), &[]);
         let e = one_error(&o);
         assert!(
             e.contains("000000.safetensors") && e.contains(says),
@@ -275,17 +286,7 @@ fn a_goal_image_for_a_model_without_its_path_is_refused_naming_the_model() {
     let data = collect_dataset(d.path(), "1", "2");
     let model = d.path().join("instruction-only");
     let model_s = model.to_str().unwrap();
-    let trained = must(&[
-        "train",
-        "--data",
-        data.to_str().unwrap(),
-        "--out",
-        model_s,
-        "--steps",
-        "2",
-        "--goal-image-rate",
-        "0",
-    ]);
+    let trained = train_two_steps(&data, &model, &["--goal-image-rate", "0"]);
     assert!(trained.status.success(), "{}", stderr(&trained));
     let o = eval_with_task(
         &task,
@@ -365,15 +366,7 @@ fn a_manifest_with_a_zero_stride_or_another_image_shape_is_refused() {
             serde_json::from_str(&std::fs::read_to_string(&manifest).unwrap()).unwrap();
         json[field] = value;
         std::fs::write(&manifest, serde_json::to_string(&json).unwrap()).unwrap();
-        let o = must(&[
-            "train",
-            "--data",
-            data.to_str().unwrap(),
-            "--out",
-            d.path().join("m").to_str().unwrap(),
-            "--steps",
-            "2",
-        ]);
+        let o = train_two_steps(&data, &d.path().join("m"), &[]);
         let e = one_error(&o);
         assert!(e.contains("dataset.json") && e.contains(says), "{e}");
     }
@@ -392,18 +385,15 @@ fn train_runs_with_an_outside_plugin_folder() {
         let name = format!("must_skill_{skill}");
         must_tests::copy_lib(&name, &plugins, &format!("lib{name}.so"));
     }
-    let o = must(&[
-        "train",
-        "--data",
-        data.to_str().unwrap(),
-        "--no-default-plugins",
-        "--plugins",
-        plugins.to_str().unwrap(),
-        "--out",
-        d.path().join("m").to_str().unwrap(),
-        "--steps",
-        "2",
-    ]);
+    let o = train_two_steps(
+        &data,
+        &d.path().join("m"),
+        &[
+            "--no-default-plugins",
+            "--plugins",
+            plugins.to_str().unwrap(),
+        ],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
 }
 

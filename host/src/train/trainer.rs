@@ -487,8 +487,7 @@ fn loss_history_path(dir: &Path) -> PathBuf {
 fn read_loss_history(dir: &Path, step: u64) -> anyhow::Result<Vec<LossPoint>> {
     let path = loss_history_path(dir);
     let losses = super::read_loss_file(&path)?;
-    let steps: Vec<u64> = losses.iter().map(|p| p.step).collect();
-    if steps != (0..step).collect::<Vec<_>>() {
+    if !losses.iter().map(|p| p.step).eq(0..step) {
         anyhow::bail!(
             "{}: the loss history of a step-{step} checkpoint must hold steps 0 to {}",
             path.display(),
