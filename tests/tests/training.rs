@@ -223,6 +223,38 @@ fn a_killed_run_keeps_its_last_checkpoint_and_resumes() {
     assert!(o.status.success(), "{}", stderr(&o));
     let whole_losses = must::train::read_loss_csv(&whole).unwrap();
     assert_eq!(losses[..9], whole_losses[..9]);
+    // A checkpoint from before checkpoints kept their history still resumes.
+    let old = d.path().join("old");
+    let mut killed_old = args(false);
+    let at = killed_old
+        .iter()
+        .position(|a| *a == out.to_str().unwrap())
+        .unwrap();
+    killed_old[at] = old.to_str().unwrap().into();
+    let o = std::process::Command::new(must_bin())
+        .args(&killed_old)
+        .current_dir(repo_root())
+        .env("MUST_FAULT_ABORT_AFTER_STEP", "10")
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    for e in std::fs::read_dir(must::train::checkpoint_root(&old)).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "csv") {
+            std::fs::remove_file(p).unwrap();
+        }
+    }
+    let mut resumed_old = killed_old.clone();
+    resumed_old.push("--resume".into());
+    let o = must(&resumed_old.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("no loss history"), "{}", stderr(&o));
+    let steps: Vec<u64> = must::train::read_loss_csv(&old)
+        .unwrap()
+        .iter()
+        .map(|p| p.step)
+        .collect();
+    assert_eq!(steps, (9..400).collect::<Vec<_>>());
     let (shipped, done) = backbone::load(&out, tch::Device::Cpu).unwrap();
     assert_eq!(done.training.step, 400);
     assert_eq!(done.training.ema, Some(0.99));

@@ -486,6 +486,16 @@ fn loss_history_path(dir: &Path) -> PathBuf {
 /// The losses of the steps before the checkpoint `dir` of step `step`.
 fn read_loss_history(dir: &Path, step: u64) -> anyhow::Result<Vec<LossPoint>> {
     let path = loss_history_path(dir);
+    if !path.exists() {
+        // A checkpoint of a run from before checkpoints kept their history: it resumes as
+        // it did then, its loss.csv from here on.
+        eprintln!(
+            "warning: {} has no loss history ({}); loss.csv will start at step {step}",
+            dir.display(),
+            path.display()
+        );
+        return Ok(Vec::new());
+    }
     let losses = super::read_loss_file(&path)?;
     if !losses.iter().map(|p| p.step).eq(0..step) {
         anyhow::bail!(
