@@ -1,20 +1,17 @@
 //! Killed at any moment (SIGKILL, no chance to clean up), a command leaves either no output
 //! or the whole of it, never part: `collect`'s and `merge`'s dataset, `expand`'s and
-//! `finetune`'s model, `eval`'s report. Each command is killed after a spread of delays,
-//! from before it has read its input to after it has written its output, and what is on
-//! disk is checked each time.
+//! `finetune`'s model, `eval`'s report; a killed `train` resumed gives the uninterrupted
+//! run's model bit for bit. Each command is run to its end once, timed, and then killed at
+//! random moments spread over that time and a little past it, and what is on disk is
+//! checked each time. The moments are drawn from a seed printed by each test
+//! (`MUST_KILL_SEED` replays one; `MUST_KILL_RUNS` sets how many kills, 8 by default).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use must::dataset::Dataset;
 use must_tests::{must_bin, repo_root};
-
-/// Delays after the start at which each command is killed (milliseconds): the last ones
-/// fall after a short run has finished on a fast machine, where the whole output must be
-/// there.
-const DELAYS_MS: [u64; 8] = [0, 20, 60, 150, 300, 600, 1200, 2500];
 
 fn must_cmd(args: &[String]) -> Command {
     let mut cmd = Command::new(must_bin());
@@ -22,10 +19,75 @@ fn must_cmd(args: &[String]) -> Command {
     cmd
 }
 
-/// Run `must args` into `<dir>/<what>-<i>` for every delay, killed after it, and check that
-/// the output (`output(folder)`: the folder, or a file in it) is absent or passes `whole`.
-/// Then run it to its end once: its output must be there and pass `whole`, so that the
-/// check the killed runs pass is one a real output passes, not one nothing can.
+/// Moments at which to kill a run that takes `whole` to finish: uniform over 0 to 1.2 ×
+/// `whole` (the last ones fall after the run has finished, where its whole output must be
+/// there), from a seed that a failure names.
+struct KillMoments {
+    seed: u64,
+    state: u64,
+}
+
+impl KillMoments {
+    fn new(what: &str) -> KillMoments {
+        let seed = std::env::var("MUST_KILL_SEED")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or_else(|| {
+                std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map_or(0, |d| d.as_nanos() as u64)
+            });
+        eprintln!("{what}: kill moments from MUST_KILL_SEED={seed}");
+        KillMoments { seed, state: seed }
+    }
+
+    fn runs() -> usize {
+        std::env::var("MUST_KILL_RUNS")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(8)
+    }
+
+    /// The next moment (splitmix64).
+    fn next(&mut self, whole: Duration) -> Duration {
+        self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        whole.mul_f64(1.2 * (z >> 11) as f64 / (1u64 << 53) as f64)
+    }
+}
+
+/// Run `must args` into `folder`, killed (SIGKILL) after `after`.
+fn kill_after(args: &[String], after: Duration) {
+    let mut child = must_cmd(args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("start must");
+    std::thread::sleep(after);
+    let _ = child.kill();
+    let _ = child.wait();
+}
+
+/// Run `must args` to its end; how long it took.
+fn finished(what: &str, args: &[String]) -> Duration {
+    let start = Instant::now();
+    let o = must_cmd(args).output().expect("run must");
+    assert!(
+        o.status.success(),
+        "{what}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    start.elapsed()
+}
+
+/// Run `must args` into `<dir>/<what>-finished` to its end, and check its output
+/// (`output(folder)`: the folder, or a file in it) passes `whole`, so that the check the
+/// killed runs pass is one a real output passes, not one nothing can. Then run it into
+/// `<dir>/<what>-<i>`, killed at random moments, and check that each output is absent or
+/// passes `whole`.
 fn killed_runs_leave_none_or_whole(
     dir: &Path,
     what: &str,
@@ -33,35 +95,27 @@ fn killed_runs_leave_none_or_whole(
     output: impl Fn(&Path) -> PathBuf,
     whole: impl Fn(&Path) -> Result<(), String>,
 ) {
-    for (i, ms) in DELAYS_MS.iter().enumerate() {
+    let folder = dir.join(format!("{what}-finished"));
+    let took = finished(what, &args(&folder));
+    whole(&output(&folder))
+        .unwrap_or_else(|e| panic!("{what}: the finished run's output fails the check: {e}"));
+    let mut moments = KillMoments::new(what);
+    for i in 0..KillMoments::runs() {
         let folder = dir.join(format!("{what}-{i}"));
-        let mut child = must_cmd(&args(&folder))
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("start must");
-        std::thread::sleep(Duration::from_millis(*ms));
-        let _ = child.kill();
-        let _ = child.wait();
+        let after = moments.next(took);
+        kill_after(&args(&folder), after);
         let out = output(&folder);
         if out.exists()
             && let Err(e) = whole(&out)
         {
             panic!(
-                "{what}: a run killed after {ms} ms left part of {}: {e}",
+                "{what}: a run killed after {} ms (MUST_KILL_SEED={}) left part of {}: {e}",
+                after.as_millis(),
+                moments.seed,
                 out.display()
             );
         }
     }
-    let folder = dir.join(format!("{what}-finished"));
-    let o = must_cmd(&args(&folder)).output().expect("run must");
-    assert!(
-        o.status.success(),
-        "{what}: {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    whole(&output(&folder))
-        .unwrap_or_else(|e| panic!("{what}: the finished run's output fails the check: {e}"));
 }
 
 /// `fixed` followed by `--out out`.
@@ -250,4 +304,86 @@ fn a_killed_merge_leaves_no_dataset_or_a_whole_one() {
         itself,
         |dir| whole_dataset(dir, Some(6)),
     );
+}
+
+/// The bytes of every file under `dir` but its `model.toml` (whose training record names
+/// the run's folder), by path within it.
+fn weight_bytes(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut todo = vec![dir.to_path_buf()];
+    while let Some(d) = todo.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                todo.push(p);
+            } else if p.file_name().is_some_and(|n| n != "model.toml") {
+                let bytes = std::fs::read(&p).unwrap();
+                out.push((p.strip_prefix(dir).unwrap().to_path_buf(), bytes));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn a_killed_train_resumed_is_the_uninterrupted_run_bit_for_bit() {
+    let d = tempfile::tempdir().unwrap();
+    let data = d.path().join("data");
+    let o = must_cmd(&with_out(
+        &[
+            "collect",
+            "--task",
+            "tasks/pick-n-pack.toml",
+            "--episodes",
+            "2",
+        ],
+        &data,
+    ))
+    .output()
+    .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let args = |out: &Path, resume: bool| {
+        let mut a = with_out(
+            &[
+                "train",
+                "--data",
+                data.to_str().unwrap(),
+                "--steps",
+                "120",
+                "--batch-size",
+                "8",
+                "--checkpoint-every",
+                "7",
+            ],
+            out,
+        );
+        if resume {
+            a.push("--resume".into());
+        }
+        a
+    };
+    let uninterrupted = d.path().join("whole");
+    let took = finished("train", &args(&uninterrupted, false));
+    let want = weight_bytes(&uninterrupted);
+    assert!(
+        want.iter().any(|(p, _)| p.ends_with("loss.csv")),
+        "{want:?}"
+    );
+    let mut moments = KillMoments::new("train");
+    for i in 0..KillMoments::runs() {
+        let out = d.path().join(format!("train-{i}"));
+        let after = moments.next(took);
+        kill_after(&args(&out, false), after);
+        if !out.join("model.toml").exists() {
+            finished("train --resume", &args(&out, true));
+        }
+        assert!(
+            weight_bytes(&out) == want,
+            "train killed after {} ms (MUST_KILL_SEED={}) and resumed differs from the \
+             uninterrupted run",
+            after.as_millis(),
+            moments.seed
+        );
+    }
 }

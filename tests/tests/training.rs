@@ -160,6 +160,27 @@ fn a_mixed_batch_updates_every_head_and_an_alternating_one_only_its_own() {
     }
 }
 
+/// The bytes of every `.safetensors` file under `dir`, by path within it.
+fn weight_files(dir: &std::path::Path) -> Vec<(std::path::PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut todo = vec![dir.to_path_buf()];
+    while let Some(d) = todo.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                todo.push(p);
+            } else if p.extension().is_some_and(|x| x == "safetensors") {
+                out.push((
+                    p.strip_prefix(dir).unwrap().to_path_buf(),
+                    std::fs::read(&p).unwrap(),
+                ));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
 #[test]
 fn a_killed_run_keeps_its_last_checkpoint_and_resumes() {
     let d = tempfile::tempdir().unwrap();
@@ -221,9 +242,29 @@ fn a_killed_run_keeps_its_last_checkpoint_and_resumes() {
     uninterrupted[at] = whole.to_str().unwrap().into();
     let o = must(&uninterrupted.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(o.status.success(), "{}", stderr(&o));
+    // The resumed run is the uninterrupted one bit for bit (Adam's moments were saved with
+    // the checkpoint): its loss history, its weight average and its last raw weights.
     let whole_losses = must::train::read_loss_csv(&whole).unwrap();
-    assert_eq!(losses[..9], whole_losses[..9]);
-    // A checkpoint from before checkpoints kept their history still resumes.
+    assert_eq!(losses, whole_losses);
+    for (a, b) in [
+        (out.clone(), whole.clone()),
+        (
+            must::train::checkpoint_root(&out).join("step-0000400"),
+            must::train::checkpoint_root(&whole).join("step-0000400"),
+        ),
+    ] {
+        let weights = weight_files(&a);
+        assert!(weights.len() >= 3, "{weights:?}");
+        assert_eq!(
+            weights,
+            weight_files(&b),
+            "{} and {}",
+            a.display(),
+            b.display()
+        );
+    }
+    // A checkpoint from before checkpoints kept their history and Adam's moments still
+    // resumes.
     let old = d.path().join("old");
     let mut killed_old = args(false);
     let at = killed_old
@@ -240,7 +281,8 @@ fn a_killed_run_keeps_its_last_checkpoint_and_resumes() {
     assert!(!o.status.success());
     for e in std::fs::read_dir(must::train::checkpoint_root(&old)).unwrap() {
         let p = e.unwrap().path();
-        if p.extension().is_some_and(|x| x == "csv") {
+        let name = p.file_name().unwrap().to_string_lossy().into_owned();
+        if name.ends_with(".csv") || name.starts_with("adam-") {
             std::fs::remove_file(p).unwrap();
         }
     }
@@ -249,6 +291,7 @@ fn a_killed_run_keeps_its_last_checkpoint_and_resumes() {
     let o = must(&resumed_old.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stderr(&o).contains("no loss history"), "{}", stderr(&o));
+    assert!(stderr(&o).contains("no optimiser state"), "{}", stderr(&o));
     let steps: Vec<u64> = must::train::read_loss_csv(&old)
         .unwrap()
         .iter()

@@ -13,7 +13,7 @@ use std::time::Instant;
 
 use backbone::native::{HostRows, NativeModel, Row};
 use backbone::{Model, ModelConfig, Observation, PolicyKind};
-use tch::{Kind, Tensor, nn, nn::OptimizerConfig};
+use tch::{Kind, Tensor};
 
 use crate::train::{self, DataParallel};
 
@@ -228,11 +228,11 @@ fn training(model: &mut Model, args: &Args, device: tch::Device) -> anyhow::Resu
         tch::no_grad(|| p.module.forward(&model.backbone.module.forward(&batch))).size()[1]
     });
     let labels = Tensor::rand([args.batch_size, n.max(1)], (Kind::Float, device));
-    let mut opts = vec![nn::Adam::default().build(&model.backbone.vs, 1e-4)?];
+    let mut opts = vec![train::Adam::new(&model.backbone.vs)];
     if let Some(p) = &model.progress {
-        opts.push(nn::Adam::default().build(&p.vs, 1e-4)?);
+        opts.push(train::Adam::new(&p.vs));
     }
-    opts.push(nn::Adam::default().build(&model.heads[0].1.vs, 1e-4)?);
+    opts.push(train::Adam::new(&model.heads[0].1.vs));
     // As `must train` runs a backbone it trains.
     model.backbone.module.set_channels_last(true);
     let weights = train::chunk_weights(cfg.chunk_len, None).to_device(device);
@@ -253,7 +253,7 @@ fn training(model: &mut Model, args: &Args, device: tch::Device) -> anyhow::Resu
     let mut step = || -> anyhow::Result<f64> {
         opts.iter_mut().for_each(|o| o.zero_grad());
         let (action, progress) = parallel.backward(model, shares())?;
-        opts.iter_mut().for_each(|o| o.step());
+        opts.iter_mut().for_each(|o| o.step(1e-4));
         parallel.sync();
         Ok(action + progress)
     };

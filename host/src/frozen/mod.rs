@@ -9,9 +9,9 @@ pub mod pipeline;
 pub use self::cache::FeatureCache;
 
 use backbone::Model;
-use tch::{Kind, Tensor, nn, nn::OptimizerConfig};
+use tch::{Kind, Tensor, nn};
 
-use crate::train::{LossPoint, Samples, batch_indices, chunk_weights, learning_rate};
+use crate::train::{Adam, LossPoint, Samples, batch_indices, chunk_weights, learning_rate};
 
 /// Which progress output a run trains.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -134,18 +134,11 @@ pub fn train_parts(
         ProgressTarget::SharedRow(i) => Some(Row::new(model, i)),
         _ => None,
     };
-    let mut head_opt =
-        nn::Adam::default().build(&model.heads[targets.head].1.vs, opts.learning_rate)?;
+    let mut head_opt = Adam::new(&model.heads[targets.head].1.vs);
     let mut progress_opt = match targets.progress {
         ProgressTarget::Keep => None,
-        ProgressTarget::Own(i) => Some(
-            nn::Adam::default()
-                .build(&model.progress_outputs[i].1.vs, opts.progress_learning_rate)?,
-        ),
-        ProgressTarget::SharedRow(_) => Some(nn::Adam::default().build(
-            &row.as_ref().expect("built above").vs,
-            opts.progress_learning_rate,
-        )?),
+        ProgressTarget::Own(i) => Some(Adam::new(&model.progress_outputs[i].1.vs)),
+        ProgressTarget::SharedRow(_) => Some(Adam::new(&row.as_ref().expect("built above").vs)),
     };
     // The head and the progress output draw their batches from streams of their own.
     let progress_seed = opts.seed ^ 0x5E_ED0F_9A0C;
@@ -169,8 +162,7 @@ pub fn train_parts(
         let action_loss = ((pred - target.to_device(device)).abs() * &weights).mean(Kind::Float);
         head_opt.zero_grad();
         action_loss.backward();
-        head_opt.set_lr(lr);
-        head_opt.step();
+        head_opt.step(lr);
 
         let progress_loss = match (&targets.progress, progress_opt.as_mut()) {
             (ProgressTarget::Keep, _) | (_, None) => None,
@@ -201,8 +193,7 @@ pub fn train_parts(
                 let loss = (got - want).abs().mean(Kind::Float);
                 opt.zero_grad();
                 loss.backward();
-                opt.set_lr(learning_rate(opts.progress_learning_rate, step, opts.steps));
-                opt.step();
+                opt.step(learning_rate(opts.progress_learning_rate, step, opts.steps));
                 Some(loss.double_value(&[]))
             }
         };

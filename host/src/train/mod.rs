@@ -1,19 +1,22 @@
 //! Training MuST and the single-head baseline from a dataset.
 
+mod adam;
 mod batches;
+mod checkpoints;
 mod ema;
 mod parallel;
 mod samples;
 mod trainer;
 
+pub use self::adam::Adam;
 pub use self::batches::batch_indices;
+pub use self::checkpoints::{EMA_DIR, checkpoint_root, latest_checkpoint};
 pub use self::parallel::{DataParallel, Share, replicas_on, share_losses, shares_of};
 pub use self::samples::{
     Samples, load as load_samples, load_normalized as load_samples_normalized,
 };
 pub use self::trainer::{
-    EMA_DIR, GoalDraw, LossPoint, TrainOptions, checkpoint_root, chunk_weights, latest_checkpoint,
-    learning_rate, model_file, observation, train,
+    GoalDraw, LossPoint, TrainOptions, chunk_weights, learning_rate, model_file, observation, train,
 };
 
 use std::path::Path;

@@ -1,19 +1,22 @@
 //! Batch training (paper §IV-C): batches alternate between skills, and each step updates the
 //! backbone, that skill's head and the progress head. The single-head baseline trains one
-//! head on every step with no progress head. Checkpoints are written atomically; `--resume`
-//! continues from the newest complete one.
+//! head on every step with no progress head. `--resume` continues from the newest complete
+//! checkpoint (`checkpoints`).
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use backbone::checkpoint::{FORMAT, FORMAT_VERSION};
 use backbone::{
     HeadEntry, Made, Model, ModelConfig, ModelFile, Observation, Origin, PolicyKind, ProgressEntry,
     ProgressPart, TrainingInfo, fingerprint,
 };
-use tch::{Device, Tensor, nn, nn::OptimizerConfig};
+use tch::{Device, Tensor};
 
 use super::batches::Batches;
+use super::checkpoints::{
+    EMA_DIR, Optimisers, checkpoint_root, latest_checkpoint, read_loss_history, save_checkpoint,
+};
 use super::ema::Ema;
 use super::parallel::{DataParallel, shares_of};
 use super::samples::Samples;
@@ -51,40 +54,12 @@ pub struct TrainOptions {
     pub replicas: usize,
 }
 
-/// Where a checkpoint keeps the weight average, beside the raw weights it resumes from.
-pub const EMA_DIR: &str = "ema";
-
 /// One logged step.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct LossPoint {
     pub step: u64,
     pub action: f64,
     pub progress: f64,
-}
-
-/// Where periodic checkpoints of a run into `out` go: `<out>.ckpt/step-NNNNNNN`.
-pub fn checkpoint_root(out: &Path) -> PathBuf {
-    let name = out
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    out.with_file_name(format!("{name}.ckpt"))
-}
-
-/// The newest complete checkpoint of a run, if any.
-pub fn latest_checkpoint(out: &Path) -> Option<PathBuf> {
-    let mut steps: Vec<PathBuf> = std::fs::read_dir(checkpoint_root(out))
-        .ok()?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.file_name()
-                .and_then(|n| n.to_str())
-                .is_some_and(|n| n.starts_with("step-"))
-        })
-        .filter(|p| p.join(backbone::checkpoint::MODEL_FILE).exists())
-        .collect();
-    steps.sort();
-    steps.pop()
 }
 
 /// Learning rate: linear warm-up, then cosine decay to a tenth.
@@ -264,16 +239,10 @@ pub fn train(
             .map(|(m, _)| m);
         Ema::new(&model, decay, start, saved.as_ref())
     });
-    let mut backbone_opt = nn::Adam::default().build(&model.backbone.vs, opts.learning_rate)?;
-    let mut progress_opt = match &model.progress {
-        Some(p) => Some(nn::Adam::default().build(&p.vs, opts.learning_rate)?),
-        None => None,
-    };
-    let mut head_opts = model
-        .heads
-        .iter()
-        .map(|(_, h)| nn::Adam::default().build(&h.vs, opts.learning_rate))
-        .collect::<Result<Vec<_>, _>>()?;
+    let mut optimisers = Optimisers::new(&model);
+    if let Some(dir) = &resumed_from {
+        optimisers.resume(dir)?;
+    }
     let batches = Batches::new(samples, &model.skills, opts);
     let weights = chunk_weights(model.config.chunk_len, opts.chunk_decay).to_device(device);
     let mut parallel = DataParallel::new(&model, opts.replicas, &weights);
@@ -308,24 +277,9 @@ pub fn train(
                 labels,
             )
         });
-        backbone_opt.zero_grad();
-        for (head, _) in &batch.parts {
-            head_opts[*head].zero_grad();
-        }
-        if let Some(o) = progress_opt.as_mut() {
-            o.zero_grad();
-        }
+        optimisers.zero_grad(&batch.parts);
         let (action, progress) = parallel.backward(&model, shares)?;
-        backbone_opt.set_lr(lr);
-        backbone_opt.step();
-        for (head, _) in &batch.parts {
-            head_opts[*head].set_lr(lr);
-            head_opts[*head].step();
-        }
-        if let Some(o) = progress_opt.as_mut() {
-            o.set_lr(lr);
-            o.step();
-        }
+        optimisers.step(&batch.parts, lr);
         parallel.sync();
         let point = LossPoint {
             step,
@@ -356,7 +310,16 @@ pub fn train(
         if opts.checkpoint_every > 0
             && ((done % opts.checkpoint_every == 0 && done < opts.steps) || last)
         {
-            save_checkpoint(&model, ema.as_mut(), ds, samples, opts, done, &losses)?;
+            save_checkpoint(
+                &model,
+                ema.as_mut(),
+                &optimisers,
+                ds,
+                samples,
+                opts,
+                done,
+                &losses,
+            )?;
         }
         if abort_after == Some(done) {
             // No unwinding, no destructors: what is on disk is what a kill leaves.
@@ -442,90 +405,6 @@ fn differing_option(a: &TrainingInfo, b: &TrainingInfo) -> Option<(&'static str,
 /// The rows `idx` of `t`, on `device`.
 fn rows_of(t: &Tensor, idx: &Tensor, device: Device) -> Tensor {
     t.index_select(0, idx).to_device(device)
-}
-
-/// `<out>.ckpt/step-N`: the raw weights, and the average in its `ema/` folder.
-fn save_checkpoint(
-    model: &Model,
-    ema: Option<&mut Ema>,
-    ds: &Dataset,
-    samples: &Samples,
-    opts: &TrainOptions,
-    done: u64,
-    losses: &[LossPoint],
-) -> anyhow::Result<()> {
-    let dir = checkpoint_root(&opts.out).join(format!("step-{done:07}"));
-    // The loss history first (whole or not at all), then the checkpoint that resumes
-    // with it: a checkpoint never lacks its history.
-    crate::fsutil::create_dir(&checkpoint_root(&opts.out))?;
-    crate::fsutil::write_atomic(&loss_history_path(&dir), super::loss_csv(losses).as_bytes())?;
-    // The raw weights are no average, whatever the run ships.
-    let mut raw = model_file(model, ds, samples, opts, done);
-    raw.training.ema = None;
-    backbone::save(model, &raw, &dir)?;
-    if let Some(e) = ema {
-        e.swap();
-        let saved = backbone::save(
-            model,
-            &model_file(model, ds, samples, opts, done),
-            &dir.join(EMA_DIR),
-        );
-        e.swap();
-        saved?;
-    }
-    prune_checkpoints(&opts.out, 2);
-    Ok(())
-}
-
-/// Where the loss history of the checkpoint `dir` is kept: `loss-step-N.csv` beside it.
-fn loss_history_path(dir: &Path) -> PathBuf {
-    let name = dir.file_name().unwrap_or_default().to_string_lossy();
-    dir.with_file_name(format!("loss-{name}.csv"))
-}
-
-/// The losses of the steps before the checkpoint `dir` of step `step`.
-fn read_loss_history(dir: &Path, step: u64) -> anyhow::Result<Vec<LossPoint>> {
-    let path = loss_history_path(dir);
-    if !path.exists() {
-        // A checkpoint of a run from before checkpoints kept their history: it resumes as
-        // it did then, its loss.csv from here on.
-        eprintln!(
-            "warning: {} has no loss history ({}); loss.csv will start at step {step}",
-            dir.display(),
-            path.display()
-        );
-        return Ok(Vec::new());
-    }
-    let losses = super::read_loss_file(&path)?;
-    if !losses.iter().map(|p| p.step).eq(0..step) {
-        anyhow::bail!(
-            "{}: the loss history of a step-{step} checkpoint must hold steps 0 to {}",
-            path.display(),
-            step.saturating_sub(1)
-        );
-    }
-    Ok(losses)
-}
-
-/// Keep the newest `keep` checkpoints of a run.
-fn prune_checkpoints(out: &Path, keep: usize) {
-    let Ok(entries) = std::fs::read_dir(checkpoint_root(out)) else {
-        return;
-    };
-    let mut steps: Vec<PathBuf> = entries
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.file_name()
-                .and_then(|n| n.to_str())
-                .is_some_and(|n| n.starts_with("step-"))
-        })
-        .collect();
-    steps.sort();
-    let n = steps.len().saturating_sub(keep);
-    for old in steps.into_iter().take(n) {
-        let _ = std::fs::remove_dir_all(&old);
-        let _ = std::fs::remove_file(loss_history_path(&old));
-    }
 }
 
 #[cfg(test)]
