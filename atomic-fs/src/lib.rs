@@ -28,14 +28,49 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     })();
     if let Err(e) = result {
         let _ = std::fs::remove_file(&tmp);
-        anyhow::bail!("writing {}: {e}", path.display());
+        return Err(io_error(e, format!("writing {}", path.display())));
     }
     Ok(())
 }
 
+/// An I/O error with what was being done when it happened ("writing models/x/y: No space
+/// left on device (os error 28)"). The `io::Error` is kept, so that a caller can tell a full
+/// disk from a bad path by its kind rather than its text ([`IoFailure::io`]); it is part of
+/// the message and not a separate source, so that a chain printed with `{:#}` names it once.
+#[derive(Debug)]
+pub struct IoFailure {
+    doing: String,
+    io: std::io::Error,
+}
+
+impl IoFailure {
+    pub fn new(doing: impl Into<String>, io: std::io::Error) -> IoFailure {
+        IoFailure {
+            doing: doing.into(),
+            io,
+        }
+    }
+
+    pub fn io(&self) -> &std::io::Error {
+        &self.io
+    }
+}
+
+impl std::fmt::Display for IoFailure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}: {}", self.doing, self.io)
+    }
+}
+
+impl std::error::Error for IoFailure {}
+
+fn io_error(io: std::io::Error, doing: String) -> anyhow::Error {
+    IoFailure::new(doing, io).into()
+}
+
 /// Create `dir` (and parents), with the path in the error.
 pub fn create_dir(dir: &Path) -> anyhow::Result<()> {
-    std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("creating {}: {e}", dir.display()))
+    std::fs::create_dir_all(dir).map_err(|e| io_error(e, format!("creating {}", dir.display())))
 }
 
 /// Build the folder `out` with `fill`, which writes into the folder it is given (a fresh
@@ -54,7 +89,7 @@ pub fn publish_dir(
     let _ = std::fs::remove_dir_all(&partial);
     create_dir(&partial)?;
     let published = fill(&partial).and_then(|()| {
-        sync_tree(&partial).map_err(|e| anyhow::anyhow!("flushing {}: {e}", out.display()))?;
+        sync_tree(&partial).map_err(|e| io_error(e, format!("flushing {}", out.display())))?;
         if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
             create_dir(parent)?;
         }
@@ -62,9 +97,9 @@ pub fn publish_dir(
             swap_into_place(&partial, out)?;
         } else {
             std::fs::rename(&partial, out)
-                .map_err(|e| anyhow::anyhow!("moving the folder into {}: {e}", out.display()))?;
+                .map_err(|e| io_error(e, format!("moving the folder into {}", out.display())))?;
         }
-        sync_parent(out).map_err(|e| anyhow::anyhow!("flushing {}: {e}", out.display()))
+        sync_parent(out).map_err(|e| io_error(e, format!("flushing {}", out.display())))
     });
     let _ = std::fs::remove_dir_all(&partial);
     published
@@ -97,19 +132,22 @@ fn swap_into_place(new: &Path, old: &Path) -> anyhow::Result<()> {
             // Not on this file system (or kernel): the renames below. Anything else is a
             // real failure, with both folders where they were.
             if !matches!(e.raw_os_error(), Some(libc::EINVAL | libc::ENOSYS)) {
-                anyhow::bail!("replacing {}: {e}", old.display());
+                return Err(io_error(e, format!("replacing {}", old.display())));
             }
         }
     }
     let aside = sibling(old, "old");
     std::fs::rename(old, &aside)
-        .map_err(|e| anyhow::anyhow!("replacing {}: {e}", old.display()))?;
+        .map_err(|e| io_error(e, format!("replacing {}", old.display())))?;
     if let Err(e) = std::fs::rename(new, old) {
         let _ = std::fs::rename(&aside, old);
-        anyhow::bail!("moving the folder into {}: {e}", old.display());
+        return Err(io_error(
+            e,
+            format!("moving the folder into {}", old.display()),
+        ));
     }
     std::fs::rename(&aside, new)
-        .map_err(|e| anyhow::anyhow!("setting aside the old {}: {e}", old.display()))
+        .map_err(|e| io_error(e, format!("setting aside the old {}", old.display())))
 }
 
 /// Flush every file under `dir`, and the folders themselves, to disk.

@@ -32,6 +32,9 @@ pub fn status_of(err: &anyhow::Error) -> u8 {
             || cause
                 .downcast_ref::<io::Error>()
                 .is_some_and(is_machine_failure)
+            || cause
+                .downcast_ref::<atomic_fs::IoFailure>()
+                .is_some_and(|f| is_machine_failure(f.io()))
             || names_machine_failure(&cause.to_string())
     });
     if runtime { RUNTIME } else { USAGE }
@@ -92,6 +95,22 @@ mod tests {
         assert_eq!(status_of(&debug), RUNTIME);
         let diverged: anyhow::Error = RuntimeFailure("training diverged at step 3".into()).into();
         assert_eq!(status_of(&diverged.context("training")), RUNTIME);
+        // atomic-fs's own errors keep their io::Error, whatever text they are wrapped in.
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("f");
+        std::fs::write(&file, "").unwrap();
+        let not_a_dir = atomic_fs::create_dir(&file.join("sub")).unwrap_err();
+        assert!(not_a_dir.to_string().contains("creating"), "{not_a_dir}");
+        assert!(not_a_dir.downcast_ref::<atomic_fs::IoFailure>().is_some());
+        assert_eq!(status_of(&not_a_dir), USAGE);
+        // Told by its kind, where the text names no errno.
+        let full: anyhow::Error = atomic_fs::IoFailure::new(
+            "writing m/loss.csv",
+            io::Error::from(io::ErrorKind::StorageFull),
+        )
+        .into();
+        assert!(!names_machine_failure(&format!("{full:#}")), "{full:#}");
+        assert_eq!(status_of(&full.context("training")), RUNTIME);
         let missing = Err::<(), _>(io::Error::from(io::ErrorKind::NotFound))
             .context("tasks/nope.toml")
             .unwrap_err();

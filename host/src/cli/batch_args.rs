@@ -22,10 +22,11 @@ pub struct BatchArgs {
 }
 
 fn parse_batch(s: &str) -> Result<usize, String> {
+    let most = super::numbers::MAX_BATCH as usize;
     match s.parse::<usize>() {
-        Ok(n) if n >= 1 => Ok(n),
+        Ok(n) if (1..=most).contains(&n) => Ok(n),
         _ => Err(format!(
-            "`{s}`: the batch is a whole number of episodes, at least 1"
+            "`{s}`: the batch is a whole number of episodes from 1 to {most}"
         )),
     }
 }

@@ -24,19 +24,19 @@ pub struct Args {
     pub model: Option<PathBuf>,
     /// Timed inferences at the first batch size (a quarter as many, at least 20, at the
     /// others).
-    #[arg(long, default_value_t = 300)]
+    #[arg(long, value_parser = super::numbers::iterations, default_value_t = 300)]
     pub iters: usize,
     /// Inference batch sizes; the first one's figures are `p50_ms` and `p99_ms`.
-    #[arg(long, value_delimiter = ',', default_value = "1,16,64")]
+    #[arg(long, value_parser = super::numbers::batch, value_delimiter = ',', default_value = "1,16,64")]
     pub batches: Vec<i64>,
     /// Timed training steps (batch `--batch-size`).
-    #[arg(long, default_value_t = 40)]
+    #[arg(long, value_parser = super::numbers::iterations, default_value_t = 40)]
     pub train_steps: usize,
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, value_parser = super::numbers::batch, default_value_t = 64)]
     pub batch_size: i64,
     /// Threads: libtorch's pool, and the plain-Rust engine's (a pass's rows shared
     /// evenly, as eval shares its episodes over the cores).
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, value_parser = super::numbers::threads, default_value_t = 2)]
     pub threads: i32,
     /// Print one JSON line instead of text.
     #[arg(long)]
@@ -127,8 +127,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::SUCCESS);
     }
     let cfg = model.config.clone();
-    if args.batches.is_empty() || args.batches.iter().any(|&b| b < 1) {
-        anyhow::bail!("--batches: every batch size must be at least 1");
+    if args.batches.is_empty() {
+        anyhow::bail!("--batches: give at least one batch size");
     }
     // The plain-Rust engine where it is eval's (a CPU), from the host's byte images.
     let native = (device == tch::Device::Cpu).then(|| NativeModel::of(&model));

@@ -17,7 +17,7 @@ pub struct Args {
     pub task: PathBuf,
     /// Episodes to run; they cycle through the objects, then the goals. Only episodes the
     /// experts complete are kept.
-    #[arg(long)]
+    #[arg(long, value_parser = super::numbers::episodes)]
     pub episodes: u64,
     /// Seed of the run; each episode's seed is derived from it.
     #[arg(long, default_value_t = 0)]
@@ -31,10 +31,10 @@ pub struct Args {
     /// Perturb the experts DART-style: excursions off their path started per 100 steps on
     /// average (0: clean demonstrations). Chunks that contain a perturbed step are never
     /// trained on; the experts' recoveries are. The shipped models' data uses the default.
-    #[arg(long, default_value_t = 0.6, value_name = "RATE")]
+    #[arg(long, value_parser = super::numbers::perturb_rate, default_value_t = 0.6, value_name = "RATE")]
     pub perturb: f32,
     /// Largest excursion offset along each axis, metres.
-    #[arg(long, default_value_t = 0.03, value_name = "METRES")]
+    #[arg(long, value_parser = super::numbers::perturb_offset, default_value_t = 0.03, value_name = "METRES")]
     pub perturb_offset: f32,
     /// Chance (0–1) that a kept episode is followed by a world change: the object is knocked
     /// a few centimetres off the goal and out of square, and the last skill's expert redoes
@@ -42,6 +42,7 @@ pub struct Args {
     /// near miss of its own, and its progress falling when the world undoes a skill.
     /// Measured no gain (docs/experiments.md).
     #[arg(
+        value_parser = super::numbers::fraction_f32,
         long,
         default_value_t = 0.0,
         value_name = "CHANCE",
@@ -67,19 +68,6 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let objects = resolve_objects(&args.objects, &task, &catalogue)?;
     let (_reg, sequence) = args.plugins.load_for_task(&task)?;
     let sequence: Vec<&_> = sequence.iter().collect();
-    if args.episodes == 0 {
-        anyhow::bail!("--episodes must be at least 1");
-    }
-    if !(0.0..=100.0).contains(&args.perturb) || !(0.0..=0.2).contains(&args.perturb_offset) {
-        anyhow::bail!(
-            "--perturb must be 0–100 excursions per 100 steps and --perturb-offset 0–0.2 m (got {} and {})",
-            args.perturb,
-            args.perturb_offset
-        );
-    }
-    if !(0.0..=1.0).contains(&args.redo) {
-        anyhow::bail!("--redo must be a chance from 0 to 1 (got {})", args.redo);
-    }
     let shard = args.shard.unwrap_or(crate::shard::Shard::WHOLE);
     let bar = progress_bar(shard.range(args.episodes as usize).len() as u64, "collect");
     let done = collect(

@@ -31,7 +31,7 @@ pub struct Args {
     #[arg(long, value_enum, default_value_t = Policy::Expert)]
     pub policy: Policy,
     /// Episodes for each goal corner (and each object).
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, value_parser = super::numbers::episodes_per_goal, default_value_t = 10)]
     pub episodes_per_goal: u64,
     /// Seed of the run; each episode's seed is derived from it.
     #[arg(long, default_value_t = 1000)]
@@ -45,12 +45,13 @@ pub struct Args {
     pub models: Vec<PathBuf>,
     /// Control steps between inferences (each runs that many actions of the chunk).
     /// Default: the model's own `[closed_loop]` setting (10 for the shipped models).
-    #[arg(long)]
+    #[arg(long, value_parser = super::numbers::infer_every)]
     pub infer_every: Option<usize>,
     /// Temporal ensembling: run the weighted mean of every overlapping chunk's action, an
     /// older prediction weighted by exp(-DECAY · its age in steps). Default: the model's own
     /// setting (off for the shipped models). Measured no gain (docs/experiments.md).
     #[arg(
+        value_parser = super::numbers::rate_f32,
         long,
         value_name = "DECAY",
         help_heading = "Experimental (measured no gain)"
@@ -59,7 +60,7 @@ pub struct Args {
     /// ProGSS hysteresis: a skill before the one running is taken up again only when its
     /// progress falls below θ minus this (0: the paper's rule, back as soon as ρ < θ).
     /// Default: the model's own setting (0 for the shipped models).
-    #[arg(long, value_name = "MARGIN")]
+    #[arg(long, value_parser = super::numbers::fraction_f32, value_name = "MARGIN")]
     pub hysteresis: Option<f32>,
     /// ProGSS termination threshold θ for a skill, replacing its plugin's own for this run
     /// (e.g. `flip=0.99`); may be given several times.
@@ -74,11 +75,11 @@ pub struct Args {
     #[arg(long, value_enum, default_value_t = GoalMode::Language)]
     pub goal_mode: GoalMode,
     /// Progress plots to draw (for the first episodes), per MuST model.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, value_parser = super::numbers::items, default_value_t = 4)]
     pub plots: usize,
     /// Episodes to animate for report.html (the first ones), per model: both camera views
     /// at every inference with the step, the chosen skill and each ρ drawn on.
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, value_parser = super::numbers::items, default_value_t = 2)]
     pub videos: usize,
     /// Run only part I of N (from 0) of the episodes; `must merge` joins the parts' reports
     /// into the whole run's.
@@ -164,9 +165,6 @@ pub fn print_summary(report: &Report) {
 }
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
-    if args.episodes_per_goal == 0 {
-        anyhow::bail!("--episodes-per-goal must be at least 1");
-    }
     let catalogue = Catalogue::builtin();
     let task = Task::load(&args.task, &catalogue)?;
     let objects = resolve_objects(&args.objects, &task, &catalogue)?;

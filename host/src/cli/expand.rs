@@ -23,17 +23,17 @@ pub const EXPAND_HYSTERESIS: f32 = 0.4;
 /// The optimiser flags both commands share.
 #[derive(Debug, Clone, clap::Args)]
 pub struct Optim {
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, value_parser = super::numbers::batch, default_value_t = 64)]
     pub batch_size: i64,
     /// Peak learning rate (linear warm-up, then cosine decay to a tenth). Default: 3e-3 for
     /// `expand` (a new head), 3e-4 for `finetune` (refining a trained one).
-    #[arg(long)]
+    #[arg(long, value_parser = super::numbers::learning_rate)]
     pub lr: Option<f64>,
     /// Peak learning rate of the progress output (same schedule). Default: `--lr` (the
     /// shipped expansion). A new output pooling every token of a backbone trained on four
     /// boxes and both goal modes stalled at 3e-3 (L1 0.13) and fits at 5e-4 (0.02):
     /// docs/experiments.md.
-    #[arg(long, value_name = "LR")]
+    #[arg(long, value_parser = super::numbers::learning_rate, value_name = "LR")]
     pub progress_lr: Option<f64>,
     /// Seed of the demonstrations' episodes, the new weights and the batches.
     #[arg(long, default_value_t = 0)]
@@ -59,10 +59,10 @@ pub struct ExpandArgs {
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
     /// Expert episodes of the task to learn from.
-    #[arg(long, default_value_t = EXPAND_EPISODES)]
+    #[arg(long, value_parser = super::numbers::episodes, default_value_t = EXPAND_EPISODES)]
     pub episodes: u64,
     /// Optimiser steps of the new head and progress output.
-    #[arg(long, default_value_t = EXPAND_STEPS)]
+    #[arg(long, value_parser = super::numbers::steps, default_value_t = EXPAND_STEPS)]
     pub steps: u64,
     /// Learn from this dataset (made by `must collect` of the task) instead of collecting.
     #[arg(long, value_name = "DIR")]
@@ -72,7 +72,7 @@ pub struct ExpandArgs {
     pub force: bool,
     /// ProGSS hysteresis the new model records for the skill: once a later skill runs, the
     /// skill is taken up again only when its progress falls below θ minus this.
-    #[arg(long, default_value_t = EXPAND_HYSTERESIS, value_name = "MARGIN")]
+    #[arg(long, value_parser = super::numbers::fraction_f32, default_value_t = EXPAND_HYSTERESIS, value_name = "MARGIN")]
     pub hysteresis: f32,
     #[command(flatten)]
     pub optim: Optim,
@@ -95,7 +95,7 @@ pub struct FinetuneArgs {
     #[arg(long, value_name = "FILE", conflicts_with = "data")]
     pub task: Option<PathBuf>,
     /// Expert episodes to collect.
-    #[arg(long, default_value_t = FINETUNE_EPISODES, conflicts_with = "data")]
+    #[arg(long, value_parser = super::numbers::episodes, default_value_t = FINETUNE_EPISODES, conflicts_with = "data")]
     pub episodes: u64,
     /// Learn from this dataset instead of collecting.
     #[arg(long, value_name = "DIR")]
@@ -104,7 +104,7 @@ pub struct FinetuneArgs {
     #[arg(long)]
     pub with_progress: bool,
     /// Optimiser steps.
-    #[arg(long, default_value_t = FINETUNE_STEPS)]
+    #[arg(long, value_parser = super::numbers::steps, default_value_t = FINETUNE_STEPS)]
     pub steps: u64,
     #[command(flatten)]
     pub optim: Optim,
@@ -118,17 +118,8 @@ pub const EXPAND_LR: f64 = 3e-3;
 pub const FINETUNE_LR: f64 = 3e-4;
 
 fn options(steps: u64, optim: &Optim, default_lr: f64) -> anyhow::Result<FrozenOptions> {
-    if steps == 0 || optim.batch_size <= 0 {
-        anyhow::bail!("--steps and --batch-size must be positive");
-    }
     let lr = optim.lr.unwrap_or(default_lr);
-    if !(lr.is_finite() && lr > 0.0) {
-        anyhow::bail!("--lr {lr}: must be a positive number");
-    }
     let progress_lr = optim.progress_lr.unwrap_or(lr);
-    if !(progress_lr.is_finite() && progress_lr > 0.0) {
-        anyhow::bail!("--progress-lr {progress_lr}: must be a positive number");
-    }
     Ok(FrozenOptions {
         steps,
         batch_size: optim.batch_size,
@@ -179,12 +170,6 @@ fn execute(req: Request, what: &str) -> anyhow::Result<ExitCode> {
 }
 
 pub fn run_expand(args: ExpandArgs) -> anyhow::Result<ExitCode> {
-    if args.episodes == 0 {
-        anyhow::bail!("--episodes must be at least 1");
-    }
-    if !(0.0..=1.0).contains(&args.hysteresis) {
-        anyhow::bail!("--hysteresis {}: must be between 0 and 1", args.hysteresis);
-    }
     let registry = args.plugins.load_all()?;
     let demos = match &args.data {
         Some(dir) => Demos::Dataset(dir.clone()),
@@ -210,9 +195,6 @@ pub fn run_expand(args: ExpandArgs) -> anyhow::Result<ExitCode> {
 }
 
 pub fn run_finetune(args: FinetuneArgs) -> anyhow::Result<ExitCode> {
-    if args.episodes == 0 {
-        anyhow::bail!("--episodes must be at least 1");
-    }
     let registry = args.plugins.load_all()?;
     let demos = match &args.data {
         Some(dir) => Demos::Dataset(dir.clone()),

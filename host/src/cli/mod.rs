@@ -12,6 +12,7 @@ mod expand;
 mod inspect;
 mod merge;
 mod new_skill;
+mod numbers;
 mod plugin_args;
 mod regress;
 mod skills;

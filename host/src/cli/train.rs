@@ -34,12 +34,12 @@ pub struct Args {
     #[arg(long, value_enum, default_value_t = Policy::Must)]
     pub policy: Policy,
     /// Optimiser steps (the shipped models: 15 000).
-    #[arg(long, default_value_t = 15_000)]
+    #[arg(long, value_parser = super::numbers::steps, default_value_t = 15_000)]
     pub steps: u64,
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, value_parser = super::numbers::batch, default_value_t = 64)]
     pub batch_size: i64,
     /// Peak learning rate (linear warm-up, then cosine decay to a tenth).
-    #[arg(long, default_value_t = 3e-3)]
+    #[arg(long, value_parser = super::numbers::learning_rate, default_value_t = 3e-3)]
     pub lr: f64,
     /// Seed of the weights and the batches.
     #[arg(long, default_value_t = 0)]
@@ -51,7 +51,7 @@ pub struct Args {
     /// share per thread, each run on its own replica of the model with libtorch on one
     /// thread; the gradients are summed. Results are reproducible for a given seed and
     /// thread count.
-    #[arg(long)]
+    #[arg(long, value_parser = super::numbers::threads)]
     pub threads: Option<i32>,
     /// Continue from the newest complete checkpoint of this run (weights and step; the
     /// optimiser's moments start afresh).
@@ -64,12 +64,12 @@ pub struct Args {
     /// Ship an exponential moving average of the weights with this decay per step
     /// (0: the last weights). The last raw weights stay in `<DIR>.ckpt/` beside it.
     /// Measured no gain (docs/experiments.md).
-    #[arg(long, value_name = "DECAY", default_value_t = 0.0, help_heading = EXPERIMENTAL)]
+    #[arg(long, value_parser = super::numbers::decay, value_name = "DECAY", default_value_t = 0.0, help_heading = EXPERIMENTAL)]
     pub ema: f64,
     /// Weigh a chunk's steps in the action loss by exp(−h/STEPS), so that the first steps,
     /// the ones the closed loop runs, count most (0: every step the same). The shipped
     /// models use 20.
-    #[arg(long, value_name = "STEPS", default_value_t = 20.0)]
+    #[arg(long, value_parser = super::numbers::step_length, value_name = "STEPS", default_value_t = 20.0)]
     pub chunk_decay: f64,
     /// MuST: every batch holds every skill (shared by --skill-weight) and every head is
     /// updated every step, instead of batches that alternate between skills. Measured no
@@ -81,7 +81,7 @@ pub struct Args {
     /// that one model takes either (`eval --goal-mode`). 0 (the shipped models) builds the
     /// model without the goal-image path and trains on instructions alone;
     /// scripts/train-four-boxes.sh uses 0.5.
-    #[arg(long, value_name = "SHARE", default_value_t = 0.0)]
+    #[arg(long, value_parser = super::numbers::fraction, value_name = "SHARE", default_value_t = 0.0)]
     pub goal_image_rate: f64,
     #[command(flatten)]
     pub device: super::DeviceArgs,
@@ -95,11 +95,10 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let reg = args.plugins.discover()?;
     let device = args.device.resolve()?;
     let threads = match args.threads {
-        Some(n) if n >= 1 => {
+        Some(n) => {
             tch::set_num_threads(n);
             n as usize
         }
-        Some(n) => anyhow::bail!("--threads must be at least 1, not {n}"),
         None => backbone::init_threads(),
     };
     // A finished model is never replaced, and checkpoints of an earlier run are never
@@ -121,12 +120,6 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         anyhow::bail!(
             "{} holds checkpoints of an earlier run; pass --resume to continue it, or remove it",
             ckpt.display()
-        );
-    }
-    if !(0.0..=1.0).contains(&args.goal_image_rate) {
-        anyhow::bail!(
-            "--goal-image-rate {} must lie between 0 and 1",
-            args.goal_image_rate
         );
     }
     let ds = Dataset::open(&args.data)?;
@@ -157,22 +150,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             args.data.display()
         );
     }
-    if args.batch_size <= 0 || args.steps == 0 {
-        anyhow::bail!("--steps and --batch-size must be positive");
-    }
     let skill_weights = parse_skill_weights(&args.skill_weights, &ds)?;
-    if !(0.0..1.0).contains(&args.ema) {
-        anyhow::bail!(
-            "--ema {}: the decay must be at least 0 and below 1",
-            args.ema
-        );
-    }
-    if !(args.chunk_decay.is_finite() && args.chunk_decay >= 0.0) {
-        anyhow::bail!(
-            "--chunk-decay {}: must be a number of steps ≥ 0",
-            args.chunk_decay
-        );
-    }
     let policy = match args.policy {
         Policy::Must => PolicyKind::Must,
         Policy::SingleHead => PolicyKind::SingleHead,

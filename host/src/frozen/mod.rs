@@ -142,7 +142,7 @@ pub fn train_parts(
     };
     // The head and the progress output draw their batches from streams of their own.
     let progress_seed = opts.seed ^ 0x5E_ED0F_9A0C;
-    let mut losses = Vec::with_capacity(opts.steps as usize);
+    let mut losses = Vec::new();
     for step in 0..opts.steps {
         let lr = learning_rate(opts.learning_rate, step, opts.steps);
         let idx = Tensor::from_slice(&batch_indices(skill_rows, opts.batch_size, opts.seed, step))
