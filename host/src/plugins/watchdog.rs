@@ -128,7 +128,15 @@ fn watch() {
             if let Some(f) = w.on_hang.lock().unwrap().as_ref() {
                 f(&why);
             }
-            std::process::exit(HUNG_EXIT as i32);
+            // Out at once, without the exit handlers: the other threads are still running
+            // (one inside the hung call, others in libtorch), and libtorch's static
+            // destructors would pull its operators from under them, which then fail with
+            // panics of their own after the line above. What is written is already whole.
+            use std::io::Write;
+            let _ = std::io::stdout().flush();
+            let _ = std::io::stderr().flush();
+            // SAFETY: `_exit` ends the process; nothing after it runs.
+            unsafe { libc::_exit(HUNG_EXIT as i32) };
         }
     }
 }
