@@ -88,20 +88,8 @@ fn model_toml(dir: &Path) -> toml::Table {
         .unwrap()
 }
 
-fn file_bytes(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
-    let mut out = BTreeMap::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                stack.push(p);
-            } else {
-                out.insert(p.clone(), std::fs::read(&p).unwrap());
-            }
-        }
-    }
-    out
+fn file_bytes(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    must_tests::files_under(dir, |_| true)
 }
 
 #[test]

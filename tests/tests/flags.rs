@@ -298,25 +298,14 @@ fn every_numeric_flag_refuses_bad_values_in_one_line_and_never_panics() {
 /// The smallest and largest of a set of edge values that a flag accepts.
 fn accepted_extremes(flag: &Flag) -> Vec<String> {
     let (out, data) = (Path::new("out-x"), Path::new("data-x"));
-    let candidates = [
-        "0",
-        "1e-9",
-        "0.001",
-        "1",
-        "0.2",
-        "1",
-        "10",
-        "100",
-        "1000",
-        "65536",
-        "1000000",
-        "100000000",
-        "4294967295",
-        "18446744073709551615",
-        "1e6",
-        "86400",
-        "1e308",
-    ];
+    // The seeds of the mutations that are finite numbers, and a few edges of the ranges.
+    let extra = ["1e-9", "0.001", "0.1", "0.2", "86400", "1e6"];
+    let candidates: Vec<&str> = SEEDS
+        .iter()
+        .copied()
+        .filter(|v| v.parse::<f64>().is_ok_and(f64::is_finite))
+        .chain(extra)
+        .collect();
     let mut ok: Vec<(f64, &str)> = candidates
         .iter()
         .filter(|v| !flag.whole || !v.contains(['e', '.']))

@@ -307,23 +307,9 @@ fn a_killed_merge_leaves_no_dataset_or_a_whole_one() {
 }
 
 /// The bytes of every file under `dir` but its `model.toml` (whose training record names
-/// the run's folder), by path within it.
+/// the run's folder).
 fn weight_bytes(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
-    let mut out = Vec::new();
-    let mut todo = vec![dir.to_path_buf()];
-    while let Some(d) = todo.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                todo.push(p);
-            } else if p.file_name().is_some_and(|n| n != "model.toml") {
-                let bytes = std::fs::read(&p).unwrap();
-                out.push((p.strip_prefix(dir).unwrap().to_path_buf(), bytes));
-            }
-        }
-    }
-    out.sort();
-    out
+    must_tests::files_under(dir, |p| p.file_name().is_some_and(|n| n != "model.toml"))
 }
 
 #[test]

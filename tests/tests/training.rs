@@ -162,23 +162,7 @@ fn a_mixed_batch_updates_every_head_and_an_alternating_one_only_its_own() {
 
 /// The bytes of every `.safetensors` file under `dir`, by path within it.
 fn weight_files(dir: &std::path::Path) -> Vec<(std::path::PathBuf, Vec<u8>)> {
-    let mut out = Vec::new();
-    let mut todo = vec![dir.to_path_buf()];
-    while let Some(d) = todo.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                todo.push(p);
-            } else if p.extension().is_some_and(|x| x == "safetensors") {
-                out.push((
-                    p.strip_prefix(dir).unwrap().to_path_buf(),
-                    std::fs::read(&p).unwrap(),
-                ));
-            }
-        }
-    }
-    out.sort();
-    out
+    must_tests::files_under(dir, |p| p.extension().is_some_and(|x| x == "safetensors"))
 }
 
 #[test]
