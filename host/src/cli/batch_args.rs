@@ -11,7 +11,7 @@ pub struct BatchArgs {
     /// may round differently in the forward pass (results are fixed by the seed and the
     /// batch, whatever the shard or a resumed run holds). Under the plain-Rust engine no
     /// result depends on it: the episodes in flight are max(2N, 48).
-    #[arg(long = "batch", value_name = "N", default_value_t = 8, value_parser = parse_batch)]
+    #[arg(long = "batch", value_name = "N", default_value_t = 8, value_parser = super::numbers::batch::<usize>)]
     pub size: usize,
     /// What computes the model's inferences: `native` (plain Rust on the CPU, whose every
     /// episode's numbers are the same at any batch), `libtorch` (tch; the path of the
@@ -19,14 +19,4 @@ pub struct BatchArgs {
     /// GPU).
     #[arg(long, value_enum, value_name = "ENGINE", default_value_t = Engine::Auto)]
     pub inference: Engine,
-}
-
-fn parse_batch(s: &str) -> Result<usize, String> {
-    let most = super::numbers::MAX_BATCH as usize;
-    match s.parse::<usize>() {
-        Ok(n) if (1..=most).contains(&n) => Ok(n),
-        _ => Err(format!(
-            "`{s}`: the batch is a whole number of episodes from 1 to {most}"
-        )),
-    }
 }

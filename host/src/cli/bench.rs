@@ -13,16 +13,16 @@ use crate::episode::{EpisodeSpec, run_expert};
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// Control steps to time.
-    #[arg(long, value_parser = super::numbers::iterations_u32, default_value_t = 3000)]
+    #[arg(long, value_parser = super::numbers::iterations::<u32>, default_value_t = 3000)]
     pub steps: u32,
     /// Camera renders (of both cameras) to time.
-    #[arg(long, value_parser = super::numbers::iterations_u32, default_value_t = 200)]
+    #[arg(long, value_parser = super::numbers::iterations::<u32>, default_value_t = 200)]
     pub renders: u32,
     /// Object in the cell.
     #[arg(long, default_value = "long-box")]
     pub object: String,
     /// Whole expert episodes to time.
-    #[arg(long, value_parser = super::numbers::iterations_u64, default_value_t = 8)]
+    #[arg(long, value_parser = super::numbers::iterations::<u64>, default_value_t = 8)]
     pub episodes: u64,
     #[command(flatten)]
     pub plugins: PluginArgs,

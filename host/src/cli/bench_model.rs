@@ -24,15 +24,15 @@ pub struct Args {
     pub model: Option<PathBuf>,
     /// Timed inferences at the first batch size (a quarter as many, at least 20, at the
     /// others).
-    #[arg(long, value_parser = super::numbers::iterations, default_value_t = 300)]
+    #[arg(long, value_parser = super::numbers::iterations::<usize>, default_value_t = 300)]
     pub iters: usize,
     /// Inference batch sizes; the first one's figures are `p50_ms` and `p99_ms`.
-    #[arg(long, value_parser = super::numbers::batch, value_delimiter = ',', default_value = "1,16,64")]
+    #[arg(long, value_parser = super::numbers::batch::<i64>, value_delimiter = ',', default_value = "1,16,64")]
     pub batches: Vec<i64>,
     /// Timed training steps (batch `--batch-size`).
-    #[arg(long, value_parser = super::numbers::iterations, default_value_t = 40)]
+    #[arg(long, value_parser = super::numbers::iterations::<usize>, default_value_t = 40)]
     pub train_steps: usize,
-    #[arg(long, value_parser = super::numbers::batch, default_value_t = 64)]
+    #[arg(long, value_parser = super::numbers::batch::<i64>, default_value_t = 64)]
     pub batch_size: i64,
     /// Threads: libtorch's pool, and the plain-Rust engine's (a pass's rows shared
     /// evenly, as eval shares its episodes over the cores).

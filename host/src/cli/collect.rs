@@ -17,7 +17,7 @@ pub struct Args {
     pub task: PathBuf,
     /// Episodes to run; they cycle through the objects, then the goals. Only episodes the
     /// experts complete are kept.
-    #[arg(long, value_parser = super::numbers::episodes)]
+    #[arg(long, value_parser = super::numbers::episodes::<u64>)]
     pub episodes: u64,
     /// Seed of the run; each episode's seed is derived from it.
     #[arg(long, default_value_t = 0)]

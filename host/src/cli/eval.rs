@@ -45,7 +45,7 @@ pub struct Args {
     pub models: Vec<PathBuf>,
     /// Control steps between inferences (each runs that many actions of the chunk).
     /// Default: the model's own `[closed_loop]` setting (10 for the shipped models).
-    #[arg(long, value_parser = super::numbers::infer_every)]
+    #[arg(long, value_parser = super::numbers::iterations::<usize>)]
     pub infer_every: Option<usize>,
     /// Temporal ensembling: run the weighted mean of every overlapping chunk's action, an
     /// older prediction weighted by exp(-DECAY · its age in steps). Default: the model's own

@@ -23,7 +23,7 @@ pub const EXPAND_HYSTERESIS: f32 = 0.4;
 /// The optimiser flags both commands share.
 #[derive(Debug, Clone, clap::Args)]
 pub struct Optim {
-    #[arg(long, value_parser = super::numbers::batch, default_value_t = 64)]
+    #[arg(long, value_parser = super::numbers::batch::<i64>, default_value_t = 64)]
     pub batch_size: i64,
     /// Peak learning rate (linear warm-up, then cosine decay to a tenth). Default: 3e-3 for
     /// `expand` (a new head), 3e-4 for `finetune` (refining a trained one).
@@ -59,7 +59,7 @@ pub struct ExpandArgs {
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
     /// Expert episodes of the task to learn from.
-    #[arg(long, value_parser = super::numbers::episodes, default_value_t = EXPAND_EPISODES)]
+    #[arg(long, value_parser = super::numbers::episodes::<u64>, default_value_t = EXPAND_EPISODES)]
     pub episodes: u64,
     /// Optimiser steps of the new head and progress output.
     #[arg(long, value_parser = super::numbers::steps, default_value_t = EXPAND_STEPS)]
@@ -95,7 +95,7 @@ pub struct FinetuneArgs {
     #[arg(long, value_name = "FILE", conflicts_with = "data")]
     pub task: Option<PathBuf>,
     /// Expert episodes to collect.
-    #[arg(long, value_parser = super::numbers::episodes, default_value_t = FINETUNE_EPISODES, conflicts_with = "data")]
+    #[arg(long, value_parser = super::numbers::episodes::<u64>, default_value_t = FINETUNE_EPISODES, conflicts_with = "data")]
     pub episodes: u64,
     /// Learn from this dataset instead of collecting.
     #[arg(long, value_name = "DIR")]

@@ -18,16 +18,15 @@ pub const MAX_THREADS: u64 = 1024;
 /// The most plots, videos, benchmark iterations, steps or renders of a report or bench.
 pub const MAX_ITEMS: u64 = 1_000_000;
 
-/// A whole number from `min` to `max`.
-fn whole(s: &str, min: u64, max: u64) -> Result<u64, String> {
-    let v: u64 = s
-        .trim()
-        .parse()
-        .map_err(|_| format!("expected a whole number from {min} to {max}"))?;
+/// A whole number from `min` to `max`, as the flag's type (every bound below fits each
+/// type it is used with).
+fn whole<T: TryFrom<u64>>(s: &str, min: u64, max: u64) -> Result<T, String> {
+    let expected = || format!("expected a whole number from {min} to {max}");
+    let v: u64 = s.trim().parse().map_err(|_| expected())?;
     if !(min..=max).contains(&v) {
-        return Err(format!("expected a whole number from {min} to {max}"));
+        return Err(expected());
     }
-    Ok(v)
+    T::try_from(v).map_err(|_| expected())
 }
 
 /// A finite number, at least `min` (above it if `open_min`) and at most `max` (below it if
@@ -48,13 +47,8 @@ fn real(s: &str, min: f64, open_min: bool, max: f64, open_max: bool) -> Result<f
 }
 
 /// Episodes to run or record: 1 to [`MAX_EPISODES`].
-pub fn episodes(s: &str) -> Result<u64, String> {
+pub fn episodes<T: TryFrom<u64>>(s: &str) -> Result<T, String> {
     whole(s, 1, MAX_EPISODES)
-}
-
-/// `regress --episodes`: 1 to [`MAX_EPISODES`].
-pub fn episodes_u32(s: &str) -> Result<u32, String> {
-    whole(s, 1, MAX_EPISODES).map(|v| v as u32)
 }
 
 /// `eval --episodes-per-goal`: 1 to [`MAX_EPISODES_PER_GOAL`].
@@ -67,40 +61,26 @@ pub fn steps(s: &str) -> Result<u64, String> {
     whole(s, 1, MAX_STEPS)
 }
 
-/// A batch size: 1 to [`MAX_BATCH`].
-pub fn batch(s: &str) -> Result<i64, String> {
-    whole(s, 1, MAX_BATCH).map(|v| v as i64)
+/// A batch size (rows of a step or pass, or `eval --batch`'s episodes): 1 to
+/// [`MAX_BATCH`].
+pub fn batch<T: TryFrom<u64>>(s: &str) -> Result<T, String> {
+    whole(s, 1, MAX_BATCH)
 }
 
 /// A thread count: 1 to [`MAX_THREADS`].
 pub fn threads(s: &str) -> Result<i32, String> {
-    whole(s, 1, MAX_THREADS).map(|v| v as i32)
+    whole(s, 1, MAX_THREADS)
 }
 
 /// A count of plots, videos and the like: 0 to [`MAX_ITEMS`].
 pub fn items(s: &str) -> Result<usize, String> {
-    whole(s, 0, MAX_ITEMS).map(|v| v as usize)
+    whole(s, 0, MAX_ITEMS)
 }
 
-/// A count of benchmark iterations, steps or renders: 1 to [`MAX_ITEMS`].
-pub fn iterations_u32(s: &str) -> Result<u32, String> {
-    whole(s, 1, MAX_ITEMS).map(|v| v as u32)
-}
-
-/// The same, as a `u64`.
-pub fn iterations_u64(s: &str) -> Result<u64, String> {
+/// A count of benchmark iterations, steps or renders, or `eval --infer-every`'s control
+/// steps (a model refuses more than its chunk holds): 1 to [`MAX_ITEMS`].
+pub fn iterations<T: TryFrom<u64>>(s: &str) -> Result<T, String> {
     whole(s, 1, MAX_ITEMS)
-}
-
-/// The same, as a `usize`.
-pub fn iterations(s: &str) -> Result<usize, String> {
-    whole(s, 1, MAX_ITEMS).map(|v| v as usize)
-}
-
-/// `eval --infer-every`: control steps between inferences, 1 to [`MAX_ITEMS`] (a model
-/// refuses more than its chunk holds).
-pub fn infer_every(s: &str) -> Result<usize, String> {
-    whole(s, 1, MAX_ITEMS).map(|v| v as usize)
 }
 
 /// A share or chance: 0 to 1.
@@ -149,9 +129,13 @@ mod tests {
 
     #[test]
     fn bounds_are_inclusive_or_open_as_named() {
-        assert_eq!(episodes("1"), Ok(1));
-        assert!(episodes("0").is_err() && episodes("1000001").is_err());
-        assert!(episodes("-1").is_err() && episodes("1e3").is_err() && episodes("").is_err());
+        assert_eq!(episodes::<u64>("1"), Ok(1));
+        assert!(episodes::<u64>("0").is_err() && episodes::<u32>("1000001").is_err());
+        assert!(
+            episodes::<u64>("-1").is_err()
+                && episodes::<u64>("1e3").is_err()
+                && episodes::<u64>("").is_err()
+        );
         assert_eq!(fraction("1"), Ok(1.0));
         assert!(fraction("NaN").is_err() && fraction("inf").is_err() && fraction("1.01").is_err());
         assert!(decay("1").is_err() && decay("0").is_ok());

@@ -25,7 +25,7 @@ pub struct Args {
     #[arg(long = "skill", value_name = "NAME")]
     pub skills: Vec<String>,
     /// Episodes per skill (default: the episodes its plugin's regression floor asks for).
-    #[arg(long, value_parser = super::numbers::episodes_u32)]
+    #[arg(long, value_parser = super::numbers::episodes::<u32>)]
     pub episodes: Option<u32>,
     /// Seed of the run; each episode's seed is derived from it.
     #[arg(long, default_value_t = 2000)]

@@ -36,7 +36,7 @@ pub struct Args {
     /// Optimiser steps (the shipped models: 15 000).
     #[arg(long, value_parser = super::numbers::steps, default_value_t = 15_000)]
     pub steps: u64,
-    #[arg(long, value_parser = super::numbers::batch, default_value_t = 64)]
+    #[arg(long, value_parser = super::numbers::batch::<i64>, default_value_t = 64)]
     pub batch_size: i64,
     /// Peak learning rate (linear warm-up, then cosine decay to a tenth).
     #[arg(long, value_parser = super::numbers::learning_rate, default_value_t = 3e-3)]
