@@ -19,18 +19,31 @@ pub fn sibling(path: &Path, tag: &str) -> PathBuf {
 /// Write `bytes` to `path` through a sibling and a rename, so that readers see either the
 /// old file or the whole new one.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+    write_atomic_with(path, |tmp| {
+        std::fs::File::create(tmp)
+            .and_then(|mut f| f.write_all(bytes))
+            .map_err(|e| io_error(e, format!("writing {}", path.display())))
+    })
+}
+
+/// Write `path` as [`write_atomic`] does, where `fill` writes the sibling it is given (for
+/// a library that writes only to a path; its errors should name `path`): the sibling is
+/// flushed to disk and renamed onto `path`, or removed on failure.
+pub fn write_atomic_with(
+    path: &Path,
+    fill: impl FnOnce(&Path) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
     let tmp = sibling(path, "tmp");
-    let result = (|| -> std::io::Result<()> {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if let Err(e) = result {
+    let result = fill(&tmp).and_then(|()| {
+        std::fs::File::open(&tmp)
+            .and_then(|f| f.sync_all())
+            .and_then(|()| std::fs::rename(&tmp, path))
+            .map_err(|e| io_error(e, format!("writing {}", path.display())))
+    });
+    if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
-        return Err(io_error(e, format!("writing {}", path.display())));
     }
-    Ok(())
+    result
 }
 
 /// An I/O error with what was being done when it happened ("writing models/x/y: No space

@@ -53,8 +53,8 @@ pub struct Args {
     /// thread count.
     #[arg(long, value_parser = super::numbers::threads)]
     pub threads: Option<i32>,
-    /// Continue from the newest complete checkpoint of this run (weights and step; the
-    /// optimiser's moments start afresh).
+    /// Continue from the newest complete checkpoint of this run (weights, step, loss
+    /// history and Adam's moments: the run goes on as if it had not stopped).
     #[arg(long)]
     pub resume: bool,
     /// `SKILL=W`: give a MuST skill W batches per round of the schedule instead of one

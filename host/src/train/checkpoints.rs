@@ -158,16 +158,10 @@ impl Optimisers {
             .all()
             .flat_map(|(part, o)| o.state(&format!("{part}:")))
             .collect();
-        let tmp = crate::fsutil::sibling(path, "tmp");
-        let written = Tensor::write_safetensors(&named, &tmp)
-            .map_err(anyhow::Error::from)
-            .and_then(|()| Ok(std::fs::File::open(&tmp)?.sync_all()?))
-            .and_then(|()| Ok(std::fs::rename(&tmp, path)?));
-        if let Err(e) = written {
-            let _ = std::fs::remove_file(&tmp);
-            anyhow::bail!("writing {}: {e}", path.display());
-        }
-        Ok(())
+        crate::fsutil::write_atomic_with(path, |tmp| {
+            Tensor::write_safetensors(&named, tmp)
+                .map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))
+        })
     }
 
     /// Take up the moments saved with the checkpoint `dir`. A checkpoint from before they
