@@ -213,6 +213,26 @@ pub fn copy_tree(from: &Path, to: &Path) {
     }
 }
 
+/// The bytes of every file under `dir` that `keep` keeps, by path within `dir`, in path
+/// order: what two runs' outputs are compared by.
+pub fn files_under(dir: &Path, keep: impl Fn(&Path) -> bool) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut todo = vec![dir.to_path_buf()];
+    while let Some(d) = todo.pop() {
+        for e in std::fs::read_dir(&d).expect("read folder") {
+            let p = e.expect("folder entry").path();
+            if p.is_dir() {
+                todo.push(p);
+            } else if keep(&p) {
+                let bytes = std::fs::read(&p).expect("read file");
+                out.push((p.strip_prefix(dir).expect("below dir").to_path_buf(), bytes));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -243,24 +263,4 @@ mod tests {
         set(&source, now + Duration::from_secs(60));
         assert_eq!(newer_source(&built, &dirs), Some(source));
     }
-}
-
-/// The bytes of every file under `dir` that `keep` keeps, by path within `dir`, in path
-/// order: what two runs' outputs are compared by.
-pub fn files_under(dir: &Path, keep: impl Fn(&Path) -> bool) -> Vec<(PathBuf, Vec<u8>)> {
-    let mut out = Vec::new();
-    let mut todo = vec![dir.to_path_buf()];
-    while let Some(d) = todo.pop() {
-        for e in std::fs::read_dir(&d).expect("read folder") {
-            let p = e.expect("folder entry").path();
-            if p.is_dir() {
-                todo.push(p);
-            } else if keep(&p) {
-                let bytes = std::fs::read(&p).expect("read file");
-                out.push((p.strip_prefix(dir).expect("below dir").to_path_buf(), bytes));
-            }
-        }
-    }
-    out.sort();
-    out
 }
