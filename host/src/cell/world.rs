@@ -127,6 +127,8 @@ pub struct Cell {
     last_command: Pose,
     /// How far the tool has pressed down since it began pushing the object into the tote.
     pressed: f32,
+    /// Suction fails (does not switch on) before this step: see [`Cell::drop_object`].
+    suction_fails_until: u64,
     /// What each camera sees of the static cell (totes and floor), pick then pack: it never
     /// moves, so a render casts its rays only against the object and the tool.
     pub(crate) backdrop: std::sync::OnceLock<[super::camera::Backdrop; 2]>,
@@ -239,6 +241,7 @@ impl Cell {
             fault: None,
             last_command: to_glam_pose(&scene.tool_pose),
             pressed: 0.0,
+            suction_fails_until: 0,
             backdrop: std::sync::OnceLock::new(),
         };
         if scene.object_in_cup {
@@ -335,7 +338,7 @@ impl Cell {
         self.world.bodies[self.handles.tool_body].set_next_kinematic_position(next);
 
         match action.suction {
-            s if s > 0 => self.suction_on = true,
+            s if s > 0 => self.suction_on = self.step >= self.suction_fails_until,
             s if s < 0 => {
                 self.suction_on = false;
                 self.detach();
@@ -548,6 +551,15 @@ impl Cell {
         body.set_position(to_glam_pose(pose), true);
         body.set_linvel(Vector::ZERO, true);
         body.set_angvel(Vector::ZERO, true);
+    }
+
+    /// The cup lets go of the object (the disturbance experiment): it is released, and
+    /// suction fails for the next `steps` steps, so that the object falls clear of the cup
+    /// whatever the suction command.
+    pub fn drop_object(&mut self, steps: u64) {
+        self.detach();
+        self.suction_on = false;
+        self.suction_fails_until = self.step + steps;
     }
 
     /// Make the object's state non-finite: used by tests of the fault path.

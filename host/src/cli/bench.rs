@@ -82,6 +82,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                         redo: 0.0,
                         camera: crate::cell::CameraNoise::EXACT,
                         scene: None,
+                        disturbance: None,
                     };
                     steps += run_expert(&seq, &spec, None).total_steps;
                 }

@@ -7,7 +7,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use super::PluginArgs;
 use crate::cell::{Catalogue, ObjectKind};
-use crate::episode::run_expert;
+use crate::episode::{DisturbKind, Disturbances, run_expert};
 use crate::eval::log::{EpisodeLog, Logged, read_log};
 use crate::eval::model::{LoopOverrides, LoopSettings, bind, closed_loop, progress_plot};
 use crate::eval::{Comparison, EpisodeEntry, Report, plan, segment_names};
@@ -87,6 +87,16 @@ pub struct Args {
     pub shard: Option<crate::shard::Shard>,
     #[command(flatten)]
     pub camera: super::CameraArgs,
+    /// Disturb episodes, the world changes ProGSS should recover from (comma-separated):
+    /// `knock-back` (after flip succeeded, the object leans on the wall again),
+    /// `pre-flipped` (it starts lying pickable), `drop` (the cup lets go mid-carry over the
+    /// picking tote), `nudge` (the packed object is shoved out of its corner). Each episode
+    /// draws at most one, and its moment, from its own seed.
+    #[arg(long, value_enum, value_delimiter = ',', value_name = "KINDS")]
+    pub disturb: Vec<DisturbKind>,
+    /// Chance that an episode is disturbed (by one of `--disturb`'s kinds, drawn uniformly).
+    #[arg(long, value_parser = super::numbers::fraction_f32, default_value_t = 1.0, value_name = "RATE")]
+    pub disturb_rate: f32,
     /// Output folder for report.json and report.md.
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
@@ -192,7 +202,19 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     let shard = args.shard.unwrap_or(crate::shard::Shard::WHOLE);
     let camera = args.camera.camera_noise;
-    let planned = plan(&task, &objects, args.episodes_per_goal, args.seed);
+    let mut planned = plan(&task, &objects, args.episodes_per_goal, args.seed);
+    if args.disturb.is_empty() && args.disturb_rate != 1.0 {
+        anyhow::bail!("--disturb-rate {}: give the kinds with --disturb", args.disturb_rate);
+    }
+    let disturbances = Disturbances {
+        kinds: args.disturb.clone(),
+        rate: args.disturb_rate,
+    };
+    let skill_names: Vec<&str> = sequence.iter().map(|p| p.name()).collect();
+    disturbances.check(&skill_names, &task.path)?;
+    for e in &mut planned {
+        e.disturbance = disturbances.draw(e.seed);
+    }
     // A shard numbers its episodes as the whole run does (plots are named by that number).
     let first_index = shard.range(planned.len()).start;
     let episodes = &planned[shard.range(planned.len())];
@@ -200,7 +222,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let object_names: Vec<&str> = objects.iter().map(|o| o.name()).collect();
     // What makes this run this run, for `--resume` (`videos` and `plots` only draw it).
     let run_of = |policy: serde_json::Value| {
-        serde_json::json!({
+        let mut run = serde_json::json!({
             "command": "eval",
             "task": task.name,
             "task_file": std::fs::read_to_string(&task.path).unwrap_or_default(),
@@ -210,7 +232,13 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             "shard": shard.to_string(),
             "camera_noise": camera.to_string(),
             "policy": policy,
-        })
+        });
+        // Only when given, so that a run from before `--disturb` resumes.
+        if !disturbances.is_none() {
+            run["disturb"] = serde_json::json!(args.disturb.iter().map(|k| k.name()).collect::<Vec<_>>());
+            run["disturb_rate"] = serde_json::json!(args.disturb_rate);
+        }
+        run
     };
     let mut plugin_faults = 0;
     let report = match args.policy {

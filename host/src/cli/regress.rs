@@ -300,6 +300,7 @@ fn suite(task: &Task, object: &crate::cell::ObjectKind, n: u32, seed: u64) -> Ve
                 object: object.clone(),
                 goal,
                 scene: None,
+                disturbance: None,
             }
         })
         .collect()
@@ -381,6 +382,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                     object,
                     goal: scene.goal,
                     scene: Some(scene),
+                    disturbance: None,
                 })
             })
             .collect::<anyhow::Result<Vec<_>>>()?;

@@ -111,6 +111,7 @@ pub fn collect(
                 redo,
                 camera,
                 scene: None,
+                disturbance: None,
             };
             let mut rec = Recording::default();
             let outcome = run_expert(sequence, &spec, Some(&mut rec));

@@ -1,5 +1,6 @@
 //! Episodes in the cell: running the experts through a task, and what gets recorded.
 
+mod disturb;
 mod ensemble;
 pub mod handover;
 mod model_runner;
@@ -10,6 +11,7 @@ mod runner;
 mod score;
 mod stop;
 
+pub use self::disturb::{DisturbKind, Disturbance, Disturbances, Disturbed};
 pub use self::ensemble::ChunkBuffer;
 pub use self::handover::Handover;
 pub(crate) use self::model_runner::{Choice, Look, ModelEpisode, Tick};

@@ -9,6 +9,7 @@ use serde::Serialize;
 use skill_api::{Action, CellView, Pose};
 use tch::{Kind, Tensor};
 
+use super::disturb::Disturber;
 use super::ensemble::ChunkBuffer;
 use super::record::{FinalObject, Outcome, from_tool_frame, proprio};
 use super::runner::EpisodeSpec;
@@ -433,6 +434,8 @@ pub(crate) struct ModelEpisode<'s, 'p> {
     chunks: ChunkBuffer,
     selector: Selector,
     last_inference: Option<u64>,
+    /// What the world does to the episode (`eval --disturb`), between the model's looks.
+    disturber: Disturber,
     pub out: Outcome,
     pub log: Vec<Inference>,
 }
@@ -453,7 +456,10 @@ impl<'s, 'p> ModelEpisode<'s, 'p> {
         spec: &'s EpisodeSpec<'s>,
     ) -> Result<ModelEpisode<'s, 'p>, Box<Outcome>> {
         let mut out = Outcome::start(spec.seed, &spec.object.name, spec.goal, sequence);
-        let (skills, cell) = match super::runner::start(sequence, spec) {
+        let mut disturber = Disturber::new(spec.disturbance, sequence);
+        let started = super::runner::start(sequence, spec, &mut disturber);
+        out.disturbance = disturber.record.clone();
+        let (skills, cell) = match started {
             Ok(started) => started,
             Err(f) => {
                 Stop::Plugin(f).record(&mut out);
@@ -475,15 +481,26 @@ impl<'s, 'p> ModelEpisode<'s, 'p> {
             chunks: ChunkBuffer::new(policy.ensemble),
             selector: policy.selector.clone(),
             last_inference: None,
+            disturber,
             out,
             log: Vec::new(),
         })
     }
 
-    /// Score and step the cell until an inference falls due or the episode ends.
+    /// Score and step the cell until an inference falls due or the episode ends. A
+    /// disturbance falls between the model's looks, so that the look after it sees it.
     pub fn advance(&mut self) -> Tick {
         match self.run_until_inference() {
-            Ok(true) => Tick::Infer,
+            Ok(true) => match self.disturber.disturb(
+                &mut self.cell,
+                &mut self.skills,
+                self.spec,
+                &mut self.scorer,
+                &mut self.out,
+            ) {
+                Ok(_) => Tick::Infer,
+                Err(f) => Tick::Done(Err(Stop::Plugin(f))),
+            },
             Ok(false) => Tick::Done(Ok(())),
             Err(stop) => Tick::Done(Err(stop)),
         }

@@ -190,6 +190,8 @@ pub struct Outcome {
     pub final_object: Option<FinalObject>,
     /// Each skill's first start in the episode, in order.
     pub handovers: Vec<super::Handover>,
+    /// What the world did to the episode (`eval --disturb`).
+    pub disturbance: Option<super::Disturbed>,
 }
 
 impl Outcome {
@@ -224,6 +226,7 @@ impl Outcome {
                 })
                 .collect(),
             handovers: Vec::new(),
+            disturbance: None,
             completed: false,
             execution_steps: None,
             total_steps: 0,

@@ -102,10 +102,11 @@ pub(super) fn world_change(
         spec,
         perturber: &mut perturber,
         rec: Some(&mut rec),
+        disturber: None,
     };
     // Scored from the last skill on: the earlier ones are not redone.
     let mut scorer = Scorer::from_stage(k, cell.steps());
     run.until_done(cell, skills, &mut scorer, &mut out).ok()?;
-    hold(cell, skills, &mut scorer, spec, &mut out).ok()?;
+    hold(cell, skills, &mut scorer, spec, &mut out, None).ok()?;
     Some(rec)
 }

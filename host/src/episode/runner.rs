@@ -4,6 +4,7 @@
 
 use skill_api::{Corner, ObjectSpec};
 
+use super::disturb::{Disturbance, Disturber};
 use super::perturb::{Perturbation, Perturber};
 use super::record::{Outcome, Recording, StepRecord, action_vector, proprio};
 use super::redo;
@@ -33,6 +34,8 @@ pub struct EpisodeSpec<'a> {
     pub camera: CameraNoise,
     /// A fixed start (a recorded hand-over) in place of the first skill's sampled scene.
     pub scene: Option<skill_api::SceneSpec>,
+    /// What the world does to the episode (`eval --disturb`), if anything.
+    pub disturbance: Option<Disturbance>,
 }
 
 impl EpisodeSpec<'_> {
@@ -78,33 +81,41 @@ fn drive(
     out: &mut Outcome,
     mut rec: Option<&mut Recording>,
 ) -> Result<(), Stop> {
-    let (mut skills, mut cell) = start(sequence, spec)?;
+    let mut disturber = Disturber::new(spec.disturbance, sequence);
+    let (mut skills, mut cell) = start(sequence, spec, &mut disturber)?;
+    out.disturbance = disturber.record.clone();
     if let Some(r) = rec.as_deref_mut() {
         r.goal_image = Some(cell::goal_image(&cell, spec.goal));
     }
     let mut perturber = Perturber::new(spec.perturbation, spec.seed);
     let last = skills.len() - 1;
     let mut scorer = Scorer::from_stage(0, cell.steps());
-    // Each skill's expert in turn, from where the scorer says the task stands.
-    while scorer.stage() <= last {
-        let k = scorer.stage();
-        if out.handovers.iter().all(|h| h.skill != sequence[k].name()) {
-            out.handovers.push(super::Handover::of(
-                sequence[k].name(),
-                &cell.view(),
-                &spec.object.name,
-            ));
+    // Each skill's expert in turn, from where the scorer says the task stands (which a
+    // disturbance may send back).
+    loop {
+        while scorer.stage() <= last {
+            let k = scorer.stage();
+            if out.handovers.iter().all(|h| h.skill != sequence[k].name()) {
+                out.handovers.push(super::Handover::of(
+                    sequence[k].name(),
+                    &cell.view(),
+                    &spec.object.name,
+                ));
+            }
+            let mut run = SkillRun {
+                k,
+                limit: sequence[k].descriptor.step_limit as u64,
+                spec,
+                perturber: &mut perturber,
+                rec: rec.as_deref_mut(),
+                disturber: Some(&mut disturber),
+            };
+            run.until_done(&mut cell, &mut skills, &mut scorer, out)?;
         }
-        let mut run = SkillRun {
-            k,
-            limit: sequence[k].descriptor.step_limit as u64,
-            spec,
-            perturber: &mut perturber,
-            rec: rec.as_deref_mut(),
-        };
-        run.until_done(&mut cell, &mut skills, &mut scorer, out)?;
+        if hold(&mut cell, &mut skills, &mut scorer, spec, out, Some(&mut disturber))? {
+            break;
+        }
     }
-    hold(&mut cell, &mut skills, &mut scorer, spec, out)?;
     if let Some(r) = rec
         && spec.redo > 0.0
     {
@@ -118,6 +129,7 @@ fn drive(
 pub(super) fn start(
     sequence: &[&Plugin],
     spec: &EpisodeSpec,
+    disturber: &mut Disturber,
 ) -> Result<(Vec<SkillHandle>, Cell), PluginFault> {
     let mut skills = crate::plugins::instantiate_all(sequence)?;
     let context = skill_api::Context {
@@ -131,6 +143,7 @@ pub(super) fn start(
         Some(scene) => scene,
         None => skills[0].sample_scene(spec.seed, spec.object, &cell::geometry(), spec.goal)?,
     };
+    let scene = disturber.start_scene(&mut skills, sequence, spec, scene)?;
     let cell = Cell::new(spec.object, &scene);
     Ok((skills, cell))
 }
@@ -144,12 +157,14 @@ pub(super) struct SkillRun<'a, 'r> {
     pub spec: &'a EpisodeSpec<'a>,
     pub perturber: &'a mut Perturber,
     pub rec: Option<&'r mut Recording>,
+    /// What the world does meanwhile (`eval --disturb`).
+    pub disturber: Option<&'r mut Disturber>,
 }
 
 impl SkillRun<'_, '_> {
     /// Reset the skill's expert on the cell as it is, then act until the scorer counts the
-    /// skill done, recording every step when recording. `out`'s entry for this skill
-    /// tracks how it went.
+    /// skill done (or a disturbance sends scoring back to an earlier skill), recording
+    /// every step when recording. `out`'s entry for this skill tracks how it went.
     pub fn until_done(
         &mut self,
         cell: &mut Cell,
@@ -161,6 +176,12 @@ impl SkillRun<'_, '_> {
         skills[k].reset(&cell.view())?;
         let mut taken = 0u64;
         loop {
+            if let Some(d) = self.disturber.as_deref_mut()
+                && d.disturb(cell, skills, spec, scorer, out)?
+                && scorer.stage() < k
+            {
+                return Ok(());
+            }
             let view = cell.view();
             // The step's one exchange with an isolated skill: it acts unless its own test
             // holds. Should a later skill's test hold instead, this skill is not called again.
@@ -226,21 +247,29 @@ impl SkillRun<'_, '_> {
 }
 
 /// After the last skill: keep its expert acting (it backs away) until the scorer's hold
-/// window is complete.
+/// window is complete (`true`), or a disturbance sends scoring back (`false`).
 pub(super) fn hold(
     cell: &mut Cell,
     skills: &mut [SkillHandle],
     scorer: &mut Scorer,
     spec: &EpisodeSpec,
     out: &mut Outcome,
-) -> Result<(), Stop> {
-    let skill = skills.last_mut().expect("a sequence has a skill");
+    mut disturber: Option<&mut Disturber>,
+) -> Result<bool, Stop> {
+    let last = skills.len() - 1;
     loop {
+        if let Some(d) = disturber.as_deref_mut()
+            && d.disturb(cell, skills, spec, scorer, out)?
+            && scorer.stage() <= last
+        {
+            return Ok(false);
+        }
+        let skill = &mut skills[last];
         let view = cell.view();
         // It acts unless this step completes the hold, which only its test holding can.
         skill.prefetch_act(&view, scorer.completes_on_success(spec.hold_steps));
         if scorer.hold(&view, skill, spec.hold_steps, out)? {
-            return Ok(());
+            return Ok(true);
         }
         if cell.steps() >= spec.step_limit {
             return Err(Stop::Failed(format!(

@@ -36,6 +36,21 @@ impl Scorer {
         self.stage
     }
 
+    /// Steps in a row the goal has held, once every skill is done.
+    pub fn held(&self) -> u64 {
+        self.held
+    }
+
+    /// Score again from the skill at `stage` on, as of `step`: the world undid it (an
+    /// `eval --disturb` disturbance). The skills' entries keep what they reached before.
+    pub fn rewind(&mut self, stage: usize, step: u64) {
+        if stage < self.stage {
+            self.stage = stage;
+            self.stage_start = step;
+        }
+        self.held = 0;
+    }
+
     /// Score the cell as it is now, advancing past every skill that is done.
     pub fn update(
         &mut self,

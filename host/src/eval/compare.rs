@@ -253,6 +253,7 @@ mod tests {
             final_object: None,
             inferences: Vec::new(),
             handovers: Vec::new(),
+            disturbance: None,
         }
     }
 

@@ -186,6 +186,7 @@ mod tests {
             final_object: None,
             inferences: vec![],
             handovers: vec![],
+            disturbance: None,
         }
     }
 

@@ -1,6 +1,7 @@
 //! Closed-loop evaluation over goals × objects × episodes, and its reports.
 
 mod compare;
+mod disturbed;
 mod free;
 mod html;
 mod lockstep;
@@ -12,6 +13,7 @@ pub mod stats;
 pub mod video;
 
 pub use self::compare::{Comparison as Pooled, compare};
+pub use self::disturbed::{Disturbed, SkillChoices, Tally};
 pub use self::html::html;
 pub use self::lockstep::{Timing, in_flight as episodes_in_flight, run as run_model_episodes};
 pub use self::merge::merge_reports;
@@ -36,6 +38,8 @@ pub struct PlannedEpisode {
     pub goal: Corner,
     /// A fixed start (a recorded hand-over) in place of the first skill's sampled scene.
     pub scene: Option<skill_api::SceneSpec>,
+    /// What the world does to it (`eval --disturb`).
+    pub disturbance: Option<crate::episode::Disturbance>,
 }
 
 impl PlannedEpisode {
@@ -52,6 +56,7 @@ impl PlannedEpisode {
             redo: 0.0,
             camera,
             scene: self.scene,
+            disturbance: self.disturbance,
         }
     }
 }
@@ -67,6 +72,7 @@ pub fn plan(task: &Task, objects: &[ObjectKind], per_goal: u64, seed: u64) -> Ve
                     object: object.clone(),
                     goal,
                     scene: None,
+                    disturbance: None,
                 });
             }
         }

@@ -80,6 +80,9 @@ pub struct EpisodeEntry {
     /// Where each skill took over (`regress --starts` replays them).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub handovers: Vec<Handover>,
+    /// What the world did to the episode, and when (`eval --disturb`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub disturbance: Option<crate::episode::Disturbed>,
 }
 
 /// One column of the paper-style table: its header and how a group's summary fills it.
@@ -131,6 +134,12 @@ pub struct Report {
     /// Where a learned policy ran (`cpu`, `cuda:0`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub device: Option<String>,
+    /// The disturbed episodes (`eval --disturb`): drawn, disturbed, completed, per kind.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub disturbed: Option<super::disturbed::Disturbed>,
+    /// Per skill, the episodes in which ProGSS redid it or never chose it (MuST only).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub choices: BTreeMap<String, super::disturbed::SkillChoices>,
     /// Other policies evaluated on the same episodes (e.g. the single-head baseline).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub baselines: Vec<Report>,
@@ -185,6 +194,9 @@ pub struct Comparison {
     /// The same per skill (and `skill/segment`).
     #[serde(default)]
     pub skills_p: BTreeMap<String, f64>,
+    /// The same for the disturbed episodes' completion, overall (`all`) and per kind.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub disturbed_p: BTreeMap<String, f64>,
 }
 
 fn one() -> f64 {
@@ -232,6 +244,10 @@ impl Comparison {
             speedup: a.zip(b).map(|(a, b)| 1.0 - a / b),
             task_completion_p: p(ours.task_completion, base.task_completion),
             skills_p,
+            disturbed_p: match (&ours.disturbed, &base.disturbed) {
+                (Some(a), Some(b)) => a.p_against(b),
+                _ => BTreeMap::new(),
+            },
         }
     }
 }
@@ -305,6 +321,7 @@ impl EpisodeEntry {
             final_object: o.final_object,
             inferences,
             handovers: o.handovers.clone(),
+            disturbance: o.disturbance.clone(),
         }
     }
 }
@@ -433,6 +450,8 @@ impl Report {
             closed_loop: None,
             device: None,
             camera_noise: None,
+            disturbed: super::disturbed::Disturbed::of(&entries),
+            choices: super::disturbed::skill_choices(&entries, names),
             episode_results: entries,
             figures: Vec::new(),
             baselines: Vec::new(),
@@ -551,12 +570,18 @@ impl Report {
                 hi * 100.0
             );
         }
+        if let Some(d) = &self.disturbed {
+            md.push_str(&d.markdown());
+        }
         for c in &self.comparisons {
             let _ = writeln!(
                 md,
                 "\nAgainst `{}` on the same episodes: task completion p = {:.3} (two-sided Fisher exact test).",
                 c.baseline, c.task_completion_p
             );
+            if let Some(p) = c.disturbed_p.get("all") {
+                let _ = writeln!(md, "Disturbed episodes' completion: p = {p:.3}.");
+            }
         }
         let failures: Vec<&EpisodeEntry> = self
             .episode_results
