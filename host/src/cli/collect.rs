@@ -49,6 +49,14 @@ pub struct Args {
         help_heading = "Experimental (measured no gain)"
     )]
     pub redo: f32,
+    /// Besides each episode, record it again disturbed (comma-separated kinds, as `eval
+    /// --disturb`) from the disturbance on: the experts taking the task up again from where
+    /// the world left it, an episode of its own in the dataset.
+    #[arg(long, value_enum, value_delimiter = ',', value_name = "KINDS")]
+    pub disturb: Vec<crate::episode::DisturbKind>,
+    /// Chance that an episode's disturbed run is recorded too.
+    #[arg(long, value_parser = super::numbers::fraction_f32, default_value_t = 1.0, value_name = "RATE")]
+    pub disturb_rate: f32,
     /// Output dataset folder (must not exist yet).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
@@ -69,6 +77,18 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let (_reg, sequence) = args.plugins.load_for_task(&task)?;
     let sequence: Vec<&_> = sequence.iter().collect();
     let shard = args.shard.unwrap_or(crate::shard::Shard::WHOLE);
+    if args.disturb.is_empty() && args.disturb_rate != 1.0 {
+        anyhow::bail!(
+            "--disturb-rate {}: give the kinds with --disturb",
+            args.disturb_rate
+        );
+    }
+    let disturbances = crate::episode::Disturbances {
+        kinds: args.disturb.clone(),
+        rate: args.disturb_rate,
+    };
+    let names: Vec<&str> = sequence.iter().map(|p| p.name()).collect();
+    disturbances.check(&names, &task.path)?;
     let bar = progress_bar(shard.range(args.episodes as usize).len() as u64, "collect");
     let done = collect(
         &sequence,
@@ -83,6 +103,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 max_offset: args.perturb_offset,
             },
             redo: args.redo,
+            disturbances,
             shard,
             camera: args.camera.camera_noise,
         },
@@ -91,7 +112,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     )?;
     bar.finish_and_clear();
     println!(
-        "kept {} of {} episodes{} and {} redos ({} steps) in {}",
+        "kept {} of {} episodes{}, {} redos and {} disturbed runs ({} steps) in {}",
         done.kept,
         shard.range(args.episodes as usize).len(),
         if shard.is_whole() {
@@ -100,6 +121,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             format!(" (shard {shard})")
         },
         done.redos,
+        done.disturbed,
         done.steps,
         args.out.display()
     );

@@ -204,7 +204,10 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let camera = args.camera.camera_noise;
     let mut planned = plan(&task, &objects, args.episodes_per_goal, args.seed);
     if args.disturb.is_empty() && args.disturb_rate != 1.0 {
-        anyhow::bail!("--disturb-rate {}: give the kinds with --disturb", args.disturb_rate);
+        anyhow::bail!(
+            "--disturb-rate {}: give the kinds with --disturb",
+            args.disturb_rate
+        );
     }
     let disturbances = Disturbances {
         kinds: args.disturb.clone(),
@@ -235,7 +238,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         });
         // Only when given, so that a run from before `--disturb` resumes.
         if !disturbances.is_none() {
-            run["disturb"] = serde_json::json!(args.disturb.iter().map(|k| k.name()).collect::<Vec<_>>());
+            run["disturb"] =
+                serde_json::json!(args.disturb.iter().map(|k| k.name()).collect::<Vec<_>>());
             run["disturb_rate"] = serde_json::json!(args.disturb_rate);
         }
         run
@@ -406,8 +410,13 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                         let (i, e) = (l.index, &l.entry);
                         let name = format!("{kind}-{i:02}-{}.png", e.goal);
                         let verdict = if e.completed { "completed" } else { "failed" };
+                        let disturbed = e
+                            .disturbance
+                            .as_ref()
+                            .and_then(|d| Some(format!(", {} at step {}", d.kind.name(), d.step?)))
+                            .unwrap_or_default();
                         let title = format!(
-                            "episode {i}, goal {}, {verdict} in {} steps",
+                            "episode {i}, goal {}{disturbed}, {verdict} in {} steps",
                             e.goal, e.total_steps
                         );
                         progress_plot(
@@ -415,6 +424,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                             &skills,
                             e.total_steps,
                             &title,
+                            e.disturbance.as_ref(),
                             &plots.join(&name),
                         )?;
                         figures.push(crate::eval::Figure {

@@ -14,7 +14,7 @@ use super::format::{EpisodeEntry, MANIFEST, Manifest, SkillEntry, encode_episode
 use super::labels::{EpisodeTrace, execution_lengths, progress};
 use crate::cell::{CELL_VERSION, ObjectKind};
 use crate::episode::episode_seed;
-use crate::episode::{EpisodeSpec, Outcome, Perturbation, Recording, run_expert};
+use crate::episode::{DisturbKind, EpisodeSpec, Outcome, Perturbation, Recording, run_expert};
 use crate::fsutil::{create_dir, write_atomic};
 use crate::plugins::Plugin;
 use crate::shard::Shard;
@@ -27,6 +27,8 @@ pub struct Collected {
     pub kept: usize,
     /// World-change redos written besides the kept episodes.
     pub redos: usize,
+    /// Disturbed runs written besides them (`--disturb`).
+    pub disturbed: usize,
     pub failed: Vec<Outcome>,
     pub steps: usize,
 }
@@ -53,7 +55,7 @@ fn slots(task: &Task, objects: &[ObjectKind], episodes: u64, seed: u64) -> Vec<S
 }
 
 /// What to record.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 pub struct CollectPlan {
     pub episodes: u64,
     pub seed: u64,
@@ -63,10 +65,20 @@ pub struct CollectPlan {
     /// Chance that a kept episode is followed by a world-change redo of its last skill,
     /// written as an episode of its own.
     pub redo: f32,
+    /// Episodes whose disturbed run is recorded besides their own (`--disturb`).
+    pub disturbances: crate::episode::Disturbances,
     /// The part of the run's episodes to record (`--shard`).
     pub shard: Shard,
     /// What the cameras do to the recorded images (`--camera-noise`).
     pub camera: crate::cell::CameraNoise,
+}
+
+/// What a recording is besides a kept episode.
+#[derive(Clone, Copy, PartialEq)]
+enum Extra {
+    None,
+    Redo,
+    Disturbed(DisturbKind),
 }
 
 pub fn collect(
@@ -83,6 +95,7 @@ pub fn collect(
         obs_stride,
         perturbation,
         redo,
+        disturbances,
         shard,
         camera,
     } = plan;
@@ -96,7 +109,7 @@ pub fn collect(
     let part = shard.range(slots.len());
     slots.truncate(part.end);
     slots.drain(..part.start);
-    let runs: Vec<(Outcome, Recording)> = crate::parallel::map(
+    let runs: Vec<(Outcome, Recording, Option<(DisturbKind, Recording)>)> = crate::parallel::map(
         &slots,
         crate::parallel::cores(),
         |slot| {
@@ -115,11 +128,23 @@ pub fn collect(
             };
             let mut rec = Recording::default();
             let outcome = run_expert(sequence, &spec, Some(&mut rec));
-            (outcome, rec)
+            // The same episode again, disturbed, recorded from the disturbance on.
+            let disturbed = disturbances.draw(slot.seed).and_then(|d| {
+                let spec = EpisodeSpec {
+                    disturbance: Some(d),
+                    redo: 0.0,
+                    ..spec.clone()
+                };
+                let mut rec = Recording::default();
+                let o = run_expert(sequence, &spec, Some(&mut rec));
+                let done = o.disturbance.is_some_and(|d| d.step.is_some());
+                (o.completed && done).then_some((d.kind, rec))
+            });
+            (outcome, rec, disturbed)
         },
         progress_tick,
     );
-    let (good, bad): (Vec<_>, Vec<_>) = runs.into_iter().partition(|(o, _)| o.completed);
+    let (good, bad): (Vec<_>, Vec<_>) = runs.into_iter().partition(|(o, _, _)| o.completed);
     if good.is_empty() && shard.is_whole() {
         anyhow::bail!(
             "no expert episode succeeded, so there is nothing to write to {}",
@@ -127,11 +152,17 @@ pub fn collect(
         );
     }
 
-    // Each kept episode, then the redo that followed it if any: (outcome, recording, redo).
-    let good: Vec<(&Outcome, &Recording, bool)> = good
+    // Each kept episode, then the redo that followed it and its disturbed run, if any.
+    let good: Vec<(&Outcome, &Recording, Extra)> = good
         .iter()
-        .flat_map(|(o, r)| {
-            std::iter::once((o, r, false)).chain(r.redo.as_deref().map(|d| (o, d, true)))
+        .flat_map(|(o, r, disturbed)| {
+            std::iter::once((o, r, Extra::None))
+                .chain(r.redo.as_deref().map(|d| (o, d, Extra::Redo)))
+                .chain(
+                    disturbed
+                        .as_ref()
+                        .map(|(k, d)| (o, d, Extra::Disturbed(*k))),
+                )
         })
         .collect();
     // Dataset skills are the task's sequence, in order.
@@ -188,7 +219,12 @@ pub fn collect(
     let mut steps = 0;
     crate::fsutil::publish_dir(out, false, |partial| {
         create_dir(&partial.join("episodes"))?;
-        for (i, ((outcome, rec, is_redo), t)) in good.iter().zip(&traces).enumerate() {
+        for (i, ((outcome, rec, extra), t)) in good.iter().zip(&traces).enumerate() {
+            let is_redo = *extra == Extra::Redo;
+            let disturbed = match extra {
+                Extra::Disturbed(k) => Some(*k),
+                _ => None,
+            };
             let labels = progress(
                 &trace(t, &sequence_ids),
                 sequence.len(),
@@ -205,6 +241,10 @@ pub fn collect(
                 ("instruction".to_string(), instruction(outcome.goal)),
                 ("redo".to_string(), is_redo.to_string()),
             ]);
+            let mut meta = meta;
+            if let Some(k) = disturbed {
+                meta.insert("disturbed".to_string(), k.name().to_string());
+            }
             write_atomic(&partial.join(&file), &encode_episode(rec, &labels, meta)?)?;
             steps += rec.steps.len();
             manifest.episodes.push(EpisodeEntry {
@@ -214,7 +254,8 @@ pub fn collect(
                 goal: outcome.goal.name().to_string(),
                 steps: rec.steps.len(),
                 instruction: instruction(outcome.goal),
-                redo: *is_redo,
+                redo: is_redo,
+                disturbed,
             });
         }
         write_atomic(
@@ -223,9 +264,13 @@ pub fn collect(
         )
     })?;
     Ok(Collected {
-        kept: good.iter().filter(|(_, _, redo)| !redo).count(),
-        redos: good.iter().filter(|(_, _, redo)| *redo).count(),
-        failed: bad.into_iter().map(|(o, _)| o).collect(),
+        kept: good.iter().filter(|(_, _, e)| *e == Extra::None).count(),
+        redos: good.iter().filter(|(_, _, e)| *e == Extra::Redo).count(),
+        disturbed: good
+            .iter()
+            .filter(|(_, _, e)| matches!(e, Extra::Disturbed(_)))
+            .count(),
+        failed: bad.into_iter().map(|(o, _, _)| o).collect(),
         steps,
     })
 }

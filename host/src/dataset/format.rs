@@ -55,6 +55,10 @@ pub struct EpisodeEntry {
     /// `must collect --redo`); absent in datasets without redos.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub redo: bool,
+    /// Recorded from a disturbance of episode `seed` on (see `must collect --disturb`): the
+    /// experts taking the task up again from where the world left it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub disturbed: Option<crate::episode::DisturbKind>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]

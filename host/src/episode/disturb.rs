@@ -135,7 +135,9 @@ impl Disturbances {
                 .iter()
                 .map(|s| sequence.iter().position(|q| q == s))
                 .collect();
-            let ordered = at.windows(2).all(|w| matches!(w, [Some(a), Some(b)] if a < b));
+            let ordered = at
+                .windows(2)
+                .all(|w| matches!(w, [Some(a), Some(b)] if a < b));
             if at.iter().any(Option::is_none) || !ordered {
                 anyhow::bail!(
                     "--disturb {}: the task in {} (sequence {}) has no {} for it to call on",
@@ -266,6 +268,43 @@ impl Disturber {
         }
     }
 
+    /// Between two steps of a chunk, where the task is scored only up to the last look
+    /// (`stage`): a drop, whose moment (a carry over the picking tote) may pass between two
+    /// looks and needs nothing scoring has not read. Its scoring goes back at a later
+    /// [`poll`](Self::poll). The other kinds wait for the scored state.
+    pub fn between_steps(&mut self, cell: &mut Cell, stage: usize) {
+        if self.pending() == Some(DisturbKind::Drop) {
+            // `poll` does nothing else for a drop, and asks no plugin.
+            let _ = self.poll_drop(cell, stage);
+        }
+    }
+
+    fn poll_drop(&mut self, cell: &mut Cell, stage: usize) -> Option<()> {
+        let view = cell.view();
+        // Held clear of the walls and still over the picking tote: the carry has begun,
+        // whether or not pick's own test has been read as done yet (a learned flip may
+        // hand over without its own test holding, so the scored stage may still be flip's;
+        // flip never lifts the object that high).
+        let tote = &view.geometry.pick_tote;
+        let carried = stage <= self.target + 1
+            && view.tool.attached
+            && geom::lowest_z(&view.object) > tote.center[2] + tote.wall_height
+            && tote.contains_xy(view.object.pose.pos, 0.0);
+        if !carried {
+            return None;
+        }
+        let since = *self.since.get_or_insert(view.step);
+        if view.step < since + self.delay {
+            return None;
+        }
+        // Scored as undone once it has landed: an expert taking pick up again reads where
+        // the object lies, not where it fell from.
+        cell.drop_object(DROP_SUCTION_OFF);
+        self.rewind_at = Some(view.step + DROP_SUCTION_OFF);
+        self.mark(view.step);
+        Some(())
+    }
+
     /// Between steps, with the task scored up to the cell's present (`stage`: the first
     /// skill not yet done; `held`: steps the goal has held once all are): disturb the cell
     /// if this is the moment. Returns the stage scoring must go back to when it did.
@@ -287,21 +326,17 @@ impl Disturber {
         let Some(kind) = self.pending() else {
             return Ok(None);
         };
+        if kind == DisturbKind::Drop {
+            self.poll_drop(cell, stage);
+            return Ok(None);
+        }
         let view = cell.view();
         let possible = match kind {
-            DisturbKind::PreFlipped => false,
+            DisturbKind::PreFlipped | DisturbKind::Drop => false,
             DisturbKind::KnockBack => stage > self.target,
-            DisturbKind::Drop => {
-                stage > self.target
-                    && view.tool.attached
-                    && view
-                        .geometry
-                        .pick_tote
-                        .contains_xy(view.object.pose.pos, 0.0)
-            }
             DisturbKind::Nudge => {
-                let done = stage > self.target
-                    && (self.target + 1 < skills.len() || held >= self.delay);
+                let done =
+                    stage > self.target && (self.target + 1 < skills.len() || held >= self.delay);
                 let top = geom::top_point(&view.object)[2];
                 done && !view.tool.attached
                     && !view.tool.in_contact
@@ -309,14 +344,10 @@ impl Disturber {
             }
         };
         if !possible {
-            // Drop's moment passes once the object has left the picking tote.
-            if kind != DisturbKind::Nudge {
-                self.since = self.since.filter(|_| stage > self.target);
-            }
             return Ok(None);
         }
         let since = *self.since.get_or_insert(step);
-        if kind != DisturbKind::Nudge && step < since + self.delay {
+        if kind == DisturbKind::KnockBack && step < since + self.delay {
             return Ok(None);
         }
         match kind {
@@ -339,14 +370,6 @@ impl Disturber {
                 }
                 cell.teleport_object(&leaning);
             }
-            DisturbKind::Drop => {
-                // Scored as undone once it has landed: an expert taking pick up again
-                // reads where the object lies, not where it fell from.
-                cell.drop_object(DROP_SUCTION_OFF);
-                self.rewind_at = Some(step + DROP_SUCTION_OFF);
-                self.mark(step);
-                return Ok(None);
-            }
             DisturbKind::Nudge => {
                 let p = view.object.pose;
                 let (sx, sy) = spec.goal.signs();
@@ -363,7 +386,7 @@ impl Disturber {
                     rot: (yaw * Quat(p.rot)).normalized().0,
                 });
             }
-            DisturbKind::PreFlipped => unreachable!("done at the start"),
+            DisturbKind::PreFlipped | DisturbKind::Drop => unreachable!("returned above"),
         }
         self.mark(step);
         Ok(Some(self.target))
@@ -419,7 +442,10 @@ mod tests {
             .flatten()
             .filter(|x| x.kind == DisturbKind::Drop)
             .count();
-        assert!(drops > drawn / 3 && drops < 2 * drawn / 3, "{drops} of {drawn}");
+        assert!(
+            drops > drawn / 3 && drops < 2 * drawn / 3,
+            "{drops} of {drawn}"
+        );
         assert!((0..100).all(|s| Disturbances::default().draw(s).is_none()));
         let all = Disturbances {
             kinds: vec![DisturbKind::KnockBack],
@@ -444,7 +470,10 @@ mod tests {
             .check(&center, file)
             .unwrap_err()
             .to_string();
-        assert!(err.contains("knock-back") && err.contains("tasks/t.toml"), "{err}");
+        assert!(
+            err.contains("knock-back") && err.contains("tasks/t.toml"),
+            "{err}"
+        );
         assert!(d(DisturbKind::Drop).check(&["pack", "pick"], file).is_err());
         assert!(d(DisturbKind::Nudge).check(&center, file).is_ok());
     }

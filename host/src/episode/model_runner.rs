@@ -65,6 +65,8 @@ pub struct Seen<'a> {
     pub inference: &'a Inference,
     pub pick: &'a Image,
     pub pack: &'a Image,
+    /// What the world did to the episode so far (`eval --disturb`).
+    pub disturbed: Option<&'a super::Disturbed>,
 }
 
 /// One inference's result: the head that ran, its chunk, the log entry and the images.
@@ -529,6 +531,8 @@ impl<'s, 'p> ModelEpisode<'s, 'p> {
             if step >= self.spec.step_limit || self.inference_due(step) {
                 break;
             }
+            self.disturber
+                .between_steps(&mut self.cell, self.scorer.stage());
             if let Err(stop) = self.act() {
                 fault = Some(stop);
                 break;
@@ -652,6 +656,7 @@ impl<'s, 'p> ModelEpisode<'s, 'p> {
             inference: &i.inference,
             pick: &i.pick,
             pack: &i.pack,
+            disturbed: self.out.disturbance.as_ref().filter(|d| d.step.is_some()),
         });
         self.log.push(i.inference);
         self.last_inference = Some(view.step);

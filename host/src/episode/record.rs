@@ -106,6 +106,16 @@ pub struct Recording {
     pub redo: Option<Box<Recording>>,
 }
 
+impl Recording {
+    /// Start the recording again from the cell as it is (a disturbance undid the task:
+    /// what led there is not a demonstration of the task, what follows is).
+    pub fn restart(&mut self) {
+        self.steps.clear();
+        self.pick_images.clear();
+        self.pack_images.clear();
+    }
+}
+
 /// How one skill of the sequence went.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SkillOutcome {

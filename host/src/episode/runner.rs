@@ -112,8 +112,18 @@ fn drive(
             };
             run.until_done(&mut cell, &mut skills, &mut scorer, out)?;
         }
-        if hold(&mut cell, &mut skills, &mut scorer, spec, out, Some(&mut disturber))? {
+        if hold(
+            &mut cell,
+            &mut skills,
+            &mut scorer,
+            spec,
+            out,
+            Some(&mut disturber),
+        )? {
             break;
+        }
+        if let Some(r) = rec.as_deref_mut() {
+            r.restart();
         }
     }
     if let Some(r) = rec
@@ -178,9 +188,15 @@ impl SkillRun<'_, '_> {
         loop {
             if let Some(d) = self.disturber.as_deref_mut()
                 && d.disturb(cell, skills, spec, scorer, out)?
-                && scorer.stage() < k
             {
-                return Ok(());
+                if let Some(r) = self.rec.as_deref_mut() {
+                    r.restart();
+                }
+                // Scoring went back to this skill or an earlier one: the driver takes it up
+                // again, its expert reset on the cell as the disturbance left it.
+                if scorer.stage() <= k {
+                    return Ok(());
+                }
             }
             let view = cell.view();
             // The step's one exchange with an isolated skill: it acts unless its own test

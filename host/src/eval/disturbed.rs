@@ -94,10 +94,8 @@ fn tally<'a>(entries: impl Iterator<Item = &'a EpisodeEntry>, selector: bool) ->
 impl Disturbed {
     /// The account of `entries`, or `None` when none drew a disturbance.
     pub fn of(entries: &[EpisodeEntry]) -> Option<Disturbed> {
-        let drawn: Vec<&EpisodeEntry> = entries
-            .iter()
-            .filter(|e| e.disturbance.is_some())
-            .collect();
+        let drawn: Vec<&EpisodeEntry> =
+            entries.iter().filter(|e| e.disturbance.is_some()).collect();
         if drawn.is_empty() {
             return None;
         }

@@ -319,6 +319,7 @@ pub fn progress_plot(
     skills: &[String],
     total_steps: u64,
     title: &str,
+    disturbed: Option<&crate::episode::Disturbed>,
     path: &Path,
 ) -> anyhow::Result<()> {
     let mut plot = LinePlot::new(
@@ -347,5 +348,8 @@ pub fn progress_plot(
         }
     }
     plot.spans_label = "skill chosen by ProGSS".into();
+    if let Some((d, step)) = disturbed.and_then(|d| Some((d, d.step?))) {
+        plot.marks.push((step as f64, d.kind.name().to_string()));
+    }
     plot.save(path, 800, 360)
 }

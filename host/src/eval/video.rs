@@ -39,6 +39,8 @@ struct Shot {
     pick: Image,
     pack: Image,
     inference: Inference,
+    /// What the world did by then (`eval --disturb`), said on the frame.
+    disturbed: Option<String>,
 }
 
 /// Levels of brightness per mask class in the palette.
@@ -104,6 +106,13 @@ impl EpisodeVideo {
             pick: seen.pick.clone(),
             pack: seen.pack.clone(),
             inference: seen.inference.clone(),
+            disturbed: seen.disturbed.and_then(|d| {
+                Some(format!(
+                    "world changed: {} at step {}",
+                    d.kind.name(),
+                    d.step?
+                ))
+            }),
         });
     }
 
@@ -128,12 +137,12 @@ impl EpisodeVideo {
                 }
             }
         }
-        self.annotate(&mut rgb, &shot.inference)?;
+        self.annotate(&mut rgb, &shot.inference, shot.disturbed.as_deref())?;
         Ok(rgb)
     }
 
     /// The text and bars under the views.
-    fn annotate(&self, rgb: &mut [u8], inf: &Inference) -> anyhow::Result<()> {
+    fn annotate(&self, rgb: &mut [u8], inf: &Inference, note: Option<&str>) -> anyhow::Result<()> {
         register_font();
         let (w, h) = (FRAME_W as u32, self.height as u32);
         let root = BitMapBackend::with_buffer(rgb, (w, h)).into_drawing_area();
@@ -188,6 +197,11 @@ impl EpisodeVideo {
                 .map_err(err)?;
             }
             text(&format!("ρ {rho:.2}"), bar_x + bar_w + 8, y, WHITE).map_err(err)?;
+        }
+        if let Some(note) = note {
+            let y = top + LINE as i32 * (self.skills.len() as i32 + 1) + 2;
+            text(note, 4, y, RGBColor(255, 220, 0))
+                .map_err(|e| anyhow::anyhow!("drawing a frame: {e}"))?;
         }
         root.present()
             .map_err(|e| anyhow::anyhow!("drawing a frame: {e}"))?;

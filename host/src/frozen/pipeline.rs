@@ -201,6 +201,7 @@ pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64) + Send) -> anyhow
                     obs_stride: 5,
                     perturbation: DEMO_PERTURBATION,
                     redo: 0.0,
+                    disturbances: Default::default(),
                     shard: crate::shard::Shard::WHOLE,
                     camera: req.camera,
                 },

@@ -55,6 +55,8 @@ pub struct LinePlot {
     /// Spans `[x0, x1)` drawn in a strip below the lines, with the strip's name.
     pub spans: Vec<(f64, f64, RGBColor)>,
     pub spans_label: String,
+    /// Moments marked by a dashed vertical line with a label at its top (x, label).
+    pub marks: Vec<(f64, String)>,
 }
 
 impl LinePlot {
@@ -69,6 +71,7 @@ impl LinePlot {
             series: Vec::new(),
             spans: Vec::new(),
             spans_label: String::new(),
+            marks: Vec::new(),
         }
     }
 
@@ -113,7 +116,7 @@ impl LinePlot {
                 .margin(10)
                 .x_label_area_size(36)
                 .y_label_area_size(56)
-                .build_cartesian_2d(x, y)?;
+                .build_cartesian_2d(x, y.clone())?;
             let (log10_y, y0) = (self.log10_y, self.y.start);
             let y_ticks = move |v: &f64| {
                 // The strip of spans below the data range has no values.
@@ -160,6 +163,21 @@ impl LinePlot {
                     (FAMILY, 11),
                 )))?;
             }
+            for (x, label) in &self.marks {
+                let dashes = (0..20).map(|i| {
+                    let f = |j: f64| y.start + (y.end - y.start) * j / 20.0;
+                    PathElement::new(
+                        vec![(*x, f(i as f64)), (*x, f(i as f64 + 0.5))],
+                        BLACK.stroke_width(1),
+                    )
+                });
+                chart.draw_series(dashes)?;
+                chart.draw_series(std::iter::once(Text::new(
+                    label.clone(),
+                    (*x, self.y.end),
+                    (FAMILY, 11),
+                )))?;
+            }
             chart
                 .configure_series_labels()
                 .position(SeriesLabelPosition::UpperRight)
@@ -182,6 +200,7 @@ mod tests {
         let mut p = LinePlot::new("t", "step", "ρ", 0.0..10.0, 0.0..1.0);
         p.series("a", vec![(0.0, 0.0), (10.0, 1.0)], PALETTE[0]);
         p.spans = vec![(0.0, 5.0, PALETTE[1])];
+        p.marks = vec![(3.0, "drop".into())];
         p.spans_label = "chosen".into();
         let img = p.render(400, 240).unwrap();
         let has = |c: RGBColor| img.pixels().any(|px| px.0 == [c.0, c.1, c.2]);
