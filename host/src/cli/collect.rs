@@ -77,16 +77,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let (_reg, sequence) = args.plugins.load_for_task(&task)?;
     let sequence: Vec<&_> = sequence.iter().collect();
     let shard = args.shard.unwrap_or(crate::shard::Shard::WHOLE);
-    if args.disturb.is_empty() && args.disturb_rate != 1.0 {
-        anyhow::bail!(
-            "--disturb-rate {}: give the kinds with --disturb",
-            args.disturb_rate
-        );
-    }
-    let disturbances = crate::episode::Disturbances {
-        kinds: args.disturb.clone(),
-        rate: args.disturb_rate,
-    };
+    let disturbances = crate::episode::Disturbances::of_flags(&args.disturb, args.disturb_rate)?;
     let names: Vec<&str> = sequence.iter().map(|p| p.name()).collect();
     disturbances.check(&names, &task.path)?;
     let bar = progress_bar(shard.range(args.episodes as usize).len() as u64, "collect");

@@ -180,9 +180,6 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let objects = resolve_objects(&args.objects, &task, &catalogue)?;
     let (reg, sequence) = args.plugins.load_for_task(&task)?;
     let sequence: Vec<&_> = sequence.iter().collect();
-    crate::eval::log::refuse_earlier_run(&args.out, args.resume)?;
-    create_dir(&args.out)?;
-
     if args.policy == Policy::Expert {
         // The experts run no model: a model flag would be silently ignored.
         let model_flags = [
@@ -200,21 +197,15 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             );
         }
     }
+    let disturbances = Disturbances::of_flags(&args.disturb, args.disturb_rate)?;
+    let skill_names: Vec<&str> = sequence.iter().map(|p| p.name()).collect();
+    disturbances.check(&skill_names, &task.path)?;
+    crate::eval::log::refuse_earlier_run(&args.out, args.resume)?;
+    create_dir(&args.out)?;
+
     let shard = args.shard.unwrap_or(crate::shard::Shard::WHOLE);
     let camera = args.camera.camera_noise;
     let mut planned = plan(&task, &objects, args.episodes_per_goal, args.seed);
-    if args.disturb.is_empty() && args.disturb_rate != 1.0 {
-        anyhow::bail!(
-            "--disturb-rate {}: give the kinds with --disturb",
-            args.disturb_rate
-        );
-    }
-    let disturbances = Disturbances {
-        kinds: args.disturb.clone(),
-        rate: args.disturb_rate,
-    };
-    let skill_names: Vec<&str> = sequence.iter().map(|p| p.name()).collect();
-    disturbances.check(&skill_names, &task.path)?;
     for e in &mut planned {
         e.disturbance = disturbances.draw(e.seed);
     }

@@ -107,6 +107,18 @@ pub struct Disturbance {
 }
 
 impl Disturbances {
+    /// From `--disturb KINDS --disturb-rate RATE` (a rate other than the default without
+    /// kinds is refused: it would silently do nothing).
+    pub fn of_flags(kinds: &[DisturbKind], rate: f32) -> anyhow::Result<Disturbances> {
+        if kinds.is_empty() && rate != 1.0 {
+            anyhow::bail!("--disturb-rate {rate}: give the kinds to draw with --disturb");
+        }
+        Ok(Disturbances {
+            kinds: kinds.to_vec(),
+            rate,
+        })
+    }
+
     pub fn is_none(&self) -> bool {
         self.kinds.is_empty() || self.rate == 0.0
     }
@@ -166,6 +178,8 @@ pub struct Disturbed {
 /// Largest delay after the moment becomes possible (control steps), so that the world
 /// changes at many points of the next skill, not only at the hand-over.
 const KNOCK_DELAY: u64 = 60;
+/// Tilt below which the object lies as flip leaves it (radians, about 11°).
+const KNOCK_FLAT: f32 = 0.2;
 const DROP_DELAY: u64 = 12;
 /// Steps of the hold window the packed object rests before it is nudged.
 const NUDGE_HELD: (u64, u64) = (5, 40);
@@ -333,7 +347,13 @@ impl Disturber {
         let view = cell.view();
         let possible = match kind {
             DisturbKind::PreFlipped | DisturbKind::Drop => false,
-            DisturbKind::KnockBack => stage > self.target,
+            // Flip's work is done (scored, or plain to see: the object lies flat) and the
+            // object is still in the picking tote, where a person would reach for it.
+            DisturbKind::KnockBack => {
+                let o = &view.object;
+                (stage > self.target || geom::rest(o).tilt < KNOCK_FLAT)
+                    && view.geometry.pick_tote.contains_xy(o.pose.pos, 0.0)
+            }
             DisturbKind::Nudge => {
                 let done =
                     stage > self.target && (self.target + 1 < skills.len() || held >= self.delay);
