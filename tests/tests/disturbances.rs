@@ -119,6 +119,8 @@ fn the_model_reports_what_progss_redid_and_the_baseline_sits_beside_it() {
     assert!(r["comparisons"][0]["disturbed_p"]["pre-flipped"].is_f64());
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("## Disturbed episodes"), "{md}");
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(html.contains("<h2>Disturbed episodes</h2>"));
     assert!(out.join("plots/must-00-top-left.png").is_file());
     assert!(out.join("videos/must-00-top-left.gif").is_file());
 }

@@ -132,17 +132,20 @@ impl Disturbed {
         out
     }
 
+    /// Each kind's tally, named with the skill it calls on, then all of them.
+    pub fn rows(&self) -> impl Iterator<Item = (String, &Tally)> {
+        self.per_kind
+            .iter()
+            .map(|(k, t)| (format!("{} ({})", k.name(), k.skill()), t))
+            .chain(std::iter::once(("all".to_string(), &self.all)))
+    }
+
     /// The report.md section.
     pub fn markdown(&self) -> String {
         let mut md = String::from(
             "\n## Disturbed episodes (`--disturb`)\n\n| kind | drawn | disturbed | completed | % | 95% interval | ProGSS redid (skipped) the skill |\n| --- | --- | --- | --- | --- | --- | --- |\n",
         );
-        let rows = self
-            .per_kind
-            .iter()
-            .map(|(k, t)| (format!("{} ({})", k.name(), k.skill()), t))
-            .chain(std::iter::once(("all".to_string(), &self.all)));
-        for (name, t) in rows {
+        for (name, t) in self.rows() {
             let pct = |x: f64| x * 100.0;
             let rate = t.completed as f64 / t.episodes.max(1) as f64;
             let _ = writeln!(

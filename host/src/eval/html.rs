@@ -153,6 +153,28 @@ pub fn html(report: &Report) -> String {
             esc(short(&c.baseline))
         );
     }
+    if policies.iter().any(|p| p.disturbed.is_some()) {
+        h.push_str("<h2>Disturbed episodes</h2><table><tr><th>policy</th><th>kind (skill called on)</th><th>drawn</th><th>disturbed</th><th>completed</th><th>95% interval</th><th>ProGSS redid (skipped) it</th></tr>");
+        for p in &policies {
+            if let Some(d) = &p.disturbed {
+                for (kind, t) in d.rows() {
+                    let _ = write!(
+                        h,
+                        "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.0}–{:.0}%</td><td>{}</td></tr>",
+                        esc(short(&p.policy)),
+                        esc(&kind),
+                        t.drawn,
+                        t.episodes,
+                        t.completed,
+                        t.interval[0] * 100.0,
+                        t.interval[1] * 100.0,
+                        t.responded.map_or("–".to_string(), |r| r.to_string())
+                    );
+                }
+            }
+        }
+        h.push_str("</table>");
+    }
     h.push_str("<h2>Failed episodes</h2>");
     for p in &policies {
         let failed: Vec<(usize, &super::EpisodeEntry)> = p
