@@ -21,8 +21,8 @@ pub struct Tally {
     pub completed: usize,
     /// Wilson 95% interval of `completed / episodes`.
     pub interval: [f64; 2],
-    /// Disturbed episodes in which ProGSS redid the skill called on (for `pre-flipped`:
-    /// never chose it). Absent for a policy without a selector.
+    /// Disturbed episodes in which ProGSS ran the skill called on from the disturbance on
+    /// (for `pre-flipped`: never chose it). Absent for a policy without a selector.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub responded: Option<usize>,
 }
@@ -61,17 +61,20 @@ fn selects(e: &EpisodeEntry) -> bool {
     e.inferences.iter().any(|i| i.chosen.is_some())
 }
 
-/// Whether ProGSS met `e`'s disturbance: a run of the skill called on began at or after
-/// it (to redo), or none ever did (to skip).
+/// Whether ProGSS met `e`'s disturbance: it ran the skill called on at some look from the
+/// disturbance on (to redo: taken up again, or kept on when it was still running), or never
+/// chose it (to skip).
 fn responded(e: &EpisodeEntry) -> Option<bool> {
     let d = e.disturbance.as_ref()?;
     let step = d.step?;
-    let runs = runs(&e.inferences);
-    let of_skill = |r: &&(Option<&str>, u64)| r.0 == Some(d.skill.as_str());
+    let chose = |i: &&Inference| i.chosen.as_deref() == Some(d.skill.as_str());
     Some(if d.kind.redoes() {
-        runs.iter().filter(of_skill).any(|r| r.1 >= step)
+        e.inferences
+            .iter()
+            .filter(|i| i.step >= step)
+            .any(|i| chose(&i))
     } else {
-        !runs.iter().any(|r| of_skill(&r))
+        !e.inferences.iter().any(|i| chose(&i))
     })
 }
 
@@ -224,16 +227,22 @@ mod tests {
     }
 
     #[test]
-    fn a_redo_is_a_run_begun_after_the_disturbance() {
+    fn a_redo_is_the_skill_run_from_the_disturbance_on() {
         let flip_pick = [(0, Some("flip")), (10, Some("pick")), (20, Some("flip"))];
         assert_eq!(
             responded(&entry(DisturbKind::KnockBack, Some(20), &flip_pick)),
             Some(true)
         );
-        // Flip was still running when the object was knocked back: nothing was redone.
-        let still = [(0, Some("flip")), (30, Some("pick"))];
+        // Flip was still running when the object was knocked back, and kept on: redone.
+        let still = [(0, Some("flip")), (20, Some("flip")), (30, Some("pick"))];
         assert_eq!(
             responded(&entry(DisturbKind::KnockBack, Some(20), &still)),
+            Some(true)
+        );
+        // It went on to pick as if nothing had happened: not redone.
+        let on = [(0, Some("flip")), (20, Some("pick")), (30, Some("pack"))];
+        assert_eq!(
+            responded(&entry(DisturbKind::KnockBack, Some(20), &on)),
             Some(false)
         );
         let skipped = [(0, Some("pick")), (10, Some("pack"))];
