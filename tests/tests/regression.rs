@@ -35,6 +35,7 @@ fn regress(skill: &str) {
             redo: 0.0,
             camera: must::cell::CameraNoise::EXACT,
             scene: None,
+            disturbance: None,
         };
         let out = run_expert(&[plugin], &spec, None);
         if out.completed {
@@ -97,6 +98,7 @@ fn the_experts_chain_through_pick_n_pack_for_every_training_box() {
             redo: 0.0,
             camera: must::cell::CameraNoise::EXACT,
             scene: None,
+            disturbance: None,
         };
         let out = run_expert(&seq, &spec, None);
         assert!(out.completed, "{}: {:?}", object.name(), out.failure);

@@ -186,7 +186,10 @@ impl RegressReport {
             .collect::<anyhow::Result<Vec<_>>>()?;
         let order = crate::shard::complete_set(&shards)?;
         let (first, first_name) = &parts[order[0]];
-        let mut skills: BTreeMap<String, (u32, u32, f32, Vec<String>, [u32; 2])> = BTreeMap::new();
+        // Per skill, summed over the parts: episodes, successes, floor, failures, and the
+        // hand-over episodes and successes.
+        type Sums = (u32, u32, f32, Vec<String>, [u32; 2]);
+        let mut skills: BTreeMap<String, Sums> = BTreeMap::new();
         for &k in &order {
             let (r, name) = &parts[k];
             if r.model != first.model

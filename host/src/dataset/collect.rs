@@ -73,6 +73,10 @@ pub struct CollectPlan {
     pub camera: crate::cell::CameraNoise,
 }
 
+/// One slot's expert episode, its recording, and its disturbed run's when one was drawn and
+/// completed.
+type Run = (Outcome, Recording, Option<(DisturbKind, Recording)>);
+
 /// What a recording is besides a kept episode.
 #[derive(Clone, Copy, PartialEq)]
 enum Extra {
@@ -109,7 +113,7 @@ pub fn collect(
     let part = shard.range(slots.len());
     slots.truncate(part.end);
     slots.drain(..part.start);
-    let runs: Vec<(Outcome, Recording, Option<(DisturbKind, Recording)>)> = crate::parallel::map(
+    let runs: Vec<Run> = crate::parallel::map(
         &slots,
         crate::parallel::cores(),
         |slot| {
