@@ -154,6 +154,20 @@ pub fn error_lines(o: &Output) -> Vec<String> {
         .collect()
 }
 
+/// The one error line of a command that must have failed as a usage error (exit 2).
+pub fn one_error(o: &Output) -> String {
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "stdout: {}\nstderr: {}",
+        stdout(o),
+        stderr(o)
+    );
+    let errs = error_lines(o);
+    assert_eq!(errs.len(), 1, "{errs:?}");
+    errs[0].clone()
+}
+
 /// Collect a pick-n-pack dataset of `episodes` episodes into `dir/ds` with `must collect`.
 pub fn collect_dataset(dir: &Path, episodes: &str, seed: &str) -> PathBuf {
     let out = dir.join("ds");

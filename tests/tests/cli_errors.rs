@@ -2,19 +2,6 @@
 
 use must_tests::*;
 
-fn one_error(o: &std::process::Output) -> String {
-    assert_eq!(
-        o.status.code(),
-        Some(2),
-        "stdout: {}\nstderr: {}",
-        stdout(o),
-        stderr(o)
-    );
-    let errs = error_lines(o);
-    assert_eq!(errs.len(), 1, "{errs:?}");
-    errs[0].clone()
-}
-
 /// `must train` on `data` into `out` for two steps, with `extra` flags.
 fn train_two_steps(
     data: &std::path::Path,

@@ -171,13 +171,6 @@ fn collect_records_each_disturbed_run_as_an_episode_of_its_own() {
     }
 }
 
-fn one_error(o: &std::process::Output) -> String {
-    assert_eq!(o.status.code(), Some(2), "{}", stderr(o));
-    let errs = error_lines(o);
-    assert_eq!(errs.len(), 1, "{errs:?}");
-    errs[0].clone()
-}
-
 #[test]
 fn bad_disturbances_are_named() {
     let d = tempfile::tempdir().unwrap();

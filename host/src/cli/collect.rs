@@ -77,9 +77,12 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let (_reg, sequence) = args.plugins.load_for_task(&task)?;
     let sequence: Vec<&_> = sequence.iter().collect();
     let shard = args.shard.unwrap_or(crate::shard::Shard::WHOLE);
-    let disturbances = crate::episode::Disturbances::of_flags(&args.disturb, args.disturb_rate)?;
-    let names: Vec<&str> = sequence.iter().map(|p| p.name()).collect();
-    disturbances.check(&names, &task.path)?;
+    let disturbances = crate::episode::Disturbances::of_flags(
+        &args.disturb,
+        args.disturb_rate,
+        &sequence,
+        &task.path,
+    )?;
     let bar = progress_bar(shard.range(args.episodes as usize).len() as u64, "collect");
     let done = collect(
         &sequence,

@@ -197,9 +197,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             );
         }
     }
-    let disturbances = Disturbances::of_flags(&args.disturb, args.disturb_rate)?;
-    let skill_names: Vec<&str> = sequence.iter().map(|p| p.name()).collect();
-    disturbances.check(&skill_names, &task.path)?;
+    let disturbances =
+        Disturbances::of_flags(&args.disturb, args.disturb_rate, &sequence, &task.path)?;
     crate::eval::log::refuse_earlier_run(&args.out, args.resume)?;
     create_dir(&args.out)?;
 

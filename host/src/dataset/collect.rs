@@ -236,7 +236,7 @@ pub fn collect(
                 &max_execution,
             );
             let file = format!("episodes/{i:06}.safetensors");
-            let meta = HashMap::from([
+            let mut meta = HashMap::from([
                 ("cell_version".to_string(), CELL_VERSION.to_string()),
                 ("task".to_string(), task.name.clone()),
                 ("object".to_string(), outcome.object.clone()),
@@ -245,7 +245,6 @@ pub fn collect(
                 ("instruction".to_string(), instruction(outcome.goal)),
                 ("redo".to_string(), is_redo.to_string()),
             ]);
-            let mut meta = meta;
             if let Some(k) = disturbed {
                 meta.insert("disturbed".to_string(), k.name().to_string());
             }

@@ -10,7 +10,7 @@
 //! drawn but not disturbed.
 
 use serde::{Deserialize, Serialize};
-use skill_api::geom::{self, Quat};
+use skill_api::geom;
 use skill_api::prelude::SplitMix;
 use skill_api::{Pose, SceneSpec};
 
@@ -107,16 +107,25 @@ pub struct Disturbance {
 }
 
 impl Disturbances {
-    /// From `--disturb KINDS --disturb-rate RATE` (a rate other than the default without
-    /// kinds is refused: it would silently do nothing).
-    pub fn of_flags(kinds: &[DisturbKind], rate: f32) -> anyhow::Result<Disturbances> {
+    /// From `--disturb KINDS --disturb-rate RATE` for the task in `task_file` of
+    /// `sequence`: a rate other than the default without kinds is refused (it would
+    /// silently do nothing), and so is a kind the task cannot meet ([`check`](Self::check)).
+    pub fn of_flags(
+        kinds: &[DisturbKind],
+        rate: f32,
+        sequence: &[&Plugin],
+        task_file: &std::path::Path,
+    ) -> anyhow::Result<Disturbances> {
         if kinds.is_empty() && rate != 1.0 {
             anyhow::bail!("--disturb-rate {rate}: give the kinds to draw with --disturb");
         }
-        Ok(Disturbances {
+        let d = Disturbances {
             kinds: kinds.to_vec(),
             rate,
-        })
+        };
+        let names: Vec<&str> = sequence.iter().map(|p| p.name()).collect();
+        d.check(&names, task_file)?;
+        Ok(d)
     }
 
     pub fn is_none(&self) -> bool {
@@ -195,12 +204,11 @@ const CLEARANCE: f32 = 0.05;
 
 /// One episode's disturbance as it runs.
 pub(crate) struct Disturber {
-    plan: Option<Disturbance>,
     rng: SplitMix,
     /// Position in the sequence of the skill it calls on.
     target: usize,
     delay: u64,
-    /// The step from which its moment was possible.
+    /// The step from which its moment was possible (knock-back and drop).
     since: Option<u64>,
     /// Where knock-back puts the object (drawn once, when first needed).
     leaning: Option<Pose>,
@@ -227,7 +235,6 @@ impl Disturber {
             _ => 0,
         };
         Disturber {
-            plan,
             rng,
             target,
             delay,
@@ -242,9 +249,10 @@ impl Disturber {
         }
     }
 
+    /// The kind still to be done, if any.
     fn pending(&self) -> Option<DisturbKind> {
-        let plan = self.plan?;
-        self.record.as_ref()?.step.is_none().then_some(plan.kind)
+        let r = self.record.as_ref()?;
+        r.step.is_none().then_some(r.kind)
     }
 
     /// The scene the episode starts in, where the disturbance changes it (`pre-flipped`:
@@ -288,12 +296,11 @@ impl Disturber {
     /// [`poll`](Self::poll). The other kinds wait for the scored state.
     pub fn between_steps(&mut self, cell: &mut Cell, stage: usize) {
         if self.pending() == Some(DisturbKind::Drop) {
-            // `poll` does nothing else for a drop, and asks no plugin.
-            let _ = self.poll_drop(cell, stage);
+            self.poll_drop(cell, stage);
         }
     }
 
-    fn poll_drop(&mut self, cell: &mut Cell, stage: usize) -> Option<()> {
+    fn poll_drop(&mut self, cell: &mut Cell, stage: usize) {
         let view = cell.view();
         // Held clear of the walls and still over the picking tote: the carry has begun,
         // whether or not pick's own test has been read as done yet (a learned flip may
@@ -305,18 +312,17 @@ impl Disturber {
             && geom::lowest_z(&view.object) > tote.center[2] + tote.wall_height
             && tote.contains_xy(view.object.pose.pos, 0.0);
         if !carried {
-            return None;
+            return;
         }
         let since = *self.since.get_or_insert(view.step);
         if view.step < since + self.delay {
-            return None;
+            return;
         }
         // Scored as undone once it has landed: an expert taking pick up again reads where
         // the object lies, not where it fell from.
         cell.drop_object(DROP_SUCTION_OFF);
         self.rewind_at = Some(view.step + DROP_SUCTION_OFF);
         self.mark(view.step);
-        Some(())
     }
 
     /// Between steps, with the task scored up to the cell's present (`stage`: the first
@@ -366,8 +372,9 @@ impl Disturber {
         if !possible {
             return Ok(None);
         }
-        let since = *self.since.get_or_insert(step);
-        if kind == DisturbKind::KnockBack && step < since + self.delay {
+        // Knock-back waits its delay from the first step it was possible; a nudge's delay
+        // is steps of the goal held, read above.
+        if kind == DisturbKind::KnockBack && step < *self.since.get_or_insert(step) + self.delay {
             return Ok(None);
         }
         match kind {
@@ -390,30 +397,20 @@ impl Disturber {
                 }
                 cell.teleport_object(&leaning);
             }
-            DisturbKind::Nudge => {
-                let p = view.object.pose;
-                let (sx, sy) = spec.goal.signs();
-                let main = self.rng.range(NUDGE_MAIN.0, NUDGE_MAIN.1);
-                let side = self.rng.range(0.0, NUDGE_SIDE);
-                let (dx, dy) = if self.rng.index(2) == 0 {
-                    (main, side)
-                } else {
-                    (side, main)
-                };
-                let yaw = Quat::from_yaw(self.rng.range(-NUDGE_YAW, NUDGE_YAW));
-                cell.teleport_object(&Pose {
-                    pos: [p.pos[0] - sx * dx, p.pos[1] - sy * dy, p.pos[2] + 0.002],
-                    rot: (yaw * Quat(p.rot)).normalized().0,
-                });
-            }
+            DisturbKind::Nudge => cell.teleport_object(&super::redo::off_corner(
+                &view.object.pose,
+                spec.goal,
+                &mut self.rng,
+                NUDGE_MAIN,
+                NUDGE_SIDE,
+                NUDGE_YAW,
+            )),
             DisturbKind::PreFlipped | DisturbKind::Drop => unreachable!("returned above"),
         }
         self.mark(step);
         Ok(Some(self.target))
     }
-}
 
-impl Disturber {
     /// [`poll`](Self::poll) with the scorer's state, sending scoring back and noting the
     /// disturbance in `out` when one is done now.
     pub fn disturb(

@@ -30,6 +30,35 @@ const SIDE_OFFSET: f32 = 0.03;
 /// Largest yaw knock (radians, about 7°).
 const YAW_KNOCK: f32 = 0.12;
 
+/// `pose` moved out of the goal corner `goal`: by a draw from `main` along one wall's
+/// normal (which one drawn too), up to `side` along the other's, turned by up to `yaw`
+/// either way, and lifted 2 mm so it does not start inside the floor. A redo's knock and
+/// `eval --disturb nudge` alike.
+pub(super) fn off_corner(
+    pose: &Pose,
+    goal: skill_api::Corner,
+    rng: &mut SplitMix,
+    main: (f32, f32),
+    side: f32,
+    yaw: f32,
+) -> Pose {
+    let (sx, sy) = goal.signs();
+    let main = rng.range(main.0, main.1);
+    let side = rng.range(0.0, side);
+    let (dx, dy) = if rng.index(2) == 0 {
+        (main, side)
+    } else {
+        (side, main)
+    };
+    let p = pose;
+    Pose {
+        pos: [p.pos[0] - sx * dx, p.pos[1] - sy * dy, p.pos[2] + 0.002],
+        rot: (Quat::from_yaw(rng.range(-yaw, yaw)) * Quat(p.rot))
+            .normalized()
+            .0,
+    }
+}
+
 /// With chance `spec.redo`, knock the object off the goal the completed episode left it at
 /// and record the last skill's expert (the last of `skills`) doing it again. `None`
 /// when not drawn, when the knock left the object at the goal anyway, or when the redo
@@ -63,21 +92,14 @@ pub(super) fn world_change(
         cell.step(&wander);
     }
 
-    let (sx, sy) = spec.goal.signs();
-    let main = rng.range(MAIN_OFFSET.0, MAIN_OFFSET.1);
-    let side = rng.range(0.0, SIDE_OFFSET);
-    let (dx, dy) = if rng.index(2) == 0 {
-        (main, side)
-    } else {
-        (side, main)
-    };
-    let p = cell.view().object.pose;
-    let knocked = Pose {
-        pos: [p.pos[0] - sx * dx, p.pos[1] - sy * dy, p.pos[2] + 0.002],
-        rot: (Quat::from_yaw(rng.range(-YAW_KNOCK, YAW_KNOCK)) * Quat(p.rot))
-            .normalized()
-            .0,
-    };
+    let knocked = off_corner(
+        &cell.view().object.pose,
+        spec.goal,
+        &mut rng,
+        MAIN_OFFSET,
+        SIDE_OFFSET,
+        YAW_KNOCK,
+    );
     cell.teleport_object(&knocked);
     let still = Action {
         target: cell.view().tool.pose,
