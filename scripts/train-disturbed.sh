@@ -3,7 +3,7 @@
 # the shipped recipe's 1000 demonstrations (seed 1), each also recorded disturbed from the
 # disturbance on (`collect --disturb ... --disturb-rate 1`: one of the four kinds drawn per
 # episode), then MuST and the single head trained at `must train`'s defaults on both cores
-# (about 31 min each). Then: MODELS="$out/base $out/single-head" bash scripts/disturbances.sh
+# (MuST 31 min on two AMD cores; the single head took 45 min beside other work). Then: MODELS="$out/base $out/single-head" bash scripts/disturbances.sh
 #   OUT=runs/disturbed POLICIES=must bash scripts/train-disturbed.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
