@@ -23,6 +23,14 @@ if [ ! -f "$MUST_VENV/.complete" ]; then
     touch "$MUST_VENV/.complete"
 fi
 
+# The Python client's dependencies (clients/python), for its test against `must serve`.
+if [ ! -f "$MUST_VENV/.client-deps" ]; then
+    # (python -m pip: the venv was built under another name, which its scripts' #! lines keep)
+    "$MUST_VENV/bin/python" -m pip install --quiet --disable-pip-version-check \
+        "msgpack>=1.0" "websockets>=13" || return 1 2>/dev/null || exit 1
+    touch "$MUST_VENV/.client-deps"
+fi
+
 LIBTORCH="$(must_python_torch_dir)"
 if [ -z "$LIBTORCH" ]; then
     echo "must: torch is not importable from $MUST_VENV; remove that folder and rerun" >&2

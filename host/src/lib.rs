@@ -14,6 +14,7 @@ pub mod perception;
 pub mod plot;
 pub mod plugins;
 pub mod progss;
+pub mod serve;
 pub mod shard;
 pub mod task;
 pub mod train;

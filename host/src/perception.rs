@@ -54,11 +54,15 @@ fn boundary_from_heights(h: &[u8], c: &mut [u8]) {
     let (floor, similar) = (units(MIN_OBJECT_MM), units(SIMILAR_MM));
     let before = c.to_vec();
     for i in 0..c.len() {
+        // The cheap tests first: most pixels are not object, or stand above the floor.
+        if before[i] != class::OBJECT || (h[i] as f32) >= floor {
+            continue;
+        }
         let on_boundary = neighbours4(i)
             .into_iter()
             .flatten()
             .any(|j| before[j] == class::BACKGROUND);
-        if before[i] == class::OBJECT && on_boundary && (h[i] as f32) < floor {
+        if on_boundary {
             c[i] = class::BACKGROUND;
         }
     }

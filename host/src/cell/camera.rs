@@ -19,8 +19,8 @@ pub const CHANNELS: usize = 2;
 pub const PIXEL: f32 = 0.009;
 /// Height that maps to 255 in the height channel, metres above the tote floor.
 pub const MAX_HEIGHT: f32 = 0.4;
-/// Rays start this high above the floor.
-const EYE_HEIGHT: f32 = 1.0;
+/// Rays start this high above the floor (where a depth camera's depths are measured from).
+pub const EYE_HEIGHT: f32 = 1.0;
 
 /// Values of the class mask.
 pub mod class {
@@ -91,8 +91,13 @@ fn ray_at(tote: &ToteView, row: usize, col: usize) -> Ray {
 const MAX_TOI: f32 = EYE_HEIGHT + 0.1;
 
 fn set_hit(img: &mut Image, row: usize, col: usize, toi: f32, class: u8) {
-    let height = (EYE_HEIGHT - toi).clamp(0.0, MAX_HEIGHT);
-    img.set(row, col, (height / MAX_HEIGHT * 255.0).round() as u8, class);
+    img.set(row, col, height_value(toi), class);
+}
+
+/// The height channel's value of a surface `depth` metres below the eye.
+pub fn height_value(depth: f32) -> u8 {
+    let height = (EYE_HEIGHT - depth).clamp(0.0, MAX_HEIGHT);
+    (height / MAX_HEIGHT * 255.0).round() as u8
 }
 
 /// The class a ray's hit on collider `hit` gives its pixel.

@@ -6,7 +6,8 @@ mod objects;
 mod world;
 
 pub use self::camera::{
-    CHANNELS, HEIGHT, Image, MAX_HEIGHT, PIXEL, WIDTH, class, goal_image, neighbours4,
+    CHANNELS, EYE_HEIGHT, HEIGHT, Image, MAX_HEIGHT, PIXEL, WIDTH, class, goal_image, height_value,
+    neighbours4,
     pixel_center, render, render_reference,
 };
 pub use self::noise::{Camera, CameraNoise, EpisodeCameras};

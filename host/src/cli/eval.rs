@@ -9,7 +9,7 @@ use super::PluginArgs;
 use crate::cell::{Catalogue, ObjectKind};
 use crate::episode::{DisturbKind, Disturbances, run_expert};
 use crate::eval::log::{EpisodeLog, Logged, read_log};
-use crate::eval::model::{LoopOverrides, LoopSettings, bind, closed_loop, progress_plot};
+use crate::eval::model::{LoopOverrides, LoopSettings, bind, closed_loop};
 use crate::eval::{Comparison, EpisodeEntry, Report, plan, segment_names};
 use crate::fsutil::{create_dir, write_atomic};
 use crate::task::{GoalMode, Task};
@@ -20,6 +20,8 @@ pub enum Policy {
     Expert,
     /// A trained model (`--model`): MuST with ProGSS, or a single-head baseline.
     Model,
+    /// A model behind `must serve` (`--server`): the cell runs here, every inference there.
+    Remote,
 }
 
 #[derive(Debug, clap::Args)]
@@ -43,6 +45,9 @@ pub struct Args {
     /// others are evaluated on the same episodes as its baselines.
     #[arg(long = "model", value_name = "DIR")]
     pub models: Vec<PathBuf>,
+    /// The policy server for `--policy remote`: HOST:PORT or unix:PATH.
+    #[arg(long, value_name = "ADDR")]
+    pub server: Option<crate::serve::Address>,
     /// Control steps between inferences (each runs that many actions of the chunk).
     /// Default: the model's own `[closed_loop]` setting (10 for the shipped models).
     #[arg(long, value_parser = super::numbers::iterations::<usize>)]
@@ -268,172 +273,27 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             let entries = finished(&log, logged)?;
             Report::from_entries("expert", &task.name, args.seed, entries, &names)
         }
-        Policy::Model => {
-            if args.models.is_empty() {
-                anyhow::bail!("--policy model needs --model DIR");
-            }
-            // The children of isolated plugins start while the model loads.
-            let in_flight = crate::eval::episodes_in_flight(args.batch.size);
-            crate::plugins::prestart(&sequence, episodes.len() * args.models.len(), in_flight);
-            backbone::init_threads();
-            let device = args.device.resolve()?;
-            let engine = args.batch.inference.resolve(device)?;
+        Policy::Model | Policy::Remote => {
+            let run = super::eval_subject::Run {
+                args: &args,
+                task: &task,
+                sequence: &sequence,
+                names: &names,
+                episodes: episodes.len(),
+                first_index,
+                run_of: &run_of,
+            };
+            let evaluated = match args.policy {
+                Policy::Remote => vec![super::eval_remote::evaluate(&run, &planned)?],
+                _ => models(&run, &reg.plugins, &planned)?,
+            };
             let mut reports = Vec::new();
-            // Animations are encoded on threads of their own while the episodes run on (a
-            // long episode's takes a quarter of a second); their episodes' lines go to the
-            // log once every file is written, so that a stopped run never logs an episode
-            // whose animation is missing (`--resume` runs it again).
-            let mut unwritten = Vec::new();
             let mut logs = Vec::new();
-            for (m, dir) in args.models.iter().enumerate() {
-                let (model, file) = backbone::load(dir, device)?;
-                let native = engine.native_of(&model);
-                let policy = bind(
-                    &model,
-                    &file,
-                    dir,
-                    &sequence,
-                    &reg.plugins,
-                    LoopSettings::resolve(
-                        &file,
-                        &LoopOverrides {
-                            infer_every: args.infer_every,
-                            ensemble: args.ensemble,
-                            hysteresis: args.hysteresis,
-                            thresholds: args.thresholds.clone(),
-                            skill_hysteresis: args.skill_hysteresis.clone(),
-                        },
-                    ),
-                )?
-                .with_native(native.as_ref())
-                .with_goal_mode(args.goal_mode, dir)?;
-                let label = format!("{} ({})", model.kind.name(), dir.display());
-                let lp = closed_loop(&policy, &sequence);
-                let log_path = args.out.join(format!("episodes/model-{m}.jsonl"));
-                let log = EpisodeLog::open(
-                    &log_path,
-                    run_of(serde_json::json!({
-                        "batch": args.batch.size,
-                        "inference": engine.name(),
-                        "model": dir.display().to_string(),
-                        "model_file": serde_json::to_value(&file)?,
-                        "closed_loop": serde_json::to_value(&lp)?,
-                    })),
-                    args.resume,
-                )?;
-                stop_on_hang(&args.out, &log_path, &label, &task.name, args.seed, &names);
-                // Files are named by the episode's number in the whole run, and by the
-                // model's place on the command line when two models are of one kind.
-                let kind = match m {
-                    0 => model.kind.name().to_string(),
-                    m => format!("{}-{m}", model.kind.name()),
-                };
-                let video_file = |i: usize, goal: &str| format!("videos/{kind}-{i:02}-{goal}.gif");
-                // Numbers in the whole run: a block may hold another shard's episodes too.
-                let pending: Vec<usize> = (0..episodes.len())
-                    .map(|i| first_index + i)
-                    .filter(|i| !log.done().contains_key(i))
-                    .collect();
-                let bar =
-                    progress_bar(pending.len() as u64, &format!("eval {}", model.kind.name()));
-                let mut logged = Vec::new();
-                let mut drawing = Vec::new();
-                let timing = crate::eval::run_model_episodes(
-                    &sequence,
-                    &policy,
-                    &task,
-                    &planned,
-                    &pending,
-                    camera,
-                    args.videos,
-                    args.batch.size,
-                    |i, o, inferences, video| {
-                        let mut l = Logged {
-                            index: i,
-                            entry: EpisodeEntry::of(&o, inferences, &names),
-                            frames: None,
-                        };
-                        match video {
-                            Some(video) => {
-                                create_dir(&args.out.join("videos"))?;
-                                let path = args.out.join(video_file(i, o.goal.name()));
-                                l.frames = Some(video.frames());
-                                let writer = std::thread::spawn(move || video.write(&path, 100));
-                                drawing.push((l.clone(), writer));
-                                logged.push((l, Ok(())));
-                            }
-                            None => {
-                                let written = log.append(&l);
-                                logged.push((l, written));
-                            }
-                        }
-                        bar.inc(1);
-                        Ok(())
-                    },
-                )?;
-                unwritten.extend(drawing.into_iter().map(|(l, writer)| (m, l, writer)));
-                bar.finish_and_clear();
-                eprintln!("{label}: {timing}");
-                let done: Vec<Logged> = {
-                    let mut all: std::collections::BTreeMap<usize, Logged> = log.done().clone();
-                    for (l, written) in logged {
-                        written?;
-                        all.insert(l.index, l);
-                    }
-                    all.into_values().collect()
-                };
-                let mut figures = Vec::new();
-                for l in done.iter().filter(|l| l.frames.is_some()) {
-                    figures.push(crate::eval::Figure {
-                        file: video_file(l.index, &l.entry.goal),
-                        episode: l.index,
-                        seed: l.entry.seed,
-                        frames: l.frames,
-                    });
-                }
-                if model.kind == backbone::PolicyKind::Must {
-                    let plots = args.out.join("plots");
-                    create_dir(&plots)?;
-                    let skills: Vec<String> =
-                        sequence.iter().map(|p| p.name().to_string()).collect();
-                    for l in done.iter().filter(|l| l.index < args.plots) {
-                        let (i, e) = (l.index, &l.entry);
-                        let name = format!("{kind}-{i:02}-{}.png", e.goal);
-                        let verdict = if e.completed { "completed" } else { "failed" };
-                        let disturbed = e
-                            .disturbance
-                            .as_ref()
-                            .and_then(|d| Some(format!(", {} at step {}", d.kind.name(), d.step?)))
-                            .unwrap_or_default();
-                        let title = format!(
-                            "episode {i}, goal {}{disturbed}, {verdict} in {} steps",
-                            e.goal, e.total_steps
-                        );
-                        progress_plot(
-                            &e.inferences,
-                            &skills,
-                            e.total_steps,
-                            &title,
-                            e.disturbance.as_ref(),
-                            &plots.join(&name),
-                        )?;
-                        figures.push(crate::eval::Figure {
-                            file: format!("plots/{name}"),
-                            episode: i,
-                            seed: e.seed,
-                            frames: None,
-                        });
-                    }
-                }
-                let entries = done.into_iter().map(|l| l.entry).collect();
-                let mut report =
-                    Report::from_entries(&label, &task.name, args.seed, entries, &names);
-                report.closed_loop = Some(lp);
-                report.device = Some(super::device_name(device));
-                figures.sort_by_key(|f| (f.episode, f.frames.is_none()));
-                report.figures = figures;
-                reports.push(report);
-                logs.push(log);
+            let mut unwritten = Vec::new();
+            for (m, e) in evaluated.into_iter().enumerate() {
+                reports.push(e.report);
+                logs.push(e.log);
+                unwritten.extend(e.unwritten.into_iter().map(|(l, w)| (m, l, w)));
             }
             for (m, mut l, writer) in unwritten {
                 let written = writer
@@ -462,6 +322,79 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     report.set_camera_noise(camera);
     write_report(&report, &args.out)?;
     Ok(fault_status(plugin_faults))
+}
+
+/// Each `--model` over the run's episodes, in this process: the first is reported, the
+/// others are its baselines.
+fn models(
+    run: &super::eval_subject::Run,
+    plugins: &[crate::plugins::Plugin],
+    planned: &[crate::eval::PlannedEpisode],
+) -> anyhow::Result<Vec<super::eval_subject::Evaluated>> {
+    let args = run.args;
+    if args.models.is_empty() {
+        anyhow::bail!("--policy model needs --model DIR");
+    }
+    // The children of isolated plugins start while the model loads.
+    let in_flight = crate::eval::episodes_in_flight(args.batch.size);
+    crate::plugins::prestart(run.sequence, run.episodes * args.models.len(), in_flight);
+    backbone::init_threads();
+    let device = args.device.resolve()?;
+    let engine = args.batch.inference.resolve(device)?;
+    let mut evaluated = Vec::new();
+    for (m, dir) in args.models.iter().enumerate() {
+        let (model, file) = backbone::load(dir, device)?;
+        let native = engine.native_of(&model);
+        let policy = bind(
+            &model,
+            &file,
+            dir,
+            run.sequence,
+            plugins,
+            LoopSettings::resolve(&file, &loop_overrides(args)),
+        )?
+        .with_native(native.as_ref())
+        .with_goal_mode(args.goal_mode, dir)?;
+        let lp = closed_loop(&policy, run.sequence);
+        let subject = super::eval_subject::Subject {
+            label: format!("{} ({})", model.kind.name(), dir.display()),
+            kind: model.kind,
+            policy: serde_json::json!({
+                "batch": args.batch.size,
+                "inference": engine.name(),
+                "model": dir.display().to_string(),
+                "model_file": serde_json::to_value(&file)?,
+                "closed_loop": serde_json::to_value(&lp)?,
+            }),
+            closed_loop: lp,
+            device: super::device_name(device),
+        };
+        evaluated.push(super::eval_subject::evaluate(run, m, subject, |pending, on_done| {
+            crate::eval::run_model_episodes(
+                run.sequence,
+                &policy,
+                run.task,
+                planned,
+                pending,
+                args.camera.camera_noise,
+                args.videos,
+                args.batch.size,
+                on_done,
+            )
+        })?);
+    }
+    Ok(evaluated)
+}
+
+/// The closed-loop flags of `args`.
+pub(super) fn loop_overrides(args: &Args) -> LoopOverrides {
+    LoopOverrides {
+        infer_every: args.infer_every,
+        ensemble: args.ensemble,
+        hysteresis: args.hysteresis,
+        thresholds: args.thresholds.clone(),
+        skill_hysteresis: args.skill_hysteresis.clone(),
+    }
 }
 
 /// Exit status of a run in which some episodes failed through a plugin fault.
@@ -499,7 +432,7 @@ fn finished(
 
 /// Should an in-process plugin call hang while `policy` runs, write the report of its
 /// episodes finished so far (from its log, which the hung thread does not hold) first.
-fn stop_on_hang(
+pub(super) fn stop_on_hang(
     out: &std::path::Path,
     log: &std::path::Path,
     policy: &str,

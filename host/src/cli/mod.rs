@@ -3,11 +3,14 @@
 mod batch_args;
 mod bench;
 mod bench_model;
+mod bench_serve;
 mod camera_args;
 mod collect;
 mod compare;
 mod device_args;
 mod eval;
+mod eval_remote;
+mod eval_subject;
 mod expand;
 mod inspect;
 mod merge;
@@ -15,6 +18,7 @@ mod new_skill;
 mod numbers;
 mod plugin_args;
 mod regress;
+mod serve;
 mod skills;
 mod train;
 
@@ -63,6 +67,10 @@ pub enum Command {
     BenchModel(bench_model::Args),
     /// Measure the cell: control steps per second and camera render time.
     Bench(bench::Args),
+    /// Serve a trained model over a socket (msgpack over websockets) for a robot's controller.
+    Serve(serve::Args),
+    /// Time a running `must serve`: latency split, throughput under several clients, memory.
+    BenchServe(bench_serve::Args),
 }
 
 /// Parse the arguments and run the command. Usage errors come back as `Err` (exit 2).
@@ -82,5 +90,7 @@ pub fn run() -> anyhow::Result<ExitCode> {
         Command::Inspect(a) => inspect::run(a),
         Command::Bench(a) => bench::run(a),
         Command::BenchModel(a) => bench_model::run(a),
+        Command::Serve(a) => serve::run(a),
+        Command::BenchServe(a) => bench_serve::run(a),
     }
 }

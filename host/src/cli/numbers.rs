@@ -123,6 +123,11 @@ pub fn perturb_offset(s: &str) -> Result<f32, String> {
     real(s, 0.0, false, 0.2, false).map(|v| v as f32)
 }
 
+/// `serve --idle-timeout`: seconds above 0, at most a day.
+pub fn idle_seconds(s: &str) -> Result<f64, String> {
+    real(s, 0.0, true, 86_400.0, false)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

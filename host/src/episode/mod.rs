@@ -14,12 +14,12 @@ mod stop;
 pub use self::disturb::{DisturbKind, Disturbance, Disturbances, Disturbed};
 pub use self::ensemble::ChunkBuffer;
 pub use self::handover::Handover;
-pub(crate) use self::model_runner::{Choice, Look, ModelEpisode, Tick};
+pub(crate) use self::model_runner::{Inferred, Look, LoopSetup, ModelEpisode, Sight, Tick};
 pub use self::model_runner::{Inference, ModelPolicy, Seen, run_model, run_model_observed};
 pub use self::perturb::{Perturbation, Perturber};
 pub use self::record::{
     ACTION_DIM, FinalObject, Outcome, PROPRIO_DIM, Recording, SkillOutcome, StepRecord,
-    action_vector, from_tool_frame, proprio, to_tool_frame,
+    action_vector, from_tool_frame, proprio, proprio_of, to_tool_frame,
 };
 pub use self::runner::{EpisodeSpec, run_expert};
 pub(crate) use self::stop::Stop;

@@ -6,12 +6,12 @@
 use backbone::native::{NativeModel, Row};
 use backbone::{Model, Normalization, Observation, PolicyKind, tokenize};
 use serde::Serialize;
-use skill_api::{Action, CellView, Pose};
+use skill_api::{Action, CellView, Corner, Pose, ToolView};
 use tch::{Kind, Tensor};
 
 use super::disturb::Disturber;
 use super::ensemble::ChunkBuffer;
-use super::record::{FinalObject, Outcome, from_tool_frame, proprio};
+use super::record::{FinalObject, Outcome, from_tool_frame, proprio_of};
 use super::runner::EpisodeSpec;
 use super::score::Scorer;
 use super::stop::Stop;
@@ -69,13 +69,55 @@ pub struct Seen<'a> {
     pub disturbed: Option<&'a super::Disturbed>,
 }
 
-/// One inference's result: the head that ran, its chunk, the log entry and the images.
-struct Inferred {
-    head: usize,
-    actions: Vec<Action>,
-    inference: Inference,
-    pick: Image,
-    pack: Image,
+/// One inference's result: the head that ran, its chunk in world coordinates, the log
+/// entry and the images the model read (cleaned).
+pub(crate) struct Inferred {
+    pub head: usize,
+    pub actions: Vec<Action>,
+    pub inference: Inference,
+    pub pick: Image,
+    pub pack: Image,
+}
+
+/// How an episode runs its closed loop, whatever computes its inferences (the model in
+/// this process, or a policy server, `eval --policy remote`).
+#[derive(Clone, Debug)]
+pub(crate) struct LoopSetup {
+    pub infer_every: usize,
+    pub ensemble: Option<f32>,
+    pub goal_mode: GoalMode,
+    /// ProGSS as it stands before an episode, where the selector runs in this process
+    /// (`None`: the server keeps it).
+    pub selector: Option<Selector>,
+}
+
+/// What the cameras and the arm report at one look, before the policy reads it: both
+/// tote images as the cameras give them (noise included, not cleaned), the tool's state.
+#[derive(Clone, Debug)]
+pub(crate) struct Sight {
+    pub step: u64,
+    pub tool: ToolView,
+    pub pick: Image,
+    pub pack: Image,
+}
+
+impl Sight {
+    /// What the cameras see in `cell` now, through `cameras`.
+    pub fn of(cell: &Cell, cameras: &EpisodeCameras) -> Sight {
+        let view = cell.view();
+        let g = cell.geometry();
+        let look = |camera, tote| {
+            let mut img = cell::render(cell, tote);
+            cameras.apply(camera, view.step, &mut img);
+            img
+        };
+        Sight {
+            step: view.step,
+            tool: view.tool,
+            pick: look(Camera::Pick, &g.pick_tote),
+            pack: look(Camera::Pack, &g.pack_tote),
+        }
+    }
 }
 
 /// The action of one normalised chunk row predicted with the tool at `tool`.
@@ -96,7 +138,6 @@ pub(crate) struct Steering<'p> {
     kind: PolicyKind,
     heads: &'p [usize],
     progress_columns: &'p [usize],
-    infer_every: usize,
     goal_tokens: usize,
     goal_mode: GoalMode,
     action_dim: usize,
@@ -134,7 +175,9 @@ fn rows_of(t: &Tensor) -> (Vec<f32>, usize) {
 /// What one episode shows the model at an inference: both cameras' images (cleaned as the
 /// policy cleans them), the normalised proprio and the instruction's tokens.
 pub(crate) struct Look {
-    pub view: CellView,
+    step: u64,
+    /// Where the tool was: the chunk is predicted relative to it.
+    tool: Pose,
     pub pick: Image,
     pub pack: Image,
     proprio: Vec<f32>,
@@ -157,13 +200,22 @@ impl ModelPolicy<'_> {
         Ok(self)
     }
 
+    /// How an episode under this policy runs its loop.
+    pub(crate) fn setup(&self) -> LoopSetup {
+        LoopSetup {
+            infer_every: self.infer_every,
+            ensemble: self.ensemble,
+            goal_mode: self.goal_mode,
+            selector: Some(self.selector.clone()),
+        }
+    }
+
     pub(crate) fn steering(&self) -> Steering<'_> {
         Steering {
             normalization: self.normalization,
             kind: self.model.kind,
             heads: &self.heads,
             progress_columns: &self.progress_columns,
-            infer_every: self.infer_every,
             goal_tokens: self.model.config.goal_tokens as usize,
             goal_mode: self.goal_mode,
             action_dim: self.model.config.action_dim as usize,
@@ -240,25 +292,61 @@ impl ModelPolicy<'_> {
 
     /// One model pass for episodes that look in the same tick (a batch of one row each):
     /// the backbone and ρ, ProGSS's choice for each episode, then one pass of each head some
-    /// episode chose. Per episode, its choice (or why it ended) and its chunk.
-    pub(crate) fn decide<'e, 's: 'e, 'p: 'e>(
+    /// episode chose. Per episode, its inference (or why it ended).
+    pub(crate) fn decide<'e, 's: 'e>(
         &self,
-        episodes: impl IntoIterator<Item = &'e mut ModelEpisode<'s, 'p>>,
-        looks: &[Look],
-    ) -> Vec<(Result<Choice, Stop>, Vec<f32>)> {
-        let trunk = self.forward_trunk(&looks.iter().collect::<Vec<_>>());
-        let choices: Vec<_> = episodes
+        episodes: impl IntoIterator<Item = &'e mut ModelEpisode<'s>>,
+        looks: Vec<Look>,
+    ) -> Vec<Result<Inferred, Stop>> {
+        let mut sequence = None;
+        let selectors: Vec<&mut Selector> = episodes
             .into_iter()
-            .zip(looks)
+            .map(|e| {
+                sequence = Some(e.sequence);
+                e.selector
+                    .as_mut()
+                    .expect("an episode under an in-process model has its selector")
+            })
+            .collect();
+        let Some(sequence) = sequence else {
+            return Vec::new();
+        };
+        self.decide_looks(sequence, selectors, looks)
+            .into_iter()
+            .map(|d| d.map_err(Stop::Failed))
+            .collect()
+    }
+
+    /// [`decide`](Self::decide) for looks of `sequence` with their own selectors (one each,
+    /// in row order): what an episode and a policy server's session both run. An error is
+    /// a model that diverged (ρ or a chunk not finite), named.
+    pub(crate) fn decide_looks(
+        &self,
+        sequence: &[&Plugin],
+        selectors: Vec<&mut Selector>,
+        looks: Vec<Look>,
+    ) -> Vec<Result<Inferred, String>> {
+        let trunk = self.forward_trunk(&looks.iter().collect::<Vec<_>>());
+        let steering = self.steering();
+        let choices: Vec<_> = selectors
+            .into_iter()
+            .zip(&looks)
             .enumerate()
-            .map(|(row, (episode, look))| episode.choose(look, &trunk, row))
+            .map(|(row, (selector, look))| {
+                steering.choose(look.step, &trunk.progress, row, sequence, selector)
+            })
             .collect();
         let heads: Vec<_> = choices
             .iter()
             .map(|c| c.as_ref().ok().map(|c| c.head))
             .collect();
         let chunks = self.forward_heads(&trunk, &heads);
-        choices.into_iter().zip(chunks).collect()
+        looks
+            .into_iter()
+            .zip(choices)
+            .zip(chunks)
+            .map(|((look, choice), chunk)| steering.take(look, choice?, &chunk))
+            .collect()
     }
 
     /// Each row's chosen head on its tokens (`None`: the row needs no chunk): per row, its
@@ -305,41 +393,48 @@ impl ModelPolicy<'_> {
 }
 
 impl Steering<'_> {
-    /// What the cameras see, then what the policy makes of it. `goal_image` is the
-    /// episode's goal image when the goal is given as one.
-    pub(crate) fn look(
-        &self,
-        cell: &Cell,
-        cameras: &EpisodeCameras,
-        goal_image: Option<&Image>,
-    ) -> Look {
-        let view = cell.view();
-        let g = cell.geometry();
-        let look = |camera, tote| {
-            let mut img = cell::render(cell, tote);
-            cameras.apply(camera, view.step, &mut img);
-            crate::perception::clean(&mut img);
-            img
-        };
+    /// What the policy makes of `sight`: both images cleaned, the proprio normalised, the
+    /// goal as `goal`'s tokens (or all `<pad>` beside a goal image, as in training).
+    pub(crate) fn prepare(&self, sight: Sight, goal: Vec<i64>, goal_image: Option<Image>) -> Look {
+        let Sight {
+            step,
+            tool,
+            mut pick,
+            mut pack,
+        } = sight;
+        crate::perception::clean(&mut pick);
+        crate::perception::clean(&mut pack);
         Look {
-            pick: look(Camera::Pick, &g.pick_tote),
-            pack: look(Camera::Pack, &g.pack_tote),
-            proprio: self.normalization.proprio(&proprio(&view)).to_vec(),
-            // A goal given as an image leaves the instruction all `<pad>`, as in training.
-            goal: match self.goal_mode {
-                GoalMode::Language => tokenize(&instruction(view.goal), self.goal_tokens),
-                GoalMode::Image => vec![0; self.goal_tokens],
-            },
-            goal_image: goal_image.cloned(),
-            view,
+            step,
+            tool: tool.pose,
+            pick,
+            pack,
+            proprio: self.normalization.proprio(&proprio_of(&tool)).to_vec(),
+            goal,
+            goal_image,
         }
+    }
+
+    /// The goal's tokens as this policy gives it: the corner's instruction, or all
+    /// `<pad>` when the goal is given as an image.
+    pub(crate) fn goal_tokens(&self, goal: Corner) -> Vec<i64> {
+        match self.goal_mode {
+            GoalMode::Language => tokenize(&instruction(goal), self.goal_tokens),
+            GoalMode::Image => vec![0; self.goal_tokens],
+        }
+    }
+
+    /// What `episode` shows this policy now.
+    pub(crate) fn look(&self, episode: &ModelEpisode) -> Look {
+        let goal = self.goal_tokens(episode.spec.goal);
+        self.prepare(episode.sight(), goal, episode.goal_image.clone())
     }
 
     /// ProGSS's choice from row `row` of ρ (MuST; a single-head model runs its one head).
     /// A ρ that is not finite (a model that diverged) fails the episode, named.
     fn choose(
         &self,
-        view: &CellView,
+        step: u64,
         progress: &Option<(Vec<f32>, usize)>,
         row: usize,
         sequence: &[&Plugin],
@@ -351,8 +446,7 @@ impl Steering<'_> {
                 let rho: Vec<f32> = self.progress_columns.iter().map(|&c| all[c]).collect();
                 if let Some(bad) = rho.iter().find(|r| !r.is_finite()) {
                     return Err(format!(
-                        "the model's progress estimate is {bad} at step {}",
-                        view.step
+                        "the model's progress estimate is {bad} at step {step}"
                     ));
                 }
                 let k = selector.select(&rho);
@@ -382,7 +476,6 @@ impl Steering<'_> {
     /// `look`'s inference from `rows`, the normalised chunk of the head `choice` named. A
     /// chunk that is not finite (a model that diverged) fails the episode, named.
     fn take(&self, look: Look, choice: Choice, rows: &[f32]) -> Result<Inferred, String> {
-        let view = look.view;
         let Choice {
             head,
             chosen,
@@ -392,20 +485,20 @@ impl Steering<'_> {
         if let Some(bad) = rows.iter().find(|r| !r.is_finite()) {
             return Err(format!(
                 "the model's action chunk holds {bad} at step {}",
-                view.step
+                look.step
             ));
         }
         let a = self.action_dim;
         let actions: Vec<Action> = rows
             .chunks(a)
-            .map(|r| decode(r, self.normalization, &view.tool.pose))
+            .map(|r| decode(r, self.normalization, &look.tool))
             .collect();
         let inference = Inference {
-            step: view.step,
+            step: look.step,
             chosen,
             segment,
             progress: rho,
-            tool: view.tool.pose.pos,
+            tool: look.tool.pos,
             target: actions[0].target.pos,
             suction: actions[0].suction,
         };
@@ -423,9 +516,9 @@ impl Steering<'_> {
 /// runs the cell until the next inference falls due, the caller has the policy
 /// [`decide`](ModelPolicy::decide) (for one episode or for many at once), and
 /// [`infer`](ModelEpisode::infer) hands it its choice and chunk.
-pub(crate) struct ModelEpisode<'s, 'p> {
+pub(crate) struct ModelEpisode<'s> {
     sequence: &'s [&'s Plugin],
-    policy: Steering<'p>,
+    infer_every: usize,
     spec: &'s EpisodeSpec<'s>,
     skills: Vec<crate::plugins::SkillHandle>,
     cell: Cell,
@@ -434,7 +527,8 @@ pub(crate) struct ModelEpisode<'s, 'p> {
     /// The goal image the model is shown (rendered once: the goal does not move).
     goal_image: Option<Image>,
     chunks: ChunkBuffer,
-    selector: Selector,
+    /// ProGSS, where it runs in this process (see [`LoopSetup::selector`]).
+    selector: Option<Selector>,
     last_inference: Option<u64>,
     /// What the world does to the episode (`eval --disturb`), between the model's looks.
     disturber: Disturber,
@@ -450,13 +544,13 @@ pub(crate) enum Tick {
     Done(Result<(), Stop>),
 }
 
-impl<'s, 'p> ModelEpisode<'s, 'p> {
+impl<'s> ModelEpisode<'s> {
     /// A fresh episode, or its outcome when it could not start (a plugin failed).
     pub fn start(
         sequence: &'s [&'s Plugin],
-        policy: &'p ModelPolicy<'p>,
+        setup: &LoopSetup,
         spec: &'s EpisodeSpec<'s>,
-    ) -> Result<ModelEpisode<'s, 'p>, Box<Outcome>> {
+    ) -> Result<ModelEpisode<'s>, Box<Outcome>> {
         let mut out = Outcome::start(spec.seed, &spec.object.name, spec.goal, sequence);
         let mut disturber = Disturber::new(spec.disturbance, sequence);
         let started = super::runner::start(sequence, spec, &mut disturber);
@@ -470,18 +564,18 @@ impl<'s, 'p> ModelEpisode<'s, 'p> {
         };
         let scorer = Scorer::from_stage(0, cell.steps());
         let goal_image =
-            (policy.goal_mode == GoalMode::Image).then(|| cell::goal_image(&cell, spec.goal));
+            (setup.goal_mode == GoalMode::Image).then(|| cell::goal_image(&cell, spec.goal));
         Ok(ModelEpisode {
             sequence,
-            policy: policy.steering(),
+            infer_every: setup.infer_every,
             spec,
             skills,
             cell,
             scorer,
             cameras: spec.cameras(),
             goal_image,
-            chunks: ChunkBuffer::new(policy.ensemble),
-            selector: policy.selector.clone(),
+            chunks: ChunkBuffer::new(setup.ensemble),
+            selector: setup.selector.clone(),
             last_inference: None,
             disturber,
             out,
@@ -511,7 +605,7 @@ impl<'s, 'p> ModelEpisode<'s, 'p> {
     /// Whether the model looks at `step`.
     fn inference_due(&self, step: u64) -> bool {
         self.last_inference
-            .is_none_or(|t| step - t >= self.policy.infer_every as u64)
+            .is_none_or(|t| step - t >= self.infer_every as u64)
     }
 
     /// `Ok(true)`: an inference is due; `Ok(false)`: the task is complete.
@@ -608,40 +702,30 @@ impl<'s, 'p> ModelEpisode<'s, 'p> {
         Ok(())
     }
 
-    /// What the model sees now (when [`advance`](Self::advance) said to infer).
-    pub fn look(&self) -> Look {
-        self.policy
-            .look(&self.cell, &self.cameras, self.goal_image.as_ref())
+    /// What the cameras and the arm report now (when [`advance`](Self::advance) said to
+    /// infer).
+    pub fn sight(&self) -> Sight {
+        Sight::of(&self.cell, &self.cameras)
     }
 
-    /// ProGSS's choice of head from row `row` of the trunk's ρ for [`look`](Self::look);
-    /// an error ends the episode (hand it to [`finish`](Self::finish)).
-    fn choose(&mut self, look: &Look, trunk: &Trunk, row: usize) -> Result<Choice, Stop> {
-        self.policy
-            .choose(
-                &look.view,
-                &trunk.progress,
-                row,
-                self.sequence,
-                &mut self.selector,
-            )
-            .map_err(Stop::Failed)
+    /// The goal image the policy is shown, when the goal is given as one.
+    pub fn goal_image(&self) -> Option<&Image> {
+        self.goal_image.as_ref()
     }
 
-    /// Take the chosen head's chunk for [`look`](Self::look), run its first action, and go
-    /// on to the next inference or the end.
+    /// Take the inference decided for [`sight`](Self::sight) (or why the episode ends),
+    /// run its chunk's first action, and go on to the next inference or the end.
     pub fn infer(
         &mut self,
-        look: Look,
-        choice: Choice,
-        chunk: &[f32],
+        decided: Result<Inferred, Stop>,
         observe: &mut dyn FnMut(&Seen),
     ) -> Tick {
-        let view = look.view;
-        let i = match self.policy.take(look, choice, chunk) {
+        let i = match decided {
             Ok(i) => i,
-            Err(reason) => return Tick::Done(Err(Stop::Failed(reason))),
+            Err(stop) => return Tick::Done(Err(stop)),
         };
+        // The cell has not stepped since the look.
+        let view = self.cell.view();
         if let Some(name) = &i.inference.chosen
             && self.out.handovers.iter().all(|h| &h.skill != name)
         {
@@ -697,7 +781,7 @@ pub fn run_model_observed(
     spec: &EpisodeSpec,
     mut observe: impl FnMut(&Seen),
 ) -> (Outcome, Vec<Inference>) {
-    let mut episode = match ModelEpisode::start(sequence, policy, spec) {
+    let mut episode = match ModelEpisode::start(sequence, &policy.setup(), spec) {
         Ok(e) => e,
         Err(out) => return (*out, Vec::new()),
     };
@@ -706,14 +790,9 @@ pub fn run_model_observed(
         match tick {
             Tick::Done(result) => return episode.finish(result),
             Tick::Infer => {
-                let look = episode.look();
-                let (choice, chunk) = policy
-                    .decide([&mut episode], std::slice::from_ref(&look))
-                    .remove(0);
-                tick = match choice {
-                    Ok(choice) => episode.infer(look, choice, &chunk, &mut observe),
-                    Err(stop) => Tick::Done(Err(stop)),
-                };
+                let look = policy.steering().look(&episode);
+                let decided = policy.decide([&mut episode], vec![look]).remove(0);
+                tick = episode.infer(decided, &mut observe);
             }
         }
     }

@@ -11,7 +11,11 @@ pub const PROPRIO_DIM: usize = 8;
 pub const ACTION_DIM: usize = 7;
 
 pub fn proprio(view: &CellView) -> [f32; PROPRIO_DIM] {
-    let t = &view.tool;
+    proprio_of(&view.tool)
+}
+
+/// [`proprio`] of the tool alone (what a robot's arm reports).
+pub fn proprio_of(t: &skill_api::ToolView) -> [f32; PROPRIO_DIM] {
     let r = skill_api::geom::Quat(t.pose.rot).to_rotvec();
     [
         t.pose.pos[0],

@@ -17,7 +17,7 @@ use std::sync::{Condvar, Mutex, mpsc};
 use std::time::{Duration, Instant};
 
 use crate::cell::CameraNoise;
-use crate::episode::{EpisodeSpec, Inference, ModelEpisode, ModelPolicy, Outcome, Stop, Tick};
+use crate::episode::{EpisodeSpec, Inference, ModelEpisode, ModelPolicy, Outcome, Tick};
 use crate::eval::PlannedEpisode;
 use crate::eval::video::EpisodeVideo;
 use crate::plugins::Plugin;
@@ -26,16 +26,16 @@ use crate::task::Task;
 use super::lockstep::{Shared, Timing, animation};
 
 /// An episode waiting for a worker.
-enum Job<'s, 'p> {
+enum Job<'s> {
     /// Not started yet: its number in the run, and its animation if it has one.
     Start(usize, Option<EpisodeVideo>),
     /// Due for its next inference (boxed: an episode in flight is large, a start small).
-    Next(Box<Running<'s, 'p>>),
+    Next(Box<Running<'s>>),
 }
 
-struct Running<'s, 'p> {
+struct Running<'s> {
     index: usize,
-    episode: ModelEpisode<'s, 'p>,
+    episode: ModelEpisode<'s>,
     video: Option<EpisodeVideo>,
 }
 
@@ -43,20 +43,20 @@ struct Running<'s, 'p> {
 type Finished = (usize, Outcome, Vec<Inference>, Option<EpisodeVideo>);
 
 /// The queue the workers share, and whether the run is over.
-struct Queue<'s, 'p> {
-    jobs: Mutex<(VecDeque<Job<'s, 'p>>, bool)>,
+struct Queue<'s> {
+    jobs: Mutex<(VecDeque<Job<'s>>, bool)>,
     ready: Condvar,
 }
 
-impl<'s, 'p> Queue<'s, 'p> {
-    fn push(&self, job: Job<'s, 'p>) {
+impl<'s> Queue<'s> {
+    fn push(&self, job: Job<'s>) {
         let mut q = self.jobs.lock().unwrap_or_else(|e| e.into_inner());
         q.0.push_back(job);
         self.ready.notify_one();
     }
 
     /// The next job, waiting for one; `None` once the run is over.
-    fn pop(&self) -> Option<Job<'s, 'p>> {
+    fn pop(&self) -> Option<Job<'s>> {
         let mut q = self.jobs.lock().unwrap_or_else(|e| e.into_inner());
         loop {
             if let Some(job) = q.0.pop_front() {
@@ -202,14 +202,14 @@ pub fn run(
 /// inference that is due (its forward pass's time added to `model`) and runs to its next.
 /// `Ok`: it waits for another; `Err`: it is over.
 fn work<'s, 'p>(
-    job: Job<'s, 'p>,
+    job: Job<'s>,
     sequence: &'s [&'s Plugin],
     policy: &'p ModelPolicy<'p>,
     specs: &'s std::collections::BTreeMap<usize, EpisodeSpec<'s>>,
     model: &mut Duration,
-) -> Result<Box<Running<'s, 'p>>, Box<Finished>> {
+) -> Result<Box<Running<'s>>, Box<Finished>> {
     let (mut r, tick) = match job {
-        Job::Start(index, video) => match ModelEpisode::start(sequence, policy, &specs[&index]) {
+        Job::Start(index, video) => match ModelEpisode::start(sequence, &policy.setup(), &specs[&index]) {
             Ok(episode) => {
                 let mut r = Box::new(Running {
                     index,
@@ -222,11 +222,9 @@ fn work<'s, 'p>(
             Err(outcome) => return Err(Box::new((index, *outcome, Vec::new(), video))),
         },
         Job::Next(mut r) => {
-            let look = r.episode.look();
+            let look = policy.steering().look(&r.episode);
             let t = Instant::now();
-            let (choice, chunk) = policy
-                .decide([&mut r.episode], std::slice::from_ref(&look))
-                .remove(0);
+            let decided = policy.decide([&mut r.episode], vec![look]).remove(0);
             *model += t.elapsed();
             let video = &mut r.video;
             let mut observe = |seen: &crate::episode::Seen| {
@@ -234,10 +232,7 @@ fn work<'s, 'p>(
                     v.push(seen);
                 }
             };
-            let tick = match choice {
-                Ok(choice) => r.episode.infer(look, choice, &chunk, &mut observe),
-                Err(stop) => Tick::Done(Err::<(), Stop>(stop)),
-            };
+            let tick = r.episode.infer(decided, &mut observe);
             (r, tick)
         }
     };

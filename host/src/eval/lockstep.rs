@@ -22,25 +22,25 @@ use std::time::{Duration, Instant};
 
 use crate::cell::CameraNoise;
 
-use crate::episode::{Choice, Inference, Look, ModelEpisode, ModelPolicy, Outcome, Stop, Tick};
+use crate::episode::{Inference, Inferred, Look, ModelEpisode, ModelPolicy, Outcome, Stop, Tick};
 use crate::eval::PlannedEpisode;
 use crate::eval::video::EpisodeVideo;
 use crate::plugins::Plugin;
 use crate::task::Task;
 
 /// One episode in flight.
-struct Slot<'s, 'p> {
+struct Slot<'s> {
     /// Its number in the run, and its block's.
     index: usize,
     block: usize,
     /// The worker that stepped it last, which steps it again unless the load moves it (its
     /// isolated plugins' children follow that worker's core).
     worker: usize,
-    episode: ModelEpisode<'s, 'p>,
+    episode: ModelEpisode<'s>,
     video: Option<EpisodeVideo>,
 }
 
-impl Slot<'_, '_> {
+impl Slot<'_> {
     fn observe(video: &mut Option<EpisodeVideo>) -> impl FnMut(&crate::episode::Seen) + '_ {
         move |seen| {
             if let Some(v) = video.as_mut() {
@@ -99,7 +99,7 @@ impl std::fmt::Display for Timing {
 
 /// The model policy, shared by the model phase's threads. Only a [`ModelPolicy`] can be
 /// wrapped: `Sync` is promised for what its threads do with it, not for any type.
-pub(super) struct Shared<'a, 'p>(&'a ModelPolicy<'p>);
+pub(crate) struct Shared<'a, 'p>(&'a ModelPolicy<'p>);
 
 // SAFETY: the threads only start episodes through it (which read the policy's settings,
 // not its model) and run forward passes under `no_grad`, which read the model's weights
@@ -112,18 +112,18 @@ pub(super) struct Shared<'a, 'p>(&'a ModelPolicy<'p>);
 unsafe impl Sync for Shared<'_, '_> {}
 
 impl<'a, 'p> Shared<'a, 'p> {
-    pub(super) fn new(policy: &'a ModelPolicy<'p>) -> Self {
+    pub(crate) fn new(policy: &'a ModelPolicy<'p>) -> Self {
         Shared(policy)
     }
 
     /// The reference (a method, so that a closure captures the wrapper and not its field).
-    pub(super) fn get(&self) -> &'a ModelPolicy<'p> {
+    pub(crate) fn get(&self) -> &'a ModelPolicy<'p> {
         self.0
     }
 }
 
 /// What [`ModelPolicy::decide`] gives one episode.
-type Decided = (Result<Choice, Stop>, Vec<f32>);
+type Decided = Result<Inferred, Stop>;
 
 /// The forward passes of one tick, one per block (`passes`: each block's rows of `active`),
 /// results in row order. Two or more run side by side, a core each with one libtorch
@@ -133,17 +133,24 @@ type Decided = (Result<Choice, Stop>, Vec<f32>);
 fn decide_passes(
     policy: &ModelPolicy,
     active: &mut [Slot],
-    looks: &[Look],
+    looks: Vec<Look>,
     passes: &[Range<usize>],
     workers: usize,
 ) -> Vec<Decided> {
-    let decide = |slots: &mut [Slot], looks: &[Look]| {
+    let decide = |slots: &mut [Slot], looks: Vec<Look>| {
         policy.decide(slots.iter_mut().map(|s| &mut s.episode), looks)
     };
+    // Each pass's looks (the passes are consecutive rows, in order).
+    let mut looks = looks.into_iter();
+    let mut looks: Vec<Option<Vec<Look>>> = passes
+        .iter()
+        .map(|p| Some(looks.by_ref().take(p.len()).collect()))
+        .collect();
     if passes.len() < 2 || workers < 2 {
         return passes
             .iter()
-            .flat_map(|p| decide(&mut active[p.clone()], &looks[p.clone()]))
+            .zip(&mut looks)
+            .flat_map(|(p, l)| decide(&mut active[p.clone()], l.take().expect("each pass once")))
             .collect();
     }
     // Each pass's rows apart; the largest passes first, each to the least loaded core.
@@ -157,7 +164,7 @@ fn decide_passes(
     let mut order: Vec<usize> = (0..passes.len()).collect();
     order.sort_by_key(|&i| std::cmp::Reverse(passes[i].len()));
     // Per core: its rows in all, and its passes (each numbered, with its rows).
-    type Passes<'a, 's, 'p> = Vec<(usize, &'a mut [Slot<'s, 'p>])>;
+    type Passes<'a, 's> = Vec<(usize, &'a mut [Slot<'s>], Vec<Look>)>;
     let mut cores: Vec<(usize, Passes)> = (0..workers).map(|_| (0, Vec::new())).collect();
     for i in order {
         let core = cores
@@ -165,7 +172,11 @@ fn decide_passes(
             .min_by_key(|c| c.0)
             .expect("two cores or more");
         core.0 += passes[i].len();
-        core.1.push((i, rows[i].take().expect("each pass once")));
+        core.1.push((
+            i,
+            rows[i].take().expect("each pass once"),
+            looks[i].take().expect("each pass once"),
+        ));
     }
     let threads = tch::get_num_threads();
     let shared = Shared::new(policy);
@@ -179,8 +190,7 @@ fn decide_passes(
                 s.spawn(move || {
                     tch::set_num_threads(1);
                     work.into_iter()
-                        .map(|(i, slots)| {
-                            let looks = &looks[passes[i].clone()];
+                        .map(|(i, slots, looks)| {
                             let episodes = slots.iter_mut().map(|s| &mut s.episode);
                             (i, shared.get().decide(episodes, looks))
                         })
@@ -315,6 +325,7 @@ pub fn run(
         .map(|i| (i, planned[i].spec(task, camera)))
         .collect();
     let workers = crate::parallel::cores();
+    let (setup, steering) = (policy.setup(), policy.steering());
     let finish = |slot: Slot, result| {
         let (outcome, log) = slot.episode.finish(result);
         (slot.index, outcome, log, slot.video)
@@ -356,13 +367,12 @@ pub fn run(
             }
         }
         let on: Vec<usize> = starting.iter().map(|s| s.2).collect();
-        let shared = Shared::new(policy);
         let started_slots = on_workers(
             starting,
             &on,
             workers,
             |(index, block, _, video), worker| {
-                let episode = ModelEpisode::start(sequence, shared.get(), &specs[&index])
+                let episode = ModelEpisode::start(sequence, &setup, &specs[&index])
                     .map_err(|outcome| (index, outcome))?;
                 let mut slot = Slot {
                     index,
@@ -397,7 +407,7 @@ pub fn run(
         let slots: Vec<&mut Slot> = active.iter_mut().collect();
         let looks = on_workers(slots, &on, workers, |s, worker| {
             s.worker = worker;
-            s.episode.look()
+            steering.look(&s.episode)
         });
         timing.cells += cells.elapsed();
         // The model's phase, block by block: one pass of the backbone and ρ, ProGSS's
@@ -405,26 +415,18 @@ pub fn run(
         let model = Instant::now();
         let passes = block_passes(&active);
         timing.passes += passes.len();
-        let decided = decide_passes(policy, &mut active, &looks, &passes, workers);
+        let decided = decide_passes(policy, &mut active, looks, &passes, workers);
         timing.model += model.elapsed();
         let cells = Instant::now();
         // The cells' phase again: each episode takes its chunk and steps to its next
         // inference.
         let on: Vec<usize> = active.iter().map(|s| s.worker).collect();
-        let work: Vec<_> = active.iter_mut().zip(looks).zip(decided).collect();
-        let ticks = on_workers(
-            work,
-            &on,
-            workers,
-            |((s, look), (choice, chunk)), worker| {
-                s.worker = worker;
-                let mut observe = Slot::observe(&mut s.video);
-                match choice {
-                    Ok(choice) => s.episode.infer(look, choice, &chunk, &mut observe),
-                    Err(stop) => Tick::Done(Err(stop)),
-                }
-            },
-        );
+        let work: Vec<_> = active.iter_mut().zip(decided).collect();
+        let ticks = on_workers(work, &on, workers, |(s, decided), worker| {
+            s.worker = worker;
+            let mut observe = Slot::observe(&mut s.video);
+            s.episode.infer(decided, &mut observe)
+        });
         timing.cells += cells.elapsed();
         // Episodes that ended leave their block, in order; the others wait for the next tick.
         let mut kept = Vec::with_capacity(active.len());

@@ -7,6 +7,7 @@ mod html;
 mod lockstep;
 pub mod log;
 mod merge;
+mod remote;
 pub mod model;
 mod report;
 pub mod stats;
@@ -15,7 +16,9 @@ pub mod video;
 pub use self::compare::{Comparison as Pooled, compare};
 pub use self::disturbed::{Disturbed, SkillChoices, Tally};
 pub use self::html::html;
+pub(crate) use self::lockstep::Shared;
 pub use self::lockstep::{Timing, in_flight as episodes_in_flight, run as run_model_episodes};
+pub(crate) use self::remote::{Remote, run as run_remote_episodes};
 pub use self::merge::merge_reports;
 pub use self::model::Engine;
 pub use self::report::{
