@@ -945,12 +945,18 @@ mod tests {
 
     #[test]
     fn depth_becomes_the_cameras_heights() {
+        // The floor, the height channel's top (and past it), no return, and the floor again.
+        let mut depth = vec![cell::EYE_HEIGHT; PIXELS];
+        depth[1] = cell::EYE_HEIGHT - cell::MAX_HEIGHT;
+        depth[2] = 0.1;
+        depth[3] = f32::NAN;
+        depth[4] = cell::EYE_HEIGHT + 0.05;
         let img = ImageInput::Depth {
-            depth: vec![cell::EYE_HEIGHT - 0.2; PIXELS],
+            depth,
             mask: vec![1; PIXELS],
         }
         .to_image();
-        assert_eq!(img.data[0], (0.2 / cell::MAX_HEIGHT * 255.0_f32).round() as u8);
+        assert_eq!(&img.data[..5], &[0, 255, 255, 0, 0]);
         assert_eq!(img.data[PIXELS], 1);
     }
 }
