@@ -105,6 +105,63 @@ fn rss_mib(pid: u32) -> Option<f64> {
     Some(kib / 1024.0)
 }
 
+/// Memory samples of the server: (seconds, requests done, MiB).
+type Rss = Vec<(f64, usize, f64)>;
+
+/// `requests` requests from `args.clients` clients at once: each one's round trip (µs),
+/// and the server's memory each second when `follow` names its process.
+fn load(
+    args: &Args,
+    requests: usize,
+    sequence: &[String],
+    follow: Option<u32>,
+) -> anyhow::Result<(Vec<u64>, Rss)> {
+    let clients = args.clients as usize;
+    let done = AtomicUsize::new(0);
+    let started = Instant::now();
+    let mut rss: Rss = Vec::new();
+    std::thread::scope(|s| {
+        let workers: Vec<_> = (0..clients)
+            .map(|c| {
+                let (done, server) = (&done, &args.server);
+                let share = requests / clients + usize::from(c < requests % clients);
+                s.spawn(move || -> anyhow::Result<Vec<u64>> {
+                    let mut client = Client::connect(server)?;
+                    let mut times = Vec::with_capacity(share);
+                    let mut session = open(&mut client, sequence)?;
+                    for i in 0..share {
+                        if i > 0 && i % args.session_requests == 0 {
+                            let _ = client.close(session)?;
+                            session = open(&mut client, sequence)?;
+                        }
+                        times.push(timed(&mut client, session, i as u64)?.0);
+                        done.fetch_add(1, Ordering::Relaxed);
+                    }
+                    let _ = client.close(session)?;
+                    Ok(times)
+                })
+            })
+            .collect();
+        while !workers.iter().all(|w| w.is_finished()) {
+            std::thread::sleep(Duration::from_millis(200));
+            let now = started.elapsed().as_secs_f64();
+            if let Some(m) = follow.and_then(rss_mib)
+                && rss.last().is_none_or(|&(t, _, _)| now - t >= 1.0)
+            {
+                rss.push((now, done.load(Ordering::Relaxed), m));
+            }
+        }
+        let mut times = Vec::new();
+        for w in workers {
+            match w.join() {
+                Ok(t) => times.extend(t?),
+                Err(_) => anyhow::bail!("a client thread panicked"),
+            }
+        }
+        Ok((times, rss))
+    })
+}
+
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let mut client = Client::connect(&args.server)?;
     let hello = client.hello()?;
@@ -134,59 +191,13 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         "server_own_p50_ms": quantile_ms(&mut own, 0.5),
         "transport_p50_ms": quantile_ms(&mut transport, 0.5),
     });
-    // Load: several clients at once, sessions opened and closed as they go.
+    // Load: several clients at once, sessions opened and closed as they go; a short run
+    // first, so that the memory followed is past the connections' first allocations.
     let clients = args.clients as usize;
-    let done = AtomicUsize::new(0);
+    load(&args, clients * 200, &sequence, None)?;
     let rss_start = args.server_pid.and_then(rss_mib);
-    let mut rss = Vec::new();
     let started = Instant::now();
-    let (times, failed) = std::thread::scope(|s| {
-        let workers: Vec<_> = (0..clients)
-            .map(|c| {
-                let (done, sequence, server) = (&done, &sequence, &args.server);
-                let share = args.requests / clients + usize::from(c < args.requests % clients);
-                s.spawn(move || -> anyhow::Result<Vec<u64>> {
-                    let mut client = Client::connect(server)?;
-                    let mut times = Vec::with_capacity(share);
-                    let mut session = open(&mut client, sequence)?;
-                    for i in 0..share {
-                        if i > 0 && i % args.session_requests == 0 {
-                            let _ = client.close(session)?;
-                            session = open(&mut client, sequence)?;
-                        }
-                        times.push(timed(&mut client, session, i as u64)?.0);
-                        done.fetch_add(1, Ordering::Relaxed);
-                    }
-                    let _ = client.close(session)?;
-                    Ok(times)
-                })
-            })
-            .collect();
-        // Follow the server's memory each second while the clients run.
-        while !workers.iter().all(|w| w.is_finished()) {
-            std::thread::sleep(Duration::from_millis(200));
-            if let Some(m) = args.server_pid.and_then(rss_mib)
-                && rss.last().is_none_or(|&(t, _, _): &(f64, usize, f64)| {
-                    started.elapsed().as_secs_f64() - t >= 1.0
-                })
-            {
-                rss.push((started.elapsed().as_secs_f64(), done.load(Ordering::Relaxed), m));
-            }
-        }
-        let mut times = Vec::new();
-        let mut failed = None;
-        for w in workers {
-            match w.join() {
-                Ok(Ok(t)) => times.extend(t),
-                Ok(Err(e)) => failed = Some(e),
-                Err(_) => failed = Some(anyhow::anyhow!("a client thread panicked")),
-            }
-        }
-        (times, failed)
-    });
-    if let Some(e) = failed {
-        return Err(e);
-    }
+    let (times, rss) = load(&args, args.requests, &sequence, args.server_pid)?;
     let wall = started.elapsed().as_secs_f64();
     let mut times = times;
     let rss_end = args.server_pid.and_then(rss_mib);
