@@ -259,3 +259,127 @@ fn mutated_plugin_replies_are_refused_and_never_panic() {
         Ok(())
     });
 }
+
+/// Valid requests of every kind, as a client sends them.
+fn serve_requests(session: u64) -> Vec<(&'static str, Vec<u8>)> {
+    use must::cell::{HEIGHT, Image, WIDTH};
+    use must::serve::protocol::{
+        Envelope, Goal, ImageInput, Observation, Request, ToolState, encode, request_value,
+    };
+    let n = HEIGHT * WIDTH;
+    let mut img = Image {
+        data: vec![0; 2 * n],
+    };
+    for i in 600..700 {
+        img.data[i] = 40;
+        img.data[n + i] = 1;
+    }
+    let observation = |pack: ImageInput| Observation {
+        step: Some(20),
+        pick: ImageInput::Height(img.clone()),
+        pack,
+        tool: ToolState {
+            pose: skill_api::Pose {
+                pos: [0.01, -0.2, 0.3],
+                rot: [1.0, 0.0, 0.0, 0.0],
+            },
+            suction_on: true,
+            attached: false,
+        },
+    };
+    let sequence = || ["flip", "pick", "pack", "push"].map(String::from).to_vec();
+    [
+        ("hello", Request::Hello),
+        (
+            "open",
+            Request::Open {
+                sequence: sequence(),
+                goal: Goal::Instruction("pack the object into the top left corner".into()),
+            },
+        ),
+        (
+            "open-image",
+            Request::Open {
+                sequence: sequence(),
+                goal: Goal::Image(img.clone()),
+            },
+        ),
+        (
+            "infer",
+            Request::Infer {
+                session,
+                observation: observation(ImageInput::Height(img.clone())),
+            },
+        ),
+        (
+            "infer-depth",
+            Request::Infer {
+                session,
+                observation: observation(ImageInput::Depth {
+                    depth: vec![0.9; n],
+                    mask: vec![0; n],
+                }),
+            },
+        ),
+        ("close", Request::Close { session }),
+    ]
+    .into_iter()
+    .map(|(kind, request)| (kind, encode(&request_value(&Envelope { id: Some(5), request }))))
+    .collect()
+}
+
+/// The messages of `must serve`'s protocol, mutated: the decoder refuses each bad one with
+/// a field and one line, and never panics; so does the client's decoder of replies.
+#[test]
+fn mutated_serve_messages_are_refused_by_field_and_never_panic() {
+    use must::serve::protocol::decode_request;
+    for (kind, valid) in serve_requests(3) {
+        assert!(decode_request(&valid).is_ok(), "{kind}");
+        fuzz(&format!("serve-{kind}"), &valid, "request ", |bytes| {
+            decode_request(bytes)
+                .map(|_| ())
+                .map_err(|(_, r)| format!("request {}: {}", r.field, r.message))
+        });
+    }
+}
+
+/// Mutated requests handled by a server of the shipped model (no socket between): every
+/// one gets a reply of the protocol (an action or a refusal naming a field), and nothing
+/// panics, the forward passes of the mutations that decode included.
+#[test]
+fn a_server_answers_every_mutated_request() {
+    use must::serve::protocol::{Reply, decode_reply};
+    use must::serve::server::{ServeOptions, Served};
+    let reg = must::plugins::Registry::discover(&[], must::plugins::default_plugin_dir().as_deref())
+        .unwrap();
+    let served = Served::load(
+        &repo_root().join("models/default"),
+        tch::Device::Cpu,
+        reg,
+        ServeOptions {
+            idle: std::time::Duration::from_secs(3600),
+            record: None,
+        },
+    )
+    .unwrap();
+    let opened = serve_requests(0)
+        .into_iter()
+        .find(|(k, _)| *k == "open")
+        .unwrap()
+        .1;
+    let Ok((_, Reply::Opened(o))) = decode_reply(&served.handle(&opened)) else {
+        panic!("the session opens")
+    };
+    for (kind, valid) in serve_requests(o.session) {
+        fuzz(&format!("serve-handled-{kind}"), &valid, "reply ", |bytes| {
+            match decode_reply(&served.handle(bytes)) {
+                Ok((_, Reply::Error(r))) if r.field.is_empty() => Err("reply without a field".into()),
+                Ok((_, Reply::Error(r))) => Err(format!("reply {}: {}", r.field, r.message)),
+                Ok(_) => Ok(()),
+                Err(r) => panic!("a reply outside the protocol: {r}"),
+            }
+        });
+        // The session may have been closed by a mutated `close`: open another.
+        if let Ok((_, Reply::Opened(_))) = decode_reply(&served.handle(&opened)) {}
+    }
+}

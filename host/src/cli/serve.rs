@@ -4,14 +4,9 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
-use backbone::PolicyKind;
-
 use super::PluginArgs;
-use crate::eval::Engine;
-use crate::eval::model::{LoopOverrides, LoopSettings, bind};
-use crate::plugins::Plugin;
 use crate::serve::Address;
-use crate::serve::server::{Listener, ServeModel, Served, serve};
+use crate::serve::server::{Listener, ServeOptions, Served, serve};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -39,51 +34,28 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let reg = args.plugins.load_all()?;
     backbone::init_threads();
     let device = args.device.resolve()?;
-    let engine = Engine::Auto.resolve(device)?;
-    let (model, file) = backbone::load(&args.model, device)?;
-    // The server lives as long as the process: what its threads share is never freed.
-    let model: &'static _ = Box::leak(Box::new(model));
-    let file: &'static _ = Box::leak(Box::new(file));
-    let native = engine.native_of(model).map(|n| &*Box::leak(Box::new(n)));
-    let skills: Vec<String> = match model.kind {
-        PolicyKind::Must => model.heads.iter().map(|(n, _)| n.clone()).collect(),
-        PolicyKind::SingleHead => file.skills.clone(),
-    };
-    for name in &skills {
-        if reg.get(name).is_none() {
-            anyhow::bail!("{}: {}", args.model.display(), reg.missing(name));
-        }
-    }
-    let plugins: &'static [Plugin] = Box::leak(reg.plugins.into_boxed_slice());
-    let sequence: Vec<&Plugin> = skills
-        .iter()
-        .filter_map(|n| plugins.iter().find(|p| p.name() == n))
-        .collect();
-    let settings = LoopSettings::resolve(file, &LoopOverrides::default());
-    let policy = bind(model, file, &args.model, &sequence, plugins, settings.clone())?
-        .with_native(native);
-    let served = Served::new(ServeModel {
-        policy: Box::leak(Box::new(policy)),
-        file,
-        dir: args.model.display().to_string(),
-        device: super::device_name(device),
-        settings,
-        plugins,
-        idle: Duration::from_secs_f64(args.idle_timeout),
-        record: args.record.clone(),
-    })?;
+    let served = Served::load(
+        &args.model,
+        device,
+        reg,
+        ServeOptions {
+            idle: Duration::from_secs_f64(args.idle_timeout),
+            record: args.record.clone(),
+        },
+    )?;
     let listeners = args
         .listen
         .iter()
         .map(Listener::bind)
         .collect::<anyhow::Result<Vec<_>>>()?;
     let on: Vec<String> = listeners.iter().map(Listener::address).collect();
+    let hello = served.hello();
     eprintln!(
         "must serve: {} ({}, {} inference on {}) on {}; protocol {}",
-        args.model.display(),
-        model.kind.name(),
-        engine.name(),
-        super::device_name(device),
+        hello.model,
+        hello.kind,
+        served.engine(),
+        hello.device,
         on.join(", "),
         crate::serve::protocol::VERSION
     );

@@ -413,7 +413,7 @@ impl<'a> Fields<'a> {
                 Some(k) if known.contains(&k) => {}
                 Some(k) => {
                     return Err(Refusal::new(
-                        join(path, k),
+                        join(path, &k.escape_debug().to_string()),
                         format!("not a field of this message (known: {})", known.join(", ")),
                     ));
                 }
@@ -609,7 +609,7 @@ fn goal(v: &Value) -> Checked<Goal> {
             Refusal::new(
                 "goal.corner",
                 format!(
-                    "`{name}` is not a corner (top-left, top-right, bottom-left, bottom-right)"
+                    "{name:?} is not a corner (top-left, top-right, bottom-left, bottom-right)"
                 ),
             )
         })?;
@@ -661,7 +661,7 @@ fn request(name: &str, f: &Fields) -> Checked<Request> {
         }),
         other => Err(Refusal::new(
             "type",
-            format!("`{other}` is not a request (hello, open, infer, close)"),
+            format!("{other:?} is not a request (hello, open, infer, close)"),
         )),
     }
 }
@@ -849,7 +849,7 @@ pub fn decode_reply(bytes: &[u8]) -> Checked<(Option<u64>, Reply)> {
             session: f.u64("session")?,
         },
         "error" => Reply::Error(Refusal::new(f.str("field")?, f.str("message")?)),
-        other => return Err(Refusal::new("type", format!("`{other}` is not a reply"))),
+        other => return Err(Refusal::new("type", format!("{other:?} is not a reply"))),
     };
     Ok((id, reply))
 }

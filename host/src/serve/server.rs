@@ -69,6 +69,8 @@ pub struct Served {
     next_session: AtomicU64,
     idle: Duration,
     connections: AtomicUsize,
+    /// What runs the forward passes (`native` or `libtorch`).
+    engine: &'static str,
     /// Every request and its reply, when asked for (`--record`).
     record: Option<Mutex<std::io::BufWriter<std::fs::File>>>,
 }
@@ -77,23 +79,48 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-/// What `must serve` was asked to serve.
-pub struct ServeModel {
-    pub policy: &'static ModelPolicy<'static>,
-    pub file: &'static ModelFile,
-    pub dir: String,
-    pub device: String,
-    pub settings: LoopSettings,
-    pub plugins: &'static [Plugin],
+/// How a server treats its sessions.
+pub struct ServeOptions {
+    /// A session no request touched for this long is freed.
     pub idle: Duration,
+    /// Append every request and its reply to this file.
     pub record: Option<std::path::PathBuf>,
 }
 
 impl Served {
-    /// A server of `m`, which lives as long as the process.
-    pub fn new(m: ServeModel) -> anyhow::Result<&'static Served> {
-        let model = m.policy.model;
-        let record = match &m.record {
+    /// A server of the model in `dir` on `device` (plain Rust on the CPU, libtorch on a
+    /// GPU), its skills from `reg`; it lives as long as the process.
+    pub fn load(
+        dir: &Path,
+        device: tch::Device,
+        reg: crate::plugins::Registry,
+        options: ServeOptions,
+    ) -> anyhow::Result<&'static Served> {
+        let engine = crate::eval::Engine::Auto.resolve(device)?;
+        let (model, file) = backbone::load(dir, device)?;
+        // What the connections' threads share is never freed.
+        let model: &'static _ = Box::leak(Box::new(model));
+        let file: &'static ModelFile = Box::leak(Box::new(file));
+        let native = engine.native_of(model).map(|n| &*Box::leak(Box::new(n)));
+        let skills: Vec<String> = match model.kind {
+            PolicyKind::Must => model.heads.iter().map(|(n, _)| n.clone()).collect(),
+            PolicyKind::SingleHead => file.skills.clone(),
+        };
+        for name in &skills {
+            if reg.get(name).is_none() {
+                anyhow::bail!("{}: {}", dir.display(), reg.missing(name));
+            }
+        }
+        let plugins: &'static [Plugin] = Box::leak(reg.plugins.into_boxed_slice());
+        let sequence: Vec<&Plugin> = skills
+            .iter()
+            .filter_map(|n| plugins.iter().find(|p| p.name() == n))
+            .collect();
+        let settings = LoopSettings::resolve(file, &crate::eval::model::LoopOverrides::default());
+        let policy: &'static ModelPolicy<'static> = Box::leak(Box::new(
+            bind(model, file, dir, &sequence, plugins, settings.clone())?.with_native(native),
+        ));
+        let record = match &options.record {
             Some(path) => Some(Mutex::new(std::io::BufWriter::new(
                 std::fs::File::create(path)
                     .map_err(|e| anyhow::anyhow!("--record {}: {e}", path.display()))?,
@@ -102,37 +129,40 @@ impl Served {
         };
         let hello = Hello {
             server: format!("must {}", env!("CARGO_PKG_VERSION")),
-            model: m.dir.clone(),
+            model: dir.display().to_string(),
             kind: model.kind.name().to_string(),
-            device: m.device,
-            skills: match model.kind {
-                PolicyKind::Must => model.heads.iter().map(|(n, _)| n.clone()).collect(),
-                PolicyKind::SingleHead => m.file.skills.clone(),
-            },
+            device: crate::cli::device_name(device),
+            skills,
             chunk_len: model.config.chunk_len as u64,
-            infer_every: m.settings.infer_every as u64,
-            ensemble: m.settings.ensemble,
-            hysteresis: m.settings.hysteresis,
+            infer_every: settings.infer_every as u64,
+            ensemble: settings.ensemble,
+            hysteresis: settings.hysteresis,
             goal_image: model.config.goal_image,
         };
         Ok(Box::leak(Box::new(Served {
-            root: Box::leak(Box::new(Shared::new(m.policy))),
-            file: m.file,
-            dir: m.dir,
-            plugins: m.plugins,
-            settings: m.settings,
+            root: Box::leak(Box::new(Shared::new(policy))),
+            file,
+            dir: dir.display().to_string(),
+            plugins,
+            settings,
             hello,
             bound: Mutex::new(HashMap::new()),
             sessions: Mutex::new(HashMap::new()),
             next_session: AtomicU64::new(1),
-            idle: m.idle,
+            idle: options.idle,
             connections: AtomicUsize::new(0),
+            engine: engine.name(),
             record,
         })))
     }
 
     pub fn hello(&self) -> &Hello {
         &self.hello
+    }
+
+    /// What runs the forward passes: `native` (plain Rust) or `libtorch`.
+    pub fn engine(&self) -> &'static str {
+        self.engine
     }
 
     /// The reply to one request's message bytes.
@@ -196,14 +226,14 @@ impl Served {
             if sequence[..i].contains(name) {
                 return Err(Refusal::new(
                     format!("sequence[{i}]"),
-                    format!("`{name}` is named twice"),
+                    format!("{name:?} is named twice"),
                 ));
             }
             let p = self.plugins.iter().find(|p| p.name() == name).ok_or_else(|| {
                 Refusal::new(
                     format!("sequence[{i}]"),
                     format!(
-                        "no skill `{name}` (this server's model has: {})",
+                        "no skill {name:?} (this server's model has: {})",
                         self.hello.skills.join(", ")
                     ),
                 )
@@ -252,7 +282,7 @@ impl Served {
                     return Err(Refusal::new(
                         "goal.instruction",
                         format!(
-                            "the model does not know the word `{w}` (it knows: {})",
+                            "the model does not know the word {w:?} (it knows: {})",
                             VOCAB[2..].join(", ")
                         ),
                     ));
