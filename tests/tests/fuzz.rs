@@ -324,7 +324,15 @@ fn serve_requests(session: u64) -> Vec<(&'static str, Vec<u8>)> {
         ("close", Request::Close { session }),
     ]
     .into_iter()
-    .map(|(kind, request)| (kind, encode(&request_value(&Envelope { id: Some(5), request }))))
+    .map(|(kind, request)| {
+        (
+            kind,
+            encode(&request_value(&Envelope {
+                id: Some(5),
+                request,
+            })),
+        )
+    })
     .collect()
 }
 
@@ -350,8 +358,9 @@ fn mutated_serve_messages_are_refused_by_field_and_never_panic() {
 fn a_server_answers_every_mutated_request() {
     use must::serve::protocol::{Reply, decode_reply};
     use must::serve::server::{ServeOptions, Served};
-    let reg = must::plugins::Registry::discover(&[], must::plugins::default_plugin_dir().as_deref())
-        .unwrap();
+    let reg =
+        must::plugins::Registry::discover(&[], must::plugins::default_plugin_dir().as_deref())
+            .unwrap();
     let served = Served::load(
         &repo_root().join("models/default"),
         tch::Device::Cpu,
@@ -371,14 +380,19 @@ fn a_server_answers_every_mutated_request() {
         panic!("the session opens")
     };
     for (kind, valid) in serve_requests(o.session) {
-        fuzz(&format!("serve-handled-{kind}"), &valid, "reply ", |bytes| {
-            match decode_reply(&served.handle(bytes)) {
-                Ok((_, Reply::Error(r))) if r.field.is_empty() => Err("reply without a field".into()),
+        fuzz(
+            &format!("serve-handled-{kind}"),
+            &valid,
+            "reply ",
+            |bytes| match decode_reply(&served.handle(bytes)) {
+                Ok((_, Reply::Error(r))) if r.field.is_empty() => {
+                    Err("reply without a field".into())
+                }
                 Ok((_, Reply::Error(r))) => Err(format!("reply {}: {}", r.field, r.message)),
                 Ok(_) => Ok(()),
                 Err(r) => panic!("a reply outside the protocol: {r}"),
-            }
-        });
+            },
+        );
         // The session may have been closed by a mutated `close`: open another.
         if let Ok((_, Reply::Opened(_))) = decode_reply(&served.handle(&opened)) {}
     }

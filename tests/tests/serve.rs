@@ -53,7 +53,10 @@ fn serve(dir: &Path, model: &str, extra: &[&str]) -> Server {
         if let Some(status) = server.child.try_wait().unwrap() {
             panic!("must serve stopped: {status}");
         }
-        assert!(started.elapsed() < Duration::from_secs(60), "must serve never listened");
+        assert!(
+            started.elapsed() < Duration::from_secs(60),
+            "must serve never listened"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
     server
@@ -103,11 +106,20 @@ fn remote_eval_writes_the_model_evals_report_and_python_replays_it() {
         let a = eval(&local, &["--policy", "model", "--model", model]);
         let b = eval(
             &remote,
-            &["--policy", "remote", "--server", &server.address.to_string()],
+            &[
+                "--policy",
+                "remote",
+                "--server",
+                &server.address.to_string(),
+            ],
         );
         assert!(a["episode_results"].as_array().unwrap().len() == 4);
         assert!(
-            a["episode_results"][0]["inferences"].as_array().unwrap().len() > 10,
+            a["episode_results"][0]["inferences"]
+                .as_array()
+                .unwrap()
+                .len()
+                > 10,
             "each inference is in the report"
         );
         assert_eq!(a, b, "{model}: the remote run's report differs");
@@ -124,12 +136,7 @@ fn remote_eval_writes_the_model_evals_report_and_python_replays_it() {
                 .args(["--transcript", copy.to_str().unwrap()])
                 .output()
                 .expect("run the Python client (scripts/env.sh sets MUST_PYTHON)");
-            assert!(
-                o.status.success(),
-                "{}{}",
-                stdout(&o),
-                stderr(&o)
-            );
+            assert!(o.status.success(), "{}{}", stdout(&o), stderr(&o));
             assert!(stdout(&o).contains("every reply agrees"), "{}", stdout(&o));
         }
         std::fs::remove_dir_all(&local).unwrap();
@@ -229,17 +236,30 @@ fn bad_requests_are_refused_by_field_and_other_sessions_go_on() {
         set(&mut shape, &["pick", "height"], Value::Binary(vec![0; 100]));
         v.push(("pick.height", shape));
         let mut nan = infer_value(mine);
-        set(&mut nan, &["tool", "pos"], Value::Array(vec![Value::F64(f64::NAN), 0.into(), 0.into()]));
+        set(
+            &mut nan,
+            &["tool", "pos"],
+            Value::Array(vec![Value::F64(f64::NAN), 0.into(), 0.into()]),
+        );
         v.push(("tool.pos[0]", nan));
         let mut inf = infer_value(mine);
         set(
             &mut inf,
             &["tool", "rot"],
-            Value::Array(vec![0.into(), Value::F32(f32::INFINITY), 0.into(), 1.into()]),
+            Value::Array(vec![
+                0.into(),
+                Value::F32(f32::INFINITY),
+                0.into(),
+                1.into(),
+            ]),
         );
         v.push(("tool.rot[1]", inf));
         let mut mask = infer_value(mine);
-        set(&mut mask, &["pack", "mask"], Value::Binary(vec![7; HEIGHT * WIDTH]));
+        set(
+            &mut mask,
+            &["pack", "mask"],
+            Value::Binary(vec![7; HEIGHT * WIDTH]),
+        );
         v.push(("pack.mask", mask));
         v.push(("session", infer_value(mine + 1000)));
         let mut version = infer_value(mine);
@@ -261,7 +281,10 @@ fn bad_requests_are_refused_by_field_and_other_sessions_go_on() {
         ));
         v.push((
             "sequence[1]",
-            open(Goal::Corner(Corner::TopLeft), vec!["pick".into(), "fly".into()]),
+            open(
+                Goal::Corner(Corner::TopLeft),
+                vec!["pick".into(), "fly".into()],
+            ),
         ));
         v
     };
@@ -271,7 +294,10 @@ fn bad_requests_are_refused_by_field_and_other_sessions_go_on() {
     }
     // Broken messages: truncated, not msgpack at all, and text instead of binary.
     let bytes = encode(&infer_value(mine));
-    assert_eq!(refused(&mut c, bytes[..bytes.len() / 2].to_vec()).field, "message");
+    assert_eq!(
+        refused(&mut c, bytes[..bytes.len() / 2].to_vec()).field,
+        "message"
+    );
     assert_eq!(refused(&mut c, b"\xc1garbage".to_vec()).field, "message");
     // A closed session is refused as an unknown one.
     assert!(c.close(mine).unwrap().is_ok());
@@ -296,16 +322,35 @@ fn bad_requests_are_refused_by_field_and_other_sessions_go_on() {
     }
     still_served();
     // Bad flags: one line, exit status 2.
-    let e = one_error(&must(&["serve", "--model", "models/default", "--listen", "localhost"]));
+    let e = one_error(&must(&[
+        "serve",
+        "--model",
+        "models/default",
+        "--listen",
+        "localhost",
+    ]));
     assert!(e.contains("HOST:PORT"), "{e}");
     let e = one_error(&must(&[
-        "eval", "--task", "tasks/pick-n-pack.toml", "--policy", "remote", "--out",
+        "eval",
+        "--task",
+        "tasks/pick-n-pack.toml",
+        "--policy",
+        "remote",
+        "--out",
         d.path().join("x").to_str().unwrap(),
     ]));
     assert!(e.contains("--server"), "{e}");
     let e = one_error(&must(&[
-        "eval", "--task", "tasks/pick-n-pack.toml", "--policy", "remote", "--server",
-        &server.address.to_string(), "--threshold", "flip=0.9", "--out",
+        "eval",
+        "--task",
+        "tasks/pick-n-pack.toml",
+        "--policy",
+        "remote",
+        "--server",
+        &server.address.to_string(),
+        "--threshold",
+        "flip=0.9",
+        "--out",
         d.path().join("y").to_str().unwrap(),
     ]));
     assert!(e.contains("--threshold"), "{e}");

@@ -7,8 +7,7 @@ mod world;
 
 pub use self::camera::{
     CHANNELS, EYE_HEIGHT, HEIGHT, Image, MAX_HEIGHT, PIXEL, WIDTH, class, goal_image, height_value,
-    neighbours4,
-    pixel_center, render, render_reference,
+    neighbours4, pixel_center, render, render_reference,
 };
 pub use self::noise::{Camera, CameraNoise, EpisodeCameras};
 pub use self::objects::{BUILTIN_OBJECTS, Catalogue, ObjectKind};

@@ -369,19 +369,24 @@ fn models(
             closed_loop: lp,
             device: super::device_name(device),
         };
-        evaluated.push(super::eval_subject::evaluate(run, m, subject, |pending, on_done| {
-            crate::eval::run_model_episodes(
-                run.sequence,
-                &policy,
-                run.task,
-                planned,
-                pending,
-                args.camera.camera_noise,
-                args.videos,
-                args.batch.size,
-                on_done,
-            )
-        })?);
+        evaluated.push(super::eval_subject::evaluate(
+            run,
+            m,
+            subject,
+            |pending, on_done| {
+                crate::eval::run_model_episodes(
+                    run.sequence,
+                    &policy,
+                    run.task,
+                    planned,
+                    pending,
+                    args.camera.camera_noise,
+                    args.videos,
+                    args.batch.size,
+                    on_done,
+                )
+            },
+        )?);
     }
     Ok(evaluated)
 }

@@ -89,33 +89,35 @@ pub(super) fn evaluate(
         .map(|i| first_index + i)
         .filter(|i| !log.done().contains_key(i))
         .collect();
-    let bar =
-        progress_bar(pending.len() as u64, &format!("eval {}", policy_kind.name()));
+    let bar = progress_bar(
+        pending.len() as u64,
+        &format!("eval {}", policy_kind.name()),
+    );
     let mut logged = Vec::new();
     let mut drawing = Vec::new();
     let timing = run_episodes(&pending, &mut |i, o, inferences, video| {
-            let mut l = Logged {
-                index: i,
-                entry: EpisodeEntry::of(&o, inferences, &names),
-                frames: None,
-            };
-            match video {
-                Some(video) => {
-                    create_dir(&args.out.join("videos"))?;
-                    let path = args.out.join(video_file(i, o.goal.name()));
-                    l.frames = Some(video.frames());
-                    let writer = std::thread::spawn(move || video.write(&path, 100));
-                    drawing.push((l.clone(), writer));
-                    logged.push((l, Ok(())));
-                }
-                None => {
-                    let written = log.append(&l);
-                    logged.push((l, written));
-                }
+        let mut l = Logged {
+            index: i,
+            entry: EpisodeEntry::of(&o, inferences, names),
+            frames: None,
+        };
+        match video {
+            Some(video) => {
+                create_dir(&args.out.join("videos"))?;
+                let path = args.out.join(video_file(i, o.goal.name()));
+                l.frames = Some(video.frames());
+                let writer = std::thread::spawn(move || video.write(&path, 100));
+                drawing.push((l.clone(), writer));
+                logged.push((l, Ok(())));
             }
-            bar.inc(1);
-            Ok(())
-        })?;
+            None => {
+                let written = log.append(&l);
+                logged.push((l, written));
+            }
+        }
+        bar.inc(1);
+        Ok(())
+    })?;
     let unwritten = drawing;
     bar.finish_and_clear();
     eprintln!("{label}: {timing}");
@@ -139,8 +141,7 @@ pub(super) fn evaluate(
     if policy_kind == backbone::PolicyKind::Must {
         let plots = args.out.join("plots");
         create_dir(&plots)?;
-        let skills: Vec<String> =
-            sequence.iter().map(|p| p.name().to_string()).collect();
+        let skills: Vec<String> = sequence.iter().map(|p| p.name().to_string()).collect();
         for l in done.iter().filter(|l| l.index < args.plots) {
             let (i, e) = (l.index, &l.entry);
             let name = format!("{kind}-{i:02}-{}.png", e.goal);
@@ -171,8 +172,7 @@ pub(super) fn evaluate(
         }
     }
     let entries = done.into_iter().map(|l| l.entry).collect();
-    let mut report =
-        Report::from_entries(&label, &task.name, args.seed, entries, &names);
+    let mut report = Report::from_entries(&label, &task.name, args.seed, entries, names);
     report.closed_loop = Some(lp);
     report.device = Some(device);
     figures.sort_by_key(|f| (f.episode, f.frames.is_none()));

@@ -3,6 +3,7 @@
 mod disturb;
 mod ensemble;
 pub mod handover;
+mod model_policy;
 mod model_runner;
 mod perturb;
 mod record;
@@ -14,8 +15,10 @@ mod stop;
 pub use self::disturb::{DisturbKind, Disturbance, Disturbances, Disturbed};
 pub use self::ensemble::ChunkBuffer;
 pub use self::handover::Handover;
-pub(crate) use self::model_runner::{Inferred, Look, LoopSetup, ModelEpisode, Sight, Tick};
-pub use self::model_runner::{Inference, ModelPolicy, Seen, run_model, run_model_observed};
+pub use self::model_policy::{Inference, ModelPolicy};
+pub(crate) use self::model_policy::{Inferred, Look};
+pub(crate) use self::model_runner::{LoopSetup, ModelEpisode, Sight, Tick};
+pub use self::model_runner::{Seen, run_model, run_model_observed};
 pub use self::perturb::{Perturbation, Perturber};
 pub use self::record::{
     ACTION_DIM, FinalObject, Outcome, PROPRIO_DIM, Recording, SkillOutcome, StepRecord,

@@ -209,18 +209,20 @@ fn work<'s, 'p>(
     model: &mut Duration,
 ) -> Result<Box<Running<'s>>, Box<Finished>> {
     let (mut r, tick) = match job {
-        Job::Start(index, video) => match ModelEpisode::start(sequence, &policy.setup(), &specs[&index]) {
-            Ok(episode) => {
-                let mut r = Box::new(Running {
-                    index,
-                    episode,
-                    video,
-                });
-                let tick = r.episode.advance();
-                (r, tick)
+        Job::Start(index, video) => {
+            match ModelEpisode::start(sequence, &policy.setup(), &specs[&index]) {
+                Ok(episode) => {
+                    let mut r = Box::new(Running {
+                        index,
+                        episode,
+                        video,
+                    });
+                    let tick = r.episode.advance();
+                    (r, tick)
+                }
+                Err(outcome) => return Err(Box::new((index, *outcome, Vec::new(), video))),
             }
-            Err(outcome) => return Err(Box::new((index, *outcome, Vec::new(), video))),
-        },
+        }
         Job::Next(mut r) => {
             let look = policy.steering().look(&r.episode);
             let t = Instant::now();

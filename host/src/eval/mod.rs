@@ -7,8 +7,8 @@ mod html;
 mod lockstep;
 pub mod log;
 mod merge;
-mod remote;
 pub mod model;
+mod remote;
 mod report;
 pub mod stats;
 pub mod video;
@@ -18,9 +18,9 @@ pub use self::disturbed::{Disturbed, SkillChoices, Tally};
 pub use self::html::html;
 pub(crate) use self::lockstep::Shared;
 pub use self::lockstep::{Timing, in_flight as episodes_in_flight, run as run_model_episodes};
-pub(crate) use self::remote::{Remote, run as run_remote_episodes};
 pub use self::merge::merge_reports;
 pub use self::model::Engine;
+pub(crate) use self::remote::{Remote, run as run_remote_episodes};
 pub use self::report::{
     ClosedLoop, Comparison, EpisodeEntry, Figure, Report, SegmentNames, Summary, summarize,
 };

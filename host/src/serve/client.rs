@@ -63,14 +63,16 @@ impl Client {
                 Stream::Tcp(s)
             }
             Address::Unix(p) => Stream::Unix(
-                UnixStream::connect(p).with_context(|| format!("the policy server at {address}"))?,
+                UnixStream::connect(p)
+                    .with_context(|| format!("the policy server at {address}"))?,
             ),
         };
         let config = WebSocketConfig::default()
             .max_message_size(Some(MAX_MESSAGE))
             .max_frame_size(Some(MAX_MESSAGE));
-        let (ws, _) = tungstenite::client::client_with_config("ws://localhost/", stream, Some(config))
-            .map_err(|e| anyhow::anyhow!("the policy server at {address}: handshake: {e}"))?;
+        let (ws, _) =
+            tungstenite::client::client_with_config("ws://localhost/", stream, Some(config))
+                .map_err(|e| anyhow::anyhow!("the policy server at {address}: handshake: {e}"))?;
         Ok(Client {
             ws,
             address: address.clone(),
@@ -116,7 +118,10 @@ impl Client {
     }
 
     fn odd(&self, reply: Reply) -> anyhow::Error {
-        anyhow::anyhow!("the policy server at {} gave an unexpected reply: {reply:?}", self.address)
+        anyhow::anyhow!(
+            "the policy server at {} gave an unexpected reply: {reply:?}",
+            self.address
+        )
     }
 
     pub fn hello(&mut self) -> anyhow::Result<Hello> {
@@ -127,7 +132,11 @@ impl Client {
         }
     }
 
-    pub fn open(&mut self, sequence: &[String], goal: Goal) -> anyhow::Result<Result<Opened, Refusal>> {
+    pub fn open(
+        &mut self,
+        sequence: &[String],
+        goal: Goal,
+    ) -> anyhow::Result<Result<Opened, Refusal>> {
         match self.call(Request::Open {
             sequence: sequence.to_vec(),
             goal,

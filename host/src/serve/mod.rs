@@ -35,7 +35,9 @@ impl std::str::FromStr for Address {
             }
             return Ok(Address::Unix(PathBuf::from(path)));
         }
-        let port = s.rsplit_once(':').map(|(host, port)| (host, port.parse::<u16>()));
+        let port = s
+            .rsplit_once(':')
+            .map(|(host, port)| (host, port.parse::<u16>()));
         match port {
             Some((host, Ok(_))) if !host.is_empty() => Ok(Address::Tcp(s.to_string())),
             _ => Err(format!(
@@ -60,7 +62,10 @@ mod tests {
 
     #[test]
     fn addresses_parse() {
-        assert_eq!("127.0.0.1:7878".parse(), Ok(Address::Tcp("127.0.0.1:7878".into())));
+        assert_eq!(
+            "127.0.0.1:7878".parse(),
+            Ok(Address::Tcp("127.0.0.1:7878".into()))
+        );
         assert_eq!("[::1]:80".parse(), Ok(Address::Tcp("[::1]:80".into())));
         assert_eq!("unix:/tmp/s".parse(), Ok(Address::Unix("/tmp/s".into())));
         for bad in ["unix:", "localhost", ":80", "host:99999"] {

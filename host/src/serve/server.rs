@@ -17,9 +17,9 @@ use std::time::{Duration, Instant};
 
 use backbone::{ModelFile, PolicyKind, VOCAB, tokenize};
 use tungstenite::Message;
+use tungstenite::protocol::WebSocketConfig;
 use tungstenite::protocol::frame::CloseFrame;
 use tungstenite::protocol::frame::coding::CloseCode;
-use tungstenite::protocol::WebSocketConfig;
 
 use super::Address;
 use super::protocol::{
@@ -180,7 +180,9 @@ impl Served {
             ]);
             let mut w = lock(record);
             // A transcript that cannot be written costs the transcript, never a reply.
-            let _ = w.write_all(&protocol::encode(&pair)).and_then(|_| w.flush());
+            let _ = w
+                .write_all(&protocol::encode(&pair))
+                .and_then(|_| w.flush());
         }
         out
     }
@@ -192,9 +194,7 @@ impl Served {
             Request::Infer {
                 session,
                 observation,
-            } => self
-                .infer(session, observation, started)
-                .map(Reply::Action),
+            } => self.infer(session, observation, started).map(Reply::Action),
             Request::Close { session } => match lock(&self.sessions).remove(&session) {
                 Some(_) => Ok(Reply::Closed { session }),
                 None => Err(self.no_session(session)),
@@ -229,15 +229,19 @@ impl Served {
                     format!("{name:?} is named twice"),
                 ));
             }
-            let p = self.plugins.iter().find(|p| p.name() == name).ok_or_else(|| {
-                Refusal::new(
-                    format!("sequence[{i}]"),
-                    format!(
-                        "no skill {name:?} (this server's model has: {})",
-                        self.hello.skills.join(", ")
-                    ),
-                )
-            })?;
+            let p = self
+                .plugins
+                .iter()
+                .find(|p| p.name() == name)
+                .ok_or_else(|| {
+                    Refusal::new(
+                        format!("sequence[{i}]"),
+                        format!(
+                            "no skill {name:?} (this server's model has: {})",
+                            self.hello.skills.join(", ")
+                        ),
+                    )
+                })?;
             plugins.push(p);
         }
         let root = self.root.get();
@@ -257,9 +261,7 @@ impl Served {
             sequence: plugins,
         }));
         // Another thread may have bound it meanwhile: either copy serves alike.
-        Ok(*lock(&self.bound)
-            .entry(sequence.to_vec())
-            .or_insert(bound))
+        Ok(*lock(&self.bound).entry(sequence.to_vec()).or_insert(bound))
     }
 
     /// The goal's tokens and goal image, as the model reads them.
