@@ -172,6 +172,8 @@ fn every_command_has_help() {
         "inspect",
         "bench-model",
         "bench",
+        "serve",
+        "bench-serve",
     ] {
         let o = must(&[cmd, "--help"]);
         assert!(o.status.success(), "{cmd} --help");

@@ -189,6 +189,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         // The experts run no model: a model flag would be silently ignored.
         let model_flags = [
             (!args.models.is_empty(), "--model"),
+            (args.server.is_some(), "--server"),
             (args.infer_every.is_some(), "--infer-every"),
             (args.ensemble.is_some(), "--ensemble"),
             (args.hysteresis.is_some(), "--hysteresis"),
@@ -198,7 +199,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         ];
         if let Some((_, flag)) = model_flags.iter().find(|(given, _)| *given) {
             anyhow::bail!(
-                "{flag} is for --policy model; --policy expert runs the plugins' experts"
+                "{flag} is for --policy model or remote; --policy expert runs the plugins' experts"
             );
         }
     }

@@ -95,8 +95,10 @@ pub(super) fn evaluate(run: &Run, planned: &[PlannedEpisode]) -> anyhow::Result<
     let subject = Subject {
         label: format!("{} ({})", hello.kind, hello.model),
         kind,
+        // The server's address is not the run's: a stopped run resumes against the same
+        // model wherever it is served.
         policy: serde_json::json!({
-            "server": address.to_string(),
+            "remote": true,
             "model": hello.model,
             "closed_loop": serde_json::to_value(&closed_loop)?,
         }),
