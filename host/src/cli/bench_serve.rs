@@ -188,8 +188,11 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         "round_trip_p50_ms": quantile_ms(&mut rtt.clone(), 0.5),
         "round_trip_p99_ms": quantile_ms(&mut rtt, 0.99),
         "forward_p50_ms": quantile_ms(&mut forward, 0.5),
+        "forward_p99_ms": quantile_ms(&mut forward, 0.99),
         "server_own_p50_ms": quantile_ms(&mut own, 0.5),
+        "server_own_p99_ms": quantile_ms(&mut own, 0.99),
         "transport_p50_ms": quantile_ms(&mut transport, 0.5),
+        "transport_p99_ms": quantile_ms(&mut transport, 0.99),
     });
     // Load: several clients at once, sessions opened and closed as they go; a short run
     // first, so that the memory followed is past the connections' first allocations.
@@ -232,12 +235,14 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         f(&l["round_trip_p50_ms"]),
         f(&l["round_trip_p99_ms"])
     );
-    println!(
-        "  split at p50: forward pass {:.3} ms, server's own work {:.3} ms, transport {:.3} ms",
-        f(&l["forward_p50_ms"]),
-        f(&l["server_own_p50_ms"]),
-        f(&l["transport_p50_ms"])
-    );
+    for q in ["p50", "p99"] {
+        println!(
+            "  split at {q}: forward pass {:.3} ms, server's own work {:.3} ms, transport {:.3} ms",
+            f(&l[format!("forward_{q}_ms")]),
+            f(&l[format!("server_own_{q}_ms")]),
+            f(&l[format!("transport_{q}_ms")])
+        );
+    }
     let ld = &out["load"];
     println!(
         "load, {clients} clients, {} requests: {:.0} requests/s, round trip p50 {:.3} ms, p99 {:.3} ms",
