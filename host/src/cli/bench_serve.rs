@@ -19,7 +19,7 @@ pub struct Args {
     #[arg(long, value_name = "ADDR")]
     pub server: Address,
     /// Requests of the latency phase (one client, one after another).
-    #[arg(long, default_value_t = 2000, value_parser = super::numbers::iterations::<usize>)]
+    #[arg(long, default_value_t = 5000, value_parser = super::numbers::iterations::<usize>)]
     pub latency_requests: usize,
     /// Concurrent clients of the load phase, each with its own connection and session.
     #[arg(long, default_value_t = 8, value_parser = super::numbers::threads)]
@@ -168,7 +168,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let sequence = hello.skills.clone();
     // Latency: one client, one request at a time, after a warm-up.
     let session = open(&mut client, &sequence)?;
-    for step in 0..100 {
+    // The warm-up: the first passes touch pages of the model and the libraries that a
+    // fresh process has not read yet.
+    for step in 0..1000 {
         timed(&mut client, session, step)?;
     }
     let mut rtt = Vec::new();
