@@ -122,7 +122,10 @@ fn base_args(command: &str) -> Vec<(&'static str, &'static str)> {
             ("--batches", "1"),
             ("--batch-size", "2"),
         ],
-        "serve" => vec![("--model", "models/default"), ("--listen", "unix:{out}.sock")],
+        "serve" => vec![
+            ("--model", "models/default"),
+            ("--listen", "unix:{out}.sock"),
+        ],
         // No server there: the run ends at its first connection, after its flags parsed.
         "bench-serve" => vec![("--server", "unix:{out}.sock")],
         other => panic!("no base arguments for `must {other}`: add them here"),

@@ -85,25 +85,45 @@ fn eval(out: &Path, policy: &[&str]) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap()
 }
 
-/// The log's episode lines (after its run record), as values.
+/// The log's episode lines (after its run record), as values, in episode order (lockstep
+/// logs them as they finish).
 fn logged(out: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(out.join("episodes/model-0.jsonl"))
-        .unwrap()
-        .lines()
-        .skip(1)
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
+    let mut lines: Vec<serde_json::Value> =
+        std::fs::read_to_string(out.join("episodes/model-0.jsonl"))
+            .unwrap()
+            .lines()
+            .skip(1)
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+    lines.sort_by_key(|l| l["index"].as_u64());
+    lines
 }
 
 #[test]
 fn remote_eval_writes_the_model_evals_report_and_python_replays_it() {
     let d = tempfile::tempdir().unwrap();
-    for (model, replay) in [("models/default", true), ("models/single-head", false)] {
+    // The plain-Rust engine for both kinds, and libtorch (what `--device cuda` runs) against
+    // the in-process libtorch run of each episode alone.
+    let libtorch: &[&str] = &["--inference", "libtorch"];
+    for (model, replay, engine) in [
+        ("models/default", true, &[][..]),
+        ("models/single-head", false, &[][..]),
+        ("models/default", false, libtorch),
+    ] {
         let record = d.path().join("record.msgpack");
-        let server = serve(d.path(), model, &["--record", record.to_str().unwrap()]);
+        let server_flags = [&["--record", record.to_str().unwrap()][..], engine].concat();
+        let server = serve(d.path(), model, &server_flags);
         let local = d.path().join("local");
         let remote = d.path().join("remote");
-        let a = eval(&local, &["--policy", "model", "--model", model]);
+        let batch: &[&str] = if engine.is_empty() {
+            &[]
+        } else {
+            &["--batch", "1"]
+        };
+        let a = eval(
+            &local,
+            &[&["--policy", "model", "--model", model][..], engine, batch].concat(),
+        );
         let b = eval(
             &remote,
             &[

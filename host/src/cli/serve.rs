@@ -24,6 +24,10 @@ pub struct Args {
     /// bytes), to replay or inspect a controller's session later.
     #[arg(long, value_name = "FILE")]
     pub record: Option<PathBuf>,
+    /// What computes the inferences: `auto` (plain Rust on the CPU, libtorch on a GPU),
+    /// `native` or `libtorch`.
+    #[arg(long, value_enum, value_name = "ENGINE", default_value_t = crate::eval::Engine::Auto)]
+    pub inference: crate::eval::Engine,
     #[command(flatten)]
     pub device: super::DeviceArgs,
     #[command(flatten)]
@@ -37,6 +41,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let served = Served::load(
         &args.model,
         device,
+        args.inference,
         reg,
         ServeOptions {
             idle: Duration::from_secs_f64(args.idle_timeout),

@@ -88,15 +88,17 @@ pub struct ServeOptions {
 }
 
 impl Served {
-    /// A server of the model in `dir` on `device` (plain Rust on the CPU, libtorch on a
-    /// GPU), its skills from `reg`; it lives as long as the process.
+    /// A server of the model in `dir` on `device`, its forward passes by `engine` (`auto`:
+    /// plain Rust on the CPU, libtorch on a GPU), its skills from `reg`; it lives as long
+    /// as the process.
     pub fn load(
         dir: &Path,
         device: tch::Device,
+        engine: crate::eval::Engine,
         reg: crate::plugins::Registry,
         options: ServeOptions,
     ) -> anyhow::Result<&'static Served> {
-        let engine = crate::eval::Engine::Auto.resolve(device)?;
+        let engine = engine.resolve(device)?;
         let (model, file) = backbone::load(dir, device)?;
         // What the connections' threads share is never freed.
         let model: &'static _ = Box::leak(Box::new(model));
