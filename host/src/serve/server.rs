@@ -402,9 +402,21 @@ impl Served {
 }
 
 /// One connection's stream, TCP or Unix.
-trait Conn: std::io::Read + std::io::Write + Send + 'static {}
-impl Conn for TcpStream {}
-impl Conn for UnixStream {}
+trait Conn: std::io::Read + std::io::Write + Send + 'static {
+    fn read_timeout(&self, t: Duration) -> std::io::Result<()>;
+}
+
+impl Conn for TcpStream {
+    fn read_timeout(&self, t: Duration) -> std::io::Result<()> {
+        self.set_read_timeout(Some(t))
+    }
+}
+
+impl Conn for UnixStream {
+    fn read_timeout(&self, t: Duration) -> std::io::Result<()> {
+        self.set_read_timeout(Some(t))
+    }
+}
 
 /// Serve one connection until it closes or breaks: each binary message is a request, each
 /// gets one reply. A frame that breaks the protocol (past [`MAX_MESSAGE`], a bad handshake,
@@ -444,6 +456,11 @@ fn connection(served: &'static Served, stream: impl Conn) {
 }
 
 fn spawn_connection(served: &'static Served, stream: impl Conn) {
+    // A connection silent for the idle time-out is closed (its sessions stay until their
+    // own time-out): a client that connects and never speaks does not hold a thread.
+    if stream.read_timeout(served.idle).is_err() {
+        return;
+    }
     if served.connections.fetch_add(1, Ordering::SeqCst) >= MAX_CONNECTIONS {
         served.connections.fetch_sub(1, Ordering::SeqCst);
         return;
