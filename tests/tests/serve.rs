@@ -395,8 +395,14 @@ fn idle_sessions_are_freed() {
     .unwrap();
     std::thread::sleep(Duration::from_millis(1500));
     let mut buf = [0u8; 1];
-    silent.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
-    assert_eq!(std::io::Read::read(&mut silent, &mut buf).unwrap(), 0, "closed");
+    silent
+        .set_read_timeout(Some(Duration::from_secs(10)))
+        .unwrap();
+    assert_eq!(
+        std::io::Read::read(&mut silent, &mut buf).unwrap(),
+        0,
+        "closed"
+    );
     // The session went the same way; the connection that spoke is closed as well, and a
     // new one is told the session is gone.
     let mut c = Client::connect(&server.address).unwrap();
