@@ -25,6 +25,16 @@ struct Server {
     address: Address,
 }
 
+impl Server {
+    /// The Unix socket it listens on.
+    fn socket(&self) -> std::path::PathBuf {
+        match &self.address {
+            Address::Unix(p) => p.clone(),
+            Address::Tcp(_) => unreachable!("the tests serve on Unix sockets"),
+        }
+    }
+}
+
 impl Drop for Server {
     fn drop(&mut self) {
         let _ = self.child.kill();
@@ -329,11 +339,7 @@ fn bad_requests_are_refused_by_field_and_other_sessions_go_on() {
     still_served();
     // A client gone in the middle of a request: half a frame, then the socket closes.
     {
-        let raw = UnixStream::connect(match &server.address {
-            Address::Unix(p) => p.clone(),
-            Address::Tcp(_) => unreachable!(),
-        })
-        .unwrap();
+        let raw = UnixStream::connect(server.socket()).unwrap();
         let mut w = raw.try_clone().unwrap();
         let (_ws, _) = tungstenite::client::client("ws://localhost/", raw).unwrap();
         // A masked binary frame of 60 000 bytes, of which 100 arrive.
@@ -388,11 +394,7 @@ fn idle_sessions_are_freed() {
         .session;
     assert!(c.infer(s, observation()).unwrap().is_ok());
     // A connection that never speaks is closed after the time-out too.
-    let mut silent = UnixStream::connect(match &server.address {
-        Address::Unix(p) => p.clone(),
-        Address::Tcp(_) => unreachable!(),
-    })
-    .unwrap();
+    let mut silent = UnixStream::connect(server.socket()).unwrap();
     std::thread::sleep(Duration::from_millis(1500));
     let mut buf = [0u8; 1];
     silent

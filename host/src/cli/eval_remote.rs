@@ -45,6 +45,8 @@ pub(super) fn evaluate(run: &Run, planned: &[PlannedEpisode]) -> anyhow::Result<
     client
         .close(opened.session)?
         .map_err(|r| anyhow::anyhow!("the policy server at {address}: {r}"))?;
+    // The episodes' workers connect on their own.
+    drop(client);
     if args.goal_mode == GoalMode::Image && !hello.goal_image {
         anyhow::bail!(
             "--goal-mode image: the model at {address} ({}) has no goal-image path",

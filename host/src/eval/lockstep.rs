@@ -266,12 +266,23 @@ pub(super) fn animation(
     policy: &ModelPolicy,
     e: &PlannedEpisode,
 ) -> EpisodeVideo {
-    let skills: Vec<String> = match policy.model.kind {
+    animation_of(sequence, policy.model.kind, policy.selector.thresholds(), e)
+}
+
+/// [`animation`] of a policy of `kind` whose ProGSS uses `thresholds` (in this process or
+/// a server's).
+pub(super) fn animation_of(
+    sequence: &[&Plugin],
+    kind: backbone::PolicyKind,
+    thresholds: &[f32],
+    e: &PlannedEpisode,
+) -> EpisodeVideo {
+    let skills: Vec<String> = match kind {
         backbone::PolicyKind::Must => sequence.iter().map(|p| p.name().to_string()).collect(),
         backbone::PolicyKind::SingleHead => Vec::new(),
     };
     let title = format!("{} {} seed {}", e.object.name(), e.goal.name(), e.seed);
-    EpisodeVideo::new(skills, policy.selector.thresholds().to_vec(), title)
+    EpisodeVideo::new(skills, thresholds.to_vec(), title)
 }
 
 /// Episodes in flight at once, in whole blocks (at least two): enough to keep every core

@@ -9,12 +9,12 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use crate::cell::CameraNoise;
+use crate::cell::{CameraNoise, Image};
 use crate::episode::{
     EpisodeSpec, Inference, Inferred, LoopSetup, ModelEpisode, Outcome, Sight, Stop, Tick,
 };
 use crate::eval::PlannedEpisode;
-use crate::eval::lockstep::Timing;
+use crate::eval::lockstep::{Timing, animation_of};
 use crate::eval::video::EpisodeVideo;
 use crate::plugins::Plugin;
 use crate::serve::Address;
@@ -39,17 +39,37 @@ type Finished = (usize, Outcome, Vec<Inference>, Option<EpisodeVideo>);
 impl Remote {
     /// The server's inference for `sight` in `session`: a refusal that names the model (it
     /// diverged) ends the episode as it would in process; any other is the run's error.
+    /// The images the model read are kept (cleaned here, as the server cleans them) only
+    /// where the episode is `animated`: nothing else shows them.
     fn decide(
         &self,
         client: &mut Client,
         session: u64,
         sight: Sight,
+        animated: bool,
     ) -> anyhow::Result<Result<Inferred, Stop>> {
+        let Sight {
+            step,
+            tool,
+            pick,
+            pack,
+        } = sight;
+        let cleaned = |img: &Image| {
+            let mut img = img.clone();
+            crate::perception::clean(&mut img);
+            img
+        };
+        let none = || Image { data: Vec::new() };
+        let shown = if animated {
+            (cleaned(&pick), cleaned(&pack))
+        } else {
+            (none(), none())
+        };
         let observation = Observation {
-            step: Some(sight.step),
-            pick: ImageInput::Height(sight.pick.clone()),
-            pack: ImageInput::Height(sight.pack.clone()),
-            tool: ToolState::of(&sight.tool),
+            step: Some(step),
+            pick: ImageInput::Height(pick),
+            pack: ImageInput::Height(pack),
+            tool: ToolState::of(&tool),
         };
         let d = match client.infer(session, observation)? {
             Ok(d) => d,
@@ -69,25 +89,21 @@ impl Remote {
             .as_ref()
             .and_then(|h| self.skills.iter().position(|s| s == h))
             .unwrap_or(0);
-        // What the model read, for the animations: the server cleans as this process would.
-        let (mut pick, mut pack) = (sight.pick, sight.pack);
-        crate::perception::clean(&mut pick);
-        crate::perception::clean(&mut pack);
         let first = d.chunk[0];
         Ok(Ok(Inferred {
             head,
             inference: Inference {
-                step: sight.step,
+                step,
                 chosen: d.skill,
                 segment: d.segment,
                 progress: d.progress,
-                tool: sight.tool.pose.pos,
+                tool: tool.pose.pos,
                 target: first.target.pos,
                 suction: first.suction,
             },
             actions: d.chunk,
-            pick,
-            pack,
+            pick: shown.0,
+            pack: shown.1,
         }))
     }
 
@@ -97,7 +113,7 @@ impl Remote {
         client: &mut Client,
         sequence: &[&Plugin],
         spec: &EpisodeSpec,
-        video: Option<String>,
+        mut video: Option<EpisodeVideo>,
         server_time: &mut Duration,
     ) -> anyhow::Result<(Outcome, Vec<Inference>, Option<EpisodeVideo>)> {
         let mut episode = match ModelEpisode::start(sequence, &self.setup, spec) {
@@ -117,13 +133,7 @@ impl Remote {
             .open(&self.sequence, goal)?
             .map_err(|r| anyhow::anyhow!("the policy server at {}: {r}", self.address))?
             .session;
-        let mut video = video.map(|title| {
-            let skills = match self.kind {
-                backbone::PolicyKind::Must => self.sequence.clone(),
-                backbone::PolicyKind::SingleHead => Vec::new(),
-            };
-            EpisodeVideo::new(skills, self.thresholds.clone(), title)
-        });
+        let animated = video.is_some();
         let mut observe = |seen: &crate::episode::Seen| {
             if let Some(v) = video.as_mut() {
                 v.push(seen);
@@ -135,7 +145,7 @@ impl Remote {
                 Tick::Done(result) => break result,
                 Tick::Infer => {
                     let t = Instant::now();
-                    let decided = self.decide(client, session, episode.sight())?;
+                    let decided = self.decide(client, session, episode.sight(), animated)?;
                     *server_time += t.elapsed();
                     tick = episode.infer(decided, &mut observe);
                 }
@@ -186,11 +196,11 @@ pub(crate) fn run(
                         break;
                     };
                     let e = &planned[index];
-                    let title = (index < videos)
-                        .then(|| format!("{} {} seed {}", e.object.name(), e.goal.name(), e.seed));
+                    let video = (index < videos)
+                        .then(|| animation_of(sequence, remote.kind, &remote.thresholds, e));
                     let spec = e.spec(task, camera);
                     let done = remote
-                        .episode(&mut client, sequence, &spec, title, &mut server_time)
+                        .episode(&mut client, sequence, &spec, video, &mut server_time)
                         .map(|(o, log, video)| (index, o, log, video));
                     let failed = done.is_err();
                     if finished.send(done).is_err() || failed {

@@ -32,7 +32,9 @@ use crate::eval::Shared;
 use crate::eval::model::{LoopSettings, bind};
 use crate::plugins::Plugin;
 use crate::progss::Selector;
-use crate::task::instruction;
+
+/// The token [`tokenize`] gives a word not in [`VOCAB`] (`<unk>`; the words start after it).
+const UNKNOWN: i64 = 1;
 
 /// Sessions one server holds at most; an `open` beyond it is refused (a client that
 /// forgets to close is bounded by the idle time-out, one that floods by this).
@@ -60,7 +62,6 @@ pub struct Served {
     /// The model bound to its own skills (where sessions reach the model from).
     root: &'static Shared<'static, 'static>,
     file: &'static ModelFile,
-    dir: String,
     plugins: &'static [Plugin],
     settings: LoopSettings,
     hello: Hello,
@@ -144,7 +145,6 @@ impl Served {
         Ok(Box::leak(Box::new(Served {
             root: Box::leak(Box::new(Shared::new(policy))),
             file,
-            dir: dir.display().to_string(),
             plugins,
             settings,
             hello,
@@ -250,7 +250,8 @@ impl Served {
         let policy = bind(
             root.model,
             self.file,
-            Path::new(&self.dir),
+            // The folder as the server was given it, which `hello` names.
+            Path::new(&self.hello.model),
             &plugins,
             self.plugins,
             self.settings.clone(),
@@ -268,9 +269,11 @@ impl Served {
 
     /// The goal's tokens and goal image, as the model reads them.
     fn goal(&self, goal: Goal) -> Result<(Vec<i64>, Option<Image>), Refusal> {
-        let tokens = self.root.get().model.config.goal_tokens as usize;
+        let root = self.root.get();
+        let tokens = root.model.config.goal_tokens as usize;
         match goal {
-            Goal::Corner(c) => Ok((tokenize(&instruction(c), tokens), None)),
+            // The root policy gives goals as instructions, as `eval` does by default.
+            Goal::Corner(c) => Ok((root.steering().goal_tokens(c), None)),
             Goal::Instruction(text) => {
                 let words: Vec<&str> = text.split_whitespace().collect();
                 if words.is_empty() || words.len() > tokens {
@@ -279,19 +282,17 @@ impl Served {
                         format!("{} words; the model reads 1 to {tokens}", words.len()),
                     ));
                 }
-                if let Some(w) = words
-                    .iter()
-                    .find(|w| !VOCAB[2..].contains(&w.to_ascii_lowercase().as_str()))
-                {
+                let ids = tokenize(&text, tokens);
+                if let Some((w, _)) = words.iter().zip(&ids).find(|&(_, &id)| id == UNKNOWN) {
                     return Err(Refusal::new(
                         "goal.instruction",
                         format!(
                             "the model does not know the word {w:?} (it knows: {})",
-                            VOCAB[2..].join(", ")
+                            VOCAB[UNKNOWN as usize + 1..].join(", ")
                         ),
                     ));
                 }
-                Ok((tokenize(&text, tokens), None))
+                Ok((ids, None))
             }
             Goal::Image(img) => {
                 if !self.hello.goal_image {
@@ -309,12 +310,7 @@ impl Served {
         let bound = self.bound(&sequence)?;
         let (goal, goal_image) = self.goal(goal)?;
         let selector = bound.policy.get().selector.clone();
-        let opened = Opened {
-            session: 0,
-            sequence: sequence.clone(),
-            thresholds: selector.thresholds().to_vec(),
-            margins: selector.margins().to_vec(),
-        };
+        let (thresholds, margins) = (selector.thresholds().to_vec(), selector.margins().to_vec());
         let mut sessions = lock(&self.sessions);
         if sessions.len() >= MAX_SESSIONS {
             return Err(Refusal::new(
@@ -334,7 +330,12 @@ impl Served {
                 inferences: 0,
             })),
         );
-        Ok(Opened { session, ..opened })
+        Ok(Opened {
+            session,
+            sequence,
+            thresholds,
+            margins,
+        })
     }
 
     fn infer(&self, id: u64, o: Observation, started: Instant) -> Result<Decision, Refusal> {
@@ -351,8 +352,8 @@ impl Served {
         let sight = Sight {
             step,
             tool: o.tool.view(),
-            pick: o.pick.to_image(),
-            pack: o.pack.to_image(),
+            pick: o.pick.into_image(),
+            pack: o.pack.into_image(),
         };
         let look = policy
             .steering()
@@ -393,11 +394,6 @@ impl Served {
                 });
             }
         });
-    }
-
-    /// Sessions open now.
-    pub fn sessions(&self) -> usize {
-        lock(&self.sessions).len()
     }
 }
 

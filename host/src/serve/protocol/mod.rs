@@ -67,9 +67,9 @@ pub enum ImageInput {
 
 impl ImageInput {
     /// The image as the cell's camera gives it (before cleaning, which the policy does).
-    pub fn to_image(&self) -> Image {
+    pub fn into_image(self) -> Image {
         match self {
-            ImageInput::Height(img) => img.clone(),
+            ImageInput::Height(img) => img,
             ImageInput::Depth { depth, mask } => {
                 let mut data: Vec<u8> = depth
                     .iter()
@@ -81,7 +81,7 @@ impl ImageInput {
                         }
                     })
                     .collect();
-                data.extend_from_slice(mask);
+                data.extend_from_slice(&mask);
                 Image { data }
             }
         }
@@ -336,7 +336,7 @@ mod tests {
             depth,
             mask: vec![1; PIXELS],
         }
-        .to_image();
+        .into_image();
         assert_eq!(&img.data[..5], &[0, 255, 255, 0, 0]);
         assert_eq!(img.data[PIXELS], 1);
     }
