@@ -6,6 +6,7 @@
 use tch::{Kind, Tensor, nn, nn::Module};
 
 use crate::config::ModelConfig;
+pub use engine::config::{CLOUD_EDGE_FEATURES, CLOUD_FEATURES, GOAL_CLASS, GOAL_POOL};
 
 /// Raw camera images `[B, 2, H, W]` (height 0–255, class id) to stem input `[B, 6, H, W]`:
 /// height, object mask, tool mask, goal mask, x and y coordinates in [-1, 1].
@@ -13,11 +14,6 @@ pub fn image_features(raw: &Tensor) -> Tensor {
     let (h, w) = (raw.size()[2], raw.size()[3]);
     FixedFeatures::new(h, w, raw.device()).image(raw)
 }
-
-/// Side, in pixels, of the squares [`goal_features`] averages the goal mask over.
-pub const GOAL_POOL: i64 = 12;
-/// The class id of the goal patch in a goal image.
-pub const GOAL_CLASS: i64 = 3;
 
 /// A goal image `[B, 2, H, W]` (the packing tote with the goal corner marked) → `[B, G]`:
 /// the share of goal-patch pixels in each [`GOAL_POOL`]-pixel square, row-major (G = 20 for
@@ -41,10 +37,6 @@ pub fn goal_features(raw: &Tensor) -> Tensor {
         .view([b, -1])
 }
 
-/// Features of [`object_cloud`] without edges.
-pub const CLOUD_FEATURES: i64 = 11;
-/// Features [`object_cloud`] adds with edges.
-pub const CLOUD_EDGE_FEATURES: i64 = 8;
 /// Second moments are small in image units; this brings them near the means' scale.
 const CLOUD_MOMENT_SCALE: f64 = 10.0;
 

@@ -6,6 +6,7 @@ use tch::{Device, Kind, Tensor, nn, nn::Module};
 
 use crate::config::{ModelConfig, VOCAB};
 use crate::layers::{AttentionPool, Block, ImageStem, blockwise_mask, goal_features};
+pub use engine::file::{HeadInput, PolicyKind, SINGLE_HEAD};
 
 /// One batch of observations.
 #[derive(Debug)]
@@ -183,16 +184,6 @@ pub struct ActionHead {
     pub reads: HeadInput,
 }
 
-/// What a head's attention pool reads from the backbone.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum HeadInput {
-    /// The readout tokens, shaped for the skills trained with the backbone.
-    Readouts,
-    /// Every output token: the readouts and the task and observation tokens.
-    Tokens,
-}
-
 impl ActionHead {
     pub fn new(p: nn::Path, cfg: &ModelConfig) -> ActionHead {
         ActionHead {
@@ -295,35 +286,6 @@ impl ProgressHead {
         &self.out
     }
 }
-
-/// Which policy a model is.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum PolicyKind {
-    /// One head per skill and a progress head (MuST).
-    Must,
-    /// One head for all steps, no progress head (the paper's Octo baseline).
-    SingleHead,
-}
-
-impl PolicyKind {
-    pub fn name(self) -> &'static str {
-        match self {
-            PolicyKind::Must => "must",
-            PolicyKind::SingleHead => "single-head",
-        }
-    }
-
-    pub fn from_name(s: &str) -> Option<PolicyKind> {
-        match s {
-            "must" => Some(PolicyKind::Must),
-            "single-head" => Some(PolicyKind::SingleHead),
-            _ => None,
-        }
-    }
-}
-
-/// Name of the one head of a single-head model.
-pub const SINGLE_HEAD: &str = "all";
 
 /// A part of the model with its own parameters.
 pub struct Part<M> {

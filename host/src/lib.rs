@@ -3,9 +3,11 @@
 pub mod cell;
 pub mod cli;
 pub mod dataset;
+pub mod device;
 pub mod episode;
 pub mod eval;
 pub mod exit;
+#[cfg(feature = "train")]
 pub mod frozen;
 /// Files and folders that appear whole or not at all (the workspace's one scheme).
 pub use atomic_fs as fsutil;
@@ -17,4 +19,5 @@ pub mod progss;
 pub mod serve;
 pub mod shard;
 pub mod task;
+#[cfg(feature = "train")]
 pub mod train;

@@ -10,8 +10,8 @@ fn main() -> ExitCode {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
-    backbone::keep_freed_memory();
-    backbone::flush_denormals();
+    engine::machine::keep_freed_memory();
+    engine::machine::flush_denormals();
     match must::cli::run() {
         Ok(code) => code,
         Err(err) => {

@@ -363,7 +363,7 @@ fn a_server_answers_every_mutated_request() {
             .unwrap();
     let served = Served::load(
         &repo_root().join("models/default"),
-        tch::Device::Cpu,
+        must::device::Device::Cpu,
         must::eval::Engine::Native,
         reg,
         ServeOptions {

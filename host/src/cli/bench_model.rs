@@ -101,7 +101,8 @@ fn native_outputs(native: &NativeModel, rows: &[Row], threads: usize) -> f32 {
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     tch::set_num_threads(args.threads);
     tch::manual_seed(0);
-    let device = args.device.resolve()?;
+    let on = args.device.resolve()?;
+    let device = on.tch();
     let mut model = match &args.model {
         Some(dir) => backbone::load(dir, device)?.0,
         None => {
@@ -131,7 +132,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         anyhow::bail!("--batches: give at least one batch size");
     }
     // The plain-Rust engine where it is eval's (a CPU), from the host's byte images.
-    let native = (device == tch::Device::Cpu).then(|| NativeModel::of(&model));
+    let native = (device == tch::Device::Cpu).then(|| backbone::native::native_of(&model));
     let mut libtorch = Vec::new();
     let mut native_inference = Vec::new();
     for (i, &b) in args.batches.iter().enumerate() {
@@ -187,14 +188,10 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             per_batch(inference),
             per_batch(&libtorch),
             args.threads,
-            super::device_name(device)
+            on.name()
         );
     } else {
-        println!(
-            "on {}, {} threads",
-            super::device_name(device),
-            args.threads
-        );
+        println!("on {}, {} threads", on.name(), args.threads);
         let heads = model.heads.len();
         for (name, figures) in [("plain Rust", &native_inference), ("libtorch", &libtorch)] {
             for (b, p50, p99) in figures {

@@ -1,6 +1,6 @@
 //! `--device`, shared by every command that runs the model.
 
-use tch::Device;
+use crate::device::Device;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum DeviceChoice {
@@ -24,10 +24,11 @@ impl DeviceArgs {
     }
 }
 
+#[cfg(feature = "train")]
 pub fn resolve(choice: DeviceChoice) -> anyhow::Result<Device> {
     match choice {
-        DeviceChoice::Auto => Ok(Device::cuda_if_available()),
-        DeviceChoice::Cpu => Ok(Device::Cpu),
+        DeviceChoice::Auto if tch::Cuda::is_available() => Ok(Device::Cuda(0)),
+        DeviceChoice::Auto | DeviceChoice::Cpu => Ok(Device::Cpu),
         DeviceChoice::Cuda if tch::Cuda::is_available() => Ok(Device::Cuda(0)),
         DeviceChoice::Cuda => anyhow::bail!(
             "--device cuda: libtorch sees no CUDA device here (this libtorch build is {})",
@@ -40,11 +41,13 @@ pub fn resolve(choice: DeviceChoice) -> anyhow::Result<Device> {
     }
 }
 
-/// How a device is named in output and reports: `cpu` or `cuda:N`.
-pub fn device_name(device: Device) -> String {
-    match device {
-        Device::Cpu => "cpu".into(),
-        Device::Cuda(i) => format!("cuda:{i}"),
-        other => format!("{other:?}").to_lowercase(),
+/// A build without libtorch runs on the CPU alone.
+#[cfg(not(feature = "train"))]
+pub fn resolve(choice: DeviceChoice) -> anyhow::Result<Device> {
+    match choice {
+        DeviceChoice::Auto | DeviceChoice::Cpu => Ok(Device::Cpu),
+        DeviceChoice::Cuda => anyhow::bail!(
+            "--device cuda: this build of must has no libtorch (it was built without the `train` feature); build it with `--features train` to run on a GPU"
+        ),
     }
 }

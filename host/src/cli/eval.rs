@@ -339,22 +339,20 @@ fn models(
     // The children of isolated plugins start while the model loads.
     let in_flight = crate::eval::episodes_in_flight(args.batch.size);
     crate::plugins::prestart(run.sequence, run.episodes * args.models.len(), in_flight);
-    backbone::init_threads();
+    crate::device::init_threads();
     let device = args.device.resolve()?;
     let engine = args.batch.inference.resolve(device)?;
     let mut evaluated = Vec::new();
     for (m, dir) in args.models.iter().enumerate() {
-        let (model, file) = backbone::load(dir, device)?;
-        let native = engine.native_of(&model);
+        let model = crate::episode::LoadedModel::load(dir, device, engine)?;
+        let file = &model.file;
         let policy = bind(
             &model,
-            &file,
             dir,
             run.sequence,
             plugins,
-            LoopSettings::resolve(&file, &loop_overrides(args)),
+            LoopSettings::resolve(file, &loop_overrides(args)),
         )?
-        .with_native(native.as_ref())
         .with_goal_mode(args.goal_mode, dir)?;
         let lp = closed_loop(&policy, run.sequence);
         let subject = super::eval_subject::Subject {
@@ -364,11 +362,11 @@ fn models(
                 "batch": args.batch.size,
                 "inference": engine.name(),
                 "model": dir.display().to_string(),
-                "model_file": serde_json::to_value(&file)?,
+                "model_file": serde_json::to_value(file)?,
                 "closed_loop": serde_json::to_value(&lp)?,
             }),
             closed_loop: lp,
-            device: super::device_name(device),
+            device: device.name(),
         };
         evaluated.push(super::eval_subject::evaluate(
             run,

@@ -61,13 +61,13 @@ pub(super) fn evaluate(run: &Run, planned: &[PlannedEpisode]) -> anyhow::Result<
         );
     }
     let ensemble = args.ensemble.or(hello.ensemble);
-    let kind = backbone::PolicyKind::from_name(&hello.kind).with_context(|| {
+    let kind = engine::PolicyKind::from_name(&hello.kind).with_context(|| {
         format!(
             "the policy server at {address} serves a model of kind `{}`",
             hello.kind
         )
     })?;
-    let must = kind == backbone::PolicyKind::Must;
+    let must = kind == engine::PolicyKind::Must;
     let named = |values: &[f32]| -> Vec<(String, f32)> {
         sequence
             .iter()

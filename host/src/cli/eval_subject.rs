@@ -18,7 +18,7 @@ use crate::task::Task;
 pub(super) struct Subject {
     /// The report's name for it, e.g. `must (models/default)`.
     pub label: String,
-    pub kind: backbone::PolicyKind,
+    pub kind: engine::PolicyKind,
     pub closed_loop: ClosedLoop,
     /// What the log's run record says of it (`--resume` continues only the same).
     pub policy: serde_json::Value,
@@ -138,7 +138,7 @@ pub(super) fn evaluate(
             frames: l.frames,
         });
     }
-    if policy_kind == backbone::PolicyKind::Must {
+    if policy_kind == engine::PolicyKind::Must {
         let plots = args.out.join("plots");
         create_dir(&plots)?;
         let skills: Vec<String> = sequence.iter().map(|p| p.name().to_string()).collect();

@@ -188,7 +188,7 @@ pub fn run_expand(args: ExpandArgs) -> anyhow::Result<ExitCode> {
         opts: options(args.steps, &args.optim, EXPAND_LR)?,
         registry: &registry,
         hysteresis: args.hysteresis,
-        device: args.optim.device.resolve()?,
+        device: args.optim.device.resolve()?.tch(),
         camera: args.optim.camera.camera_noise,
     };
     execute(req, "expand")
@@ -215,7 +215,7 @@ pub fn run_finetune(args: FinetuneArgs) -> anyhow::Result<ExitCode> {
         opts: options(args.steps, &args.optim, FINETUNE_LR)?,
         registry: &registry,
         hysteresis: 0.0,
-        device: args.optim.device.resolve()?,
+        device: args.optim.device.resolve()?.tch(),
         camera: args.optim.camera.camera_noise,
     };
     execute(req, "finetune")

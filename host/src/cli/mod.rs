@@ -2,6 +2,7 @@
 
 mod batch_args;
 mod bench;
+#[cfg(feature = "train")]
 mod bench_model;
 mod bench_serve;
 mod camera_args;
@@ -11,6 +12,7 @@ mod device_args;
 mod eval;
 mod eval_remote;
 mod eval_subject;
+#[cfg(feature = "train")]
 mod expand;
 mod inspect;
 mod merge;
@@ -20,6 +22,7 @@ mod plugin_args;
 mod regress;
 mod serve;
 mod skills;
+#[cfg(feature = "train")]
 mod train;
 
 use std::process::ExitCode;
@@ -28,7 +31,7 @@ use clap::{Parser, Subcommand};
 
 pub use self::batch_args::BatchArgs;
 pub use self::camera_args::CameraArgs;
-pub use self::device_args::{DeviceArgs, device_name};
+pub use self::device_args::DeviceArgs;
 pub use self::plugin_args::PluginArgs;
 
 /// MuST: chains of skill plugins over one shared backbone, in a rapier3d cell.
@@ -46,12 +49,15 @@ pub enum Command {
     /// Record expert demonstrations of a task into a dataset.
     Collect(collect::Args),
     /// Train MuST or the single-head baseline on a dataset.
+    #[cfg(feature = "train")]
     Train(train::Args),
     /// Run closed-loop episodes and report per-skill and task completion.
     Eval(eval::Args),
     /// Add a skill to a trained model: its head and progress output, the backbone frozen.
+    #[cfg(feature = "train")]
     Expand(expand::ExpandArgs),
     /// Refine one skill's head (and progress output) of a trained model, all else frozen.
+    #[cfg(feature = "train")]
     Finetune(expand::FinetuneArgs),
     /// Run each trained skill alone, closed loop, against its plugin's regression floor.
     Regress(regress::Args),
@@ -64,6 +70,7 @@ pub enum Command {
     /// Check a dataset end to end and summarise it.
     Inspect(inspect::Args),
     /// Measure the model: inference latency at batch 1 and training samples/s.
+    #[cfg(feature = "train")]
     BenchModel(bench_model::Args),
     /// Measure the cell: control steps per second and camera render time.
     Bench(bench::Args),
@@ -79,9 +86,12 @@ pub fn run() -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Skills(a) => skills::run(a),
         Command::Collect(a) => collect::run(a),
+        #[cfg(feature = "train")]
         Command::Train(a) => train::run(a),
         Command::Eval(a) => eval::run(a),
+        #[cfg(feature = "train")]
         Command::Expand(a) => expand::run_expand(a),
+        #[cfg(feature = "train")]
         Command::Finetune(a) => expand::run_finetune(a),
         Command::Regress(a) => regress::run(a),
         Command::Compare(a) => compare::run(a),
@@ -89,6 +99,7 @@ pub fn run() -> anyhow::Result<ExitCode> {
         Command::NewSkill(a) => new_skill::run(a),
         Command::Inspect(a) => inspect::run(a),
         Command::Bench(a) => bench::run(a),
+        #[cfg(feature = "train")]
         Command::BenchModel(a) => bench_model::run(a),
         Command::Serve(a) => serve::run(a),
         Command::BenchServe(a) => bench_serve::run(a),

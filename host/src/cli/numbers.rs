@@ -10,6 +10,7 @@ pub const MAX_EPISODES: u64 = 1_000_000;
 /// goals times the objects.
 pub const MAX_EPISODES_PER_GOAL: u64 = 10_000;
 /// The most training steps.
+#[cfg(feature = "train")]
 pub const MAX_STEPS: u64 = 100_000_000;
 /// The largest batch (rows of a training step or a benchmark pass).
 pub const MAX_BATCH: u64 = 65_536;
@@ -56,6 +57,7 @@ pub fn episodes_per_goal(s: &str) -> Result<u64, String> {
     whole(s, 1, MAX_EPISODES_PER_GOAL)
 }
 
+#[cfg(feature = "train")]
 /// Training steps: 1 to [`MAX_STEPS`].
 pub fn steps(s: &str) -> Result<u64, String> {
     whole(s, 1, MAX_STEPS)
@@ -93,16 +95,19 @@ pub fn fraction_f32(s: &str) -> Result<f32, String> {
     fraction(s).map(|v| v as f32)
 }
 
+#[cfg(feature = "train")]
 /// A weight-average decay: at least 0, below 1.
 pub fn decay(s: &str) -> Result<f64, String> {
     real(s, 0.0, false, 1.0, true)
 }
 
+#[cfg(feature = "train")]
 /// A learning rate: above 0, at most 10.
 pub fn learning_rate(s: &str) -> Result<f64, String> {
     real(s, 0.0, true, 10.0, false)
 }
 
+#[cfg(feature = "train")]
 /// A length in steps (`--chunk-decay`): 0 to a million.
 pub fn step_length(s: &str) -> Result<f64, String> {
     real(s, 0.0, false, 1e6, false)

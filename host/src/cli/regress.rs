@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 use super::PluginArgs;
 use super::eval::progress_bar;
 use crate::cell::Catalogue;
+use crate::episode::LoadedModel;
 use crate::eval::log::{EpisodeLog, Logged};
 use crate::eval::model::{LoopOverrides, LoopSettings, bind};
 use crate::eval::{EpisodeEntry, PlannedEpisode};
@@ -311,12 +312,11 @@ fn suite(task: &Task, object: &crate::cell::ObjectKind, n: u32, seed: u64) -> Ve
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let registry = args.plugins.load_all()?;
-    backbone::init_threads();
+    crate::device::init_threads();
     let device = args.device.resolve()?;
     let engine = args.batch.inference.resolve(device)?;
-    let (model, file) = backbone::load(&args.model, device)?;
-    let native = engine.native_of(&model);
-    if model.kind != backbone::PolicyKind::Must {
+    let model = LoadedModel::load(&args.model, device, engine)?;
+    if model.kind != engine::PolicyKind::Must {
         anyhow::bail!(
             "{}: a {} model has no per-skill heads to regress",
             args.model.display(),
@@ -324,7 +324,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         );
     }
     let skills: Vec<String> = if args.skills.is_empty() {
-        model.heads.iter().map(|(n, _)| n.clone()).collect()
+        model.heads.clone()
     } else {
         args.skills.clone()
     };
@@ -333,7 +333,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         .get("long-box")
         .cloned()
         .map_err(|e| anyhow::anyhow!("{e}"))?;
-    let settings = LoopSettings::resolve(&file, &LoopOverrides::default());
+    let settings = LoopSettings::resolve(&model.file, &LoopOverrides::default());
     // Every skill's suite, in order: a shard runs its part of them all.
     let mut suites = Vec::new();
     for name in &skills {
@@ -411,7 +411,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let part = shard.range(total);
     // Each finished episode is logged as it finishes (with --out), for --resume; the old
     // model of --against has a log of its own.
-    let open_log = |dir: &std::path::Path, file: &backbone::ModelFile, name: &str| {
+    let open_log = |dir: &std::path::Path, file: &engine::ModelFile, name: &str| {
         let Some(out) = &args.out else {
             return Ok(None);
         };
@@ -444,22 +444,12 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         batch: args.batch.size,
         settings: &settings,
     };
-    let log = open_log(&args.model, &file, "regress")?;
-    let (mut verdicts, mut faults) =
-        run.run(&model, &file, &args.model, native.as_ref(), log.as_ref())?;
+    let log = open_log(&args.model, &model.file, "regress")?;
+    let (mut verdicts, mut faults) = run.run(&model, &args.model, log.as_ref())?;
     if let Some(old_dir) = &args.against {
-        let (old, old_file) = backbone::load(old_dir, device)?;
-        check_against(
-            &model,
-            &file,
-            &args.model,
-            &old,
-            &old_file,
-            old_dir,
-            &suites,
-        )?;
-        let old_native = engine.native_of(&old);
-        let log = open_log(old_dir, &old_file, "regress-against")?;
+        let old = LoadedModel::load(old_dir, device, engine)?;
+        check_against(&model, &args.model, &old, old_dir, &suites)?;
+        let log = open_log(old_dir, &old.file, "regress-against")?;
         // The old model runs the suites of the skills it has.
         let shared: Vec<_> = suites
             .iter()
@@ -470,8 +460,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             suites: &shared,
             ..run.clone()
         };
-        let (old_verdicts, old_faults) =
-            old_run.run(&old, &old_file, old_dir, old_native.as_ref(), log.as_ref())?;
+        let (old_verdicts, old_faults) = old_run.run(&old, old_dir, log.as_ref())?;
         faults += old_faults;
         let label = old_dir.display().to_string();
         verdicts = verdicts
@@ -534,10 +523,8 @@ impl Suites<'_> {
     /// holds are kept): each skill's verdict, and the episodes lost to plugin faults.
     fn run(
         &self,
-        model: &backbone::Model,
-        file: &backbone::ModelFile,
+        model: &LoadedModel,
         dir: &std::path::Path,
-        native: Option<&backbone::native::NativeModel>,
         log: Option<&EpisodeLog>,
     ) -> anyhow::Result<(BTreeMap<String, SkillVerdict>, usize)> {
         let mut faults = 0;
@@ -553,13 +540,11 @@ impl Suites<'_> {
             let sequence = vec![plugin];
             let policy = bind(
                 model,
-                file,
                 dir,
                 &sequence,
                 &self.registry.plugins,
                 self.settings.clone(),
-            )?
-            .with_native(native);
+            )?;
             let replays = self.starts.get(name.as_str()).map_or(&[][..], |r| &r[..]);
             let sampled = n - replays.len() as u32;
             let mut planned = suite(&task, self.object, sampled, self.seed);
@@ -637,21 +622,20 @@ impl Suites<'_> {
 
 /// `--against`: the old model must be of the same backbone and have every checked skill.
 fn check_against(
-    model: &backbone::Model,
-    file: &backbone::ModelFile,
+    model: &LoadedModel,
     dir: &std::path::Path,
-    old: &backbone::Model,
-    old_file: &backbone::ModelFile,
+    old: &LoadedModel,
     old_dir: &std::path::Path,
     suites: &[(&String, &crate::plugins::Plugin, u32)],
 ) -> anyhow::Result<()> {
-    if old.kind != backbone::PolicyKind::Must {
+    if old.kind != engine::PolicyKind::Must {
         anyhow::bail!(
             "--against {}: a {} model has no per-skill heads to compare",
             old_dir.display(),
             old.kind.name()
         );
     }
+    let (file, old_file) = (&model.file, &old.file);
     if old_file.backbone_fingerprint != file.backbone_fingerprint || old.config != model.config {
         anyhow::bail!(
             "--against {}: another backbone than {}'s (fingerprint {} against {}); --against compares a model with the one it was expanded or fine-tuned from",

@@ -36,7 +36,7 @@ pub struct Args {
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let reg = args.plugins.load_all()?;
-    backbone::init_threads();
+    crate::device::init_threads();
     let device = args.device.resolve()?;
     let served = Served::load(
         &args.model,

@@ -54,7 +54,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let model = args
         .model
         .as_ref()
-        .map(|d| backbone::checkpoint::read_model_file(d))
+        .map(|d| engine::read_model_file(d))
         .transpose()?;
     let trained = |name: &str| {
         model

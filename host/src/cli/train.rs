@@ -93,7 +93,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     // Plugins first: isolating one forks a zygote, which must happen before libtorch or
     // this command starts a thread.
     let reg = args.plugins.discover()?;
-    let device = args.device.resolve()?;
+    let on = args.device.resolve()?;
+    let device = on.tch();
     let threads = match args.threads {
         Some(n) => {
             tch::set_num_threads(n);
@@ -175,7 +176,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         samples.len(),
         ds.manifest.episodes.len(),
         t0.elapsed().as_secs_f64(),
-        super::device_name(device),
+        on.name(),
         match crate::train::replicas_on(device, threads) {
             1 => String::new(),
             n => format!(" ({n} data-parallel shares a batch)"),

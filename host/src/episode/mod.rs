@@ -3,6 +3,9 @@
 mod disturb;
 mod ensemble;
 pub mod handover;
+#[cfg(feature = "train")]
+mod libtorch_passes;
+mod loaded_model;
 mod model_policy;
 mod model_runner;
 mod perturb;
@@ -15,6 +18,7 @@ mod stop;
 pub use self::disturb::{DisturbKind, Disturbance, Disturbances, Disturbed};
 pub use self::ensemble::ChunkBuffer;
 pub use self::handover::Handover;
+pub use self::loaded_model::{Engine, LoadedModel, Net};
 pub use self::model_policy::{Inference, ModelPolicy};
 pub(crate) use self::model_policy::{Inferred, Look};
 pub(crate) use self::model_runner::{LoopSetup, ModelEpisode, Sight, Tick};

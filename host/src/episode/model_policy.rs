@@ -2,23 +2,23 @@
 //! looks of one or several episodes (or a server's sessions), ProGSS's choice for each, and
 //! the chosen heads' chunks in world coordinates.
 
-use backbone::native::{NativeModel, Row};
-use backbone::{Model, Normalization, Observation, PolicyKind, tokenize};
+use engine::native::Row;
+use engine::{Normalization, PolicyKind, tokenize};
 use serde::Serialize;
 use skill_api::{Action, Corner, Pose};
-use tch::{Kind, Tensor};
 
+use super::loaded_model::{LoadedModel, Net};
 use super::model_runner::{LoopSetup, ModelEpisode, Sight};
 use super::record::{from_tool_frame, proprio_of};
 use super::stop::Stop;
-use crate::cell::{self, Image};
+use crate::cell::Image;
 use crate::plugins::Plugin;
 use crate::progss::Selector;
 use crate::task::{GoalMode, instruction};
 
 /// A model bound to a task's sequence.
 pub struct ModelPolicy<'a> {
-    pub model: &'a Model,
+    pub model: &'a LoadedModel,
     pub normalization: &'a Normalization,
     /// Per sequence position: the head to run (MuST) and the progress column.
     pub heads: Vec<usize>,
@@ -30,9 +30,6 @@ pub struct ModelPolicy<'a> {
     /// Temporal ensembling of overlapping chunks (see [`ChunkBuffer`]): the decay per step of
     /// an older prediction's weight, or `None` to run the newest chunk alone.
     pub ensemble: Option<f32>,
-    /// The model's inference in plain Rust, which the closed loop runs in place of
-    /// libtorch when present (see [`ModelPolicy::with_native`]).
-    pub native: Option<&'a NativeModel>,
     /// How the goal is given to the model (an image only to a model with that path).
     pub goal_mode: GoalMode,
 }
@@ -96,7 +93,8 @@ struct Trunk {
 
 /// The backbone's output tokens `[B, T, D]`, where the pass that made them keeps them.
 enum Tokens {
-    Libtorch(Tensor),
+    #[cfg(feature = "train")]
+    Libtorch(tch::Tensor),
     /// Row-major, `T·D` values a row.
     Native(Vec<f32>),
 }
@@ -109,13 +107,6 @@ pub(crate) struct Choice {
     rho: Vec<f32>,
 }
 
-fn rows_of(t: &Tensor) -> (Vec<f32>, usize) {
-    let b = t.size()[0].max(1) as usize;
-    let v = Vec::<f32>::try_from(&t.to_kind(Kind::Float).flatten(0, -1)).unwrap_or_default();
-    let w = v.len() / b;
-    (v, w)
-}
-
 /// What one episode shows the model at an inference: both cameras' images (cleaned as the
 /// policy cleans them), the normalised proprio and the instruction's tokens.
 pub(crate) struct Look {
@@ -124,10 +115,10 @@ pub(crate) struct Look {
     tool: Pose,
     pub pick: Image,
     pub pack: Image,
-    proprio: Vec<f32>,
-    goal: Vec<i64>,
+    pub(super) proprio: Vec<f32>,
+    pub(super) goal: Vec<i64>,
     /// The goal image, when the goal is given as one.
-    goal_image: Option<Image>,
+    pub(super) goal_image: Option<Image>,
 }
 
 impl ModelPolicy<'_> {
@@ -171,66 +162,36 @@ impl ModelPolicy<'_> {
     /// columns the task reads are computed.
     fn forward_trunk(&self, looks: &[&Look]) -> Trunk {
         let columns = self.progress_columns.iter().max().map_or(0, |c| c + 1);
-        if let Some(native) = self.native {
-            let rows: Vec<Row> = looks
-                .iter()
-                .map(|l| Row {
-                    pick: &l.pick.data,
-                    pack: &l.pack.data,
-                    proprio: &l.proprio,
-                    goal: &l.goal,
-                    goal_image: l.goal_image.as_ref().map(|g| &g.data[..]),
-                })
-                .collect();
-            let tokens = native.tokens_of(&rows);
-            let progress = native.progress_of(&tokens, columns).map(|p| {
-                let w = p.len() / looks.len().max(1);
-                (p, w)
-            });
-            return Trunk {
-                tokens: Tokens::Native(tokens),
-                progress,
-            };
-        }
-        let cfg = &self.model.config;
-        let b = looks.len() as i64;
-        let images = |pick: bool| {
-            let mut data = Vec::with_capacity(looks.len() * looks[0].pick.data.len());
-            for l in looks {
-                data.extend_from_slice(if pick { &l.pick.data } else { &l.pack.data });
+        match &self.model.net {
+            Net::Native(native) => {
+                let rows: Vec<Row> = looks
+                    .iter()
+                    .map(|l| Row {
+                        pick: &l.pick.data,
+                        pack: &l.pack.data,
+                        proprio: &l.proprio,
+                        goal: &l.goal,
+                        goal_image: l.goal_image.as_ref().map(|g| &g.data[..]),
+                    })
+                    .collect();
+                let tokens = native.tokens_of(&rows);
+                let progress = native.progress_of(&tokens, columns).map(|p| {
+                    let w = p.len() / looks.len().max(1);
+                    (p, w)
+                });
+                Trunk {
+                    tokens: Tokens::Native(tokens),
+                    progress,
+                }
             }
-            Tensor::from_slice(&data).view([b, 2, cell::HEIGHT as i64, cell::WIDTH as i64])
-        };
-        let proprio: Vec<f32> = looks
-            .iter()
-            .flat_map(|l| l.proprio.iter().copied())
-            .collect();
-        let goal: Vec<i64> = looks.iter().flat_map(|l| l.goal.iter().copied()).collect();
-        // Every look of a run gives its goal the same way.
-        let goal_image = looks[0].goal_image.is_some().then(|| {
-            let data: Vec<u8> = looks
-                .iter()
-                .flat_map(|l| l.goal_image.as_ref().map_or(&[][..], |g| &g.data[..]))
-                .copied()
-                .collect();
-            Tensor::from_slice(&data).view([b, 2, cell::HEIGHT as i64, cell::WIDTH as i64])
-        });
-        let obs = Observation {
-            pick: images(true),
-            pack: images(false),
-            proprio: Tensor::from_slice(&proprio).view([b, cfg.proprio_dim]),
-            goal: Tensor::from_slice(&goal).view([b, cfg.goal_tokens]),
-            goal_image,
-        }
-        .to_device(self.model.device());
-        let (tokens, progress) = tch::no_grad(|| {
-            let tokens = self.model.backbone.module.forward_tokens(&obs);
-            let progress = self.model.progress_upto(&tokens, columns);
-            (tokens, progress)
-        });
-        Trunk {
-            tokens: Tokens::Libtorch(tokens),
-            progress: progress.as_ref().map(rows_of),
+            #[cfg(feature = "train")]
+            Net::Libtorch(model) => {
+                let (tokens, progress) = super::libtorch_passes::trunk(model, looks, columns);
+                Trunk {
+                    tokens: Tokens::Libtorch(tokens),
+                    progress,
+                }
+            }
         }
     }
 
@@ -296,10 +257,10 @@ impl ModelPolicy<'_> {
     /// normalised chunk `H·A` (empty where `None`). Rows that chose the same head share
     /// one pass of it; the heads no row chose do not run.
     fn forward_heads(&self, trunk: &Trunk, heads: &[Option<usize>]) -> Vec<Vec<f32>> {
-        let all = match (&trunk.tokens, self.native) {
-            (Tokens::Native(tokens), Some(native)) => {
+        match (&trunk.tokens, &self.model.net) {
+            (Tokens::Native(tokens), Net::Native(native)) => {
                 let len = native.sample_len();
-                return heads
+                heads
                     .iter()
                     .enumerate()
                     .map(|(r, head)| {
@@ -307,31 +268,15 @@ impl ModelPolicy<'_> {
                             native.chunk_of(h, &tokens[r * len..][..len])
                         })
                     })
-                    .collect();
+                    .collect()
             }
-            (Tokens::Libtorch(tokens), _) => tokens,
-            (Tokens::Native(_), None) => unreachable!("native tokens come from the native model"),
-        };
-        let mut chunks = vec![Vec::new(); heads.len()];
-        let mut distinct: Vec<usize> = heads.iter().flatten().copied().collect();
-        distinct.sort_unstable();
-        distinct.dedup();
-        for head in distinct {
-            let rows: Vec<usize> = (0..heads.len())
-                .filter(|&r| heads[r] == Some(head))
-                .collect();
-            let tokens = if rows.len() == heads.len() {
-                all.shallow_clone()
-            } else {
-                let index: Vec<i64> = rows.iter().map(|&r| r as i64).collect();
-                all.index_select(0, &Tensor::from_slice(&index).to_device(all.device()))
-            };
-            let (values, w) = rows_of(&tch::no_grad(|| self.model.head_chunk(head, &tokens)));
-            for (i, &r) in rows.iter().enumerate() {
-                chunks[r] = values[i * w..(i + 1) * w].to_vec();
+            #[cfg(feature = "train")]
+            (Tokens::Libtorch(tokens), Net::Libtorch(model)) => {
+                super::libtorch_passes::heads(model, tokens, heads)
             }
+            #[cfg(feature = "train")]
+            _ => unreachable!("a pass's tokens come from the model's own engine"),
         }
-        chunks
     }
 }
 

@@ -180,7 +180,7 @@ fn decide_passes(
             looks[i].take().expect("each pass once"),
         ));
     }
-    let threads = tch::get_num_threads();
+    let threads = crate::device::LibtorchThreads::save();
     let shared = Shared::new(policy);
     let mut decided: Vec<Option<Vec<Decided>>> = (0..passes.len()).map(|_| None).collect();
     std::thread::scope(|s| {
@@ -190,13 +190,14 @@ fn decide_passes(
             .map(|(_, work)| {
                 let shared = &shared;
                 s.spawn(move || {
-                    tch::set_num_threads(1);
-                    work.into_iter()
-                        .map(|(i, slots, looks)| {
-                            let episodes = slots.iter_mut().map(|s| &mut s.episode);
-                            (i, shared.get().decide(episodes, looks))
-                        })
-                        .collect::<Vec<_>>()
+                    crate::device::with_one_libtorch_thread(|| {
+                        work.into_iter()
+                            .map(|(i, slots, looks)| {
+                                let episodes = slots.iter_mut().map(|s| &mut s.episode);
+                                (i, shared.get().decide(episodes, looks))
+                            })
+                            .collect::<Vec<_>>()
+                    })
                 })
             })
             .collect();
@@ -206,7 +207,7 @@ fn decide_passes(
             }
         }
     });
-    tch::set_num_threads(threads);
+    threads.restore();
     decided
         .into_iter()
         .flat_map(|d| d.expect("every pass ran"))
@@ -273,13 +274,13 @@ pub(super) fn animation(
 /// a server's).
 pub(super) fn animation_of(
     sequence: &[&Plugin],
-    kind: backbone::PolicyKind,
+    kind: engine::PolicyKind,
     thresholds: &[f32],
     e: &PlannedEpisode,
 ) -> EpisodeVideo {
     let skills: Vec<String> = match kind {
-        backbone::PolicyKind::Must => sequence.iter().map(|p| p.name().to_string()).collect(),
-        backbone::PolicyKind::SingleHead => Vec::new(),
+        engine::PolicyKind::Must => sequence.iter().map(|p| p.name().to_string()).collect(),
+        engine::PolicyKind::SingleHead => Vec::new(),
     };
     let title = format!("{} {} seed {}", e.object.name(), e.goal.name(), e.seed);
     EpisodeVideo::new(skills, thresholds.to_vec(), title)
@@ -315,7 +316,7 @@ pub fn run(
     batch: usize,
     mut on_done: impl FnMut(usize, Outcome, Vec<Inference>, Option<EpisodeVideo>) -> anyhow::Result<()>,
 ) -> anyhow::Result<Timing> {
-    if policy.native.is_some() {
+    if policy.model.engine() == crate::episode::Engine::Native {
         // No forward pass shared, no block needed (module docs).
         let flying = wanted.len().min(in_flight(batch));
         return super::free::run(

@@ -3,10 +3,11 @@
 
 use std::path::Path;
 
-use backbone::{Model, ModelFile, PolicyKind};
+use engine::{ModelFile, PolicyKind};
 
 use super::ClosedLoop;
-use crate::episode::{Inference, ModelPolicy, PROPRIO_DIM};
+pub use crate::episode::Engine;
+use crate::episode::{Inference, LoadedModel, ModelPolicy, PROPRIO_DIM};
 use crate::plot::{LinePlot, PALETTE};
 use crate::plugins::Plugin;
 use crate::progss::Selector;
@@ -26,55 +27,6 @@ pub struct LoopSettings {
     pub skill_hysteresis: Vec<(String, f32)>,
 }
 
-/// What computes a closed loop's inferences (`--inference`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum Engine {
-    /// Plain Rust on the CPU, libtorch on a GPU.
-    Auto,
-    /// Plain Rust (`backbone::native`), CPU only.
-    Native,
-    /// libtorch, through tch.
-    Libtorch,
-}
-
-impl Engine {
-    /// The engine `self` comes to for a model on `device`, as reports name it.
-    pub fn resolve(self, device: tch::Device) -> anyhow::Result<Engine> {
-        match (self, device) {
-            (Engine::Auto, tch::Device::Cpu) => Ok(Engine::Native),
-            (Engine::Auto, _) => Ok(Engine::Libtorch),
-            (Engine::Native, tch::Device::Cpu) | (Engine::Libtorch, _) => Ok(self),
-            (Engine::Native, d) => anyhow::bail!(
-                "--inference native runs on the CPU only, and the model is on {}; use --inference libtorch or --device cpu",
-                crate::cli::device_name(d)
-            ),
-        }
-    }
-
-    /// The model's plain-Rust form where this (resolved) engine runs it, for
-    /// [`ModelPolicy::with_native`]: made once a model, however many policies bind it.
-    pub fn native_of(self, model: &Model) -> Option<backbone::native::NativeModel> {
-        (self == Engine::Native).then(|| backbone::native::NativeModel::of(model))
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Engine::Auto => "auto",
-            Engine::Native => "native",
-            Engine::Libtorch => "libtorch",
-        }
-    }
-}
-
-impl<'a> ModelPolicy<'a> {
-    /// The policy with its inferences computed in plain Rust by `native` (of the policy's
-    /// model, [`Engine::native_of`]), or by libtorch where `None`.
-    pub fn with_native(mut self, native: Option<&'a backbone::native::NativeModel>) -> Self {
-        self.native = native;
-        self
-    }
-}
-
 /// Chunk interval of the shipped models, and of any model that records none: a new chunk
 /// every 10 steps measured far better than every 50 (README, "Results").
 pub const SHIPPED_INFER_EVERY: usize = 10;
@@ -90,8 +42,8 @@ pub const SHIPPED_HYSTERESIS: f32 = 0.4;
 /// The closed-loop settings a model trained now ships with, and that a model recording
 /// none runs with: a chunk every [`SHIPPED_INFER_EVERY`] steps, ProGSS with
 /// [`SHIPPED_HYSTERESIS`].
-pub fn shipped_closed_loop() -> backbone::ClosedLoopDefaults {
-    backbone::ClosedLoopDefaults {
+pub fn shipped_closed_loop() -> engine::ClosedLoopDefaults {
+    engine::ClosedLoopDefaults {
         infer_every: SHIPPED_INFER_EVERY,
         hysteresis: SHIPPED_HYSTERESIS,
         ensemble: None,
@@ -133,7 +85,7 @@ impl LoopSettings {
 /// A head runs only for the plugin it was trained for: the chunk shape the plugin declares
 /// must be the model's, and the plugin must be at the version whose demonstrations
 /// trained the head (a changed expert or success test makes a head stale).
-fn check_head(file: &ModelFile, dir: &Path, p: &Plugin, model: &Model) -> anyhow::Result<()> {
+fn check_head(file: &ModelFile, dir: &Path, p: &Plugin, model: &LoadedModel) -> anyhow::Result<()> {
     p.check_head_shape(&model.config, &dir.display().to_string())?;
     if let Some(entry) = file.heads.get(p.name())
         && !entry.skill_version.is_empty()
@@ -152,8 +104,7 @@ fn check_head(file: &ModelFile, dir: &Path, p: &Plugin, model: &Model) -> anyhow
 }
 
 pub fn bind<'a>(
-    model: &'a Model,
-    file: &'a ModelFile,
+    model: &'a LoadedModel,
     dir: &Path,
     sequence: &[&Plugin],
     all_plugins: &[Plugin],
@@ -214,7 +165,7 @@ pub fn bind<'a>(
             .map_or(p.descriptor.threshold, |&(_, t)| t)
     };
     if model.kind == PolicyKind::Must {
-        for (head, _) in &model.heads {
+        for head in &model.heads {
             if !all_plugins.iter().any(|p| p.name() == head) {
                 anyhow::bail!(
                     "{}: the model has a head for skill `{head}`, but no plugin provides it",
@@ -231,7 +182,7 @@ pub fn bind<'a>(
                 let h = model.head_index(p.name()).ok_or_else(|| {
                     anyhow::anyhow!("{}: skill `{}` is untrained in this model (no head); train or expand it first", dir.display(), p.name())
                 })?;
-                check_head(file, dir, p, model)?;
+                check_head(&model.file, dir, p, model)?;
                 heads.push(h);
                 columns.push(
                     model
@@ -249,7 +200,8 @@ pub fn bind<'a>(
     }
     let mut segment_bounds = Vec::new();
     for p in sequence {
-        let bounds = file
+        let bounds = model
+            .file
             .segment_bounds
             .get(p.name())
             .cloned()
@@ -258,7 +210,7 @@ pub fn bind<'a>(
         if !bounds.is_empty() && bounds.len() != segments {
             anyhow::bail!(
                 "{}: segment_bounds.{} has {} bounds, but the plugin `{}` has {segments} segments",
-                dir.join(backbone::checkpoint::MODEL_FILE).display(),
+                dir.join(engine::file::MODEL_FILE).display(),
                 p.name(),
                 bounds.len(),
                 p.name()
@@ -268,7 +220,7 @@ pub fn bind<'a>(
     }
     Ok(ModelPolicy {
         model,
-        normalization: &file.normalization,
+        normalization: &model.file.normalization,
         heads,
         progress_columns: columns,
         selector: Selector::new(sequence.iter().map(|p| theta_of(p)).collect(), hysteresis)
@@ -276,7 +228,6 @@ pub fn bind<'a>(
             .with_segments(segment_bounds),
         infer_every,
         ensemble,
-        native: None,
         goal_mode: crate::task::GoalMode::Language,
     })
 }

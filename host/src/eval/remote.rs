@@ -30,7 +30,7 @@ pub(crate) struct Remote {
     /// The model's skills (its heads, in order) and ProGSS's θ per skill of the sequence.
     pub skills: Vec<String>,
     pub thresholds: Vec<f32>,
-    pub kind: backbone::PolicyKind,
+    pub kind: engine::PolicyKind,
     pub setup: LoopSetup,
 }
 

@@ -79,7 +79,7 @@ impl std::fmt::Debug for Plugin {
 impl Plugin {
     /// Refuse, naming the file, a plugin whose declared action chunk is not the shape the
     /// heads of `model` (a model of config `cfg`) give.
-    pub fn check_head_shape(&self, cfg: &backbone::ModelConfig, model: &str) -> anyhow::Result<()> {
+    pub fn check_head_shape(&self, cfg: &engine::ModelConfig, model: &str) -> anyhow::Result<()> {
         let head = self.descriptor.head;
         if head.chunk_len as i64 != cfg.chunk_len || head.action_dim as i64 != cfg.action_dim {
             anyhow::bail!(

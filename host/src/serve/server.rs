@@ -15,7 +15,7 @@ use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use backbone::{ModelFile, PolicyKind, VOCAB, tokenize};
+use engine::{PolicyKind, VOCAB, tokenize};
 use tungstenite::Message;
 use tungstenite::protocol::WebSocketConfig;
 use tungstenite::protocol::frame::CloseFrame;
@@ -27,7 +27,7 @@ use super::protocol::{
     Request,
 };
 use crate::cell::Image;
-use crate::episode::{ModelPolicy, Sight};
+use crate::episode::{LoadedModel, ModelPolicy, Sight};
 use crate::eval::Shared;
 use crate::eval::model::{LoopSettings, bind};
 use crate::plugins::Plugin;
@@ -61,7 +61,6 @@ struct Session {
 pub struct Served {
     /// The model bound to its own skills (where sessions reach the model from).
     root: &'static Shared<'static, 'static>,
-    file: &'static ModelFile,
     plugins: &'static [Plugin],
     settings: LoopSettings,
     hello: Hello,
@@ -94,21 +93,17 @@ impl Served {
     /// as the process.
     pub fn load(
         dir: &Path,
-        device: tch::Device,
+        device: crate::device::Device,
         engine: crate::eval::Engine,
         reg: crate::plugins::Registry,
         options: ServeOptions,
     ) -> anyhow::Result<&'static Served> {
         let engine = engine.resolve(device)?;
-        let (model, file) = backbone::load(dir, device)?;
         // What the connections' threads share is never freed.
-        let model: &'static _ = Box::leak(Box::new(model));
-        let file: &'static ModelFile = Box::leak(Box::new(file));
-        let native = engine.native_of(model).map(|n| &*Box::leak(Box::new(n)));
-        let skills: Vec<String> = match model.kind {
-            PolicyKind::Must => model.heads.iter().map(|(n, _)| n.clone()).collect(),
-            PolicyKind::SingleHead => file.skills.clone(),
-        };
+        let model: &'static LoadedModel =
+            Box::leak(Box::new(LoadedModel::load(dir, device, engine)?));
+        let file = &model.file;
+        let skills = model.skills.clone();
         for name in &skills {
             if reg.get(name).is_none() {
                 anyhow::bail!("{}: {}", dir.display(), reg.missing(name));
@@ -120,9 +115,13 @@ impl Served {
             .filter_map(|n| plugins.iter().find(|p| p.name() == n))
             .collect();
         let settings = LoopSettings::resolve(file, &crate::eval::model::LoopOverrides::default());
-        let policy: &'static ModelPolicy<'static> = Box::leak(Box::new(
-            bind(model, file, dir, &sequence, plugins, settings.clone())?.with_native(native),
-        ));
+        let policy: &'static ModelPolicy<'static> = Box::leak(Box::new(bind(
+            model,
+            dir,
+            &sequence,
+            plugins,
+            settings.clone(),
+        )?));
         let record = match &options.record {
             Some(path) => Some(Mutex::new(std::io::BufWriter::new(
                 std::fs::File::create(path)
@@ -134,7 +133,7 @@ impl Served {
             server: format!("must {}", env!("CARGO_PKG_VERSION")),
             model: dir.display().to_string(),
             kind: model.kind.name().to_string(),
-            device: crate::cli::device_name(device),
+            device: device.name(),
             skills,
             chunk_len: model.config.chunk_len as u64,
             infer_every: settings.infer_every as u64,
@@ -144,7 +143,6 @@ impl Served {
         };
         Ok(Box::leak(Box::new(Served {
             root: Box::leak(Box::new(Shared::new(policy))),
-            file,
             plugins,
             settings,
             hello,
@@ -249,15 +247,13 @@ impl Served {
         let root = self.root.get();
         let policy = bind(
             root.model,
-            self.file,
             // The folder as the server was given it, which `hello` names.
             Path::new(&self.hello.model),
             &plugins,
             self.plugins,
             self.settings.clone(),
         )
-        .map_err(|e| Refusal::new("sequence", format!("{e:#}")))?
-        .with_native(root.native);
+        .map_err(|e| Refusal::new("sequence", format!("{e:#}")))?;
         let policy: &'static ModelPolicy<'static> = Box::leak(Box::new(policy));
         let bound: &'static Bound = Box::leak(Box::new(Bound {
             policy: Box::leak(Box::new(Shared::new(policy))),
@@ -365,7 +361,7 @@ impl Served {
         let forward_us = pass.elapsed().as_micros() as u64;
         let i = decided.map_err(|m| Refusal::new("model", m))?;
         let head = match policy.model.kind {
-            PolicyKind::Must => policy.model.heads.get(i.head).map(|(n, _)| n.clone()),
+            PolicyKind::Must => policy.model.heads.get(i.head).cloned(),
             PolicyKind::SingleHead => None,
         };
         Ok(Decision {

@@ -8,6 +8,15 @@ pub const VOCAB: &[&str] = &[
     "place", "put", "in",
 ];
 
+/// Numbers of the object-cloud summary without edges (`backbone::layers::object_cloud`).
+pub const CLOUD_FEATURES: i64 = 11;
+/// Numbers the object-cloud summary adds with edges.
+pub const CLOUD_EDGE_FEATURES: i64 = 8;
+/// A goal image's mask is pooled in squares of this many pixels a side.
+pub const GOAL_POOL: i64 = 12;
+/// The class id of the goal patch in a goal image.
+pub const GOAL_CLASS: i64 = 3;
+
 /// What the model is built from.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -69,9 +78,9 @@ impl ModelConfig {
 
     /// Numbers in each camera's object-cloud summary.
     pub fn cloud_features(&self) -> i64 {
-        crate::layers::CLOUD_FEATURES
+        CLOUD_FEATURES
             + if self.cloud_edges {
-                crate::layers::CLOUD_EDGE_FEATURES
+                CLOUD_EDGE_FEATURES
             } else {
                 0
             }
@@ -89,9 +98,9 @@ impl ModelConfig {
         (mid(self.image_height), mid(self.image_width))
     }
 
-    /// Numbers [`goal_features`](crate::layers::goal_features) makes of a goal image.
+    /// Numbers the goal-image features (`backbone::layers::goal_features`) make of a goal image.
     pub fn goal_features(&self) -> i64 {
-        let pool = crate::layers::GOAL_POOL;
+        let pool = GOAL_POOL;
         (self.image_height / pool) * (self.image_width / pool)
     }
 

@@ -1,5 +1,5 @@
 //! An image stem in plain Rust: the stem input, three convolutions, the keypoint token and
-//! the object-cloud token ([`crate::layers::ImageStem`]).
+//! the object-cloud token (`backbone::layers::ImageStem`).
 //!
 //! The maps are kept channels-last (`[h·w, channels]`), so that unfolding a convolution's
 //! input copies whole pixels and its product ([`Packed`]) writes the next map's layout; the
@@ -10,9 +10,10 @@
 use multiversion::multiversion;
 
 use super::kernels::{self, Packed};
-use super::{Linear, Scratch, values, weight_and_bias};
+use super::{Linear, Scratch};
 use crate::config::ModelConfig;
-use crate::layers::ImageStem;
+use crate::file::CheckpointError;
+use crate::weights::Weights;
 
 #[derive(Debug, Clone)]
 struct Conv {
@@ -25,18 +26,15 @@ struct Conv {
 }
 
 impl Conv {
-    /// `c` (weights `[out, in, k, k]`) reading only its input channels `used`, without
-    /// its bias when `bias` is false.
+    /// The convolution of `weight` `[outputs, inputs, k, k]` and bias `b`, reading only its
+    /// input channels `used`, without its bias when `bias` is false.
     fn of(
-        c: &tch::nn::Conv2D,
-        stride: usize,
-        padding: usize,
+        (weight, b): (&[f32], &[f32]),
+        [outputs, inputs, k]: [usize; 3],
+        (stride, padding): (usize, usize),
         used: std::ops::Range<usize>,
         bias: bool,
     ) -> Conv {
-        let size = c.ws.size();
-        let (weight, b) = weight_and_bias(&c.ws, &c.bs);
-        let (outputs, inputs, k) = (size[0] as usize, size[1] as usize, size[2] as usize);
         let channels = used.len();
         let mut patch = Vec::with_capacity(outputs * k * k * channels);
         for o in 0..outputs {
@@ -48,7 +46,7 @@ impl Conv {
                 }
             }
         }
-        let b = if bias { b } else { vec![0.0; outputs] };
+        let b = if bias { b.to_vec() } else { vec![0.0; outputs] };
         Conv {
             packed: Packed::new(&patch, b, k * k * channels, outputs),
             channels,
@@ -117,6 +115,9 @@ pub(super) struct Stem {
     mid_ys: Vec<f32>,
 }
 
+/// Channels of the stem's input: height, the object, tool and goal masks, x and y.
+const STEM_INPUTS: usize = 6;
+
 /// `linspace(-1, 1, n)`'s `i`-th value.
 fn grid(i: usize, n: usize) -> f32 {
     if n == 1 {
@@ -131,38 +132,50 @@ fn grid(i: usize, n: usize) -> f32 {
 }
 
 impl Stem {
-    pub fn of(s: &ImageStem, cfg: &ModelConfig) -> Stem {
+    /// The stem `p` (`pick_stem`, `pack_stem`) of a model `cfg` describes.
+    pub fn load(w: &mut Weights, p: &str, cfg: &ModelConfig) -> Result<Stem, CheckpointError> {
         let linspace =
             |n: i64| -> Vec<f32> { (0..n as usize).map(|i| grid(i, n as usize)).collect() };
-        let (h, w) = (cfg.image_height as usize, cfg.image_width as usize);
+        let (h, w_) = (cfg.image_height as usize, cfg.image_width as usize);
         let (col_x, row_y) = (linspace(cfg.image_width), linspace(cfg.image_height));
         let xs: Vec<f32> = (0..h).flat_map(|_| col_x.iter().copied()).collect();
         let ys: Vec<f32> = row_y
             .iter()
-            .flat_map(|&y| std::iter::repeat_n(y, w))
+            .flat_map(|&y| std::iter::repeat_n(y, w_))
             .collect();
+        let [c1, c2] = cfg.stem_channels.map(|c| c as usize);
+        let d = cfg.dim as usize;
+        let mut conv = |name: &str, shape: [usize; 3]| -> Result<_, CheckpointError> {
+            let [o, i, k] = shape;
+            let weight = w.take(&format!("{p}.{name}.weight"), &[o, i, k, k])?;
+            let bias = w.take(&format!("{p}.{name}.bias"), &[o])?;
+            Ok((weight, bias, shape))
+        };
+        let (w1, b1, s1) = conv("conv1", [c1, STEM_INPUTS, 5])?;
+        let (w2, b2, s2) = conv("conv2", [c2, c1, 3])?;
+        let (w3, b3, s3) = conv("conv3", [d, c2, 3])?;
         // The first convolution over the x and y channels alone, with its bias: the same
         // for every image.
-        let fixed = Conv::of(&s.conv1, 2, 2, 4..6, true);
+        let fixed = Conv::of((&w1, &b1), s1, (2, 2), 4..6, true);
         let coords: Vec<f32> = xs.iter().zip(&ys).flat_map(|(&x, &y)| [x, y]).collect();
         let mut conv1_fixed = Vec::new();
-        fixed.forward(&coords, h, w, &mut Vec::new(), &mut conv1_fixed);
+        fixed.forward(&coords, h, w_, &mut Vec::new(), &mut conv1_fixed);
         let (mid_h, mid_w) = cfg.mid_grid();
-        Stem {
-            conv1: Conv::of(&s.conv1, 2, 2, 0..4, false),
+        Ok(Stem {
+            conv1: Conv::of((&w1, &b1), s1, (2, 2), 0..4, false),
             conv1_fixed,
-            conv2: Conv::of(&s.conv2, 2, 1, 0..s.conv2.ws.size()[1] as usize, true),
-            conv3: Conv::of(&s.conv3, 3, 0, 0..s.conv3.ws.size()[1] as usize, true),
-            pos: values(&s.pos),
-            keypoints: Linear::of(&s.keypoints),
-            cloud: Linear::of(&s.cloud),
-            keypoint_scale: values(&s.keypoint_scale),
-            edges: s.edges,
+            conv2: Conv::of((&w2, &b2), s2, (2, 1), 0..c1, true),
+            conv3: Conv::of((&w3, &b3), s3, (3, 0), 0..c2, true),
+            pos: w.take(&format!("{p}.pos"), &[cfg.patches() as usize, d])?,
+            keypoints: Linear::load(w, &format!("{p}.keypoints"), 2 * c2, d)?,
+            cloud: Linear::load(w, &format!("{p}.cloud"), cfg.cloud_features() as usize, d)?,
+            keypoint_scale: w.take(&format!("{p}.keypoint_scale"), &[1, c2, 1, 1])?,
+            edges: cfg.cloud_edges,
             xs,
             ys,
             mid_xs: linspace(mid_w),
             mid_ys: linspace(mid_h),
-        }
+        })
     }
 
     /// One raw image `[2, h, w]` (height, class id) → its `P + 2` tokens, appended to `out`.
@@ -215,7 +228,7 @@ impl Stem {
         out.extend_from_slice(&token);
     }
 
-    /// [`crate::layers::object_cloud`] of one image, from its height and object mask.
+    /// `backbone::layers::object_cloud` of one image, from its height and object mask.
     fn cloud_features(&self, height: &[f32], mask: &[f32]) -> Vec<f32> {
         let hw = height.len();
         let (count, means, moments, extremes) = cloud_moments(mask, height, &self.xs, &self.ys);

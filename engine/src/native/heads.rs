@@ -1,14 +1,14 @@
 //! The heads in plain Rust: attention pooling, the action heads, the progress head and the
 //! progress outputs of added skills; and [`NativeModel`], the whole model's inference.
 
-use tch::Tensor;
-
 use super::kernels;
-use super::{LayerNorm, Linear, NativeBackbone, Row, values};
-use crate::layers::AttentionPool;
-use crate::model::{ActionHead, HeadInput, Model, Observation, Outputs};
+use super::{LayerNorm, Linear, NativeBackbone, Row};
+use crate::config::ModelConfig;
+use crate::file::{CheckpointError, HeadInput};
+use crate::weights::Weights;
 
-/// [`AttentionPool`]: a learned probe attends over a sample's tokens.
+/// Attention pooling (`backbone::layers::AttentionPool`): a learned probe attends over a
+/// sample's tokens.
 #[derive(Debug, Clone)]
 struct Pool {
     /// The probe's query, `q(probe)`: a constant of the weights, made once.
@@ -20,17 +20,19 @@ struct Pool {
 }
 
 impl Pool {
-    fn of(p: &AttentionPool) -> Pool {
-        let q = Linear::of(&p.q);
+    /// The pool `pool` of a part of a model `cfg` describes.
+    fn load(w: &mut Weights, cfg: &ModelConfig) -> Result<Pool, CheckpointError> {
+        let d = cfg.dim as usize;
+        let q = Linear::load(w, "pool.q", d, d)?;
         let mut query = Vec::new();
-        q.forward(&values(&p.probe), 1, &mut query);
-        Pool {
+        q.forward(&w.take("pool.probe", &[1, 1, d])?, 1, &mut query);
+        Ok(Pool {
             query,
-            kv: Linear::of(&p.kv),
-            proj: Linear::of(&p.proj),
-            ln: LayerNorm::of(&p.ln),
-            heads: p.heads as usize,
-        }
+            kv: Linear::load(w, "pool.kv", d, 2 * d)?,
+            proj: Linear::load(w, "pool.proj", d, d)?,
+            ln: LayerNorm::load(w, "pool.ln", d)?,
+            heads: cfg.heads as usize,
+        })
     }
 
     /// One sample's tokens `[r, D]` → the pooled token `[D]`.
@@ -86,18 +88,24 @@ struct Head {
     hidden: Linear,
     out: Linear,
     reads: HeadInput,
-    shape: [i64; 2],
+    /// `[H, A]`: actions per chunk, numbers per action.
+    shape: [usize; 2],
 }
 
 impl Head {
-    fn of(h: &ActionHead) -> Head {
-        Head {
-            pool: Pool::of(&h.pool),
-            hidden: Linear::of(&h.hidden),
-            out: Linear::of(&h.out),
-            reads: h.reads,
-            shape: [h.chunk_len, h.action_dim],
-        }
+    /// An action head's part (`heads/<skill>.safetensors`), reading `reads`.
+    fn load(mut w: Weights, reads: HeadInput, cfg: &ModelConfig) -> Result<Head, CheckpointError> {
+        let (d, hidden) = (cfg.dim as usize, cfg.head_hidden() as usize);
+        let shape = [cfg.chunk_len as usize, cfg.action_dim as usize];
+        let head = Head {
+            pool: Pool::load(&mut w, cfg)?,
+            hidden: Linear::load(&mut w, "hidden", d, hidden)?,
+            out: Linear::load(&mut w, "out", hidden, shape[0] * shape[1])?,
+            reads,
+            shape,
+        };
+        w.finish()?;
+        Ok(head)
     }
 }
 
@@ -111,7 +119,40 @@ struct Progress {
     tokens: bool,
 }
 
-/// [`Model`]'s inference in plain Rust (experimental): [`Model::forward_all`]'s outputs.
+impl Progress {
+    /// The shared progress head's part (`progress.safetensors`), one output per skill.
+    fn shared(
+        mut w: Weights,
+        skills: usize,
+        cfg: &ModelConfig,
+    ) -> Result<Progress, CheckpointError> {
+        let d = cfg.dim as usize;
+        let p = Progress {
+            pool: Pool::load(&mut w, cfg)?,
+            hidden: None,
+            out: Linear::load(&mut w, "out", d, skills)?,
+            tokens: false,
+        };
+        w.finish()?;
+        Ok(p)
+    }
+
+    /// An added skill's own progress output (`progress/<skill>.safetensors`).
+    fn own(mut w: Weights, cfg: &ModelConfig) -> Result<Progress, CheckpointError> {
+        let (d, hidden) = (cfg.dim as usize, cfg.head_hidden() as usize);
+        let p = Progress {
+            pool: Pool::load(&mut w, cfg)?,
+            hidden: Some(Linear::load(&mut w, "hidden", d, hidden)?),
+            out: Linear::load(&mut w, "out", hidden, 1)?,
+            tokens: true,
+        };
+        w.finish()?;
+        Ok(p)
+    }
+}
+
+/// The whole model's inference in plain Rust: the backbone's tokens, the progress estimates
+/// and each action head's chunk, as the tch model's forward pass gives them.
 #[derive(Debug, Clone)]
 pub struct NativeModel {
     backbone: NativeBackbone,
@@ -121,82 +162,35 @@ pub struct NativeModel {
 }
 
 impl NativeModel {
-    pub fn of(model: &Model) -> NativeModel {
-        let mut progress = Vec::new();
-        if let Some(p) = &model.progress {
-            progress.push(Progress {
-                pool: Pool::of(&p.module.pool),
-                hidden: None,
-                out: Linear::of(&p.module.out),
-                tokens: false,
-            });
-        }
-        for (_, p) in &model.progress_outputs {
-            progress.push(Progress {
-                pool: Pool::of(&p.module.pool),
-                hidden: Some(Linear::of(&p.module.hidden)),
-                out: Linear::of(&p.module.out),
-                tokens: true,
-            });
-        }
-        NativeModel {
-            backbone: NativeBackbone::of(&model.backbone.module, &model.config),
-            readouts: model.config.readouts as usize,
+    /// The model of `parts`, which `cfg` describes (see [`Parts`](super::Parts)).
+    pub fn from_parts(
+        cfg: &ModelConfig,
+        parts: super::Parts,
+    ) -> Result<NativeModel, CheckpointError> {
+        let super::Parts {
+            mut backbone,
             progress,
-            heads: model
-                .heads
-                .iter()
-                .map(|(_, h)| Head::of(&h.module))
-                .collect(),
+            own_progress,
+            heads,
+        } = parts;
+        let native_backbone = NativeBackbone::load(&mut backbone, cfg)?;
+        backbone.finish()?;
+        let mut all = Vec::new();
+        if let Some((w, skills)) = progress {
+            all.push(Progress::shared(w, skills, cfg)?);
         }
-    }
-
-    /// [`Model::forward_all`]: the backbone, the progress (absent for a single-head model)
-    /// and every head's chunk.
-    pub fn forward_all(&self, obs: &Observation) -> Outputs {
-        let tokens = self.backbone.tokens(obs);
-        let b = self.samples(&tokens).count() as i64;
-        let every: Vec<&Progress> = self.progress.iter().collect();
-        Outputs {
-            progress: (!every.is_empty())
-                .then(|| Tensor::from_slice(&self.progress_rows(&tokens, &every)).view([b, -1])),
-            chunks: (0..self.heads.len())
-                .map(|h| {
-                    let shape = self.heads[h].shape;
-                    let chunks: Vec<f32> = self
-                        .samples(&tokens)
-                        .flat_map(|(sample, _)| self.chunk_of(h, sample))
-                        .collect();
-                    Tensor::from_slice(&chunks).view([b, shape[0], shape[1]])
-                })
-                .collect(),
+        for w in own_progress {
+            all.push(Progress::own(w, cfg)?);
         }
-    }
-
-    /// [`Backbone::forward_tokens`](crate::Backbone::forward_tokens).
-    pub fn forward_tokens(&self, obs: &Observation) -> Tensor {
-        self.backbone.forward_tokens(obs)
-    }
-
-    /// [`Model::progress_upto`]: the shared head's columns, then as many added skills' own
-    /// outputs as `columns` takes; `None` for a single-head model.
-    pub fn progress_upto(&self, tokens: &Tensor, columns: usize) -> Option<Tensor> {
-        let values = values(tokens);
-        let b = self.samples(&values).count() as i64;
-        let rows = self.progress_of(&values, columns)?;
-        Some(Tensor::from_slice(&rows).view([b, -1]))
-    }
-
-    /// [`Model::head_chunk`]: head `index`'s normalised chunks `[B, H, A]`.
-    pub fn head_chunk(&self, index: usize, tokens: &Tensor) -> Tensor {
-        let head = &self.heads[index];
-        let values = values(tokens);
-        let b = self.samples(&values).count() as i64;
-        let chunks: Vec<f32> = self
-            .samples(&values)
-            .flat_map(|(sample, _)| self.chunk_of(index, sample))
-            .collect();
-        Tensor::from_slice(&chunks).view([b, head.shape[0], head.shape[1]])
+        Ok(NativeModel {
+            backbone: native_backbone,
+            readouts: cfg.readouts as usize,
+            progress: all,
+            heads: heads
+                .into_iter()
+                .map(|(w, reads)| Head::load(w, reads, cfg))
+                .collect::<Result<_, _>>()?,
+        })
     }
 
     /// Every output token of each row, `[B, T, D]` row-major (see
@@ -205,8 +199,9 @@ impl NativeModel {
         self.backbone.tokens_of(rows)
     }
 
-    /// [`progress_upto`](Self::progress_upto) of tokens `[B, T, D]`: `[B, columns']`
-    /// row-major, `None` for a single-head model.
+    /// The progress of tokens `[B, T, D]`: the shared head's columns, then as many added
+    /// skills' own outputs as `columns` takes (`[B, columns']` row-major, the tch model's
+    /// `progress_upto`); `None` for a single-head model.
     pub fn progress_of(&self, tokens: &[f32], columns: usize) -> Option<Vec<f32>> {
         let first = self.progress.first()?;
         let shared = if first.tokens { 0 } else { first.out.outputs };
@@ -231,9 +226,19 @@ impl NativeModel {
         dense(&head.pool.forward(input), Some(&head.hidden), &head.out)
     }
 
+    /// Head `index`'s chunk shape `[H, A]`.
+    pub fn chunk_shape(&self, index: usize) -> [usize; 2] {
+        self.heads[index].shape
+    }
+
     /// How many action heads the model has.
     pub fn heads(&self) -> usize {
         self.heads.len()
+    }
+
+    /// Tokens per sample and their width, `(T, D)`.
+    pub fn token_shape(&self) -> (usize, usize) {
+        self.backbone.shape()
     }
 
     /// Values in one sample's tokens, `T·D`.

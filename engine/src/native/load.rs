@@ -1,0 +1,100 @@
+//! A model's parts as the native engine is built from them, and a model folder read into it
+//! with every check the tch loader makes: the format, the fingerprint each head records of
+//! its backbone, and each tensor's name and shape.
+
+use std::path::Path;
+
+use super::NativeModel;
+use crate::file::{
+    CheckpointError, HeadInput, MODEL_FILE, ModelFile, PolicyKind, SINGLE_HEAD, err, part_file,
+    read_model_file,
+};
+use crate::weights::Weights;
+
+/// A model's weights, part by part, in the order its outputs come.
+pub struct Parts {
+    pub backbone: Weights,
+    /// The shared progress head and the skills it covers (MuST).
+    pub progress: Option<(Weights, usize)>,
+    /// The own progress outputs of skills added later, in `skills` order.
+    pub own_progress: Vec<Weights>,
+    /// The action heads in `skills` order (one, `all`, for a single-head model), each with
+    /// what it reads.
+    pub heads: Vec<(Weights, HeadInput)>,
+}
+
+impl NativeModel {
+    /// The model in folder `dir` (see `backbone::checkpoint` for its layout), with its
+    /// `model.toml`.
+    pub fn load(dir: &Path) -> Result<(NativeModel, ModelFile), CheckpointError> {
+        let file = read_model_file(dir)?;
+        let toml_path = dir.join(MODEL_FILE);
+        let kind = file.kind(&toml_path)?;
+        let own = file.own_progress();
+        if kind != PolicyKind::Must && !own.is_empty() {
+            return Err(err(&toml_path, "only a MuST model has progress outputs"));
+        }
+        let backbone = Weights::read(&dir.join(part_file("backbone")))?;
+        let fp = backbone.fingerprint();
+        if fp != file.backbone_fingerprint {
+            return Err(err(
+                &dir.join(part_file("backbone")),
+                format!(
+                    "backbone fingerprint is {fp}, but model.toml records {}",
+                    file.backbone_fingerprint
+                ),
+            ));
+        }
+        let head_names: Vec<String> = match kind {
+            PolicyKind::Must => file.skills.clone(),
+            PolicyKind::SingleHead => vec![SINGLE_HEAD.to_string()],
+        };
+        let mut heads = Vec::new();
+        for name in &head_names {
+            let entry = file.heads.get(name).ok_or_else(|| {
+                err(
+                    &toml_path,
+                    format!("no [heads.{name}] entry for head `{name}`"),
+                )
+            })?;
+            let path = dir.join("heads").join(part_file(name));
+            if entry.backbone_fingerprint != fp {
+                return Err(err(
+                    &path,
+                    format!(
+                        "head `{name}` was trained on backbone {}, but this backbone is {fp}",
+                        entry.backbone_fingerprint
+                    ),
+                ));
+            }
+            heads.push((
+                Weights::read(&path)?,
+                entry.reads.unwrap_or(HeadInput::Readouts),
+            ));
+        }
+        if let Some(extra) = file.heads.keys().find(|k| !head_names.contains(k)) {
+            return Err(err(
+                &toml_path,
+                format!("[heads.{extra}] names a head the model does not have"),
+            ));
+        }
+        let progress = match kind {
+            PolicyKind::Must => Some((
+                Weights::read(&dir.join(part_file("progress")))?,
+                file.skills.len() - own.len(),
+            )),
+            PolicyKind::SingleHead => None,
+        };
+        let own_progress = own
+            .iter()
+            .map(|name| Weights::read(&dir.join("progress").join(part_file(name))))
+            .collect::<Result<_, _>>()?;
+        let parts = Parts {
+            backbone,
+            progress,
+            own_progress,
+            heads,
+        };
+        Ok((NativeModel::from_parts(&file.config, parts)?, file))
+    }
+}
