@@ -6,13 +6,12 @@
 # go to `must bench-serve` (e.g. --json).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source scripts/env.sh
-cargo build --release -p must --bin must
+bash scripts/light-build.sh
 MODEL="${MODEL:-models/default}"
 DIR="$(mktemp -d)"
 ADDR="${ADDR:-unix:$DIR/must.sock}"
 echo "cpu: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | sed 's/^ //'), $(nproc) cores" >&2
-./target/release/must serve --model "$MODEL" --listen "$ADDR" &
+./target/light/must serve --model "$MODEL" --listen "$ADDR" &
 PID=$!
 trap 'kill $PID 2>/dev/null || true; rm -rf "$DIR"' EXIT
 # Ready once the socket accepts.
@@ -24,5 +23,5 @@ for _ in $(seq 300); do
     kill -0 $PID 2>/dev/null || { echo "must serve stopped" >&2; exit 1; }
     sleep 0.1
 done
-./target/release/must bench-serve --server "$ADDR" --clients "${CLIENTS:-8}" \
+./target/light/must bench-serve --server "$ADDR" --clients "${CLIENTS:-8}" \
     --requests "${REQUESTS:-100000}" --server-pid $PID "$@"

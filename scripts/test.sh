@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
-# Set up (libtorch, once) and run every test of the workspace, optimized.
+# Set up (libtorch, once), build both builds, and run every test of the workspace, optimized.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# The light build (no libtorch) first, which tests/tests/light_build.rs checks against the
+# full one.
+bash scripts/light-build.sh
 source scripts/env.sh
 # The plugin tests load the built cdylibs and run the `must` binary: build them all first.
 cargo build --release --workspace --all-targets

@@ -9,6 +9,9 @@ spec:
   template:
     spec:
       restartPolicy: Never
+      # The image runs as user 10001 (Dockerfile): its group may write the results volume.
+      securityContext:
+        fsGroup: 10001
       containers:
         - name: merge
           image: must:latest

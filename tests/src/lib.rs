@@ -37,7 +37,7 @@ pub fn lib_path(name: &str) -> PathBuf {
 }
 
 /// The crates the `must` binary is built from (the workspace's, beside the registry's).
-const HOST_CRATES: [&str; 4] = ["host", "backbone", "skill-api", "atomic-fs"];
+const HOST_CRATES: [&str; 5] = ["host", "engine", "backbone", "skill-api", "atomic-fs"];
 /// The plugins the `must` binary loads from its own folder.
 const BUILT_IN_SKILLS: [&str; 5] = ["flip", "pick", "pack", "push", "center"];
 
@@ -62,6 +62,31 @@ pub fn must_bin() -> PathBuf {
             p
         })
         .clone()
+}
+
+/// The light build's `must` (no libtorch: `scripts/light-build.sh`, in `target/light/`),
+/// checked to be newer than its sources, and its plugins beside it newer than theirs.
+pub fn light_bin() -> PathBuf {
+    let dir = build_dir()
+        .parent()
+        .expect("<target>/<profile>")
+        .join("light");
+    let p = dir.join("must");
+    assert!(
+        p.exists(),
+        "{} is missing: build it first with `bash scripts/light-build.sh` (scripts/test.sh does)",
+        p.display()
+    );
+    assert_fresh(&p, &["host", "engine", "skill-api", "atomic-fs"]);
+    for skill in BUILT_IN_SKILLS {
+        let lib = dir.join(format!(
+            "libmust_skill_{skill}.{}",
+            std::env::consts::DLL_EXTENSION
+        ));
+        assert!(lib.exists(), "{} is missing", lib.display());
+        assert_fresh(&lib, &[&format!("skills/{skill}"), "skill-api"]);
+    }
+    p
 }
 
 /// Panic unless `built` is newer than every file under the `src` folders of `crates`

@@ -205,6 +205,10 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     let disturbances =
         Disturbances::of_flags(&args.disturb, args.disturb_rate, &sequence, &task.path)?;
+    if args.policy == Policy::Model {
+        // Where the model runs, checked before anything is written.
+        args.batch.inference.resolve(args.device.resolve()?)?;
+    }
     crate::eval::log::refuse_earlier_run(&args.out, args.resume)?;
     create_dir(&args.out)?;
 

@@ -91,6 +91,17 @@ must regress --model models/with-{name} --skill {name} --plugins DIR/target/rele
 
 `must skills` lists `{name}` as untrained against `--model models/default` and as expanded
 against the new model; `must regress` checks it against the floor in its descriptor.
+
+## Its regression suite in this crate's own CI
+
+Commit the expanded model (`models/with-{name}`) here. CI then needs no libtorch: the light
+build of `must` (plain Rust, the shipped plugins beside it) runs the suite, with this crate
+built first (`cargo build --release`):
+
+```
+git clone --depth 1 MUST_REPOSITORY must && bash must/scripts/light-build.sh
+must/target/light/must regress --model models/with-{name} --skill {name} --plugins target/release
+```
 "#
     );
     vec![

@@ -1,0 +1,164 @@
+//! The build without libtorch (`scripts/light-build.sh`): it links no libtorch, stays
+//! small, has no tch in its dependency tree, refuses what needs libtorch in one line, and
+//! gives the same report as the full build, episode for episode.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+use must_tests::{light_bin, must_bin, repo_root};
+
+fn run(bin: &Path, args: &[&str]) -> Output {
+    Command::new(bin)
+        .args(args)
+        .current_dir(repo_root())
+        .output()
+        .expect("run must")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[test]
+fn the_light_binary_links_no_libtorch_and_is_small() {
+    let bin = light_bin();
+    let ldd = Command::new("ldd").arg(&bin).output().expect("run ldd");
+    let libs = String::from_utf8_lossy(&ldd.stdout).into_owned();
+    assert!(ldd.status.success(), "ldd: {}", stderr(&ldd));
+    assert!(libs.contains("libc.so"), "ldd lists no libc: {libs}");
+    for torch in ["libtorch", "libc10", "libgomp", "libstdc++"] {
+        assert!(
+            !libs.contains(torch),
+            "the light build links {torch}:\n{libs}"
+        );
+    }
+    let size = std::fs::metadata(&bin).expect("the binary").len();
+    assert!(
+        size <= 25 << 20,
+        "the light binary is {size} bytes, over 25 MiB"
+    );
+    // The full build, which the same check must tell apart, does link libtorch.
+    let full = Command::new("ldd")
+        .arg(must_bin())
+        .output()
+        .expect("run ldd");
+    assert!(String::from_utf8_lossy(&full.stdout).contains("libtorch"));
+}
+
+/// The crates `must` is built from, without its default features and with `features`.
+fn dependency_tree(features: &[&str]) -> String {
+    let mut cmd = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()));
+    cmd.args([
+        "tree",
+        "--locked",
+        "--offline",
+        "-p",
+        "must",
+        "-e",
+        "normal",
+    ])
+    .arg("--no-default-features")
+    .args(["--prefix", "none", "--format", "{p}"])
+    .current_dir(repo_root());
+    for f in features {
+        cmd.args(["--features", f]);
+    }
+    let out = cmd.output().expect("run cargo tree");
+    assert!(out.status.success(), "cargo tree: {}", stderr(&out));
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+#[test]
+fn the_light_builds_dependency_tree_has_no_tch() {
+    let names = |tree: &str| -> Vec<String> {
+        tree.lines()
+            .filter_map(|l| l.split_whitespace().next().map(str::to_string))
+            .collect()
+    };
+    let light = names(&dependency_tree(&[]));
+    assert!(light.iter().any(|n| n == "engine"), "{light:?}");
+    for heavy in ["tch", "torch-sys", "backbone"] {
+        assert!(
+            !light.iter().any(|n| n == heavy),
+            "the light build depends on {heavy}"
+        );
+    }
+    let full = names(&dependency_tree(&["train"]));
+    assert!(full.iter().any(|n| n == "torch-sys"), "{full:?}");
+}
+
+#[test]
+fn the_light_build_refuses_what_needs_libtorch_in_one_line() {
+    let bin = light_bin();
+    let dir = tempfile::tempdir().expect("temp dir");
+    let out = dir.path().join("eval");
+    let train = run(&bin, &["train", "--data", "data/x", "--out", "models/x"]);
+    assert_eq!(train.status.code(), Some(2), "{}", stderr(&train));
+    assert!(stderr(&train).contains("unrecognized subcommand 'train'"));
+    for (flag, value) in [("--inference", "libtorch"), ("--device", "cuda")] {
+        let o = run(
+            &bin,
+            &[
+                "eval",
+                "--task",
+                "tasks/pick-n-pack.toml",
+                "--policy",
+                "model",
+                "--model",
+                "models/default",
+                "--episodes-per-goal",
+                "1",
+                "--out",
+                out.to_str().expect("utf-8 path"),
+                flag,
+                value,
+            ],
+        );
+        let e = stderr(&o);
+        assert!(!o.status.success());
+        assert_eq!(e.trim().lines().count(), 1, "{e}");
+        assert!(e.contains(flag) && e.contains("--features train"), "{e}");
+        assert!(!out.exists(), "a refused run wrote {}", out.display());
+    }
+}
+
+/// A report as JSON (it holds no times: the same episodes give the same report).
+fn report_of(report: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(report).expect("a report");
+    serde_json::from_str(&text).expect("json")
+}
+
+#[test]
+fn the_light_build_gives_the_full_builds_report() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let mut reports = Vec::new();
+    for (name, bin) in [("light", light_bin()), ("full", must_bin())] {
+        let out = dir.path().join(name);
+        let o = run(
+            &bin,
+            &[
+                "eval",
+                "--task",
+                "tasks/pick-n-pack.toml",
+                "--policy",
+                "model",
+                "--model",
+                "models/default",
+                "--model",
+                "models/single-head",
+                "--episodes-per-goal",
+                "1",
+                "--seed",
+                "1000",
+                "--out",
+                out.to_str().expect("utf-8 path"),
+            ],
+        );
+        assert!(o.status.success(), "{name}: {}", stderr(&o));
+        reports.push(report_of(&out.join("report.json")));
+    }
+    let episodes = |r: &serde_json::Value| r["episode_results"].as_array().map(Vec::len);
+    assert_eq!(episodes(&reports[0]), Some(4));
+    assert_eq!(episodes(&reports[0]["baselines"][0]), Some(4));
+    assert_eq!(reports[0], reports[1], "the two builds' reports differ");
+}
