@@ -13,7 +13,7 @@ pub const USAGE: u8 = 2;
 /// Some episodes failed through a plugin fault (a panic, a refusal, a crash, a time-out).
 pub const PLUGIN_FAULT: u8 = 3;
 /// An in-process plugin call hung and the run stopped with what it had finished.
-pub const HANG: u8 = 4;
+pub const HANG: u8 = plugins::watchdog::HUNG_EXIT;
 /// The run itself failed where the request was good: the disk full or failing, memory
 /// exhausted, a training that diverged.
 pub const RUNTIME: u8 = 5;

@@ -1,6 +1,7 @@
 //! The `must` host: plugin registry, the rapier cell, datasets, evaluation and reports.
 
-pub mod cell;
+/// The rapier cell (the `cell` crate).
+pub use cell;
 pub mod cli;
 pub mod dataset;
 pub mod device;
@@ -12,9 +13,10 @@ pub mod frozen;
 /// Files and folders that appear whole or not at all (the workspace's one scheme).
 pub use atomic_fs as fsutil;
 pub mod parallel;
-pub mod perception;
+pub use cell::perception;
 pub mod plot;
-pub mod plugins;
+/// The plugin host (the `plugins` crate).
+pub use plugins;
 pub mod progss;
 pub mod serve;
 pub mod shard;

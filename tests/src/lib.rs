@@ -37,7 +37,15 @@ pub fn lib_path(name: &str) -> PathBuf {
 }
 
 /// The crates the `must` binary is built from (the workspace's, beside the registry's).
-const HOST_CRATES: [&str; 5] = ["host", "engine", "backbone", "skill-api", "atomic-fs"];
+const HOST_CRATES: [&str; 7] = [
+    "host",
+    "cell",
+    "plugins",
+    "engine",
+    "backbone",
+    "skill-api",
+    "atomic-fs",
+];
 /// The plugins the `must` binary loads from its own folder.
 const BUILT_IN_SKILLS: [&str; 5] = ["flip", "pick", "pack", "push", "center"];
 
@@ -77,7 +85,17 @@ pub fn light_bin() -> PathBuf {
         "{} is missing: build it first with `bash scripts/light-build.sh` (scripts/test.sh does)",
         p.display()
     );
-    assert_fresh(&p, &["host", "engine", "skill-api", "atomic-fs"]);
+    assert_fresh(
+        &p,
+        &[
+            "host",
+            "cell",
+            "plugins",
+            "engine",
+            "skill-api",
+            "atomic-fs",
+        ],
+    );
     for skill in BUILT_IN_SKILLS {
         let lib = dir.join(format!(
             "libmust_skill_{skill}.{}",

@@ -143,7 +143,13 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     // trained in it.
     let out = args.out.display().to_string();
     for p in ds.manifest.skills.iter().filter_map(|s| reg.get(&s.name)) {
-        p.check_head_shape(&ModelConfig::small(), &out)?;
+        p.check_head_shape(
+            [
+                ModelConfig::small().chunk_len,
+                ModelConfig::small().action_dim,
+            ],
+            &out,
+        )?;
     }
     if let Some(shard) = ds.manifest.shard {
         anyhow::bail!(

@@ -86,7 +86,10 @@ impl LoopSettings {
 /// must be the model's, and the plugin must be at the version whose demonstrations
 /// trained the head (a changed expert or success test makes a head stale).
 fn check_head(file: &ModelFile, dir: &Path, p: &Plugin, model: &LoadedModel) -> anyhow::Result<()> {
-    p.check_head_shape(&model.config, &dir.display().to_string())?;
+    p.check_head_shape(
+        [model.config.chunk_len, model.config.action_dim],
+        &dir.display().to_string(),
+    )?;
     if let Some(entry) = file.heads.get(p.name())
         && !entry.skill_version.is_empty()
         && entry.skill_version != p.version()

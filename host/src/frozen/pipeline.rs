@@ -103,7 +103,10 @@ fn check(
         ),
         _ => {}
     }
-    plugin.check_head_shape(&file.config, &model.to_string())?;
+    plugin.check_head_shape(
+        [file.config.chunk_len, file.config.action_dim],
+        &model.to_string(),
+    )?;
     if let Some(task) = task {
         if !task.sequence.iter().any(|s| s == req.skill) {
             anyhow::bail!(

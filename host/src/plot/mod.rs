@@ -3,14 +3,13 @@
 //!
 //! Drawn by plotters into an in-memory bitmap with an embedded font (DejaVu Sans Mono,
 //! `host/assets`), so nothing depends on the fonts a machine happens to have; encoded by
-//! `image` and written atomically. The numbers themselves go to a CSV or JSON beside each
+//! `png` and written atomically. The numbers themselves go to a CSV or JSON beside each
 //! plot.
 
 use std::ops::Range;
 use std::path::Path;
 use std::sync::Once;
 
-use image::RgbImage;
 use plotters::prelude::*;
 use plotters::style::FontStyle;
 
@@ -85,19 +84,16 @@ impl LinePlot {
 
     /// Render at `width × height` pixels to a PNG at `path` (written atomically).
     pub fn save(&self, path: &Path, width: u32, height: u32) -> anyhow::Result<()> {
-        let img = self
+        let rgb = self
             .render(width, height)
             .map_err(|e| anyhow::anyhow!("drawing {}: {e}", path.display()))?;
-        let mut bytes = Vec::new();
-        img.write_to(
-            &mut std::io::Cursor::new(&mut bytes),
-            image::ImageFormat::Png,
-        )
-        .map_err(|e| anyhow::anyhow!("encoding {}: {e}", path.display()))?;
+        let bytes = png_of(&rgb, width, height)
+            .map_err(|e| anyhow::anyhow!("encoding {}: {e}", path.display()))?;
         crate::fsutil::write_atomic(path, &bytes)
     }
 
-    fn render(&self, width: u32, height: u32) -> Result<RgbImage, Box<dyn std::error::Error>> {
+    /// The plot as RGB pixels, row-major.
+    fn render(&self, width: u32, height: u32) -> Result<Vec<u8>, Box<dyn std::error::Error>> {
         register_font();
         let mut buf = vec![255u8; (width * height * 3) as usize];
         {
@@ -187,8 +183,20 @@ impl LinePlot {
                 .draw()?;
             root.present()?;
         }
-        RgbImage::from_raw(width, height, buf).ok_or_else(|| "bitmap size mismatch".into())
+        Ok(buf)
     }
+}
+
+/// An RGB image `width × height` (row-major) as PNG bytes.
+fn png_of(rgb: &[u8], width: u32, height: u32) -> Result<Vec<u8>, png::EncodingError> {
+    let mut bytes = Vec::new();
+    let mut encoder = png::Encoder::new(&mut bytes, width, height);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder.write_header()?;
+    writer.write_image_data(rgb)?;
+    writer.finish()?;
+    Ok(bytes)
 }
 
 #[cfg(test)]
@@ -203,14 +211,22 @@ mod tests {
         p.marks = vec![(3.0, "drop".into())];
         p.spans_label = "chosen".into();
         let img = p.render(400, 240).unwrap();
-        let has = |c: RGBColor| img.pixels().any(|px| px.0 == [c.0, c.1, c.2]);
+        let pixels = || img.chunks_exact(3);
+        let has = |c: RGBColor| pixels().any(|px| px == [c.0, c.1, c.2]);
         assert!(has(PALETTE[0]), "the line is drawn");
         assert!(has(PALETTE[1]), "the span is drawn");
         // Text is anti-aliased: grey pixels that are neither white, black nor a palette colour.
-        let grey = img
-            .pixels()
-            .filter(|px| px.0[0] == px.0[1] && px.0[1] == px.0[2] && px.0[0] > 40 && px.0[0] < 200)
+        let grey = pixels()
+            .filter(|px| px[0] == px[1] && px[1] == px[2] && px[0] > 40 && px[0] < 200)
             .count();
         assert!(grey > 50, "labels are drawn ({grey} grey pixels)");
+        // The PNG holds the same pixels.
+        let png = png_of(&img, 400, 240).unwrap();
+        let mut reader = png::Decoder::new(std::io::Cursor::new(png))
+            .read_info()
+            .unwrap();
+        let mut back = vec![0; reader.output_buffer_size().unwrap()];
+        reader.next_frame(&mut back).unwrap();
+        assert_eq!(back, img);
     }
 }

@@ -19,7 +19,7 @@ use skill_api::{
 use super::child::{Child, Hello, Member, Process};
 use super::wire::{self, Reader, Request, Writer};
 use super::zygote::{MAX_MEMBERS, Zygote};
-use crate::plugins::{FaultKind, PluginFault};
+use crate::{FaultKind, PluginFault};
 
 /// How isolated plugins are run.
 #[derive(Clone, Copy, Debug)]

@@ -498,7 +498,7 @@ mod tests {
     use super::*;
 
     fn view() -> CellView {
-        let g = crate::cell::geometry();
+        let g = cell::geometry();
         CellView {
             step: 77,
             geometry: g,

@@ -5,8 +5,8 @@ use std::path::Path;
 use serde::Deserialize;
 use skill_api::{ObjectShape, ObjectSpec};
 
-/// The catalogue shipped with the host (`host/data/objects.toml`).
-pub const BUILTIN_OBJECTS: &str = include_str!("../../data/objects.toml");
+/// The catalogue shipped with the host (`cell/data/objects.toml`).
+pub const BUILTIN_OBJECTS: &str = include_str!("../data/objects.toml");
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -48,7 +48,7 @@ pub struct Catalogue {
 impl Catalogue {
     /// The built-in catalogue.
     pub fn builtin() -> Catalogue {
-        Catalogue::parse(BUILTIN_OBJECTS, Path::new("host/data/objects.toml"))
+        Catalogue::parse(BUILTIN_OBJECTS, Path::new("cell/data/objects.toml"))
             .expect("the built-in object catalogue is valid")
     }
 

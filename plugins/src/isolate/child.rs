@@ -15,7 +15,7 @@ use std::time::Duration;
 use super::remote::Limits;
 use super::wire::{self, Reader, Request, Writer};
 use super::zygote::{CallPage, Zygote, describe_status};
-use crate::plugins::{FaultKind, PluginFault};
+use crate::{FaultKind, PluginFault};
 
 /// Lines of a child's stderr kept for the reason of its death.
 const TAIL_LINES: usize = 40;

@@ -25,7 +25,7 @@
 //! training sample of a dataset recorded through a noisy camera (datasets keep what the
 //! camera saw), so training and acting see the same.
 
-use crate::cell::{HEIGHT, Image, WIDTH, class, neighbours4};
+use crate::{HEIGHT, Image, WIDTH, class, neighbours4};
 
 /// Object components smaller than this many pixels are specks.
 pub const SPECK: usize = 3;
@@ -38,7 +38,7 @@ const WALL_BORDER: usize = 3;
 
 /// Height units of the image per millimetre.
 fn units(mm: f32) -> f32 {
-    mm * 255.0 / (crate::cell::MAX_HEIGHT * 1000.0)
+    mm * 255.0 / (crate::MAX_HEIGHT * 1000.0)
 }
 
 /// Clean the class mask (and the holes' heights) of `img` in place.

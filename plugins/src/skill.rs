@@ -78,18 +78,19 @@ impl std::fmt::Debug for Plugin {
 
 impl Plugin {
     /// Refuse, naming the file, a plugin whose declared action chunk is not the shape the
-    /// heads of `model` (a model of config `cfg`) give.
-    pub fn check_head_shape(&self, cfg: &engine::ModelConfig, model: &str) -> anyhow::Result<()> {
+    /// heads of `model` give, `[chunk_len, action_dim]`.
+    pub fn check_head_shape(&self, shape: [i64; 2], model: &str) -> anyhow::Result<()> {
         let head = self.descriptor.head;
-        if head.chunk_len as i64 != cfg.chunk_len || head.action_dim as i64 != cfg.action_dim {
+        let [chunk_len, action_dim] = shape;
+        if head.chunk_len as i64 != chunk_len || head.action_dim as i64 != action_dim {
             anyhow::bail!(
                 "{}: skill `{}` declares a head of {} x {} actions, but the heads of {model} are {} x {}",
                 self.path.display(),
                 self.name(),
                 head.chunk_len,
                 head.action_dim,
-                cfg.chunk_len,
-                cfg.action_dim
+                chunk_len,
+                action_dim
             );
         }
         Ok(())

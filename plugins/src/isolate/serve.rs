@@ -18,7 +18,7 @@ use skill_api::SkillError;
 
 use super::wire::{self, Reader, Request, Writer};
 use super::zygote::CallPage;
-use crate::plugins::{Plugin, SkillHandle, registry};
+use crate::{Plugin, SkillHandle, registry};
 
 /// Bytes of this process's address space now, from `/proc/self/statm`.
 fn address_space() -> Option<u64> {
@@ -343,7 +343,7 @@ fn write_tests_many(
 }
 
 /// A call's fault as the skill's error, as it would come back in process.
-fn skill_error(f: crate::plugins::PluginFault) -> SkillError {
+fn skill_error(f: crate::PluginFault) -> SkillError {
     SkillError::Invalid(f.message.into())
 }
 

@@ -7,8 +7,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
-/// Exit status of a run stopped because an in-process plugin call hung.
-pub const HUNG_EXIT: u8 = crate::exit::HANG;
+/// Exit status of a run stopped because an in-process plugin call hung (`must`'s exit
+/// statuses take theirs from here).
+pub const HUNG_EXIT: u8 = 4;
 
 /// One thread's call in flight.
 struct Slot {
