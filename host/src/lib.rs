@@ -1,25 +1,15 @@
-//! The `must` host: plugin registry, the rapier cell, datasets, evaluation and reports.
+//! The `must` command line, and the crates it is made of under the names the commands and
+//! the tests use: the rapier [`cell`], the plugin host ([`plugins`]), the plain-Rust model
+//! ([`engine`]), the episodes, datasets, evaluation and server ([`episodes`]' modules), and
+//! with the `train` feature the training crate's ([`train`], [`frozen`]).
 
-/// The rapier cell (the `cell` crate).
-pub use cell;
 pub mod cli;
-pub mod dataset;
-pub mod device;
-pub mod episode;
-pub mod eval;
-pub mod exit;
-#[cfg(feature = "train")]
-pub mod frozen;
-/// Files and folders that appear whole or not at all (the workspace's one scheme).
-pub use atomic_fs as fsutil;
-pub mod parallel;
-pub use cell::perception;
-pub mod plot;
-/// The plugin host (the `plugins` crate).
+
+pub use cell::{self, perception};
+pub use engine;
+pub use episodes::{
+    dataset, device, episode, eval, exit, fsutil, parallel, plot, progss, serve, shard, task,
+};
 pub use plugins;
-pub mod progss;
-pub mod serve;
-pub mod shard;
-pub mod task;
 #[cfg(feature = "train")]
-pub mod train;
+pub use training::{frozen, train};

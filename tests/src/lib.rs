@@ -37,10 +37,12 @@ pub fn lib_path(name: &str) -> PathBuf {
 }
 
 /// The crates the `must` binary is built from (the workspace's, beside the registry's).
-const HOST_CRATES: [&str; 7] = [
+const HOST_CRATES: [&str; 9] = [
     "host",
     "cell",
     "plugins",
+    "episodes",
+    "training",
     "engine",
     "backbone",
     "skill-api",

@@ -30,7 +30,7 @@ impl Engine {
                 d.name()
             ),
         };
-        if resolved == Engine::Libtorch && !cfg!(feature = "train") {
+        if resolved == Engine::Libtorch && !cfg!(feature = "libtorch") {
             anyhow::bail!(
                 "--inference libtorch: this build of must has no libtorch (it was built without the `train` feature); use --inference native, or build it with `--features train`"
             );
@@ -50,7 +50,7 @@ impl Engine {
 /// The network that computes a loaded model's passes.
 pub enum Net {
     Native(NativeModel),
-    #[cfg(feature = "train")]
+    #[cfg(feature = "libtorch")]
     Libtorch(backbone::Model),
 }
 
@@ -71,7 +71,7 @@ impl LoadedModel {
     /// The model in `dir`, for `engine` (resolved) on `device`.
     pub fn load(dir: &Path, device: Device, engine: Engine) -> anyhow::Result<LoadedModel> {
         let (net, file) = match engine {
-            #[cfg(feature = "train")]
+            #[cfg(feature = "libtorch")]
             Engine::Libtorch => {
                 let (model, file) = backbone::load(dir, device.tch())?;
                 (Net::Libtorch(model), file)
@@ -106,7 +106,7 @@ impl LoadedModel {
     pub fn engine(&self) -> Engine {
         match self.net {
             Net::Native(_) => Engine::Native,
-            #[cfg(feature = "train")]
+            #[cfg(feature = "libtorch")]
             Net::Libtorch(_) => Engine::Libtorch,
         }
     }

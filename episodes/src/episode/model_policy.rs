@@ -93,7 +93,7 @@ struct Trunk {
 
 /// The backbone's output tokens `[B, T, D]`, where the pass that made them keeps them.
 enum Tokens {
-    #[cfg(feature = "train")]
+    #[cfg(feature = "libtorch")]
     Libtorch(tch::Tensor),
     /// Row-major, `T·D` values a row.
     Native(Vec<f32>),
@@ -184,7 +184,7 @@ impl ModelPolicy<'_> {
                     progress,
                 }
             }
-            #[cfg(feature = "train")]
+            #[cfg(feature = "libtorch")]
             Net::Libtorch(model) => {
                 let (tokens, progress) = super::libtorch_passes::trunk(model, looks, columns);
                 Trunk {
@@ -270,11 +270,11 @@ impl ModelPolicy<'_> {
                     })
                     .collect()
             }
-            #[cfg(feature = "train")]
+            #[cfg(feature = "libtorch")]
             (Tokens::Libtorch(tokens), Net::Libtorch(model)) => {
                 super::libtorch_passes::heads(model, tokens, heads)
             }
-            #[cfg(feature = "train")]
+            #[cfg(feature = "libtorch")]
             _ => unreachable!("a pass's tokens come from the model's own engine"),
         }
     }

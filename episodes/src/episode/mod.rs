@@ -3,7 +3,7 @@
 mod disturb;
 mod ensemble;
 pub mod handover;
-#[cfg(feature = "train")]
+#[cfg(feature = "libtorch")]
 mod libtorch_passes;
 mod loaded_model;
 mod model_policy;
@@ -21,7 +21,8 @@ pub use self::handover::Handover;
 pub use self::loaded_model::{Engine, LoadedModel, Net};
 pub use self::model_policy::{Inference, ModelPolicy};
 pub(crate) use self::model_policy::{Inferred, Look};
-pub(crate) use self::model_runner::{LoopSetup, ModelEpisode, Sight, Tick};
+pub use self::model_runner::LoopSetup;
+pub(crate) use self::model_runner::{ModelEpisode, Sight, Tick};
 pub use self::model_runner::{Seen, run_model, run_model_observed};
 pub use self::perturb::{Perturbation, Perturber};
 pub use self::record::{

@@ -31,7 +31,7 @@ pub struct Seen<'a> {
 /// How an episode runs its closed loop, whatever computes its inferences (the model in
 /// this process, or a policy server, `eval --policy remote`).
 #[derive(Clone, Debug)]
-pub(crate) struct LoopSetup {
+pub struct LoopSetup {
     pub infer_every: usize,
     pub ensemble: Option<f32>,
     pub goal_mode: GoalMode,

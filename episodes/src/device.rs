@@ -18,7 +18,7 @@ impl Device {
     }
 
     /// The same device as tch names it.
-    #[cfg(feature = "train")]
+    #[cfg(feature = "libtorch")]
     pub fn tch(self) -> tch::Device {
         match self {
             Device::Cpu => tch::Device::Cpu,
@@ -30,14 +30,14 @@ impl Device {
 /// Give libtorch the machine's cores as its intra-op threads (its own default can
 /// oversubscribe a small machine); nothing to do in a build without libtorch.
 pub fn init_threads() {
-    #[cfg(feature = "train")]
+    #[cfg(feature = "libtorch")]
     backbone::init_threads();
 }
 
 /// Run `f` with libtorch held to one intra-op thread, on a thread that shares a core with
 /// other forward passes; the plain-Rust engine is single-threaded anyway.
 pub fn with_one_libtorch_thread<T>(f: impl FnOnce() -> T) -> T {
-    #[cfg(feature = "train")]
+    #[cfg(feature = "libtorch")]
     tch::set_num_threads(1);
     f()
 }
@@ -48,14 +48,14 @@ pub struct LibtorchThreads(#[allow(dead_code)] i32);
 
 impl LibtorchThreads {
     pub fn save() -> LibtorchThreads {
-        #[cfg(feature = "train")]
+        #[cfg(feature = "libtorch")]
         return LibtorchThreads(tch::get_num_threads());
-        #[cfg(not(feature = "train"))]
+        #[cfg(not(feature = "libtorch"))]
         LibtorchThreads(1)
     }
 
     pub fn restore(self) {
-        #[cfg(feature = "train")]
+        #[cfg(feature = "libtorch")]
         tch::set_num_threads(self.0);
     }
 }

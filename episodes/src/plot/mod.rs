@@ -2,7 +2,7 @@
 //! and a legend, so a plot reads on its own.
 //!
 //! Drawn by plotters into an in-memory bitmap with an embedded font (DejaVu Sans Mono,
-//! `host/assets`), so nothing depends on the fonts a machine happens to have; encoded by
+//! `episodes/assets`), so nothing depends on the fonts a machine happens to have; encoded by
 //! `png` and written atomically. The numbers themselves go to a CSV or JSON beside each
 //! plot.
 

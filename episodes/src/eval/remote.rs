@@ -23,7 +23,7 @@ use crate::serve::protocol::{Goal, ImageInput, Observation, ToolState};
 use crate::task::{GoalMode, Task};
 
 /// A policy server, as the episodes use it.
-pub(crate) struct Remote {
+pub struct Remote {
     pub address: Address,
     /// The task's skills, as each session is opened with.
     pub sequence: Vec<String>,
@@ -162,7 +162,7 @@ impl Remote {
 /// numbered `wanted` and hands each to `on_done` as it finishes, in the order asked for.
 /// A server that cannot be reached, or that refuses a request, stops the run.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn run(
+pub fn run(
     sequence: &[&Plugin],
     remote: &Remote,
     task: &Task,

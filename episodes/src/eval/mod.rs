@@ -20,7 +20,7 @@ pub(crate) use self::lockstep::Shared;
 pub use self::lockstep::{Timing, in_flight as episodes_in_flight, run as run_model_episodes};
 pub use self::merge::merge_reports;
 pub use self::model::Engine;
-pub(crate) use self::remote::{Remote, run as run_remote_episodes};
+pub use self::remote::{Remote, run as run_remote_episodes};
 pub use self::report::{
     ClosedLoop, Comparison, EpisodeEntry, Figure, Report, SegmentNames, Summary, summarize,
 };

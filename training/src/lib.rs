@@ -1,0 +1,9 @@
+//! Training in tch: MuST and the single-head baseline from a dataset ([`train`]: batches,
+//! Adam with resumable moments, checkpoints, data-parallel shares), and a skill added to or
+//! refined on a trained model with its backbone frozen ([`frozen`]: `expand`, `finetune`).
+
+pub mod frozen;
+pub mod train;
+
+pub use cell::{self, perception};
+pub use episodes::{dataset, episode, eval, exit, fsutil, plot, plugins, shard, task};
