@@ -1,7 +1,7 @@
 //! Episodes in the cell and what is made of them: tasks and their sequences ([`task`]),
 //! ProGSS ([`progss`]), the experts' and the models' closed loops ([`episode`]), datasets
 //! with their progress labels ([`dataset`]), evaluation and its reports ([`eval`], [`plot`]),
-//! shards of a run ([`shard`]) and the policy server for a robot's controller ([`serve`]).
+//! per-skill regression ([`regress`]), shards of a run ([`shard`]) and the policy server for a robot's controller ([`serve`]).
 //!
 //! A model runs through the plain-Rust engine (the `engine` crate) on the CPU, or with the
 //! `libtorch` feature through tch ([`episode::LoadedModel`]).
@@ -14,6 +14,7 @@ pub mod exit;
 pub mod parallel;
 pub mod plot;
 pub mod progss;
+pub mod regress;
 pub mod serve;
 pub mod shard;
 pub mod task;

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use skill_api::Corner;
 
-use crate::cell::Catalogue;
+use crate::cell::{Catalogue, ObjectKind};
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -144,6 +144,34 @@ pub fn instruction(goal: skill_api::Corner) -> String {
         "pack the object into the {} corner",
         goal.name().replace('-', " ")
     )
+}
+
+/// Objects named on the command line, or the task's own.
+pub fn resolve_objects(
+    names: &[String],
+    task: &Task,
+    catalogue: &Catalogue,
+) -> anyhow::Result<Vec<ObjectKind>> {
+    let names = if names.is_empty() {
+        &task.objects
+    } else {
+        names
+    };
+    if names.is_empty() {
+        anyhow::bail!(
+            "no objects: give --objects or list `objects` in {}",
+            task.path.display()
+        );
+    }
+    names
+        .iter()
+        .map(|n| {
+            catalogue
+                .get(n)
+                .cloned()
+                .map_err(|e| anyhow::anyhow!("--objects: {e}"))
+        })
+        .collect()
 }
 
 #[cfg(test)]

@@ -8,7 +8,8 @@ pub mod cli;
 pub use cell::{self, perception};
 pub use engine;
 pub use episodes::{
-    dataset, device, episode, eval, exit, fsutil, parallel, plot, progss, serve, shard, task,
+    dataset, device, episode, eval, exit, fsutil, parallel, plot, progss, regress, serve, shard,
+    task,
 };
 pub use plugins;
 #[cfg(feature = "train")]

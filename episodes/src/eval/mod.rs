@@ -8,6 +8,7 @@ mod lockstep;
 pub mod log;
 mod merge;
 pub mod model;
+mod output;
 mod remote;
 mod report;
 pub mod stats;
@@ -20,6 +21,9 @@ pub(crate) use self::lockstep::Shared;
 pub use self::lockstep::{Timing, in_flight as episodes_in_flight, run as run_model_episodes};
 pub use self::merge::merge_reports;
 pub use self::model::Engine;
+pub use self::output::{
+    PLUGIN_FAULT_EXIT, fault_status, print_summary, progress_bar, write_report,
+};
 pub use self::remote::{Remote, run as run_remote_episodes};
 pub use self::report::{
     ClosedLoop, Comparison, EpisodeEntry, Figure, Report, SegmentNames, Summary, summarize,

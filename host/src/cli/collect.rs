@@ -4,11 +4,12 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use super::PluginArgs;
-use super::eval::{progress_bar, resolve_objects};
 use crate::cell::Catalogue;
 use crate::dataset::{CollectPlan, collect};
 use crate::episode::Perturbation;
+use crate::eval::progress_bar;
 use crate::task::Task;
+use crate::task::resolve_objects;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {

@@ -3,16 +3,16 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use indicatif::{ProgressBar, ProgressStyle};
-
 use super::PluginArgs;
-use crate::cell::{Catalogue, ObjectKind};
+use crate::cell::Catalogue;
 use crate::episode::{DisturbKind, Disturbances, run_expert};
 use crate::eval::log::{EpisodeLog, Logged, read_log};
 use crate::eval::model::{LoopOverrides, LoopSettings, bind, closed_loop};
-use crate::eval::{Comparison, EpisodeEntry, Report, plan, segment_names};
-use crate::fsutil::{create_dir, write_atomic};
-use crate::task::{GoalMode, Task};
+use crate::eval::{
+    Comparison, EpisodeEntry, Report, fault_status, plan, progress_bar, segment_names, write_report,
+};
+use crate::fsutil::create_dir;
+use crate::task::{GoalMode, Task, resolve_objects};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Policy {
@@ -127,56 +127,6 @@ fn parse_threshold(s: &str) -> Result<(String, f32), String> {
         .parse()
         .map_err(|_| format!("`{s}`: θ `{theta}` is not a number"))?;
     Ok((skill.trim().to_string(), theta))
-}
-
-/// Objects named on the command line, or the task's own.
-pub fn resolve_objects(
-    names: &[String],
-    task: &Task,
-    catalogue: &Catalogue,
-) -> anyhow::Result<Vec<ObjectKind>> {
-    let names = if names.is_empty() {
-        &task.objects
-    } else {
-        names
-    };
-    if names.is_empty() {
-        anyhow::bail!(
-            "no objects: give --objects or list `objects` in {}",
-            task.path.display()
-        );
-    }
-    names
-        .iter()
-        .map(|n| {
-            catalogue
-                .get(n)
-                .cloned()
-                .map_err(|e| anyhow::anyhow!("--objects: {e}"))
-        })
-        .collect()
-}
-
-pub fn progress_bar(len: u64, what: &str) -> ProgressBar {
-    let bar = ProgressBar::new(len);
-    bar.set_style(
-        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}")
-            .expect("valid template")
-            .progress_chars("=> "),
-    );
-    bar.set_message(what.to_string());
-    bar
-}
-
-/// A report's policy, its table and its task completion, for the terminal.
-pub fn print_summary(report: &Report) {
-    println!("{}", report.policy);
-    print!("{}", report.table());
-    println!(
-        "task completion {} over {} episodes (Wilson 95% interval)",
-        crate::eval::stats::rate_words(report.task_completion, report.task_interval()),
-        report.episodes
-    );
 }
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
@@ -405,21 +355,6 @@ pub(super) fn loop_overrides(args: &Args) -> LoopOverrides {
     }
 }
 
-/// Exit status of a run in which some episodes failed through a plugin fault.
-pub const PLUGIN_FAULT_EXIT: u8 = crate::exit::PLUGIN_FAULT;
-
-/// 0, or [`PLUGIN_FAULT_EXIT`] with a line saying so when `faults` episodes failed that way.
-pub fn fault_status(faults: usize) -> ExitCode {
-    if faults == 0 {
-        return ExitCode::SUCCESS;
-    }
-    eprintln!(
-        "error: {faults} episode(s) failed through a plugin fault (see the report's failures); \
-         exit status {PLUGIN_FAULT_EXIT}"
-    );
-    ExitCode::from(PLUGIN_FAULT_EXIT)
-}
-
 /// The log's earlier episodes and this run's, in episode order; an episode whose line could
 /// not be written fails the run (its result would be lost to `--resume`).
 fn finished(
@@ -467,48 +402,4 @@ pub(super) fn stop_on_hang(
             );
         }
     });
-}
-
-/// Print a report's tables and write its files into `out`.
-pub fn write_report(report: &Report, out: &std::path::Path) -> anyhow::Result<()> {
-    print_summary(report);
-    for (b, c) in report.baselines.iter().zip(&report.comparisons) {
-        println!();
-        print_summary(b);
-        match (
-            c.mean_execution_steps,
-            c.baseline_mean_execution_steps,
-            c.speedup,
-        ) {
-            (Some(a), Some(bm), Some(s)) => println!(
-                "on the {} episodes both completed: {a:.0} vs {bm:.0} execution steps ({})",
-                c.both_completed,
-                Comparison::speed_words(s)
-            ),
-            _ => println!("no episode was completed by both"),
-        }
-        println!(
-            "task completion against {}: p = {:.3} (two-sided Fisher exact test)",
-            c.baseline, c.task_completion_p
-        );
-    }
-    let json = serde_json::to_string_pretty(report)?;
-    write_atomic(&out.join("report.json"), json.as_bytes())?;
-    write_atomic(&out.join("report.md"), report.markdown().as_bytes())?;
-    write_atomic(
-        &out.join("report.html"),
-        crate::eval::html(report).as_bytes(),
-    )?;
-    // Where each skill took over in the first policy's episodes, for `regress --starts`.
-    let mut handovers = String::new();
-    for h in report.episode_results.iter().flat_map(|e| &e.handovers) {
-        handovers.push_str(&serde_json::to_string(h)?);
-        handovers.push('\n');
-    }
-    write_atomic(
-        &out.join(crate::episode::handover::HANDOVERS_FILE),
-        handovers.as_bytes(),
-    )?;
-    println!("wrote {}", out.join("report.json").display());
-    Ok(())
 }

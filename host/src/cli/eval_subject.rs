@@ -4,10 +4,11 @@
 
 use std::thread::JoinHandle;
 
-use super::eval::{Args, progress_bar};
+use super::eval::Args;
 use crate::episode::{Inference, Outcome};
 use crate::eval::log::{EpisodeLog, Logged};
 use crate::eval::model::progress_plot;
+use crate::eval::progress_bar;
 use crate::eval::video::EpisodeVideo;
 use crate::eval::{ClosedLoop, EpisodeEntry, Report, SegmentNames, Timing};
 use crate::fsutil::create_dir;

@@ -6,7 +6,7 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use super::PluginArgs;
-use super::eval::progress_bar;
+use crate::eval::progress_bar;
 use crate::frozen::FrozenOptions;
 use crate::frozen::pipeline::{self, Demos, Mode, Request, Summary};
 

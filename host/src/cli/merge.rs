@@ -5,9 +5,9 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use super::regress::RegressReport;
 use crate::eval::{Report, merge_reports};
 use crate::fsutil::create_dir;
+use crate::regress::RegressReport;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -49,7 +49,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         let whole = merge_reports(&parts)?;
         create_dir(&args.out)?;
         copy_plots(&args.shards, &args.out)?;
-        super::eval::write_report(&whole, &args.out)?;
+        crate::eval::write_report(&whole, &args.out)?;
         // The whole run's exit status: episodes lost to plugin faults say so, as eval does.
         let faults = whole.plugin_faults
             + whole
@@ -58,7 +58,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 .map(|b| b.plugin_faults)
                 .sum::<usize>();
         if faults > 0 {
-            return Ok(super::eval::fault_status(faults));
+            return Ok(crate::eval::fault_status(faults));
         }
         return Ok(ExitCode::SUCCESS);
     }
