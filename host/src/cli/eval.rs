@@ -194,40 +194,19 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         }
         run
     };
-    let mut plugin_faults = 0;
-    let report = match args.policy {
-        Policy::Expert => {
-            let log_path = args.out.join("episodes/expert.jsonl");
-            let log =
-                EpisodeLog::open(&log_path, run_of(serde_json::json!("expert")), args.resume)?;
-            stop_on_hang(
-                &args.out, &log_path, "expert", &task.name, args.seed, &names,
-            );
-            let pending: Vec<usize> = (0..episodes.len())
-                .filter(|i| !log.done().contains_key(&(first_index + i)))
-                .collect();
-            let bar = progress_bar(pending.len() as u64, "eval");
-            let cores = crate::parallel::cores();
-            crate::plugins::prestart(&sequence, pending.len(), cores);
-            let logged = crate::parallel::map(
-                &pending,
-                cores,
-                |&i| {
-                    let o = run_expert(&sequence, &episodes[i].spec(&task, camera), None);
-                    let l = Logged {
-                        index: first_index + i,
-                        entry: EpisodeEntry::of(&o, Vec::new(), &names),
-                        frames: None,
-                    };
-                    let written = log.append(&l);
-                    (l, written)
-                },
-                || bar.inc(1),
-            );
-            bar.finish_and_clear();
-            let entries = finished(&log, logged)?;
-            Report::from_entries("expert", &task.name, args.seed, entries, &names)
-        }
+    let (mut report, mut plugin_faults) = match args.policy {
+        Policy::Expert => (
+            experts(
+                &args,
+                &task,
+                &sequence,
+                &names,
+                episodes,
+                first_index,
+                &run_of,
+            )?,
+            0,
+        ),
         Policy::Model | Policy::Remote => {
             let run = super::eval_subject::Run {
                 args: &args,
@@ -242,41 +221,90 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 Policy::Remote => vec![super::eval_remote::evaluate(&run, &planned)?],
                 _ => models(&run, &reg.plugins, &planned)?,
             };
-            let mut reports = Vec::new();
-            let mut logs = Vec::new();
-            let mut unwritten = Vec::new();
-            for (m, e) in evaluated.into_iter().enumerate() {
-                reports.push(e.report);
-                logs.push(e.log);
-                unwritten.extend(e.unwritten.into_iter().map(|(l, w)| (m, l, w)));
-            }
-            for (m, mut l, writer) in unwritten {
-                let written = writer
-                    .join()
-                    .unwrap_or_else(|_| Err(anyhow::anyhow!("drawing it panicked")));
-                // An animation that could not be drawn costs the animation, never the episode.
-                if let Err(e) = written {
-                    eprintln!("warning: episode {}'s animation: {e:#}", l.index);
-                    l.frames = None;
-                    reports[m]
-                        .figures
-                        .retain(|f| f.episode != l.index || f.frames.is_none());
-                }
-                logs[m].append(&l)?;
-            }
-            let mut main = reports.remove(0);
-            plugin_faults += reports.iter().map(|r| r.plugin_faults).sum::<usize>();
-            main.comparisons = reports.iter().map(|b| Comparison::new(&main, b)).collect();
-            main.baselines = reports;
-            main
+            joined(evaluated)?
         }
     };
-    let mut report = report;
     plugin_faults += report.plugin_faults;
     report.shard = (!shard.is_whole()).then_some(shard);
     report.set_camera_noise(camera);
     write_report(&report, &args.out)?;
     Ok(fault_status(plugin_faults))
+}
+
+/// The plugins' experts over this shard's `episodes` (the run's first is `first_index`),
+/// each logged as it finishes.
+fn experts(
+    args: &Args,
+    task: &Task,
+    sequence: &[&crate::plugins::Plugin],
+    names: &crate::eval::SegmentNames,
+    episodes: &[crate::eval::PlannedEpisode],
+    first_index: usize,
+    run_of: &dyn Fn(serde_json::Value) -> serde_json::Value,
+) -> anyhow::Result<Report> {
+    let camera = args.camera.camera_noise;
+    let log_path = args.out.join("episodes/expert.jsonl");
+    let log = EpisodeLog::open(&log_path, run_of(serde_json::json!("expert")), args.resume)?;
+    stop_on_hang(&args.out, &log_path, "expert", &task.name, args.seed, names);
+    let pending: Vec<usize> = (0..episodes.len())
+        .filter(|i| !log.done().contains_key(&(first_index + i)))
+        .collect();
+    let bar = progress_bar(pending.len() as u64, "eval");
+    let cores = crate::parallel::cores();
+    crate::plugins::prestart(sequence, pending.len(), cores);
+    let logged = crate::parallel::map(
+        &pending,
+        cores,
+        |&i| {
+            let o = run_expert(sequence, &episodes[i].spec(task, camera), None);
+            let l = Logged {
+                index: first_index + i,
+                entry: EpisodeEntry::of(&o, Vec::new(), names),
+                frames: None,
+            };
+            let written = log.append(&l);
+            (l, written)
+        },
+        || bar.inc(1),
+    );
+    bar.finish_and_clear();
+    let entries = finished(&log, logged)?;
+    Ok(Report::from_entries(
+        "expert", &task.name, args.seed, entries, names,
+    ))
+}
+
+/// The evaluated policies as one report: the first's, the others its baselines (each
+/// compared with it), their animations drawn and logged; and the episodes lost to plugin
+/// faults in the baselines.
+fn joined(evaluated: Vec<super::eval_subject::Evaluated>) -> anyhow::Result<(Report, usize)> {
+    let mut reports = Vec::new();
+    let mut logs = Vec::new();
+    let mut unwritten = Vec::new();
+    for (m, e) in evaluated.into_iter().enumerate() {
+        reports.push(e.report);
+        logs.push(e.log);
+        unwritten.extend(e.unwritten.into_iter().map(|(l, w)| (m, l, w)));
+    }
+    for (m, mut l, writer) in unwritten {
+        let written = writer
+            .join()
+            .unwrap_or_else(|_| Err(anyhow::anyhow!("drawing it panicked")));
+        // An animation that could not be drawn costs the animation, never the episode.
+        if let Err(e) = written {
+            eprintln!("warning: episode {}'s animation: {e:#}", l.index);
+            l.frames = None;
+            reports[m]
+                .figures
+                .retain(|f| f.episode != l.index || f.frames.is_none());
+        }
+        logs[m].append(&l)?;
+    }
+    let mut main = reports.remove(0);
+    let faults = reports.iter().map(|r| r.plugin_faults).sum::<usize>();
+    main.comparisons = reports.iter().map(|b| Comparison::new(&main, b)).collect();
+    main.baselines = reports;
+    Ok((main, faults))
 }
 
 /// Each `--model` over the run's episodes, in this process: the first is reported, the
