@@ -111,15 +111,7 @@ pub fn load(dir: &Path, device: Device) -> Result<(Model, ModelFile), Checkpoint
     };
     load_part(&mut model.backbone.vs, &dir.join(part_file("backbone")))?;
     let fp = fingerprint(&model.backbone.vs);
-    if fp != file.backbone_fingerprint {
-        return Err(err(
-            &dir.join(part_file("backbone")),
-            format!(
-                "backbone fingerprint is {fp}, but model.toml records {}",
-                file.backbone_fingerprint
-            ),
-        ));
-    }
+    file.check_backbone(dir, &fp)?;
     if let Some(p) = model.progress.as_mut() {
         load_part(&mut p.vs, &dir.join(part_file("progress")))?;
     }
@@ -127,31 +119,11 @@ pub fn load(dir: &Path, device: Device) -> Result<(Model, ModelFile), Checkpoint
         load_part(&mut p.vs, &dir.join("progress").join(part_file(name)))?;
     }
     for (name, head) in model.heads.iter_mut() {
-        let entry = file.heads.get(name).ok_or_else(|| {
-            err(
-                &toml_path,
-                format!("no [heads.{name}] entry for head `{name}`"),
-            )
-        })?;
-        let path = dir.join("heads").join(part_file(name));
-        if entry.backbone_fingerprint != fp {
-            return Err(err(
-                &path,
-                format!(
-                    "head `{name}` was trained on backbone {}, but this backbone is {fp}",
-                    entry.backbone_fingerprint
-                ),
-            ));
-        }
+        let (entry, path) = file.head_part(dir, name, &fp)?;
         load_part(&mut head.vs, &path)?;
         head.module.reads = entry.reads.unwrap_or(HeadInput::Readouts);
     }
-    if let Some(extra) = file.heads.keys().find(|k| model.head_index(k).is_none()) {
-        return Err(err(
-            &toml_path,
-            format!("[heads.{extra}] names a head the model does not have"),
-        ));
-    }
+    file.check_no_other_heads(dir, |k| model.head_index(k).is_some())?;
     Ok((model, file))
 }
 

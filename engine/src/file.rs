@@ -246,6 +246,72 @@ impl ModelFile {
         })
     }
 
+    /// The action heads of a `kind` model, in order: one per skill of a MuST model,
+    /// [`SINGLE_HEAD`] for a single-head one.
+    pub fn head_names(&self, kind: PolicyKind) -> Vec<String> {
+        match kind {
+            PolicyKind::Must => self.skills.clone(),
+            PolicyKind::SingleHead => vec![SINGLE_HEAD.to_string()],
+        }
+    }
+
+    /// Refuse a backbone (of the folder `dir`) whose fingerprint `fp` is not the one this
+    /// file records.
+    pub fn check_backbone(&self, dir: &Path, fp: &str) -> Result<(), CheckpointError> {
+        if fp != self.backbone_fingerprint {
+            return Err(err(
+                &dir.join(part_file("backbone")),
+                format!(
+                    "backbone fingerprint is {fp}, but model.toml records {}",
+                    self.backbone_fingerprint
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Head `name`'s entry and the path of its part in the folder `dir`, refused where the
+    /// file has no entry for it or the head was trained on a backbone other than `fp`.
+    pub fn head_part(
+        &self,
+        dir: &Path,
+        name: &str,
+        fp: &str,
+    ) -> Result<(&HeadEntry, PathBuf), CheckpointError> {
+        let entry = self.heads.get(name).ok_or_else(|| {
+            err(
+                &dir.join(MODEL_FILE),
+                format!("no [heads.{name}] entry for head `{name}`"),
+            )
+        })?;
+        let path = dir.join("heads").join(part_file(name));
+        if entry.backbone_fingerprint != fp {
+            return Err(err(
+                &path,
+                format!(
+                    "head `{name}` was trained on backbone {}, but this backbone is {fp}",
+                    entry.backbone_fingerprint
+                ),
+            ));
+        }
+        Ok((entry, path))
+    }
+
+    /// Refuse a `[heads.X]` entry (of the folder `dir`) for which `has_head(X)` is false.
+    pub fn check_no_other_heads(
+        &self,
+        dir: &Path,
+        has_head: impl Fn(&str) -> bool,
+    ) -> Result<(), CheckpointError> {
+        match self.heads.keys().find(|k| !has_head(k)) {
+            Some(extra) => Err(err(
+                &dir.join(MODEL_FILE),
+                format!("[heads.{extra}] names a head the model does not have"),
+            )),
+            None => Ok(()),
+        }
+    }
+
     /// The skills whose progress outputs are their own parts, in `skills` order.
     pub fn own_progress(&self) -> Vec<String> {
         self.skills

@@ -15,6 +15,27 @@ fn run(bin: &Path, args: &[&str]) -> Output {
         .expect("run must")
 }
 
+/// `bin`'s main job, one episode per goal of MuST (`models/default`), into `out`, with
+/// `extra` flags.
+fn main_job(bin: &Path, out: &Path, extra: &[&str]) -> Output {
+    let out = out.to_str().expect("utf-8 path");
+    let mut args = vec![
+        "eval",
+        "--task",
+        "tasks/pick-n-pack.toml",
+        "--policy",
+        "model",
+        "--model",
+        "models/default",
+        "--episodes-per-goal",
+        "1",
+        "--out",
+        out,
+    ];
+    args.extend_from_slice(extra);
+    run(bin, &args)
+}
+
 fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
@@ -96,24 +117,7 @@ fn the_light_build_refuses_what_needs_libtorch_in_one_line() {
     assert_eq!(train.status.code(), Some(2), "{}", stderr(&train));
     assert!(stderr(&train).contains("unrecognized subcommand 'train'"));
     for (flag, value) in [("--inference", "libtorch"), ("--device", "cuda")] {
-        let o = run(
-            &bin,
-            &[
-                "eval",
-                "--task",
-                "tasks/pick-n-pack.toml",
-                "--policy",
-                "model",
-                "--model",
-                "models/default",
-                "--episodes-per-goal",
-                "1",
-                "--out",
-                out.to_str().expect("utf-8 path"),
-                flag,
-                value,
-            ],
-        );
+        let o = main_job(&bin, &out, &[flag, value]);
         let e = stderr(&o);
         assert!(!o.status.success());
         assert_eq!(e.trim().lines().count(), 1, "{e}");
@@ -134,26 +138,8 @@ fn the_light_build_gives_the_full_builds_report() {
     let mut reports = Vec::new();
     for (name, bin) in [("light", light_bin()), ("full", must_bin())] {
         let out = dir.path().join(name);
-        let o = run(
-            &bin,
-            &[
-                "eval",
-                "--task",
-                "tasks/pick-n-pack.toml",
-                "--policy",
-                "model",
-                "--model",
-                "models/default",
-                "--model",
-                "models/single-head",
-                "--episodes-per-goal",
-                "1",
-                "--seed",
-                "1000",
-                "--out",
-                out.to_str().expect("utf-8 path"),
-            ],
-        );
+        let extra = ["--model", "models/single-head", "--seed", "1000"];
+        let o = main_job(&bin, &out, &extra);
         assert!(o.status.success(), "{name}: {}", stderr(&o));
         reports.push(report_of(&out.join("report.json")));
     }

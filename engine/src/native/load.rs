@@ -6,8 +6,7 @@ use std::path::Path;
 
 use super::NativeModel;
 use crate::file::{
-    CheckpointError, HeadInput, MODEL_FILE, ModelFile, PolicyKind, SINGLE_HEAD, err, part_file,
-    read_model_file,
+    CheckpointError, HeadInput, MODEL_FILE, ModelFile, PolicyKind, err, part_file, read_model_file,
 };
 use crate::weights::Weights;
 
@@ -36,48 +35,17 @@ impl NativeModel {
         }
         let backbone = Weights::read(&dir.join(part_file("backbone")))?;
         let fp = backbone.fingerprint();
-        if fp != file.backbone_fingerprint {
-            return Err(err(
-                &dir.join(part_file("backbone")),
-                format!(
-                    "backbone fingerprint is {fp}, but model.toml records {}",
-                    file.backbone_fingerprint
-                ),
-            ));
-        }
-        let head_names: Vec<String> = match kind {
-            PolicyKind::Must => file.skills.clone(),
-            PolicyKind::SingleHead => vec![SINGLE_HEAD.to_string()],
-        };
+        file.check_backbone(dir, &fp)?;
+        let head_names = file.head_names(kind);
         let mut heads = Vec::new();
         for name in &head_names {
-            let entry = file.heads.get(name).ok_or_else(|| {
-                err(
-                    &toml_path,
-                    format!("no [heads.{name}] entry for head `{name}`"),
-                )
-            })?;
-            let path = dir.join("heads").join(part_file(name));
-            if entry.backbone_fingerprint != fp {
-                return Err(err(
-                    &path,
-                    format!(
-                        "head `{name}` was trained on backbone {}, but this backbone is {fp}",
-                        entry.backbone_fingerprint
-                    ),
-                ));
-            }
+            let (entry, path) = file.head_part(dir, name, &fp)?;
             heads.push((
                 Weights::read(&path)?,
                 entry.reads.unwrap_or(HeadInput::Readouts),
             ));
         }
-        if let Some(extra) = file.heads.keys().find(|k| !head_names.contains(k)) {
-            return Err(err(
-                &toml_path,
-                format!("[heads.{extra}] names a head the model does not have"),
-            ));
-        }
+        file.check_no_other_heads(dir, |k| head_names.iter().any(|h| h == k))?;
         let progress = match kind {
             PolicyKind::Must => Some((
                 Weights::read(&dir.join(part_file("progress")))?,

@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use engine::{ModelConfig, ModelFile, NativeModel, PolicyKind, SINGLE_HEAD};
+use engine::{ModelConfig, ModelFile, NativeModel, PolicyKind};
 
 use crate::device::Device;
 
@@ -61,7 +61,7 @@ pub struct LoadedModel {
     pub config: ModelConfig,
     /// Skills in progress-head order.
     pub skills: Vec<String>,
-    /// Action heads in order: one per skill of a MuST model, [`SINGLE_HEAD`] for a
+    /// Action heads in order: one per skill of a MuST model, [`SINGLE_HEAD`](engine::SINGLE_HEAD) for a
     /// single-head one.
     pub heads: Vec<String>,
     pub net: Net,
@@ -83,15 +83,11 @@ impl LoadedModel {
             }
         };
         let kind = file.kind(&dir.join(engine::file::MODEL_FILE))?;
-        let heads = match kind {
-            PolicyKind::Must => file.skills.clone(),
-            PolicyKind::SingleHead => vec![SINGLE_HEAD.to_string()],
-        };
         Ok(LoadedModel {
             kind,
             config: file.config.clone(),
             skills: file.skills.clone(),
-            heads,
+            heads: file.head_names(kind),
             net,
             file,
         })
