@@ -3,6 +3,7 @@
 //! `must merge` puts the parts back together into what the unsharded run writes.
 
 use std::ops::Range;
+use std::path::Path;
 use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
@@ -89,6 +90,31 @@ pub fn complete_set(shards: &[(Shard, String)]) -> anyhow::Result<Vec<usize>> {
         }
     }
     Ok(order)
+}
+
+/// The `report.json` of a shard's folder `dir`, as JSON.
+pub fn read_report(dir: &Path) -> anyhow::Result<serde_json::Value> {
+    let path = dir.join("report.json");
+    if !path.exists() {
+        anyhow::bail!(
+            "{}: neither a dataset (dataset.json) nor a report (report.json)",
+            dir.display()
+        );
+    }
+    let text =
+        std::fs::read_to_string(&path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+}
+
+/// The `report.json` of a shard's folder `dir`, as a report of kind `T`.
+pub fn parse_report<T: serde::de::DeserializeOwned>(dir: &Path) -> anyhow::Result<T> {
+    let path = dir.join("report.json");
+    serde_json::from_value(read_report(dir)?).map_err(|e| {
+        anyhow::anyhow!(
+            "{}: not a report of the same kind as the others: {e}",
+            path.display()
+        )
+    })
 }
 
 #[cfg(test)]

@@ -5,6 +5,7 @@
 //! (`isolate`: forked from a zygote, spoken to over pipes).
 
 pub mod isolate;
+pub mod listing;
 pub mod registry;
 mod skill;
 pub mod watchdog;

@@ -364,7 +364,7 @@ fn a_server_answers_every_mutated_request() {
     let served = Served::load(
         &repo_root().join("models/default"),
         must::device::Device::Cpu,
-        must::eval::Engine::Native,
+        must::episode::Engine::Native,
         reg,
         ServeOptions {
             idle: std::time::Duration::from_secs(3600),

@@ -2,8 +2,9 @@
 //! Adam with resumable moments, checkpoints, data-parallel shares), and a skill added to or
 //! refined on a trained model with its backbone frozen ([`frozen`]: `expand`, `finetune`).
 
+pub mod bench;
 pub mod frozen;
 pub mod train;
 
 pub use cell::{self, perception};
-pub use episodes::{dataset, episode, eval, exit, fsutil, plot, plugins, shard, task};
+pub use episodes::{dataset, device, episode, eval, exit, fsutil, plot, plugins, shard, task};

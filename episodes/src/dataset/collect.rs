@@ -85,6 +85,9 @@ enum Extra {
     Disturbed(DisturbKind),
 }
 
+/// Record `plan`'s expert episodes of `task` (with `sequence`'s plugins, over `objects`),
+/// label them and write them to the dataset folder `out`, which appears whole or not at
+/// all; `progress_tick` after each episode.
 pub fn collect(
     sequence: &[&Plugin],
     task: &Task,
@@ -93,69 +96,20 @@ pub fn collect(
     out: &Path,
     progress_tick: impl Fn() + Sync,
 ) -> anyhow::Result<Collected> {
-    let CollectPlan {
-        episodes,
-        seed,
-        obs_stride,
-        perturbation,
-        redo,
-        disturbances,
-        shard,
-        camera,
-    } = plan;
     if out.exists() {
         anyhow::bail!(
             "{} already exists; choose another --out or remove it",
             out.display()
         );
     }
-    let mut slots = slots(task, objects, episodes, seed);
-    let part = shard.range(slots.len());
-    slots.truncate(part.end);
-    slots.drain(..part.start);
-    let runs: Vec<Run> = crate::parallel::map(
-        &slots,
-        crate::parallel::cores(),
-        |slot| {
-            let spec = EpisodeSpec {
-                seed: slot.seed,
-                object: &slot.object.spec,
-                goal: slot.goal,
-                step_limit: task.step_limit,
-                hold_steps: task.hold_steps,
-                obs_stride,
-                perturbation,
-                redo,
-                camera,
-                scene: None,
-                disturbance: None,
-            };
-            let mut rec = Recording::default();
-            let outcome = run_expert(sequence, &spec, Some(&mut rec));
-            // The same episode again, disturbed, recorded from the disturbance on.
-            let disturbed = disturbances.draw(slot.seed).and_then(|d| {
-                let spec = EpisodeSpec {
-                    disturbance: Some(d),
-                    redo: 0.0,
-                    ..spec.clone()
-                };
-                let mut rec = Recording::default();
-                let o = run_expert(sequence, &spec, Some(&mut rec));
-                let done = o.disturbance.is_some_and(|d| d.step.is_some());
-                (o.completed && done).then_some((d.kind, rec))
-            });
-            (outcome, rec, disturbed)
-        },
-        progress_tick,
-    );
+    let runs = record(sequence, task, objects, &plan, progress_tick);
     let (good, bad): (Vec<_>, Vec<_>) = runs.into_iter().partition(|(o, _, _)| o.completed);
-    if good.is_empty() && shard.is_whole() {
+    if good.is_empty() && plan.shard.is_whole() {
         anyhow::bail!(
             "no expert episode succeeded, so there is nothing to write to {}",
             out.display()
         );
     }
-
     // Each kept episode, then the redo that followed it and its disturbed run, if any.
     let good: Vec<(&Outcome, &Recording, Extra)> = good
         .iter()
@@ -169,39 +123,143 @@ pub fn collect(
                 )
         })
         .collect();
-    // Dataset skills are the task's sequence, in order.
-    let sequence_ids: Vec<u16> = (0..sequence.len() as u16).collect();
-    let traces: Vec<(Vec<u16>, Vec<u16>, Vec<bool>)> = good
-        .iter()
-        .map(|(_, r, _)| {
-            (
-                r.steps.iter().map(|s| s.skill).collect(),
-                r.steps.iter().map(|s| s.segment).collect(),
-                r.steps.iter().map(|s| s.contact).collect(),
-            )
-        })
-        .collect();
-    fn trace<'a>(t: &'a (Vec<u16>, Vec<u16>, Vec<bool>), sequence: &'a [u16]) -> EpisodeTrace<'a> {
+    let labelling = Labelling::of(sequence, &good);
+    let manifest = manifest(task, sequence, &plan, &labelling.max_execution);
+    let steps = write(out, task, &good, &labelling, manifest)?;
+    let count = |f: fn(&Extra) -> bool| good.iter().filter(|(_, _, e)| f(e)).count();
+    Ok(Collected {
+        kept: count(|e| *e == Extra::None),
+        redos: count(|e| *e == Extra::Redo),
+        disturbed: count(|e| matches!(e, Extra::Disturbed(_))),
+        failed: bad.into_iter().map(|(o, _, _)| o).collect(),
+        steps,
+    })
+}
+
+/// This shard's episodes of `plan`, run by the experts on every core: each one's outcome,
+/// its recording, and its disturbed run's where one was drawn and completed.
+fn record(
+    sequence: &[&Plugin],
+    task: &Task,
+    objects: &[ObjectKind],
+    plan: &CollectPlan,
+    progress_tick: impl Fn() + Sync,
+) -> Vec<Run> {
+    let mut slots = slots(task, objects, plan.episodes, plan.seed);
+    let part = plan.shard.range(slots.len());
+    slots.truncate(part.end);
+    slots.drain(..part.start);
+    crate::parallel::map(
+        &slots,
+        crate::parallel::cores(),
+        |slot| {
+            let spec = EpisodeSpec {
+                seed: slot.seed,
+                object: &slot.object.spec,
+                goal: slot.goal,
+                step_limit: task.step_limit,
+                hold_steps: task.hold_steps,
+                obs_stride: plan.obs_stride,
+                perturbation: plan.perturbation,
+                redo: plan.redo,
+                camera: plan.camera,
+                scene: None,
+                disturbance: None,
+            };
+            let mut rec = Recording::default();
+            let outcome = run_expert(sequence, &spec, Some(&mut rec));
+            // The same episode again, disturbed, recorded from the disturbance on.
+            let disturbed = plan.disturbances.draw(slot.seed).and_then(|d| {
+                let spec = EpisodeSpec {
+                    disturbance: Some(d),
+                    redo: 0.0,
+                    ..spec.clone()
+                };
+                let mut rec = Recording::default();
+                let o = run_expert(sequence, &spec, Some(&mut rec));
+                let done = o.disturbance.is_some_and(|d| d.step.is_some());
+                (o.completed && done).then_some((d.kind, rec))
+            });
+            (outcome, rec, disturbed)
+        },
+        progress_tick,
+    )
+}
+
+/// What the progress labels of the recordings are computed from: each one's skill,
+/// segment and contact per step, and per skill its segments and its longest execution
+/// over all of them (`M`).
+struct Labelling {
+    /// The dataset's skills: the task's sequence, in order.
+    sequence_ids: Vec<u16>,
+    traces: Vec<(Vec<u16>, Vec<u16>, Vec<bool>)>,
+    segments: Vec<usize>,
+    max_execution: Vec<usize>,
+}
+
+impl Labelling {
+    fn of(sequence: &[&Plugin], recordings: &[(&Outcome, &Recording, Extra)]) -> Labelling {
+        let sequence_ids: Vec<u16> = (0..sequence.len() as u16).collect();
+        let traces: Vec<(Vec<u16>, Vec<u16>, Vec<bool>)> = recordings
+            .iter()
+            .map(|(_, r, _)| {
+                (
+                    r.steps.iter().map(|s| s.skill).collect(),
+                    r.steps.iter().map(|s| s.segment).collect(),
+                    r.steps.iter().map(|s| s.contact).collect(),
+                )
+            })
+            .collect();
+        let mut labelling = Labelling {
+            sequence_ids,
+            traces,
+            segments: sequence
+                .iter()
+                .map(|p| p.descriptor.segments.len())
+                .collect(),
+            max_execution: vec![0usize; sequence.len()],
+        };
+        for i in 0..labelling.traces.len() {
+            for (s, len) in execution_lengths(&labelling.trace(i)) {
+                let m = &mut labelling.max_execution[s as usize];
+                *m = (*m).max(len);
+            }
+        }
+        labelling
+    }
+
+    /// Recording `i`'s trace.
+    fn trace(&self, i: usize) -> EpisodeTrace<'_> {
+        let t = &self.traces[i];
         EpisodeTrace {
             skill: &t.0,
             segment: &t.1,
             contact: &t.2,
-            sequence,
+            sequence: &self.sequence_ids,
         }
     }
-    let mut max_execution = vec![0usize; sequence.len()];
-    for t in &traces {
-        for (s, len) in execution_lengths(&trace(t, &sequence_ids)) {
-            max_execution[s as usize] = max_execution[s as usize].max(len);
-        }
+
+    /// Recording `i`'s progress labels.
+    fn labels(&self, i: usize) -> Vec<Vec<f32>> {
+        progress(
+            &self.trace(i),
+            self.sequence_ids.len(),
+            &self.segments,
+            &self.max_execution,
+        )
     }
-    let segments: Vec<usize> = sequence
-        .iter()
-        .map(|p| p.descriptor.segments.len())
-        .collect();
+}
+
+/// The manifest of `plan`'s dataset of `task`, its episodes still to add.
+fn manifest(
+    task: &Task,
+    sequence: &[&Plugin],
+    plan: &CollectPlan,
+    max_execution: &[usize],
+) -> Manifest {
     let skills = sequence
         .iter()
-        .zip(&max_execution)
+        .zip(max_execution)
         .map(|(p, &m)| SkillEntry {
             name: p.name().to_string(),
             version: p.version().to_string(),
@@ -211,30 +269,35 @@ pub fn collect(
         .collect();
     let mut manifest = Manifest::new(
         &task.name,
-        seed,
+        plan.seed,
         skills,
-        sequence_ids.clone(),
-        obs_stride,
-        perturbation,
+        (0..sequence.len() as u16).collect(),
+        plan.obs_stride,
+        plan.perturbation,
     );
-    manifest.shard = (!shard.is_whole()).then_some(shard);
-    manifest.camera_noise = camera;
+    manifest.shard = (!plan.shard.is_whole()).then_some(plan.shard);
+    manifest.camera_noise = plan.camera;
+    manifest
+}
 
+/// Write the labelled `recordings` and `manifest` (with their entries) as the dataset
+/// folder `out`, whole or not at all; the steps written.
+fn write(
+    out: &Path,
+    task: &Task,
+    recordings: &[(&Outcome, &Recording, Extra)],
+    labelling: &Labelling,
+    mut manifest: Manifest,
+) -> anyhow::Result<usize> {
     let mut steps = 0;
     crate::fsutil::publish_dir(out, false, |partial| {
         create_dir(&partial.join("episodes"))?;
-        for (i, ((outcome, rec, extra), t)) in good.iter().zip(&traces).enumerate() {
+        for (i, (outcome, rec, extra)) in recordings.iter().enumerate() {
             let is_redo = *extra == Extra::Redo;
             let disturbed = match extra {
                 Extra::Disturbed(k) => Some(*k),
                 _ => None,
             };
-            let labels = progress(
-                &trace(t, &sequence_ids),
-                sequence.len(),
-                &segments,
-                &max_execution,
-            );
             let file = format!("episodes/{i:06}.safetensors");
             let mut meta = HashMap::from([
                 ("cell_version".to_string(), CELL_VERSION.to_string()),
@@ -248,6 +311,7 @@ pub fn collect(
             if let Some(k) = disturbed {
                 meta.insert("disturbed".to_string(), k.name().to_string());
             }
+            let labels = labelling.labels(i);
             write_atomic(&partial.join(&file), &encode_episode(rec, &labels, meta)?)?;
             steps += rec.steps.len();
             manifest.episodes.push(EpisodeEntry {
@@ -266,14 +330,5 @@ pub fn collect(
             serde_json::to_string_pretty(&manifest)?.as_bytes(),
         )
     })?;
-    Ok(Collected {
-        kept: good.iter().filter(|(_, _, e)| *e == Extra::None).count(),
-        redos: good.iter().filter(|(_, _, e)| *e == Extra::Redo).count(),
-        disturbed: good
-            .iter()
-            .filter(|(_, _, e)| matches!(e, Extra::Disturbed(_)))
-            .count(),
-        failed: bad.into_iter().map(|(o, _, _)| o).collect(),
-        steps,
-    })
+    Ok(steps)
 }

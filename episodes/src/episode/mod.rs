@@ -1,5 +1,6 @@
 //! Episodes in the cell: running the experts through a task, and what gets recorded.
 
+mod bind;
 mod disturb;
 mod ensemble;
 pub mod handover;
@@ -15,12 +16,15 @@ mod runner;
 mod score;
 mod stop;
 
+pub use self::bind::{
+    LoopOverrides, LoopSettings, SHIPPED_HYSTERESIS, SHIPPED_INFER_EVERY, bind, shipped_closed_loop,
+};
 pub use self::disturb::{DisturbKind, Disturbance, Disturbances, Disturbed};
 pub use self::ensemble::ChunkBuffer;
 pub use self::handover::Handover;
 pub use self::loaded_model::{Engine, LoadedModel, Net};
 pub use self::model_policy::{Inference, ModelPolicy};
-pub(crate) use self::model_policy::{Inferred, Look};
+pub(crate) use self::model_policy::{Inferred, Look, Shared};
 pub use self::model_runner::LoopSetup;
 pub(crate) use self::model_runner::{ModelEpisode, Sight, Tick};
 pub use self::model_runner::{Seen, run_model, run_model_observed};

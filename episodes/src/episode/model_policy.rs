@@ -399,3 +399,30 @@ impl Steering<'_> {
         })
     }
 }
+
+/// The model policy, shared by the model phase's threads (and by `must serve`'s
+/// connections). Only a [`ModelPolicy`] can be wrapped: `Sync` is promised for what its
+/// threads do with it, not for any type.
+pub(crate) struct Shared<'a, 'p>(&'a ModelPolicy<'p>);
+
+// SAFETY: the threads only start episodes through it (which read the policy's settings,
+// not its model), bind the model to another sequence (`must serve`: which reads its
+// configuration and head names, no tensor) and run forward passes under `no_grad`, which
+// read the model's weights and write none: libtorch tensors (their data and their atomic reference
+// counts) may be read from several threads at once, as serving one module from several
+// threads does (tch's `CModule` is `Sync` for that reason). `Tensor` is not `Sync` only
+// because in general it may be written. The plain-Rust model is plain data, read only
+// (its scratch buffers are a pool behind a mutex). Nothing reachable from a `ModelPolicy`
+// has interior mutability besides those tensors and that mutex.
+unsafe impl Sync for Shared<'_, '_> {}
+
+impl<'a, 'p> Shared<'a, 'p> {
+    pub(crate) fn new(policy: &'a ModelPolicy<'p>) -> Self {
+        Shared(policy)
+    }
+
+    /// The reference (a method, so that a closure captures the wrapper and not its field).
+    pub(crate) fn get(&self) -> &'a ModelPolicy<'p> {
+        self.0
+    }
+}

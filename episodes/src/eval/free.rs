@@ -23,7 +23,8 @@ use crate::eval::video::EpisodeVideo;
 use crate::plugins::Plugin;
 use crate::task::Task;
 
-use super::lockstep::{Shared, Timing, animation};
+use super::lockstep::{Timing, animation};
+use crate::episode::Shared;
 
 /// An episode waiting for a worker.
 enum Job<'s> {

@@ -121,6 +121,16 @@ pub fn html(report: &Report) -> String {
             .map(|(k, v)| (k.clone(), v.clone()))
             .collect()
     }));
+    comparisons(&mut h, report);
+    disturbed(&mut h, &policies);
+    failed(&mut h, &policies);
+    figures(&mut h, &policies);
+    h.push_str("<p>The same figures are in <a href=\"report.json\">report.json</a> and <a href=\"report.md\">report.md</a>.</p></body></html>\n");
+    h
+}
+
+/// The tests of `report` against each of its baselines, and the speed of the first.
+fn comparisons(h: &mut String, report: &Report) {
     for c in &report.comparisons {
         let _ = write!(
             h,
@@ -153,9 +163,13 @@ pub fn html(report: &Report) -> String {
             esc(short(&c.baseline))
         );
     }
+}
+
+/// The disturbed episodes' table, where any policy was disturbed.
+fn disturbed(h: &mut String, policies: &[&Report]) {
     if policies.iter().any(|p| p.disturbed.is_some()) {
         h.push_str("<h2>Disturbed episodes</h2><table><tr><th>policy</th><th>kind (skill called on)</th><th>drawn</th><th>disturbed</th><th>completed</th><th>95% interval</th><th>ProGSS redid (skipped) it</th></tr>");
-        for p in &policies {
+        for p in policies {
             if let Some(d) = &p.disturbed {
                 for (kind, t) in d.rows() {
                     let _ = write!(
@@ -175,8 +189,12 @@ pub fn html(report: &Report) -> String {
         }
         h.push_str("</table>");
     }
+}
+
+/// Each policy's failed episodes, with why they failed.
+fn failed(h: &mut String, policies: &[&Report]) {
     h.push_str("<h2>Failed episodes</h2>");
-    for p in &policies {
+    for p in policies {
         let failed: Vec<(usize, &super::EpisodeEntry)> = p
             .episode_results
             .iter()
@@ -203,6 +221,10 @@ pub fn html(report: &Report) -> String {
         }
         h.push_str("</ul>");
     }
+}
+
+/// The animations and progress plots of each policy that has any.
+fn figures(h: &mut String, policies: &[&Report]) {
     let figured: Vec<&Report> = policies
         .iter()
         .copied()
@@ -238,6 +260,4 @@ pub fn html(report: &Report) -> String {
             }
         }
     }
-    h.push_str("<p>The same figures are in <a href=\"report.json\">report.json</a> and <a href=\"report.md\">report.md</a>.</p></body></html>\n");
-    h
 }

@@ -15,14 +15,18 @@
 //!
 //! Under the plain-Rust engine (the default on the CPU) a row's numbers do not depend on
 //! the rows beside it, so no episode needs its block: they run at their own pace from one
-//! queue instead ([`super::free`]).
+//! queue instead (the `free` module).
 
+use std::collections::{BTreeMap, BTreeSet};
 use std::ops::Range;
 use std::time::{Duration, Instant};
 
 use crate::cell::CameraNoise;
 
-use crate::episode::{Inference, Inferred, Look, ModelEpisode, ModelPolicy, Outcome, Stop, Tick};
+use crate::episode::{
+    EpisodeSpec, Inference, Inferred, LoopSetup, Look, ModelEpisode, ModelPolicy, Outcome,
+    Shared, Stop, Tick,
+};
 use crate::eval::PlannedEpisode;
 use crate::eval::video::EpisodeVideo;
 use crate::plugins::Plugin;
@@ -94,33 +98,6 @@ impl std::fmt::Display for Timing {
             self.cells.as_secs_f64(),
             self.model.as_secs_f64(),
         )
-    }
-}
-
-/// The model policy, shared by the model phase's threads (and by `must serve`'s
-/// connections). Only a [`ModelPolicy`] can be wrapped: `Sync` is promised for what its
-/// threads do with it, not for any type.
-pub(crate) struct Shared<'a, 'p>(&'a ModelPolicy<'p>);
-
-// SAFETY: the threads only start episodes through it (which read the policy's settings,
-// not its model), bind the model to another sequence (`crate::serve`: which reads its
-// configuration and head names, no tensor) and run forward passes under `no_grad`, which
-// read the model's weights and write none: libtorch tensors (their data and their atomic reference
-// counts) may be read from several threads at once, as serving one module from several
-// threads does (tch's `CModule` is `Sync` for that reason). `Tensor` is not `Sync` only
-// because in general it may be written. The plain-Rust model is plain data, read only
-// (its scratch buffers are a pool behind a mutex). Nothing reachable from a `ModelPolicy`
-// has interior mutability besides those tensors and that mutex.
-unsafe impl Sync for Shared<'_, '_> {}
-
-impl<'a, 'p> Shared<'a, 'p> {
-    pub(crate) fn new(policy: &'a ModelPolicy<'p>) -> Self {
-        Shared(policy)
-    }
-
-    /// The reference (a method, so that a closure captures the wrapper and not its field).
-    pub(crate) fn get(&self) -> &'a ModelPolicy<'p> {
-        self.0
     }
 }
 
@@ -316,24 +293,17 @@ pub fn run(
     batch: usize,
     mut on_done: impl FnMut(usize, Outcome, Vec<Inference>, Option<EpisodeVideo>) -> anyhow::Result<()>,
 ) -> anyhow::Result<Timing> {
-    if policy.model.engine() == crate::episode::Engine::Native {
-        // No forward pass shared, no block needed (module docs).
-        let flying = wanted.len().min(in_flight(batch));
-        return super::free::run(
-            sequence, policy, task, planned, wanted, camera, videos, flying, on_done,
-        );
-    }
     let started = Instant::now();
     let batch = batch.max(1);
     let mut timing = Timing {
         episodes: wanted.len(),
         ..Timing::default()
     };
-    let is_wanted: std::collections::BTreeSet<usize> = wanted.iter().copied().collect();
+    let is_wanted: BTreeSet<usize> = wanted.iter().copied().collect();
     let mut blocks: Vec<usize> = wanted.iter().map(|&i| i / batch).collect();
     blocks.sort_unstable();
     blocks.dedup();
-    let specs: std::collections::BTreeMap<usize, _> = blocks
+    let specs: BTreeMap<usize, _> = blocks
         .iter()
         .flat_map(|&b| b * batch..((b + 1) * batch).min(planned.len()))
         .map(|i| (i, planned[i].spec(task, camera)))
@@ -351,54 +321,23 @@ pub fn run(
             Ok(())
         }
     };
-    let mut next_block = 0;
+    let mut queue = Queue {
+        blocks,
+        next: 0,
+        batch,
+        planned,
+        videos,
+        is_wanted: &is_wanted,
+    };
     let mut active: Vec<Slot> = Vec::new();
     loop {
         let cells = Instant::now();
         // Start whole blocks while there is room, side by side on the workers (a start
         // instantiates the skills, which for isolated plugins may mean starting processes);
         // each episode runs to its first inference.
-        let mut starting = Vec::new();
         let lanes = workers.max(1);
-        let mut load = vec![0usize; lanes];
-        for s in &active {
-            load[s.worker % lanes] += 1;
-        }
-        // Room for another block: none in flight, or a whole block more fits.
-        let room = |flying: usize| flying == 0 || flying + batch <= in_flight(batch);
-        while next_block < blocks.len() && room(active.len() + starting.len()) {
-            let block = blocks[next_block];
-            next_block += 1;
-            let first = block * batch;
-            let end = (first + batch).min(planned.len());
-            for (index, e) in (first..).zip(&planned[first..end]) {
-                let video = (index < videos && is_wanted.contains(&index))
-                    .then(|| animation(sequence, policy, e));
-                // The worker with the fewest episodes in flight, the first of equals.
-                let worker = (0..lanes).min_by_key(|&w| load[w]).unwrap_or(0);
-                load[worker] += 1;
-                starting.push((index, block, worker, video));
-            }
-        }
-        let on: Vec<usize> = starting.iter().map(|s| s.2).collect();
-        let started_slots = on_workers(
-            starting,
-            &on,
-            workers,
-            |(index, block, _, video), worker| {
-                let episode = ModelEpisode::start(sequence, &setup, &specs[&index])
-                    .map_err(|outcome| (index, outcome))?;
-                let mut slot = Slot {
-                    index,
-                    block,
-                    worker,
-                    episode,
-                    video,
-                };
-                let tick = slot.episode.advance();
-                Ok((slot, tick))
-            },
-        );
+        let starting = queue.starts(&active, lanes, |e| animation(sequence, policy, e));
+        let started_slots = start_on_workers(starting, workers, sequence, &setup, &specs);
         for started in started_slots {
             match started {
                 Ok((slot, Tick::Infer)) => active.push(slot),
@@ -454,5 +393,83 @@ pub fn run(
             }
         }
         active = kept;
+    }
+}
+
+/// The episodes of `starting` started side by side on their workers, each run to its first
+/// inference (or its end), or the outcome of one that could not start.
+fn start_on_workers<'s>(
+    starting: Vec<Start>,
+    workers: usize,
+    sequence: &'s [&'s Plugin],
+    setup: &LoopSetup,
+    specs: &'s BTreeMap<usize, EpisodeSpec<'s>>,
+) -> Vec<Result<(Slot<'s>, Tick), (usize, Box<Outcome>)>> {
+    let on: Vec<usize> = starting.iter().map(|s| s.2).collect();
+    on_workers(
+        starting,
+        &on,
+        workers,
+        |(index, block, _, video), worker| {
+            let episode = ModelEpisode::start(sequence, setup, &specs[&index])
+                .map_err(|outcome| (index, outcome))?;
+            let mut slot = Slot {
+                index,
+                block,
+                worker,
+                episode,
+                video,
+            };
+            let tick = slot.episode.advance();
+            Ok((slot, tick))
+        },
+    )
+}
+
+/// What one episode's start needs: its number, its block, its worker and its animation.
+type Start = (usize, usize, usize, Option<EpisodeVideo>);
+
+/// The blocks of the wanted episodes, in order, and the next to start.
+struct Queue<'a> {
+    blocks: Vec<usize>,
+    next: usize,
+    batch: usize,
+    planned: &'a [PlannedEpisode],
+    /// The first episodes, animated (those wanted).
+    videos: usize,
+    is_wanted: &'a BTreeSet<usize>,
+}
+
+impl Queue<'_> {
+    /// The next whole blocks while there is room beside `active`, each episode on the
+    /// worker of `lanes` with the fewest in flight (the first of equals).
+    fn starts(
+        &mut self,
+        active: &[Slot],
+        lanes: usize,
+        animation: impl Fn(&PlannedEpisode) -> EpisodeVideo,
+    ) -> Vec<Start> {
+        let batch = self.batch;
+        let mut starting = Vec::new();
+        let mut load = vec![0usize; lanes];
+        for s in active {
+            load[s.worker % lanes] += 1;
+        }
+        // Room for another block: none in flight, or a whole block more fits.
+        let room = |flying: usize| flying == 0 || flying + batch <= in_flight(batch);
+        while self.next < self.blocks.len() && room(active.len() + starting.len()) {
+            let block = self.blocks[self.next];
+            self.next += 1;
+            let first = block * batch;
+            let end = (first + batch).min(self.planned.len());
+            for (index, e) in (first..).zip(&self.planned[first..end]) {
+                let video = (index < self.videos && self.is_wanted.contains(&index))
+                    .then(|| animation(e));
+                let worker = (0..lanes).min_by_key(|&w| load[w]).unwrap_or(0);
+                load[worker] += 1;
+                starting.push((index, block, worker, video));
+            }
+        }
+        starting
     }
 }

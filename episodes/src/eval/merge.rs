@@ -1,8 +1,34 @@
 //! Joining the shards of an evaluation (`eval --shard I/N`) into the report the whole run
 //! writes: the entries in run order, every rate recomputed from them.
 
-use super::{Comparison, Report};
-use crate::shard::complete_set;
+use std::path::{Path, PathBuf};
+
+use super::{Comparison, Report, write_report};
+use crate::fsutil::create_dir;
+use crate::shard::{complete_set, parse_report};
+
+/// The whole run's report from the folders of its shards, written to `out` with their
+/// plots and animations beside it.
+pub fn merge_folders(shards: &[PathBuf], out: &Path) -> anyhow::Result<Report> {
+    let parts = shards
+        .iter()
+        .map(|d| Ok((parse_report::<Report>(d)?, d.display().to_string())))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    // A shard that stopped holds only the episodes it finished: the whole run's report
+    // cannot be made of it until it is resumed.
+    for (report, name) in &parts {
+        if let Some(why) = &report.stopped {
+            anyhow::bail!(
+                "{name}: this shard stopped before its last episode ({why}); finish it with `eval --resume`, then merge"
+            );
+        }
+    }
+    let whole = merge_reports(&parts)?;
+    create_dir(out)?;
+    copy_plots(shards, out)?;
+    write_report(&whole, out)?;
+    Ok(whole)
+}
 
 /// The whole run's report from its shards' reports (`name` each, for errors).
 pub fn merge_reports(parts: &[(Report, String)]) -> anyhow::Result<Report> {
@@ -80,4 +106,24 @@ fn join(parts: &[&Report]) -> Report {
     whole.device = first.device.clone();
     whole.camera_noise = first.camera_noise.clone();
     whole
+}
+
+/// The shards' progress plots and episode animations, named by episode number, side by
+/// side in the merged report's folder.
+fn copy_plots(shards: &[PathBuf], out: &Path) -> anyhow::Result<()> {
+    for sub in ["plots", "videos"] {
+        for shard in shards {
+            let Ok(entries) = std::fs::read_dir(shard.join(sub)) else {
+                continue;
+            };
+            create_dir(&out.join(sub))?;
+            for e in entries.flatten() {
+                let to = out.join(sub).join(e.file_name());
+                std::fs::copy(e.path(), &to).map_err(|err| {
+                    anyhow::anyhow!("copying {} to {}: {err}", e.path().display(), to.display())
+                })?;
+            }
+        }
+    }
+    Ok(())
 }

@@ -10,6 +10,7 @@ mod merge;
 pub mod model;
 mod output;
 mod remote;
+pub mod run;
 mod report;
 pub mod stats;
 pub mod video;
@@ -17,10 +18,8 @@ pub mod video;
 pub use self::compare::{Comparison as Pooled, compare};
 pub use self::disturbed::{Disturbed, SkillChoices, Tally};
 pub use self::html::html;
-pub(crate) use self::lockstep::Shared;
-pub use self::lockstep::{Timing, in_flight as episodes_in_flight, run as run_model_episodes};
-pub use self::merge::merge_reports;
-pub use self::model::Engine;
+pub use self::lockstep::{Timing, in_flight as episodes_in_flight};
+pub use self::merge::{merge_folders, merge_reports};
 pub use self::output::{
     PLUGIN_FAULT_EXIT, fault_status, print_summary, progress_bar, write_report,
 };
@@ -108,5 +107,33 @@ pub fn run_experts(
         crate::parallel::cores(),
         |e| run_expert(sequence, &e.spec(task, camera), None),
         progress,
+    )
+}
+
+/// Run the episodes numbered `wanted` of the run's plan `planned` under the model, handing
+/// each to `on_done` as it finishes; those numbered below `videos` are also drawn for the
+/// report. Under libtorch the episodes of a block of `batch` share every forward pass
+/// (`lockstep`); the plain-Rust engine shares none, and runs each episode at its own pace
+/// (`free`), up to as many in flight. Returns where the time went.
+#[allow(clippy::too_many_arguments)]
+pub fn run_model_episodes(
+    sequence: &[&Plugin],
+    policy: &crate::episode::ModelPolicy,
+    task: &Task,
+    planned: &[PlannedEpisode],
+    wanted: &[usize],
+    camera: CameraNoise,
+    videos: usize,
+    batch: usize,
+    on_done: impl FnMut(usize, Outcome, Vec<crate::episode::Inference>, Option<video::EpisodeVideo>) -> anyhow::Result<()>,
+) -> anyhow::Result<Timing> {
+    if policy.model.engine() == crate::episode::Engine::Native {
+        let flying = wanted.len().min(episodes_in_flight(batch));
+        return free::run(
+            sequence, policy, task, planned, wanted, camera, videos, flying, on_done,
+        );
+    }
+    lockstep::run(
+        sequence, policy, task, planned, wanted, camera, videos, batch, on_done,
     )
 }

@@ -16,7 +16,7 @@ use crate::device::Device;
 use crate::episode::{Engine, LoadedModel};
 use crate::eval::PlannedEpisode;
 use crate::eval::log::EpisodeLog;
-use crate::eval::model::{LoopOverrides, LoopSettings};
+use crate::episode::{LoopOverrides, LoopSettings};
 use crate::fsutil::{create_dir, write_atomic};
 use crate::plugins::{Plugin, Registry};
 use crate::shard::Shard;

@@ -121,6 +121,21 @@ pub struct RegressReport {
 }
 
 impl RegressReport {
+    /// The whole run's report from the folders of its shards, written to `out`.
+    pub fn merge_folders(shards: &[std::path::PathBuf], out: &std::path::Path) -> anyhow::Result<Self> {
+        let parts = shards
+            .iter()
+            .map(|d| Ok((crate::shard::parse_report::<Self>(d)?, d.display().to_string())))
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let whole = Self::merge(&parts)?;
+        crate::fsutil::create_dir(out)?;
+        crate::fsutil::write_atomic(
+            &out.join("report.json"),
+            serde_json::to_string_pretty(&whole)?.as_bytes(),
+        )?;
+        Ok(whole)
+    }
+
     /// The whole run's report from its shards' (`name` each, for errors): each skill's
     /// episodes, successes and failures summed in shard order, its verdict recomputed.
     pub fn merge(parts: &[(RegressReport, String)]) -> anyhow::Result<RegressReport> {

@@ -12,6 +12,7 @@
 //! the Rust side that `eval --policy remote` and `bench-serve` use. `clients/python` is
 //! the Python side, and docs/serve.md the protocol's reference.
 
+pub mod bench;
 pub mod client;
 pub mod protocol;
 pub mod server;

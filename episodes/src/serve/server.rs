@@ -28,8 +28,8 @@ use super::protocol::{
 };
 use crate::cell::Image;
 use crate::episode::{LoadedModel, ModelPolicy, Sight};
-use crate::eval::Shared;
-use crate::eval::model::{LoopSettings, bind};
+use crate::episode::Shared;
+use crate::episode::{LoopSettings, bind};
 use crate::plugins::Plugin;
 use crate::progss::Selector;
 
@@ -94,7 +94,7 @@ impl Served {
     pub fn load(
         dir: &Path,
         device: crate::device::Device,
-        engine: crate::eval::Engine,
+        engine: crate::episode::Engine,
         reg: crate::plugins::Registry,
         options: ServeOptions,
     ) -> anyhow::Result<&'static Served> {
@@ -114,7 +114,7 @@ impl Served {
             .iter()
             .filter_map(|n| plugins.iter().find(|p| p.name() == n))
             .collect();
-        let settings = LoopSettings::resolve(file, &crate::eval::model::LoopOverrides::default());
+        let settings = LoopSettings::resolve(file, &crate::episode::LoopOverrides::default());
         let policy: &'static ModelPolicy<'static> = Box::leak(Box::new(bind(
             model,
             dir,

@@ -1,7 +1,7 @@
 //! `--batch` and `--inference`: how many consecutive model episodes form a block that
 //! steps in lockstep, sharing each forward pass, and what computes that pass.
 
-pub use crate::eval::Engine;
+pub use crate::episode::Engine;
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct BatchArgs {

@@ -42,12 +42,13 @@ pub struct Args {
     /// it from there, recorded as an episode of its own. It shows a policy how to recover a
     /// near miss of its own, and its progress falling when the world undoes a skill.
     /// Measured no gain (docs/experiments.md).
+    #[cfg(feature = "experiments")]
     #[arg(
         value_parser = super::numbers::fraction_f32,
         long,
         default_value_t = 0.0,
         value_name = "CHANCE",
-        help_heading = "Experimental (measured no gain)"
+        help_heading = super::experiments::EXPERIMENTAL
     )]
     pub redo: f32,
     /// Besides each episode, record it again disturbed (comma-separated kinds, as `eval
@@ -97,7 +98,10 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 rate: args.perturb,
                 max_offset: args.perturb_offset,
             },
+            #[cfg(feature = "experiments")]
             redo: args.redo,
+            #[cfg(not(feature = "experiments"))]
+            redo: 0.0,
             disturbances,
             shard,
             camera: args.camera.camera_noise,

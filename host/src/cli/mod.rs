@@ -10,8 +10,8 @@ mod collect;
 mod compare;
 mod device_args;
 mod eval;
-mod eval_remote;
-mod eval_subject;
+#[cfg(feature = "experiments")]
+mod experiments;
 #[cfg(feature = "train")]
 mod expand;
 mod inspect;

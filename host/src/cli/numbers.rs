@@ -95,8 +95,8 @@ pub fn fraction_f32(s: &str) -> Result<f32, String> {
     fraction(s).map(|v| v as f32)
 }
 
-#[cfg(feature = "train")]
-/// A weight-average decay: at least 0, below 1.
+#[cfg(feature = "experiments")]
+/// A weight-average decay (`train --ema`): at least 0, below 1.
 pub fn decay(s: &str) -> Result<f64, String> {
     real(s, 0.0, false, 1.0, true)
 }
@@ -114,6 +114,7 @@ pub fn step_length(s: &str) -> Result<f64, String> {
 }
 
 /// A rate of decay per step (`--ensemble`): 0 to 1000.
+#[cfg(feature = "experiments")]
 pub fn rate_f32(s: &str) -> Result<f32, String> {
     real(s, 0.0, false, 1000.0, false).map(|v| v as f32)
 }
@@ -148,6 +149,7 @@ mod tests {
         );
         assert_eq!(fraction("1"), Ok(1.0));
         assert!(fraction("NaN").is_err() && fraction("inf").is_err() && fraction("1.01").is_err());
+        #[cfg(feature = "experiments")]
         assert!(decay("1").is_err() && decay("0").is_ok());
         assert!(learning_rate("0").is_err() && learning_rate("3e-3").is_ok());
         let e = steps("0").unwrap_err();

@@ -26,8 +26,8 @@ pub struct Args {
     pub record: Option<PathBuf>,
     /// What computes the inferences: `auto` (plain Rust on the CPU, libtorch on a GPU),
     /// `native` or `libtorch`.
-    #[arg(long, value_enum, value_name = "ENGINE", default_value_t = crate::eval::Engine::Auto)]
-    pub inference: crate::eval::Engine,
+    #[arg(long, value_enum, value_name = "ENGINE", default_value_t = crate::episode::Engine::Auto)]
+    pub inference: crate::episode::Engine,
     #[command(flatten)]
     pub device: super::DeviceArgs,
     #[command(flatten)]

@@ -5,6 +5,7 @@
 
 mod cache;
 pub mod pipeline;
+pub mod recipe;
 
 pub use self::cache::FeatureCache;
 

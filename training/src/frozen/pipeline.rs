@@ -163,115 +163,14 @@ pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64) + Send) -> anyhow
     });
     let (mut model, file) = backbone::load(req.model_dir, req.device)?;
 
-    // The demonstrations.
-    let mut temp = None;
-    let (ds, dataset_note) = match &req.demos {
-        Demos::Dataset(dir) => (Dataset::open(dir)?, dir.display().to_string()),
-        Demos::Collect { episodes, seed } => {
-            let task = task.clone().unwrap_or_else(|| Task::solo(plugin));
-            let mut sequence = Vec::new();
-            for name in &task.sequence {
-                sequence.push(req.registry.get(name).ok_or_else(|| {
-                    anyhow::anyhow!(
-                        "task file {}: {}",
-                        task.path.display(),
-                        req.registry.missing(name)
-                    )
-                })?);
-            }
-            let objects = task
-                .objects
-                .iter()
-                .map(|n| {
-                    catalogue
-                        .get(n)
-                        .cloned()
-                        .map_err(|e| anyhow::anyhow!("{e}"))
-                })
-                .collect::<anyhow::Result<Vec<_>>>()?;
-            let dir = crate::fsutil::sibling(req.out, "demos");
-            let _ = std::fs::remove_dir_all(&dir);
-            let guard = TempData(dir.clone());
-            let done = std::sync::atomic::AtomicU64::new(0);
-            let tick_ref = std::sync::Mutex::new(&mut tick);
-            let collected = collect(
-                &sequence,
-                &task,
-                &objects,
-                CollectPlan {
-                    episodes: *episodes,
-                    seed: *seed,
-                    obs_stride: 5,
-                    perturbation: DEMO_PERTURBATION,
-                    redo: 0.0,
-                    disturbances: Default::default(),
-                    shard: crate::shard::Shard::WHOLE,
-                    camera: req.camera,
-                },
-                &dir,
-                || {
-                    let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-                    if let Ok(mut t) = tick_ref.lock() {
-                        (*t)("collect", n, *episodes);
-                    }
-                },
-            )?;
-            temp = Some(guard);
-            let note = format!(
-                "{} expert episodes from seed {seed} ({} kept), perturbed {}/{}",
-                episodes, collected.kept, DEMO_PERTURBATION.rate, DEMO_PERTURBATION.max_offset
-            );
-            (Dataset::open(&dir)?, note)
-        }
-    };
+    let (ds, dataset_note, temp) = demonstrations(req, task.as_ref(), plugin, &catalogue, &mut tick)?;
     let collect_secs = started.elapsed().as_secs_f64();
-    let column = ds
-        .manifest
-        .skills
-        .iter()
-        .position(|s| s.name == req.skill)
-        .ok_or_else(|| {
-            anyhow::anyhow!(
-                "{}: the dataset has no skill `{}`",
-                ds.dir.display(),
-                req.skill
-            )
-        })?;
-    let ds_version = &ds.manifest.skills[column].version;
-    if ds_version != plugin.version() {
-        anyhow::bail!(
-            "{}: made by {} {ds_version}, but the loaded plugin is {}",
-            ds.dir.display(),
-            req.skill,
-            plugin.version()
-        );
-    }
+    let column = skill_column(&ds, req, plugin)?;
     let samples = load_samples_normalized(&ds, &model.config, Some(&file.normalization))?;
     drop(temp);
 
-    // The parts to train.
     tch::manual_seed(req.opts.seed as i64);
-    let existing = model.head_index(req.skill);
-    let (head, progress) = match (req.mode, existing) {
-        (Mode::Expand { .. }, None) => {
-            model.add_skill(req.skill);
-            let own = model.progress_outputs.len() - 1;
-            (model.heads.len() - 1, ProgressTarget::Own(own))
-        }
-        (Mode::Expand { .. }, Some(h)) => {
-            model.reset_head(h);
-            (h, progress_target(&model, req.skill))
-        }
-        (Mode::Finetune { with_progress }, Some(h)) => (
-            h,
-            if with_progress {
-                progress_target(&model, req.skill)
-            } else {
-                ProgressTarget::Keep
-            },
-        ),
-        (Mode::Finetune { .. }, None) => unreachable!("checked above"),
-    };
+    let (head, progress) = parts_to_train(&mut model, req);
     let t_cache = Instant::now();
     let with_tokens = matches!(progress, ProgressTarget::Own(_))
         || model.heads[head].1.module.reads == backbone::HeadInput::Tokens;
@@ -326,6 +225,128 @@ pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64) + Send) -> anyhow
         losses,
         trained_progress: progress != ProgressTarget::Keep,
     })
+}
+
+/// The demonstrations of `req`: its dataset, or expert episodes of `task` (default: the
+/// skill alone) collected into a temporary folder, removed when the guard returned drops;
+/// and the note the model's file keeps of them.
+fn demonstrations(
+    req: &Request,
+    task: Option<&Task>,
+    plugin: &Plugin,
+    catalogue: &Catalogue,
+    tick: &mut (impl FnMut(&str, u64, u64) + Send),
+) -> anyhow::Result<(Dataset, String, Option<TempData>)> {
+    let (episodes, seed) = match &req.demos {
+        Demos::Dataset(dir) => return Ok((Dataset::open(dir)?, dir.display().to_string(), None)),
+        Demos::Collect { episodes, seed } => (*episodes, *seed),
+    };
+    let task = task.cloned().unwrap_or_else(|| Task::solo(plugin));
+    let mut sequence = Vec::new();
+    for name in &task.sequence {
+        sequence.push(req.registry.get(name).ok_or_else(|| {
+            anyhow::anyhow!(
+                "task file {}: {}",
+                task.path.display(),
+                req.registry.missing(name)
+            )
+        })?);
+    }
+    let objects = task
+        .objects
+        .iter()
+        .map(|n| {
+            catalogue
+                .get(n)
+                .cloned()
+                .map_err(|e| anyhow::anyhow!("{e}"))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let dir = crate::fsutil::sibling(req.out, "demos");
+    let _ = std::fs::remove_dir_all(&dir);
+    let guard = TempData(dir.clone());
+    let done = std::sync::atomic::AtomicU64::new(0);
+    let tick = std::sync::Mutex::new(tick);
+    let collected = collect(
+        &sequence,
+        &task,
+        &objects,
+        CollectPlan {
+            episodes,
+            seed,
+            obs_stride: 5,
+            perturbation: DEMO_PERTURBATION,
+            redo: 0.0,
+            disturbances: Default::default(),
+            shard: crate::shard::Shard::WHOLE,
+            camera: req.camera,
+        },
+        &dir,
+        || {
+            let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            if let Ok(mut t) = tick.lock() {
+                (*t)("collect", n, episodes);
+            }
+        },
+    )?;
+    let note = format!(
+        "{} expert episodes from seed {seed} ({} kept), perturbed {}/{}",
+        episodes, collected.kept, DEMO_PERTURBATION.rate, DEMO_PERTURBATION.max_offset
+    );
+    Ok((Dataset::open(&dir)?, note, Some(guard)))
+}
+
+/// The skill's column among the dataset's skills, whose demonstrations must be of the
+/// plugin's version.
+fn skill_column(ds: &Dataset, req: &Request, plugin: &Plugin) -> anyhow::Result<usize> {
+    let column = ds
+        .manifest
+        .skills
+        .iter()
+        .position(|s| s.name == req.skill)
+        .ok_or_else(|| {
+            anyhow::anyhow!(
+                "{}: the dataset has no skill `{}`",
+                ds.dir.display(),
+                req.skill
+            )
+        })?;
+    let ds_version = &ds.manifest.skills[column].version;
+    if ds_version != plugin.version() {
+        anyhow::bail!(
+            "{}: made by {} {ds_version}, but the loaded plugin is {}",
+            ds.dir.display(),
+            req.skill,
+            plugin.version()
+        );
+    }
+    Ok(column)
+}
+
+/// The head and the progress output `req` trains, the head added or reset first where
+/// `req` asks.
+fn parts_to_train(model: &mut Model, req: &Request) -> (usize, ProgressTarget) {
+    let existing = model.head_index(req.skill);
+    match (req.mode, existing) {
+        (Mode::Expand { .. }, None) => {
+            model.add_skill(req.skill);
+            let own = model.progress_outputs.len() - 1;
+            (model.heads.len() - 1, ProgressTarget::Own(own))
+        }
+        (Mode::Expand { .. }, Some(h)) => {
+            model.reset_head(h);
+            (h, progress_target(&model, req.skill))
+        }
+        (Mode::Finetune { with_progress }, Some(h)) => (
+            h,
+            if with_progress {
+                progress_target(&model, req.skill)
+            } else {
+                ProgressTarget::Keep
+            },
+        ),
+        (Mode::Finetune { .. }, None) => unreachable!("checked above"),
+    }
 }
 
 /// The progress output of a skill the model has: its own part, or its shared row.
@@ -406,7 +427,7 @@ fn updated_file(
         let mut lp = file
             .closed_loop
             .clone()
-            .unwrap_or_else(crate::eval::model::shipped_closed_loop);
+            .unwrap_or_else(crate::episode::shipped_closed_loop);
         lp.skill_hysteresis.insert(skill.clone(), req.hysteresis);
         file.closed_loop = Some(lp);
     }

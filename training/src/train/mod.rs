@@ -7,6 +7,7 @@ mod ema;
 mod parallel;
 mod samples;
 mod trainer;
+pub mod run;
 
 pub use self::adam::Adam;
 pub use self::batches::batch_indices;

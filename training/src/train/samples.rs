@@ -135,25 +135,7 @@ pub fn load_normalized(
             goal.extend_from_slice(&tokens);
             progress.extend_from_slice(&ep.progress[step]);
             let skill = ep.skill[step];
-            if skill as usize >= n_skills {
-                anyhow::bail!(
-                    "{}: episode {} names skill {skill} at step {step}, but the dataset has {n_skills} skills",
-                    ds.dir.display(),
-                    ds.manifest.episodes[i].file
-                );
-            }
-            let finite = |v: &[f32]| v.iter().all(|x| x.is_finite());
-            let window = step..(step + h).min(t);
-            if !finite(&ep.proprio[step])
-                || !finite(&ep.progress[step])
-                || !ep.actions[window].iter().all(|a| finite(a))
-            {
-                anyhow::bail!(
-                    "{}: episode {} holds a non-finite proprio, action or progress value near step {step}",
-                    ds.dir.display(),
-                    ds.manifest.episodes[i].file
-                );
-            }
+            check_step(ds, i, ep, step, h, n_skills)?;
             let skill_end = (step..t).find(|&j| ep.skill[j] != skill).unwrap_or(t);
             // Chunks in the frame of the tool as observed (see `to_tool_frame`).
             let here = &ep.proprio[step];
@@ -201,6 +183,40 @@ pub fn load_normalized(
         normalization: norm,
         segment_bounds,
     })
+}
+
+/// Refuse sample `step` of episode `i` (`ep`) of `ds` if it names a skill the dataset lacks
+/// or holds a non-finite number in its proprio, its progress or its chunk of `h` actions.
+fn check_step(
+    ds: &Dataset,
+    i: usize,
+    ep: &EpisodeData,
+    step: usize,
+    h: usize,
+    n_skills: usize,
+) -> anyhow::Result<()> {
+    let skill = ep.skill[step];
+    let t = ep.actions.len();
+    if skill as usize >= n_skills {
+        anyhow::bail!(
+            "{}: episode {} names skill {skill} at step {step}, but the dataset has {n_skills} skills",
+            ds.dir.display(),
+            ds.manifest.episodes[i].file
+        );
+    }
+    let finite = |v: &[f32]| v.iter().all(|x| x.is_finite());
+    let window = step..(step + h).min(t);
+    if !finite(&ep.proprio[step])
+        || !finite(&ep.progress[step])
+        || !ep.actions[window].iter().all(|a| finite(a))
+    {
+        anyhow::bail!(
+            "{}: episode {} holds a non-finite proprio, action or progress value near step {step}",
+            ds.dir.display(),
+            ds.manifest.episodes[i].file
+        );
+    }
+    Ok(())
 }
 
 /// Per skill of several segments: each segment's upper progress bound, averaged over the

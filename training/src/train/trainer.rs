@@ -199,7 +199,7 @@ pub fn model_file(
             goal_image_rate: model.config.goal_image.then_some(opts.goal_image_rate),
         },
         segment_bounds: samples.segment_bounds.clone(),
-        closed_loop: Some(crate::eval::model::shipped_closed_loop()),
+        closed_loop: Some(crate::episode::shipped_closed_loop()),
         heads,
         progress: match model.kind {
             PolicyKind::Must => model

@@ -6,8 +6,12 @@ use std::process::ExitCode;
 
 use crate::fsutil::{create_dir, write_atomic};
 
-/// The skill's source, with `__NAME__` and `__LIB__` to fill in.
-const LIB_RS: &str = include_str!("template_lib.rs");
+// The crate's files, with `__NAME__` (the skill), `__LIB__` (its library) and `__API__`
+// (the skill-api folder) to fill in.
+const CARGO_TOML: &str = include_str!("cargo.toml.in");
+const LIB_RS: &str = include_str!("lib.rs.in");
+const TASK_TOML: &str = include_str!("task.toml.in");
+const README_MD: &str = include_str!("README.md.in");
 
 /// Where this build of `must` found `skill-api` (the crate a new skill depends on).
 const SKILL_API: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../skill-api");
@@ -41,77 +45,18 @@ fn check_name(name: &str) -> anyhow::Result<()> {
 /// The files of a new skill crate, by path relative to its folder.
 pub fn files(name: &str, skill_api: &Path) -> Vec<(PathBuf, String)> {
     let lib = format!("must_skill_{}", name.replace('-', "_"));
-    let cargo = format!(
-        r#"[package]
-name = "must-skill-{name}"
-version = "0.1.0"
-edition = "2024"
-description = "The {name} skill for must"
-
-[lib]
-crate-type = ["cdylib"]
-
-[dependencies]
-skill-api = {{ path = "{api}" }}
-
-[profile.release]
-debug = "line-tables-only"
-
-# A crate of its own, not a member of any workspace above it.
-[workspace]
-"#,
-        api = skill_api.display()
-    );
-    let task = format!(
-        r#"# {name} alone, from its own scene sampler.
-name = "{name}-alone"
-sequence = ["{name}"]
-goals = ["top-left", "top-right", "bottom-left", "bottom-right"]
-objects = ["long-box"]
-step_limit = 600
-hold_steps = 20
-"#
-    );
-    let readme = format!(
-        r#"# The `{name}` skill
-
-A skill plugin for `must`, written by `must new-skill {name}`. `src/lib.rs` holds its scene
-sampler, its scripted expert and its success test; `task.toml` runs it alone.
-
-From the `must` repository, with this crate at `DIR`:
-
-```
-cargo build --release --manifest-path DIR/Cargo.toml
-must skills --plugins DIR/target/release
-must eval --task DIR/task.toml --policy expert --plugins DIR/target/release --out out/{name}-expert
-must expand --model models/default --skill {name} --task DIR/task.toml \
-    --plugins DIR/target/release --out models/with-{name}
-must regress --model models/with-{name} --skill {name} --plugins DIR/target/release
-```
-
-`must skills` lists `{name}` as untrained against `--model models/default` and as expanded
-against the new model; `must regress` checks it against the floor in its descriptor.
-
-## Its regression suite in this crate's own CI
-
-Commit the expanded model (`models/with-{name}`) here. CI then needs no libtorch: the light
-build of `must` (plain Rust, the shipped plugins beside it) runs the suite, with this crate
-built first (`cargo build --release`):
-
-```
-git clone --depth 1 MUST_REPOSITORY must && bash must/scripts/light-build.sh
-must/target/light/must regress --model models/with-{name} --skill {name} --plugins target/release
-```
-"#
-    );
+    let api = skill_api.display().to_string();
+    let fill = |template: &str| {
+        template
+            .replace("__NAME__", name)
+            .replace("__LIB__", &lib)
+            .replace("__API__", &api)
+    };
     vec![
-        (PathBuf::from("Cargo.toml"), cargo),
-        (
-            PathBuf::from("src/lib.rs"),
-            LIB_RS.replace("__NAME__", name).replace("__LIB__", &lib),
-        ),
-        (PathBuf::from("task.toml"), task),
-        (PathBuf::from("README.md"), readme),
+        (PathBuf::from("Cargo.toml"), fill(CARGO_TOML)),
+        (PathBuf::from("src/lib.rs"), fill(LIB_RS)),
+        (PathBuf::from("task.toml"), fill(TASK_TOML)),
+        (PathBuf::from("README.md"), fill(README_MD)),
     ]
 }
 
