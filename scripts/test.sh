@@ -3,8 +3,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 # The light build (no libtorch) first, which tests/tests/light_build.rs checks against the
-# full one.
-bash scripts/light-build.sh
+# full one; in the release profile, so that the full build reuses its dependencies.
+bash scripts/light-build.sh --release
 source scripts/env.sh
 # The plugin tests load the built cdylibs and run the `must` binary: build them all first.
 cargo build --release --workspace --all-targets

@@ -108,6 +108,71 @@ fn the_light_builds_dependency_tree_has_no_tch() {
     assert!(full.iter().any(|n| n == "torch-sys"), "{full:?}");
 }
 
+/// Each package of a `cargo tree` selection (`args`, over the `edges` kinds of dependency)
+/// and its features (build scripts' own dependencies are resolved apart, and left out).
+fn features_of(edges: &str, args: &[&str]) -> std::collections::BTreeMap<String, String> {
+    let mut cmd = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()));
+    cmd.args(["tree", "--locked", "--offline", "-e", edges])
+        .args(args)
+        .args(["--prefix", "none", "--format", "{p}|{f}"])
+        .current_dir(repo_root());
+    let out = cmd.output().expect("run cargo tree");
+    assert!(out.status.success(), "cargo tree: {}", stderr(&out));
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| {
+            let (p, f) = l.trim_end_matches(" (*)").split_once('|')?;
+            let mut p = p.split_whitespace();
+            let name = format!("{} {}", p.next()?, p.next()?);
+            Some((name, f.trim_end_matches(" (*)").to_string()))
+        })
+        .collect()
+}
+
+#[test]
+fn the_light_build_shares_the_full_builds_dependencies() {
+    // scripts/test.sh builds the light build first, in the release profile, and the full
+    // build then reuses every dependency the two share: only if its features are the same in
+    // both (workspace-hack/ turns on in the light build what the full build turns on).
+    let light = features_of(
+        "normal",
+        &[
+            "-p",
+            "must",
+            "--no-default-features",
+            "-p",
+            "must-skill-flip",
+            "-p",
+            "must-skill-pick",
+            "-p",
+            "must-skill-pack",
+            "-p",
+            "must-skill-push",
+            "-p",
+            "must-skill-center",
+        ],
+    );
+    // The workspace build with its tests, whose dev-dependencies count too.
+    let full = features_of("normal,dev", &["--workspace"]);
+    let differ: Vec<String> = light
+        .iter()
+        .filter(|(name, _)| !name.starts_with("must ") && !name.starts_with("episodes "))
+        .filter_map(|(name, f)| {
+            let other = full.get(name)?;
+            (other != f).then(|| format!("{name}: light [{f}], full [{other}]"))
+        })
+        .collect();
+    assert!(
+        differ.is_empty(),
+        "add these features to workspace-hack/Cargo.toml:\n{}",
+        differ.join("\n")
+    );
+    assert!(
+        light.keys().any(|k| k.starts_with("rapier3d ")),
+        "{light:?}"
+    );
+}
+
 #[test]
 fn the_light_build_refuses_what_needs_libtorch_in_one_line() {
     let bin = light_bin();

@@ -103,7 +103,11 @@ fn inference(model: &Model, r: &Request) -> anyhow::Result<(Vec<Latency>, Vec<La
     let mut libtorch = Vec::new();
     let mut native_inference = Vec::new();
     for (i, &b) in r.batches.iter().enumerate() {
-        let iters = if i == 0 { r.iters } else { (r.iters / 4).max(20) };
+        let iters = if i == 0 {
+            r.iters
+        } else {
+            (r.iters / 4).max(20)
+        };
         let obs = Observation::synthetic(&model.config, b);
         if let Some(native) = &native {
             let inputs = HostRows::of(&obs);
@@ -175,7 +179,11 @@ fn native_outputs(native: &NativeModel, rows: &[Row], threads: usize) -> f32 {
 /// `must train` step does — backbone, one head, progress head; chunk-weighted L1 losses;
 /// backward; Adam on each part — with the batch cut into as many shares as `must train
 /// --threads` cuts it (train::parallel).
-fn training(model: &mut Model, args: &Request, device: tch::Device) -> anyhow::Result<(f64, usize)> {
+fn training(
+    model: &mut Model,
+    args: &Request,
+    device: tch::Device,
+) -> anyhow::Result<(f64, usize)> {
     let cfg = model.config.clone();
     let batch = Observation::synthetic(&cfg, args.batch_size).to_device(device);
     let target = Tensor::randn(

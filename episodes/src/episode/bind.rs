@@ -274,4 +274,3 @@ fn segment_bounds(
     }
     Ok(segment_bounds)
 }
-

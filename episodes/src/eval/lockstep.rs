@@ -24,8 +24,8 @@ use std::time::{Duration, Instant};
 use crate::cell::CameraNoise;
 
 use crate::episode::{
-    EpisodeSpec, Inference, Inferred, LoopSetup, Look, ModelEpisode, ModelPolicy, Outcome,
-    Shared, Stop, Tick,
+    EpisodeSpec, Inference, Inferred, Look, LoopSetup, ModelEpisode, ModelPolicy, Outcome, Shared,
+    Stop, Tick,
 };
 use crate::eval::PlannedEpisode;
 use crate::eval::video::EpisodeVideo;
@@ -463,8 +463,8 @@ impl Queue<'_> {
             let first = block * batch;
             let end = (first + batch).min(self.planned.len());
             for (index, e) in (first..).zip(&self.planned[first..end]) {
-                let video = (index < self.videos && self.is_wanted.contains(&index))
-                    .then(|| animation(e));
+                let video =
+                    (index < self.videos && self.is_wanted.contains(&index)).then(|| animation(e));
                 let worker = (0..lanes).min_by_key(|&w| load[w]).unwrap_or(0);
                 load[worker] += 1;
                 starting.push((index, block, worker, video));

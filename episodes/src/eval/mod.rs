@@ -10,8 +10,8 @@ mod merge;
 pub mod model;
 mod output;
 mod remote;
-pub mod run;
 mod report;
+pub mod run;
 pub mod stats;
 pub mod video;
 
@@ -125,7 +125,12 @@ pub fn run_model_episodes(
     camera: CameraNoise,
     videos: usize,
     batch: usize,
-    on_done: impl FnMut(usize, Outcome, Vec<crate::episode::Inference>, Option<video::EpisodeVideo>) -> anyhow::Result<()>,
+    on_done: impl FnMut(
+        usize,
+        Outcome,
+        Vec<crate::episode::Inference>,
+        Option<video::EpisodeVideo>,
+    ) -> anyhow::Result<()>,
 ) -> anyhow::Result<Timing> {
     if policy.model.engine() == crate::episode::Engine::Native {
         let flying = wanted.len().min(episodes_in_flight(batch));

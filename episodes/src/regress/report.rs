@@ -122,10 +122,18 @@ pub struct RegressReport {
 
 impl RegressReport {
     /// The whole run's report from the folders of its shards, written to `out`.
-    pub fn merge_folders(shards: &[std::path::PathBuf], out: &std::path::Path) -> anyhow::Result<Self> {
+    pub fn merge_folders(
+        shards: &[std::path::PathBuf],
+        out: &std::path::Path,
+    ) -> anyhow::Result<Self> {
         let parts = shards
             .iter()
-            .map(|d| Ok((crate::shard::parse_report::<Self>(d)?, d.display().to_string())))
+            .map(|d| {
+                Ok((
+                    crate::shard::parse_report::<Self>(d)?,
+                    d.display().to_string(),
+                ))
+            })
             .collect::<anyhow::Result<Vec<_>>>()?;
         let whole = Self::merge(&parts)?;
         crate::fsutil::create_dir(out)?;

@@ -5,8 +5,8 @@ use std::collections::BTreeMap;
 
 use super::report::SkillVerdict;
 use crate::episode::LoadedModel;
-use crate::eval::log::{EpisodeLog, Logged};
 use crate::episode::{LoopSettings, bind};
+use crate::eval::log::{EpisodeLog, Logged};
 use crate::eval::{EpisodeEntry, PlannedEpisode, progress_bar};
 use crate::task::Task;
 

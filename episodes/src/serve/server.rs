@@ -27,8 +27,8 @@ use super::protocol::{
     Request,
 };
 use crate::cell::Image;
-use crate::episode::{LoadedModel, ModelPolicy, Sight};
 use crate::episode::Shared;
+use crate::episode::{LoadedModel, ModelPolicy, Sight};
 use crate::episode::{LoopSettings, bind};
 use crate::plugins::Plugin;
 use crate::progss::Selector;

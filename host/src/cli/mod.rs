@@ -10,10 +10,10 @@ mod collect;
 mod compare;
 mod device_args;
 mod eval;
-#[cfg(feature = "experiments")]
-mod experiments;
 #[cfg(feature = "train")]
 mod expand;
+#[cfg(feature = "experiments")]
+mod experiments;
 mod inspect;
 mod merge;
 mod new_skill;

@@ -31,7 +31,10 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             (true, "single head".to_string())
         } else {
             let made = m.head_origin(name).map(|o| o.made.name().to_string());
-            (m.heads.contains_key(name), made.unwrap_or("untrained".into()))
+            (
+                m.heads.contains_key(name),
+                made.unwrap_or("untrained".into()),
+            )
         })
     });
     let mut errors: Vec<String> = reg.errors.iter().map(|e| e.to_string()).collect();

@@ -119,7 +119,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         experimental,
     };
     let t = crate::train::run::run(&request, &registry)?;
-    let Trained { action, progress, .. } = t;
+    let Trained {
+        action, progress, ..
+    } = t;
     println!(
         "trained {} for {} steps in {:.0}s ({:.0} samples/s): action L1 {action:.4}, progress L1 {progress:.4} (last 50 steps)",
         t.policy.name(),

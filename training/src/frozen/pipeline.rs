@@ -163,7 +163,8 @@ pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64) + Send) -> anyhow
     });
     let (mut model, file) = backbone::load(req.model_dir, req.device)?;
 
-    let (ds, dataset_note, temp) = demonstrations(req, task.as_ref(), plugin, &catalogue, &mut tick)?;
+    let (ds, dataset_note, temp) =
+        demonstrations(req, task.as_ref(), plugin, &catalogue, &mut tick)?;
     let collect_secs = started.elapsed().as_secs_f64();
     let column = skill_column(&ds, req, plugin)?;
     let samples = load_samples_normalized(&ds, &model.config, Some(&file.normalization))?;

@@ -5,9 +5,9 @@ mod batches;
 mod checkpoints;
 mod ema;
 mod parallel;
+pub mod run;
 mod samples;
 mod trainer;
-pub mod run;
 
 pub use self::adam::Adam;
 pub use self::batches::batch_indices;

@@ -122,9 +122,8 @@ pub fn run(r: &Request, registry: &Registry) -> anyhow::Result<Trained> {
     backbone::save(&model, &file, &r.out)?;
     write_loss_curve(&r.out, &losses)?;
     let tail = &losses[losses.len().saturating_sub(50)..];
-    let mean = |f: &dyn Fn(&LossPoint) -> f64| {
-        tail.iter().map(f).sum::<f64>() / tail.len().max(1) as f64
-    };
+    let mean =
+        |f: &dyn Fn(&LossPoint) -> f64| tail.iter().map(f).sum::<f64>() / tail.len().max(1) as f64;
     Ok(Trained {
         policy: r.policy,
         steps: losses.len(),
@@ -181,7 +180,12 @@ fn open_dataset(r: &Request, registry: &Registry) -> anyhow::Result<Dataset> {
         ModelConfig::small().chunk_len,
         ModelConfig::small().action_dim,
     ];
-    for p in ds.manifest.skills.iter().filter_map(|s| registry.get(&s.name)) {
+    for p in ds
+        .manifest
+        .skills
+        .iter()
+        .filter_map(|s| registry.get(&s.name))
+    {
         p.check_head_shape(shape, &out)?;
     }
     if let Some(shard) = ds.manifest.shard {

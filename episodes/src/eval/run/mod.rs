@@ -94,7 +94,11 @@ struct Run<'a> {
 
 /// Run `request` with the task's `sequence` of plugins (among `plugins`, every one
 /// loaded), and write its report.
-pub fn run(request: &Request, plugins: &[Plugin], sequence: &[&Plugin]) -> anyhow::Result<Finished> {
+pub fn run(
+    request: &Request,
+    plugins: &[Plugin],
+    sequence: &[&Plugin],
+) -> anyhow::Result<Finished> {
     let r = request;
     let disturbances = Disturbances::of_flags(&r.disturb, r.disturb_rate, sequence, &r.task.path)?;
     if matches!(&r.acting, Acting::Models(m) if m.dirs.is_empty()) {
@@ -167,7 +171,11 @@ fn experts(run: &Run) -> anyhow::Result<Report> {
     let r = run.request;
     let episodes = &run.planned[run.first_index..run.first_index + run.episodes];
     let log_path = r.out.join("episodes/expert.jsonl");
-    let log = EpisodeLog::open(&log_path, (run.run_of)(serde_json::json!("expert")), r.resume)?;
+    let log = EpisodeLog::open(
+        &log_path,
+        (run.run_of)(serde_json::json!("expert")),
+        r.resume,
+    )?;
     stop_on_hang(r, &log_path, "expert", run.names);
     let pending: Vec<usize> = (0..episodes.len())
         .filter(|i| !log.done().contains_key(&(run.first_index + i)))
@@ -195,7 +203,11 @@ fn experts(run: &Run) -> anyhow::Result<Report> {
     bar.finish_and_clear();
     let entries = finished(&log, logged)?;
     Ok(Report::from_entries(
-        "expert", &r.task.name, r.seed, entries, run.names,
+        "expert",
+        &r.task.name,
+        r.seed,
+        entries,
+        run.names,
     ))
 }
 

@@ -35,7 +35,10 @@ pub(super) fn evaluate(run: &Run, address: &Address) -> anyhow::Result<Evaluated
             hello.model
         );
     }
-    let infer_every = r.overrides.infer_every.unwrap_or(hello.infer_every as usize);
+    let infer_every = r
+        .overrides
+        .infer_every
+        .unwrap_or(hello.infer_every as usize);
     if infer_every == 0 || infer_every as u64 > hello.chunk_len {
         anyhow::bail!(
             "--infer-every must be between 1 and the model's chunk length {}",
