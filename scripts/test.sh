@@ -6,8 +6,9 @@ cd "$(dirname "$0")/.."
 # full one; in the release profile, so that the full build reuses its dependencies.
 bash scripts/light-build.sh --release
 source scripts/env.sh
-# The plugin tests load the built cdylibs and run the `must` binary: build them all first.
-cargo build --release --workspace --all-targets
+# The plugin tests load the built cdylibs and run the `must` binary: build them all first
+# (the test targets are nextest's to build, once).
+cargo build --release --workspace
 if cargo nextest --version >/dev/null 2>&1; then
     # --status-level skip: tests that do not apply here (the CUDA ones) are named as skipped.
     cargo nextest run --release --workspace --no-fail-fast --status-level skip "$@"

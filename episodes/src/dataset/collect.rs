@@ -33,6 +33,37 @@ pub struct Collected {
     pub steps: usize,
 }
 
+impl Collected {
+    /// What the run did, for the terminal: the episodes kept of the `planned` ones of
+    /// `shard`, the redos and disturbed runs, the steps, where they went, and each episode
+    /// dropped and why.
+    pub fn summary(&self, planned: usize, shard: Shard, out: &Path) -> String {
+        let mut text = format!(
+            "kept {} of {planned} episodes{}, {} redos and {} disturbed runs ({} steps) in {}\n",
+            self.kept,
+            if shard.is_whole() {
+                String::new()
+            } else {
+                format!(" (shard {shard})")
+            },
+            self.redos,
+            self.disturbed,
+            self.steps,
+            out.display()
+        );
+        for f in &self.failed {
+            text += &format!(
+                "  dropped seed {} ({}, {}): {}\n",
+                f.seed,
+                f.object,
+                f.goal.name(),
+                f.failure.as_deref().unwrap_or("did not finish")
+            );
+        }
+        text
+    }
+}
+
 struct Slot {
     seed: u64,
     object: ObjectKind,

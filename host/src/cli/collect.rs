@@ -37,20 +37,6 @@ pub struct Args {
     /// Largest excursion offset along each axis, metres.
     #[arg(long, value_parser = super::numbers::perturb_offset, default_value_t = 0.03, value_name = "METRES")]
     pub perturb_offset: f32,
-    /// Chance (0–1) that a kept episode is followed by a world change: the object is knocked
-    /// a few centimetres off the goal and out of square, and the last skill's expert redoes
-    /// it from there, recorded as an episode of its own. It shows a policy how to recover a
-    /// near miss of its own, and its progress falling when the world undoes a skill.
-    /// Measured no gain (docs/experiments.md).
-    #[cfg(feature = "experiments")]
-    #[arg(
-        value_parser = super::numbers::fraction_f32,
-        long,
-        default_value_t = 0.0,
-        value_name = "CHANCE",
-        help_heading = super::experiments::EXPERIMENTAL
-    )]
-    pub redo: f32,
     /// Besides each episode, record it again disturbed (comma-separated kinds, as `eval
     /// --disturb`) from the disturbance on: the experts taking the task up again from where
     /// the world left it, an episode of its own in the dataset.
@@ -68,6 +54,9 @@ pub struct Args {
     pub shard: Option<crate::shard::Shard>,
     #[command(flatten)]
     pub camera: super::CameraArgs,
+    #[cfg(feature = "experiments")]
+    #[command(flatten)]
+    pub experimental: super::experiments::CollectArgs,
     #[command(flatten)]
     pub plugins: PluginArgs,
 }
@@ -99,7 +88,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 max_offset: args.perturb_offset,
             },
             #[cfg(feature = "experiments")]
-            redo: args.redo,
+            redo: args.experimental.redo,
             #[cfg(not(feature = "experiments"))]
             redo: 0.0,
             disturbances,
@@ -110,28 +99,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         || bar.inc(1),
     )?;
     bar.finish_and_clear();
-    println!(
-        "kept {} of {} episodes{}, {} redos and {} disturbed runs ({} steps) in {}",
-        done.kept,
-        shard.range(args.episodes as usize).len(),
-        if shard.is_whole() {
-            String::new()
-        } else {
-            format!(" (shard {shard})")
-        },
-        done.redos,
-        done.disturbed,
-        done.steps,
-        args.out.display()
+    print!(
+        "{}",
+        done.summary(shard.range(args.episodes as usize).len(), shard, &args.out)
     );
-    for f in &done.failed {
-        println!(
-            "  dropped seed {} ({}, {}): {}",
-            f.seed,
-            f.object,
-            f.goal.name(),
-            f.failure.as_deref().unwrap_or("did not finish")
-        );
-    }
     Ok(ExitCode::SUCCESS)
 }

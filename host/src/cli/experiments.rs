@@ -2,5 +2,66 @@
 //! `experiments` feature, so that those trials can be rerun, and never part of the shipped
 //! recipe or of a default build's `--help`.
 
+use crate::train::run::Experimental;
+
 /// Their `--help` heading.
-pub const EXPERIMENTAL: &str = "Experimental (measured no gain)";
+const EXPERIMENTAL: &str = "Experimental (measured no gain)";
+
+/// `must train`'s.
+#[derive(Debug, clap::Args)]
+pub struct TrainArgs {
+    /// `SKILL=W`: give a MuST skill W batches per round of the schedule instead of one
+    /// (repeatable).
+    #[arg(long = "skill-weight", value_name = "SKILL=W", help_heading = EXPERIMENTAL)]
+    pub skill_weights: Vec<String>,
+    /// Ship an exponential moving average of the weights with this decay per step
+    /// (0: the last weights). The last raw weights stay in `<DIR>.ckpt/` beside it.
+    #[arg(long, value_parser = super::numbers::decay, value_name = "DECAY", default_value_t = 0.0, help_heading = EXPERIMENTAL)]
+    pub ema: f64,
+    /// MuST: every batch holds every skill (shared by --skill-weight) and every head is
+    /// updated every step, instead of batches that alternate between skills.
+    #[arg(long, help_heading = EXPERIMENTAL)]
+    pub mixed_batches: bool,
+}
+
+impl TrainArgs {
+    pub fn request(self) -> Experimental {
+        Experimental {
+            skill_weights: self.skill_weights,
+            ema: self.ema,
+            mixed_batches: self.mixed_batches,
+        }
+    }
+}
+
+/// `must collect`'s.
+#[derive(Debug, clap::Args)]
+pub struct CollectArgs {
+    /// Chance (0–1) that a kept episode is followed by a world change: the object is knocked
+    /// a few centimetres off the goal and out of square, and the last skill's expert redoes
+    /// it from there, recorded as an episode of its own. It shows a policy how to recover a
+    /// near miss of its own, and its progress falling when the world undoes a skill.
+    #[arg(
+        value_parser = super::numbers::fraction_f32,
+        long,
+        default_value_t = 0.0,
+        value_name = "CHANCE",
+        help_heading = EXPERIMENTAL
+    )]
+    pub redo: f32,
+}
+
+/// `must eval`'s.
+#[derive(Debug, clap::Args)]
+pub struct EvalArgs {
+    /// Temporal ensembling: run the weighted mean of every overlapping chunk's action, an
+    /// older prediction weighted by exp(-DECAY · its age in steps). Default: the model's own
+    /// setting (off for the shipped models).
+    #[arg(
+        value_parser = super::numbers::rate_f32,
+        long,
+        value_name = "DECAY",
+        help_heading = EXPERIMENTAL
+    )]
+    pub ensemble: Option<f32>,
+}

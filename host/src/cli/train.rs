@@ -6,9 +6,7 @@ use std::process::ExitCode;
 use backbone::PolicyKind;
 
 use super::PluginArgs;
-#[cfg(feature = "experiments")]
-use super::experiments::EXPERIMENTAL;
-use crate::train::run::{Experimental, Request, Trained};
+use crate::train::run::{Request, Trained};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Policy {
@@ -52,28 +50,11 @@ pub struct Args {
     /// history and Adam's moments: the run goes on as if it had not stopped).
     #[arg(long)]
     pub resume: bool,
-    /// `SKILL=W`: give a MuST skill W batches per round of the schedule instead of one
-    /// (repeatable). Measured no gain (docs/experiments.md).
-    #[cfg(feature = "experiments")]
-    #[arg(long = "skill-weight", value_name = "SKILL=W", help_heading = EXPERIMENTAL)]
-    pub skill_weights: Vec<String>,
-    /// Ship an exponential moving average of the weights with this decay per step
-    /// (0: the last weights). The last raw weights stay in `<DIR>.ckpt/` beside it.
-    /// Measured no gain (docs/experiments.md).
-    #[cfg(feature = "experiments")]
-    #[arg(long, value_parser = super::numbers::decay, value_name = "DECAY", default_value_t = 0.0, help_heading = EXPERIMENTAL)]
-    pub ema: f64,
     /// Weigh a chunk's steps in the action loss by exp(−h/STEPS), so that the first steps,
     /// the ones the closed loop runs, count most (0: every step the same). The shipped
     /// models use 20.
     #[arg(long, value_parser = super::numbers::step_length, value_name = "STEPS", default_value_t = 20.0)]
     pub chunk_decay: f64,
-    /// MuST: every batch holds every skill (shared by --skill-weight) and every head is
-    /// updated every step, instead of batches that alternate between skills. Measured no
-    /// gain (docs/experiments.md).
-    #[cfg(feature = "experiments")]
-    #[arg(long, help_heading = EXPERIMENTAL)]
-    pub mixed_batches: bool,
     /// Share of training rows that see their goal as the goal image (the packing tote
     /// with the goal corner marked) instead of the instruction, drawn per row and step, so
     /// that one model takes either (`eval --goal-mode`). 0 (the shipped models) builds the
@@ -81,6 +62,9 @@ pub struct Args {
     /// scripts/train-four-boxes.sh uses 0.5.
     #[arg(long, value_parser = super::numbers::fraction, value_name = "SHARE", default_value_t = 0.0)]
     pub goal_image_rate: f64,
+    #[cfg(feature = "experiments")]
+    #[command(flatten)]
+    pub experimental: super::experiments::TrainArgs,
     #[command(flatten)]
     pub device: super::DeviceArgs,
     #[command(flatten)]
@@ -92,13 +76,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     // this command starts a thread.
     let registry = args.plugins.discover()?;
     #[cfg(feature = "experiments")]
-    let experimental = Experimental {
-        skill_weights: args.skill_weights,
-        ema: args.ema,
-        mixed_batches: args.mixed_batches,
-    };
+    let experimental = args.experimental.request();
     #[cfg(not(feature = "experiments"))]
-    let experimental = Experimental::default();
+    let experimental = crate::train::run::Experimental::default();
     let request = Request {
         device: args.device.resolve()?,
         data: args.data,

@@ -44,17 +44,6 @@ pub struct Args {
     /// Default: the model's own `[closed_loop]` setting (10 for the shipped models).
     #[arg(long, value_parser = numbers::iterations::<usize>)]
     pub infer_every: Option<usize>,
-    /// Temporal ensembling: run the weighted mean of every overlapping chunk's action, an
-    /// older prediction weighted by exp(-DECAY · its age in steps). Default: the model's own
-    /// setting (off for the shipped models). Measured no gain (docs/experiments.md).
-    #[cfg(feature = "experiments")]
-    #[arg(
-        value_parser = numbers::rate_f32,
-        long,
-        value_name = "DECAY",
-        help_heading = crate::cli::experiments::EXPERIMENTAL
-    )]
-    pub ensemble: Option<f32>,
     /// ProGSS hysteresis: a skill before the one running is taken up again only when its
     /// progress falls below θ minus this (0: the paper's rule, back as soon as ρ < θ).
     /// Default: the model's own setting (0 for the shipped models).
@@ -102,6 +91,9 @@ pub struct Args {
     /// the rest, and write the report the uninterrupted run would have written.
     #[arg(long)]
     pub resume: bool,
+    #[cfg(feature = "experiments")]
+    #[command(flatten)]
+    pub experimental: crate::cli::experiments::EvalArgs,
     #[command(flatten)]
     pub batch: BatchArgs,
     #[command(flatten)]
@@ -126,7 +118,7 @@ impl Args {
     /// `--ensemble` (experimental), where built.
     pub fn ensemble(&self) -> Option<f32> {
         #[cfg(feature = "experiments")]
-        return self.ensemble;
+        return self.experimental.ensemble;
         #[cfg(not(feature = "experiments"))]
         None
     }
