@@ -2,7 +2,7 @@
 # Set up (libtorch, once), build both builds, and run every test of the workspace, optimized.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-# The light build (no libtorch) first, which tests/tests/light_build.rs checks against the
+# The light build (no libtorch) first, which tests/tests/integration/light_build.rs checks against the
 # full one; in the release profile, so that the full build reuses its dependencies.
 bash scripts/light-build.sh --release
 source scripts/env.sh

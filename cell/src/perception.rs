@@ -8,7 +8,7 @@
 //!   pixel, or two side by side, is a speck), their height kept, unless they touch the
 //!   tool: the rod and the cup split the object's visible pixels, and what shows beside
 //!   them is object (an object entering the view, one or two pixels at the image's edge,
-//!   is taken for a speck: 1 exact render in 1 344 changes so, `tests/tests/perception.rs`);
+//!   is taken for a speck: 1 exact render in 1 344 changes so, `tests/tests/integration/perception.rs`);
 //! - a background pixel between two object pixels (left and right, or above and below) is
 //!   object: a convex object's pixels in a row or a column are one run, so such a pixel is a
 //!   hole a camera left (a flipped label, or no return, whose height is then taken from its

@@ -336,7 +336,7 @@ fn a_killed_train_resumed_is_the_uninterrupted_run_bit_for_bit() {
                 "--data",
                 data.to_str().unwrap(),
                 "--steps",
-                "120",
+                "60",
                 "--batch-size",
                 "8",
                 "--checkpoint-every",

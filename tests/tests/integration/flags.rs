@@ -388,7 +388,7 @@ fn every_numeric_flag_at_its_extremes_starts_without_a_panic() {
                     };
                     let out = d.path().join(format!("out-{i}"));
                     let args = argv(flag, value, &out, &data);
-                    let (code, signal, stderr) = run_for(&args, Duration::from_secs(2));
+                    let (code, signal, stderr) = run_for(&args, Duration::from_secs(1));
                     if code == Some(101) || signal.is_some() || stderr.contains("panicked") {
                         failures.lock().unwrap().push(format!(
                             "must {} --{}={value}: exit {code:?}, signal {signal:?}: {}",

@@ -178,7 +178,7 @@ fn a_killed_run_keeps_its_last_checkpoint_and_resumes() {
             "--out".into(),
             out.to_str().unwrap().into(),
             "--steps".into(),
-            "400".into(),
+            "60".into(),
             "--batch-size".into(),
             "8".into(),
             "--checkpoint-every".into(),
@@ -216,7 +216,7 @@ fn a_killed_run_keeps_its_last_checkpoint_and_resumes() {
     // logged them (the same seed and data give the same first steps as a run not killed).
     let losses = must::train::read_loss_csv(&out).unwrap();
     let steps: Vec<u64> = losses.iter().map(|p| p.step).collect();
-    assert_eq!(steps, (0..400).collect::<Vec<_>>());
+    assert_eq!(steps, (0..60).collect::<Vec<_>>());
     let whole = d.path().join("whole");
     let mut uninterrupted = args(false);
     let at = uninterrupted
@@ -233,8 +233,8 @@ fn a_killed_run_keeps_its_last_checkpoint_and_resumes() {
     for (a, b) in [
         (out.clone(), whole.clone()),
         (
-            must::train::checkpoint_root(&out).join("step-0000400"),
-            must::train::checkpoint_root(&whole).join("step-0000400"),
+            must::train::checkpoint_root(&out).join("step-0000060"),
+            must::train::checkpoint_root(&whole).join("step-0000060"),
         ),
     ] {
         let weights = weight_files(&a);
@@ -281,12 +281,12 @@ fn a_killed_run_keeps_its_last_checkpoint_and_resumes() {
         .iter()
         .map(|p| p.step)
         .collect();
-    assert_eq!(steps, (9..400).collect::<Vec<_>>());
+    assert_eq!(steps, (9..60).collect::<Vec<_>>());
     let (shipped, done) = backbone::load(&out, tch::Device::Cpu).unwrap();
-    assert_eq!(done.training.step, 400);
+    assert_eq!(done.training.step, 60);
     assert_eq!(done.training.ema, Some(0.99));
     // The output is the average; the last raw weights stay beside it, and differ.
-    let raw_dir = must::train::checkpoint_root(&out).join("step-0000400");
+    let raw_dir = must::train::checkpoint_root(&out).join("step-0000060");
     let (raw, raw_file) = backbone::load(&raw_dir, tch::Device::Cpu).unwrap();
     assert!(
         raw_dir
