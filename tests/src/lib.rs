@@ -232,20 +232,23 @@ pub fn collect_dataset(dir: &Path, episodes: &str, seed: &str) -> PathBuf {
 }
 
 /// Build the crate or workspace at `manifest_dir` outside this workspace, as its author
-/// would, into `<target>/NAME` (kept between runs), and return its release folder. The
-/// workspace's lock is copied in first: it pins the same dependency versions, so the
-/// build needs no registry.
+/// would, and return a folder `<target>/NAME` holding its plugins (its own cdylibs) alone.
+/// The workspace's lock is copied in first: it pins the same dependency versions, so the
+/// build needs no registry. Every such build shares one target folder (`<target>/outside`,
+/// kept between runs), whose lock cargo holds while it builds, so that abi_stable and the
+/// rest are compiled once for all of them.
 pub fn build_outside(manifest_dir: &Path, name: &str) -> PathBuf {
     std::fs::copy(
         repo_root().join("Cargo.lock"),
         manifest_dir.join("Cargo.lock"),
     )
     .expect("copy Cargo.lock");
-    let target = build_dir().parent().expect("<target>/<profile>").join(name);
+    let root = build_dir().parent().expect("<target>/<profile>").to_path_buf();
     let build = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
-        .args(["build", "--release", "--offline", "--manifest-path"])
+        .args(["build", "--release", "--offline", "--message-format", "json"])
+        .arg("--manifest-path")
         .arg(manifest_dir.join("Cargo.toml"))
-        .env("CARGO_TARGET_DIR", &target)
+        .env("CARGO_TARGET_DIR", root.join("outside"))
         .output()
         .expect("run cargo");
     assert!(
@@ -253,7 +256,33 @@ pub fn build_outside(manifest_dir: &Path, name: &str) -> PathBuf {
         "{}",
         String::from_utf8_lossy(&build.stderr)
     );
-    target.join("release")
+    // The cdylibs of the packages under `manifest_dir`, from cargo's artifact messages.
+    let manifest_dir = manifest_dir.canonicalize().expect("the crate's folder");
+    let plugins = root.join(name);
+    let _ = std::fs::remove_dir_all(&plugins);
+    std::fs::create_dir_all(&plugins).expect("create the plugin folder");
+    let mut copied = 0;
+    for line in String::from_utf8_lossy(&build.stdout).lines() {
+        let Ok(m) = serde_json::from_str::<serde_json::Value>(line) else {
+            continue;
+        };
+        let ours = m["manifest_path"]
+            .as_str()
+            .is_some_and(|p| Path::new(p).starts_with(&manifest_dir));
+        if m["reason"] != "compiler-artifact" || !ours {
+            continue;
+        }
+        for file in m["filenames"].as_array().into_iter().flatten() {
+            let file = Path::new(file.as_str().expect("a file name"));
+            if file.extension().is_some_and(|e| e == std::env::consts::DLL_EXTENSION) {
+                let to = plugins.join(file.file_name().expect("a file name"));
+                std::fs::copy(file, &to).expect("copy a plugin");
+                copied += 1;
+            }
+        }
+    }
+    assert!(copied > 0, "{} built no cdylib", manifest_dir.display());
+    plugins
 }
 
 /// Copy the folder `from` to `to`, every file in it and below, leaving out `target/`.
