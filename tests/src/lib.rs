@@ -243,9 +243,18 @@ pub fn build_outside(manifest_dir: &Path, name: &str) -> PathBuf {
         manifest_dir.join("Cargo.lock"),
     )
     .expect("copy Cargo.lock");
-    let root = build_dir().parent().expect("<target>/<profile>").to_path_buf();
+    let root = build_dir()
+        .parent()
+        .expect("<target>/<profile>")
+        .to_path_buf();
     let build = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
-        .args(["build", "--release", "--offline", "--message-format", "json"])
+        .args([
+            "build",
+            "--release",
+            "--offline",
+            "--message-format",
+            "json",
+        ])
         .arg("--manifest-path")
         .arg(manifest_dir.join("Cargo.toml"))
         .env("CARGO_TARGET_DIR", root.join("outside"))
@@ -274,7 +283,10 @@ pub fn build_outside(manifest_dir: &Path, name: &str) -> PathBuf {
         }
         for file in m["filenames"].as_array().into_iter().flatten() {
             let file = Path::new(file.as_str().expect("a file name"));
-            if file.extension().is_some_and(|e| e == std::env::consts::DLL_EXTENSION) {
+            if file
+                .extension()
+                .is_some_and(|e| e == std::env::consts::DLL_EXTENSION)
+            {
                 let to = plugins.join(file.file_name().expect("a file name"));
                 std::fs::copy(file, &to).expect("copy a plugin");
                 copied += 1;
