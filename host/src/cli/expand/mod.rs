@@ -64,15 +64,20 @@ fn execute(req: Request, what: &str) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// The demonstrations: the dataset given, or `episodes` expert episodes to collect.
+fn demos(data: Option<&std::path::Path>, episodes: u64, optim: &Optim) -> Demos {
+    match data {
+        Some(dir) => Demos::Dataset(dir.to_path_buf()),
+        None => Demos::Collect {
+            episodes,
+            seed: optim.seed,
+        },
+    }
+}
+
 pub fn run_expand(args: ExpandArgs) -> anyhow::Result<ExitCode> {
     let registry = args.plugins.load_all()?;
-    let demos = match &args.data {
-        Some(dir) => Demos::Dataset(dir.clone()),
-        None => Demos::Collect {
-            episodes: args.episodes,
-            seed: args.optim.seed,
-        },
-    };
+    let demos = demos(args.data.as_deref(), args.episodes, &args.optim);
     let req = Request {
         model_dir: &args.model,
         skill: &args.skill,
@@ -91,13 +96,7 @@ pub fn run_expand(args: ExpandArgs) -> anyhow::Result<ExitCode> {
 
 pub fn run_finetune(args: FinetuneArgs) -> anyhow::Result<ExitCode> {
     let registry = args.plugins.load_all()?;
-    let demos = match &args.data {
-        Some(dir) => Demos::Dataset(dir.clone()),
-        None => Demos::Collect {
-            episodes: args.episodes,
-            seed: args.optim.seed,
-        },
-    };
+    let demos = demos(args.data.as_deref(), args.episodes, &args.optim);
     let req = Request {
         model_dir: &args.model,
         skill: &args.skill,
