@@ -66,27 +66,26 @@ fn the_light_binary_links_no_libtorch_and_is_small() {
     assert!(String::from_utf8_lossy(&full.stdout).contains("libtorch"));
 }
 
-/// The crates `must` is built from, without its default features and with `features`.
-fn dependency_tree(features: &[&str]) -> String {
-    let mut cmd = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()));
-    cmd.args([
-        "tree",
-        "--locked",
-        "--offline",
-        "-p",
-        "must",
-        "-e",
-        "normal",
-    ])
-    .arg("--no-default-features")
-    .args(["--prefix", "none", "--format", "{p}"])
-    .current_dir(repo_root());
-    for f in features {
-        cmd.args(["--features", f]);
-    }
-    let out = cmd.output().expect("run cargo tree");
+/// `cargo tree` of this workspace with `args`, one package a line, formatted by `format`.
+fn cargo_tree(args: &[&str], format: &str) -> String {
+    let out = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
+        .args(["tree", "--locked", "--offline"])
+        .args(args)
+        .args(["--prefix", "none", "--format", format])
+        .current_dir(repo_root())
+        .output()
+        .expect("run cargo tree");
     assert!(out.status.success(), "cargo tree: {}", stderr(&out));
     String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// The crates `must` is built from, without its default features and with `features`.
+fn dependency_tree(features: &[&str]) -> String {
+    let mut args = vec!["-p", "must", "-e", "normal", "--no-default-features"];
+    for f in features {
+        args.extend(["--features", f]);
+    }
+    cargo_tree(&args, "{p}")
 }
 
 #[test]
@@ -111,14 +110,9 @@ fn the_light_builds_dependency_tree_has_no_tch() {
 /// Each package of a `cargo tree` selection (`args`, over the `edges` kinds of dependency)
 /// and its features (build scripts' own dependencies are resolved apart, and left out).
 fn features_of(edges: &str, args: &[&str]) -> std::collections::BTreeMap<String, String> {
-    let mut cmd = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()));
-    cmd.args(["tree", "--locked", "--offline", "-e", edges])
-        .args(args)
-        .args(["--prefix", "none", "--format", "{p}|{f}"])
-        .current_dir(repo_root());
-    let out = cmd.output().expect("run cargo tree");
-    assert!(out.status.success(), "cargo tree: {}", stderr(&out));
-    String::from_utf8_lossy(&out.stdout)
+    let mut all = vec!["-e", edges];
+    all.extend_from_slice(args);
+    cargo_tree(&all, "{p}|{f}")
         .lines()
         .filter_map(|l| {
             let (p, f) = l.trim_end_matches(" (*)").split_once('|')?;

@@ -114,7 +114,9 @@ pub fn run(
     // A shard numbers its episodes as the whole run does (plots are named by that number).
     let range = r.shard.range(planned.len());
     let names = segment_names(sequence);
-    let run_of = |policy| run_record(r, &disturbances, policy);
+    // What the task file says, read once for every policy's log.
+    let task_file = std::fs::read_to_string(&r.task.path).unwrap_or_default();
+    let run_of = |policy| run_record(r, &task_file, &disturbances, policy);
     let run = Run {
         request: r,
         sequence,
@@ -139,10 +141,11 @@ pub fn run(
     })
 }
 
-/// What makes run `r` this run (`videos` and `plots` only draw it), with `policy`: a log
-/// resumes only a run of the same record.
+/// What makes run `r` this run (`videos` and `plots` only draw it), its task file's text
+/// `task_file` included, with `policy`: a log resumes only a run of the same record.
 fn run_record(
     r: &Request,
+    task_file: &str,
     disturbances: &Disturbances,
     policy: serde_json::Value,
 ) -> serde_json::Value {
@@ -150,7 +153,7 @@ fn run_record(
     let mut run = serde_json::json!({
         "command": "eval",
         "task": r.task.name,
-        "task_file": std::fs::read_to_string(&r.task.path).unwrap_or_default(),
+        "task_file": task_file,
         "seed": r.seed,
         "episodes_per_goal": r.episodes_per_goal,
         "objects": objects,
