@@ -12,7 +12,6 @@ pub mod episode;
 pub mod eval;
 pub mod exit;
 pub mod parallel;
-pub mod plot;
 pub mod progss;
 pub mod regress;
 pub mod serve;
@@ -22,4 +21,6 @@ pub mod task;
 /// Files and folders that appear whole or not at all (the workspace's one scheme).
 pub use atomic_fs as fsutil;
 pub use cell::{self, perception};
+/// Line plots as PNG (loss curves, progress traces).
+pub use figures::plot;
 pub use plugins;

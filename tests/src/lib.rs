@@ -37,11 +37,12 @@ pub fn lib_path(name: &str) -> PathBuf {
 }
 
 /// The crates the `must` binary is built from (the workspace's, beside the registry's).
-const HOST_CRATES: [&str; 9] = [
+const HOST_CRATES: [&str; 10] = [
     "host",
     "cell",
     "plugins",
     "episodes",
+    "figures",
     "training",
     "engine",
     "backbone",

@@ -2,7 +2,7 @@
 //! and a legend, so a plot reads on its own.
 //!
 //! Drawn by plotters into an in-memory bitmap with an embedded font (DejaVu Sans Mono,
-//! `episodes/assets`), so nothing depends on the fonts a machine happens to have; encoded by
+//! `figures/assets`), so nothing depends on the fonts a machine happens to have; encoded by
 //! `png` and written atomically. The numbers themselves go to a CSV or JSON beside each
 //! plot.
 
@@ -21,7 +21,7 @@ pub const PALETTE: [RGBColor; 5] = [
     RGBColor(148, 103, 189),
 ];
 
-const FONT: &[u8] = include_bytes!("../../assets/DejaVuSansMono.ttf");
+const FONT: &[u8] = include_bytes!("../assets/DejaVuSansMono.ttf");
 pub(crate) const FAMILY: &str = "sans-serif";
 
 pub(crate) fn register_font() {
@@ -89,7 +89,7 @@ impl LinePlot {
             .map_err(|e| anyhow::anyhow!("drawing {}: {e}", path.display()))?;
         let bytes = png_of(&rgb, width, height)
             .map_err(|e| anyhow::anyhow!("encoding {}: {e}", path.display()))?;
-        crate::fsutil::write_atomic(path, &bytes)
+        atomic_fs::write_atomic(path, &bytes)
     }
 
     /// The plot as RGB pixels, row-major.
