@@ -34,11 +34,19 @@ trap 'rm -rf "$cache"' EXIT
 rounds="${ROUNDS:-5}"
 coproc PY { cd backbone/reference && TORCHINDUCTOR_CACHE_DIR="$cache" exec "$MUST_PYTHON" bench.py "../../$model" --threads 2 --batches 1,16,64 --train-rounds "$rounds" --wait 2>/dev/null; }
 trained=()
+# The waiting PyTorch process's CPU time (user + system, in clock ticks) while each Rust round
+# runs: were its OpenMP threads spinning rather than asleep, Rust's rounds would be timed on
+# less than the whole machine (measured: 0 ticks a round, docs/experiments.md).
+ticks() { awk '{print $14 + $15}' "/proc/$PY_PID/stat"; }
+peer=()
 for _ in $(seq "$rounds"); do
     read -r _ <&"${PY[0]}"
+    before=$(ticks)
     trained+=("$(./target/release/must bench-model --model "$model" --threads 2 --training-only --json)")
+    peer+=($(( $(ticks) - before )))
     echo go >&"${PY[1]}"
 done
+echo "the waiting PyTorch process's CPU during Rust's rounds (clock ticks of $(getconf CLK_TCK)/s): ${peer[*]}" >&2
 read -r py <&"${PY[0]}"
 "$MUST_PYTHON" - "$rust" "$py" "$json" "${trained[@]}" <<'PY'
 import json, statistics, sys
