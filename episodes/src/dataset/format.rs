@@ -118,16 +118,31 @@ impl Manifest {
     }
 }
 
+// Plain loops that copy whole slices rather than byte iterators: the light build compiles
+// this crate unoptimised, where a chain of iterator adapters costs a call per byte (it made
+// `collect` 60% slower there; docs/experiments.md).
 fn bytes_f32(v: impl Iterator<Item = f32>) -> Vec<u8> {
-    v.flat_map(|x| x.to_le_bytes()).collect()
+    let mut out = Vec::with_capacity(4 * v.size_hint().0);
+    for x in v {
+        out.extend_from_slice(&x.to_le_bytes());
+    }
+    out
 }
 
 fn bytes_i32(v: impl Iterator<Item = i32>) -> Vec<u8> {
-    v.flat_map(|x| x.to_le_bytes()).collect()
+    let mut out = Vec::with_capacity(4 * v.size_hint().0);
+    for x in v {
+        out.extend_from_slice(&x.to_le_bytes());
+    }
+    out
 }
 
 fn images(v: &[Image]) -> Vec<u8> {
-    v.iter().flat_map(|i| i.data.iter().copied()).collect()
+    let mut out = Vec::with_capacity(v.len() * Image::LEN);
+    for i in v {
+        out.extend_from_slice(&i.data);
+    }
+    out
 }
 
 /// Serialise one episode (with its labels) to safetensors bytes.
