@@ -231,7 +231,27 @@ pub fn encode_episode(
             Ok((*name, TensorView::new(*dtype, shape.clone(), data)?))
         })
         .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()?;
-    Ok(safetensors::serialize(views, Some(meta))?)
+    sorted_header(safetensors::serialize(views, Some(meta))?)
+}
+
+/// Safetensors bytes with their JSON header's keys in sorted order, so that a seed fixes an
+/// episode file byte for byte: `safetensors::serialize` writes the metadata map in a
+/// `HashMap`'s order, which differs from run to run. Only the order of the keys changes
+/// (every tensor's offsets are explicit), and the header keeps its length and padding.
+pub(super) fn sorted_header(bytes: Vec<u8>) -> anyhow::Result<Vec<u8>> {
+    let bad = || anyhow::anyhow!("safetensors bytes without a whole header");
+    let len = u64::from_le_bytes(bytes.get(..8).ok_or_else(bad)?.try_into()?) as usize;
+    let header = bytes.get(8..8 + len).ok_or_else(bad)?;
+    // serde_json's map is a BTreeMap (no `preserve_order` in this workspace): sorted keys.
+    let value: serde_json::Value = serde_json::from_slice(header)?;
+    let mut sorted = serde_json::to_vec(&value)?;
+    anyhow::ensure!(sorted.len() <= len, "a sorted safetensors header grew");
+    sorted.resize(len, b' ');
+    let mut out = Vec::with_capacity(bytes.len());
+    out.extend_from_slice(&bytes[..8]);
+    out.extend_from_slice(&sorted);
+    out.extend_from_slice(&bytes[8 + len..]);
+    Ok(out)
 }
 
 /// One episode read back.
@@ -463,5 +483,34 @@ impl Dataset {
     pub fn episode(&self, i: usize) -> anyhow::Result<EpisodeData> {
         let e = &self.manifest.episodes[i];
         decode_episode(&self.dir.join(&e.file), e, &self.manifest)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_sorted_header_reads_back_the_same_and_repeats_byte_for_byte() {
+        let data = [1u8, 2, 3, 4, 5, 6, 7, 8];
+        let bytes = |meta: Vec<(&str, &str)>| {
+            let meta: HashMap<String, String> = meta
+                .into_iter()
+                .map(|(k, v)| (k.into(), v.into()))
+                .collect();
+            let view = TensorView::new(Dtype::U8, vec![2, 4], &data).unwrap();
+            sorted_header(safetensors::serialize([("x", view)], Some(meta)).unwrap()).unwrap()
+        };
+        // The same map built in two orders (and so, often, iterated in two orders).
+        let keys = [("task", "t"), ("seed", "9"), ("object", "o"), ("goal", "g")];
+        let a = bytes(keys.to_vec());
+        // Without the sorting, 8 maps all iterating in one order of 24 would be a fluke.
+        for _ in 0..8 {
+            assert_eq!(a, bytes(keys.iter().rev().copied().collect()));
+        }
+        let st = SafeTensors::deserialize(&a).unwrap();
+        assert_eq!(st.tensor("x").unwrap().data(), &data);
+        let (_, header) = SafeTensors::read_metadata(&a).unwrap();
+        assert_eq!(header.metadata().as_ref().unwrap()["seed"], "9");
     }
 }

@@ -162,5 +162,5 @@ fn relabel(
         }
     }
     let meta: Option<HashMap<String, String>> = header.metadata().clone();
-    Ok(safetensors::serialize(views, meta)?)
+    super::format::sorted_header(safetensors::serialize(views, meta)?)
 }

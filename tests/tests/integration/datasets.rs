@@ -102,13 +102,20 @@ fn collection_is_deterministic_for_a_seed() {
     let same = std::fs::read(da.join("dataset.json")).unwrap()
         == std::fs::read(db.join("dataset.json")).unwrap();
     assert!(same, "the manifests differ");
+    for i in 0..2 {
+        // Byte for byte, the header's metadata included (its keys are written sorted).
+        let file = format!("episodes/{i:06}.safetensors");
+        assert!(
+            std::fs::read(da.join(&file)).unwrap() == std::fs::read(db.join(&file)).unwrap(),
+            "{file} differs"
+        );
+    }
     let (da, db) = (
         must::dataset::Dataset::open(&da).unwrap(),
         must::dataset::Dataset::open(&db).unwrap(),
     );
     for i in 0..2 {
         let (ea, eb) = (da.episode(i).unwrap(), db.episode(i).unwrap());
-        // Compare contents: the safetensors header's metadata map has no fixed order.
         assert!(
             ea.actions == eb.actions && ea.proprio == eb.proprio,
             "episode {i}: trajectories differ"
