@@ -232,6 +232,11 @@ pub fn collect_dataset(dir: &Path, episodes: &str, seed: &str) -> PathBuf {
     out
 }
 
+/// The cargo that runs these tests (`CARGO`), or the one on `PATH`.
+pub fn cargo() -> Command {
+    Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
+}
+
 /// Build the crate or workspace at `manifest_dir` outside this workspace, as its author
 /// would, and return a folder `<target>/NAME` holding its plugins (its own cdylibs) alone.
 /// The workspace's lock is copied in first: it pins the same dependency versions, so the
@@ -248,7 +253,7 @@ pub fn build_outside(manifest_dir: &Path, name: &str) -> PathBuf {
         .parent()
         .expect("<target>/<profile>")
         .to_path_buf();
-    let build = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
+    let build = cargo()
         .args([
             "build",
             "--release",

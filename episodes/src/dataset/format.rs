@@ -118,21 +118,15 @@ impl Manifest {
     }
 }
 
-// Plain loops that copy whole slices rather than byte iterators: the light build compiles
-// this crate unoptimised, where a chain of iterator adapters costs a call per byte (it made
-// `collect` 60% slower there; docs/experiments.md).
-fn bytes_f32(v: impl Iterator<Item = f32>) -> Vec<u8> {
-    let mut out = Vec::with_capacity(4 * v.size_hint().0);
-    for x in v {
-        out.extend_from_slice(&x.to_le_bytes());
-    }
-    out
-}
-
-fn bytes_i32(v: impl Iterator<Item = i32>) -> Vec<u8> {
-    let mut out = Vec::with_capacity(4 * v.size_hint().0);
-    for x in v {
-        out.extend_from_slice(&x.to_le_bytes());
+/// Numbers' little-endian bytes (`f32::to_le_bytes` and the like), end to end.
+///
+/// A loop of slice copies rather than a byte iterator: the light build compiles this crate
+/// unoptimised, where a chain of iterator adapters costs a call per byte (it made `collect`
+/// 60% slower there; docs/experiments.md).
+pub(super) fn le_bytes<const N: usize>(v: impl Iterator<Item = [u8; N]>) -> Vec<u8> {
+    let mut out = Vec::with_capacity(N * v.size_hint().0);
+    for b in v {
+        out.extend_from_slice(&b);
     }
     out
 }
@@ -162,25 +156,35 @@ pub fn encode_episode(
             "proprio",
             Dtype::F32,
             vec![t, PROPRIO_DIM],
-            bytes_f32(rec.steps.iter().flat_map(|s| s.proprio)),
+            le_bytes(
+                rec.steps
+                    .iter()
+                    .flat_map(|s| s.proprio)
+                    .map(f32::to_le_bytes),
+            ),
         ),
         (
             "actions",
             Dtype::F32,
             vec![t, ACTION_DIM],
-            bytes_f32(rec.steps.iter().flat_map(|s| s.action)),
+            le_bytes(
+                rec.steps
+                    .iter()
+                    .flat_map(|s| s.action)
+                    .map(f32::to_le_bytes),
+            ),
         ),
         (
             "skill",
             Dtype::I32,
             vec![t],
-            bytes_i32(rec.steps.iter().map(|s| s.skill as i32)),
+            le_bytes(rec.steps.iter().map(|s| (s.skill as i32).to_le_bytes())),
         ),
         (
             "segment",
             Dtype::I32,
             vec![t],
-            bytes_i32(rec.steps.iter().map(|s| s.segment as i32)),
+            le_bytes(rec.steps.iter().map(|s| (s.segment as i32).to_le_bytes())),
         ),
         (
             "contact",
@@ -198,13 +202,18 @@ pub fn encode_episode(
             "progress",
             Dtype::F32,
             vec![t, n],
-            bytes_f32(progress.iter().flatten().copied()),
+            le_bytes(progress.iter().flatten().copied().map(f32::to_le_bytes)),
         ),
         (
             "object_pose",
             Dtype::F32,
             vec![t, 7],
-            bytes_f32(rec.steps.iter().flat_map(|s| s.object_pose)),
+            le_bytes(
+                rec.steps
+                    .iter()
+                    .flat_map(|s| s.object_pose)
+                    .map(f32::to_le_bytes),
+            ),
         ),
         (
             "pick_images",

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 
-use super::format::{Dataset, MANIFEST, i32s, tensor};
+use super::format::{Dataset, MANIFEST, i32s, le_bytes, tensor};
 use super::labels::{EpisodeTrace, progress};
 use crate::fsutil::{create_dir, publish_dir, write_atomic};
 use crate::shard::complete_set;
@@ -150,11 +150,7 @@ fn relabel(
         sequence,
     };
     let labels = progress(&trace, sequence.len(), segments, max_execution);
-    let label_bytes: Vec<u8> = labels
-        .iter()
-        .flatten()
-        .flat_map(|x| x.to_le_bytes())
-        .collect();
+    let label_bytes = le_bytes(labels.iter().flatten().map(|x| x.to_le_bytes()));
     let mut views: Vec<(String, TensorView)> = st.tensors();
     for (name, view) in views.iter_mut() {
         if name == "progress" {

@@ -5,7 +5,7 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
-use must_tests::{light_bin, must_bin, repo_root};
+use must_tests::{cargo, light_bin, must_bin, repo_root};
 
 fn run(bin: &Path, args: &[&str]) -> Output {
     Command::new(bin)
@@ -68,7 +68,7 @@ fn the_light_binary_links_no_libtorch_and_is_small() {
 
 /// `cargo tree` of this workspace with `args`, one package a line, formatted by `format`.
 fn cargo_tree(args: &[&str], format: &str) -> String {
-    let out = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
+    let out = cargo()
         .args(["tree", "--locked", "--offline"])
         .args(args)
         .args(["--prefix", "none", "--format", format])
