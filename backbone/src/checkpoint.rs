@@ -25,8 +25,8 @@ use crate::model::Model;
 
 pub use engine::file::{
     CheckpointError, ClosedLoopDefaults, FORMAT, FORMAT_VERSION, HeadEntry, HeadInput, MODEL_FILE,
-    Made, ModelFile, Normalization, Origin, ProgressEntry, ProgressPart, TrainingInfo, part_file,
-    read_model_file,
+    Made, ModelFile, Normalization, OpenLoop, Origin, ProgressEntry, ProgressPart, TrainingInfo,
+    part_file, read_model_file,
 };
 use engine::file::{err, first_line};
 use engine::weights::{self, Weights};

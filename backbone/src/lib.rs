@@ -11,8 +11,8 @@ pub mod model;
 pub mod native;
 
 pub use crate::checkpoint::{
-    CheckpointError, ClosedLoopDefaults, HeadEntry, Made, ModelFile, Normalization, Origin,
-    ProgressEntry, ProgressPart, TrainingInfo, fingerprint, load, read_model_file, save,
+    CheckpointError, ClosedLoopDefaults, HeadEntry, Made, ModelFile, Normalization, OpenLoop,
+    Origin, ProgressEntry, ProgressPart, TrainingInfo, fingerprint, load, read_model_file, save,
 };
 pub use crate::config::{ModelConfig, VOCAB, tokenize};
 pub use crate::model::{
@@ -202,6 +202,7 @@ mod tests {
             },
             segment_bounds: Default::default(),
             closed_loop: None,
+            open_loop: None,
             progress: Default::default(),
             heads: skills
                 .iter()

@@ -87,6 +87,10 @@ pub enum Made {
     Expanded,
     /// Refined on a frozen backbone, everything else frozen too (`must finetune`).
     Finetuned,
+    /// Retrained on a frozen backbone to give the skill's whole trajectory from one look
+    /// (`must open-loop`).
+    #[serde(rename = "open-loop")]
+    OpenLoop,
 }
 
 impl Made {
@@ -95,6 +99,7 @@ impl Made {
             Made::Trained => "trained",
             Made::Expanded => "expanded",
             Made::Finetuned => "finetuned",
+            Made::OpenLoop => "open-loop",
         }
     }
 }
@@ -230,6 +235,20 @@ pub struct ModelFile {
     /// saved before: every skill a row of the shared head, trained with the backbone).
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub progress: BTreeMap<String, ProgressEntry>,
+    /// Present where the heads give whole skills rather than chunks (`must open-loop`): such
+    /// a model runs open loop only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub open_loop: Option<OpenLoop>,
+}
+
+/// What a model whose heads give whole skills records (`must open-loop`): a head's rows are
+/// the rest of the skill's path from the look, resampled evenly onto its `chunk_len` rows,
+/// and the closed loop runs them as waypoints, each held until the tool reaches it or for
+/// at most `waypoint_hold` control steps.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OpenLoop {
+    pub waypoint_hold: usize,
 }
 
 impl ModelFile {

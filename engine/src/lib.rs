@@ -20,6 +20,7 @@ pub mod weights;
 pub use crate::config::{ModelConfig, VOCAB, tokenize};
 pub use crate::file::{
     CheckpointError, ClosedLoopDefaults, HeadEntry, HeadInput, Made, ModelFile, Normalization,
-    Origin, PolicyKind, ProgressEntry, ProgressPart, SINGLE_HEAD, TrainingInfo, read_model_file,
+    OpenLoop, Origin, PolicyKind, ProgressEntry, ProgressPart, SINGLE_HEAD, TrainingInfo,
+    read_model_file,
 };
 pub use crate::native::NativeModel;

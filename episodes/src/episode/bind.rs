@@ -23,6 +23,22 @@ pub struct LoopSettings {
     pub thresholds: Vec<(String, f32)>,
     /// ProGSS hysteresis of single skills, by skill name (larger than `hysteresis`).
     pub skill_hysteresis: Vec<(String, f32)>,
+    /// How the model is run (`--control`; absent: as its heads were made for).
+    pub control: Option<Control>,
+    /// The most steps a waypoint is held, where the model's heads give whole skills
+    /// (`must open-loop`).
+    pub open_loop: Option<usize>,
+}
+
+/// How a model is run (`eval --control`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Control {
+    /// Look every `--infer-every` steps and run the newest chunk (a model's heads as
+    /// `must train` and `must expand` make them).
+    ClosedLoop,
+    /// Look once when ProGSS activates a skill and run the skill's whole trajectory without
+    /// looking again (heads made by `must open-loop`).
+    OpenLoop,
 }
 
 /// Chunk interval of the shipped models, and of any model that records none: a new chunk
@@ -58,6 +74,7 @@ pub struct LoopOverrides {
     pub hysteresis: Option<f32>,
     pub thresholds: Vec<(String, f32)>,
     pub skill_hysteresis: Vec<(String, f32)>,
+    pub control: Option<Control>,
 }
 
 impl LoopSettings {
@@ -75,6 +92,8 @@ impl LoopSettings {
             hysteresis: flags.hysteresis.unwrap_or(shipped.hysteresis),
             thresholds,
             skill_hysteresis,
+            control: flags.control,
+            open_loop: file.open_loop.map(|o| o.waypoint_hold),
         }
     }
 }
@@ -120,6 +139,8 @@ pub fn bind<'a>(
         hysteresis,
         thresholds,
         skill_hysteresis,
+        open_loop,
+        ..
     } = settings;
     // A skill not in this task's sequence keeps no margin here (it cannot be chosen).
     let margin_of = |p: &Plugin| {
@@ -149,6 +170,7 @@ pub fn bind<'a>(
         infer_every,
         ensemble,
         goal_mode: crate::task::GoalMode::Language,
+        open_loop,
     })
 }
 
@@ -177,6 +199,21 @@ fn check_settings(
             "--infer-every must be between 1 and the model's chunk length {}",
             model.config.chunk_len
         );
+    }
+    match (settings.control, settings.open_loop) {
+        (Some(Control::OpenLoop), None) => anyhow::bail!(
+            "{}: --control open-loop: the model's heads give chunks, not whole skills; make an open-loop copy with `must open-loop --model {} --data DATASET --out DIR`",
+            dir.display(),
+            dir.display()
+        ),
+        (Some(Control::ClosedLoop), Some(_)) => anyhow::bail!(
+            "{}: --control closed-loop: the model's heads give whole skills (made by `must open-loop`); run the closed-loop model it came from",
+            dir.display()
+        ),
+        (_, Some(_)) if ensemble.is_some() => {
+            anyhow::bail!("--ensemble: an open-loop model runs one trajectory at a time")
+        }
+        _ => {}
     }
     if let Some(d) = ensemble.filter(|d| !d.is_finite() || *d < 0.0) {
         anyhow::bail!("--ensemble {d}: the decay must be a finite number ≥ 0");

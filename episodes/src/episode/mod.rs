@@ -15,9 +15,11 @@ mod redo;
 mod runner;
 mod score;
 mod stop;
+mod trajectory;
 
 pub use self::bind::{
-    LoopOverrides, LoopSettings, SHIPPED_HYSTERESIS, SHIPPED_INFER_EVERY, bind, shipped_closed_loop,
+    Control, LoopOverrides, LoopSettings, SHIPPED_HYSTERESIS, SHIPPED_INFER_EVERY, bind,
+    shipped_closed_loop,
 };
 pub use self::disturb::{DisturbKind, Disturbance, Disturbances, Disturbed};
 pub use self::ensemble::ChunkBuffer;

@@ -32,6 +32,9 @@ pub struct ModelPolicy<'a> {
     pub ensemble: Option<f32>,
     /// How the goal is given to the model (an image only to a model with that path).
     pub goal_mode: GoalMode,
+    /// Where the heads give whole skills: the most steps a waypoint is held (the episode
+    /// then looks again only when the trajectory has run).
+    pub open_loop: Option<usize>,
 }
 
 /// One inference of an episode, for the report and the progress plots.
@@ -61,14 +64,12 @@ pub(crate) struct Inferred {
     pub pack: Image,
 }
 
-/// The action of one normalised chunk row predicted with the tool at `tool`.
-fn decode(row: &[f32], norm: &Normalization, tool: &Pose) -> Action {
-    let rel: Vec<f32> = row
-        .iter()
+/// One normalised chunk row in the tool's frame (metres, radians, suction level).
+fn denormalize(row: &[f32], norm: &Normalization) -> Vec<f32> {
+    row.iter()
         .enumerate()
         .map(|(d, v)| v * norm.action_std[d] + norm.action_mean[d])
-        .collect();
-    from_tool_frame(&rel, tool)
+        .collect()
 }
 
 /// The part of a [`ModelPolicy`] an episode steers by, without the model's tensors (which
@@ -142,6 +143,7 @@ impl ModelPolicy<'_> {
             ensemble: self.ensemble,
             goal_mode: self.goal_mode,
             selector: Some(self.selector.clone()),
+            open_loop: self.open_loop,
         }
     }
 
@@ -376,11 +378,11 @@ impl Steering<'_> {
                 look.step
             ));
         }
-        let a = self.action_dim;
-        let actions: Vec<Action> = rows
-            .chunks(a)
-            .map(|r| decode(r, self.normalization, &look.tool))
+        let rel: Vec<Vec<f32>> = rows
+            .chunks(self.action_dim)
+            .map(|r| denormalize(r, self.normalization))
             .collect();
+        let actions: Vec<Action> = rel.iter().map(|r| from_tool_frame(r, &look.tool)).collect();
         let inference = Inference {
             step: look.step,
             chosen,

@@ -12,6 +12,7 @@ use super::record::{FinalObject, Outcome};
 use super::runner::EpisodeSpec;
 use super::score::Scorer;
 use super::stop::Stop;
+use super::trajectory::Trajectory;
 use crate::cell::{self, Camera, Cell, EpisodeCameras, Image};
 use crate::plugins::{Plugin, SkillHandle};
 use crate::progss::Selector;
@@ -38,6 +39,10 @@ pub struct LoopSetup {
     /// ProGSS as it stands before an episode, where the selector runs in this process
     /// (`None`: the server keeps it).
     pub selector: Option<Selector>,
+    /// Each inference gives the rest of a skill as waypoints, each held at most this many
+    /// steps, run to its end before the next look (`eval --control open-loop`), instead of
+    /// `infer_every` steps of a chunk.
+    pub open_loop: Option<usize>,
 }
 
 /// What the cameras and the arm report at one look, before the policy reads it: both
@@ -76,6 +81,7 @@ impl Sight {
 pub(crate) struct ModelEpisode<'s> {
     sequence: &'s [&'s Plugin],
     infer_every: usize,
+    open_loop: Option<usize>,
     spec: &'s EpisodeSpec<'s>,
     skills: Vec<crate::plugins::SkillHandle>,
     cell: Cell,
@@ -84,9 +90,12 @@ pub(crate) struct ModelEpisode<'s> {
     /// The goal image the model is shown (rendered once: the goal does not move).
     goal_image: Option<Image>,
     chunks: ChunkBuffer,
+    /// The trajectory being run, open loop.
+    trajectory: Option<Trajectory>,
     /// ProGSS, where it runs in this process (see [`LoopSetup::selector`]).
     selector: Option<Selector>,
-    last_inference: Option<u64>,
+    /// The control step of the next look (`None`: at once).
+    next_look: Option<u64>,
     /// What the world does to the episode (`eval --disturb`), between the model's looks.
     disturber: Disturber,
     pub out: Outcome,
@@ -125,6 +134,7 @@ impl<'s> ModelEpisode<'s> {
         Ok(ModelEpisode {
             sequence,
             infer_every: setup.infer_every,
+            open_loop: setup.open_loop,
             spec,
             skills,
             cell,
@@ -132,8 +142,9 @@ impl<'s> ModelEpisode<'s> {
             cameras: spec.cameras(),
             goal_image,
             chunks: ChunkBuffer::new(setup.ensemble),
+            trajectory: None,
             selector: setup.selector.clone(),
-            last_inference: None,
+            next_look: None,
             disturber,
             out,
             log: Vec::new(),
@@ -161,8 +172,10 @@ impl<'s> ModelEpisode<'s> {
 
     /// Whether the model looks at `step`.
     fn inference_due(&self, step: u64) -> bool {
-        self.last_inference
-            .is_none_or(|t| step - t >= self.infer_every as u64)
+        match (&self.open_loop, &self.trajectory) {
+            (Some(_), Some(t)) => t.done(),
+            _ => self.next_look.is_none_or(|t| step >= t),
+        }
     }
 
     /// `Ok(true)`: an inference is due; `Ok(false)`: the task is complete.
@@ -247,10 +260,18 @@ impl<'s> ModelEpisode<'s> {
     /// Run this step's action of the chunks.
     fn act(&mut self) -> Result<(), Stop> {
         let step = self.cell.steps();
-        let action = self
-            .chunks
-            .action(step)
-            .expect("a chunk is at least `infer_every` long");
+        let action = match &mut self.trajectory {
+            Some(t) => {
+                let tool = self.cell.view().tool;
+                t.action(&tool)
+                    .or_else(|| t.last().copied())
+                    .expect("a trajectory has a waypoint")
+            }
+            None => self
+                .chunks
+                .action(step)
+                .expect("a chunk is at least `infer_every` long"),
+        };
         self.cell.step(&action);
         self.out.total_steps = self.cell.steps();
         if let Some(f) = self.cell.fault() {
@@ -306,7 +327,17 @@ impl<'s> ModelEpisode<'s> {
                 .handovers
                 .push(super::Handover::of(name, &view, object));
         }
-        self.chunks.push(view.step, i.head, i.actions);
+        // Open loop, the trajectory runs to its end; closed loop, `infer_every` steps of
+        // the chunk.
+        match self.open_loop {
+            // ProGSS finds every skill done: the tool lifts clear, the cup off, until the
+            // next look.
+            Some(_) if i.inference.chosen.is_none() && !i.inference.progress.is_empty() => {
+                self.trajectory = Some(Trajectory::retreat(&view.tool, self.infer_every));
+            }
+            Some(hold) => self.trajectory = Some(Trajectory::new(i.actions, hold)),
+            None => self.chunks.push(view.step, i.head, i.actions),
+        }
         observe(&Seen {
             view: &view,
             inference: &i.inference,
@@ -315,7 +346,7 @@ impl<'s> ModelEpisode<'s> {
             disturbed: self.out.disturbance.as_ref().filter(|d| d.step.is_some()),
         });
         self.log.push(i.inference);
-        self.last_inference = Some(view.step);
+        self.next_look = Some(view.step + self.infer_every as u64);
         if let Err(stop) = self.act() {
             return Tick::Done(Err(stop));
         }

@@ -17,6 +17,7 @@ pub fn closed_loop(policy: &ModelPolicy, sequence: &[&Plugin]) -> ClosedLoop {
     ClosedLoop {
         goal_mode: policy.goal_mode,
         infer_every: policy.infer_every,
+        open_loop: policy.open_loop,
         ensemble: policy.ensemble,
         hysteresis: must.then(|| policy.selector.hysteresis()),
         skill_hysteresis: if must {

@@ -152,6 +152,10 @@ pub struct Report {
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct ClosedLoop {
     pub infer_every: usize,
+    /// Run open loop (`--control open-loop`): one look a skill, its trajectory's waypoints
+    /// each held at most this many control steps; absent: closed loop.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub open_loop: Option<usize>,
     pub ensemble: Option<f32>,
     /// ProGSS's hysteresis and the termination threshold θ it used per skill (MuST only).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -329,7 +333,12 @@ impl EpisodeEntry {
 impl ClosedLoop {
     /// "new chunk every 10 steps; ProGSS θ: flip 0.97, …, hysteresis 0 (center 0.4)".
     pub fn describe(&self) -> String {
-        let mut d = format!("new chunk every {} steps", self.infer_every);
+        let mut d = match self.open_loop {
+            Some(hold) => format!(
+                "open loop: one look a skill, its whole trajectory run as waypoints (each held until reached, at most {hold} steps)"
+            ),
+            None => format!("new chunk every {} steps", self.infer_every),
+        };
         if let Some(e) = self.ensemble {
             let _ = write!(d, ", temporal ensembling (decay {e})");
         }

@@ -103,6 +103,12 @@ impl Served {
         let model: &'static LoadedModel =
             Box::leak(Box::new(LoadedModel::load(dir, device, engine)?));
         let file = &model.file;
+        if file.open_loop.is_some() {
+            anyhow::bail!(
+                "{}: the model's heads give whole skills (made by `must open-loop`); `must serve` serves closed-loop models",
+                dir.display()
+            );
+        }
         let skills = model.skills.clone();
         for name in &skills {
             if reg.get(name).is_none() {

@@ -18,6 +18,8 @@ mod inspect;
 mod merge;
 mod new_skill;
 mod numbers;
+#[cfg(feature = "train")]
+mod open_loop;
 mod plugin_args;
 mod regress;
 mod serve;
@@ -59,6 +61,10 @@ pub enum Command {
     /// Refine one skill's head (and progress output) of a trained model, all else frozen.
     #[cfg(feature = "train")]
     Finetune(expand::FinetuneArgs),
+    /// Retrain a model's heads, all else frozen, to give each skill's whole trajectory
+    /// from one look (`eval` then runs it open loop).
+    #[cfg(feature = "train")]
+    OpenLoop(open_loop::Args),
     /// Run each trained skill alone, closed loop, against its plugin's regression floor.
     Regress(regress::Args),
     /// Pool eval reports (seed sets, training draws) into one table with intervals and tests.
@@ -93,6 +99,8 @@ pub fn run() -> anyhow::Result<ExitCode> {
         Command::Expand(a) => expand::run_expand(a),
         #[cfg(feature = "train")]
         Command::Finetune(a) => expand::run_finetune(a),
+        #[cfg(feature = "train")]
+        Command::OpenLoop(a) => open_loop::run(a),
         Command::Regress(a) => regress::run(a),
         Command::Compare(a) => compare::run(a),
         Command::Merge(a) => merge::run(a),

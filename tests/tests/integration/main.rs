@@ -16,6 +16,7 @@ mod kills;
 mod light_build;
 mod model_eval;
 mod new_skill;
+mod open_loop;
 mod perception;
 mod plugins;
 mod reference;

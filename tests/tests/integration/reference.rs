@@ -116,6 +116,7 @@ fn random_model(kind: PolicyKind, seed: i64) -> tempfile::TempDir {
         },
         segment_bounds: Default::default(),
         closed_loop: None,
+        open_loop: None,
         progress: Default::default(),
         heads: model
             .heads

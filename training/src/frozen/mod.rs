@@ -4,6 +4,7 @@
 //! other progress output are never written, so they come out bit for bit as they went in.
 
 mod cache;
+pub mod open_loop;
 pub mod pipeline;
 pub mod recipe;
 
@@ -33,6 +34,8 @@ pub struct Targets {
     pub progress: ProgressTarget,
     /// The skill's index among the dataset's skills (its samples and progress labels).
     pub column: usize,
+    /// Train the head on every skill's samples, not the column's alone (a single head).
+    pub every_skill: bool,
 }
 
 /// How a frozen run trains.
@@ -118,7 +121,13 @@ pub fn train_parts(
     mut tick: impl FnMut(u64, &LossPoint),
 ) -> anyhow::Result<Vec<LossPoint>> {
     let device = model.device();
-    let skill_rows = &samples.by_skill[targets.column];
+    let every: Vec<i64>;
+    let skill_rows = if targets.every_skill {
+        every = samples.by_skill.concat();
+        &every
+    } else {
+        &samples.by_skill[targets.column]
+    };
     if skill_rows.is_empty() {
         anyhow::bail!(
             "the demonstrations hold no step of skill `{}`",

@@ -184,6 +184,7 @@ pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64) + Send) -> anyhow
         head,
         progress,
         column,
+        every_skill: false,
     };
     let decay = file.training.chunk_decay;
     let losses = train_parts(

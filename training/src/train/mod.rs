@@ -14,7 +14,7 @@ pub use self::batches::batch_indices;
 pub use self::checkpoints::{EMA_DIR, checkpoint_root, latest_checkpoint};
 pub use self::parallel::{DataParallel, Share, replicas_on, share_losses, shares_of};
 pub use self::samples::{
-    Samples, load as load_samples, load_normalized as load_samples_normalized,
+    Samples, load as load_samples, load_normalized as load_samples_normalized, load_trajectories,
 };
 pub use self::trainer::{
     GoalDraw, LossPoint, TrainOptions, chunk_weights, learning_rate, model_file, observation, train,

@@ -83,7 +83,74 @@ pub fn load_normalized(
     cfg: &ModelConfig,
     norm: Option<&Normalization>,
 ) -> anyhow::Result<Samples> {
-    // Decode every episode once: the statistics and the samples both need them.
+    load_with(ds, cfg, norm, Rows::Steps)
+}
+
+/// The samples of `ds` for heads that give the rest of a skill from one look
+/// (`must open-loop`): a sample's skill chunk is the skill's remaining demonstrated path,
+/// from the sample to the skill's last step, resampled evenly along its length (see
+/// [`path_rows`]). A sample whose rest of the skill holds a perturbed step is left out (run
+/// open loop, nothing would bring the tool back).
+pub fn load_trajectories(
+    ds: &Dataset,
+    cfg: &ModelConfig,
+    norm: &Normalization,
+) -> anyhow::Result<Samples> {
+    load_with(ds, cfg, Some(norm), Rows::RestOfSkill)
+}
+
+/// What a chunk's rows are.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Rows {
+    /// The next `chunk_len` steps' actions.
+    Steps,
+    /// The rest of the skill, resampled along its path onto `chunk_len` rows.
+    RestOfSkill,
+}
+
+/// Path length a radian of rotation counts as, metres (a turn of the cup as long as a
+/// 10 cm move).
+const ROTATION_LENGTH: f32 = 0.1;
+/// Path length a suction switch counts as, metres: the switch gets rows of its own.
+const SUCTION_LENGTH: f32 = 0.02;
+
+/// The steps of `actions` (`[from, to]` of an episode's actions) at `h` points evenly spaced
+/// along their path: the distance moved, rotations and suction switches counted as above.
+/// Spaced by path rather than by time, the demonstrations line up where their timing
+/// differs (a wait while the cup turns, a descent that lasts until it touches), so that a
+/// row's regression is not a blur of the phases before and after.
+pub fn path_rows(actions: &[[f32; ACTION_DIM]], h: usize) -> Vec<usize> {
+    let mut length = vec![0f32; actions.len()];
+    for i in 1..actions.len() {
+        let (a, b) = (&actions[i - 1], &actions[i]);
+        let moved = (0..3).map(|d| (b[d] - a[d]).powi(2)).sum::<f32>().sqrt();
+        let turned = (3..6).map(|d| (b[d] - a[d]).powi(2)).sum::<f32>().sqrt();
+        let switched = if (a[6] > 0.0) != (b[6] > 0.0) {
+            SUCTION_LENGTH
+        } else {
+            0.0
+        };
+        length[i] = length[i - 1] + moved + ROTATION_LENGTH * turned + switched;
+    }
+    let total = length.last().copied().unwrap_or(0.0);
+    let mut at = 0;
+    (0..h)
+        .map(|j| {
+            let want = total * j as f32 / (h - 1).max(1) as f32;
+            while at + 1 < length.len() && length[at] < want {
+                at += 1;
+            }
+            at
+        })
+        .collect()
+}
+
+fn load_with(
+    ds: &Dataset,
+    cfg: &ModelConfig,
+    norm: Option<&Normalization>,
+    rows: Rows,
+) -> anyhow::Result<Samples> {
     let episodes = (0..ds.manifest.episodes.len())
         .map(|i| ds.episode(i))
         .collect::<anyhow::Result<Vec<_>>>()?;
@@ -114,8 +181,14 @@ pub fn load_normalized(
             cfg.goal_tokens as usize,
         );
         for (k, step) in (0..t).step_by(stride).enumerate() {
+            let skill = ep.skill[step];
+            let skill_end = (step..t).find(|&j| ep.skill[j] != skill).unwrap_or(t);
             // A chunk that holds a perturbed step would teach the perturbation itself.
-            if ep.perturbed[step..(step + h).min(t)].iter().any(|&p| p) {
+            let window = match rows {
+                Rows::Steps => step..(step + h).min(t),
+                Rows::RestOfSkill => step..skill_end,
+            };
+            if ep.perturbed[window].iter().any(|&p| p) {
                 continue;
             }
             // What a noisy camera recorded is cleaned as the closed loop cleans what it
@@ -134,15 +207,21 @@ pub fn load_normalized(
             proprio.extend_from_slice(&ep.proprio[step]);
             goal.extend_from_slice(&tokens);
             progress.extend_from_slice(&ep.progress[step]);
-            let skill = ep.skill[step];
             check_step(ds, i, ep, step, h, n_skills)?;
-            let skill_end = (step..t).find(|&j| ep.skill[j] != skill).unwrap_or(t);
             // Chunks in the frame of the tool as observed (see `to_tool_frame`).
             let here = &ep.proprio[step];
+            let along = match rows {
+                Rows::Steps => Vec::new(),
+                Rows::RestOfSkill => path_rows(&ep.actions[step..skill_end], h),
+            };
             for j in 0..h {
-                let a = &ep.actions[(step + j).min(skill_end - 1)];
+                let at = match rows {
+                    Rows::Steps => step + j,
+                    Rows::RestOfSkill => step + along[j],
+                };
+                let a = &ep.actions[at.min(skill_end - 1)];
                 skill_chunks.extend(to_tool_frame(a, here));
-                let a = &ep.actions[(step + j).min(t - 1)];
+                let a = &ep.actions[at.min(t - 1)];
                 task_chunks.extend(to_tool_frame(a, here));
             }
             by_skill[skill as usize].push(s);
@@ -241,4 +320,32 @@ fn mean_segment_bounds(ds: &Dataset, episodes: &[EpisodeData]) -> BTreeMap<Strin
         out.insert(skill.name.clone(), mean);
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn at(z: f32, suction: f32) -> [f32; ACTION_DIM] {
+        [0.0, 0.0, z, 0.0, 0.0, 0.0, suction]
+    }
+
+    #[test]
+    fn path_rows_space_the_rows_along_the_path_not_in_time() {
+        // A wait of 20 steps, a 10 cm descent in 10 steps, the suction on, a 10 cm lift.
+        let mut actions = vec![at(0.2, -1.0); 20];
+        actions.extend((1..=10).map(|i| at(0.2 - 0.01 * i as f32, -1.0)));
+        actions.push(at(0.1, 1.0));
+        actions.extend((1..=10).map(|i| at(0.1 + 0.01 * i as f32, 1.0)));
+        let rows = path_rows(&actions, 5);
+        assert_eq!(rows.len(), 5);
+        assert_eq!(rows[0], 0);
+        assert_eq!(*rows.last().unwrap(), actions.len() - 1);
+        // The wait takes no rows of its own: the second row is already on the way down.
+        assert!(actions[rows[1]][2] < 0.2, "{rows:?}");
+        // The rows are in order along the path.
+        assert!(rows.windows(2).all(|w| w[0] <= w[1]), "{rows:?}");
+        // A path that does not move keeps its first step.
+        assert_eq!(path_rows(&vec![at(0.2, 1.0); 7], 3), vec![0, 0, 0]);
+    }
 }

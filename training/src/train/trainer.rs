@@ -200,6 +200,7 @@ pub fn model_file(
         },
         segment_bounds: samples.segment_bounds.clone(),
         closed_loop: Some(crate::episode::shipped_closed_loop()),
+        open_loop: None,
         heads,
         progress: match model.kind {
             PolicyKind::Must => model

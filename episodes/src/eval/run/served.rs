@@ -57,6 +57,7 @@ pub(super) fn evaluate(run: &Run, address: &Address) -> anyhow::Result<Evaluated
         ensemble,
         goal_mode: r.goal_mode,
         selector: None,
+        open_loop: None,
     };
     let closed_loop = served_loop(&hello, &opened, &sequence, kind, &setup);
     let subject = Subject {
@@ -114,6 +115,7 @@ fn served_loop(
     };
     ClosedLoop {
         infer_every: setup.infer_every,
+        open_loop: None,
         ensemble: setup.ensemble,
         hysteresis: must.then_some(hello.hysteresis),
         thresholds: if must {

@@ -44,6 +44,11 @@ pub struct Args {
     /// Default: the model's own `[closed_loop]` setting (10 for the shipped models).
     #[arg(long, value_parser = numbers::iterations::<usize>)]
     pub infer_every: Option<usize>,
+    /// Closed loop (a chunk every `--infer-every` steps) or open loop (one look a skill,
+    /// its whole trajectory run unobserved: a model made by `must open-loop`). Default: what
+    /// the model's heads were made for.
+    #[arg(long, value_enum, value_name = "MODE")]
+    pub control: Option<crate::episode::Control>,
     /// ProGSS hysteresis: a skill before the one running is taken up again only when its
     /// progress falls below θ minus this (0: the paper's rule, back as soon as ρ < θ).
     /// Default: the model's own setting (0 for the shipped models).
