@@ -108,6 +108,13 @@ fn base_args(command: &str) -> Vec<(&'static str, &'static str)> {
             ("--steps", "2"),
             ("--out", "{out}"),
         ],
+        "open-loop" => vec![
+            ("--model", "models/base"),
+            ("--data", "{data}"),
+            ("--steps", "2"),
+            ("--batch-size", "4"),
+            ("--out", "{out}"),
+        ],
         "regress" => vec![
             ("--model", "models/default"),
             ("--skill", "pick"),
