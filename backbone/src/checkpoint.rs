@@ -130,6 +130,17 @@ pub fn load(dir: &Path, device: Device) -> Result<(Model, ModelFile), Checkpoint
 /// Write a checkpoint folder atomically (built at a sibling, then renamed onto `dir`,
 /// replacing an older one).
 pub fn save(model: &Model, file: &ModelFile, dir: &Path) -> anyhow::Result<()> {
+    save_with(model, file, dir, |_| Ok(()))
+}
+
+/// [`save`], with `extra` writing more files into the folder before it is published (a
+/// model's loss curve): a reader sees the model with them or no model at all.
+pub fn save_with(
+    model: &Model,
+    file: &ModelFile,
+    dir: &Path,
+    extra: impl FnOnce(&Path) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
     let write = |tmp: &Path| -> anyhow::Result<()> {
         atomic_fs::create_dir(&tmp.join("heads"))?;
         if !model.progress_outputs.is_empty() {
@@ -148,7 +159,8 @@ pub fn save(model: &Model, file: &ModelFile, dir: &Path) -> anyhow::Result<()> {
         atomic_fs::write_atomic(
             &tmp.join(MODEL_FILE),
             toml::to_string_pretty(file)?.as_bytes(),
-        )
+        )?;
+        extra(tmp)
     };
     atomic_fs::publish_dir(dir, true, write)
         .map_err(|e| anyhow::anyhow!("writing checkpoint {}: {e}", dir.display()))

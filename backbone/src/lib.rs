@@ -13,6 +13,7 @@ pub mod native;
 pub use crate::checkpoint::{
     CheckpointError, ClosedLoopDefaults, HeadEntry, Made, ModelFile, Normalization, OpenLoop,
     Origin, ProgressEntry, ProgressPart, TrainingInfo, fingerprint, load, read_model_file, save,
+    save_with,
 };
 pub use crate::config::{ModelConfig, VOCAB, tokenize};
 pub use crate::model::{

@@ -210,12 +210,8 @@ pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64) + Send) -> anyhow
         previous: None,
     };
     let out_file = updated_file(&file, &model, req, plugin, &samples, origin, progress);
-    backbone::save(&model, &out_file, req.out)?;
-    crate::train::write_loss_curve(req.out, &losses).map_err(|e| {
-        anyhow::anyhow!(
-            "{}: the model is written, its loss curve is not ({e})",
-            req.out.display()
-        )
+    backbone::save_with(&model, &out_file, req.out, |tmp| {
+        crate::train::write_loss_curve(tmp, &losses)
     })?;
     Ok(Summary {
         samples: samples.len(),

@@ -119,8 +119,8 @@ pub fn run(r: &Request, registry: &Registry) -> anyhow::Result<Trained> {
     // A resumed run's history holds the steps before it too; its speed is of this run's.
     let ran = losses.len() as u64 - first.map_or(0, |f| f.min(losses.len() as u64));
     let file = model_file(&model, &ds, &samples, &opts, r.steps);
-    backbone::save(&model, &file, &r.out)?;
-    write_loss_curve(&r.out, &losses)?;
+    // The loss curve goes in with the model: a kill between the two leaves neither.
+    backbone::save_with(&model, &file, &r.out, |tmp| write_loss_curve(tmp, &losses))?;
     let tail = &losses[losses.len().saturating_sub(50)..];
     let mean =
         |f: &dyn Fn(&LossPoint) -> f64| tail.iter().map(f).sum::<f64>() / tail.len().max(1) as f64;
