@@ -64,12 +64,14 @@ pub(crate) struct Inferred {
     pub pack: Image,
 }
 
-/// One normalised chunk row in the tool's frame (metres, radians, suction level).
-fn denormalize(row: &[f32], norm: &Normalization) -> Vec<f32> {
-    row.iter()
+/// The action of one normalised chunk row predicted with the tool at `tool`.
+fn decode(row: &[f32], norm: &Normalization, tool: &Pose) -> Action {
+    let rel: Vec<f32> = row
+        .iter()
         .enumerate()
         .map(|(d, v)| v * norm.action_std[d] + norm.action_mean[d])
-        .collect()
+        .collect();
+    from_tool_frame(&rel, tool)
 }
 
 /// The part of a [`ModelPolicy`] an episode steers by, without the model's tensors (which
@@ -378,11 +380,11 @@ impl Steering<'_> {
                 look.step
             ));
         }
-        let rel: Vec<Vec<f32>> = rows
-            .chunks(self.action_dim)
-            .map(|r| denormalize(r, self.normalization))
+        let a = self.action_dim;
+        let actions: Vec<Action> = rows
+            .chunks(a)
+            .map(|r| decode(r, self.normalization, &look.tool))
             .collect();
-        let actions: Vec<Action> = rel.iter().map(|r| from_tool_frame(r, &look.tool)).collect();
         let inference = Inference {
             step: look.step,
             chosen,

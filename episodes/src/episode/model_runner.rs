@@ -172,9 +172,10 @@ impl<'s> ModelEpisode<'s> {
 
     /// Whether the model looks at `step`.
     fn inference_due(&self, step: u64) -> bool {
-        match (&self.open_loop, &self.trajectory) {
-            (Some(_), Some(t)) => t.done(),
-            _ => self.next_look.is_none_or(|t| step >= t),
+        // A trajectory is run only open loop, and to its end.
+        match &self.trajectory {
+            Some(t) => t.done(),
+            None => self.next_look.is_none_or(|t| step >= t),
         }
     }
 

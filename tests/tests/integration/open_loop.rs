@@ -43,6 +43,23 @@ fn small_open_loop(dir: &Path) -> PathBuf {
     out
 }
 
+/// `must eval` of pick-n-pack under `model` into `out`, with `extra` flags.
+fn eval(model: &str, out: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "eval",
+        "--task",
+        "tasks/pick-n-pack.toml",
+        "--policy",
+        "model",
+        "--model",
+        model,
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    must(&args)
+}
+
 #[test]
 fn open_loop_retrains_every_head_lowers_its_loss_and_keeps_the_backbone_and_progress() {
     let dir = tempfile::tempdir().unwrap();
@@ -92,23 +109,11 @@ fn an_open_loop_model_looks_once_a_trajectory_and_refuses_what_does_not_fit() {
     let model = small_open_loop(dir.path());
     let model_s = model.to_str().unwrap();
     let report = dir.path().join("eval");
-    let o = must(&[
-        "eval",
-        "--task",
-        "tasks/pick-n-pack.toml",
-        "--policy",
-        "model",
-        "--model",
+    let o = eval(
         model_s,
-        "--episodes-per-goal",
-        "1",
-        "--videos",
-        "0",
-        "--plots",
-        "0",
-        "--out",
-        report.to_str().unwrap(),
-    ]);
+        &report,
+        &["--episodes-per-goal", "1", "--videos", "0", "--plots", "0"],
+    );
     assert!(
         o.status.success() || o.status.code() == Some(1),
         "{}",
@@ -135,28 +140,16 @@ fn an_open_loop_model_looks_once_a_trajectory_and_refuses_what_does_not_fit() {
         }
     }
 
-    let eval = |model: &str, control: &str| {
+    let refused = |model: &str, control: &str| {
         let out = dir.path().join(format!("refused-{control}"));
-        must(&[
-            "eval",
-            "--task",
-            "tasks/pick-n-pack.toml",
-            "--policy",
-            "model",
-            "--model",
-            model,
-            "--control",
-            control,
-            "--out",
-            out.to_str().unwrap(),
-        ])
+        eval(model, &out, &["--control", control])
     };
-    let e = one_error(&eval("models/base", "open-loop"));
+    let e = one_error(&refused("models/base", "open-loop"));
     assert!(
         e.contains("models/base") && e.contains("must open-loop"),
         "{e}"
     );
-    let e = one_error(&eval(model_s, "closed-loop"));
+    let e = one_error(&refused(model_s, "closed-loop"));
     assert!(e.contains("closed-loop") && e.contains(model_s), "{e}");
     let again = dir.path().join("again");
     let e = one_error(&must(&[

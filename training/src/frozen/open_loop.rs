@@ -2,11 +2,9 @@
 //! to give each skill's whole trajectory from one look (the paper's physical experiments,
 //! §V-D: the robot looks once, runs the selected skill's trajectory to its end, and looks
 //! again). A head keeps its shape: its rows become the rest of the skill's demonstrated
-//! path from the look, resampled evenly onto them, instead of the next `chunk_len` steps;
-//! the episode runs them as waypoints (`episode::trajectory`). Resampled by the skill's own
-//! duration, the demonstrations' paths line up where their timing differs (a descent that
-//! lasts until the cup touches), so a row's regression is not a blur of two phases. Each
-//! head starts from its closed-loop weights.
+//! path from the look, spaced evenly along the path (`train::samples::path_rows`), instead
+//! of the next `chunk_len` steps; the episode runs them as waypoints
+//! (`episode::trajectory`). Each head starts from its closed-loop weights.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
