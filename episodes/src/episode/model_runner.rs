@@ -331,10 +331,11 @@ impl<'s> ModelEpisode<'s> {
         // Open loop, the trajectory runs to its end; closed loop, `infer_every` steps of
         // the chunk.
         match self.open_loop {
-            // ProGSS finds every skill done: the tool lifts clear, the cup off, until the
-            // next look.
+            // ProGSS finds every skill done: the cup off, the tool waits clear of the
+            // object until the next look.
             Some(_) if i.inference.chosen.is_none() && !i.inference.progress.is_empty() => {
-                self.trajectory = Some(Trajectory::retreat(&view.tool, self.infer_every));
+                let previous = self.trajectory.as_ref();
+                self.trajectory = Some(Trajectory::retreat(previous, &view.tool, self.infer_every));
             }
             Some(hold) => self.trajectory = Some(Trajectory::new(i.actions, hold)),
             None => self.chunks.push(view.step, i.head, i.actions),

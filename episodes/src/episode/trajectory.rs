@@ -21,8 +21,10 @@ const REACHED_ROTATION: f32 = 0.05;
 /// further each step (metres).
 pub const MAX_PROBE: f32 = 0.03;
 const PROBE_STEP: f32 = 0.003;
-/// How far the tool lifts once every skill is done (metres).
+/// How far the tool lifts at most once every skill is done, and how much more at each
+/// look that finds it still touching (metres).
 pub const RETREAT: f32 = 0.05;
+const RETREAT_STEP: f32 = 0.01;
 /// A waypoint is a descent's lowest when the next one is this much higher (metres).
 const RISE: f32 = 0.002;
 
@@ -35,6 +37,10 @@ pub(crate) struct Trajectory {
     held: usize,
     /// How far below the waypoint held the guarded approach has gone.
     probe: f32,
+    /// A [`retreat`](Self::retreat): the tool waiting clear once every skill is done, and
+    /// how far the retreats have lifted it.
+    retreating: bool,
+    lifted: f32,
 }
 
 impl Trajectory {
@@ -45,30 +51,56 @@ impl Trajectory {
             at: 0,
             held: 0,
             probe: 0.0,
+            retreating: false,
+            lifted: 0.0,
         }
     }
 
-    /// Nothing left to do: the cup off, the tool lifts [`RETREAT`] clear of what it last
-    /// touched and waits there, for `steps` steps.
-    pub fn retreat(tool: &ToolView, steps: usize) -> Trajectory {
-        let mut clear = Action {
-            target: tool.pose,
-            suction: -1,
+    /// Nothing left to do: the cup off, the tool waits where it is for `steps` steps, and
+    /// while it still touches what it let go, each retreat lifts it [`RETREAT_STEP`] more
+    /// (at most [`RETREAT`] in all). Lifting any further than that would carry the tool out
+    /// of where the demonstrations ended, and the progress it reads with it (ProGSS then runs
+    /// the last skill again and it touches the object once more).
+    pub fn retreat(previous: Option<&Trajectory>, tool: &ToolView, steps: usize) -> Trajectory {
+        let (mut clear, mut lifted) = match previous.filter(|t| t.retreating) {
+            Some(t) => (*t.last().expect("a retreat has a waypoint"), t.lifted),
+            None => (
+                Action {
+                    target: tool.pose,
+                    suction: -1,
+                },
+                0.0,
+            ),
         };
-        clear.target.pos[2] += RETREAT;
-        Trajectory::new(vec![clear; steps.max(1)], 1)
+        if tool.in_contact && lifted + RETREAT_STEP <= RETREAT + 1e-4 {
+            clear.target.pos[2] += RETREAT_STEP;
+            lifted += RETREAT_STEP;
+        }
+        Trajectory {
+            retreating: true,
+            lifted,
+            ..Trajectory::new(vec![clear; steps.max(1)], 1)
+        }
     }
 
-    /// Whether waypoint `k` is the lowest of a suction descent: the suction on, the next
-    /// waypoint higher, the one before not lower.
+    /// Whether waypoint `k` is the lowest of a suction descent: the suction on, the one
+    /// before higher, and the path after it rising [`RISE`] above it before it goes any
+    /// lower. A learnt descent's bottom is rounded: the waypoints just after it may rise by
+    /// a millimetre at a time, so the next one alone cannot tell.
     fn descent_bottom(&self, k: usize) -> bool {
         let z = |k: usize| self.waypoints[k].target.pos[2];
-        self.waypoints[k].suction > 0
-            && self
-                .waypoints
-                .get(k + 1)
-                .is_some_and(|_| z(k + 1) > z(k) + RISE)
-            && (k == 0 || z(k - 1) >= z(k))
+        if self.waypoints[k].suction <= 0 || (k > 0 && z(k - 1) <= z(k)) {
+            return false;
+        }
+        for j in k + 1..self.waypoints.len() {
+            if z(j) < z(k) {
+                return false;
+            }
+            if z(j) > z(k) + RISE {
+                return true;
+            }
+        }
+        false
     }
 
     /// Whether the last waypoint has been held to its end (the model looks again).
@@ -177,5 +209,49 @@ mod tests {
         // Gripped: on to the lift.
         let lift = t.action(&tool([0.0, 0.0, 0.064], true)).unwrap();
         assert_eq!(lift.target.pos[2], 0.20);
+    }
+
+    #[test]
+    fn a_retreat_waits_clear_and_lifts_only_while_touching() {
+        let touching = |z: f32| ToolView {
+            in_contact: true,
+            ..tool([0.0, 0.0, z], false)
+        };
+        // Clear of everything: the cup off, where the tool is.
+        let free = Trajectory::retreat(None, &tool([0.0, 0.0, 0.10], false), 5);
+        assert_eq!(free.last().unwrap().target.pos[2], 0.10);
+        assert_eq!(free.last().unwrap().suction, -1);
+        // Touching: a step up at each look, never past RETREAT in all.
+        let mut t = Trajectory::retreat(None, &touching(0.10), 5);
+        assert!((t.last().unwrap().target.pos[2] - (0.10 + RETREAT_STEP)).abs() < 1e-6);
+        for _ in 0..10 {
+            t = Trajectory::retreat(Some(&t), &touching(0.2), 5);
+        }
+        assert!((t.last().unwrap().target.pos[2] - (0.10 + RETREAT)).abs() < 1e-5);
+        // Clear again: the next waits where the last went, wherever the tool has got to.
+        let next = Trajectory::retreat(Some(&t), &tool([0.0, 0.0, 0.3], false), 5);
+        assert_eq!(
+            next.last().unwrap().target.pos,
+            t.last().unwrap().target.pos
+        );
+        // After a skill's trajectory it starts from where that left the tool.
+        let skill = Trajectory::new(vec![at(0.0)], 3);
+        let after = Trajectory::retreat(Some(&skill), &tool([0.0, 0.0, 0.2], false), 5);
+        assert_eq!(after.last().unwrap().target.pos[2], 0.2);
+    }
+
+    #[test]
+    fn a_rounded_descent_bottom_is_found_where_the_path_turns_up() {
+        let point = |z: f32| Action {
+            target: Pose::at([0.0, 0.0, z]),
+            suction: 1,
+        };
+        let zs = [0.10, 0.08, 0.072, 0.072, 0.073, 0.074, 0.078, 0.09];
+        let t = Trajectory::new(zs.iter().map(|&z| point(z)).collect(), 10);
+        let bottoms: Vec<usize> = (0..zs.len()).filter(|&k| t.descent_bottom(k)).collect();
+        assert_eq!(bottoms, vec![2]);
+        // A path that only goes down, or stops at its lowest, has no bottom to probe from.
+        let down = Trajectory::new([0.1, 0.09, 0.08].map(point).to_vec(), 10);
+        assert!((0..3).all(|k| !down.descent_bottom(k)));
     }
 }

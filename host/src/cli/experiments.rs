@@ -22,6 +22,12 @@ pub struct TrainArgs {
     /// updated every step, instead of batches that alternate between skills.
     #[arg(long, help_heading = EXPERIMENTAL)]
     pub mixed_batches: bool,
+    /// A fresh model's token width (a multiple of the 4 attention heads) instead of 64.
+    #[arg(long, value_name = "N", help_heading = EXPERIMENTAL)]
+    pub dim: Option<i64>,
+    /// A fresh model's transformer layers instead of 2.
+    #[arg(long, value_name = "N", help_heading = EXPERIMENTAL)]
+    pub layers: Option<i64>,
 }
 
 impl TrainArgs {
@@ -30,6 +36,13 @@ impl TrainArgs {
             skill_weights: self.skill_weights,
             ema: self.ema,
             mixed_batches: self.mixed_batches,
+            size: (self.dim.is_some() || self.layers.is_some()).then(|| {
+                let small = backbone::ModelConfig::small();
+                (
+                    self.dim.unwrap_or(small.dim),
+                    self.layers.unwrap_or(small.layers),
+                )
+            }),
         }
     }
 }

@@ -49,6 +49,8 @@ pub struct Experimental {
     pub ema: f64,
     /// Every batch holds every skill, instead of batches that alternate between skills.
     pub mixed_batches: bool,
+    /// A fresh model's token width and layers instead of the small model's.
+    pub size: Option<(i64, i64)>,
 }
 
 /// A finished run, for the terminal.
@@ -210,6 +212,17 @@ fn options(r: &Request, ds: &Dataset, threads: usize) -> anyhow::Result<TrainOpt
             anyhow::bail!("--skill-weight is for --policy must: a single-head model has one head");
         }
     }
+    if let Some((dim, layers)) = x.size {
+        let heads = ModelConfig::small().heads;
+        if dim < heads || dim % heads != 0 {
+            anyhow::bail!(
+                "--dim {dim}: the token width must be a positive multiple of the {heads} attention heads"
+            );
+        }
+        if layers < 1 {
+            anyhow::bail!("--layers {layers}: a backbone needs at least one layer");
+        }
+    }
     Ok(TrainOptions {
         policy: r.policy,
         steps: r.steps,
@@ -226,6 +239,7 @@ fn options(r: &Request, ds: &Dataset, threads: usize) -> anyhow::Result<TrainOpt
         goal_image_rate: r.goal_image_rate,
         device: r.device.tch(),
         replicas: threads,
+        size: x.size,
     })
 }
 

@@ -52,6 +52,8 @@ pub struct TrainOptions {
     /// Shares each step's batch is cut into on a CPU, each run on its own thread and
     /// model replica (`parallel`); one runs the whole batch on the model. CUDA runs one.
     pub replicas: usize,
+    /// Token width and transformer layers of a fresh model (None: `ModelConfig::small`'s).
+    pub size: Option<(i64, i64)>,
 }
 
 /// One logged step.
@@ -345,9 +347,13 @@ fn start_or_resume(
     tch::manual_seed(opts.seed as i64);
     // The goal-image path only where some rows are given goal images: at rate 0 the model
     // is the instruction-only one the shipped models are.
+    let small = ModelConfig::small();
+    let (dim, layers) = opts.size.unwrap_or((small.dim, small.layers));
     let config = ModelConfig {
         goal_image: opts.goal_image_rate > 0.0,
-        ..ModelConfig::small()
+        dim,
+        layers,
+        ..small
     };
     let fresh = Model::new(config, opts.policy, skills, opts.device);
     let Some(dir) = latest_checkpoint(&opts.out).filter(|_| opts.resume) else {
@@ -360,6 +366,16 @@ fn start_or_resume(
             dir.display(),
             m.kind.name(),
             opts.policy.name()
+        );
+    }
+    if (m.config.dim, m.config.layers) != (fresh.config.dim, fresh.config.layers) {
+        anyhow::bail!(
+            "{}: this checkpoint is of a model with dim {} and {} layers, this run's has dim {} and {}; resume with that run's options",
+            dir.display(),
+            m.config.dim,
+            m.config.layers,
+            fresh.config.dim,
+            fresh.config.layers
         );
     }
     let mut want = model_file(&m, ds, samples, opts, file.training.step).training;
