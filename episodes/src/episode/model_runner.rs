@@ -337,7 +337,7 @@ impl<'s> ModelEpisode<'s> {
                 let previous = self.trajectory.as_ref();
                 self.trajectory = Some(Trajectory::retreat(previous, &view.tool, self.infer_every));
             }
-            Some(hold) => self.trajectory = Some(Trajectory::new(i.actions, hold)),
+            Some(hold) => self.trajectory = Some(Trajectory::of_skill(i.actions, hold)),
             None => self.chunks.push(view.step, i.head, i.actions),
         }
         observe(&Seen {

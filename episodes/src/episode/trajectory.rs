@@ -27,6 +27,18 @@ pub const RETREAT: f32 = 0.05;
 const RETREAT_STEP: f32 = 0.01;
 /// A waypoint is a descent's lowest when the next one is this much higher (metres).
 const RISE: f32 = 0.002;
+/// How far past a slide's last waypoint the guarded slide goes at most, and how much
+/// further each step (metres).
+pub const MAX_SLIDE: f32 = 0.04;
+const SLIDE_STEP: f32 = 0.002;
+/// A slide carries the gripped object at one height (within this, metres)...
+const SLIDE_LEVEL: f32 = 0.005;
+/// ...and moves it at least this far along an axis for it to go on along that one.
+const SLIDE_AXIS: f32 = 0.01;
+/// The tool has stalled when it moves less than this in a step (metres), this many steps
+/// in a row.
+const STALL: f32 = 0.0005;
+const STALL_STEPS: usize = 3;
 
 /// A trajectory being run: its waypoints (world actions), the one held now and for how
 /// many steps, and the most steps one is held.
@@ -41,6 +53,63 @@ pub(crate) struct Trajectory {
     /// how far the retreats have lifted it.
     retreating: bool,
     lifted: f32,
+    /// The guarded slide: the slide's last waypoint and the way it goes on
+    /// ([`Slide::find`]), how far past it the slide has gone, and whether it is over.
+    slide: Option<Slide>,
+}
+
+/// A slide's end, run as a guarded move: where a trajectory slides the gripped object
+/// along the floor and lets it go, the tool goes on the way the slide went until it
+/// stalls (the object against what it was pushed to), and the rest of the trajectory is
+/// run from there. A learnt slide stops a centimetre or three short of the walls the
+/// demonstrations pushed the object to; from one look the policy cannot see that, the
+/// stalled tool can.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Slide {
+    /// The slide's last waypoint (the next lets go).
+    end: usize,
+    /// Horizontal unit direction to go on in: toward each wall the slide moved toward.
+    direction: [f32; 2],
+    slid: f32,
+    last: Option<[f32; 3]>,
+    still: usize,
+    over: bool,
+}
+
+impl Slide {
+    /// The first suction release of `waypoints` that ends a slide: the gripped object
+    /// carried at one height by at least [`SLIDE_AXIS`] along an axis.
+    fn find(waypoints: &[Action]) -> Option<Slide> {
+        let end = (0..waypoints.len().saturating_sub(1))
+            .find(|&k| waypoints[k].suction > 0 && waypoints[k + 1].suction <= 0)?;
+        let level = |j: usize| {
+            waypoints[j].suction > 0
+                && (waypoints[j].target.pos[2] - waypoints[end].target.pos[2]).abs() < SLIDE_LEVEL
+        };
+        let mut start = end;
+        while start > 0 && level(start - 1) {
+            start -= 1;
+        }
+        let (a, b) = (waypoints[start].target.pos, waypoints[end].target.pos);
+        let axis = |i: usize| {
+            let d = b[i] - a[i];
+            if d.abs() >= SLIDE_AXIS {
+                d.signum()
+            } else {
+                0.0
+            }
+        };
+        let (x, y) = (axis(0), axis(1));
+        let n = (x * x + y * y).sqrt();
+        (n > 0.0).then_some(Slide {
+            end,
+            direction: [x / n, y / n],
+            slid: 0.0,
+            last: None,
+            still: 0,
+            over: false,
+        })
+    }
 }
 
 impl Trajectory {
@@ -53,7 +122,51 @@ impl Trajectory {
             probe: 0.0,
             retreating: false,
             lifted: 0.0,
+            slide: None,
         }
+    }
+
+    /// A skill's trajectory: [`new`](Self::new), with its slide's end (if any) run as a
+    /// guarded move.
+    pub fn of_skill(waypoints: Vec<Action>, hold: usize) -> Trajectory {
+        let slide = Slide::find(&waypoints);
+        Trajectory {
+            slide,
+            ..Trajectory::new(waypoints, hold)
+        }
+    }
+
+    /// The guarded slide's action at waypoint `w` (the slide's end) with the tool at
+    /// `tool`, or `None` once the slide is over (the rest of the trajectory then moved to
+    /// where the tool stalled).
+    fn slide_on(&mut self, w: Action, tool: &ToolView) -> Option<Action> {
+        let reached = geom::reached(&tool.pose, &w.target, REACHED_POSITION, REACHED_ROTATION);
+        let slide = self.slide.as_mut().expect("sliding");
+        let pos = tool.pose.pos;
+        if slide.slid > 0.0 {
+            let moved = slide
+                .last
+                .map_or(f32::MAX, |p| geom::norm(geom::sub(pos, p)));
+            slide.still = if moved < STALL { slide.still + 1 } else { 0 };
+        }
+        slide.last = Some(pos);
+        if slide.still >= STALL_STEPS || slide.slid >= MAX_SLIDE || !tool.attached {
+            slide.over = true;
+            let shift = [pos[0] - w.target.pos[0], pos[1] - w.target.pos[1]];
+            for later in &mut self.waypoints[self.at + 1..] {
+                later.target.pos[0] += shift[0];
+                later.target.pos[1] += shift[1];
+            }
+            return None;
+        }
+        if reached || slide.slid > 0.0 || self.held >= self.hold {
+            slide.slid += SLIDE_STEP;
+        }
+        self.held += 1;
+        let mut sliding = w;
+        sliding.target.pos[0] += slide.direction[0] * slide.slid;
+        sliding.target.pos[1] += slide.direction[1] * slide.slid;
+        Some(sliding)
     }
 
     /// Nothing left to do: the cup off, the tool waits where it is for `steps` steps, and
@@ -113,6 +226,19 @@ impl Trajectory {
     /// `None` once the trajectory is done.
     pub fn action(&mut self, tool: &ToolView) -> Option<Action> {
         while let Some(&w) = self.waypoints.get(self.at) {
+            let sliding = self
+                .slide
+                .is_some_and(|s| s.end == self.at && !s.over && tool.attached);
+            if sliding {
+                match self.slide_on(w, tool) {
+                    Some(a) => return Some(a),
+                    None => {
+                        self.at += 1;
+                        self.held = 0;
+                        continue;
+                    }
+                }
+            }
             if self.descent_bottom(self.at) && !tool.attached && self.probe < MAX_PROBE {
                 // The guarded approach: on down until the cup grips.
                 let reached =
@@ -253,5 +379,58 @@ mod tests {
         // A path that only goes down, or stops at its lowest, has no bottom to probe from.
         let down = Trajectory::new([0.1, 0.09, 0.08].map(point).to_vec(), 10);
         assert!((0..3).all(|k| !down.descent_bottom(k)));
+    }
+
+    #[test]
+    fn a_slide_goes_on_until_the_tool_stalls_and_the_rest_is_run_from_there() {
+        let point = |x: f32, y: f32, z: f32, suction: i8| Action {
+            target: Pose::at([x, y, z]),
+            suction,
+        };
+        // Down onto the object, slide 4 cm in +x (and 3 mm in y: too little to go on in),
+        // let go, lift.
+        let waypoints = vec![
+            point(0.0, 0.0, 0.10, 1),
+            point(0.0, 0.0, 0.07, 1),
+            point(0.02, 0.001, 0.07, 1),
+            point(0.04, 0.003, 0.07, 1),
+            point(0.04, 0.003, 0.07, -1),
+            point(0.04, 0.003, 0.12, -1),
+        ];
+        let slide = Slide::find(&waypoints).unwrap();
+        assert_eq!(slide.end, 3);
+        assert_eq!(slide.direction, [1.0, 0.0]);
+        let mut t = Trajectory::of_skill(waypoints, 10);
+        // The tool goes where it is sent, but a wall stops the object (and the tool holding
+        // it) at x = 5.5 cm.
+        let wall = 0.055;
+        let mut at = [0.0, 0.0, 0.10];
+        let mut gripped = true;
+        let mut run = Vec::new();
+        while let Some(a) = t.action(&tool(at, gripped)) {
+            at = a.target.pos;
+            at[0] = at[0].min(wall);
+            gripped &= a.suction > 0;
+            run.push(a);
+            assert!(run.len() < 200, "the trajectory ends");
+        }
+        // It went on past the slide's last waypoint, held, to the wall...
+        let pushed = run
+            .iter()
+            .filter(|a| a.suction > 0)
+            .map(|a| a.target.pos[0]);
+        assert!(pushed.fold(0.0, f32::max) > wall);
+        // ...let go where the tool stalled, and lifted from there.
+        let release = run.iter().find(|a| a.suction < 0).unwrap();
+        assert!((release.target.pos[0] - wall).abs() < 1e-6, "{release:?}");
+        let lift = run.last().unwrap();
+        assert!((lift.target.pos[0] - wall).abs() < 1e-6 && lift.target.pos[2] > 0.1);
+        // A descent with no level carry before its release has no slide.
+        let place = vec![
+            point(0.0, 0.0, 0.20, 1),
+            point(0.0, 0.0, 0.10, 1),
+            point(0.0, 0.0, 0.10, -1),
+        ];
+        assert!(Slide::find(&place).is_none());
     }
 }
