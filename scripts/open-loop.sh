@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # The paper's open loop (§V-D) on the shipped models: `must open-loop` retrains each head of
 # models/default and models/single-head, backbone and progress head frozen, to give the rest
-# of a skill from one look (the shipped demonstrations, and center-n-pack's for center), then
+# of a skill from one look (the shipped demonstrations' recipe, collected again with
+# world-change redos, so that push also learns to redo a near miss from where its trajectory
+# left the tool; center-n-pack's demonstrations for center), then
 # the main job's episodes run open loop, both models on the same episodes, seeds 1000 and
 # 3000. About 11 minutes on two cores, most of it the frozen backbone's feature caches.
 set -euo pipefail
@@ -11,14 +13,14 @@ cargo build --release --workspace
 must=./target/release/must
 out="${OUT:-out/open-loop}"
 mkdir -p "$out"
-[ -f data/pick-n-pack-1000p/dataset.json ] || $must collect --task tasks/pick-n-pack.toml \
-    --episodes 1000 --seed 1 --out data/pick-n-pack-1000p
+[ -f data/pick-n-pack-1000p-redo/dataset.json ] || $must collect --task tasks/pick-n-pack.toml \
+    --episodes 1000 --seed 1 --redo 0.5 --out data/pick-n-pack-1000p-redo
 [ -f data/center-n-pack-400p/dataset.json ] || $must collect --task tasks/center-n-pack.toml \
     --episodes 400 --seed 0 --out data/center-n-pack-400p
 rm -rf "$out/must" "$out/single-head"
-$must open-loop --model models/default --data data/pick-n-pack-1000p \
+$must open-loop --model models/default --data data/pick-n-pack-1000p-redo \
     --data data/center-n-pack-400p --out "$out/must"
-$must open-loop --model models/single-head --data data/pick-n-pack-1000p --out "$out/single-head"
+$must open-loop --model models/single-head --data data/pick-n-pack-1000p-redo --out "$out/single-head"
 for seed in 1000 3000; do
     rm -rf "$out/eval-$seed"
     $must eval --task tasks/pick-n-pack.toml --policy model --model "$out/must" \

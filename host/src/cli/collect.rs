@@ -45,6 +45,13 @@ pub struct Args {
     /// Chance that an episode's disturbed run is recorded too.
     #[arg(long, value_parser = super::numbers::fraction_f32, default_value_t = 1.0, value_name = "RATE")]
     pub disturb_rate: f32,
+    /// Chance (0–1) that a kept episode is followed by a world change: the object is knocked
+    /// a few centimetres off the goal and out of square, and the last skill's expert redoes
+    /// it from where the episode left the tool, recorded as an episode of its own. The
+    /// open-loop models learn their redo from these (scripts/open-loop.sh uses 0.5); the
+    /// closed-loop models measured no gain from them (docs/experiments.md).
+    #[arg(value_parser = super::numbers::fraction_f32, long, default_value_t = 0.0, value_name = "CHANCE")]
+    pub redo: f32,
     /// Output dataset folder (must not exist yet).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
@@ -54,9 +61,6 @@ pub struct Args {
     pub shard: Option<crate::shard::Shard>,
     #[command(flatten)]
     pub camera: super::CameraArgs,
-    #[cfg(feature = "experiments")]
-    #[command(flatten)]
-    pub experimental: super::experiments::CollectArgs,
     #[command(flatten)]
     pub plugins: PluginArgs,
 }
@@ -87,10 +91,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 rate: args.perturb,
                 max_offset: args.perturb_offset,
             },
-            #[cfg(feature = "experiments")]
-            redo: args.experimental.redo,
-            #[cfg(not(feature = "experiments"))]
-            redo: 0.0,
+            redo: args.redo,
             disturbances,
             shard,
             camera: args.camera.camera_noise,

@@ -23,10 +23,10 @@ pub struct TrainArgs {
     #[arg(long, help_heading = EXPERIMENTAL)]
     pub mixed_batches: bool,
     /// A fresh model's token width (a multiple of the 4 attention heads) instead of 64.
-    #[arg(long, value_name = "N", help_heading = EXPERIMENTAL)]
+    #[arg(long, value_parser = super::numbers::token_width, value_name = "N", help_heading = EXPERIMENTAL)]
     pub dim: Option<i64>,
     /// A fresh model's transformer layers instead of 2.
-    #[arg(long, value_name = "N", help_heading = EXPERIMENTAL)]
+    #[arg(long, value_parser = super::numbers::layers, value_name = "N", help_heading = EXPERIMENTAL)]
     pub layers: Option<i64>,
 }
 
@@ -45,23 +45,6 @@ impl TrainArgs {
             }),
         }
     }
-}
-
-/// `must collect`'s.
-#[derive(Debug, clap::Args)]
-pub struct CollectArgs {
-    /// Chance (0–1) that a kept episode is followed by a world change: the object is knocked
-    /// a few centimetres off the goal and out of square, and the last skill's expert redoes
-    /// it from there, recorded as an episode of its own. It shows a policy how to recover a
-    /// near miss of its own, and its progress falling when the world undoes a skill.
-    #[arg(
-        value_parser = super::numbers::fraction_f32,
-        long,
-        default_value_t = 0.0,
-        value_name = "CHANCE",
-        help_heading = EXPERIMENTAL
-    )]
-    pub redo: f32,
 }
 
 /// `must eval`'s.

@@ -74,6 +74,19 @@ pub fn threads(s: &str) -> Result<i32, String> {
     whole(s, 1, MAX_THREADS)
 }
 
+#[cfg(feature = "experiments")]
+/// `train --dim`: a token width from 1 to 1024 (that it is a multiple of the attention
+/// heads is checked with the model's other settings).
+pub fn token_width(s: &str) -> Result<i64, String> {
+    whole(s, 1, 1024)
+}
+
+#[cfg(feature = "experiments")]
+/// `train --layers`: 1 to 32 transformer layers.
+pub fn layers(s: &str) -> Result<i64, String> {
+    whole(s, 1, 32)
+}
+
 /// A count of plots, videos and the like: 0 to [`MAX_ITEMS`].
 pub fn items(s: &str) -> Result<usize, String> {
     whole(s, 0, MAX_ITEMS)

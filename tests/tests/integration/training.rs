@@ -416,6 +416,29 @@ fn training_refuses_a_bad_skill_weight() {
 }
 
 #[test]
+fn training_refuses_a_backbone_size_it_cannot_build() {
+    let d = tempfile::tempdir().unwrap();
+    let ds = tiny_dataset(d.path());
+    let out = d.path().join("x");
+    for (flag, value, says) in [
+        ("--dim", "30", "multiple of the 4 attention heads"),
+        ("--layers", "0", "from 1 to 32"),
+    ] {
+        let o = train_one_step(&ds, &out, &[flag, value]);
+        assert_eq!(o.status.code(), Some(2), "{flag} {value}");
+        let lines = error_lines(&o);
+        assert!(
+            lines.len() == 1
+                && lines[0].contains(flag)
+                && lines[0].contains(value)
+                && lines[0].contains(says),
+            "{lines:?}"
+        );
+        assert!(!out.exists(), "nothing is written for a refused run");
+    }
+}
+
+#[test]
 fn single_head_refuses_the_flags_that_share_batches_between_heads() {
     let d = tempfile::tempdir().unwrap();
     let ds = tiny_dataset(d.path());
