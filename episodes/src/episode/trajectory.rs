@@ -9,7 +9,8 @@
 //! waypoint of a descent with the suction on and nothing gripped, the tool goes on down
 //! (at most [`MAX_PROBE`]) until the cup grips. A path learnt from demonstrations rounds off
 //! the descent's sharp bottom by a centimetre or so, which is the difference between a
-//! grip and a miss; looking once, the policy cannot correct it, the cup's vacuum can.
+//! grip and a miss; looking once, the policy cannot correct it, the cup's vacuum can. A
+//! slide's end is guarded the same way ([`Slide`]): on until the tool stalls.
 
 use skill_api::geom;
 use skill_api::{Action, ToolView};
@@ -185,6 +186,7 @@ impl Trajectory {
                 0.0,
             ),
         };
+        // (A sum of float steps: the margin lets the last whole step count.)
         if tool.in_contact && lifted + RETREAT_STEP <= RETREAT + 1e-4 {
             clear.target.pos[2] += RETREAT_STEP;
             lifted += RETREAT_STEP;
