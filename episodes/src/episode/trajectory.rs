@@ -50,10 +50,9 @@ pub(crate) struct Trajectory {
     held: usize,
     /// How far below the waypoint held the guarded approach has gone.
     probe: f32,
-    /// A [`retreat`](Self::retreat): the tool waiting clear once every skill is done, and
-    /// how far the retreats have lifted it.
-    retreating: bool,
-    lifted: f32,
+    /// A [`retreat`](Self::retreat) (the tool waiting clear once every skill is done): how
+    /// far the retreats have lifted it.
+    lifted: Option<f32>,
     /// The guarded slide: the slide's last waypoint and the way it goes on
     /// ([`Slide::find`]), how far past it the slide has gone, and whether it is over.
     slide: Option<Slide>,
@@ -121,8 +120,7 @@ impl Trajectory {
             at: 0,
             held: 0,
             probe: 0.0,
-            retreating: false,
-            lifted: 0.0,
+            lifted: None,
             slide: None,
         }
     }
@@ -151,7 +149,7 @@ impl Trajectory {
             slide.still = if moved < STALL { slide.still + 1 } else { 0 };
         }
         slide.last = Some(pos);
-        if slide.still >= STALL_STEPS || slide.slid >= MAX_SLIDE || !tool.attached {
+        if slide.still >= STALL_STEPS || slide.slid >= MAX_SLIDE {
             slide.over = true;
             let shift = [pos[0] - w.target.pos[0], pos[1] - w.target.pos[1]];
             for later in &mut self.waypoints[self.at + 1..] {
@@ -176,8 +174,8 @@ impl Trajectory {
     /// of where the demonstrations ended, and the progress it reads with it (ProGSS then runs
     /// the last skill again and it touches the object once more).
     pub fn retreat(previous: Option<&Trajectory>, tool: &ToolView, steps: usize) -> Trajectory {
-        let (mut clear, mut lifted) = match previous.filter(|t| t.retreating) {
-            Some(t) => (*t.last().expect("a retreat has a waypoint"), t.lifted),
+        let (mut clear, mut lifted) = match previous.and_then(|t| Some((t, t.lifted?))) {
+            Some((t, lifted)) => (*t.last().expect("a retreat has a waypoint"), lifted),
             None => (
                 Action {
                     target: tool.pose,
@@ -192,8 +190,7 @@ impl Trajectory {
             lifted += RETREAT_STEP;
         }
         Trajectory {
-            retreating: true,
-            lifted,
+            lifted: Some(lifted),
             ..Trajectory::new(vec![clear; steps.max(1)], 1)
         }
     }

@@ -36,13 +36,8 @@ impl TrainArgs {
             skill_weights: self.skill_weights,
             ema: self.ema,
             mixed_batches: self.mixed_batches,
-            size: (self.dim.is_some() || self.layers.is_some()).then(|| {
-                let small = backbone::ModelConfig::small();
-                (
-                    self.dim.unwrap_or(small.dim),
-                    self.layers.unwrap_or(small.layers),
-                )
-            }),
+            dim: self.dim,
+            layers: self.layers,
         }
     }
 }

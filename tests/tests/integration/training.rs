@@ -54,7 +54,8 @@ fn opts(policy: PolicyKind, out: PathBuf, steps: u64) -> TrainOptions {
         goal_image_rate: 0.5,
         device: tch::Device::Cpu,
         replicas: 1,
-        size: None,
+        dim: None,
+        layers: None,
     }
 }
 

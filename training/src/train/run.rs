@@ -49,8 +49,9 @@ pub struct Experimental {
     pub ema: f64,
     /// Every batch holds every skill, instead of batches that alternate between skills.
     pub mixed_batches: bool,
-    /// A fresh model's token width and layers instead of the small model's.
-    pub size: Option<(i64, i64)>,
+    /// A fresh model's token width and transformer layers instead of the small model's.
+    pub dim: Option<i64>,
+    pub layers: Option<i64>,
 }
 
 /// A finished run, for the terminal.
@@ -212,15 +213,13 @@ fn options(r: &Request, ds: &Dataset, threads: usize) -> anyhow::Result<TrainOpt
             anyhow::bail!("--skill-weight is for --policy must: a single-head model has one head");
         }
     }
-    if let Some((dim, layers)) = x.size {
+    // `--dim`'s and `--layers`' ranges are clap's (`numbers`); the heads are the model's.
+    if let Some(dim) = x.dim {
         let heads = ModelConfig::small().heads;
         if dim < heads || dim % heads != 0 {
             anyhow::bail!(
                 "--dim {dim}: the token width must be a positive multiple of the {heads} attention heads"
             );
-        }
-        if layers < 1 {
-            anyhow::bail!("--layers {layers}: a backbone needs at least one layer");
         }
     }
     Ok(TrainOptions {
@@ -239,7 +238,8 @@ fn options(r: &Request, ds: &Dataset, threads: usize) -> anyhow::Result<TrainOpt
         goal_image_rate: r.goal_image_rate,
         device: r.device.tch(),
         replicas: threads,
-        size: x.size,
+        dim: x.dim,
+        layers: x.layers,
     })
 }
 

@@ -53,7 +53,8 @@ pub struct TrainOptions {
     /// model replica (`parallel`); one runs the whole batch on the model. CUDA runs one.
     pub replicas: usize,
     /// Token width and transformer layers of a fresh model (None: `ModelConfig::small`'s).
-    pub size: Option<(i64, i64)>,
+    pub dim: Option<i64>,
+    pub layers: Option<i64>,
 }
 
 /// One logged step.
@@ -348,11 +349,10 @@ fn start_or_resume(
     // The goal-image path only where some rows are given goal images: at rate 0 the model
     // is the instruction-only one the shipped models are.
     let small = ModelConfig::small();
-    let (dim, layers) = opts.size.unwrap_or((small.dim, small.layers));
     let config = ModelConfig {
         goal_image: opts.goal_image_rate > 0.0,
-        dim,
-        layers,
+        dim: opts.dim.unwrap_or(small.dim),
+        layers: opts.layers.unwrap_or(small.layers),
         ..small
     };
     let fresh = Model::new(config, opts.policy, skills, opts.device);
