@@ -190,8 +190,12 @@ const KNOCK_DELAY: u64 = 60;
 /// Tilt below which the object lies as flip leaves it (radians, about 11°).
 const KNOCK_FLAT: f32 = 0.2;
 const DROP_DELAY: u64 = 12;
-/// Steps of the hold window the packed object rests before it is nudged.
-const NUDGE_HELD: (u64, u64) = (5, 40);
+/// Largest delay of a nudge after push has let go and the tool is clear (control steps).
+/// Counted from that moment, not from the goal held: an expert's tool climbs about 7 mm a
+/// step, so this spreads the demonstrated redos over every height a learned retreat stops
+/// at (counted in held steps, the experts' tools were all 13 cm or more up, where a learned
+/// push idles at 10–13: docs/experiments.md, "Disturbances").
+const NUDGE_DELAY: u64 = 30;
 /// Steps the suction fails for after a drop: long enough for the object to fall clear.
 const DROP_SUCTION_OFF: u64 = 40;
 /// The nudge: along one wall's normal out of the corner, along the other, yaw (metres,
@@ -214,6 +218,9 @@ pub(crate) struct Disturber {
     leaning: Option<Pose>,
     /// A drop's scoring goes back once the object has fallen: at this step.
     rewind_at: Option<u64>,
+    /// The skill a nudge calls on has held the object (it may let go before it is scored
+    /// done: a learned push that stops short is nudged as the expert's finished one is).
+    gripped: bool,
     pub record: Option<Disturbed>,
 }
 
@@ -229,9 +236,7 @@ impl Disturber {
         let delay = match plan.map(|p| p.kind) {
             Some(DisturbKind::KnockBack) => rng.index(KNOCK_DELAY as usize + 1) as u64,
             Some(DisturbKind::Drop) => rng.index(DROP_DELAY as usize + 1) as u64,
-            Some(DisturbKind::Nudge) => {
-                NUDGE_HELD.0 + rng.index((NUDGE_HELD.1 - NUDGE_HELD.0) as usize + 1) as u64
-            }
+            Some(DisturbKind::Nudge) => rng.index(NUDGE_DELAY as usize + 1) as u64,
             _ => 0,
         };
         Disturber {
@@ -241,6 +246,7 @@ impl Disturber {
             since: None,
             leaning: None,
             rewind_at: None,
+            gripped: false,
             record: plan.map(|p| Disturbed {
                 kind: p.kind,
                 skill: p.kind.skill().to_string(),
@@ -326,7 +332,7 @@ impl Disturber {
     }
 
     /// Between steps, with the task scored up to the cell's present (`stage`: the first
-    /// skill not yet done; `held`: steps the goal has held once all are): disturb the cell
+    /// skill not yet done): disturb the cell
     /// if this is the moment. Returns the stage scoring must go back to when it did.
     pub fn poll(
         &mut self,
@@ -334,7 +340,6 @@ impl Disturber {
         skills: &mut [SkillHandle],
         spec: &EpisodeSpec,
         stage: usize,
-        held: u64,
     ) -> Result<Option<usize>, PluginFault> {
         let step = cell.steps();
         if let Some(at) = self.rewind_at
@@ -361,8 +366,8 @@ impl Disturber {
                     && view.geometry.pick_tote.contains_xy(o.pose.pos, 0.0)
             }
             DisturbKind::Nudge => {
-                let done =
-                    stage > self.target && (self.target + 1 < skills.len() || held >= self.delay);
+                self.gripped |= stage == self.target && view.tool.attached;
+                let done = stage > self.target || self.gripped;
                 let top = geom::top_point(&view.object)[2];
                 done && !view.tool.attached
                     && !view.tool.in_contact
@@ -372,9 +377,8 @@ impl Disturber {
         if !possible {
             return Ok(None);
         }
-        // Knock-back waits its delay from the first step it was possible; a nudge's delay
-        // is steps of the goal held, read above.
-        if kind == DisturbKind::KnockBack && step < *self.since.get_or_insert(step) + self.delay {
+        // Knock-back and nudge wait their delay from the first step they were possible.
+        if step < *self.since.get_or_insert(step) + self.delay {
             return Ok(None);
         }
         match kind {
@@ -424,7 +428,7 @@ impl Disturber {
         if self.pending().is_none() && self.rewind_at.is_none() {
             return Ok(false);
         }
-        let rewind = self.poll(cell, skills, spec, scorer.stage(), scorer.held())?;
+        let rewind = self.poll(cell, skills, spec, scorer.stage())?;
         out.disturbance = self.record.clone();
         let Some(stage) = rewind else {
             return Ok(false);
@@ -469,6 +473,15 @@ mod tests {
             rate: 1.0,
         };
         assert!((0..100).all(|s| all.draw(s).is_some()));
+        // A kind named three times is drawn three times as often (scripts/finetune-disturbed.sh).
+        let weighted = Disturbances {
+            kinds: vec![DisturbKind::Drop, DisturbKind::Nudge, DisturbKind::Nudge, DisturbKind::Nudge],
+            rate: 1.0,
+        };
+        let nudges = (0..2000)
+            .filter(|&s| weighted.draw(s).unwrap().kind == DisturbKind::Nudge)
+            .count();
+        assert!((1350..1650).contains(&nudges), "{nudges} of 2000");
     }
 
     #[test]

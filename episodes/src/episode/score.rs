@@ -36,11 +36,6 @@ impl Scorer {
         self.stage
     }
 
-    /// Steps in a row the goal has held, once every skill is done.
-    pub fn held(&self) -> u64 {
-        self.held
-    }
-
     /// Score again from the skill at `stage` on, as of `step`: the world undid it (an
     /// `eval --disturb` disturbance). The skills' entries keep what they reached before.
     pub fn rewind(&mut self, stage: usize, step: u64) {

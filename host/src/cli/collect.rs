@@ -39,7 +39,8 @@ pub struct Args {
     pub perturb_offset: f32,
     /// Besides each episode, record it again disturbed (comma-separated kinds, as `eval
     /// --disturb`) from the disturbance on: the experts taking the task up again from where
-    /// the world left it, an episode of its own in the dataset.
+    /// the world left it, an episode of its own in the dataset. A kind named twice is drawn
+    /// twice as often.
     #[arg(long, value_enum, value_delimiter = ',', value_name = "KINDS")]
     pub disturb: Vec<crate::episode::DisturbKind>,
     /// Chance that an episode's disturbed run is recorded too.

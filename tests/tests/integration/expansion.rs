@@ -272,6 +272,51 @@ fn finetuning_one_skill_changes_only_its_head_and_its_progress_row() {
     assert_eq!(fb.progress["pick"].origin.made, backbone::Made::Finetuned);
 }
 
+#[test]
+fn finetuning_a_single_head_changes_only_its_head() {
+    // The baseline refined as MuST's skills are (paper §IV-C, frozen backbone): its one
+    // head, `all`, on every skill's steps of a task's demonstrations.
+    let source = repo_root().join("models/single-head");
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("tuned");
+    ok(&[
+        "finetune",
+        "--model",
+        source.to_str().unwrap(),
+        "--skill",
+        "all",
+        "--task",
+        "tasks/pick-n-pack.toml",
+        "--episodes",
+        "2",
+        "--steps",
+        "40",
+        "--lr",
+        "3e-3",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let (old, new) = (tensors(&source), tensors(&out));
+    assert_eq!(
+        old.keys().collect::<Vec<_>>(),
+        new.keys().collect::<Vec<_>>()
+    );
+    let mut changed = 0;
+    for (name, t) in &old {
+        if name.starts_with("heads/all.safetensors:") {
+            changed += usize::from(!same(t, &new[name]));
+        } else {
+            assert!(same(t, &new[name]), "{name} changed");
+        }
+    }
+    assert!(changed > 0, "the single head was not trained");
+    let (_, file) = backbone::load(&out, Device::Cpu).unwrap();
+    let origin = file.head_origin("all").unwrap();
+    assert_eq!(origin.made, backbone::Made::Finetuned);
+    assert!(file.progress.is_empty(), "{:?}", file.progress);
+    assert_eq!(file.heads["all"].skill_version, "");
+}
+
 /// The one error line of a refused run, after checking its exit status is 2.
 fn refused(args: &[&str]) -> String {
     let o = must(args);
@@ -318,6 +363,30 @@ fn bad_requests_are_refused_in_one_line_and_write_nothing() {
             && e.contains("must expand"),
         "{e}"
     );
+    // A single head has one head, `all`, and no progress output; it learns whole tasks.
+    let single = |extra: &[&str]| {
+        let mut args = vec!["finetune", "--model", "models/single-head", "--out", o];
+        args.extend_from_slice(extra);
+        refused(&args)
+    };
+    let e = single(&["--skill", "push", "--task", "tasks/pick-n-pack.toml"]);
+    assert!(e.contains("--skill push") && e.contains("--skill all"), "{e}");
+    let e = single(&["--skill", "all", "--with-progress", "--task", "tasks/pick-n-pack.toml"]);
+    assert!(e.contains("models/single-head") && e.contains("no progress head"), "{e}");
+    let e = single(&["--skill", "all"]);
+    assert!(e.contains("--task or --data"), "{e}");
+    let e = refused(&[
+        "expand",
+        "--model",
+        "models/single-head",
+        "--skill",
+        "center",
+        "--task",
+        "tasks/center-n-pack.toml",
+        "--out",
+        o,
+    ]);
+    assert!(e.contains("no skill heads to add to"), "{e}");
     // A task with a skill the model has not learnt.
     let task = dir.path().join("two.toml");
     std::fs::write(

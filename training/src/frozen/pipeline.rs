@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use backbone::{
-    HeadEntry, Made, Model, ModelFile, Origin, PolicyKind, ProgressEntry, ProgressPart,
+    HeadEntry, Made, Model, ModelFile, Origin, PolicyKind, ProgressEntry, ProgressPart, SINGLE_HEAD,
 };
 
 use super::{FeatureCache, FrozenOptions, ProgressTarget, Targets, train_parts};
@@ -81,16 +81,20 @@ pub struct Summary {
 fn check(
     req: &Request,
     file: &ModelFile,
-    plugin: &Plugin,
+    plugin: Option<&Plugin>,
     task: Option<&Task>,
 ) -> anyhow::Result<()> {
     let model = req.model_dir.display();
+    if file.policy == PolicyKind::SingleHead.name() {
+        return check_single_head(req, file, task);
+    }
     if file.policy != PolicyKind::Must.name() {
         anyhow::bail!(
             "{model}: a {} model has no skill heads to expand or fine-tune",
             file.policy
         );
     }
+    let plugin = plugin.expect("a MuST request has its skill's plugin");
     let has = file.skills.iter().any(|s| s == req.skill);
     match req.mode {
         Mode::Expand { force: false } if has => anyhow::bail!(
@@ -136,6 +140,75 @@ fn check(
     Ok(())
 }
 
+/// [`check`] for a single-head model: only `finetune --skill all` (its one head, on every
+/// skill's steps of a task), without a progress output it does not have.
+fn check_single_head(req: &Request, file: &ModelFile, task: Option<&Task>) -> anyhow::Result<()> {
+    let model = req.model_dir.display();
+    match req.mode {
+        Mode::Expand { .. } => anyhow::bail!(
+            "{model}: a single-head model has no skill heads to add to; retrain it with `must train --policy single-head`"
+        ),
+        Mode::Finetune {
+            with_progress: true,
+        } => anyhow::bail!("{model}: a single-head model has no progress head; drop --with-progress"),
+        Mode::Finetune { .. } => {}
+    }
+    if req.skill != SINGLE_HEAD {
+        anyhow::bail!(
+            "--skill {}: a single-head model has one head, `{SINGLE_HEAD}`, trained on every skill's steps; give --skill {SINGLE_HEAD}",
+            req.skill
+        );
+    }
+    match (task, &req.demos) {
+        (Some(task), _) => {
+            if let Some(untrained) = task.sequence.iter().find(|s| !file.skills.contains(s)) {
+                anyhow::bail!(
+                    "task file {}: skill `{untrained}` is not among the skills {model} was trained on",
+                    task.path.display()
+                );
+            }
+        }
+        (None, Demos::Collect { .. }) => anyhow::bail!(
+            "{model}: a single head learns whole tasks; give --task or --data"
+        ),
+        (None, Demos::Dataset(_)) => {}
+    }
+    if req.out.exists() {
+        anyhow::bail!(
+            "{} already exists; choose another --out or remove it",
+            req.out.display()
+        );
+    }
+    Ok(())
+}
+
+/// A single head learns from every skill of the dataset: each the model was trained on,
+/// made by the loaded plugin's version (where one is loaded).
+fn check_single_head_data(ds: &Dataset, file: &ModelFile, registry: &Registry) -> anyhow::Result<()> {
+    for s in &ds.manifest.skills {
+        if !file.skills.contains(&s.name) {
+            anyhow::bail!(
+                "{}: skill `{}` is not among the skills the model was trained on ({})",
+                ds.dir.display(),
+                s.name,
+                file.skills.join(", ")
+            );
+        }
+        if let Some(plugin) = registry.get(&s.name)
+            && plugin.version() != s.version
+        {
+            anyhow::bail!(
+                "{}: made by {} {}, but the loaded plugin is {}",
+                ds.dir.display(),
+                s.name,
+                s.version,
+                plugin.version()
+            );
+        }
+    }
+    Ok(())
+}
+
 /// A temporary sibling of `out` for collected demonstrations, removed when dropped.
 struct TempData(PathBuf);
 
@@ -148,9 +221,13 @@ impl Drop for TempData {
 pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64) + Send) -> anyhow::Result<Summary> {
     let started = Instant::now();
     let file = backbone::read_model_file(req.model_dir)?;
-    let plugin = req.registry.get(req.skill).ok_or_else(|| {
-        anyhow::anyhow!("--skill {}: {}", req.skill, req.registry.missing(req.skill))
-    })?;
+    let single = file.policy == PolicyKind::SingleHead.name();
+    let plugin = match single {
+        true => None,
+        false => Some(req.registry.get(req.skill).ok_or_else(|| {
+            anyhow::anyhow!("--skill {}: {}", req.skill, req.registry.missing(req.skill))
+        })?),
+    };
     let catalogue = Catalogue::builtin();
     let task = req
         .task
@@ -166,7 +243,13 @@ pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64) + Send) -> anyhow
     let (ds, dataset_note, temp) =
         demonstrations(req, task.as_ref(), plugin, &catalogue, &mut tick)?;
     let collect_secs = started.elapsed().as_secs_f64();
-    let column = skill_column(&ds, req, plugin)?;
+    let column = match plugin {
+        Some(plugin) => Some(skill_column(&ds, req, plugin)?),
+        None => {
+            check_single_head_data(&ds, &file, req.registry)?;
+            None
+        }
+    };
     let samples = load_samples_normalized(&ds, &model.config, Some(&file.normalization))?;
     drop(temp);
 
@@ -183,8 +266,8 @@ pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64) + Send) -> anyhow
     let targets = Targets {
         head,
         progress,
-        column,
-        every_skill: false,
+        column: column.unwrap_or(0),
+        every_skill: column.is_none(),
     };
     let decay = file.training.chunk_decay;
     let losses = train_parts(
@@ -215,7 +298,7 @@ pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64) + Send) -> anyhow
     })?;
     Ok(Summary {
         samples: samples.len(),
-        skill_samples: samples.by_skill[column].len(),
+        skill_samples: column.map_or(samples.len(), |c| samples.by_skill[c].len()),
         episodes: ds.manifest.episodes.len(),
         collect_secs,
         cache_secs,
@@ -231,7 +314,7 @@ pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64) + Send) -> anyhow
 fn demonstrations(
     req: &Request,
     task: Option<&Task>,
-    plugin: &Plugin,
+    plugin: Option<&Plugin>,
     catalogue: &Catalogue,
     tick: &mut (impl FnMut(&str, u64, u64) + Send),
 ) -> anyhow::Result<(Dataset, String, Option<TempData>)> {
@@ -239,7 +322,11 @@ fn demonstrations(
         Demos::Dataset(dir) => return Ok((Dataset::open(dir)?, dir.display().to_string(), None)),
         Demos::Collect { episodes, seed } => (*episodes, *seed),
     };
-    let task = task.cloned().unwrap_or_else(|| Task::solo(plugin));
+    let task = match (task, plugin) {
+        (Some(task), _) => task.clone(),
+        (None, Some(plugin)) => Task::solo(plugin),
+        (None, None) => unreachable!("checked: a single head collects only from a task"),
+    };
     let mut sequence = Vec::new();
     for name in &task.sequence {
         sequence.push(req.registry.get(name).ok_or_else(|| {
@@ -366,7 +453,7 @@ fn updated_file(
     source: &ModelFile,
     model: &Model,
     req: &Request,
-    plugin: &Plugin,
+    plugin: Option<&Plugin>,
     samples: &crate::train::Samples,
     origin: Origin,
     progress: ProgressTarget,
@@ -382,6 +469,13 @@ fn updated_file(
         ..origin.clone()
     };
     let head_origin = with_previous(source.head_origin(&skill));
+    let Some(plugin) = plugin else {
+        // A single head: its entry as it was (it records no one skill's version), a new
+        // origin; it has no progress output or segment bounds of its own.
+        let entry = file.heads.get_mut(&skill).expect("checked: the single head's entry");
+        entry.origin = Some(head_origin);
+        return file;
+    };
     file.heads.insert(
         skill.clone(),
         HeadEntry {

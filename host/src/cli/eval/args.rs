@@ -83,7 +83,8 @@ pub struct Args {
     /// `knock-back` (after flip succeeded, the object leans on the wall again),
     /// `pre-flipped` (it starts lying pickable), `drop` (the cup lets go mid-carry over the
     /// picking tote), `nudge` (the packed object is shoved out of its corner). Each episode
-    /// draws at most one, and its moment, from its own seed.
+    /// draws at most one, and its moment, from its own seed; a kind named twice is drawn
+    /// twice as often.
     #[arg(long, value_enum, value_delimiter = ',', value_name = "KINDS")]
     pub disturb: Vec<DisturbKind>,
     /// Chance that an episode is disturbed (by one of `--disturb`'s kinds, drawn uniformly).

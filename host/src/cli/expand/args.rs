@@ -72,7 +72,8 @@ pub struct FinetuneArgs {
     /// The trained model (only read).
     #[arg(long, value_name = "DIR")]
     pub model: PathBuf,
-    /// The skill to refine: one the model has a head for.
+    /// The skill to refine: one the model has a head for (`all` for a single-head model:
+    /// its one head, on every skill's steps of --task or --data).
     #[arg(long, value_name = "NAME")]
     pub skill: String,
     /// The new model folder (must not exist).
