@@ -473,9 +473,14 @@ mod tests {
             rate: 1.0,
         };
         assert!((0..100).all(|s| all.draw(s).is_some()));
-        // A kind named three times is drawn three times as often (scripts/finetune-disturbed.sh).
+        // A kind named three times is drawn three times as often (`--disturb` weights).
         let weighted = Disturbances {
-            kinds: vec![DisturbKind::Drop, DisturbKind::Nudge, DisturbKind::Nudge, DisturbKind::Nudge],
+            kinds: vec![
+                DisturbKind::Drop,
+                DisturbKind::Nudge,
+                DisturbKind::Nudge,
+                DisturbKind::Nudge,
+            ],
             rate: 1.0,
         };
         let nudges = (0..2000)

@@ -370,9 +370,21 @@ fn bad_requests_are_refused_in_one_line_and_write_nothing() {
         refused(&args)
     };
     let e = single(&["--skill", "push", "--task", "tasks/pick-n-pack.toml"]);
-    assert!(e.contains("--skill push") && e.contains("--skill all"), "{e}");
-    let e = single(&["--skill", "all", "--with-progress", "--task", "tasks/pick-n-pack.toml"]);
-    assert!(e.contains("models/single-head") && e.contains("no progress head"), "{e}");
+    assert!(
+        e.contains("--skill push") && e.contains("--skill all"),
+        "{e}"
+    );
+    let e = single(&[
+        "--skill",
+        "all",
+        "--with-progress",
+        "--task",
+        "tasks/pick-n-pack.toml",
+    ]);
+    assert!(
+        e.contains("models/single-head") && e.contains("no progress head"),
+        "{e}"
+    );
     let e = single(&["--skill", "all"]);
     assert!(e.contains("--task or --data"), "{e}");
     let e = refused(&[

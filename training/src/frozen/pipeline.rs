@@ -86,7 +86,8 @@ fn check(
 ) -> anyhow::Result<()> {
     let model = req.model_dir.display();
     if file.policy == PolicyKind::SingleHead.name() {
-        return check_single_head(req, file, task);
+        check_single_head(req, file, task)?;
+        return check_out(req);
     }
     if file.policy != PolicyKind::Must.name() {
         anyhow::bail!(
@@ -131,6 +132,11 @@ fn check(
             );
         }
     }
+    check_out(req)
+}
+
+/// An output that exists is never replaced.
+fn check_out(req: &Request) -> anyhow::Result<()> {
     if req.out.exists() {
         anyhow::bail!(
             "{} already exists; choose another --out or remove it",
@@ -150,7 +156,9 @@ fn check_single_head(req: &Request, file: &ModelFile, task: Option<&Task>) -> an
         ),
         Mode::Finetune {
             with_progress: true,
-        } => anyhow::bail!("{model}: a single-head model has no progress head; drop --with-progress"),
+        } => {
+            anyhow::bail!("{model}: a single-head model has no progress head; drop --with-progress")
+        }
         Mode::Finetune { .. } => {}
     }
     if req.skill != SINGLE_HEAD {
@@ -168,23 +176,21 @@ fn check_single_head(req: &Request, file: &ModelFile, task: Option<&Task>) -> an
                 );
             }
         }
-        (None, Demos::Collect { .. }) => anyhow::bail!(
-            "{model}: a single head learns whole tasks; give --task or --data"
-        ),
+        (None, Demos::Collect { .. }) => {
+            anyhow::bail!("{model}: a single head learns whole tasks; give --task or --data")
+        }
         (None, Demos::Dataset(_)) => {}
-    }
-    if req.out.exists() {
-        anyhow::bail!(
-            "{} already exists; choose another --out or remove it",
-            req.out.display()
-        );
     }
     Ok(())
 }
 
 /// A single head learns from every skill of the dataset: each the model was trained on,
 /// made by the loaded plugin's version (where one is loaded).
-fn check_single_head_data(ds: &Dataset, file: &ModelFile, registry: &Registry) -> anyhow::Result<()> {
+fn check_single_head_data(
+    ds: &Dataset,
+    file: &ModelFile,
+    registry: &Registry,
+) -> anyhow::Result<()> {
     for s in &ds.manifest.skills {
         if !file.skills.contains(&s.name) {
             anyhow::bail!(
@@ -194,17 +200,26 @@ fn check_single_head_data(ds: &Dataset, file: &ModelFile, registry: &Registry) -
                 file.skills.join(", ")
             );
         }
-        if let Some(plugin) = registry.get(&s.name)
-            && plugin.version() != s.version
-        {
-            anyhow::bail!(
-                "{}: made by {} {}, but the loaded plugin is {}",
-                ds.dir.display(),
-                s.name,
-                s.version,
-                plugin.version()
-            );
+        if let Some(plugin) = registry.get(&s.name) {
+            check_made_by(ds, &s.name, &s.version, plugin)?;
         }
+    }
+    Ok(())
+}
+
+/// Refuse demonstrations of `skill` made by another version (`ds_version`) than `plugin`'s.
+fn check_made_by(
+    ds: &Dataset,
+    skill: &str,
+    ds_version: &str,
+    plugin: &Plugin,
+) -> anyhow::Result<()> {
+    if ds_version != plugin.version() {
+        anyhow::bail!(
+            "{}: made by {skill} {ds_version}, but the loaded plugin is {}",
+            ds.dir.display(),
+            plugin.version()
+        );
     }
     Ok(())
 }
@@ -221,12 +236,13 @@ impl Drop for TempData {
 pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64) + Send) -> anyhow::Result<Summary> {
     let started = Instant::now();
     let file = backbone::read_model_file(req.model_dir)?;
-    let single = file.policy == PolicyKind::SingleHead.name();
-    let plugin = match single {
-        true => None,
-        false => Some(req.registry.get(req.skill).ok_or_else(|| {
+    // A single head's `--skill` names its head, not a plugin.
+    let plugin = if file.policy == PolicyKind::SingleHead.name() {
+        None
+    } else {
+        Some(req.registry.get(req.skill).ok_or_else(|| {
             anyhow::anyhow!("--skill {}: {}", req.skill, req.registry.missing(req.skill))
-        })?),
+        })?)
     };
     let catalogue = Catalogue::builtin();
     let task = req
@@ -396,15 +412,7 @@ fn skill_column(ds: &Dataset, req: &Request, plugin: &Plugin) -> anyhow::Result<
                 req.skill
             )
         })?;
-    let ds_version = &ds.manifest.skills[column].version;
-    if ds_version != plugin.version() {
-        anyhow::bail!(
-            "{}: made by {} {ds_version}, but the loaded plugin is {}",
-            ds.dir.display(),
-            req.skill,
-            plugin.version()
-        );
-    }
+    check_made_by(ds, req.skill, &ds.manifest.skills[column].version, plugin)?;
     Ok(column)
 }
 
@@ -472,7 +480,10 @@ fn updated_file(
     let Some(plugin) = plugin else {
         // A single head: its entry as it was (it records no one skill's version), a new
         // origin; it has no progress output or segment bounds of its own.
-        let entry = file.heads.get_mut(&skill).expect("checked: the single head's entry");
+        let entry = file
+            .heads
+            .get_mut(&skill)
+            .expect("checked: the single head's entry");
         entry.origin = Some(head_origin);
         return file;
     };
