@@ -5,7 +5,7 @@
 # world-change redos, so that push also learns to redo a near miss from where its trajectory
 # left the tool; center-n-pack's demonstrations for center), then
 # the main job's episodes run open loop, both models on the same episodes, seeds 1000 and
-# 3000. About 11 minutes on two cores, most of it the frozen backbone's feature caches.
+# 3000. About 5 minutes on two cores, collections included.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh

@@ -45,13 +45,16 @@ pub enum Control {
 /// every 10 steps measured far better than every 50 (README, "Results").
 pub const SHIPPED_INFER_EVERY: usize = 10;
 
-/// ProGSS hysteresis of the models trained now: a skill before the running one is taken up
-/// again only when its ρ falls below θ − 0.4. With the paper's rule (0) a four-box model
-/// handed control back and forth between pack and push (and flip and pick) whenever the
-/// earlier skill's ρ dipped just under θ, and the re-run pack lifted the object the push
-/// held: 65% of 80 tuning episodes at 0, 80% at 0.1, 86% at 0.4 and beyond
-/// (docs/experiments.md). A knocked-back object still drops ρ far below θ − 0.4.
-pub const SHIPPED_HYSTERESIS: f32 = 0.4;
+/// ProGSS hysteresis of the models trained now: the paper's rule (0), a skill before the
+/// running one taken up again as soon as its ρ falls below θ. The shipped models are
+/// trained on disturbances, and a world change does not always drop the undone skill's ρ
+/// far: after a drop ρ_pick reads 0.85–0.95 (the frames look like a pick's last ones), after
+/// a nudge ρ_push about 0.6. At 0.4 ProGSS passed both by (drop 14/40, nudge 35/40 on the
+/// tuning seeds; at 0: 35/40, 36/40, undisturbed 40/40 at both; docs/experiments.md). A
+/// margin was measured to help a four-box model that handed control back and forth (65% of
+/// 80 tuning episodes at 0, 86% at 0.4); `--hysteresis` and a model's recorded setting
+/// still give one, and a skill added by `must expand` keeps its own margin.
+pub const SHIPPED_HYSTERESIS: f32 = 0.0;
 
 /// The closed-loop settings a model trained now ships with, and that a model recording
 /// none runs with: a chunk every [`SHIPPED_INFER_EVERY`] steps, ProGSS with

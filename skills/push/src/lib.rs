@@ -61,10 +61,28 @@ fn is_square(obj: &ObjectView) -> bool {
         && geom::rest(obj).tilt < FLAT_TILT
 }
 
-/// Horizontal radius the object sweeps when turned about its centre.
-fn sweep_radius(obj: &ObjectView) -> f32 {
-    let [ex, ey] = geom::footprint(obj);
-    (ex * ex + ey * ey).sqrt()
+/// Half extents along world x and y of all the floor the object covers while it is turned
+/// about its centre from its yaw to square (the footprint at 9 yaws on the way).
+///
+/// Why not the footprint's whole radius: that drew the object about 10 cm clear of the walls
+/// even for a 2° turn, so from a nearly square object near its corner (a nudge's redo) the
+/// expert went away from the corner before its turn and toward it after, from nearly the
+/// same frames, and a learned push took the median and stalled against one wall.
+fn swept_footprint(obj: &ObjectView) -> [f32; 2] {
+    let turn = geom::yaw_to_square(geom::long_axis_yaw(obj));
+    (0..=8).fold([0.0f32; 2], |acc, k| {
+        let turned = ObjectView {
+            pose: Pose {
+                rot: (Quat::from_yaw(turn * k as f32 / 8.0) * Quat(obj.pose.rot))
+                    .normalized()
+                    .0,
+                ..obj.pose
+            },
+            ..*obj
+        };
+        let [ex, ey] = geom::footprint(&turned);
+        [acc[0].max(ex), acc[1].max(ey)]
+    })
 }
 
 impl Push {
@@ -201,8 +219,8 @@ impl SkillLogic for Push {
             Phase::Press if view.tool.attached => {
                 // Where the object can turn without touching a wall.
                 self.phase = Phase::Clear;
-                let r = sweep_radius(obj) + 0.012;
-                let room = |i: usize| (tote.inner_half[i] - r).max(0.0);
+                let swept = swept_footprint(obj);
+                let room = |i: usize| (tote.inner_half[i] - swept[i] - 0.012).max(0.0);
                 let c = tote.center;
                 let p = obj.pose.pos;
                 let free = [
