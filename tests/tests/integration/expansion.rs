@@ -131,7 +131,9 @@ fn expansion_adds_a_head_and_a_progress_output_and_changes_nothing_else() {
     );
     assert_eq!(toml["progress"]["center"]["part"].as_str(), Some("own"));
     assert_eq!(toml["progress"]["flip"]["part"].as_str(), Some("shared"));
-    assert_eq!(toml["heads"]["flip"].get("origin"), None);
+    // The heads it kept keep their records (how each was made) as the source had them.
+    assert_eq!(toml["heads"]["flip"], model_toml(&source)["heads"]["flip"]);
+    assert!(toml["heads"]["flip"].get("origin").is_some());
     let (first, last) = first_and_last_loss(&out, 10);
     assert!(
         last < first,
