@@ -3,7 +3,8 @@
 # demonstrations (DART-style perturbed, so that they show recoveries, and each also recorded
 # disturbed from a drawn disturbance on, so that ProGSS and the heads learn to redo and skip
 # skills), train the four-skill MuST (models/base) on both cores, then the single-head
-# baseline (models/single-head) on the same data for the same steps, then expand
+# baseline (models/single-head) on the same data for the same steps, refine both on
+# knock-back redos (scripts/refine-knock-back.sh), then expand
 # models/base with the fifth skill into models/default (scripts/expand-center.sh). Fixed
 # seeds.
 set -euo pipefail
@@ -45,6 +46,12 @@ for policy in $policies; do
     esac
     tail -n 2 "$models/$( [ "$policy" = must ] && echo base || echo single-head ).log"
     start=$(date +%s)
+done
+# Both are then refined on 1 000 knock-back redos (MuST's flip alone; the single head's one
+# head on every step of them): scripts/refine-knock-back.sh.
+for policy in $policies; do
+    MODEL="$models/$( [ "$policy" = must ] && echo base || echo single-head )" \
+        bash scripts/refine-knock-back.sh
 done
 # The shipped MuST is the four-skill model with center added on its frozen backbone.
 case " $policies " in
