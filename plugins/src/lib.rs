@@ -4,12 +4,14 @@
 //! in process behind `catch_unwind` and a watchdog, or out of process in a child of its own
 //! (`isolate`: forked from a zygote, spoken to over pipes).
 
+mod compat;
 pub mod isolate;
 pub mod listing;
 pub mod registry;
 mod skill;
 pub mod watchdog;
 
+pub use self::compat::version_fits;
 pub use self::isolate::{Isolation, Limits};
 pub use self::registry::{LoadError, Placement, Registry, default_plugin_dir, load};
 pub use self::skill::{FaultKind, Plugin, PluginFault, SkillHandle, instantiate_all, prestart};

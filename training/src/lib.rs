@@ -7,4 +7,4 @@ pub mod frozen;
 pub mod train;
 
 pub use cell::{self, perception};
-pub use episodes::{dataset, device, episode, eval, exit, fsutil, plot, plugins, shard, task};
+pub use episodes::{dataset, device, episode, eval, exit, fsutil, plot, plugins, progss, shard, task};

@@ -196,6 +196,8 @@ fn record(
                 camera: plan.camera,
                 scene: None,
                 disturbance: None,
+                finish: &task.finish,
+                region: crate::episode::RegionStart::draw(task, slot.seed),
             };
             let mut rec = Recording::default();
             let outcome = run_expert(sequence, &spec, Some(&mut rec));
@@ -224,6 +226,8 @@ struct Labelling {
     /// The dataset's skills: the task's sequence, in order.
     sequence_ids: Vec<u16>,
     traces: Vec<(Vec<u16>, Vec<u16>, Vec<bool>)>,
+    /// Per recording: the order its skills ran in, where not the task's.
+    orderings: Vec<Option<Vec<u16>>>,
     segments: Vec<usize>,
     max_execution: Vec<usize>,
 }
@@ -244,6 +248,7 @@ impl Labelling {
         let mut labelling = Labelling {
             sequence_ids,
             traces,
+            orderings: recordings.iter().map(|(_, r, _)| r.ordering.clone()).collect(),
             segments: sequence
                 .iter()
                 .map(|p| p.descriptor.segments.len())
@@ -266,7 +271,7 @@ impl Labelling {
             skill: &t.0,
             segment: &t.1,
             contact: &t.2,
-            sequence: &self.sequence_ids,
+            sequence: self.orderings[i].as_deref().unwrap_or(&self.sequence_ids),
         }
     }
 
@@ -354,6 +359,8 @@ fn write(
                 instruction: instruction(outcome.goal),
                 redo: is_redo,
                 disturbed,
+                sequence: rec.ordering.clone(),
+                region: outcome.start.as_ref().map(|s| s.region.clone()),
             });
         }
         write_atomic(

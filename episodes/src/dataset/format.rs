@@ -59,6 +59,13 @@ pub struct EpisodeEntry {
     /// experts taking the task up again from where the world left it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub disturbed: Option<crate::episode::DisturbKind>,
+    /// The order the skills ran in (indices into `skills`), for a task of several
+    /// sequences; absent where the episode ran the manifest's `sequence`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sequence: Option<Vec<u16>>,
+    /// The start region the episode began in, for a task of several sequences.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub region: Option<String>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -464,7 +471,8 @@ impl Dataset {
         })
     }
 
-    /// Refuse a dataset whose skills differ from `skills` (name, version) in order.
+    /// Refuse a dataset whose skills differ from `skills` (name, version) in order; a
+    /// later patch of a skill than the one that recorded it fits (`plugins::version_fits`).
     pub fn check_skills(&self, skills: &[(String, String)]) -> anyhow::Result<()> {
         let have: Vec<(String, String)> = self
             .manifest
@@ -472,7 +480,12 @@ impl Dataset {
             .iter()
             .map(|s| (s.name.clone(), s.version.clone()))
             .collect();
-        if have != skills {
+        let fits = have.len() == skills.len()
+            && have
+                .iter()
+                .zip(skills)
+                .all(|((hn, hv), (n, v))| hn == n && crate::plugins::version_fits(hv, v));
+        if !fits {
             let fmt = |v: &[(String, String)]| {
                 v.iter()
                     .map(|(n, v)| format!("{n} {v}"))

@@ -77,7 +77,7 @@ pub fn merge(parts: &[PathBuf], out: &Path) -> anyhow::Result<usize> {
                     &bytes,
                     &src,
                     entry.steps,
-                    &manifest.sequence,
+                    entry.sequence.as_deref().unwrap_or(&manifest.sequence),
                     &segments,
                     &max_execution,
                 )?;

@@ -2,6 +2,7 @@
 
 mod collect;
 mod format;
+mod join;
 mod labels;
 mod merge;
 
@@ -11,5 +12,6 @@ pub use self::format::{
     decode_episode, encode_episode,
 };
 pub use self::labels::{EpisodeTrace, execution_lengths, progress, segment_bounds};
+pub use self::join::join;
 pub use self::merge::merge;
 pub use crate::task::instruction;

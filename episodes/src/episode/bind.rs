@@ -104,7 +104,8 @@ impl LoopSettings {
 /// Check that the model and the plugins fit the task, and bind them.
 /// A head runs only for the plugin it was trained for: the chunk shape the plugin declares
 /// must be the model's, and the plugin must be at the version whose demonstrations
-/// trained the head (a changed expert or success test makes a head stale).
+/// trained the head, or a later patch of it (a changed expert or success test makes a head
+/// stale; a patch only adds starts: `plugins::version_fits`).
 fn check_head(file: &ModelFile, dir: &Path, p: &Plugin, model: &LoadedModel) -> anyhow::Result<()> {
     p.check_head_shape(
         [model.config.chunk_len, model.config.action_dim],
@@ -112,7 +113,7 @@ fn check_head(file: &ModelFile, dir: &Path, p: &Plugin, model: &LoadedModel) -> 
     )?;
     if let Some(entry) = file.heads.get(p.name())
         && !entry.skill_version.is_empty()
-        && entry.skill_version != p.version()
+        && !crate::plugins::version_fits(&entry.skill_version, p.version())
     {
         anyhow::bail!(
             "{}: the head of `{}` was trained on version {} of the skill, but the plugin is version {}; finetune it against this version (must finetune --skill {}) or load the plugin it was trained with",

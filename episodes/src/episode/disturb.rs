@@ -114,10 +114,20 @@ impl Disturbances {
         kinds: &[DisturbKind],
         rate: f32,
         sequence: &[&Plugin],
-        task_file: &std::path::Path,
+        task: &crate::task::Task,
     ) -> anyhow::Result<Disturbances> {
+        let task_file = task.path.as_path();
         if kinds.is_empty() && rate != 1.0 {
             anyhow::bail!("--disturb-rate {rate}: give the kinds to draw with --disturb");
+        }
+        if let Some(kind) = kinds.first()
+            && !task.starts.is_empty()
+        {
+            anyhow::bail!(
+                "--disturb {}: the task in {} is demonstrated in several sequences (`starts`); disturbances run on a task of one sequence",
+                kind.name(),
+                task_file.display()
+            );
         }
         let d = Disturbances {
             kinds: kinds.to_vec(),

@@ -12,6 +12,7 @@ mod model_runner;
 mod perturb;
 mod record;
 mod redo;
+mod region;
 mod runner;
 mod score;
 mod stop;
@@ -32,9 +33,10 @@ pub(crate) use self::model_runner::{ModelEpisode, Sight, Tick};
 pub use self::model_runner::{Seen, run_model, run_model_observed};
 pub use self::perturb::{Perturbation, Perturber};
 pub use self::record::{
-    ACTION_DIM, FinalObject, Outcome, PROPRIO_DIM, Recording, SkillOutcome, StepRecord,
+    ACTION_DIM, FinalObject, Outcome, PROPRIO_DIM, Recording, SkillOutcome, StepRecord, TakenStart,
     action_vector, from_tool_frame, proprio, proprio_of, to_tool_frame,
 };
+pub use self::region::RegionStart;
 pub use self::runner::{EpisodeSpec, run_expert};
 pub(crate) use self::stop::Stop;
 

@@ -138,6 +138,18 @@ impl ModelPolicy<'_> {
         Ok(self)
     }
 
+    /// The same for `task`: where it is demonstrated in several sequences, MuST's ProGSS
+    /// follows the map of their progress trajectories the model keeps for it (Alg. 1); a
+    /// single head has no selector and runs as it would.
+    pub fn with_task(mut self, task: &crate::task::Task, dir: &std::path::Path) -> anyhow::Result<Self> {
+        if task.starts.is_empty() || self.model.kind != PolicyKind::Must {
+            return Ok(self);
+        }
+        let map = crate::progss::SequenceMap::load(dir, task)?;
+        self.selector = self.selector.with_sequences(map);
+        Ok(self)
+    }
+
     /// How an episode under this policy runs its loop.
     pub(crate) fn setup(&self) -> LoopSetup {
         LoopSetup {
@@ -346,8 +358,13 @@ impl Steering<'_> {
                     let j = selector.segment(k, rho[k])?;
                     Some(sequence[k].descriptor.segments.get(j)?.to_string())
                 });
-                // All done: keep running the last skill's head, which backs away.
-                let k_run = k.unwrap_or(self.heads.len() - 1);
+                // All done: keep running the last skill's head (of the ordering followed,
+                // for a task of several sequences), which backs away.
+                let last = selector
+                    .ordering()
+                    .and_then(|o| o.last().copied())
+                    .unwrap_or(self.heads.len() - 1);
+                let k_run = k.unwrap_or(last);
                 (
                     self.heads[k_run],
                     k.map(|k| sequence[k].name().to_string()),

@@ -98,6 +98,9 @@ pub(crate) struct ModelEpisode<'s> {
     next_look: Option<u64>,
     /// What the world does to the episode (`eval --disturb`), between the model's looks.
     disturber: Disturber,
+    /// A task of several sequences: the tool has touched the object, which fixes the
+    /// ordering the episode is scored in (see `follow_ordering`).
+    ordering_fixed: bool,
     pub out: Outcome,
     pub log: Vec<Inference>,
 }
@@ -128,7 +131,18 @@ impl<'s> ModelEpisode<'s> {
                 return Err(Box::new(out));
             }
         };
-        let scorer = Scorer::from_stage(0, cell.steps());
+        // A task of several sequences is scored in the ordering ProGSS follows, which it
+        // has not chosen yet (see `follow_ordering`): its first until then.
+        let scorer = match &spec.region {
+            Some(region) => {
+                out.start = Some(super::TakenStart {
+                    region: region.region.clone(),
+                    ordering: Vec::new(),
+                });
+                Scorer::ordered(region.sequences[0].clone(), cell.steps())
+            }
+            None => Scorer::from_stage(0, cell.steps()),
+        };
         let goal_image =
             (setup.goal_mode == GoalMode::Image).then(|| cell::goal_image(&cell, spec.goal));
         Ok(ModelEpisode {
@@ -146,6 +160,7 @@ impl<'s> ModelEpisode<'s> {
             selector: setup.selector.clone(),
             next_look: None,
             disturber,
+            ordering_fixed: false,
             out,
             log: Vec::new(),
         })
@@ -207,9 +222,15 @@ impl<'s> ModelEpisode<'s> {
         let n = self.skills.len();
         // The skills not yet done, or the last one while the goal is held (its test is read
         // at every view of the hold window).
-        let from = self.scorer.stage().min(n - 1);
+        // (Every skill's, for a task of several sequences: the scorer's order is not the
+        // skills' own.)
+        let from = match self.spec.region {
+            Some(_) => 0,
+            None => self.scorer.stage().min(n - 1),
+        };
         SkillHandle::prefetch_tests_many_of(&mut self.skills[from..], &views);
         for view in &views {
+            self.ordering_fixed |= view.tool.in_contact;
             let ended = |out: &mut Outcome| {
                 out.total_steps = view.step;
                 out.final_object = Some(FinalObject::of(view));
@@ -218,10 +239,12 @@ impl<'s> ModelEpisode<'s> {
                 .scorer
                 .update(view, &mut self.skills, &mut self.out)
                 .and_then(|stage| {
+                    let finish = self.scorer.finishing(self.spec.finish, n);
                     let held = stage == n
                         && self.scorer.hold(
                             view,
-                            &mut self.skills[n - 1],
+                            &mut self.skills,
+                            &finish,
                             self.spec.hold_steps,
                             &mut self.out,
                         )?;
@@ -240,7 +263,7 @@ impl<'s> ModelEpisode<'s> {
             };
             if view.step >= self.spec.step_limit {
                 let at = if stage < n {
-                    format!("in `{}`", self.sequence[stage].name())
+                    format!("in `{}`", self.sequence[self.scorer.position(stage)].name())
                 } else {
                     "holding the goal".into()
                 };
@@ -328,6 +351,7 @@ impl<'s> ModelEpisode<'s> {
                 .handovers
                 .push(super::Handover::of(name, &view, object));
         }
+        self.follow_ordering(i.inference.chosen.as_deref());
         // Open loop, the trajectory runs to its end; closed loop, `infer_every` steps of
         // the chunk.
         match self.open_loop {
@@ -353,6 +377,34 @@ impl<'s> ModelEpisode<'s> {
             return Tick::Done(Err(stop));
         }
         self.advance()
+    }
+
+    /// A task of several sequences: until the tool first touches the object, score the
+    /// episode in the region's ordering that begins with the skill ProGSS chose (the first
+    /// such, where two begin alike). The skill acting when the object is first touched is
+    /// the one the episode began its task with: a learned skill may hand over before its
+    /// own test holds, so the first skill done is not always the first that ran. This
+    /// reads only the choice, so it would score a served model's episodes as local ones.
+    fn follow_ordering(&mut self, chosen: Option<&str>) {
+        let (Some(region), Some(name)) = (&self.spec.region, chosen) else {
+            return;
+        };
+        if self.ordering_fixed || self.scorer.stage() > 0 {
+            return;
+        }
+        let Some(k) = self.sequence.iter().position(|p| p.name() == name) else {
+            return;
+        };
+        if let Some(order) = region.sequences.iter().find(|o| o[0] == k) {
+            self.scorer.set_order(order.clone());
+            self.out.start = Some(super::TakenStart {
+                region: region.region.clone(),
+                ordering: order
+                    .iter()
+                    .map(|&k| self.sequence[k].name().to_string())
+                    .collect(),
+            });
+        }
     }
 
     /// The episode's outcome and inferences, once it is over.

@@ -108,6 +108,9 @@ pub struct Recording {
     /// A world-change redo of the last skill that followed this episode, if one was drawn
     /// and the expert completed it (see `EpisodeSpec::redo`).
     pub redo: Option<Box<Recording>>,
+    /// The order the skills ran in (positions into the task's skills), for a task of
+    /// several sequences; `None`: as the task lists them.
+    pub ordering: Option<Vec<u16>>,
 }
 
 impl Recording {
@@ -206,6 +209,24 @@ pub struct Outcome {
     pub handovers: Vec<super::Handover>,
     /// What the world did to the episode (`eval --disturb`).
     pub disturbance: Option<super::Disturbed>,
+    /// For a task of several sequences: the start region and the ordering that ran.
+    pub start: Option<TakenStart>,
+}
+
+/// The start region of an episode of a task of several sequences, and the ordering of its
+/// skills that ran (the expert's drawn one; under a model, the one ProGSS followed when
+/// the first skill was done).
+#[derive(Clone, Debug, PartialEq)]
+pub struct TakenStart {
+    pub region: String,
+    pub ordering: Vec<String>,
+}
+
+impl TakenStart {
+    /// The ordering's name, its skills joined by `>` (e.g. `flip>pick>pack`).
+    pub fn ordering_name(&self) -> String {
+        self.ordering.join(">")
+    }
 }
 
 impl Outcome {
@@ -241,6 +262,7 @@ impl Outcome {
                 .collect(),
             handovers: Vec::new(),
             disturbance: None,
+            start: None,
             completed: false,
             execution_steps: None,
             total_steps: 0,

@@ -120,6 +120,7 @@ pub(super) fn world_change(
     let mut perturber = Perturber::new(spec.perturbation, spec.seed ^ 0x2ED0);
     let mut run = SkillRun {
         k,
+        stage: k,
         limit: sequence[k].descriptor.step_limit as u64,
         spec,
         perturber: &mut perturber,

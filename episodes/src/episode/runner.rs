@@ -36,6 +36,11 @@ pub struct EpisodeSpec<'a> {
     pub scene: Option<skill_api::SceneSpec>,
     /// What the world does to the episode (`eval --disturb`), if anything.
     pub disturbance: Option<Disturbance>,
+    /// The task's finishing tests (positions into its skills; empty: the last skill of
+    /// the order that runs).
+    pub finish: &'a [usize],
+    /// For a task of several sequences: the start region drawn and its orderings.
+    pub region: Option<super::RegionStart>,
 }
 
 impl EpisodeSpec<'_> {
@@ -88,13 +93,27 @@ fn drive(
         r.goal_image = Some(cell::goal_image(&cell, spec.goal));
     }
     let mut perturber = Perturber::new(spec.perturbation, spec.seed);
-    let last = skills.len() - 1;
-    let mut scorer = Scorer::from_stage(0, cell.steps());
+    let n = skills.len();
+    let mut scorer = match &spec.region {
+        Some(region) => {
+            let order = region.expert_order();
+            out.start = Some(super::TakenStart {
+                region: region.region.clone(),
+                ordering: order.iter().map(|&k| sequence[k].name().to_string()).collect(),
+            });
+            if let Some(r) = rec.as_deref_mut() {
+                r.ordering = Some(order.iter().map(|&k| k as u16).collect());
+            }
+            Scorer::ordered(order.to_vec(), cell.steps())
+        }
+        None => Scorer::from_stage(0, cell.steps()),
+    };
     // Each skill's expert in turn, from where the scorer says the task stands (which a
     // disturbance may send back).
     loop {
-        while scorer.stage() <= last {
-            let k = scorer.stage();
+        while scorer.stage() < n {
+            let stage = scorer.stage();
+            let k = scorer.position(stage);
             if out.handovers.iter().all(|h| h.skill != sequence[k].name()) {
                 out.handovers.push(super::Handover::of(
                     sequence[k].name(),
@@ -104,6 +123,7 @@ fn drive(
             }
             let mut run = SkillRun {
                 k,
+                stage,
                 limit: sequence[k].descriptor.step_limit as u64,
                 spec,
                 perturber: &mut perturber,
@@ -149,9 +169,18 @@ pub(super) fn start(
     for skill in &mut skills {
         skill.set_context(&context)?;
     }
-    let scene = match spec.scene {
-        Some(scene) => scene,
-        None => skills[0].sample_scene(spec.seed, spec.object, &cell::geometry(), spec.goal)?,
+    let scene = match (spec.scene, &spec.region) {
+        (Some(scene), _) => scene,
+        (None, Some(region)) => region.scene(
+            &mut skills,
+            spec.seed,
+            spec.object,
+            &cell::geometry(),
+            spec.goal,
+        )?,
+        (None, None) => {
+            skills[0].sample_scene(spec.seed, spec.object, &cell::geometry(), spec.goal)?
+        }
     };
     let scene = disturber.start_scene(&mut skills, sequence, spec, scene)?;
     let cell = Cell::new(spec.object, &scene);
@@ -160,8 +189,10 @@ pub(super) fn start(
 
 /// One skill driven by its expert until the scorer counts it done.
 pub(super) struct SkillRun<'a, 'r> {
-    /// Position of the skill in the task's sequence.
+    /// Position of the skill in the task's skills.
     pub k: usize,
+    /// Its index in the order the skills are scored in (`k` for a task of one sequence).
+    pub stage: usize,
     /// Steps the skill may take.
     pub limit: u64,
     pub spec: &'a EpisodeSpec<'a>,
@@ -182,7 +213,7 @@ impl SkillRun<'_, '_> {
         scorer: &mut Scorer,
         out: &mut Outcome,
     ) -> Result<(), Stop> {
-        let (k, limit, spec) = (self.k, self.limit, self.spec);
+        let (k, stage, limit, spec) = (self.k, self.stage, self.limit, self.spec);
         skills[k].reset(&cell.view())?;
         let mut taken = 0u64;
         loop {
@@ -194,7 +225,7 @@ impl SkillRun<'_, '_> {
                 }
                 // Scoring went back to this skill or an earlier one: the driver takes it up
                 // again, its expert reset on the cell as the disturbance left it.
-                if scorer.stage() <= k {
+                if scorer.stage() <= stage {
                     return Ok(());
                 }
             }
@@ -204,7 +235,7 @@ impl SkillRun<'_, '_> {
             if taken < limit && cell.steps() < spec.step_limit {
                 skills[k].prefetch_act(&view, true);
             }
-            if scorer.update(&view, skills, out)? > k {
+            if scorer.update(&view, skills, out)? > stage {
                 return Ok(());
             }
             if taken >= limit {
@@ -272,19 +303,20 @@ pub(super) fn hold(
     out: &mut Outcome,
     mut disturber: Option<&mut Disturber>,
 ) -> Result<bool, Stop> {
-    let last = skills.len() - 1;
+    let n = skills.len();
+    let last = scorer.position(n - 1);
+    let finish = scorer.finishing(spec.finish, n);
     loop {
         if let Some(d) = disturber.as_deref_mut()
             && d.disturb(cell, skills, spec, scorer, out)?
-            && scorer.stage() <= last
+            && scorer.stage() < n
         {
             return Ok(false);
         }
-        let skill = &mut skills[last];
         let view = cell.view();
-        // It acts unless this step completes the hold, which only its test holding can.
-        skill.prefetch_act(&view, scorer.completes_on_success(spec.hold_steps));
-        if scorer.hold(&view, skill, spec.hold_steps, out)? {
+        // It acts unless this step completes the hold, which only the tests holding can.
+        skills[last].prefetch_act(&view, scorer.completes_on_success(spec.hold_steps));
+        if scorer.hold(&view, skills, &finish, spec.hold_steps, out)? {
             return Ok(true);
         }
         if cell.steps() >= spec.step_limit {
@@ -293,7 +325,7 @@ pub(super) fn hold(
                 spec.hold_steps
             )));
         }
-        let step = skill.act(&view)?;
+        let step = skills[last].act(&view)?;
         cell.step(&step.action);
         out.total_steps = cell.steps();
         if let Some(f) = cell.fault() {

@@ -254,6 +254,7 @@ mod tests {
             inferences: Vec::new(),
             handovers: Vec::new(),
             disturbance: None,
+            start: None,
         }
     }
 

@@ -123,6 +123,7 @@ pub fn html(report: &Report) -> String {
     }));
     comparisons(&mut h, report);
     disturbed(&mut h, &policies);
+    sequences(&mut h, &policies);
     failed(&mut h, &policies);
     figures(&mut h, &policies);
     h.push_str("<p>The same figures are in <a href=\"report.json\">report.json</a> and <a href=\"report.md\">report.md</a>.</p></body></html>\n");
@@ -189,6 +190,32 @@ fn disturbed(h: &mut String, policies: &[&Report]) {
         }
         h.push_str("</table>");
     }
+}
+
+/// The orderings that ran by start region, where the task has several sequences.
+fn sequences(h: &mut String, policies: &[&Report]) {
+    if policies.iter().all(|p| p.sequences.is_empty()) {
+        return;
+    }
+    h.push_str("<h2>Sequences by start region</h2><table><tr><th>policy</th><th>region</th><th>ordering</th><th>episodes</th><th>completed</th><th>95% interval</th></tr>");
+    for p in policies {
+        for (region, orderings) in &p.sequences {
+            for (ordering, t) in orderings {
+                let _ = write!(
+                    h,
+                    "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.0}–{:.0}%</td></tr>",
+                    esc(short(&p.policy)),
+                    esc(region),
+                    esc(ordering),
+                    t.episodes,
+                    t.completed,
+                    t.interval[0] * 100.0,
+                    t.interval[1] * 100.0
+                );
+            }
+        }
+    }
+    h.push_str("</table>");
 }
 
 /// Each policy's failed episodes, with why they failed.

@@ -187,6 +187,7 @@ mod tests {
             inferences: vec![],
             handovers: vec![],
             disturbance: None,
+            start: None,
         }
     }
 

@@ -12,6 +12,7 @@ mod output;
 mod remote;
 mod report;
 pub mod run;
+pub mod sequences;
 pub mod stats;
 pub mod video;
 
@@ -50,7 +51,7 @@ pub struct PlannedEpisode {
 
 impl PlannedEpisode {
     /// What fixes this episode under `task`'s limits, seen through `camera`.
-    pub fn spec<'a>(&'a self, task: &Task, camera: CameraNoise) -> EpisodeSpec<'a> {
+    pub fn spec<'a>(&'a self, task: &'a Task, camera: CameraNoise) -> EpisodeSpec<'a> {
         EpisodeSpec {
             seed: self.seed,
             object: &self.object.spec,
@@ -63,6 +64,8 @@ impl PlannedEpisode {
             camera,
             scene: self.scene,
             disturbance: self.disturbance,
+            finish: &task.finish,
+            region: crate::episode::RegionStart::draw(task, self.seed),
         }
     }
 }

@@ -28,6 +28,9 @@ pub fn print_summary(report: &Report) {
         super::stats::rate_words(report.task_completion, report.task_interval()),
         report.episodes
     );
+    if !report.sequences.is_empty() {
+        print!("{}", super::sequences::markdown(&report.sequences));
+    }
 }
 
 /// Exit status of a run in which some episodes failed through a plugin fault.

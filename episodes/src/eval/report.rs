@@ -83,6 +83,9 @@ pub struct EpisodeEntry {
     /// What the world did to the episode, and when (`eval --disturb`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub disturbance: Option<crate::episode::Disturbed>,
+    /// A task of several sequences: the start region and the ordering that ran.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub start: Option<super::sequences::EntryStart>,
 }
 
 /// One column of the paper-style table: its header and how a group's summary fills it.
@@ -140,6 +143,10 @@ pub struct Report {
     /// Per skill, the episodes in which ProGSS redid it or never chose it (MuST only).
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub choices: BTreeMap<String, super::disturbed::SkillChoices>,
+    /// A task of several sequences: per start region, per ordering that ran, the episodes
+    /// and those completed.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub sequences: super::sequences::Sequences,
     /// Other policies evaluated on the same episodes (e.g. the single-head baseline).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub baselines: Vec<Report>,
@@ -326,6 +333,10 @@ impl EpisodeEntry {
             inferences,
             handovers: o.handovers.clone(),
             disturbance: o.disturbance.clone(),
+            start: o.start.as_ref().map(|s| super::sequences::EntryStart {
+                region: s.region.clone(),
+                ordering: s.ordering.clone(),
+            }),
         }
     }
 }
@@ -461,6 +472,7 @@ impl Report {
             camera_noise: None,
             disturbed: super::disturbed::Disturbed::of(&entries),
             choices: super::disturbed::skill_choices(&entries, names),
+            sequences: super::sequences::of(&entries),
             episode_results: entries,
             figures: Vec::new(),
             baselines: Vec::new(),
@@ -581,6 +593,9 @@ impl Report {
         }
         if let Some(d) = &self.disturbed {
             md.push_str(&d.markdown());
+        }
+        if !self.sequences.is_empty() {
+            md.push_str(&super::sequences::markdown(&self.sequences));
         }
         for c in &self.comparisons {
             let _ = writeln!(

@@ -83,6 +83,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                         camera: crate::cell::CameraNoise::EXACT,
                         scene: None,
                         disturbance: None,
+                        finish: &[],
+                        region: None,
                     };
                     steps += run_expert(&seq, &spec, None).total_steps;
                 }

@@ -77,8 +77,15 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         &args.disturb,
         args.disturb_rate,
         &sequence,
-        &task.path,
+        &task,
     )?;
+    if args.redo > 0.0 && !task.starts.is_empty() {
+        anyhow::bail!(
+            "--redo {}: the task in {} is demonstrated in several sequences (`starts`); redos are recorded for a task of one sequence",
+            args.redo,
+            task.path.display()
+        );
+    }
     let bar = progress_bar(shard.range(args.episodes as usize).len() as u64, "collect");
     let done = collect(
         &sequence,

@@ -15,6 +15,8 @@ mod expand;
 #[cfg(feature = "experiments")]
 mod experiments;
 mod inspect;
+mod join;
+mod map_sequences;
 mod merge;
 mod new_skill;
 mod numbers;
@@ -75,6 +77,10 @@ pub enum Command {
     NewSkill(new_skill::Args),
     /// Check a dataset end to end and summarise it.
     Inspect(inspect::Args),
+    /// Join datasets of different tasks (their skills united) into one to train on.
+    Join(join::Args),
+    /// Give a trained MuST the map of a task's demonstrated sequences (paper Alg. 1).
+    MapSequences(map_sequences::Args),
     /// Measure the model: inference latency at batch 1 and training samples/s.
     #[cfg(feature = "train")]
     BenchModel(bench_model::Args),
@@ -106,6 +112,8 @@ pub fn run() -> anyhow::Result<ExitCode> {
         Command::Merge(a) => merge::run(a),
         Command::NewSkill(a) => new_skill::run(a),
         Command::Inspect(a) => inspect::run(a),
+        Command::Join(a) => join::run(a),
+        Command::MapSequences(a) => map_sequences::run(a),
         Command::Bench(a) => bench::run(a),
         #[cfg(feature = "train")]
         Command::BenchModel(a) => bench_model::run(a),

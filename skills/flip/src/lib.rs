@@ -1,8 +1,9 @@
-//! Flip: bring an object that leans against a picking-tote wall down so it lies flat and
-//! can be picked.
+//! Flip: bring an object that leans against a picking-tote wall, or stands on its end in
+//! either tote, down so it lies flat and can be picked (or lies packed).
 //!
-//! The expert grasps the upward face by suction, lifts the object clear of the floor, backs
-//! away from the wall, turns it flat about the cup, lowers it onto the floor and lets go.
+//! The expert grasps the upward (for a standing object: a side) face by suction, lifts the
+//! object clear of the floor, backs away from the nearest wall of the tote it is in, turns
+//! it flat about the cup, lowers it onto the floor and lets go.
 
 use skill_api::prelude::*;
 
@@ -13,6 +14,13 @@ const LEAN_MAX: f32 = 0.95;
 const MAX_SKEW: f32 = 0.3;
 /// Lying flat means tilted less than this (radians).
 const FLAT_TILT: f32 = 0.14;
+/// Lying down (not standing on an end) means the long axis within this of level: the sine
+/// of about 17°. `rest().tilt` alone counts an object standing on its end as flat.
+const LEVEL_SIN: f32 = 0.29;
+/// Standing on its end means the long axis within about 17° of vertical (its cosine).
+const STANDING_COS: f32 = 0.956;
+/// Room a box laid down from standing keeps from the walls (metres).
+const WALL_ROOM: f32 = 0.02;
 /// At rest means slower than this (m/s).
 const REST_SPEED: f32 = 0.05;
 const SAFE_HEIGHT: f32 = 0.32;
@@ -109,8 +117,11 @@ pub fn leaning_pose(
 
 /// The face a cup grasps on a leaning object: its point and outward normal. For a box, the
 /// broad face that looks up and away from the wall (its thinnest axis); for a bottle, the
-/// side that looks most nearly up.
-fn grasp_face(obj: &ObjectView) -> (Vec3, Vec3) {
+/// side that looks most nearly up. On a box standing on its end, the broad face that looks
+/// toward the middle of its tote: the box then lies down along that face's normal, where
+/// the tote has the most room.
+fn grasp_face(view: &CellView) -> (Vec3, Vec3) {
+    let obj = &view.object;
     let rot = Quat(obj.pose.rot);
     let h = obj.half_extents;
     let (normal, depth) = match obj.shape {
@@ -119,6 +130,19 @@ fn grasp_face(obj: &ObjectView) -> (Vec3, Vec3) {
             (
                 geom::normalize(geom::sub([0.0, 0.0, 1.0], geom::scale(a, a[2]))),
                 h[0],
+            )
+        }
+        ObjectShape::Cuboid if standing(obj) => {
+            let i = thin_axis(h);
+            let n = geom::axis(rot, i);
+            let inward = geom::sub(tote_of(view).center, obj.pose.pos);
+            (
+                if geom::dot(n, inward) < 0.0 {
+                    geom::scale(n, -1.0)
+                } else {
+                    n
+                },
+                h[i],
             )
         }
         ObjectShape::Cuboid => {
@@ -130,6 +154,57 @@ fn grasp_face(obj: &ObjectView) -> (Vec3, Vec3) {
     (geom::add(obj.pose.pos, geom::scale(normal, depth)), normal)
 }
 
+/// Whether a box stands on its end: its long axis within about 17° of vertical. (A bottle
+/// standing upright is already at rest as the paper's flip leaves it.)
+fn standing(obj: &ObjectView) -> bool {
+    obj.shape == ObjectShape::Cuboid
+        && geom::axis(Quat(obj.pose.rot), geom::long_axis_index(obj.half_extents))[2].abs()
+            > STANDING_COS
+}
+
+/// Where the cup takes a standing box before turning it down: as it is, moved in from the
+/// walls until the box, lying along the grasped face's normal `n` under the cup, clears
+/// them. (A leaning box backs away from its wall instead.)
+fn clear_of_walls(view: &CellView, n: Vec3) -> Vec3 {
+    let obj = &view.object;
+    let h = obj.half_extents;
+    let long = h[geom::long_axis_index(h)];
+    let other = {
+        let i = thin_axis(h);
+        let l = geom::long_axis_index(h);
+        h[3 - i - l]
+    };
+    let tote = tote_of(view);
+    let tool = view.tool.pose.pos;
+    let mut pos = tool;
+    for axis in 0..2 {
+        let across = n[axis].abs() * long + n[1 - axis].abs() * other;
+        let room = (tote.inner_half[axis] - across - WALL_ROOM).max(0.0);
+        pos[axis] = tool[axis].clamp(tote.center[axis] - room, tote.center[axis] + room);
+    }
+    pos
+}
+
+/// Whether the object's long axis (a bottle's axis) lies within about 17° of level.
+fn long_axis_level(obj: &ObjectView) -> bool {
+    let long = match obj.shape {
+        ObjectShape::Cylinder => 2,
+        ObjectShape::Cuboid => geom::long_axis_index(obj.half_extents),
+    };
+    geom::axis(Quat(obj.pose.rot), long)[2].abs() < LEVEL_SIN
+}
+
+/// The tote whose floor the object is over: the packing tote once it is there, else the
+/// picking tote.
+fn tote_of<'a>(view: &'a CellView) -> &'a ToteView {
+    let g = &view.geometry;
+    if g.pack_tote.contains_xy(view.object.pose.pos, 0.0) {
+        &g.pack_tote
+    } else {
+        &g.pick_tote
+    }
+}
+
 /// A tool rotation whose rod runs along `normal` (the cup facing into the face).
 fn facing(normal: Vec3) -> Quat {
     Quat::between([0.0, 0.0, 1.0], normal)
@@ -138,12 +213,14 @@ fn facing(normal: Vec3) -> Quat {
 impl Flip {
     fn is_done(view: &CellView) -> bool {
         let obj = &view.object;
-        let tote = &view.geometry.pick_tote;
+        let g = &view.geometry;
         geom::rest(obj).tilt < FLAT_TILT
+            && long_axis_level(obj)
             && geom::speed(obj) < REST_SPEED
             && !view.tool.attached
             && !view.tool.in_contact
-            && tote.contains_xy(obj.pose.pos, 0.0)
+            && (g.pick_tote.contains_xy(obj.pose.pos, 0.0)
+                || g.pack_tote.contains_xy(obj.pose.pos, 0.0))
     }
 
     fn advance(&mut self, view: &CellView) {
@@ -171,7 +248,7 @@ impl Flip {
         self.phase = phase;
         self.target = match phase {
             Phase::Grasp => {
-                let (p, n) = grasp_face(obj);
+                let (p, n) = grasp_face(view);
                 Pose {
                     pos: geom::sub(p, geom::scale(n, 0.01)),
                     rot: facing(n).0,
@@ -184,9 +261,24 @@ impl Flip {
                     rot: tool.rot,
                 }
             }
+            Phase::BackOff if standing(obj) => {
+                // The grasped face's normal points from the box to the cup.
+                let i = thin_axis(obj.half_extents);
+                let a = geom::axis(Quat(obj.pose.rot), i);
+                let n = if geom::dot(a, geom::sub(tool.pos, obj.pose.pos)) < 0.0 {
+                    geom::scale(a, -1.0)
+                } else {
+                    a
+                };
+                Pose {
+                    pos: clear_of_walls(view, n),
+                    rot: tool.rot,
+                }
+            }
             Phase::BackOff => {
-                // Away from the nearest wall, far enough that turning flat cannot touch it.
-                let tote = &view.geometry.pick_tote;
+                // Away from the nearest wall of the tote the object is in, far enough that
+                // turning flat cannot touch it.
+                let tote = tote_of(view);
                 let d = geom::sub(obj.pose.pos, tote.center);
                 let away: Vec3 =
                     if (d[0].abs() / tote.inner_half[0]) > (d[1].abs() / tote.inner_half[1]) {
@@ -230,7 +322,7 @@ impl SkillLogic for Flip {
         Descriptor {
             name: "flip",
             version: env!("CARGO_PKG_VERSION"),
-            summary: "topple an object leaning on a picking-tote wall so it lies flat",
+            summary: "topple an object leaning on a picking-tote wall, or standing on its end in either tote, so it lies flat",
             segments: &["flip"],
             threshold: 0.97,
             head: HeadSpec {
@@ -284,7 +376,7 @@ impl SkillLogic for Flip {
     }
 
     fn reset(&mut self, view: &CellView) {
-        let (p, n) = grasp_face(&view.object);
+        let (p, n) = grasp_face(view);
         self.phase = Phase::Approach;
         self.target = Pose {
             pos: geom::add(p, geom::scale(n, 0.06)),

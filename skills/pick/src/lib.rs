@@ -12,6 +12,10 @@ const CARRY_HEIGHT: f32 = 0.34;
 const START_ABOVE: [f32; 2] = [0.04, 0.07];
 /// The object counts as lifted when its lowest point clears the walls by this much.
 const CLEARANCE: f32 = 0.03;
+/// Cosine of the largest tilt (about 17°) from vertical of a standing object's long axis.
+const STANDING_COS: f32 = 0.956;
+/// Room above `CLEARANCE` that the lift leaves under an object hanging deep below the cup.
+const HANG_ROOM: f32 = 0.03;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Phase {
@@ -35,6 +39,16 @@ impl Default for Pick {
     }
 }
 
+/// Whether the object stands on its end: its long axis (a bottle's axis) within about 17°
+/// of vertical.
+fn standing(obj: &ObjectView) -> bool {
+    let long = match obj.shape {
+        ObjectShape::Cylinder => 2,
+        ObjectShape::Cuboid => geom::long_axis_index(obj.half_extents),
+    };
+    geom::axis(Quat(obj.pose.rot), long)[2].abs() > STANDING_COS
+}
+
 /// The cup rotation for grasping from above: facing down, turned with the long axis.
 fn grasp_rotation(obj: &ObjectView) -> Quat {
     Quat::from_yaw(geom::long_axis_yaw(obj))
@@ -45,7 +59,7 @@ impl SkillLogic for Pick {
         Descriptor {
             name: "pick",
             version: env!("CARGO_PKG_VERSION"),
-            summary: "grasp a flat-lying object by suction and lift it out of reach of the walls",
+            summary: "grasp a flat-lying (or standing) object by suction and lift it out of reach of the walls",
             segments: &["pick"],
             threshold: 0.97,
             head: HeadSpec {
@@ -117,8 +131,19 @@ impl SkillLogic for Pick {
             }
             Phase::Descend if view.tool.attached => {
                 self.phase = Phase::Lift;
+                // The carry height; for an object picked standing on its end (by its end
+                // face: it hangs deep under the cup) as high as its lowest point needs to
+                // clear the walls with room to spare. Only then: every other start lifts
+                // exactly as 0.3.0 did, so heads trained on 0.3.0 still fit (0.3.1).
+                let walls = view.geometry.pick_tote.center[2] + view.geometry.pick_tote.wall_height;
+                let hang = tool.pos[2] - geom::lowest_z(obj);
+                let z = if standing(obj) {
+                    CARRY_HEIGHT.max(walls + CLEARANCE + HANG_ROOM + hang)
+                } else {
+                    CARRY_HEIGHT
+                };
                 self.target = Pose {
-                    pos: [tool.pos[0], tool.pos[1], CARRY_HEIGHT],
+                    pos: [tool.pos[0], tool.pos[1], z],
                     rot: tool.rot,
                 };
             }

@@ -21,6 +21,7 @@ mod perception;
 mod plugins;
 mod reference;
 mod regression;
+mod sequences;
 mod serve;
 mod shards;
 mod training;

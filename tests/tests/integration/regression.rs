@@ -36,6 +36,8 @@ fn regress(skill: &str) {
             camera: must::cell::CameraNoise::EXACT,
             scene: None,
             disturbance: None,
+            finish: &[],
+            region: None,
         };
         let out = run_expert(&[plugin], &spec, None);
         if out.completed {
@@ -99,6 +101,8 @@ fn the_experts_chain_through_pick_n_pack_for_every_training_box() {
             camera: must::cell::CameraNoise::EXACT,
             scene: None,
             disturbance: None,
+            finish: &[],
+            region: None,
         };
         let out = run_expert(&seq, &spec, None);
         assert!(out.completed, "{}: {:?}", object.name(), out.failure);

@@ -200,7 +200,9 @@ pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64)) -> anyhow::Resul
         waypoint_hold: WAYPOINT_HOLD,
     });
     backbone::save_with(&model, &out_file, req.out, |tmp| {
-        crate::train::write_loss_curve(tmp, &losses)
+        crate::train::write_loss_curve(tmp, &losses)?;
+        // Its maps of sequences hold: the progress outputs are the source's or refined.
+        crate::progss::SequenceMap::copy_all(req.model_dir, tmp)
     })?;
     Ok(Summary {
         heads,

@@ -207,14 +207,15 @@ fn check_single_head_data(
     Ok(())
 }
 
-/// Refuse demonstrations of `skill` made by another version (`ds_version`) than `plugin`'s.
+/// Refuse demonstrations of `skill` made by a version (`ds_version`) that `plugin`'s does
+/// not fit (`plugins::version_fits`: the same, or an earlier patch).
 fn check_made_by(
     ds: &Dataset,
     skill: &str,
     ds_version: &str,
     plugin: &Plugin,
 ) -> anyhow::Result<()> {
-    if ds_version != plugin.version() {
+    if !crate::plugins::version_fits(ds_version, plugin.version()) {
         anyhow::bail!(
             "{}: made by {skill} {ds_version}, but the loaded plugin is {}",
             ds.dir.display(),
@@ -310,7 +311,9 @@ pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64) + Send) -> anyhow
     };
     let out_file = updated_file(&file, &model, req, plugin, &samples, origin, progress);
     backbone::save_with(&model, &out_file, req.out, |tmp| {
-        crate::train::write_loss_curve(tmp, &losses)
+        crate::train::write_loss_curve(tmp, &losses)?;
+        // Its maps of sequences hold: the progress outputs are the source's or refined.
+        crate::progss::SequenceMap::copy_all(req.model_dir, tmp)
     })?;
     Ok(Summary {
         samples: samples.len(),

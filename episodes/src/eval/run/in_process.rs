@@ -30,8 +30,9 @@ pub(super) fn evaluate(
         let model = LoadedModel::load(dir, device, engine)?;
         let file = &model.file;
         let settings = LoopSettings::resolve(file, &r.overrides);
-        let policy =
-            bind(&model, dir, run.sequence, plugins, settings)?.with_goal_mode(r.goal_mode, dir)?;
+        let policy = bind(&model, dir, run.sequence, plugins, settings)?
+            .with_goal_mode(r.goal_mode, dir)?
+            .with_task(&r.task, dir)?;
         let lp = closed_loop(&policy, run.sequence);
         let subject = Subject {
             label: format!("{} ({})", model.kind.name(), dir.display()),

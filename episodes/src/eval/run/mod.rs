@@ -100,7 +100,7 @@ pub fn run(
     sequence: &[&Plugin],
 ) -> anyhow::Result<Finished> {
     let r = request;
-    let disturbances = Disturbances::of_flags(&r.disturb, r.disturb_rate, sequence, &r.task.path)?;
+    let disturbances = Disturbances::of_flags(&r.disturb, r.disturb_rate, sequence, &r.task)?;
     if matches!(&r.acting, Acting::Models(m) if m.dirs.is_empty()) {
         anyhow::bail!("--policy model needs --model DIR");
     }

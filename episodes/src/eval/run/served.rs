@@ -16,6 +16,12 @@ use crate::task::GoalMode;
 /// The model served at `address` over the episodes of `run`.
 pub(super) fn evaluate(run: &Run, address: &Address) -> anyhow::Result<Evaluated> {
     let r = run.request;
+    if !r.task.starts.is_empty() {
+        anyhow::bail!(
+            "--server: the task in {} is demonstrated in several sequences, and a server's ProGSS knows one; evaluate the model in this process (--model)",
+            r.task.path.display()
+        );
+    }
     let mut client = Client::connect(address)?;
     let hello = client.hello()?;
     let sequence: Vec<String> = run.sequence.iter().map(|p| p.name().to_string()).collect();

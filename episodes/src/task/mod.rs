@@ -1,4 +1,7 @@
-//! Task files: the skill sequence, goals, objects and limits of a task (TOML).
+//! Task files: the skill sequence (or several, by start region), goals, objects and limits
+//! of a task (TOML).
+
+mod starts;
 
 use std::path::{Path, PathBuf};
 
@@ -7,11 +10,21 @@ use skill_api::Corner;
 
 use crate::cell::{Catalogue, ObjectKind};
 
+pub use self::starts::{Placement, Start, StartDraw, standing_scene};
+
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct TaskFile {
     name: String,
+    /// One sequence; a task of several lists `starts` instead.
+    #[serde(default)]
     sequence: Vec<String>,
+    #[serde(default)]
+    starts: Vec<starts::StartFile>,
+    /// Skills whose tests must all hold through the hold window (default: the last one
+    /// of the sequence that ran).
+    #[serde(default)]
+    finish: Vec<String>,
     goals: Vec<String>,
     objects: Vec<String>,
     step_limit: u64,
@@ -23,8 +36,16 @@ struct TaskFile {
 pub struct Task {
     pub name: String,
     pub path: PathBuf,
-    /// Skill names in execution order.
+    /// The task's skills: for one sequence in execution order; for several (`starts`), in
+    /// the order they first appear in them. Everything indexed by skill (heads, report
+    /// columns, a dataset's skill list) follows this order.
     pub sequence: Vec<String>,
+    /// Start regions, each with the sequences demonstrated from it (paper Alg. 1); empty
+    /// for a task of one sequence, which starts from its first skill's sampler.
+    pub starts: Vec<Start>,
+    /// Positions (into `sequence`) of the skills whose tests must all hold through the
+    /// hold window; empty: the last skill of the sequence that ran.
+    pub finish: Vec<usize>,
     pub goals: Vec<Corner>,
     /// Default objects (names from the catalogue).
     pub objects: Vec<String>,
@@ -44,14 +65,28 @@ impl Task {
         let bad = |msg: String| anyhow::anyhow!("task file {}: {msg}", path.display());
         let file: TaskFile =
             toml::from_str(text).map_err(|e| bad(e.message().replace('\n', " ")))?;
-        if file.sequence.is_empty() {
-            return Err(bad("`sequence` is empty".into()));
-        }
-        for (i, s) in file.sequence.iter().enumerate() {
-            if file.sequence[..i].contains(s) {
-                return Err(bad(format!("skill `{s}` appears twice in `sequence`")));
+        let (sequence, starts) = match (file.sequence.is_empty(), file.starts.is_empty()) {
+            (false, false) => {
+                return Err(bad(
+                    "give either `sequence` (one) or `starts` (several sequences by start region), not both".into(),
+                ));
             }
-        }
+            (true, true) => return Err(bad("`sequence` is empty".into())),
+            (false, true) => {
+                starts::check_sequence(&file.sequence, "`sequence`").map_err(bad)?;
+                (file.sequence, Vec::new())
+            }
+            (true, false) => starts::check(&file.starts).map_err(bad)?,
+        };
+        let finish = file
+            .finish
+            .iter()
+            .map(|f| {
+                sequence.iter().position(|s| s == f).ok_or_else(|| {
+                    bad(format!("`finish` names `{f}`, which is not a skill of the task"))
+                })
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
         let goals = file
             .goals
             .iter()
@@ -75,7 +110,9 @@ impl Task {
         Ok(Task {
             name: file.name,
             path: path.to_path_buf(),
-            sequence: file.sequence,
+            sequence,
+            starts,
+            finish,
             goals,
             objects: file.objects,
             step_limit: file.step_limit,
@@ -96,6 +133,8 @@ impl Task {
             name: format!("{}-alone", plugin.name()),
             path: plugin.path.clone(),
             sequence: vec![plugin.name().to_string()],
+            starts: Vec::new(),
+            finish: Vec::new(),
             goals: Corner::ALL.to_vec(),
             objects: vec!["long-box".to_string()],
             step_limit: limit + SOLO_HOLD_STEPS,
@@ -221,6 +260,63 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("teapot"), "{e}");
+    }
+
+    #[test]
+    fn the_multi_sequence_task_parses_into_regions_and_orderings() {
+        let t = Task::load(
+            Path::new(concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/../tasks/multi-sequence.toml"
+            )),
+            &Catalogue::builtin(),
+        )
+        .unwrap();
+        assert_eq!(t.sequence, ["flip", "pick", "pack"]);
+        assert_eq!(t.finish, [0, 2]);
+        assert_eq!(t.starts.len(), 2);
+        assert_eq!(t.starts[0].region, "centre");
+        assert_eq!(t.starts[0].sequences, [vec![0, 1, 2], vec![1, 2, 0]]);
+        assert_eq!(t.starts[1].place, Placement::Sampler(0));
+        // The draw is fixed by the seed and reaches every region and ordering.
+        let draws: std::collections::HashSet<(usize, usize)> = (0..200)
+            .filter_map(|seed| StartDraw::of(&t.starts, seed))
+            .map(|d| (d.start, d.sequence))
+            .collect();
+        assert_eq!(draws.len(), 3, "{draws:?}");
+        assert_eq!(StartDraw::of(&t.starts, 7), StartDraw::of(&t.starts, 7));
+    }
+
+    const STARTS: &str = "name='m'\ngoals=['top-left']\nobjects=['long-box']\nstep_limit=10\nhold_steps=5\n\
+        [[starts]]\nregion='a'\nstanding=[[-0.05,0.05],[-0.05,0.05]]\nsequences=[['flip','pick'],['pick','flip']]\n\
+        [[starts]]\nregion='b'\nsampler='flip'\nsequences=[['flip','pick']]\n";
+
+    #[test]
+    fn bad_starts_are_refused_naming_the_file_and_value() {
+        assert!(parse(STARTS).is_ok());
+        let cases = [
+            (STARTS.replace("region='b'", "region='a'"), "listed twice"),
+            (
+                STARTS.replace("sampler='flip'", "standing=[[0.0,0.1],[0.0,0.1]]"),
+                "overlap",
+            ),
+            (STARTS.replace("sampler='flip'", "sampler='push'"), "`push`"),
+            (
+                STARTS.replace("sequences=[['flip','pick']]\n", "sequences=[['flip']]\n"),
+                "every skill",
+            ),
+            (STARTS.replace("[-0.05,0.05],[-0.05", "[-0.05,0.3],[-0.05"), "inside"),
+            (format!("{STARTS}finish=['pack']\n"), "`finish`"),
+            (format!("sequence=['pick']\n{STARTS}"), "not both"),
+            (
+                STARTS.replace("sampler='flip'\n", "sampler='flip'\nstanding=[[0.1,0.2],[0.1,0.2]]\n"),
+                "exactly one",
+            ),
+        ];
+        for (text, want) in cases {
+            let e = parse(&text).unwrap_err().to_string();
+            assert!(e.starts_with("task file t.toml:") && e.contains(want), "{want}: {e}");
+        }
     }
 
     #[test]

@@ -1,6 +1,14 @@
-//! ProGSS, the progress-guided skill selector (paper §IV-B), for one skill sequence: run the
-//! first skill of the sequence whose progress is still below its threshold, and within a
-//! skill of several segments, the first segment whose upper bound ρ has not reached.
+//! ProGSS, the progress-guided skill selector (paper §IV-B): run the first skill of the
+//! sequence whose progress is still below its threshold, and within a skill of several
+//! segments, the first segment whose upper bound ρ has not reached. For a task demonstrated
+//! in several sequences, the sequence is first found from the map of the demonstrations'
+//! progress trajectories (Alg. 1, [`SequenceMap`]).
+
+mod map;
+
+use std::sync::Arc;
+
+pub use self::map::{MAP_DIR, SequenceMap};
 
 /// ProGSS over one episode, with optional hysteresis: a skill before the one chosen last is
 /// taken up again only when its ρ falls below `θ − hysteresis`, while the one chosen last
@@ -26,6 +34,11 @@ pub struct Selector {
     /// Position chosen at the last inference (`thresholds.len()` once all were done; 0
     /// before the first, where every skill keeps its θ).
     last: usize,
+    /// A task of several sequences: the map of their progress trajectories and the
+    /// orderings as positions (shared by every episode's copy).
+    sequences: Option<Arc<(SequenceMap, Vec<Vec<usize>>)>>,
+    /// The ordering (index into the map's) the last inference followed.
+    ordering: Option<usize>,
 }
 
 impl Selector {
@@ -37,7 +50,24 @@ impl Selector {
             margins: vec![hysteresis; n],
             segment_bounds: vec![Vec::new(); n],
             last: 0,
+            sequences: None,
+            ordering: None,
         }
+    }
+
+    /// The same for a task of several sequences: each choice follows the ordering of the
+    /// demonstrated progress point nearest ρ (Alg. 1). The map's skills are the positions.
+    pub fn with_sequences(mut self, map: SequenceMap) -> Self {
+        assert_eq!(map.skills.len(), self.thresholds.len(), "one value per position");
+        let positions = map.positions();
+        self.sequences = Some(Arc::new((map, positions)));
+        self
+    }
+
+    /// The ordering the last choice followed, as positions (a task of several sequences).
+    pub fn ordering(&self) -> Option<&[usize]> {
+        let s = self.sequences.as_ref()?;
+        Some(&s.1[self.ordering?])
     }
 
     /// The same, with the margin of the skill at position `k` raised to `margins[k]` where
@@ -98,24 +128,33 @@ impl Selector {
     /// Choose from `progress` (ρ per position of the sequence): the position to run, or
     /// `None` when every skill is done.
     pub fn select(&mut self, progress: &[f32]) -> Option<usize> {
-        let last = self.last;
-        let thresholds: Vec<f32> = self
-            .thresholds
+        let order: Vec<usize> = match &self.sequences {
+            Some(s) => {
+                let tau = s.0.nearest(progress);
+                self.ordering = Some(tau);
+                s.1[tau].clone()
+            }
+            None => (0..progress.len()).collect(),
+        };
+        // A skill before the one chosen last (in this order; every skill once all were
+        // done) is taken up again only below θ − its margin.
+        let last_rank = order
+            .iter()
+            .position(|&k| k == self.last)
+            .unwrap_or(order.len());
+        let thresholds: Vec<f32> = order
             .iter()
             .enumerate()
-            .map(|(k, &theta)| {
-                if k < last {
+            .map(|(rank, &k)| {
+                let theta = self.thresholds[k];
+                if rank < last_rank {
                     theta - self.margins[k]
                 } else {
                     theta
                 }
             })
             .collect();
-        let chosen = select(
-            progress,
-            &(0..progress.len()).collect::<Vec<_>>(),
-            &thresholds,
-        );
+        let chosen = select(progress, &order, &thresholds).map(|r| order[r]);
         self.last = chosen.unwrap_or(self.thresholds.len());
         chosen
     }
@@ -202,6 +241,53 @@ mod tests {
         assert_eq!(s.segment(1, 0.59), Some(0));
         assert_eq!(s.segment(1, 0.6), Some(1));
         assert_eq!(s.segment(1, 0.96), Some(1));
+    }
+
+    fn map() -> SequenceMap {
+        // Flip first: flip rises, then pick, then pack; pick first: pick, pack, then flip.
+        SequenceMap {
+            task: "m".into(),
+            skills: vec!["flip".into(), "pick".into(), "pack".into()],
+            orderings: vec![
+                vec!["flip".into(), "pick".into(), "pack".into()],
+                vec!["pick".into(), "pack".into(), "flip".into()],
+            ],
+            points: vec![
+                vec![0.3, 0.0, 0.0],
+                vec![1.0, 0.5, 0.0],
+                vec![1.0, 1.0, 0.5],
+                vec![0.0, 0.3, 0.0],
+                vec![0.0, 1.0, 0.5],
+                vec![0.5, 1.0, 1.0],
+            ],
+            ordering_of: vec![0, 0, 0, 1, 1, 1],
+        }
+    }
+
+    #[test]
+    fn several_sequences_follow_the_nearest_demonstrated_trajectory() {
+        let mut s = Selector::new(vec![0.9; 3], 0.0).with_sequences(map());
+        // Nearer the flip-first start: flip; nearer the pick-first one: pick.
+        assert_eq!(s.select(&[0.25, 0.1, 0.0]), Some(0));
+        assert_eq!(s.ordering(), Some(&[0, 1, 2][..]));
+        assert_eq!(s.select(&[0.05, 0.3, 0.0]), Some(1));
+        assert_eq!(s.ordering(), Some(&[1, 2, 0][..]));
+        // Picked and packed first: flip comes last, although its ρ is the lowest.
+        assert_eq!(s.select(&[0.1, 1.0, 0.95]), Some(0));
+        // Flipped and picked first: pack, not the one sequence's first below θ.
+        assert_eq!(s.select(&[1.0, 0.95, 0.4]), Some(2));
+        assert_eq!(s.select(&[0.95, 0.95, 0.95]), None);
+        // One sequence keeps no ordering.
+        assert_eq!(Selector::new(vec![0.9; 3], 0.0).ordering(), None);
+    }
+
+    #[test]
+    fn the_nearest_point_is_found_and_ties_go_to_the_first() {
+        let m = map();
+        assert_eq!(m.nearest(&[0.0, 0.31, 0.0]), 1);
+        assert_eq!(m.nearest(&[1.0, 0.55, 0.0]), 0);
+        assert_eq!(m.nearest(&[0.15, 0.15, 0.0]), 0, "equidistant: the first listed");
+        assert_eq!(m.positions(), [vec![0, 1, 2], vec![1, 2, 0]]);
     }
 
     #[test]
