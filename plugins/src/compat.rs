@@ -37,7 +37,10 @@ mod tests {
     fn later_patches_fit_and_nothing_else_does() {
         assert!(version_fits("0.3.0", "0.3.0"));
         assert!(version_fits("0.3.0", "0.3.1"));
-        assert!(!version_fits("0.3.1", "0.3.0"), "an earlier patch may lack a start");
+        assert!(
+            !version_fits("0.3.1", "0.3.0"),
+            "an earlier patch may lack a start"
+        );
         assert!(!version_fits("0.3.0", "0.4.0"));
         assert!(version_fits("1.2.0", "1.3.0"));
         assert!(!version_fits("1.2.0", "2.0.0"));

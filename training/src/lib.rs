@@ -7,4 +7,6 @@ pub mod frozen;
 pub mod train;
 
 pub use cell::{self, perception};
-pub use episodes::{dataset, device, episode, eval, exit, fsutil, plot, plugins, progss, shard, task};
+pub use episodes::{
+    dataset, device, episode, eval, exit, fsutil, plot, plugins, progss, shard, task,
+};

@@ -248,7 +248,10 @@ impl Labelling {
         let mut labelling = Labelling {
             sequence_ids,
             traces,
-            orderings: recordings.iter().map(|(_, r, _)| r.ordering.clone()).collect(),
+            orderings: recordings
+                .iter()
+                .map(|(_, r, _)| r.ordering.clone())
+                .collect(),
             segments: sequence
                 .iter()
                 .map(|p| p.descriptor.segments.len())

@@ -64,7 +64,11 @@ pub fn join(parts: &[PathBuf], out: &Path) -> anyhow::Result<usize> {
         &tasks.join("+"),
         first.seed,
         skills,
-        first.sequence.iter().map(|&k| remaps[0][k as usize]).collect(),
+        first
+            .sequence
+            .iter()
+            .map(|&k| remaps[0][k as usize])
+            .collect(),
         first.obs_stride,
         first.perturbation,
     );
@@ -84,7 +88,7 @@ pub fn join(parts: &[PathBuf], out: &Path) -> anyhow::Result<usize> {
                     .map(|&k| remap[k as usize])
                     .collect();
                 let file = format!("episodes/{:06}.safetensors", manifest.episodes.len());
-                let written = united_episode(
+                let written = relabel(
                     &bytes,
                     &src,
                     entry.steps,
@@ -156,9 +160,11 @@ fn united_skills(sets: &[Dataset]) -> anyhow::Result<(Vec<SkillEntry>, Vec<Vec<u
     Ok((skills, remaps))
 }
 
-/// An episode file with its `skill` indices mapped into the united skills (`remap`) and
-/// its `progress` labels computed again over them for its `sequence` (united indices).
-fn united_episode(
+/// An episode file with its `skill` indices mapped through `remap` (into the united skills;
+/// the identity for `merge`'s shards) and its `progress` labels computed again over them for
+/// its `sequence` (new indices) against `max_execution`; the steps it is labelled from are
+/// read and checked as `Dataset::episode` reads them. Every other tensor is kept.
+pub(super) fn relabel(
     bytes: &[u8],
     file: &Path,
     steps: usize,
@@ -183,7 +189,10 @@ fn united_episode(
         .into_iter()
         .map(|k| {
             remap.get(k as usize).copied().ok_or_else(|| {
-                anyhow::anyhow!("{}: skill index {k} outside its dataset's skills", file.display())
+                anyhow::anyhow!(
+                    "{}: skill index {k} outside its dataset's skills",
+                    file.display()
+                )
             })
         })
         .collect::<anyhow::Result<_>>()?;

@@ -5,13 +5,9 @@
 //! contact steps the episode file keeps, with the same labeller. Every other tensor and
 //! the episode order are kept as the shards wrote them.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use safetensors::{Dtype, SafeTensors, tensor::TensorView};
-
-use super::format::{Dataset, MANIFEST, i32s, le_bytes, tensor};
-use super::labels::{EpisodeTrace, progress};
+use super::format::{Dataset, MANIFEST};
 use crate::fsutil::{create_dir, publish_dir, write_atomic};
 use crate::shard::complete_set;
 
@@ -73,10 +69,13 @@ pub fn merge(parts: &[PathBuf], out: &Path) -> anyhow::Result<usize> {
                 let bytes =
                     std::fs::read(&src).map_err(|e| anyhow::anyhow!("{}: {e}", src.display()))?;
                 let file = format!("episodes/{:06}.safetensors", manifest.episodes.len());
-                let relabelled = relabel(
+                // The skills are the shards' own: each keeps its index.
+                let identity: Vec<u16> = (0..segments.len() as u16).collect();
+                let relabelled = super::join::relabel(
                     &bytes,
                     &src,
                     entry.steps,
+                    &identity,
                     entry.sequence.as_deref().unwrap_or(&manifest.sequence),
                     &segments,
                     &max_execution,
@@ -112,51 +111,4 @@ fn differing_field(a: &super::Manifest, b: &super::Manifest) -> anyhow::Result<O
     Ok(a.iter()
         .find(|(k, v)| b.get(*k) != Some(v))
         .map(|(k, _)| k.clone()))
-}
-
-/// An episode file (`file`, of `steps` steps) with its `progress` tensor recomputed
-/// against `max_execution`; the steps it is labelled from are read and checked as
-/// `Dataset::episode` reads them.
-fn relabel(
-    bytes: &[u8],
-    file: &Path,
-    steps: usize,
-    sequence: &[u16],
-    segments: &[usize],
-    max_execution: &[usize],
-) -> anyhow::Result<Vec<u8>> {
-    let corrupt = |e: safetensors::SafeTensorError| {
-        anyhow::anyhow!(
-            "{}: truncated or corrupt safetensors file ({e})",
-            file.display()
-        )
-    };
-    let st = SafeTensors::deserialize(bytes).map_err(corrupt)?;
-    let (_, header) = SafeTensors::read_metadata(bytes).map_err(corrupt)?;
-    let ints = |name: &str| -> anyhow::Result<Vec<u16>> {
-        let t = tensor(&st, name, Dtype::I32, &[steps], file)?;
-        Ok(i32s(t.data()).into_iter().map(|v| v as u16).collect())
-    };
-    let (skill, segment) = (ints("skill")?, ints("segment")?);
-    let contact: Vec<bool> = tensor(&st, "contact", Dtype::U8, &[steps], file)?
-        .data()
-        .iter()
-        .map(|&b| b != 0)
-        .collect();
-    let trace = EpisodeTrace {
-        skill: &skill,
-        segment: &segment,
-        contact: &contact,
-        sequence,
-    };
-    let labels = progress(&trace, sequence.len(), segments, max_execution);
-    let label_bytes = le_bytes(labels.iter().flatten().map(|x| x.to_le_bytes()));
-    let mut views: Vec<(String, TensorView)> = st.tensors();
-    for (name, view) in views.iter_mut() {
-        if name == "progress" {
-            *view = TensorView::new(Dtype::F32, view.shape().to_vec(), &label_bytes)?;
-        }
-    }
-    let meta: Option<HashMap<String, String>> = header.metadata().clone();
-    super::format::sorted_header(safetensors::serialize(views, meta)?)
 }

@@ -141,7 +141,11 @@ impl ModelPolicy<'_> {
     /// The same for `task`: where it is demonstrated in several sequences, MuST's ProGSS
     /// follows the map of their progress trajectories the model keeps for it (Alg. 1); a
     /// single head has no selector and runs as it would.
-    pub fn with_task(mut self, task: &crate::task::Task, dir: &std::path::Path) -> anyhow::Result<Self> {
+    pub fn with_task(
+        mut self,
+        task: &crate::task::Task,
+        dir: &std::path::Path,
+    ) -> anyhow::Result<Self> {
         if task.starts.is_empty() || self.model.kind != PolicyKind::Must {
             return Ok(self);
         }

@@ -49,9 +49,9 @@ impl RegionStart {
         goal: Corner,
     ) -> Result<SceneSpec, PluginFault> {
         match self.place {
-            Placement::Standing { range } => Ok(crate::task::standing_scene(
-                seed, object, cell, goal, range,
-            )),
+            Placement::Standing { range } => {
+                Ok(crate::task::standing_scene(seed, object, cell, goal, range))
+            }
             Placement::Sampler(k) => skills[k].sample_scene(seed, object, cell, goal),
         }
     }

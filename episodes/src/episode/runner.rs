@@ -99,7 +99,10 @@ fn drive(
             let order = region.expert_order();
             out.start = Some(super::TakenStart {
                 region: region.region.clone(),
-                ordering: order.iter().map(|&k| sequence[k].name().to_string()).collect(),
+                ordering: order
+                    .iter()
+                    .map(|&k| sequence[k].name().to_string())
+                    .collect(),
             });
             if let Some(r) = rec.as_deref_mut() {
                 r.ordering = Some(order.iter().map(|&k| k as u16).collect());

@@ -11,7 +11,8 @@ use serde::{Deserialize, Serialize};
 use super::EpisodeEntry;
 use super::stats;
 
-/// What an episode that never got a skill done under a model counts as: no ordering ran.
+/// The ordering of an episode in which no skill was chosen before the tool first touched
+/// the object: a policy without a selector (the single head), whose ordering is not known.
 pub const NO_ORDERING: &str = "none";
 
 /// One ordering's episodes from one region.

@@ -115,9 +115,15 @@ impl SequenceMap {
         let n = map.skills.len();
         if map.points.len() != map.ordering_of.len()
             || map.points.iter().any(|p| p.len() != n)
-            || map.ordering_of.iter().any(|&t| t as usize >= map.orderings.len())
+            || map
+                .ordering_of
+                .iter()
+                .any(|&t| t as usize >= map.orderings.len())
         {
-            anyhow::bail!("{}: its points and their orderings do not agree", path.display());
+            anyhow::bail!(
+                "{}: its points and their orderings do not agree",
+                path.display()
+            );
         }
         let listed: Vec<Vec<String>> = task
             .starts

@@ -58,7 +58,11 @@ impl Selector {
     /// The same for a task of several sequences: each choice follows the ordering of the
     /// demonstrated progress point nearest ρ (Alg. 1). The map's skills are the positions.
     pub fn with_sequences(mut self, map: SequenceMap) -> Self {
-        assert_eq!(map.skills.len(), self.thresholds.len(), "one value per position");
+        assert_eq!(
+            map.skills.len(),
+            self.thresholds.len(),
+            "one value per position"
+        );
         let positions = map.positions();
         self.sequences = Some(Arc::new((map, positions)));
         self
@@ -286,7 +290,11 @@ mod tests {
         let m = map();
         assert_eq!(m.nearest(&[0.0, 0.31, 0.0]), 1);
         assert_eq!(m.nearest(&[1.0, 0.55, 0.0]), 0);
-        assert_eq!(m.nearest(&[0.15, 0.15, 0.0]), 0, "equidistant: the first listed");
+        assert_eq!(
+            m.nearest(&[0.15, 0.15, 0.0]),
+            0,
+            "equidistant: the first listed"
+        );
         assert_eq!(m.positions(), [vec![0, 1, 2], vec![1, 2, 0]]);
     }
 

@@ -83,7 +83,9 @@ impl Task {
             .iter()
             .map(|f| {
                 sequence.iter().position(|s| s == f).ok_or_else(|| {
-                    bad(format!("`finish` names `{f}`, which is not a skill of the task"))
+                    bad(format!(
+                        "`finish` names `{f}`, which is not a skill of the task"
+                    ))
                 })
             })
             .collect::<anyhow::Result<Vec<_>>>()?;
@@ -305,17 +307,26 @@ mod tests {
                 STARTS.replace("sequences=[['flip','pick']]\n", "sequences=[['flip']]\n"),
                 "every skill",
             ),
-            (STARTS.replace("[-0.05,0.05],[-0.05", "[-0.05,0.3],[-0.05"), "inside"),
+            (
+                STARTS.replace("[-0.05,0.05],[-0.05", "[-0.05,0.3],[-0.05"),
+                "inside",
+            ),
             (format!("{STARTS}finish=['pack']\n"), "`finish`"),
             (format!("sequence=['pick']\n{STARTS}"), "not both"),
             (
-                STARTS.replace("sampler='flip'\n", "sampler='flip'\nstanding=[[0.1,0.2],[0.1,0.2]]\n"),
+                STARTS.replace(
+                    "sampler='flip'\n",
+                    "sampler='flip'\nstanding=[[0.1,0.2],[0.1,0.2]]\n",
+                ),
                 "exactly one",
             ),
         ];
         for (text, want) in cases {
             let e = parse(&text).unwrap_err().to_string();
-            assert!(e.starts_with("task file t.toml:") && e.contains(want), "{want}: {e}");
+            assert!(
+                e.starts_with("task file t.toml:") && e.contains(want),
+                "{want}: {e}"
+            );
         }
     }
 

@@ -207,7 +207,7 @@ impl StartDraw {
         if starts.is_empty() {
             return None;
         }
-        let mut rng = SplitMix::new(seed ^ 0x5E9_0E4C_E5);
+        let mut rng = SplitMix::new(seed ^ 0x0005_E90E_4CE5);
         let start = rng.index(starts.len());
         let sequence = rng.index(starts[start].sequences.len());
         Some(StartDraw { start, sequence })

@@ -73,12 +73,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let (_reg, sequence) = args.plugins.load_for_task(&task)?;
     let sequence: Vec<&_> = sequence.iter().collect();
     let shard = args.shard.unwrap_or(crate::shard::Shard::WHOLE);
-    let disturbances = crate::episode::Disturbances::of_flags(
-        &args.disturb,
-        args.disturb_rate,
-        &sequence,
-        &task,
-    )?;
+    let disturbances =
+        crate::episode::Disturbances::of_flags(&args.disturb, args.disturb_rate, &sequence, &task)?;
     if args.redo > 0.0 && !task.starts.is_empty() {
         anyhow::bail!(
             "--redo {}: the task in {} is demonstrated in several sequences (`starts`); redos are recorded for a task of one sequence",

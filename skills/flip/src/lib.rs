@@ -196,7 +196,7 @@ fn long_axis_level(obj: &ObjectView) -> bool {
 
 /// The tote whose floor the object is over: the packing tote once it is there, else the
 /// picking tote.
-fn tote_of<'a>(view: &'a CellView) -> &'a ToteView {
+fn tote_of(view: &CellView) -> &ToteView {
     let g = &view.geometry;
     if g.pack_tote.contains_xy(view.object.pose.pos, 0.0) {
         &g.pack_tote

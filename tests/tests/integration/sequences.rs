@@ -33,8 +33,20 @@ fn the_experts_run_every_ordering_of_multi_sequence_pick_n_pack() {
     let r = json(&out.join("report.json"));
     let seq = &r["sequences"];
     // From the centre both orderings ran; from the edge only flip first, as listed.
-    assert!(seq["centre"]["flip>pick>pack"]["episodes"].as_u64().unwrap() > 0, "{seq}");
-    assert!(seq["centre"]["pick>pack>flip"]["episodes"].as_u64().unwrap() > 0, "{seq}");
+    assert!(
+        seq["centre"]["flip>pick>pack"]["episodes"]
+            .as_u64()
+            .unwrap()
+            > 0,
+        "{seq}"
+    );
+    assert!(
+        seq["centre"]["pick>pack>flip"]["episodes"]
+            .as_u64()
+            .unwrap()
+            > 0,
+        "{seq}"
+    );
     assert_eq!(seq["edge"].as_object().unwrap().len(), 1, "{seq}");
     let episodes: u64 = ["centre", "edge"]
         .iter()
@@ -44,7 +56,11 @@ fn the_experts_run_every_ordering_of_multi_sequence_pick_n_pack() {
     assert_eq!(episodes, 16);
     // The experts complete nearly all of them, picking a standing box and flipping it
     // down in the packing tote included (197/200 over 200 episodes).
-    assert!(r["task_completion"].as_f64().unwrap() >= 0.8, "{}", r["task_completion"]);
+    assert!(
+        r["task_completion"].as_f64().unwrap() >= 0.8,
+        "{}",
+        r["task_completion"]
+    );
     for e in r["episode_results"].as_array().unwrap() {
         assert!(e["start"]["region"].is_string(), "{e}");
         assert_eq!(e["start"]["ordering"].as_array().unwrap().len(), 3, "{e}");
@@ -62,7 +78,14 @@ fn a_dataset_keeps_each_ordering_joins_with_pick_n_pack_and_maps_its_sequences()
     ] {
         // Seed 6: 9 episodes flip first, 3 pick first.
         let o = must(&[
-            "collect", "--task", task, "--episodes", n, "--seed", "6", "--out",
+            "collect",
+            "--task",
+            task,
+            "--episodes",
+            n,
+            "--seed",
+            "6",
+            "--out",
             out.to_str().unwrap(),
         ]);
         assert!(o.status.success(), "{}", stderr(&o));
@@ -104,8 +127,14 @@ fn a_dataset_keeps_each_ordering_joins_with_pick_n_pack_and_maps_its_sequences()
             assert!(e.progress.iter().all(|row| row[3] == 1.0), "episode {i}");
             assert!(e.skill.iter().all(|&k| k < 3));
         } else {
-            assert_eq!(ds.manifest.episodes[i].sequence.as_deref(), Some(&[0, 1, 2, 3][..]));
-            assert!(e.skill.contains(&3), "pick-n-pack's push steps keep their skill");
+            assert_eq!(
+                ds.manifest.episodes[i].sequence.as_deref(),
+                Some(&[0, 1, 2, 3][..])
+            );
+            assert!(
+                e.skill.contains(&3),
+                "pick-n-pack's push steps keep their skill"
+            );
         }
     }
     // A dataset of one ordering cannot give a map.
@@ -146,14 +175,26 @@ fn a_multi_sequence_task_refuses_what_it_cannot_run() {
     let d = tempfile::tempdir().unwrap();
     let out = d.path().join("x");
     let o = must(&[
-        "eval", "--task", "tasks/multi-sequence.toml", "--disturb", "knock-back", "--out",
+        "eval",
+        "--task",
+        "tasks/multi-sequence.toml",
+        "--disturb",
+        "knock-back",
+        "--out",
         out.to_str().unwrap(),
     ]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("several sequences"), "{}", stderr(&o));
     let o = must(&[
-        "collect", "--task", "tasks/multi-sequence.toml", "--redo", "0.5", "--episodes", "1",
-        "--out", out.to_str().unwrap(),
+        "collect",
+        "--task",
+        "tasks/multi-sequence.toml",
+        "--redo",
+        "0.5",
+        "--episodes",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
     ]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("--redo 0.5"), "{}", stderr(&o));
@@ -161,8 +202,17 @@ fn a_multi_sequence_task_refuses_what_it_cannot_run() {
     let model = d.path().join("model");
     copy_model_without_maps(&repo_root().join("models/default"), &model);
     let o = must(&[
-        "eval", "--task", "tasks/multi-sequence.toml", "--policy", "model", "--model",
-        model.to_str().unwrap(), "--episodes-per-goal", "1", "--out", out.to_str().unwrap(),
+        "eval",
+        "--task",
+        "tasks/multi-sequence.toml",
+        "--policy",
+        "model",
+        "--model",
+        model.to_str().unwrap(),
+        "--episodes-per-goal",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
     ]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("must map-sequences"), "{}", stderr(&o));

@@ -101,7 +101,10 @@ fn sources(
                 req.model_dir.display()
             );
         };
-        if !version.is_empty() && ds_version != version {
+        // One a later patch of the other: the same demonstrations where both have them.
+        let fits = crate::plugins::version_fits(version, ds_version)
+            || crate::plugins::version_fits(ds_version, version);
+        if !version.is_empty() && !fits {
             anyhow::bail!(
                 "{}: made by {head} {ds_version}, but the model's head was trained on {version}",
                 datasets[d].dir.display()
