@@ -11,7 +11,9 @@ use std::path::{Path, PathBuf};
 
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 
-use super::format::{Dataset, MANIFEST, Manifest, SkillEntry, i32s, le_bytes, tensor};
+use super::format::{
+    Dataset, EpisodeEntry, MANIFEST, Manifest, SkillEntry, i32s, le_bytes, tensor,
+};
 use super::labels::{EpisodeTrace, progress};
 use crate::fsutil::{create_dir, publish_dir, write_atomic};
 
@@ -77,9 +79,6 @@ pub fn join(parts: &[PathBuf], out: &Path) -> anyhow::Result<usize> {
         create_dir(&partial.join("episodes"))?;
         for (set, remap) in sets.iter().zip(&remaps) {
             for entry in &set.manifest.episodes {
-                let src = set.dir.join(&entry.file);
-                let bytes =
-                    std::fs::read(&src).map_err(|e| anyhow::anyhow!("{}: {e}", src.display()))?;
                 let sequence: Vec<u16> = entry
                     .sequence
                     .as_deref()
@@ -87,21 +86,16 @@ pub fn join(parts: &[PathBuf], out: &Path) -> anyhow::Result<usize> {
                     .iter()
                     .map(|&k| remap[k as usize])
                     .collect();
-                let file = format!("episodes/{:06}.safetensors", manifest.episodes.len());
-                let written = relabel(
-                    &bytes,
-                    &src,
-                    entry.steps,
+                let labels = Relabel {
                     remap,
-                    &sequence,
-                    &segments,
-                    &max_execution,
-                )?;
-                write_atomic(&partial.join(&file), &written)?;
-                let mut entry = entry.clone();
-                entry.file = file;
-                entry.sequence = Some(sequence);
-                manifest.episodes.push(entry);
+                    sequence: &sequence,
+                    segments: &segments,
+                    max_execution: &max_execution,
+                };
+                let mut copied =
+                    copy_episode(partial, manifest.episodes.len(), &set.dir, entry, labels)?;
+                copied.sequence = Some(sequence);
+                manifest.episodes.push(copied);
             }
         }
         write_atomic(
@@ -160,19 +154,48 @@ fn united_skills(sets: &[Dataset]) -> anyhow::Result<(Vec<SkillEntry>, Vec<Vec<u
     Ok((skills, remaps))
 }
 
-/// An episode file with its `skill` indices mapped through `remap` (into the united skills;
-/// the identity for `merge`'s shards) and its `progress` labels computed again over them for
-/// its `sequence` (new indices) against `max_execution`; the steps it is labelled from are
-/// read and checked as `Dataset::episode` reads them. Every other tensor is kept.
-pub(super) fn relabel(
-    bytes: &[u8],
-    file: &Path,
-    steps: usize,
-    remap: &[u16],
-    sequence: &[u16],
-    segments: &[usize],
-    max_execution: &[usize],
-) -> anyhow::Result<Vec<u8>> {
+/// How an episode copied into another dataset is labelled again: its `skill` indices mapped
+/// through `remap` (into the united skills; the identity for `merge`'s shards), its
+/// `progress` computed over them for `sequence` (new indices) against `max_execution`.
+#[derive(Clone, Copy)]
+pub(super) struct Relabel<'a> {
+    pub remap: &'a [u16],
+    pub sequence: &'a [u16],
+    pub segments: &'a [usize],
+    pub max_execution: &'a [usize],
+}
+
+/// Episode `entry` of the dataset in `dir`, relabelled by `labels`, written as episode
+/// `index` of the dataset being built in `partial`; its entry there (the file renamed).
+pub(super) fn copy_episode(
+    partial: &Path,
+    index: usize,
+    dir: &Path,
+    entry: &EpisodeEntry,
+    labels: Relabel,
+) -> anyhow::Result<EpisodeEntry> {
+    let src = dir.join(&entry.file);
+    let bytes = std::fs::read(&src).map_err(|e| anyhow::anyhow!("{}: {e}", src.display()))?;
+    let file = format!("episodes/{index:06}.safetensors");
+    write_atomic(
+        &partial.join(&file),
+        &relabel(&bytes, &src, entry.steps, labels)?,
+    )?;
+    Ok(EpisodeEntry {
+        file,
+        ..entry.clone()
+    })
+}
+
+/// An episode file relabelled by `labels`; the steps it is labelled from are read and
+/// checked as `Dataset::episode` reads them. Every other tensor is kept.
+fn relabel(bytes: &[u8], file: &Path, steps: usize, labels: Relabel) -> anyhow::Result<Vec<u8>> {
+    let Relabel {
+        remap,
+        sequence,
+        segments,
+        max_execution,
+    } = labels;
     let corrupt = |e: safetensors::SafeTensorError| {
         anyhow::anyhow!(
             "{}: truncated or corrupt safetensors file ({e})",

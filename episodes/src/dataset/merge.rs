@@ -59,31 +59,23 @@ pub fn merge(parts: &[PathBuf], out: &Path) -> anyhow::Result<usize> {
     }
     let max_execution: Vec<usize> = manifest.skills.iter().map(|s| s.max_execution).collect();
     let segments: Vec<usize> = manifest.skills.iter().map(|s| s.segments.len()).collect();
+    let identity: Vec<u16> = (0..segments.len() as u16).collect();
 
     publish_dir(out, false, |partial| {
         create_dir(&partial.join("episodes"))?;
         for &k in &order {
             let set = &sets[k];
             for entry in &set.manifest.episodes {
-                let src = set.dir.join(&entry.file);
-                let bytes =
-                    std::fs::read(&src).map_err(|e| anyhow::anyhow!("{}: {e}", src.display()))?;
-                let file = format!("episodes/{:06}.safetensors", manifest.episodes.len());
-                // The skills are the shards' own: each keeps its index.
-                let identity: Vec<u16> = (0..segments.len() as u16).collect();
-                let relabelled = super::join::relabel(
-                    &bytes,
-                    &src,
-                    entry.steps,
-                    &identity,
-                    entry.sequence.as_deref().unwrap_or(&manifest.sequence),
-                    &segments,
-                    &max_execution,
-                )?;
-                write_atomic(&partial.join(&file), &relabelled)?;
-                let mut entry = entry.clone();
-                entry.file = file;
-                manifest.episodes.push(entry);
+                let labels = super::join::Relabel {
+                    // The skills are the shards' own: each keeps its index.
+                    remap: &identity,
+                    sequence: entry.sequence.as_deref().unwrap_or(&manifest.sequence),
+                    segments: &segments,
+                    max_execution: &max_execution,
+                };
+                let index = manifest.episodes.len();
+                let copied = super::join::copy_episode(partial, index, &set.dir, entry, labels)?;
+                manifest.episodes.push(copied);
             }
         }
         write_atomic(

@@ -229,6 +229,8 @@ impl<'s> ModelEpisode<'s> {
             None => self.scorer.stage().min(n - 1),
         };
         SkillHandle::prefetch_tests_many_of(&mut self.skills[from..], &views);
+        // The scorer's order changes only at a look, so its finishing tests hold for these.
+        let finish = self.scorer.finishing(self.spec.finish, n);
         for view in &views {
             self.ordering_fixed |= view.tool.in_contact;
             let ended = |out: &mut Outcome| {
@@ -239,7 +241,6 @@ impl<'s> ModelEpisode<'s> {
                 .scorer
                 .update(view, &mut self.skills, &mut self.out)
                 .and_then(|stage| {
-                    let finish = self.scorer.finishing(self.spec.finish, n);
                     let held = stage == n
                         && self.scorer.hold(
                             view,

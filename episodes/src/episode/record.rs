@@ -214,9 +214,9 @@ pub struct Outcome {
 }
 
 /// The start region of an episode of a task of several sequences, and the ordering of its
-/// skills that ran (the expert's drawn one; under a model, the one ProGSS followed when
-/// the first skill was done).
-#[derive(Clone, Debug, PartialEq)]
+/// skills that ran (the expert's drawn one; under a model, the one whose first skill was
+/// acting when the tool first touched the object; empty where no skill was chosen by then).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TakenStart {
     pub region: String,
     pub ordering: Vec<String>,

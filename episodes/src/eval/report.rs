@@ -85,7 +85,7 @@ pub struct EpisodeEntry {
     pub disturbance: Option<crate::episode::Disturbed>,
     /// A task of several sequences: the start region and the ordering that ran.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub start: Option<super::sequences::EntryStart>,
+    pub start: Option<crate::episode::TakenStart>,
 }
 
 /// One column of the paper-style table: its header and how a group's summary fills it.
@@ -333,10 +333,7 @@ impl EpisodeEntry {
             inferences,
             handovers: o.handovers.clone(),
             disturbance: o.disturbance.clone(),
-            start: o.start.as_ref().map(|s| super::sequences::EntryStart {
-                region: s.region.clone(),
-                ordering: s.ordering.clone(),
-            }),
+            start: o.start.clone(),
         }
     }
 }

@@ -35,7 +35,7 @@ pub fn of(entries: &[EpisodeEntry]) -> Sequences {
         let ordering = if start.ordering.is_empty() {
             NO_ORDERING.to_string()
         } else {
-            start.ordering.join(">")
+            start.ordering_name()
         };
         let c = counts
             .entry(start.region.clone())
@@ -86,12 +86,4 @@ pub fn markdown(sequences: &Sequences) -> String {
         }
     }
     md
-}
-
-/// The report entry's record of the start: region, and the ordering that ran (empty where
-/// none did).
-#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
-pub struct EntryStart {
-    pub region: String,
-    pub ordering: Vec<String>,
 }

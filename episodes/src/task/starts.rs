@@ -47,17 +47,6 @@ pub struct Start {
     pub sequences: Vec<Vec<usize>>,
 }
 
-impl Start {
-    /// An ordering's name, its skills joined by `>` (e.g. `flip>pick>pack`).
-    pub fn ordering_name(skills: &[String], ordering: &[usize]) -> String {
-        ordering
-            .iter()
-            .map(|&k| skills[k].as_str())
-            .collect::<Vec<_>>()
-            .join(">")
-    }
-}
-
 /// A sequence's own checks: not empty, no skill twice.
 pub(super) fn check_sequence(sequence: &[String], what: &str) -> Result<(), String> {
     if sequence.is_empty() {
