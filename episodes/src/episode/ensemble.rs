@@ -45,6 +45,14 @@ impl ChunkBuffer {
         });
     }
 
+    /// The newest chunk's actions and the row of them for control step `step`, if it
+    /// reaches that step.
+    pub fn newest(&self, step: u64) -> Option<(&[Action], usize)> {
+        let c = self.chunks.back()?;
+        let row = step.checked_sub(c.start)? as usize;
+        (row < c.actions.len()).then_some((&c.actions[..], row))
+    }
+
     /// The action for control step `step`, or `None` when no chunk reaches it.
     pub fn action(&mut self, step: u64) -> Option<Action> {
         self.chunks

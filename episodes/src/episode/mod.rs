@@ -1,5 +1,6 @@
 //! Episodes in the cell: running the experts through a task, and what gets recorded.
 
+mod approach;
 mod bind;
 mod disturb;
 mod ensemble;

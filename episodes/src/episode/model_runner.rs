@@ -5,6 +5,7 @@
 
 use skill_api::{CellView, Corner, ToolView};
 
+use super::approach::GuardedChunks;
 use super::disturb::Disturber;
 use super::ensemble::ChunkBuffer;
 use super::model_policy::{Inference, Inferred, ModelPolicy};
@@ -90,6 +91,8 @@ pub(crate) struct ModelEpisode<'s> {
     /// The goal image the model is shown (rendered once: the goal does not move).
     goal_image: Option<Image>,
     chunks: ChunkBuffer,
+    /// The chunk's clock, held while its suction approach has not gripped.
+    guarded: GuardedChunks,
     /// The trajectory being run, open loop.
     trajectory: Option<Trajectory>,
     /// ProGSS, where it runs in this process (see [`LoopSetup::selector`]).
@@ -156,6 +159,7 @@ impl<'s> ModelEpisode<'s> {
             cameras: spec.cameras(),
             goal_image,
             chunks: ChunkBuffer::new(setup.ensemble),
+            guarded: GuardedChunks::default(),
             trajectory: None,
             selector: setup.selector.clone(),
             next_look: None,
@@ -292,10 +296,12 @@ impl<'s> ModelEpisode<'s> {
                     .or_else(|| t.last().copied())
                     .expect("a trajectory has a waypoint")
             }
-            None => self
-                .chunks
-                .action(step)
-                .expect("a chunk is at least `infer_every` long"),
+            None => {
+                let tool = self.cell.view().tool;
+                self.guarded
+                    .action(&mut self.chunks, step, &tool)
+                    .expect("a chunk is at least `infer_every` long")
+            }
         };
         self.cell.step(&action);
         self.out.total_steps = self.cell.steps();
@@ -363,7 +369,10 @@ impl<'s> ModelEpisode<'s> {
                 self.trajectory = Some(Trajectory::retreat(previous, &view.tool, self.infer_every));
             }
             Some(hold) => self.trajectory = Some(Trajectory::of_skill(i.actions, hold)),
-            None => self.chunks.push(view.step, i.head, i.actions),
+            None => {
+                self.chunks.push(view.step, i.head, i.actions);
+                self.guarded.restart();
+            }
         }
         observe(&Seen {
             view: &view,

@@ -21,7 +21,7 @@ const REACHED_ROTATION: f32 = 0.05;
 /// How far below a descent's lowest waypoint the guarded approach goes, and how much
 /// further each step (metres).
 pub const MAX_PROBE: f32 = 0.03;
-const PROBE_STEP: f32 = 0.003;
+pub(crate) const PROBE_STEP: f32 = 0.003;
 /// How far the tool lifts at most once every skill is done, and how much more at each
 /// look that finds it still touching (metres).
 pub const RETREAT: f32 = 0.05;
@@ -195,26 +195,6 @@ impl Trajectory {
         }
     }
 
-    /// Whether waypoint `k` is the lowest of a suction descent: the suction on, the one
-    /// before higher, and the path after it rising [`RISE`] above it before it goes any
-    /// lower. A learnt descent's bottom is rounded: the waypoints just after it may rise by
-    /// a millimetre at a time, so the next one alone cannot tell.
-    fn descent_bottom(&self, k: usize) -> bool {
-        let z = |k: usize| self.waypoints[k].target.pos[2];
-        if self.waypoints[k].suction <= 0 || (k > 0 && z(k - 1) <= z(k)) {
-            return false;
-        }
-        for j in k + 1..self.waypoints.len() {
-            if z(j) < z(k) {
-                return false;
-            }
-            if z(j) > z(k) + RISE {
-                return true;
-            }
-        }
-        false
-    }
-
     /// Whether the last waypoint has been held to its end (the model looks again).
     pub fn done(&self) -> bool {
         self.at >= self.waypoints.len()
@@ -238,7 +218,8 @@ impl Trajectory {
                     }
                 }
             }
-            if self.descent_bottom(self.at) && !tool.attached && self.probe < MAX_PROBE {
+            if descent_bottom(&self.waypoints, self.at) && !tool.attached && self.probe < MAX_PROBE
+            {
                 // The guarded approach: on down until the cup grips.
                 let reached =
                     geom::reached(&tool.pose, &w.target, REACHED_POSITION, REACHED_ROTATION);
@@ -267,6 +248,27 @@ impl Trajectory {
     pub fn last(&self) -> Option<&Action> {
         self.waypoints.last()
     }
+}
+
+/// Whether row `k` of `path` is the lowest of a suction descent: the suction on, the row
+/// before higher, and the path after it rising [`RISE`] above it before it goes any lower.
+/// A learnt descent's bottom is rounded: the rows just after it may rise by a millimetre at
+/// a time, so the next one alone cannot tell. (An open-loop trajectory's waypoints, and a
+/// closed-loop chunk's steps: [`super::approach`].)
+pub(crate) fn descent_bottom(path: &[Action], k: usize) -> bool {
+    let z = |k: usize| path[k].target.pos[2];
+    if path[k].suction <= 0 || (k > 0 && z(k - 1) <= z(k)) {
+        return false;
+    }
+    for j in k + 1..path.len() {
+        if z(j) < z(k) {
+            return false;
+        }
+        if z(j) > z(k) + RISE {
+            return true;
+        }
+    }
+    false
 }
 
 #[cfg(test)]
@@ -372,12 +374,14 @@ mod tests {
             suction: 1,
         };
         let zs = [0.10, 0.08, 0.072, 0.072, 0.073, 0.074, 0.078, 0.09];
-        let t = Trajectory::new(zs.iter().map(|&z| point(z)).collect(), 10);
-        let bottoms: Vec<usize> = (0..zs.len()).filter(|&k| t.descent_bottom(k)).collect();
+        let path: Vec<Action> = zs.iter().map(|&z| point(z)).collect();
+        let bottoms: Vec<usize> = (0..zs.len())
+            .filter(|&k| descent_bottom(&path, k))
+            .collect();
         assert_eq!(bottoms, vec![2]);
         // A path that only goes down, or stops at its lowest, has no bottom to probe from.
-        let down = Trajectory::new([0.1, 0.09, 0.08].map(point).to_vec(), 10);
-        assert!((0..3).all(|k| !down.descent_bottom(k)));
+        let down = [0.1, 0.09, 0.08].map(point);
+        assert!((0..3).all(|k| !descent_bottom(&down, k)));
     }
 
     #[test]
