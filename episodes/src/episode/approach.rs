@@ -84,6 +84,11 @@ mod tests {
         }
     }
 
+    /// The height `g` sends the tool to at `step`, the tool at `tool`.
+    fn z(g: &mut GuardedChunks, chunks: &mut ChunkBuffer, step: u64, tool: &ToolView) -> f32 {
+        g.action(chunks, step, tool).unwrap().target.pos[2]
+    }
+
     /// Down to 0.10 with the suction on, then up: the lift is the grasp's.
     fn descent() -> Vec<Action> {
         [0.2, 0.15, 0.1, 0.15, 0.2].map(|z| row(z, 1)).to_vec()
@@ -94,25 +99,19 @@ mod tests {
         let mut chunks = ChunkBuffer::new(None);
         chunks.push(0, 0, descent());
         let mut g = GuardedChunks::default();
-        let z = |g: &mut GuardedChunks, chunks: &mut ChunkBuffer, step, attached| {
-            g.action(chunks, step, &tool(0.1, attached))
-                .unwrap()
-                .target
-                .pos[2]
-        };
-        assert_eq!(z(&mut g, &mut chunks, 0, false), 0.2);
-        assert_eq!(z(&mut g, &mut chunks, 1, false), 0.15);
+        assert_eq!(z(&mut g, &mut chunks, 0, &tool(0.1, false)), 0.2);
+        assert_eq!(z(&mut g, &mut chunks, 1, &tool(0.1, false)), 0.15);
         // The bottom, not gripped: 3 mm further each step, the lift held back.
-        assert!((z(&mut g, &mut chunks, 2, false) - 0.097).abs() < 1e-6);
-        assert!((z(&mut g, &mut chunks, 3, false) - 0.094).abs() < 1e-6);
+        assert!((z(&mut g, &mut chunks, 2, &tool(0.1, false)) - 0.097).abs() < 1e-6);
+        assert!((z(&mut g, &mut chunks, 3, &tool(0.1, false)) - 0.094).abs() < 1e-6);
         // Gripped: the chunk goes on from its bottom step, then lifts.
-        assert_eq!(z(&mut g, &mut chunks, 4, true), 0.1);
-        assert_eq!(z(&mut g, &mut chunks, 5, true), 0.15);
-        assert_eq!(z(&mut g, &mut chunks, 6, true), 0.2);
+        assert_eq!(z(&mut g, &mut chunks, 4, &tool(0.1, true)), 0.1);
+        assert_eq!(z(&mut g, &mut chunks, 5, &tool(0.1, true)), 0.15);
+        assert_eq!(z(&mut g, &mut chunks, 6, &tool(0.1, true)), 0.2);
         // A new chunk runs on its own clock.
         g.restart();
         chunks.push(7, 0, descent());
-        assert_eq!(z(&mut g, &mut chunks, 7, true), 0.2);
+        assert_eq!(z(&mut g, &mut chunks, 7, &tool(0.1, true)), 0.2);
     }
 
     #[test]
@@ -123,12 +122,7 @@ mod tests {
         chunks.push(0, 0, long);
         let mut g = GuardedChunks::default();
         let zs: Vec<f32> = (0..20)
-            .map(|s| {
-                g.action(&mut chunks, s, &tool(0.2, false))
-                    .unwrap()
-                    .target
-                    .pos[2]
-            })
+            .map(|s| z(&mut g, &mut chunks, s, &tool(0.2, false)))
             .collect();
         let lowest = zs.iter().cloned().fold(f32::INFINITY, f32::min);
         assert!((lowest - (0.1 - MAX_PROBE)).abs() < 1e-4, "{zs:?}");
@@ -145,12 +139,7 @@ mod tests {
             );
             let mut g = GuardedChunks::default();
             let zs: Vec<f32> = (0..4)
-                .map(|s| {
-                    g.action(&mut chunks, s, &tool(0.1, attached))
-                        .unwrap()
-                        .target
-                        .pos[2]
-                })
+                .map(|s| z(&mut g, &mut chunks, s, &tool(0.1, attached)))
                 .collect();
             assert_eq!(zs, vec![0.2, 0.15, 0.1, 0.15]);
         }
