@@ -20,4 +20,4 @@ pub use self::camera::{
 };
 pub use self::noise::{Camera, CameraNoise, EpisodeCameras};
 pub use self::objects::{BUILTIN_OBJECTS, Catalogue, ObjectKind};
-pub use self::world::{CELL_VERSION, Cell, Fault, flat_scene, geometry};
+pub use self::world::{CELL_VERSION, Cell, Fault, at_workspace_edge, flat_scene, geometry};

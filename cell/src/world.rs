@@ -25,6 +25,14 @@ const FLOOR_THICKNESS: f32 = 0.02;
 const WORKSPACE_MIN: [f32; 3] = [-0.65, -0.32, 0.0];
 const WORKSPACE_MAX: [f32; 3] = [0.65, 0.32, 0.6];
 
+/// Whether a tool at `pos` stands within `margin` (metres) of the workspace's limits,
+/// where the cell holds it however far past them it is sent. No expert goes there: the
+/// lowest limit is the totes' floors, which a cup only reaches past the object it should
+/// have gripped, and the others lie 10 cm or more outside the totes' walls.
+pub fn at_workspace_edge(pos: [f32; 3], margin: f32) -> bool {
+    (0..2).any(|i| pos[i] < WORKSPACE_MIN[i] + margin || pos[i] > WORKSPACE_MAX[i] - margin)
+}
+
 /// An object farther than this from the origin, or faster than the speed below, has exploded.
 const MAX_OBJECT_DISTANCE: f32 = 3.0;
 const MAX_OBJECT_SPEED: f32 = 30.0;

@@ -28,6 +28,9 @@ pub struct LoopSettings {
     /// The most steps a waypoint is held, where the model's heads give whole skills
     /// (`must open-loop`).
     pub open_loop: Option<usize>,
+    /// Closed loop, MuST: steps of standing ρ at the workspace's edge before the stall
+    /// watchdog rewinds the tool (`None`: never).
+    pub rewind_after: Option<u64>,
 }
 
 /// How a model is run (`eval --control`).
@@ -56,6 +59,12 @@ pub const SHIPPED_INFER_EVERY: usize = 10;
 /// still give one, and a skill added by `must expand` keeps its own margin.
 pub const SHIPPED_HYSTERESIS: f32 = 0.0;
 
+/// Steps of standing ρ, the tool at the workspace's edge, after which the closed loop
+/// rewinds the tool to where the chosen skill was taken over (`episode::watchdog`). On the
+/// tuning seeds it took nudges from 108 to 114 of 118 completed, with drops (104 of 120)
+/// and undisturbed episodes (118 of 120) unchanged (docs/experiments.md).
+pub const SHIPPED_REWIND_AFTER: u64 = 300;
+
 /// The closed-loop settings a model trained now ships with, and that a model recording
 /// none runs with: a chunk every [`SHIPPED_INFER_EVERY`] steps, ProGSS with
 /// [`SHIPPED_HYSTERESIS`].
@@ -78,6 +87,8 @@ pub struct LoopOverrides {
     pub thresholds: Vec<(String, f32)>,
     pub skill_hysteresis: Vec<(String, f32)>,
     pub control: Option<Control>,
+    /// `--rewind-after`: 0 switches the watchdog off.
+    pub rewind_after: Option<u64>,
 }
 
 impl LoopSettings {
@@ -97,6 +108,11 @@ impl LoopSettings {
             skill_hysteresis,
             control: flags.control,
             open_loop: file.open_loop.map(|o| o.waypoint_hold),
+            rewind_after: match flags.rewind_after {
+                Some(0) => None,
+                Some(n) => Some(n),
+                None => Some(SHIPPED_REWIND_AFTER),
+            },
         }
     }
 }
@@ -144,6 +160,7 @@ pub fn bind<'a>(
         thresholds,
         skill_hysteresis,
         open_loop,
+        rewind_after,
         ..
     } = settings;
     // A skill not in this task's sequence keeps no margin here (it cannot be chosen).
@@ -174,6 +191,9 @@ pub fn bind<'a>(
         infer_every,
         ensemble,
         goal_mode: crate::task::GoalMode::Language,
+        // ρ is MuST's, and a trajectory run open loop is not looked at until its end.
+        rewind_after: rewind_after
+            .filter(|_| model.kind == PolicyKind::Must && open_loop.is_none()),
         open_loop,
     })
 }

@@ -18,9 +18,11 @@ mod runner;
 mod score;
 mod stop;
 mod trajectory;
+mod watchdog;
 
 pub use self::bind::{
-    Control, LoopOverrides, LoopSettings, SHIPPED_HYSTERESIS, SHIPPED_INFER_EVERY, bind,
+    Control, LoopOverrides, LoopSettings, SHIPPED_HYSTERESIS, SHIPPED_INFER_EVERY,
+    SHIPPED_REWIND_AFTER, bind,
     shipped_closed_loop,
 };
 pub use self::disturb::{DisturbKind, Disturbance, Disturbances, Disturbed};

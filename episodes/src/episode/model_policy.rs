@@ -35,6 +35,8 @@ pub struct ModelPolicy<'a> {
     /// Where the heads give whole skills: the most steps a waypoint is held (the episode
     /// then looks again only when the trajectory has run).
     pub open_loop: Option<usize>,
+    /// Closed loop, MuST: the stall watchdog's window (see [`LoopSetup::rewind_after`]).
+    pub rewind_after: Option<u64>,
 }
 
 /// One inference of an episode, for the report and the progress plots.
@@ -162,6 +164,7 @@ impl ModelPolicy<'_> {
             goal_mode: self.goal_mode,
             selector: Some(self.selector.clone()),
             open_loop: self.open_loop,
+            rewind_after: self.rewind_after,
         }
     }
 

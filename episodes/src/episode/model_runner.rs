@@ -14,6 +14,7 @@ use super::runner::EpisodeSpec;
 use super::score::Scorer;
 use super::stop::Stop;
 use super::trajectory::Trajectory;
+use super::watchdog::Watchdog;
 use crate::cell::{self, Camera, Cell, EpisodeCameras, Image};
 use crate::plugins::{Plugin, SkillHandle};
 use crate::progss::Selector;
@@ -44,6 +45,9 @@ pub struct LoopSetup {
     /// steps, run to its end before the next look (`eval --control open-loop`), instead of
     /// `infer_every` steps of a chunk.
     pub open_loop: Option<usize>,
+    /// Closed loop, MuST: rewind the tool to where the chosen skill was taken over when ρ
+    /// has not risen for this many steps ([`Watchdog`]); `None`: never.
+    pub rewind_after: Option<u64>,
 }
 
 /// What the cameras and the arm report at one look, before the policy reads it: both
@@ -83,6 +87,9 @@ pub(crate) struct ModelEpisode<'s> {
     sequence: &'s [&'s Plugin],
     infer_every: usize,
     open_loop: Option<usize>,
+    rewind_after: Option<u64>,
+    /// The sequence's skill names, as ProGSS's choices name them.
+    names: Vec<String>,
     spec: &'s EpisodeSpec<'s>,
     skills: Vec<crate::plugins::SkillHandle>,
     cell: Cell,
@@ -91,6 +98,8 @@ pub(crate) struct ModelEpisode<'s> {
     /// The goal image the model is shown (rendered once: the goal does not move).
     goal_image: Option<Image>,
     chunks: ChunkBuffer,
+    ensemble: Option<f32>,
+    watchdog: Watchdog,
     /// The chunk's clock, held while its suction approach has not gripped.
     guarded: GuardedChunks,
     /// The trajectory being run, open loop.
@@ -152,6 +161,8 @@ impl<'s> ModelEpisode<'s> {
             sequence,
             infer_every: setup.infer_every,
             open_loop: setup.open_loop,
+            rewind_after: setup.rewind_after,
+            names: sequence.iter().map(|p| p.name().to_string()).collect(),
             spec,
             skills,
             cell,
@@ -159,6 +170,8 @@ impl<'s> ModelEpisode<'s> {
             cameras: spec.cameras(),
             goal_image,
             chunks: ChunkBuffer::new(setup.ensemble),
+            ensemble: setup.ensemble,
+            watchdog: Watchdog::default(),
             guarded: GuardedChunks::default(),
             trajectory: None,
             selector: setup.selector.clone(),
@@ -370,8 +383,24 @@ impl<'s> ModelEpisode<'s> {
             }
             Some(hold) => self.trajectory = Some(Trajectory::of_skill(i.actions, hold)),
             None => {
-                self.chunks.push(view.step, i.head, i.actions);
-                self.guarded.restart();
+                let rewind = self.rewind_after.and_then(|after| {
+                    self.watchdog
+                        .look(&i.inference, &self.names, &view.tool, after)
+                });
+                match rewind {
+                    // Stuck: back to where the skill was taken over, and look again there
+                    // with no chunk of the stuck ones left.
+                    Some(t) => {
+                        self.trajectory = Some(t);
+                        self.chunks = ChunkBuffer::new(self.ensemble);
+                        self.out.rewinds += 1;
+                    }
+                    None => {
+                        self.trajectory = None;
+                        self.chunks.push(view.step, i.head, i.actions);
+                        self.guarded.restart();
+                    }
+                }
             }
         }
         observe(&Seen {

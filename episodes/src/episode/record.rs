@@ -211,6 +211,8 @@ pub struct Outcome {
     pub disturbance: Option<super::Disturbed>,
     /// For a task of several sequences: the start region and the ordering that ran.
     pub start: Option<TakenStart>,
+    /// Closed loop, MuST: how often the stall watchdog rewound the tool.
+    pub rewinds: usize,
 }
 
 /// The start region of an episode of a task of several sequences, and the ordering of its
@@ -263,6 +265,7 @@ impl Outcome {
             handovers: Vec::new(),
             disturbance: None,
             start: None,
+            rewinds: 0,
             completed: false,
             execution_steps: None,
             total_steps: 0,

@@ -255,6 +255,7 @@ mod tests {
             handovers: Vec::new(),
             disturbance: None,
             start: None,
+            rewinds: 0,
         }
     }
 

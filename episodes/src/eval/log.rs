@@ -188,6 +188,7 @@ mod tests {
             handovers: vec![],
             disturbance: None,
             start: None,
+            rewinds: 0,
         }
     }
 

@@ -18,6 +18,7 @@ pub fn closed_loop(policy: &ModelPolicy, sequence: &[&Plugin]) -> ClosedLoop {
         goal_mode: policy.goal_mode,
         infer_every: policy.infer_every,
         open_loop: policy.open_loop,
+        rewind_after: policy.rewind_after,
         ensemble: policy.ensemble,
         hysteresis: must.then(|| policy.selector.hysteresis()),
         skill_hysteresis: if must {

@@ -86,6 +86,9 @@ pub struct EpisodeEntry {
     /// A task of several sequences: the start region and the ordering that ran.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub start: Option<crate::episode::TakenStart>,
+    /// How often the stall watchdog rewound the tool (closed loop, MuST).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub rewinds: usize,
 }
 
 /// One column of the paper-style table: its header and how a group's summary fills it.
@@ -175,6 +178,9 @@ pub struct ClosedLoop {
     /// How the goal was given (absent: the instruction).
     #[serde(default, skip_serializing_if = "GoalMode::is_language")]
     pub goal_mode: GoalMode,
+    /// The stall watchdog's window, steps (absent: no watchdog).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rewind_after: Option<u64>,
 }
 
 /// A file beside the report that shows one episode.
@@ -334,6 +340,7 @@ impl EpisodeEntry {
             handovers: o.handovers.clone(),
             disturbance: o.disturbance.clone(),
             start: o.start.clone(),
+            rewinds: o.rewinds,
         }
     }
 }
@@ -360,6 +367,12 @@ impl ClosedLoop {
             for (s, m) in &self.skill_hysteresis {
                 let _ = write!(d, " ({s} {m})");
             }
+        }
+        if let Some(n) = self.rewind_after {
+            let _ = write!(
+                d,
+                "; the tool rewound to the chosen skill's hand-over after {n} steps of standing ρ at the workspace's edge"
+            );
         }
         d
     }
@@ -564,6 +577,20 @@ impl Report {
         );
         if let Some(lp) = &self.closed_loop {
             let _ = writeln!(md, "\nA {}.", lp.describe());
+        }
+        let rewound: Vec<&EpisodeEntry> = self
+            .episode_results
+            .iter()
+            .filter(|e| e.rewinds > 0)
+            .collect();
+        if !rewound.is_empty() {
+            let _ = writeln!(
+                md,
+                "\nThe watchdog rewound the tool {} times in {} episodes; {} of them completed.",
+                rewound.iter().map(|e| e.rewinds).sum::<usize>(),
+                rewound.len(),
+                rewound.iter().filter(|e| e.completed).count()
+            );
         }
         md.push_str("\n## Rates with their Wilson 95% intervals\n\n| rate | successes | % | 95% interval |\n| --- | --- | --- | --- |\n");
         let mut rates: Vec<(String, f64)> = vec![("task".into(), self.task_completion)];

@@ -64,6 +64,14 @@ pub(super) fn evaluate(run: &Run, address: &Address) -> anyhow::Result<Evaluated
         goal_mode: r.goal_mode,
         selector: None,
         open_loop: None,
+        // The watchdog is the controller's: it runs here, on the served ρ.
+        rewind_after: (kind == engine::PolicyKind::Must)
+            .then(|| match r.overrides.rewind_after {
+                Some(0) => None,
+                Some(n) => Some(n),
+                None => Some(crate::episode::SHIPPED_REWIND_AFTER),
+            })
+            .flatten(),
     };
     let closed_loop = served_loop(&hello, &opened, &sequence, kind, &setup);
     let subject = Subject {
@@ -121,6 +129,7 @@ fn served_loop(
     };
     ClosedLoop {
         infer_every: setup.infer_every,
+        rewind_after: setup.rewind_after,
         open_loop: None,
         ensemble: setup.ensemble,
         hysteresis: must.then_some(hello.hysteresis),

@@ -62,6 +62,11 @@ pub struct Args {
     /// may be given several times.
     #[arg(long = "skill-hysteresis", value_name = "SKILL=MARGIN", value_parser = parse_threshold)]
     pub skill_hysteresis: Vec<(String, f32)>,
+    /// Closed loop, MuST: once ρ has not risen for this many control steps while the tool
+    /// is held at the workspace's edge, the tool goes back, suction off, to where the chosen
+    /// skill was taken over, and the model looks again (0: never).
+    #[arg(long, value_name = "STEPS")]
+    pub rewind_after: Option<u64>,
     /// How the models are told the goal: the instruction, or the goal image (the empty
     /// packing tote with the goal corner marked; a model trained with goal images only).
     #[arg(long, value_enum, default_value_t = GoalMode::Language)]

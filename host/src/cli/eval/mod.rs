@@ -49,6 +49,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             thresholds: args.thresholds,
             skill_hysteresis: args.skill_hysteresis,
             control: args.control,
+            rewind_after: args.rewind_after,
         },
         goal_mode: args.goal_mode,
         plots: args.plots,
@@ -81,6 +82,7 @@ fn refuse_flags_of_others(args: &Args) -> anyhow::Result<()> {
                 (!args.skill_hysteresis.is_empty(), "--skill-hysteresis"),
                 (args.goal_mode != GoalMode::Language, "--goal-mode"),
                 (args.control.is_some(), "--control"),
+                (args.rewind_after.is_some(), "--rewind-after"),
             ],
             " is for --policy model or remote; --policy expert runs the plugins' experts",
         ),
@@ -92,7 +94,7 @@ fn refuse_flags_of_others(args: &Args) -> anyhow::Result<()> {
                 (!args.skill_hysteresis.is_empty(), "--skill-hysteresis"),
                 (args.control.is_some(), "--control"),
             ],
-            ": with --policy remote the model and ProGSS are the server's (`must serve`); this run sets only --infer-every, --ensemble and --goal-mode",
+            ": with --policy remote the model and ProGSS are the server's (`must serve`); this run sets only --infer-every, --ensemble, --rewind-after and --goal-mode",
         ),
     };
     match flags.iter().find(|(given, _)| *given) {
