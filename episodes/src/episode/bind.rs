@@ -191,9 +191,8 @@ pub fn bind<'a>(
         infer_every,
         ensemble,
         goal_mode: crate::task::GoalMode::Language,
-        // ρ is MuST's, and a trajectory run open loop is not looked at until its end.
-        rewind_after: rewind_after
-            .filter(|_| model.kind == PolicyKind::Must && open_loop.is_none()),
+        // ρ is MuST's.
+        rewind_after: rewind_after.filter(|_| model.kind == PolicyKind::Must),
         open_loop,
     })
 }

@@ -381,19 +381,21 @@ impl<'s> ModelEpisode<'s> {
                 let previous = self.trajectory.as_ref();
                 self.trajectory = Some(Trajectory::retreat(previous, &view.tool, self.infer_every));
             }
-            Some(hold) => self.trajectory = Some(Trajectory::of_skill(i.actions, hold)),
-            None => {
-                let rewind = self.rewind_after.and_then(|after| {
-                    self.watchdog
-                        .look(&i.inference, &self.names, &view.tool, after)
+            Some(hold) => {
+                let rewind = self.watch(&i.inference, &view.tool);
+                self.trajectory = Some(match rewind {
+                    Some(t) => t,
+                    None => Trajectory::of_skill(i.actions, hold),
                 });
+            }
+            None => {
+                let rewind = self.watch(&i.inference, &view.tool);
                 match rewind {
                     // Stuck: back to where the skill was taken over, and look again there
                     // with no chunk of the stuck ones left.
                     Some(t) => {
                         self.trajectory = Some(t);
                         self.chunks = ChunkBuffer::new(self.ensemble);
-                        self.out.rewinds += 1;
                     }
                     None => {
                         self.trajectory = None;
@@ -416,6 +418,16 @@ impl<'s> ModelEpisode<'s> {
             return Tick::Done(Err(stop));
         }
         self.advance()
+    }
+
+    /// The stall watchdog's reading of a look: the rewind to run instead of the look's
+    /// chunk or trajectory, when the tool is lost.
+    fn watch(&mut self, inference: &Inference, tool: &ToolView) -> Option<Trajectory> {
+        let rewind = self
+            .watchdog
+            .look(inference, &self.names, tool, self.rewind_after?)?;
+        self.out.rewinds += 1;
+        Some(rewind)
     }
 
     /// A task of several sequences: until the tool first touches the object, score the

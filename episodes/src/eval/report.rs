@@ -586,9 +586,9 @@ impl Report {
         if !rewound.is_empty() {
             let _ = writeln!(
                 md,
-                "\nThe watchdog rewound the tool {} times in {} episodes; {} of them completed.",
-                rewound.iter().map(|e| e.rewinds).sum::<usize>(),
+                "\nThe watchdog rewound the tool in {} episodes ({} rewinds); {} of them completed.",
                 rewound.len(),
+                rewound.iter().map(|e| e.rewinds).sum::<usize>(),
                 rewound.iter().filter(|e| e.completed).count()
             );
         }
