@@ -65,6 +65,16 @@ pub const SHIPPED_HYSTERESIS: f32 = 0.0;
 /// and undisturbed episodes (118 of 120) unchanged (docs/experiments.md).
 pub const SHIPPED_REWIND_AFTER: u64 = 300;
 
+/// The stall watchdog's window for `--rewind-after` (`None`: the flag not given, the
+/// shipped window; 0: no watchdog).
+pub fn rewind_window(flag: Option<u64>) -> Option<u64> {
+    match flag {
+        Some(0) => None,
+        Some(n) => Some(n),
+        None => Some(SHIPPED_REWIND_AFTER),
+    }
+}
+
 /// The closed-loop settings a model trained now ships with, and that a model recording
 /// none runs with: a chunk every [`SHIPPED_INFER_EVERY`] steps, ProGSS with
 /// [`SHIPPED_HYSTERESIS`].
@@ -108,11 +118,7 @@ impl LoopSettings {
             skill_hysteresis,
             control: flags.control,
             open_loop: file.open_loop.map(|o| o.waypoint_hold),
-            rewind_after: match flags.rewind_after {
-                Some(0) => None,
-                Some(n) => Some(n),
-                None => Some(SHIPPED_REWIND_AFTER),
-            },
+            rewind_after: rewind_window(flags.rewind_after),
         }
     }
 }

@@ -90,6 +90,8 @@ fn bad_closed_loop_settings_are_named() {
         ("--threshold", "grasp=0.9"),
         ("--threshold", "flip"),
         ("--threshold", "flip=high"),
+        ("--rewind-after", "-5"),
+        ("--rewind-after", "soon"),
     ] {
         let setting = format!("{flag}={value}");
         let e = one_error(&eval_with_task(
@@ -98,6 +100,16 @@ fn bad_closed_loop_settings_are_named() {
         ));
         assert!(e.contains(flag), "{flag} {value}: {e}");
     }
+}
+
+#[test]
+fn a_closed_loop_flag_given_to_the_experts_is_refused() {
+    let task = repo_root().join("tasks/pick-n-pack.toml");
+    let e = one_error(&eval_with_task(
+        &task,
+        &["--policy", "expert", "--rewind-after", "100"],
+    ));
+    assert!(e.contains("--rewind-after") && e.contains("--policy expert"), "{e}");
 }
 
 #[test]

@@ -65,13 +65,8 @@ pub(super) fn evaluate(run: &Run, address: &Address) -> anyhow::Result<Evaluated
         selector: None,
         open_loop: None,
         // The watchdog is the controller's: it runs here, on the served ρ.
-        rewind_after: (kind == engine::PolicyKind::Must)
-            .then(|| match r.overrides.rewind_after {
-                Some(0) => None,
-                Some(n) => Some(n),
-                None => Some(crate::episode::SHIPPED_REWIND_AFTER),
-            })
-            .flatten(),
+        rewind_after: crate::episode::rewind_window(r.overrides.rewind_after)
+            .filter(|_| kind == engine::PolicyKind::Must),
     };
     let closed_loop = served_loop(&hello, &opened, &sequence, kind, &setup);
     let subject = Subject {
