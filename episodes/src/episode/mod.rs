@@ -22,8 +22,7 @@ mod watchdog;
 
 pub use self::bind::{
     Control, LoopOverrides, LoopSettings, SHIPPED_HYSTERESIS, SHIPPED_INFER_EVERY,
-    SHIPPED_REWIND_AFTER, bind, rewind_window,
-    shipped_closed_loop,
+    SHIPPED_REWIND_AFTER, bind, rewind_window, shipped_closed_loop,
 };
 pub use self::disturb::{DisturbKind, Disturbance, Disturbances, Disturbed};
 pub use self::ensemble::ChunkBuffer;

@@ -151,7 +151,15 @@ mod tests {
         let mut w = Watchdog::default();
         for s in 0..100 {
             let rho = (s as f32 * 0.01).min(1.0);
-            assert!(w.look(&look(s * 10, Some("a"), [rho, 0.0]), &seq(), &tool(0.0), 300).is_none());
+            assert!(
+                w.look(
+                    &look(s * 10, Some("a"), [rho, 0.0]),
+                    &seq(),
+                    &tool(0.0),
+                    300
+                )
+                .is_none()
+            );
         }
     }
 
@@ -163,13 +171,23 @@ mod tests {
         w.look(&look(10, Some("b"), [1.0, 0.0]), &seq(), &tool(0.3), 300);
         // Stalled where demonstrations go: slow, not stuck.
         for s in 2..60u64 {
-            let r = w.look(&look(s * 10, Some("b"), [1.0, 0.4]), &seq(), &tool(0.5), 300);
+            let r = w.look(
+                &look(s * 10, Some("b"), [1.0, 0.4]),
+                &seq(),
+                &tool(0.5),
+                300,
+            );
             assert!(r.is_none());
         }
         // At the workspace's edge: stuck.
         let mut fired = None;
         for s in 60..100u64 {
-            let r = w.look(&look(s * 10, Some("b"), [1.0, 0.4]), &seq(), &tool(0.65), 300);
+            let r = w.look(
+                &look(s * 10, Some("b"), [1.0, 0.4]),
+                &seq(),
+                &tool(0.65),
+                300,
+            );
             if let Some(t) = r {
                 fired = Some((s * 10, t));
                 break;
@@ -187,10 +205,16 @@ mod tests {
             end = Some(a.target.pos);
         }
         let end = end.unwrap();
-        assert!((end[0] - 0.3).abs() < 1e-6 && (end[2] - 0.1).abs() < 1e-6, "{end:?}");
+        assert!(
+            (end[0] - 0.3).abs() < 1e-6 && (end[2] - 0.1).abs() < 1e-6,
+            "{end:?}"
+        );
         // Every skill done: the watchdog waits, however long the hold.
         for s in 100..200u64 {
-            assert!(w.look(&look(s * 10, None, [1.0, 1.0]), &seq(), &tool(0.65), 300).is_none());
+            assert!(
+                w.look(&look(s * 10, None, [1.0, 1.0]), &seq(), &tool(0.65), 300)
+                    .is_none()
+            );
         }
     }
 }

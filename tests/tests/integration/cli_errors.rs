@@ -109,7 +109,10 @@ fn a_closed_loop_flag_given_to_the_experts_is_refused() {
         &task,
         &["--policy", "expert", "--rewind-after", "100"],
     ));
-    assert!(e.contains("--rewind-after") && e.contains("--policy expert"), "{e}");
+    assert!(
+        e.contains("--rewind-after") && e.contains("--policy expert"),
+        "{e}"
+    );
 }
 
 #[test]

@@ -125,6 +125,63 @@ fn the_model_reports_what_progss_redid_and_the_baseline_sits_beside_it() {
     assert!(out.join("videos/must-00-top-left.gif").is_file());
 }
 
+/// The shipped MuST on four nudged episodes (seed 7104, one a goal), with the report's
+/// per-episode entries, under `extra` flags.
+fn nudged_must(out: &std::path::Path, extra: &[&str]) -> Vec<serde_json::Value> {
+    let model = repo_root().join("models/default");
+    let args = [
+        &[
+            "eval",
+            "--task",
+            "tasks/pick-n-pack.toml",
+            "--policy",
+            "model",
+            "--model",
+            model.to_str().unwrap(),
+            "--episodes-per-goal",
+            "1",
+            "--seed",
+            "7104",
+            "--disturb",
+            "nudge",
+            "--videos",
+            "0",
+            "--plots",
+            "0",
+            "--out",
+            out.to_str().unwrap(),
+        ][..],
+        extra,
+    ]
+    .concat();
+    let o = must(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    report(out)["episode_results"].as_array().unwrap().clone()
+}
+
+#[test]
+fn the_stall_watchdog_takes_a_lost_push_back_and_the_task_is_then_done() {
+    // On these episodes a learnt push redo drives the tool to the workspace's edge (seen
+    // when they were chosen for this test): the watchdog rewinds it, and an episode that
+    // fails without the watchdog completes with it.
+    let d = tempfile::tempdir().unwrap();
+    let with = nudged_must(&d.path().join("with"), &[]);
+    let without = nudged_must(&d.path().join("without"), &["--rewind-after", "0"]);
+    let saved = with
+        .iter()
+        .zip(&without)
+        .filter(|(w, o)| {
+            w["rewinds"].as_u64().unwrap_or(0) > 0
+                && w["completed"] == true
+                && o["completed"] == false
+        })
+        .count();
+    assert!(saved >= 1, "{with:?}");
+    assert!(without.iter().all(|o| o.get("rewinds").is_none()));
+    let md = std::fs::read_to_string(d.path().join("with/report.md")).unwrap();
+    assert!(md.contains("The watchdog rewound the tool in"), "{md}");
+}
+
 #[test]
 fn collect_records_each_disturbed_run_as_an_episode_of_its_own() {
     let d = tempfile::tempdir().unwrap();
