@@ -32,6 +32,11 @@ impl ChunkBuffer {
         }
     }
 
+    /// Drop every chunk (the tool is taken elsewhere: none of them applies any more).
+    pub fn clear(&mut self) {
+        self.chunks.clear();
+    }
+
     /// Add a chunk predicted at `start`. A chunk from another head (ProGSS moved on to a new
     /// skill) replaces the older ones: a skill's motion is not averaged with the last one's.
     pub fn push(&mut self, start: u64, head: usize, actions: Vec<Action>) {

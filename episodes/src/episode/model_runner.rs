@@ -98,7 +98,6 @@ pub(crate) struct ModelEpisode<'s> {
     /// The goal image the model is shown (rendered once: the goal does not move).
     goal_image: Option<Image>,
     chunks: ChunkBuffer,
-    ensemble: Option<f32>,
     watchdog: Watchdog,
     /// The chunk's clock, held while its suction approach has not gripped.
     guarded: GuardedChunks,
@@ -170,7 +169,6 @@ impl<'s> ModelEpisode<'s> {
             cameras: spec.cameras(),
             goal_image,
             chunks: ChunkBuffer::new(setup.ensemble),
-            ensemble: setup.ensemble,
             watchdog: Watchdog::default(),
             guarded: GuardedChunks::default(),
             trajectory: None,
@@ -381,29 +379,22 @@ impl<'s> ModelEpisode<'s> {
                 let previous = self.trajectory.as_ref();
                 self.trajectory = Some(Trajectory::retreat(previous, &view.tool, self.infer_every));
             }
-            Some(hold) => {
-                let rewind = self.watch(&i.inference, &view.tool);
-                self.trajectory = Some(match rewind {
-                    Some(t) => t,
-                    None => Trajectory::of_skill(i.actions, hold),
-                });
-            }
-            None => {
-                let rewind = self.watch(&i.inference, &view.tool);
-                match rewind {
-                    // Stuck: back to where the skill was taken over, and look again there
-                    // with no chunk of the stuck ones left.
-                    Some(t) => {
-                        self.trajectory = Some(t);
-                        self.chunks = ChunkBuffer::new(self.ensemble);
-                    }
+            open_loop => match self.watch(&i.inference, &view.tool) {
+                // Stuck: back to where the skill was taken over, and look again there with
+                // no chunk of the stuck ones left.
+                Some(rewind) => {
+                    self.trajectory = Some(rewind);
+                    self.chunks.clear();
+                }
+                None => match open_loop {
+                    Some(hold) => self.trajectory = Some(Trajectory::of_skill(i.actions, hold)),
                     None => {
                         self.trajectory = None;
                         self.chunks.push(view.step, i.head, i.actions);
                         self.guarded.restart();
                     }
-                }
-            }
+                },
+            },
         }
         observe(&Seen {
             view: &view,

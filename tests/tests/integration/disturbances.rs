@@ -7,8 +7,9 @@ fn report(out: &std::path::Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap()
 }
 
-/// The experts on pick-n-pack, `per_goal` episodes a goal, disturbed by `kind`.
-fn expert_eval(
+/// Pick-n-pack, `per_goal` episodes a goal, disturbed by `kind`: the experts, unless
+/// `extra` names another policy.
+fn disturbed_eval(
     kind: &str,
     per_goal: &str,
     out: &std::path::Path,
@@ -38,7 +39,7 @@ fn expert_eval(
 fn every_kind_disturbs_every_episode_and_the_experts_recover() {
     let d = tempfile::tempdir().unwrap();
     for kind in ["knock-back", "pre-flipped", "drop", "nudge"] {
-        let r = expert_eval(kind, "1", &d.path().join(kind), &[]);
+        let r = disturbed_eval(kind, "1", &d.path().join(kind), &[]);
         let all = &r["disturbed"];
         assert_eq!(all["drawn"], 4, "{kind}: {all}");
         assert_eq!(
@@ -65,8 +66,8 @@ fn every_kind_disturbs_every_episode_and_the_experts_recover() {
 fn a_disturbed_run_reproduces_and_a_rate_draws_some_episodes() {
     let d = tempfile::tempdir().unwrap();
     let extra = ["--disturb-rate", "0.5"];
-    let a = expert_eval("drop,nudge", "3", &d.path().join("a"), &extra);
-    let b = expert_eval("drop,nudge", "3", &d.path().join("b"), &extra);
+    let a = disturbed_eval("drop,nudge", "3", &d.path().join("a"), &extra);
+    let b = disturbed_eval("drop,nudge", "3", &d.path().join("b"), &extra);
     assert_eq!(a["episode_results"], b["episode_results"]);
     let drawn = a["disturbed"]["drawn"].as_u64().unwrap();
     assert!((1..12).contains(&drawn), "{drawn} of 12 drawn at rate 0.5");
@@ -129,34 +130,20 @@ fn the_model_reports_what_progss_redid_and_the_baseline_sits_beside_it() {
 /// per-episode entries, under `extra` flags.
 fn nudged_must(out: &std::path::Path, extra: &[&str]) -> Vec<serde_json::Value> {
     let model = repo_root().join("models/default");
-    let args = [
-        &[
-            "eval",
-            "--task",
-            "tasks/pick-n-pack.toml",
-            "--policy",
-            "model",
-            "--model",
-            model.to_str().unwrap(),
-            "--episodes-per-goal",
-            "1",
-            "--seed",
-            "7104",
-            "--disturb",
-            "nudge",
-            "--videos",
-            "0",
-            "--plots",
-            "0",
-            "--out",
-            out.to_str().unwrap(),
-        ][..],
-        extra,
-    ]
-    .concat();
-    let o = must(&args);
-    assert!(o.status.success(), "{}", stderr(&o));
-    report(out)["episode_results"].as_array().unwrap().clone()
+    let must_flags = [
+        "--policy",
+        "model",
+        "--model",
+        model.to_str().unwrap(),
+        "--seed",
+        "7104",
+        "--videos",
+        "0",
+        "--plots",
+        "0",
+    ];
+    let r = disturbed_eval("nudge", "1", out, &[&must_flags[..], extra].concat());
+    r["episode_results"].as_array().unwrap().clone()
 }
 
 #[test]
