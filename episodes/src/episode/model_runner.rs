@@ -370,31 +370,29 @@ impl<'s> ModelEpisode<'s> {
                 .push(super::Handover::of(name, &view, object));
         }
         self.follow_ordering(i.inference.chosen.as_deref());
+        // The watchdog reads every look, the all-done ones included (they clear its window).
+        let rewind = self.watch(&i.inference, &view.tool);
         // Open loop, the trajectory runs to its end; closed loop, `infer_every` steps of
         // the chunk.
-        match self.open_loop {
+        match (rewind, self.open_loop) {
+            // Stuck: back to where the skill was taken over, and look again there with no
+            // chunk of the stuck ones left.
+            (Some(rewind), _) => {
+                self.trajectory = Some(rewind);
+                self.chunks.clear();
+            }
             // ProGSS finds every skill done: the cup off, the tool waits clear of the
             // object until the next look.
-            Some(_) if i.inference.chosen.is_none() && !i.inference.progress.is_empty() => {
+            (None, Some(_)) if i.inference.chosen.is_none() && !i.inference.progress.is_empty() => {
                 let previous = self.trajectory.as_ref();
                 self.trajectory = Some(Trajectory::retreat(previous, &view.tool, self.infer_every));
             }
-            open_loop => match self.watch(&i.inference, &view.tool) {
-                // Stuck: back to where the skill was taken over, and look again there with
-                // no chunk of the stuck ones left.
-                Some(rewind) => {
-                    self.trajectory = Some(rewind);
-                    self.chunks.clear();
-                }
-                None => match open_loop {
-                    Some(hold) => self.trajectory = Some(Trajectory::of_skill(i.actions, hold)),
-                    None => {
-                        self.trajectory = None;
-                        self.chunks.push(view.step, i.head, i.actions);
-                        self.guarded.restart();
-                    }
-                },
-            },
+            (None, Some(hold)) => self.trajectory = Some(Trajectory::of_skill(i.actions, hold)),
+            (None, None) => {
+                self.trajectory = None;
+                self.chunks.push(view.step, i.head, i.actions);
+                self.guarded.restart();
+            }
         }
         observe(&Seen {
             view: &view,
