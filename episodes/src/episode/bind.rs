@@ -31,6 +31,9 @@ pub struct LoopSettings {
     /// Closed loop, MuST: steps of standing ρ at the workspace's edge before the stall
     /// watchdog rewinds the tool (`None`: never).
     pub rewind_after: Option<u64>,
+    /// ProGSS: looks in a row a done skill's ρ must read under its lowered θ before it is
+    /// taken up again (1: the paper's rule).
+    pub redo_after: usize,
 }
 
 /// How a model is run (`eval --control`).
@@ -64,6 +67,10 @@ pub const SHIPPED_HYSTERESIS: f32 = 0.0;
 /// tuning seeds it took nudges from 108 to 114 of 118 completed, with drops (104 of 120)
 /// and undisturbed episodes (118 of 120) unchanged (docs/experiments.md).
 pub const SHIPPED_REWIND_AFTER: u64 = 300;
+
+/// Looks in a row a done skill's ρ must read under its lowered θ before ProGSS takes it up
+/// again (`--redo-after`; 1 is the paper's rule).
+pub const SHIPPED_REDO_AFTER: usize = 1;
 
 /// The stall watchdog's window for `--rewind-after` (`None`: the flag not given, the
 /// shipped window; 0: no watchdog).
@@ -99,6 +106,8 @@ pub struct LoopOverrides {
     pub control: Option<Control>,
     /// `--rewind-after`: 0 switches the watchdog off.
     pub rewind_after: Option<u64>,
+    /// `--redo-after`: looks in a row before a done skill is taken up again.
+    pub redo_after: Option<usize>,
 }
 
 impl LoopSettings {
@@ -119,6 +128,7 @@ impl LoopSettings {
             control: flags.control,
             open_loop: file.open_loop.map(|o| o.waypoint_hold),
             rewind_after: rewind_window(flags.rewind_after),
+            redo_after: flags.redo_after.unwrap_or(SHIPPED_REDO_AFTER),
         }
     }
 }
@@ -167,6 +177,7 @@ pub fn bind<'a>(
         skill_hysteresis,
         open_loop,
         rewind_after,
+        redo_after,
         ..
     } = settings;
     // A skill not in this task's sequence keeps no margin here (it cannot be chosen).
@@ -193,7 +204,8 @@ pub fn bind<'a>(
         progress_columns: columns,
         selector: Selector::new(sequence.iter().map(|p| theta_of(p)).collect(), hysteresis)
             .with_margins(sequence.iter().map(|p| margin_of(p)).collect())
-            .with_segments(segment_bounds),
+            .with_segments(segment_bounds)
+            .with_redo_after(redo_after),
         infer_every,
         ensemble,
         goal_mode: crate::task::GoalMode::Language,

@@ -19,6 +19,8 @@ pub fn closed_loop(policy: &ModelPolicy, sequence: &[&Plugin]) -> ClosedLoop {
         infer_every: policy.infer_every,
         open_loop: policy.open_loop,
         rewind_after: policy.rewind_after,
+        redo_after: (must && policy.selector.redo_after() > 1)
+            .then(|| policy.selector.redo_after()),
         ensemble: policy.ensemble,
         hysteresis: must.then(|| policy.selector.hysteresis()),
         skill_hysteresis: if must {

@@ -181,6 +181,9 @@ pub struct ClosedLoop {
     /// The stall watchdog's window, steps (absent: no watchdog).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rewind_after: Option<u64>,
+    /// ProGSS's `--redo-after` looks, where more than one (absent: the paper's rule).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub redo_after: Option<usize>,
 }
 
 /// A file beside the report that shows one episode.
@@ -366,6 +369,9 @@ impl ClosedLoop {
             let _ = write!(d, "; ProGSS θ: {}, hysteresis {h}", thetas.join(", "));
             for (s, m) in &self.skill_hysteresis {
                 let _ = write!(d, " ({s} {m})");
+            }
+            if let Some(n) = self.redo_after {
+                let _ = write!(d, ", a done skill taken up again after {n} looks under θ");
             }
         }
         if let Some(n) = self.rewind_after {

@@ -23,6 +23,12 @@ pub use self::map::{MAP_DIR, SequenceMap};
 /// A skill may carry a margin of its own ([`Selector::with_margins`]): a skill added to a
 /// trained model by `must expand` learns its progress output on a frozen backbone, and its
 /// ρ dips further below θ in the next skill's states than a skill trained with the backbone.
+/// A done skill whose ρ falls this far under its θ is taken up again at the first look,
+/// whatever [`Selector::with_redo_after`] asks: after a knock-back ρ_flip reads about 0.35,
+/// where a done skill's ρ wavering in a later skill's states reads 0.65–0.97 (flip during
+/// pick, pack during push, on the tuning seeds).
+pub const UNDONE_BELOW: f32 = 0.4;
+
 #[derive(Clone, Debug)]
 pub struct Selector {
     thresholds: Vec<f32>,
@@ -39,6 +45,11 @@ pub struct Selector {
     sequences: Option<Arc<(SequenceMap, Vec<Vec<usize>>)>>,
     /// The ordering (index into the map's) the last inference followed.
     ordering: Option<usize>,
+    /// Looks in a row at which a skill before the one chosen last must read under its
+    /// lowered θ before it is taken up again (1: at the first, the paper's rule).
+    redo_after: usize,
+    /// Per position: the looks in a row it has read so, while ranked before the last.
+    below: Vec<usize>,
 }
 
 impl Selector {
@@ -52,7 +63,32 @@ impl Selector {
             last: 0,
             sequences: None,
             ordering: None,
+            redo_after: 1,
+            below: vec![0; n],
         }
+    }
+
+    /// The same, taking a skill before the one chosen last up again only once its ρ has
+    /// read under `θ − margin` at `looks` looks in a row (1: the paper's rule).
+    ///
+    /// Why: a done skill's ρ can waver across its θ from one look to the next in a later
+    /// skill's states, and the plain rule then hands control back at every other look
+    /// (flip and pick, pack and push alternating for hundreds of steps). A world change
+    /// that undoes a skill keeps its ρ down, so it is still redone, a few looks later, and
+    /// one that drops a done skill's ρ [`UNDONE_BELOW`] under its θ at once.
+    ///
+    /// Experimental (`eval --redo-after`): at 5 looks it lifted three MuST draws' main job
+    /// from 330 to 345 of 360 tuning episodes, but lost knock-backs (74 to 65 of 79 held-out
+    /// ones: the one look of pack run after the knock-back, where pick would have run, leaves
+    /// the tool where the flip redo fails); docs/experiments.md.
+    pub fn with_redo_after(mut self, looks: usize) -> Self {
+        self.redo_after = looks.max(1);
+        self
+    }
+
+    /// Looks in a row before a done skill is taken up again.
+    pub fn redo_after(&self) -> usize {
+        self.redo_after
     }
 
     /// The same for a task of several sequences: each choice follows the ordering of the
@@ -151,10 +187,20 @@ impl Selector {
             .enumerate()
             .map(|(rank, &k)| {
                 let theta = self.thresholds[k];
-                if rank < last_rank {
-                    theta - self.margins[k]
+                if rank >= last_rank {
+                    self.below[k] = 0;
+                    return theta;
+                }
+                let lowered = theta - self.margins[k];
+                self.below[k] = if progress[k] < lowered { self.below[k] + 1 } else { 0 };
+                // A deep fall is a world change, taken up at once: the skill running
+                // meanwhile acts on a world it was not shown (a knock-back leaves pick
+                // grasping at a box back on the wall).
+                if self.below[k] >= self.redo_after || progress[k] < theta - UNDONE_BELOW {
+                    lowered
                 } else {
-                    theta
+                    // Not yet under it long enough: still done.
+                    f32::NEG_INFINITY
                 }
             })
             .collect();
@@ -198,6 +244,28 @@ mod tests {
             select(&[0.95, 0.0, 0.0, 0.0], &[0, 1, 2, 3], &[0.9; 4]),
             Some(1)
         );
+    }
+
+    #[test]
+    fn with_redo_after_a_done_skill_must_read_under_theta_at_looks_in_a_row() {
+        // Flip done, pick running: flip's ρ wavers under θ at single looks and stays
+        // passed; under it at three looks in a row, it is taken up again.
+        let mut s = Selector::new(vec![0.97, 0.97], 0.0).with_redo_after(3);
+        assert_eq!(s.select(&[0.99, 0.0]), Some(1));
+        assert_eq!(s.select(&[0.85, 0.1]), Some(1));
+        assert_eq!(s.select(&[0.98, 0.1]), Some(1));
+        assert_eq!(s.select(&[0.85, 0.2]), Some(1));
+        assert_eq!(s.select(&[0.90, 0.2]), Some(1));
+        assert_eq!(s.select(&[0.88, 0.2]), Some(0));
+        // A deep fall (a knock-back) is taken up at the first look.
+        let mut s = Selector::new(vec![0.97, 0.97], 0.0).with_redo_after(3);
+        assert_eq!(s.select(&[0.99, 0.0]), Some(1));
+        assert_eq!(s.select(&[0.35, 0.1]), Some(0));
+        // The paper's rule hands control back at the first dip.
+        let mut plain = Selector::new(vec![0.97, 0.97], 0.0);
+        assert_eq!(plain.select(&[0.99, 0.0]), Some(1));
+        assert_eq!(plain.select(&[0.85, 0.1]), Some(0));
+        assert_eq!(plain.redo_after(), 1);
     }
 
     #[test]

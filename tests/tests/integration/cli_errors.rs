@@ -92,6 +92,8 @@ fn bad_closed_loop_settings_are_named() {
         ("--threshold", "flip=high"),
         ("--rewind-after", "-5"),
         ("--rewind-after", "soon"),
+        ("--redo-after", "0"),
+        ("--redo-after", "often"),
     ] {
         let setting = format!("{flag}={value}");
         let e = one_error(&eval_with_task(
@@ -105,14 +107,16 @@ fn bad_closed_loop_settings_are_named() {
 #[test]
 fn a_closed_loop_flag_given_to_the_experts_is_refused() {
     let task = repo_root().join("tasks/pick-n-pack.toml");
+    for flag in ["--rewind-after", "--redo-after"] {
+        let e = one_error(&eval_with_task(&task, &["--policy", "expert", flag, "5"]));
+        assert!(e.contains(flag) && e.contains("--policy expert"), "{e}");
+    }
+    // The server's ProGSS chooses for a remote policy.
     let e = one_error(&eval_with_task(
         &task,
-        &["--policy", "expert", "--rewind-after", "100"],
+        &["--policy", "remote", "--server", "127.0.0.1:9", "--redo-after", "5"],
     ));
-    assert!(
-        e.contains("--rewind-after") && e.contains("--policy expert"),
-        "{e}"
-    );
+    assert!(e.contains("--redo-after") && e.contains("must serve"), "{e}");
 }
 
 #[test]

@@ -125,6 +125,8 @@ fn served_loop(
     ClosedLoop {
         infer_every: setup.infer_every,
         rewind_after: setup.rewind_after,
+        // The server's ProGSS runs the paper's rule (`--redo-after` is refused for remote).
+        redo_after: None,
         open_loop: None,
         ensemble: setup.ensemble,
         hysteresis: must.then_some(hello.hysteresis),

@@ -67,6 +67,12 @@ pub struct Args {
     /// skill was taken over, and the model looks again (0: never).
     #[arg(long, value_name = "STEPS")]
     pub rewind_after: Option<u64>,
+    /// Experimental. ProGSS, MuST: a skill done before the one running is taken up again
+    /// only once its ρ has read under its θ at this many looks in a row, or has fallen 0.4
+    /// under it (1, the default: at the first look, the paper's rule). At 5 it lifted the
+    /// undisturbed main job of three draws and lost knock-backs (docs/experiments.md)
+    #[arg(long, value_name = "LOOKS", value_parser = numbers::iterations::<usize>)]
+    pub redo_after: Option<usize>,
     /// How the models are told the goal: the instruction, or the goal image (the empty
     /// packing tote with the goal corner marked; a model trained with goal images only).
     #[arg(long, value_enum, default_value_t = GoalMode::Language)]
