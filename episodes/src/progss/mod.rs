@@ -29,6 +29,14 @@ pub use self::map::{MAP_DIR, SequenceMap};
 /// pick, pack during push, on the tuning seeds).
 pub const UNDONE_BELOW: f32 = 0.4;
 
+/// For this many looks after ProGSS first reaches a skill, a done skill before it is taken
+/// up again at the first look under θ, whatever [`Selector::with_redo_after`] asks: a
+/// knock-back as pack begins wants pick and flip at once (pack run a few looks more leaves
+/// the tool where the flip redo fails), while the hand-backs `redo_after` is for go on for
+/// hundreds of steps. At 5 looks of `redo_after` it took the held-out knock-backs from
+/// 65/79 back to 72/79 (the paper's rule: 74/79); docs/experiments.md.
+pub const REDO_GRACE_LOOKS: usize = 3;
+
 #[derive(Clone, Debug)]
 pub struct Selector {
     thresholds: Vec<f32>,
@@ -50,6 +58,10 @@ pub struct Selector {
     redo_after: usize,
     /// Per position: the looks in a row it has read so, while ranked before the last.
     below: Vec<usize>,
+    /// The furthest position chosen yet in this episode, and the looks since it was
+    /// first chosen (`redo_after` waits only past [`REDO_GRACE_LOOKS`] of them).
+    furthest: Option<usize>,
+    since_furthest: usize,
 }
 
 impl Selector {
@@ -65,6 +77,8 @@ impl Selector {
             ordering: None,
             redo_after: 1,
             below: vec![0; n],
+            furthest: None,
+            since_furthest: 0,
         }
     }
 
@@ -75,12 +89,13 @@ impl Selector {
     /// skill's states, and the plain rule then hands control back at every other look
     /// (flip and pick, pack and push alternating for hundreds of steps). A world change
     /// that undoes a skill keeps its ρ down, so it is still redone, a few looks later, and
-    /// one that drops a done skill's ρ [`UNDONE_BELOW`] under its θ at once.
+    /// one that drops a done skill's ρ [`UNDONE_BELOW`] under its θ at once. For the first
+    /// [`REDO_GRACE_LOOKS`] looks after ProGSS first reaches a skill the paper's rule holds.
     ///
     /// Experimental (`eval --redo-after`): at 5 looks it lifted three MuST draws' main job
-    /// from 330 to 345 of 360 tuning episodes, but lost knock-backs (74 to 65 of 79 held-out
-    /// ones: the one look of pack run after the knock-back, where pick would have run, leaves
-    /// the tool where the flip redo fails); docs/experiments.md.
+    /// from 330 to 346 of 360 tuning episodes and from 445 to 464 of 480 held-out ones, with
+    /// the held-out disturbed episodes at 303/318 (305 at the paper's rule); not yet checked
+    /// on fresh seeds, so not the default; docs/experiments.md.
     pub fn with_redo_after(mut self, looks: usize) -> Self {
         self.redo_after = looks.max(1);
         self
@@ -182,6 +197,9 @@ impl Selector {
             .iter()
             .position(|&k| k == self.last)
             .unwrap_or(order.len());
+        // Counting looks since ProGSS first reached the furthest skill chosen yet.
+        self.since_furthest += 1;
+        let in_grace = self.since_furthest <= REDO_GRACE_LOOKS;
         let thresholds: Vec<f32> = order
             .iter()
             .enumerate()
@@ -196,7 +214,7 @@ impl Selector {
                 // A deep fall is a world change, taken up at once: the skill running
                 // meanwhile acts on a world it was not shown (a knock-back leaves pick
                 // grasping at a box back on the wall).
-                if self.below[k] >= self.redo_after || progress[k] < theta - UNDONE_BELOW {
+                if in_grace || self.below[k] >= self.redo_after || progress[k] < theta - UNDONE_BELOW {
                     lowered
                 } else {
                     // Not yet under it long enough: still done.
@@ -205,6 +223,12 @@ impl Selector {
             })
             .collect();
         let chosen = select(progress, &order, &thresholds).map(|r| order[r]);
+        if let Some(c) = chosen
+            && self.furthest.is_none_or(|f| c > f)
+        {
+            self.furthest = Some(c);
+            self.since_furthest = 0;
+        }
         self.last = chosen.unwrap_or(self.thresholds.len());
         chosen
     }
@@ -252,14 +276,22 @@ mod tests {
         // passed; under it at three looks in a row, it is taken up again.
         let mut s = Selector::new(vec![0.97, 0.97], 0.0).with_redo_after(3);
         assert_eq!(s.select(&[0.99, 0.0]), Some(1));
+        // The first looks after pick is reached keep the paper's rule.
+        assert_eq!(s.select(&[0.85, 0.0]), Some(0));
+        for _ in 1..REDO_GRACE_LOOKS {
+            s.select(&[0.99, 0.0]);
+        }
+        assert_eq!(s.select(&[0.99, 0.0]), Some(1));
         assert_eq!(s.select(&[0.85, 0.1]), Some(1));
         assert_eq!(s.select(&[0.98, 0.1]), Some(1));
         assert_eq!(s.select(&[0.85, 0.2]), Some(1));
         assert_eq!(s.select(&[0.90, 0.2]), Some(1));
         assert_eq!(s.select(&[0.88, 0.2]), Some(0));
-        // A deep fall (a knock-back) is taken up at the first look.
+        // A deep fall (a knock-back) is taken up at the first look, past the grace too.
         let mut s = Selector::new(vec![0.97, 0.97], 0.0).with_redo_after(3);
-        assert_eq!(s.select(&[0.99, 0.0]), Some(1));
+        for _ in 0..=REDO_GRACE_LOOKS {
+            assert_eq!(s.select(&[0.99, 0.0]), Some(1));
+        }
         assert_eq!(s.select(&[0.35, 0.1]), Some(0));
         // The paper's rule hands control back at the first dip.
         let mut plain = Selector::new(vec![0.97, 0.97], 0.0);

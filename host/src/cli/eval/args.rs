@@ -69,8 +69,9 @@ pub struct Args {
     pub rewind_after: Option<u64>,
     /// Experimental. ProGSS, MuST: a skill done before the one running is taken up again
     /// only once its ρ has read under its θ at this many looks in a row, or has fallen 0.4
-    /// under it (1, the default: at the first look, the paper's rule). At 5 it lifted the
-    /// undisturbed main job of three draws and lost knock-backs (docs/experiments.md)
+    /// under it, or within 3 looks of ProGSS first reaching a skill (1, the default: at the
+    /// first look, the paper's rule). At 5 it lifted three draws' main job
+    /// (docs/experiments.md)
     #[arg(long, value_name = "LOOKS", value_parser = numbers::iterations::<usize>)]
     pub redo_after: Option<usize>,
     /// How the models are told the goal: the instruction, or the goal image (the empty
