@@ -77,9 +77,7 @@ impl Watchdog {
         let total: f32 = inference.progress.iter().sum();
         self.window.push((step, total));
         // The look `after` steps back is the window's first; ρ since then must have risen.
-        let Some(start) = self.window.iter().rposition(|&(s, _)| s + after <= step) else {
-            return None;
-        };
+        let start = self.window.iter().rposition(|&(s, _)| s + after <= step)?;
         self.window.drain(..start);
         let base = self.window[0].1;
         let best = self.window[1..]

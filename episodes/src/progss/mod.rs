@@ -210,11 +210,18 @@ impl Selector {
                     return theta;
                 }
                 let lowered = theta - self.margins[k];
-                self.below[k] = if progress[k] < lowered { self.below[k] + 1 } else { 0 };
+                self.below[k] = if progress[k] < lowered {
+                    self.below[k] + 1
+                } else {
+                    0
+                };
                 // A deep fall is a world change, taken up at once: the skill running
                 // meanwhile acts on a world it was not shown (a knock-back leaves pick
                 // grasping at a box back on the wall).
-                if in_grace || self.below[k] >= self.redo_after || progress[k] < theta - UNDONE_BELOW {
+                if in_grace
+                    || self.below[k] >= self.redo_after
+                    || progress[k] < theta - UNDONE_BELOW
+                {
                     lowered
                 } else {
                     // Not yet under it long enough: still done.

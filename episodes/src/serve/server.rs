@@ -145,6 +145,7 @@ impl Served {
             infer_every: settings.infer_every as u64,
             ensemble: settings.ensemble,
             hysteresis: settings.hysteresis,
+            redo_after: settings.redo_after as u64,
             goal_image: model.config.goal_image,
         };
         Ok(Box::leak(Box::new(Served {

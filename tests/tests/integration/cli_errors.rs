@@ -114,9 +114,19 @@ fn a_closed_loop_flag_given_to_the_experts_is_refused() {
     // The server's ProGSS chooses for a remote policy.
     let e = one_error(&eval_with_task(
         &task,
-        &["--policy", "remote", "--server", "127.0.0.1:9", "--redo-after", "5"],
+        &[
+            "--policy",
+            "remote",
+            "--server",
+            "127.0.0.1:9",
+            "--redo-after",
+            "5",
+        ],
     ));
-    assert!(e.contains("--redo-after") && e.contains("must serve"), "{e}");
+    assert!(
+        e.contains("--redo-after") && e.contains("must serve"),
+        "{e}"
+    );
 }
 
 #[test]

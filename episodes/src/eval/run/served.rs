@@ -125,8 +125,8 @@ fn served_loop(
     ClosedLoop {
         infer_every: setup.infer_every,
         rewind_after: setup.rewind_after,
-        // The server's ProGSS runs the paper's rule (`--redo-after` is refused for remote).
-        redo_after: None,
+        // The server's ProGSS (`--redo-after` is refused for remote).
+        redo_after: (must && hello.redo_after > 1).then_some(hello.redo_after as usize),
         open_loop: None,
         ensemble: setup.ensemble,
         hysteresis: must.then_some(hello.hysteresis),

@@ -140,6 +140,7 @@ pub fn reply_value(id: Option<u64>, reply: &Reply) -> Value {
                 ("infer_every", Value::from(h.infer_every)),
                 ("ensemble", h.ensemble.map_or(Value::Nil, Value::F32)),
                 ("hysteresis", Value::F32(h.hysteresis)),
+                ("redo_after", Value::from(h.redo_after)),
                 ("goal_image", Value::from(h.goal_image)),
                 ("max_message", Value::from(MAX_MESSAGE as u64)),
             ],

@@ -183,6 +183,9 @@ pub struct Hello {
     pub infer_every: u64,
     pub ensemble: Option<f32>,
     pub hysteresis: f32,
+    /// ProGSS's looks in a row under θ before a done skill is taken up again (1: the
+    /// paper's rule; absent from a server that predates it).
+    pub redo_after: u64,
     pub goal_image: bool,
 }
 
@@ -273,6 +276,35 @@ mod tests {
             };
             assert_eq!(decode_request(&encode(&request_value(&e))), Ok(e));
         }
+    }
+
+    #[test]
+    fn a_hello_carries_the_redo_setting_and_an_older_servers_hello_reads_as_the_papers_rule() {
+        let hello = Hello {
+            server: "must 0".into(),
+            model: "models/default".into(),
+            kind: "must".into(),
+            device: "cpu".into(),
+            skills: vec!["flip".into(), "pick".into()],
+            chunk_len: 50,
+            infer_every: 10,
+            ensemble: None,
+            hysteresis: 0.0,
+            redo_after: 5,
+            goal_image: false,
+        };
+        let v = encode::reply_value(Some(1), &Reply::Hello(hello.clone()));
+        assert_eq!(
+            reply::decode_reply(&encode(&v)),
+            Ok((Some(1), Reply::Hello(hello.clone())))
+        );
+        // A server from before the field.
+        let Value::Map(mut m) = v else { panic!() };
+        m.retain(|(k, _)| k.as_str() != Some("redo_after"));
+        let Ok((_, Reply::Hello(old))) = reply::decode_reply(&encode(&Value::Map(m))) else {
+            panic!("an older hello is read")
+        };
+        assert_eq!(old.redo_after, 1);
     }
 
     #[test]

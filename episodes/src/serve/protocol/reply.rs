@@ -80,6 +80,7 @@ pub fn decode_reply(bytes: &[u8]) -> Checked<(Option<u64>, Reply)> {
         "infer_every",
         "ensemble",
         "hysteresis",
+        "redo_after",
         "goal_image",
         "max_message",
         "session",
@@ -116,6 +117,11 @@ pub fn decode_reply(bytes: &[u8]) -> Checked<(Option<u64>, Reply)> {
             infer_every: f.u64("infer_every")?,
             ensemble: f.get("ensemble").and_then(number),
             hysteresis: f.get("hysteresis").and_then(number).unwrap_or(0.0),
+            redo_after: f
+                .get("redo_after")
+                .map(|_| f.u64("redo_after"))
+                .transpose()?
+                .unwrap_or(1),
             goal_image: f.bool("goal_image")?,
         }),
         "opened" => Reply::Opened(Opened {
