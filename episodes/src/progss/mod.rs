@@ -10,19 +10,6 @@ use std::sync::Arc;
 
 pub use self::map::{MAP_DIR, SequenceMap};
 
-/// ProGSS over one episode, with optional hysteresis: a skill before the one chosen last is
-/// taken up again only when its ρ falls below `θ − hysteresis`, while the one chosen last
-/// and those after it keep their θ. With `hysteresis = 0` this is the paper's rule exactly.
-///
-/// Why: an earlier skill's ρ can sit just under its θ in a later skill's states (pack reads
-/// 0.87–0.92 while push holds the packed object down), and the plain rule then hands control
-/// back and forth every inference. A world change that really undoes a skill (the object
-/// knocked off the wall, dropped out of the tote) drops its ρ far below θ, so it is still
-/// redone.
-///
-/// A skill may carry a margin of its own ([`Selector::with_margins`]): a skill added to a
-/// trained model by `must expand` learns its progress output on a frozen backbone, and its
-/// ρ dips further below θ in the next skill's states than a skill trained with the backbone.
 /// A done skill whose ρ falls this far under its θ is taken up again at the first look,
 /// whatever [`Selector::with_redo_after`] asks: after a knock-back ρ_flip reads about 0.35,
 /// where a done skill's ρ wavering in a later skill's states reads 0.65–0.97 (flip during
@@ -37,6 +24,19 @@ pub const UNDONE_BELOW: f32 = 0.4;
 /// 65/79 back to 72/79 (the paper's rule: 74/79); docs/experiments.md.
 pub const REDO_GRACE_LOOKS: usize = 3;
 
+/// ProGSS over one episode, with optional hysteresis: a skill before the one chosen last is
+/// taken up again only when its ρ falls below `θ − hysteresis`, while the one chosen last
+/// and those after it keep their θ. With `hysteresis = 0` this is the paper's rule exactly.
+///
+/// Why: an earlier skill's ρ can sit just under its θ in a later skill's states (pack reads
+/// 0.87–0.92 while push holds the packed object down), and the plain rule then hands control
+/// back and forth every inference. A world change that really undoes a skill (the object
+/// knocked off the wall, dropped out of the tote) drops its ρ far below θ, so it is still
+/// redone.
+///
+/// A skill may carry a margin of its own ([`Selector::with_margins`]): a skill added to a
+/// trained model by `must expand` learns its progress output on a frozen backbone, and its
+/// ρ dips further below θ in the next skill's states than a skill trained with the backbone.
 #[derive(Clone, Debug)]
 pub struct Selector {
     thresholds: Vec<f32>,
@@ -59,7 +59,9 @@ pub struct Selector {
     /// Per position: the looks in a row it has read so, while ranked before the last.
     below: Vec<usize>,
     /// The furthest position chosen yet in this episode, and the looks since it was
-    /// first chosen (`redo_after` waits only past [`REDO_GRACE_LOOKS`] of them).
+    /// first chosen (`redo_after` waits only past [`REDO_GRACE_LOOKS`] of them). Positions
+    /// are the task's sequence order, so in a task of several sequences the grace follows
+    /// the first listed ordering, not the one ProGSS follows.
     furthest: Option<usize>,
     since_furthest: usize,
 }
@@ -94,8 +96,9 @@ impl Selector {
     ///
     /// Experimental (`eval --redo-after`): at 5 looks it lifted three MuST draws' main job
     /// from 330 to 346 of 360 tuning episodes and from 445 to 464 of 480 held-out ones, with
-    /// the held-out disturbed episodes at 303/318 (305 at the paper's rule); not yet checked
-    /// on fresh seeds, so not the default; docs/experiments.md.
+    /// the held-out disturbed episodes at 303/318 (305 at the paper's rule); on two fresh
+    /// seed sets the gain held (222 against 208 of 240) with the disturbed level. Not the
+    /// default until every shipped figure is remeasured with it; docs/experiments.md.
     pub fn with_redo_after(mut self, looks: usize) -> Self {
         self.redo_after = looks.max(1);
         self
@@ -215,9 +218,9 @@ impl Selector {
                 } else {
                     0
                 };
-                // A deep fall is a world change, taken up at once: the skill running
-                // meanwhile acts on a world it was not shown (a knock-back leaves pick
-                // grasping at a box back on the wall).
+                // Taken up now within the grace, after `redo_after` looks under, or on a deep
+                // fall: a world change, where the skill running meanwhile acts on a world it
+                // was not shown (a knock-back leaves pick grasping at a box on the wall).
                 if in_grace
                     || self.below[k] >= self.redo_after
                     || progress[k] < theta - UNDONE_BELOW
