@@ -69,8 +69,12 @@ pub const SHIPPED_HYSTERESIS: f32 = 0.0;
 pub const SHIPPED_REWIND_AFTER: u64 = 300;
 
 /// Looks in a row a done skill's ρ must read under its lowered θ before ProGSS takes it up
-/// again (`--redo-after`; 1 is the paper's rule).
-pub const SHIPPED_REDO_AFTER: usize = 1;
+/// again (`--redo-after`; 1 is the paper's rule), with a fall of [`crate::progss::UNDONE_BELOW`]
+/// and the first [`crate::progss::REDO_GRACE_LOOKS`] looks of a skill still taken at once. At 5
+/// it lifted three MuST draws from 445 to 464 of 480 held-out episodes (from 330 to 346 of
+/// 360 tuning ones, from 208 to 222 of 240 fresh ones) with the disturbed episodes level
+/// (docs/experiments.md, "The closed loop and ProGSS").
+pub const SHIPPED_REDO_AFTER: usize = 5;
 
 /// The stall watchdog's window for `--rewind-after` (`None`: the flag not given, the
 /// shipped window; 0: no watchdog).

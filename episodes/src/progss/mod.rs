@@ -94,11 +94,11 @@ impl Selector {
     /// one that drops a done skill's ρ [`UNDONE_BELOW`] under its θ at once. For the first
     /// [`REDO_GRACE_LOOKS`] looks after ProGSS first reaches a skill the paper's rule holds.
     ///
-    /// Experimental (`eval --redo-after`): at 5 looks it lifted three MuST draws' main job
-    /// from 330 to 346 of 360 tuning episodes and from 445 to 464 of 480 held-out ones, with
-    /// the held-out disturbed episodes at 303/318 (305 at the paper's rule); on two fresh
-    /// seed sets the gain held (222 against 208 of 240) with the disturbed level. Not the
-    /// default until every shipped figure is remeasured with it; docs/experiments.md.
+    /// The closed loop's default is 5 (`eval --redo-after`, `SHIPPED_REDO_AFTER`): it lifted
+    /// three MuST draws' main job from 330 to 346 of 360 tuning episodes and from 445 to 464
+    /// of 480 held-out ones, with the held-out disturbed episodes at 303/318 (305 at the
+    /// paper's rule); on two fresh seed sets the gain held (222 against 208 of 240) with the
+    /// disturbed level; docs/experiments.md.
     pub fn with_redo_after(mut self, looks: usize) -> Self {
         self.redo_after = looks.max(1);
         self

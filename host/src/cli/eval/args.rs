@@ -67,11 +67,10 @@ pub struct Args {
     /// skill was taken over, and the model looks again (0: never).
     #[arg(long, value_name = "STEPS")]
     pub rewind_after: Option<u64>,
-    /// Experimental. ProGSS, MuST: a skill done before the one running is taken up again
-    /// only once its ρ has read under its θ at this many looks in a row, or has fallen 0.4
-    /// under it, or within 3 looks of ProGSS first reaching a skill (1, the default: at the
-    /// first look, the paper's rule). At 5 it lifted three draws' main job
-    /// (docs/experiments.md)
+    /// ProGSS, MuST: a skill done before the one running is taken up again only once its ρ
+    /// has read under its θ at this many looks in a row, or has fallen 0.4 under it, or
+    /// within 3 looks of ProGSS first reaching a skill [default: 5; 1 is the paper's rule,
+    /// at the first look]
     #[arg(long, value_name = "LOOKS", value_parser = numbers::iterations::<usize>)]
     pub redo_after: Option<usize>,
     /// How the models are told the goal: the instruction, or the goal image (the empty
