@@ -1,44 +1,72 @@
 #!/usr/bin/env bash
-# The recipe of issue 35 under trial (not shipped yet: docs/experiments.md, "Four boxes and
-# goal images"): demonstrations of the four training boxes (the paper's Table III; the
-# bottles stay unseen), a model with the goal-image path trained on both goal modes (half of
-# each batch's rows see the goal image, half the instruction), 2 000 episodes and 20 000
-# steps. Then both goal modes on held-out seeds, per object. Fixed seeds; TRAIN_SEED picks
-# the training draw, POLICIES what to train (default: MuST and the single-head baseline).
-# The best of these models so far (docs/experiments.md) was collected with push's expert
-# aiming 4 cm past the walls (`AIM_GAP = -0.04` in skills/push/src/lib.rs, commit 137f4a3;
-# the shipped models' data used 1.5 cm, which this tree keeps), and is expanded with center
-# by `must expand ... --progress-lr 5e-4`.
+# The four-box, both-goal recipe of issue 35, under trial (not shipped yet: docs/experiments.md,
+# "Four boxes and goal images"). It is scripts/train-default.sh on the four training boxes
+# (cracker box, liquid box, long box, oil tin; the bottles stay unseen, the paper's Table III):
+# 4 000 demonstrations (1 000 a box), each recorded a second time disturbed; MuST and the
+# single head trained on both goal modes (half of each batch's rows see the goal image, half
+# the instruction) for 20 000 steps; both refined on 1 000 four-box knock-back redos; center
+# added to MuST by `must expand`; then both goal modes on held-out seeds, per object.
+#
+# The candidate measured (runs/4box/ on the development VM) was collected with push's
+# expert aiming 4 cm past the corner walls (`AIM_GAP = -0.04` in skills/push/src/lib.rs,
+# commit 137f4a3); this tree's push aims 1.5 cm, as the shipped models' data did, so set it
+# there for the collection to reproduce that data. About 55 min of training on two cores,
+# collection 3 min (over issue 35's 30 minutes). TRAIN_SEED picks the training draw,
+# POLICIES what to train (default: MuST and the single head), MODELS where they go.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
 cargo build --release --workspace
-episodes="${EPISODES:-2000}"
-steps="${STEPS:-20000}"
+must=./target/release/must
 seed="${TRAIN_SEED:-0}"
 objects=cracker-box,liquid-box,long-box,oil-tin
-models="${MODELS:-out/four-boxes}"
-data=data/pick-n-pack-4box-${episodes}p
+models="${MODELS:-runs/4box}"
+data=data/pick-n-pack-4box-4000p-disturbed
+knock_back=data/pick-n-pack-4box-1000p-knock-back
 policies="${POLICIES:-must single-head}"
 mkdir -p "$models"
 start=$(date +%s)
-[ -f "$data/dataset.json" ] || ./target/release/must collect --task tasks/pick-n-pack.toml \
-    --objects "$objects" --episodes "$episodes" --seed 1 --out "$data"
+[ -f "$data/dataset.json" ] || $must collect --task tasks/pick-n-pack.toml --objects "$objects" \
+    --episodes 4000 --seed 1 --disturb knock-back,pre-flipped,drop,drop,nudge,nudge \
+    --disturb-rate 1 --out "$data"
+[ -f "$knock_back/dataset.json" ] || $must collect --task tasks/pick-n-pack.toml \
+    --objects "$objects" --episodes 1000 --seed 11 --disturb knock-back --disturb-rate 1 \
+    --out "$knock_back"
 echo "collection: $(( $(date +%s) - start )) s"
 trained=()
 for policy in $policies; do
     out="$models/$policy-s$seed"
-    rm -rf "$out" "$out.ckpt"
+    rm -rf "$out" "$out.ckpt" "$out.refined"
     start=$(date +%s)
-    ./target/release/must train --data "$data" --out "$out" --policy "$policy" --threads 2 \
-        --steps "$steps" --seed "$seed" --goal-image-rate 0.5 > "$out.log" 2>&1
+    $must train --data "$data" --out "$out" --policy "$policy" --threads 2 --steps 20000 \
+        --seed "$seed" --goal-image-rate 0.5 > "$out.log" 2>&1
     rm -rf "$out.ckpt"
-    echo "$policy: $(( $(date +%s) - start )) s of training"
+    # The knock-back refinement, as scripts/refine-knock-back.sh does it.
+    if [ "$policy" = must ]; then
+        $must finetune --model "$out" --skill flip --with-progress --data "$knock_back" \
+            --steps 12000 --lr 3e-3 --out "$out.refined"
+    else
+        $must finetune --model "$out" --skill all --data "$knock_back" \
+            --steps 12000 --lr 3e-3 --out "$out.refined"
+    fi
+    rm -rf "$out"
+    mv "$out.refined" "$out"
+    echo "$policy: $(( $(date +%s) - start )) s of training and refinement"
     trained+=(--model "$out")
 done
-for mode in language image; do
-    rm -rf "$models/eval-$mode-s$seed"
-    ./target/release/must eval --task tasks/pick-n-pack.toml --policy model "${trained[@]}" \
-        --objects "$objects,bottle-1,bottle-2" --goal-mode "$mode" --episodes-per-goal 10 \
-        --seed 3000 --out "$models/eval-$mode-s$seed" --videos 0 --plots 0
+case " $policies " in
+    *" must "*)
+        rm -rf "$models/default-s$seed"
+        $must expand --model "$models/must-s$seed" --skill center --task tasks/center-n-pack.toml \
+            --out "$models/default-s$seed"
+        ;;
+esac
+for seed_eval in 1000 3000; do
+    for mode in language image; do
+        out="$models/eval-$mode-s$seed-$seed_eval"
+        rm -rf "$out"
+        $must eval --task tasks/pick-n-pack.toml --policy model "${trained[@]}" \
+            --objects "$objects,bottle-1,bottle-2" --goal-mode "$mode" --episodes-per-goal 10 \
+            --seed "$seed_eval" --out "$out" --videos 0 --plots 0
+    done
 done

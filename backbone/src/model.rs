@@ -270,8 +270,13 @@ impl ProgressOutput {
 
     /// Every output token `[B, T, D]` → this skill's progress `[B, 1]`.
     pub fn forward(&self, tokens: &Tensor) -> Tensor {
+        self.logits(tokens).sigmoid()
+    }
+
+    /// The same before the sigmoid.
+    pub fn logits(&self, tokens: &Tensor) -> Tensor {
         let h = self.hidden.forward(&self.pool.forward(tokens)).gelu("none");
-        self.out.forward(&h).sigmoid()
+        self.out.forward(&h)
     }
 }
 

@@ -185,26 +185,44 @@ pub fn train_parts(
                 ))
                 .to_device(device);
                 let want = labels.index_select(0, &idx);
-                let got = match target {
+                // An added skill's own output learns on the logit (binary cross-entropy
+                // on the soft label), a row of the shared head on ρ (L1). Why: at L1 on ρ
+                // the sigmoid passes no gradient once it reads 1.0, and on a backbone
+                // trained on four boxes and both goal modes the new output settled at
+                // ρ_center = 1.0 on every frame (the median of its labels) at any rate and
+                // from any start: center-n-pack 9/40 and 12/40, against 37/40 and 39/40
+                // on the logit (docs/experiments.md).
+                let (loss, l1) = match target {
                     ProgressTarget::Own(i) => {
                         let tokens = cache.tokens.as_ref().expect("cached with tokens");
-                        model.progress_outputs[*i]
+                        let z = model.progress_outputs[*i]
                             .1
                             .module
-                            .forward(&tokens.index_select(0, &idx))
+                            .logits(&tokens.index_select(0, &idx));
+                        let l1 = (z.sigmoid() - &want).abs().mean(Kind::Float);
+                        let bce = z.binary_cross_entropy_with_logits::<Tensor>(
+                            &want,
+                            None,
+                            None,
+                            tch::Reduction::Mean,
+                        );
+                        (bce, l1.detach())
                     }
                     _ => {
                         let pooled = cache.pooled.as_ref().expect("MuST caches the pooled token");
-                        row.as_ref()
+                        let got = row
+                            .as_ref()
                             .expect("built above")
-                            .forward(&pooled.index_select(0, &idx))
+                            .forward(&pooled.index_select(0, &idx));
+                        let l1 = (got - &want).abs().mean(Kind::Float);
+                        (l1.shallow_clone(), l1)
                     }
                 };
-                let loss = (got - want).abs().mean(Kind::Float);
                 opt.zero_grad();
                 loss.backward();
                 opt.step(learning_rate(opts.progress_learning_rate, step, opts.steps));
-                Some(loss.double_value(&[]))
+                // The figure reported (and checked for divergence) is L1 on ρ either way.
+                Some(l1.double_value(&[]))
             }
         };
         let point = LossPoint {

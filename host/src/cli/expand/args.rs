@@ -17,9 +17,7 @@ pub struct Optim {
     #[arg(long, value_parser = numbers::learning_rate)]
     pub lr: Option<f64>,
     /// Peak learning rate of the progress output (same schedule). Default: `--lr` (the
-    /// shipped expansion). A new output pooling every token of a backbone trained on four
-    /// boxes and both goal modes stalled at 3e-3 (L1 0.13) and fits at 5e-4 (0.02):
-    /// docs/experiments.md.
+    /// shipped expansion).
     #[arg(long, value_parser = numbers::learning_rate, value_name = "LR")]
     pub progress_lr: Option<f64>,
     /// Seed of the demonstrations' episodes, the new weights and the batches.
