@@ -192,21 +192,20 @@ pub fn train_parts(
                 // ρ_center = 1.0 on every frame (the median of its labels) at any rate and
                 // from any start: center-n-pack 9/40 and 12/40, against 37/40 and 39/40
                 // on the logit (docs/experiments.md).
-                let (loss, l1) = match target {
+                let (got, bce) = match target {
                     ProgressTarget::Own(i) => {
                         let tokens = cache.tokens.as_ref().expect("cached with tokens");
                         let z = model.progress_outputs[*i]
                             .1
                             .module
                             .logits(&tokens.index_select(0, &idx));
-                        let l1 = (z.sigmoid() - &want).abs().mean(Kind::Float);
                         let bce = z.binary_cross_entropy_with_logits::<Tensor>(
                             &want,
                             None,
                             None,
                             tch::Reduction::Mean,
                         );
-                        (bce, l1.detach())
+                        (z.sigmoid(), Some(bce))
                     }
                     _ => {
                         let pooled = cache.pooled.as_ref().expect("MuST caches the pooled token");
@@ -214,14 +213,15 @@ pub fn train_parts(
                             .as_ref()
                             .expect("built above")
                             .forward(&pooled.index_select(0, &idx));
-                        let l1 = (got - &want).abs().mean(Kind::Float);
-                        (l1.shallow_clone(), l1)
+                        (got, None)
                     }
                 };
+                // The figure reported (and checked for divergence) is L1 on ρ either way.
+                let l1 = (got - &want).abs().mean(Kind::Float);
+                let loss = bce.unwrap_or_else(|| l1.shallow_clone());
                 opt.zero_grad();
                 loss.backward();
                 opt.step(learning_rate(opts.progress_learning_rate, step, opts.steps));
-                // The figure reported (and checked for divergence) is L1 on ρ either way.
                 Some(l1.double_value(&[]))
             }
         };
