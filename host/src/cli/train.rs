@@ -102,8 +102,14 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let Trained {
         action, progress, ..
     } = t;
+    // A resumed run's time and speed are of the steps it took, which the line must say.
+    let this_run = if t.ran < t.steps {
+        format!("the last {} of them in this run, ", t.ran)
+    } else {
+        String::new()
+    };
     println!(
-        "trained {} for {} steps in {:.0}s ({:.0} samples/s): action L1 {action:.4}, progress L1 {progress:.4} (last 50 steps)",
+        "trained {} for {} steps ({this_run}{:.0}s, {:.0} samples/s): action L1 {action:.4}, progress L1 {progress:.4} (last 50 steps)",
         t.policy.name(),
         t.steps,
         t.secs,

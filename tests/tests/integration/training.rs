@@ -214,6 +214,13 @@ fn a_killed_run_keeps_its_last_checkpoint_and_resumes() {
     let o = must(&args(true).iter().map(String::as_str).collect::<Vec<_>>());
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stderr(&o).contains("resuming from"), "{}", stderr(&o));
+    // Its summary gives the whole run's steps and says which of them this run took (its
+    // time and speed are of those alone).
+    let said = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        said.contains("for 60 steps (the last 51 of them in this run, "),
+        "{said}"
+    );
     // The loss history is the whole run's: every step, the first nine as the killed run
     // logged them (the same seed and data give the same first steps as a run not killed).
     let losses = must::train::read_loss_csv(&out).unwrap();
@@ -228,6 +235,7 @@ fn a_killed_run_keeps_its_last_checkpoint_and_resumes() {
     uninterrupted[at] = whole.to_str().unwrap().into();
     let o = must(&uninterrupted.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(o.status.success(), "{}", stderr(&o));
+    assert!(!String::from_utf8_lossy(&o.stdout).contains("in this run"));
     // The resumed run is the uninterrupted one bit for bit (Adam's moments were saved with
     // the checkpoint): its loss history, its weight average and its last raw weights.
     let whole_losses = must::train::read_loss_csv(&whole).unwrap();

@@ -59,6 +59,9 @@ pub struct Trained {
     pub policy: PolicyKind,
     /// Steps in the loss history (a resumed run's include those before it).
     pub steps: usize,
+    /// Steps this run took (fewer than `steps` when it resumed a checkpoint).
+    pub ran: usize,
+    /// Of this run's steps.
     pub secs: f64,
     /// Of this run's steps.
     pub samples_per_s: f64,
@@ -130,6 +133,7 @@ pub fn run(r: &Request, registry: &Registry) -> anyhow::Result<Trained> {
     Ok(Trained {
         policy: r.policy,
         steps: losses.len(),
+        ran: ran as usize,
         secs,
         samples_per_s: ran as f64 * r.batch_size as f64 / secs,
         action: mean(&|p| p.action),
