@@ -14,6 +14,7 @@ mod report;
 pub mod run;
 pub mod sequences;
 pub mod stats;
+mod text;
 pub mod video;
 
 pub use self::compare::{Comparison as Pooled, compare};

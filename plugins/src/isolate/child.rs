@@ -12,7 +12,7 @@ use std::sync::atomic::{AtomicI32, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use super::remote::Limits;
+use super::pool::Limits;
 use super::wire::{self, Reader, Request, Writer};
 use super::zygote::{CallPage, Zygote, describe_status};
 use crate::{FaultKind, PluginFault};

@@ -7,11 +7,14 @@
 //! - [`serve`] is the child's side: the plugin-host mode of the `must` process;
 //! - [`child`] is a child as the host sees it: its process, a connection for each of its
 //!   plugins, and the faults that name the plugin;
-//! - [`remote`] keeps the children and gives [`RemoteSkill`], a drop-in for an in-process
+//! - [`pool`] checks each plugin file once and keeps the children started ahead for an
+//!   episode's plugins;
+//! - [`remote`] is [`RemoteSkill`], an instance in a child, a drop-in for an in-process
 //!   skill;
 //! - [`wire`] is the bytes between them.
 
 mod child;
+mod pool;
 mod remote;
 mod serve;
 pub mod wire;
@@ -20,7 +23,8 @@ mod zygote;
 use std::sync::{Arc, OnceLock};
 
 pub use self::child::Hello;
-pub use self::remote::{ChildPool, Limits, RemoteSkill, instantiate_group, prestart_group};
+pub use self::pool::{ChildPool, Limits, instantiate_group, prestart_group};
+pub use self::remote::RemoteSkill;
 pub use self::zygote::describe_status;
 
 /// Which plugins run out of process.
