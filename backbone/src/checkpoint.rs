@@ -109,13 +109,23 @@ pub fn load(dir: &Path, device: Device) -> Result<(Model, ModelFile), Checkpoint
         let shared = file.skills[..file.skills.len() - own.len()].to_vec();
         Model::with_own_progress(file.config.clone(), shared, &own, device)
     };
+    for name in file.overriding_progress() {
+        if kind != crate::PolicyKind::Must {
+            return Err(err(&toml_path, "only a MuST model has progress outputs"));
+        }
+        model.add_progress_override(&name);
+    }
     load_part(&mut model.backbone.vs, &dir.join(part_file("backbone")))?;
     let fp = fingerprint(&model.backbone.vs);
     file.check_backbone(dir, &fp)?;
     if let Some(p) = model.progress.as_mut() {
         load_part(&mut p.vs, &dir.join(part_file("progress")))?;
     }
-    for (name, p) in model.progress_outputs.iter_mut() {
+    for (name, p) in model
+        .progress_outputs
+        .iter_mut()
+        .chain(model.progress_overrides.iter_mut())
+    {
         load_part(&mut p.vs, &dir.join("progress").join(part_file(name)))?;
     }
     for (name, head) in model.heads.iter_mut() {
@@ -143,14 +153,18 @@ pub fn save_with(
 ) -> anyhow::Result<()> {
     let write = |tmp: &Path| -> anyhow::Result<()> {
         atomic_fs::create_dir(&tmp.join("heads"))?;
-        if !model.progress_outputs.is_empty() {
+        if !model.progress_outputs.is_empty() || !model.progress_overrides.is_empty() {
             atomic_fs::create_dir(&tmp.join("progress"))?;
         }
         model.backbone.vs.save(tmp.join(part_file("backbone")))?;
         if let Some(p) = &model.progress {
             p.vs.save(tmp.join(part_file("progress")))?;
         }
-        for (n, p) in &model.progress_outputs {
+        for (n, p) in model
+            .progress_outputs
+            .iter()
+            .chain(&model.progress_overrides)
+        {
             p.vs.save(tmp.join("progress").join(part_file(n)))?;
         }
         for (n, h) in &model.heads {

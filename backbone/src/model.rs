@@ -317,6 +317,10 @@ pub struct Model {
     /// Progress outputs of their own, for the skills added after the backbone was trained
     /// (`must expand`), in `skills` order after the shared head's skills.
     pub progress_outputs: Vec<(String, Part<ProgressOutput>)>,
+    /// Progress outputs of their own read in place of the shared head's rows of skills
+    /// trained with the backbone (`must finetune --own-progress`); those rows stay as they
+    /// were trained, unread.
+    pub progress_overrides: Vec<(String, Part<ProgressOutput>)>,
     /// Action heads by name, in `skills` order (`all` for a single-head model).
     pub heads: Vec<(String, Part<ActionHead>)>,
 }
@@ -361,6 +365,7 @@ impl Model {
             backbone,
             progress,
             progress_outputs: Vec::new(),
+            progress_overrides: Vec::new(),
             heads,
         }
     }
@@ -399,6 +404,30 @@ impl Model {
         self.progress_outputs.push((name.to_string(), progress));
     }
 
+    /// Give a skill of the shared progress head a progress output of its own (every token,
+    /// as an added skill's), read in place of its shared row from now on. Nothing that
+    /// exists changes. `tch::manual_seed` before this fixes the new weights.
+    pub fn add_progress_override(&mut self, name: &str) {
+        let shared = self.skills.len() - self.progress_outputs.len();
+        assert!(
+            self.progress.is_some() && self.skills[..shared].iter().any(|s| s == name),
+            "only a skill of the shared progress head can have its row overridden"
+        );
+        assert!(
+            self.override_index(name).is_none(),
+            "`{name}` already has a progress output of its own"
+        );
+        let device = self.device();
+        let config = &self.config;
+        let progress = Part::new(device, |p| ProgressOutput::new(p, config));
+        self.progress_overrides.push((name.to_string(), progress));
+    }
+
+    /// Index into `progress_overrides` of a shared skill's own progress output, if any.
+    pub fn override_index(&self, name: &str) -> Option<usize> {
+        self.progress_overrides.iter().position(|(n, _)| n == name)
+    }
+
     /// Replace a skill's action head with a freshly initialised one reading every token
     /// (`expand --force`).
     pub fn reset_head(&mut self, index: usize) {
@@ -433,7 +462,21 @@ impl Model {
     /// the own outputs of skills a task does not run.
     pub fn progress_upto(&self, tokens: &Tensor, columns: usize) -> Option<Tensor> {
         let readouts = self.backbone.module.readouts_of(tokens);
-        let shared = self.progress.as_ref()?.module.forward(&readouts);
+        let mut shared = self.progress.as_ref()?.module.forward(&readouts);
+        if !self.progress_overrides.is_empty() {
+            let mut columns: Vec<Tensor> = (0..shared.size()[1])
+                .map(|i| shared.narrow(1, i, 1))
+                .collect();
+            for (name, p) in &self.progress_overrides {
+                let i = self
+                    .skills
+                    .iter()
+                    .position(|s| s == name)
+                    .expect("an override names a skill");
+                columns[i] = p.module.forward(tokens);
+            }
+            shared = Tensor::cat(&columns, 1);
+        }
         let own = columns.saturating_sub(shared.size()[1] as usize);
         if own == 0 {
             return Some(shared);
@@ -499,6 +542,9 @@ impl Model {
                 Model::new(self.config.clone(), self.kind, self.skills.clone(), device)
             }
         };
+        for (name, _) in &self.progress_overrides {
+            copy.add_progress_override(name);
+        }
         copy.backbone.module.pick_stem.channels_last = self.backbone.module.pick_stem.channels_last;
         copy.backbone.module.pack_stem.channels_last = self.backbone.module.pack_stem.channels_last;
         for ((_, mine), (_, theirs)) in copy.heads.iter_mut().zip(&self.heads) {
@@ -518,7 +564,11 @@ impl Model {
         if let Some(p) = &mut self.progress {
             v.push(("progress".to_string(), &mut p.vs));
         }
-        for (n, p) in &mut self.progress_outputs {
+        for (n, p) in self
+            .progress_outputs
+            .iter_mut()
+            .chain(self.progress_overrides.iter_mut())
+        {
             v.push((format!("progress/{n}"), &mut p.vs));
         }
         for (n, h) in &mut self.heads {
@@ -533,7 +583,7 @@ impl Model {
         if let Some(p) = &self.progress {
             v.push(("progress".to_string(), &p.vs));
         }
-        for (n, p) in &self.progress_outputs {
+        for (n, p) in self.progress_outputs.iter().chain(&self.progress_overrides) {
             v.push((format!("progress/{n}"), &p.vs));
         }
         for (n, h) in &self.heads {

@@ -22,6 +22,14 @@ pub fn native_of(model: &Model) -> NativeModel {
             .iter()
             .map(|(n, p)| weights_of(&p.vs, n))
             .collect(),
+        overrides: model
+            .progress_overrides
+            .iter()
+            .map(|(n, p)| {
+                let column = model.skills.iter().position(|s| s == n).expect("a skill");
+                (weights_of(&p.vs, n), column)
+            })
+            .collect(),
         heads: model
             .heads
             .iter()
@@ -308,6 +316,8 @@ mod tests {
             crate::Model::new(cfg.clone(), crate::PolicyKind::Must, skills, Device::Cpu);
         // An added skill: its head reads every token, its progress is an output of its own.
         model.add_skill("center");
+        // A shared skill whose progress is read from an output of its own.
+        model.add_progress_override("pick");
         let native = native_of(&model);
         for b in [1, 2] {
             let obs = Observation::synthetic(&cfg, b);
@@ -341,5 +351,38 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// An override replaces its skill's column and nothing else: every other column is
+    /// the shared head's (or an added skill's) number, bit for bit, in tch and in the engine.
+    #[test]
+    fn an_override_replaces_its_column_alone() {
+        tch::manual_seed(12);
+        let cfg = ModelConfig::small();
+        let skills = ["flip", "pick", "pack"].map(String::from).to_vec();
+        let mut model =
+            crate::Model::new(cfg.clone(), crate::PolicyKind::Must, skills, Device::Cpu);
+        model.add_skill("center");
+        let obs = Observation::synthetic(&cfg, 2);
+        let before = tch::no_grad(|| model.forward_all(&obs)).progress.unwrap();
+        let native_before = native_of(&model).forward_all(&obs).progress.unwrap();
+        model.add_progress_override("flip");
+        let after = tch::no_grad(|| model.forward_all(&obs)).progress.unwrap();
+        let native_after = native_of(&model).forward_all(&obs).progress.unwrap();
+        let tokens = tch::no_grad(|| model.backbone.module.forward_tokens(&obs));
+        let own = tch::no_grad(|| model.progress_overrides[0].1.module.forward(&tokens));
+        assert!(
+            after.narrow(1, 0, 1).equal(&own),
+            "flip reads its own output"
+        );
+        assert!(!after.narrow(1, 0, 1).equal(&before.narrow(1, 0, 1)));
+        assert!(after.narrow(1, 1, 3).equal(&before.narrow(1, 1, 3)));
+        assert!(
+            native_after
+                .narrow(1, 1, 3)
+                .equal(&native_before.narrow(1, 1, 3))
+        );
+        let diff = (&native_after - &after).abs().max().double_value(&[]);
+        assert!(diff < 1e-4, "the engine's override differs by {diff}");
     }
 }

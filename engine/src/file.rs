@@ -145,8 +145,14 @@ impl Origin {
 pub enum ProgressPart {
     /// A row of the progress head trained with the backbone (`progress.safetensors`).
     Shared,
-    /// Its own pool and output (`progress/<skill>.safetensors`).
+    /// Its own pool and output (`progress/<skill>.safetensors`): a skill added after the
+    /// backbone was trained.
     Own,
+    /// Its own pool and output (`progress/<skill>.safetensors`) read in place of its row of
+    /// the shared head, which stays in `progress.safetensors` as trained and is not read: a
+    /// skill trained with the backbone whose progress was refined on every token
+    /// (`must finetune --own-progress`).
+    Override,
 }
 
 /// What `model.toml` records about one skill's progress output.
@@ -333,13 +339,20 @@ impl ModelFile {
 
     /// The skills whose progress outputs are their own parts, in `skills` order.
     pub fn own_progress(&self) -> Vec<String> {
+        self.progress_parts(ProgressPart::Own)
+    }
+
+    /// The shared head's skills whose own outputs are read in place of their rows, in
+    /// `skills` order.
+    pub fn overriding_progress(&self) -> Vec<String> {
+        self.progress_parts(ProgressPart::Override)
+    }
+
+    /// The skills whose progress output is `part`, in `skills` order.
+    fn progress_parts(&self, part: ProgressPart) -> Vec<String> {
         self.skills
             .iter()
-            .filter(|s| {
-                self.progress
-                    .get(*s)
-                    .is_some_and(|e| e.part == ProgressPart::Own)
-            })
+            .filter(|s| self.progress.get(*s).is_some_and(|e| e.part == part))
             .cloned()
             .collect()
     }

@@ -65,6 +65,11 @@ impl Weights {
         })
     }
 
+    /// The file they came from (or are named after).
+    pub fn file(&self) -> &Path {
+        &self.file
+    }
+
     /// Tensors held in memory (a model being trained), named as its file would name them.
     pub fn of(
         file: impl Into<PathBuf>,

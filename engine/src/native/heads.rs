@@ -158,6 +158,8 @@ pub struct NativeModel {
     backbone: NativeBackbone,
     readouts: usize,
     progress: Vec<Progress>,
+    /// Own outputs read in place of the shared head's columns (`ProgressPart::Override`).
+    overrides: Vec<(Progress, usize)>,
     heads: Vec<Head>,
 }
 
@@ -171,21 +173,40 @@ impl NativeModel {
             mut backbone,
             progress,
             own_progress,
+            overrides,
             heads,
         } = parts;
         let native_backbone = NativeBackbone::load(&mut backbone, cfg)?;
         backbone.finish()?;
         let mut all = Vec::new();
+        let mut shared_columns = 0;
         if let Some((w, skills)) = progress {
             all.push(Progress::shared(w, skills, cfg)?);
+            shared_columns = skills;
         }
         for w in own_progress {
             all.push(Progress::own(w, cfg)?);
         }
+        let overrides = overrides
+            .into_iter()
+            .map(|(w, column)| {
+                let file = w.file().to_path_buf();
+                if column >= shared_columns {
+                    return Err(crate::file::err(
+                        &file,
+                        format!(
+                            "overrides progress column {column}, but the shared head has {shared_columns}"
+                        ),
+                    ));
+                }
+                Ok((Progress::own(w, cfg)?, column))
+            })
+            .collect::<Result<_, CheckpointError>>()?;
         Ok(NativeModel {
             backbone: native_backbone,
             readouts: cfg.readouts as usize,
             progress: all,
+            overrides,
             heads: heads
                 .into_iter()
                 .map(|(w, reads)| Head::load(w, reads, cfg))
@@ -256,17 +277,28 @@ impl NativeModel {
             .map(move |sample| (sample, &sample[(t - readouts) * d..]))
     }
 
-    /// The outputs of `parts`, in turn, for each sample: `[B, columns]`, row-major.
+    /// The outputs of `parts`, in turn, for each sample: `[B, columns]`, row-major, with
+    /// each override's output in place of its shared column.
     fn progress_rows(&self, tokens: &[f32], parts: &[&Progress]) -> Vec<f32> {
         let mut out = Vec::new();
         for (sample, readouts) in self.samples(tokens) {
+            let start = out.len();
             for p in parts {
-                let pooled = p.pool.forward(if p.tokens { sample } else { readouts });
-                let mut y = dense(&pooled, p.hidden.as_ref(), &p.out);
-                kernels::sigmoid_all(&mut y);
-                out.extend(y);
+                out.extend(Self::progress_part(p, sample, readouts));
+            }
+            for (p, column) in &self.overrides {
+                let y = Self::progress_part(p, sample, readouts);
+                out[start + column] = y[0];
             }
         }
         out
+    }
+
+    /// One part's outputs for one sample, through the sigmoid.
+    fn progress_part(p: &Progress, sample: &[f32], readouts: &[f32]) -> Vec<f32> {
+        let pooled = p.pool.forward(if p.tokens { sample } else { readouts });
+        let mut y = dense(&pooled, p.hidden.as_ref(), &p.out);
+        kernels::sigmoid_all(&mut y);
+        y
     }
 }

@@ -17,6 +17,8 @@ pub struct Parts {
     pub progress: Option<(Weights, usize)>,
     /// The own progress outputs of skills added later, in `skills` order.
     pub own_progress: Vec<Weights>,
+    /// Own progress outputs read in place of shared-head columns, each with its column.
+    pub overrides: Vec<(Weights, usize)>,
     /// The action heads in `skills` order (one, `all`, for a single-head model), each with
     /// what it reads.
     pub heads: Vec<(Weights, HeadInput)>,
@@ -53,14 +55,24 @@ impl NativeModel {
             )),
             PolicyKind::SingleHead => None,
         };
+        let own_part = |name: &str| Weights::read(&dir.join("progress").join(part_file(name)));
         let own_progress = own
             .iter()
-            .map(|name| Weights::read(&dir.join("progress").join(part_file(name))))
+            .map(|name| own_part(name))
             .collect::<Result<_, _>>()?;
+        let overrides = file
+            .overriding_progress()
+            .iter()
+            .map(|name| {
+                let column = file.skills.iter().position(|s| s == name).expect("a skill");
+                Ok((own_part(name)?, column))
+            })
+            .collect::<Result<_, CheckpointError>>()?;
         let parts = Parts {
             backbone,
             progress,
             own_progress,
+            overrides,
             heads,
         };
         Ok((NativeModel::from_parts(&file.config, parts)?, file))

@@ -71,14 +71,19 @@ fn small_expansion(dir: &Path) -> PathBuf {
 
 /// Mean action loss of the first and last `n` logged steps of a run's `loss.csv`.
 fn first_and_last_loss(dir: &Path, n: usize) -> (f64, f64) {
+    first_and_last(dir, 1, n)
+}
+
+/// Mean of `loss.csv`'s `column` (1: action, 2: progress) over its first and last `n` rows.
+fn first_and_last(dir: &Path, column: usize, n: usize) -> (f64, f64) {
     let csv = std::fs::read_to_string(dir.join("loss.csv")).unwrap();
-    let action: Vec<f64> = csv
+    let values: Vec<f64> = csv
         .lines()
         .skip(1)
-        .map(|l| l.split(',').nth(1).unwrap().parse().unwrap())
+        .map(|l| l.split(',').nth(column).unwrap().parse().unwrap())
         .collect();
     let mean = |s: &[f64]| s.iter().sum::<f64>() / s.len() as f64;
-    (mean(&action[..n]), mean(&action[action.len() - n..]))
+    (mean(&values[..n]), mean(&values[values.len() - n..]))
 }
 
 fn model_toml(dir: &Path) -> toml::Table {
@@ -272,6 +277,82 @@ fn finetuning_one_skill_changes_only_its_head_and_its_progress_row() {
     assert_eq!(origin.made, backbone::Made::Finetuned);
     assert_eq!(origin.previous.unwrap().made, backbone::Made::Trained);
     assert_eq!(fb.progress["pick"].origin.made, backbone::Made::Finetuned);
+}
+
+#[test]
+fn an_own_progress_output_replaces_a_shared_row_and_nothing_else() {
+    // `finetune --own-progress`: flip's progress is learnt afresh over every token and read
+    // in place of its row of the shared head, which is kept as it was.
+    let source = repo_root().join("models/default");
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("own");
+    ok(&[
+        "finetune",
+        "--model",
+        source.to_str().unwrap(),
+        "--skill",
+        "flip",
+        "--own-progress",
+        "--episodes",
+        "3",
+        "--steps",
+        "80",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let (old, new) = (tensors(&source), tensors(&out));
+    let added: Vec<_> = new.keys().filter(|k| !old.contains_key(*k)).collect();
+    assert!(
+        !added.is_empty()
+            && added
+                .iter()
+                .all(|k| k.starts_with("progress/flip.safetensors:")),
+        "{added:?}"
+    );
+    for (name, t) in &old {
+        if !name.starts_with("heads/flip.safetensors:") {
+            assert!(same(t, &new[name]), "{name} changed");
+        }
+    }
+    let toml = model_toml(&out);
+    assert_eq!(toml["progress"]["flip"]["part"].as_str(), Some("override"));
+    assert_eq!(toml["progress"]["pick"]["part"].as_str(), Some("shared"));
+    let (first, last) = first_and_last(&out, 2, 10);
+    assert!(last < first, "flip's progress loss {first} -> {last}");
+
+    // Every other column reads as before; flip's is the new output's, in tch and engine.
+    let (a, _) = backbone::load(&source, Device::Cpu).unwrap();
+    let (b, _) = backbone::load(&out, Device::Cpu).unwrap();
+    let (engine, _) = backbone::native::NativeModel::load(&out).unwrap();
+    tch::manual_seed(4);
+    let obs = Observation::synthetic(&ModelConfig::small(), 3);
+    let (pa, pb) = tch::no_grad(|| {
+        (
+            a.forward_all(&obs).progress.unwrap(),
+            b.forward_all(&obs).progress.unwrap(),
+        )
+    });
+    assert!(same(&pa.narrow(1, 1, 4), &pb.narrow(1, 1, 4)));
+    assert!(!same(&pa.narrow(1, 0, 1), &pb.narrow(1, 0, 1)));
+    use backbone::native::ModelPasses;
+    let pe = engine.forward_all(&obs).progress.unwrap();
+    assert!((&pe - &pb).abs().max().double_value(&[]) < 1e-4);
+
+    // It is given once; after that it is refined where it lives.
+    let e = refused(&[
+        "finetune",
+        "--model",
+        out.to_str().unwrap(),
+        "--skill",
+        "flip",
+        "--own-progress",
+        "--out",
+        dir.path().join("again").to_str().unwrap(),
+    ]);
+    assert!(
+        e.contains("already has a progress output of its own"),
+        "{e}"
+    );
 }
 
 #[test]

@@ -22,6 +22,8 @@ pub enum ProgressTarget {
     Keep,
     /// The skill's own progress output (`model.progress_outputs[i]`).
     Own(usize),
+    /// A shared skill's own output read in place of its row (`model.progress_overrides[i]`).
+    Override(usize),
     /// Row `i` of the shared progress head, reading its frozen pooled token.
     SharedRow(usize),
 }
@@ -148,6 +150,7 @@ pub fn train_parts(
     let mut progress_opt = match targets.progress {
         ProgressTarget::Keep => None,
         ProgressTarget::Own(i) => Some(Adam::new(&model.progress_outputs[i].1.vs)),
+        ProgressTarget::Override(i) => Some(Adam::new(&model.progress_overrides[i].1.vs)),
         ProgressTarget::SharedRow(_) => Some(Adam::new(&row.as_ref().expect("built above").vs)),
     };
     // The head and the progress output draw their batches from streams of their own.
@@ -192,13 +195,15 @@ pub fn train_parts(
                 // ρ_center = 1.0 on every frame (the median of its labels) at any rate and
                 // from any start: center-n-pack 9/40 and 12/40, against 37/40 and 39/40
                 // on the logit (docs/experiments.md).
-                let (got, bce) = match target {
-                    ProgressTarget::Own(i) => {
+                let own = match target {
+                    ProgressTarget::Own(i) => Some(&model.progress_outputs[*i].1),
+                    ProgressTarget::Override(i) => Some(&model.progress_overrides[*i].1),
+                    _ => None,
+                };
+                let (got, bce) = match own {
+                    Some(own) => {
                         let tokens = cache.tokens.as_ref().expect("cached with tokens");
-                        let z = model.progress_outputs[*i]
-                            .1
-                            .module
-                            .logits(&tokens.index_select(0, &idx));
+                        let z = own.module.logits(&tokens.index_select(0, &idx));
                         let bce = z.binary_cross_entropy_with_logits::<Tensor>(
                             &want,
                             None,
@@ -207,7 +212,7 @@ pub fn train_parts(
                         );
                         (z.sigmoid(), Some(bce))
                     }
-                    _ => {
+                    None => {
                         let pooled = cache.pooled.as_ref().expect("MuST caches the pooled token");
                         let got = row
                             .as_ref()

@@ -30,8 +30,21 @@ pub const DEMO_PERTURBATION: Perturbation = Perturbation {
 pub enum Mode {
     /// Add a skill the model lacks (with `force`, train a skill it has afresh).
     Expand { force: bool },
-    /// Refine a skill the model has; with `with_progress` its progress output too.
-    Finetune { with_progress: bool },
+    /// Refine a skill the model has, and what of its progress output.
+    Finetune { progress: ProgressRefinement },
+}
+
+/// What `must finetune` does to the skill's progress output.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ProgressRefinement {
+    /// Leave it as it is.
+    Keep,
+    /// Refine it where it lives: its own output, or its row of the shared head
+    /// (`--with-progress`).
+    Refine,
+    /// Give a skill of the shared head a fresh output of its own over every token, read in
+    /// place of its row from now on (`--own-progress`).
+    Own,
 }
 
 /// Where the demonstrations come from.
@@ -106,6 +119,18 @@ fn check(
             "{model}: the model has no head for `{}`; add it with `must expand`",
             req.skill
         ),
+        Mode::Finetune {
+            progress: ProgressRefinement::Own,
+        } if file
+            .progress
+            .get(req.skill)
+            .is_some_and(|e| e.part != ProgressPart::Shared) =>
+        {
+            anyhow::bail!(
+                "{model}: `{}` already has a progress output of its own; refine it with --with-progress",
+                req.skill
+            )
+        }
         _ => {}
     }
     plugin.check_head_shape(
@@ -155,9 +180,11 @@ fn check_single_head(req: &Request, file: &ModelFile, task: Option<&Task>) -> an
             "{model}: a single-head model has no skill heads to add to; retrain it with `must train --policy single-head`"
         ),
         Mode::Finetune {
-            with_progress: true,
+            progress: ProgressRefinement::Refine | ProgressRefinement::Own,
         } => {
-            anyhow::bail!("{model}: a single-head model has no progress head; drop --with-progress")
+            anyhow::bail!(
+                "{model}: a single-head model has no progress head; drop --with-progress and --own-progress"
+            )
         }
         Mode::Finetune { .. } => {}
     }
@@ -273,8 +300,10 @@ pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64) + Send) -> anyhow
     tch::manual_seed(req.opts.seed as i64);
     let (head, progress) = parts_to_train(&mut model, req);
     let t_cache = Instant::now();
-    let with_tokens = matches!(progress, ProgressTarget::Own(_))
-        || model.heads[head].1.module.reads == backbone::HeadInput::Tokens;
+    let with_tokens = matches!(
+        progress,
+        ProgressTarget::Own(_) | ProgressTarget::Override(_)
+    ) || model.heads[head].1.module.reads == backbone::HeadInput::Tokens;
     let cache = FeatureCache::build(&model, &samples, with_tokens, |done| {
         tick("cache", done as u64, samples.len() as u64)
     });
@@ -433,12 +462,15 @@ fn parts_to_train(model: &mut Model, req: &Request) -> (usize, ProgressTarget) {
             model.reset_head(h);
             (h, progress_target(&model, req.skill))
         }
-        (Mode::Finetune { with_progress }, Some(h)) => (
+        (Mode::Finetune { progress }, Some(h)) => (
             h,
-            if with_progress {
-                progress_target(&model, req.skill)
-            } else {
-                ProgressTarget::Keep
+            match progress {
+                ProgressRefinement::Keep => ProgressTarget::Keep,
+                ProgressRefinement::Refine => progress_target(model, req.skill),
+                ProgressRefinement::Own => {
+                    model.add_progress_override(req.skill);
+                    ProgressTarget::Override(model.progress_overrides.len() - 1)
+                }
             },
         ),
         (Mode::Finetune { .. }, None) => unreachable!("checked above"),
@@ -447,6 +479,9 @@ fn parts_to_train(model: &mut Model, req: &Request) -> (usize, ProgressTarget) {
 
 /// The progress output of a skill the model has: its own part, or its shared row.
 fn progress_target(model: &Model, skill: &str) -> ProgressTarget {
+    if let Some(i) = model.override_index(skill) {
+        return ProgressTarget::Override(i);
+    }
     match model.own_progress_index(skill) {
         Some(i) => ProgressTarget::Own(i),
         None => ProgressTarget::SharedRow(
@@ -511,6 +546,8 @@ fn updated_file(
         }
         let part = if model.own_progress_index(s).is_some() {
             ProgressPart::Own
+        } else if model.override_index(s).is_some() {
+            ProgressPart::Override
         } else {
             ProgressPart::Shared
         };
@@ -523,6 +560,7 @@ fn updated_file(
     if progress != ProgressTarget::Keep {
         let part = match progress {
             ProgressTarget::Own(_) => ProgressPart::Own,
+            ProgressTarget::Override(_) => ProgressPart::Override,
             _ => ProgressPart::Shared,
         };
         let origin = with_previous(source.progress_origin(&skill));

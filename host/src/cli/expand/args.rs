@@ -89,6 +89,12 @@ pub struct FinetuneArgs {
     /// Refine the skill's progress output too (its own, or its row of the shared head).
     #[arg(long)]
     pub with_progress: bool,
+    /// Give the skill a progress output of its own, learnt afresh over every output token of
+    /// the frozen backbone (as an added skill's), and read in place of its row of the shared
+    /// head from then on: for a skill whose done and not-done states the shared head's one
+    /// row cannot tell apart. The row itself is kept as it was.
+    #[arg(long, conflicts_with = "with_progress")]
+    pub own_progress: bool,
     /// Optimiser steps.
     #[arg(long, value_parser = numbers::steps, default_value_t = FINETUNE_STEPS)]
     pub steps: u64,

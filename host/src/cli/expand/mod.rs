@@ -9,7 +9,7 @@ use std::time::Instant;
 pub use self::args::{ExpandArgs, FinetuneArgs, Optim};
 use crate::eval::progress_bar;
 use crate::frozen::FrozenOptions;
-use crate::frozen::pipeline::{self, Demos, Mode, Request, Summary};
+use crate::frozen::pipeline::{self, Demos, Mode, ProgressRefinement, Request, Summary};
 use crate::frozen::recipe::{EXPAND_LR, FINETUNE_LR};
 
 fn options(steps: u64, optim: &Optim, default_lr: f64) -> anyhow::Result<FrozenOptions> {
@@ -102,7 +102,11 @@ pub fn run_finetune(args: FinetuneArgs) -> anyhow::Result<ExitCode> {
         skill: &args.skill,
         out: &args.out,
         mode: Mode::Finetune {
-            with_progress: args.with_progress,
+            progress: match (args.with_progress, args.own_progress) {
+                (_, true) => ProgressRefinement::Own,
+                (true, false) => ProgressRefinement::Refine,
+                (false, false) => ProgressRefinement::Keep,
+            },
         },
         task: args.task.as_deref(),
         demos,
