@@ -4,8 +4,12 @@
 # (cracker box, liquid box, long box, oil tin; the bottles stay unseen, the paper's Table III):
 # 4 000 demonstrations (1 000 a box), each recorded a second time disturbed; MuST and the
 # single head trained on both goal modes (half of each batch's rows see the goal image, half
-# the instruction) for 20 000 steps; both refined on 1 000 four-box knock-back redos; center
-# added to MuST by `must expand`; then both goal modes on held-out seeds, per object.
+# the instruction) for 20 000 steps; MuST's flip, pick and push then each given a progress
+# output of its own (`finetune --own-progress`) on 1 000 four-box redos, half knock-back,
+# half drop (docs/experiments.md: drop 67/80 and knock-back 74/79 held out, against 48/76
+# and 58/76 with flip's shared row refined on knock-backs), the single head's one head
+# refined on the same redos; center added to MuST by `must expand`; then both goal modes on
+# held-out seeds, per object.
 #
 # The candidate measured (runs/4box/ on the development VM) was collected with push's
 # expert aiming 4 cm past the corner walls (`AIM_GAP = -0.04` in skills/push/src/lib.rs,
@@ -22,16 +26,16 @@ seed="${TRAIN_SEED:-0}"
 objects=cracker-box,liquid-box,long-box,oil-tin
 models="${MODELS:-runs/4box}"
 data=data/pick-n-pack-4box-4000p-disturbed
-knock_back=data/pick-n-pack-4box-1000p-knock-back
+redos=data/pick-n-pack-4box-1000p-kb-drop
 policies="${POLICIES:-must single-head}"
 mkdir -p "$models"
 start=$(date +%s)
 [ -f "$data/dataset.json" ] || $must collect --task tasks/pick-n-pack.toml --objects "$objects" \
     --episodes 4000 --seed 1 --disturb knock-back,pre-flipped,drop,drop,nudge,nudge \
     --disturb-rate 1 --out "$data"
-[ -f "$knock_back/dataset.json" ] || $must collect --task tasks/pick-n-pack.toml \
-    --objects "$objects" --episodes 1000 --seed 11 --disturb knock-back --disturb-rate 1 \
-    --out "$knock_back"
+[ -f "$redos/dataset.json" ] || $must collect --task tasks/pick-n-pack.toml \
+    --objects "$objects" --episodes 1000 --seed 13 --disturb knock-back,drop --disturb-rate 1 \
+    --out "$redos"
 echo "collection: $(( $(date +%s) - start )) s"
 trained=()
 for policy in $policies; do
@@ -41,12 +45,21 @@ for policy in $policies; do
     $must train --data "$data" --out "$out" --policy "$policy" --threads 2 --steps 20000 \
         --seed "$seed" --goal-image-rate 0.5 > "$out.log" 2>&1
     rm -rf "$out.ckpt"
-    # The knock-back refinement, as scripts/refine-knock-back.sh does it.
     if [ "$policy" = must ]; then
-        $must finetune --model "$out" --skill flip --with-progress --data "$knock_back" \
-            --steps 12000 --lr 3e-3 --out "$out.refined"
+        # One at a time, each on the model the one before made: flip's, pick's and push's
+        # progress read from outputs of their own, each head refined on the same redos.
+        from="$out"
+        for skill in flip pick push; do
+            rm -rf "$out.$skill"
+            $must finetune --model "$from" --skill "$skill" --own-progress --data "$redos" \
+                --steps 12000 --lr 3e-3 --out "$out.$skill"
+            [ "$from" = "$out" ] || rm -rf "$from"
+            from="$out.$skill"
+        done
+        mv "$from" "$out.refined"
     else
-        $must finetune --model "$out" --skill all --data "$knock_back" \
+        # The baseline given what MuST's skills were given: its one head on the same redos.
+        $must finetune --model "$out" --skill all --data "$redos" \
             --steps 12000 --lr 3e-3 --out "$out.refined"
     fi
     rm -rf "$out"
