@@ -7,7 +7,8 @@
 # the instruction) for 20 000 steps; MuST's flip, pick and push then each given a progress
 # output of its own (`finetune --own-progress`) on 1 000 four-box redos, half knock-back,
 # half drop (docs/experiments.md: drop 67/80 and knock-back 74/79 held out, against 48/76
-# and 58/76 with flip's shared row refined on knock-backs), the single head's one head
+# and 58/76 with flip's shared row refined on knock-backs, for training seed 0; seed 1 gave
+# drop 43/78: what holds over draws is still open), the single head's one head
 # refined on the same redos; center added to MuST by `must expand`; then both goal modes on
 # held-out seeds, per object.
 #
