@@ -1,30 +1,60 @@
 #!/usr/bin/env bash
-# Multi-sequence pick-n-pack (paper §V-C, Table IV), the trial recipe (not shipped): collect
-# 3 000 expert demonstrations of tasks/multi-sequence.toml (each episode's region and
-# ordering drawn from its seed), join them with the shipped pick-n-pack demonstrations, train
-# MuST from scratch on both, give it the map of the demonstrated sequences (Alg. 1), and
-# evaluate it on the multi-sequence task and on pick-n-pack, tuning seed 7000. About 25 min
-# on two cores. OUT is the model folder (default runs/multi-sequence).
+# Multi-sequence pick-n-pack (paper §V-C, Table IV): the recipe of models/multi-sequence.
+# 1. Collect 3 000 expert demonstrations of tasks/multi-sequence.toml (each episode's region
+#    and ordering drawn from its seed) and 1 500 more of its pick-first ordering alone
+#    (tasks/multi-sequence-pick-first.toml); join the 3 000 with the shipped pick-n-pack
+#    demonstrations and train MuST from scratch on both.
+# 2. Give flip, pick and pack progress outputs of their own (`finetune --own-progress`, each
+#    head refined with it) on the 3 000: the shared head's rows read a box flipped down in the
+#    packing tote as done while it still leans.
+# 3. Refine flip and then pack, head and own output, on the 3 000 joined with the 1 500
+#    pick-first ones: the learned flip in the packing tote and the pack of a standing box are
+#    what pick first lost on.
+# 4. Give it the map of the demonstrated sequences (Alg. 1) and evaluate it on the tuning
+#    seed 7000 and the held-out seeds 1000, 3000, 11000, 12000 (20 episodes a goal each).
+# About 42 min on two cores (training 20 min, the five refinements 18 min). OUT is the model
+# folder (default runs/multi-sequence); the shipped one is models/multi-sequence.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
 cargo build --release --workspace
 must=./target/release/must
 out="${OUT:-runs/multi-sequence}"
+ms=data/multi-sequence-3000p
+pf=data/ms-pick-first-1500p
 [ -f data/pick-n-pack-2000p-disturbed/dataset.json ] || $must collect --task tasks/pick-n-pack.toml \
     --episodes 2000 --seed 1 --disturb knock-back,pre-flipped,drop,drop,nudge,nudge \
     --disturb-rate 1 --out data/pick-n-pack-2000p-disturbed
-[ -f data/multi-sequence-3000p/dataset.json ] || $must collect --task tasks/multi-sequence.toml \
-    --episodes 3000 --seed 22 --out data/multi-sequence-3000p
-rm -rf data/pick-n-pack+multi-sequence "$out" "$out.ckpt"
-$must join --out data/pick-n-pack+multi-sequence data/pick-n-pack-2000p-disturbed \
-    data/multi-sequence-3000p
-$must train --data data/pick-n-pack+multi-sequence --out "$out" --policy must --threads 2
-rm -rf "$out.ckpt"
-$must map-sequences --model "$out" --data data/multi-sequence-3000p
-for task in multi-sequence pick-n-pack; do
-    per_goal=$([ $task = multi-sequence ] && echo 20 || echo 10)
-    rm -rf "out/$task-$(basename "$out")"
-    $must eval --task "tasks/$task.toml" --policy model --model "$out" --episodes-per-goal "$per_goal" \
-        --seed 7000 --out "out/$task-$(basename "$out")"
+[ -f $ms/dataset.json ] || $must collect --task tasks/multi-sequence.toml --episodes 3000 \
+    --seed 22 --out $ms
+[ -f $pf/dataset.json ] || $must collect --task tasks/multi-sequence-pick-first.toml \
+    --episodes 1500 --seed 23 --out $pf
+rm -rf data/pick-n-pack+multi-sequence data/ms-3000p+pf1500 "$out" "$out".*
+$must join --out data/pick-n-pack+multi-sequence data/pick-n-pack-2000p-disturbed $ms
+$must join --out data/ms-3000p+pf1500 $ms $pf
+$must train --data data/pick-n-pack+multi-sequence --out "$out.scratch" --policy must --threads 2
+rm -rf "$out.scratch.ckpt"
+# One at a time, each on the model the one before made.
+from="$out.scratch"
+step() { # NAME, then finetune's flags
+    local name="$1"; shift
+    $must finetune --model "$from" --out "$out.$name" --steps 12000 --lr 3e-3 "$@"
+    rm -rf "$from"
+    from="$out.$name"
+}
+for skill in flip pick pack; do
+    step "own-$skill" --skill "$skill" --own-progress --data $ms
 done
+step refine-flip --skill flip --with-progress --data data/ms-3000p+pf1500
+step refine-pack --skill pack --with-progress --data data/ms-3000p+pf1500
+mv "$from" "$out"
+$must map-sequences --model "$out" --data $ms
+for seed in 7000 1000 3000 11000 12000; do
+    rm -rf "out/multi-sequence-$(basename "$out")-$seed"
+    $must eval --task tasks/multi-sequence.toml --policy model --model "$out" \
+        --episodes-per-goal 20 --seed $seed --videos 0 --plots 0 \
+        --out "out/multi-sequence-$(basename "$out")-$seed"
+done
+rm -rf "out/pick-n-pack-$(basename "$out")"
+$must eval --task tasks/pick-n-pack.toml --policy model --model "$out" --model models/default \
+    --episodes-per-goal 10 --seed 1000 --out "out/pick-n-pack-$(basename "$out")"

@@ -67,9 +67,9 @@ if [ -f out/open-loop/must/model.toml ]; then
             --model out/open-loop/single-head --seed $s
     done
 fi
-for d in runs/multi-sequence runs/ms-ft-flip; do
-    [ -f "$d/model.toml" ] || continue
-    $m eval --task tasks/multi-sequence.toml --policy model --model "$d" --episodes-per-goal 20 \
-        --seed 7000 --videos 0 --plots 0 --out "$o/$(basename "$d")" > "$o/$(basename "$d").txt" 2>&1
+for s in 7000 1000 3000 11000 12000; do
+    $m eval --task tasks/multi-sequence.toml --policy model --model models/multi-sequence \
+        --episodes-per-goal 20 --seed $s --videos 0 --plots 0 --out "$o/multi-sequence-$s" \
+        > "$o/multi-sequence-$s.txt" 2>&1
 done
 echo "all done: $o"
