@@ -10,10 +10,15 @@
 # 3. Refine flip and then pack, head and own output, on the 3 000 joined with the 1 500
 #    pick-first ones: the learned flip in the packing tote and the pack of a standing box are
 #    what pick first lost on.
-# 4. Give it the map of the demonstrated sequences (Alg. 1) and evaluate it on the tuning
-#    seed 7000 and the held-out seeds 1000, 3000, 11000, 12000 (20 episodes a goal each).
-# About 42 min on two cores (training 20 min, the five refinements 18 min). OUT is the model
-# folder (default runs/multi-sequence); the shipped one is models/multi-sequence.
+# 4. Give it the map of the demonstrated sequences (Alg. 1).
+# 5. The baseline given the same: a single head trained on the same joined data, its one head
+#    refined on the 3 000 and the 1 500 pick-first ones.
+# 6. Evaluate both on the same episodes: the tuning seed 7000 and the held-out seeds 1000,
+#    3000, 11000, 12000 (20 episodes a goal each).
+# About 70 min on two cores (each training 20 min, MuST's five refinements 18 min, the single
+# head's 3 min). OUT is the model folder (default runs/multi-sequence; the baseline goes to
+# OUT-single-head); the shipped ones are models/multi-sequence and
+# models/multi-sequence-single-head.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -29,7 +34,8 @@ pf=data/ms-pick-first-1500p
     --seed 22 --out $ms
 [ -f $pf/dataset.json ] || $must collect --task tasks/multi-sequence-pick-first.toml \
     --episodes 1500 --seed 23 --out $pf
-rm -rf data/pick-n-pack+multi-sequence data/ms-3000p+pf1500 "$out" "$out".*
+single="$out-single-head"
+rm -rf data/pick-n-pack+multi-sequence data/ms-3000p+pf1500 "$out" "$out".* "$single" "$single".*
 $must join --out data/pick-n-pack+multi-sequence data/pick-n-pack-2000p-disturbed $ms
 $must join --out data/ms-3000p+pf1500 $ms $pf
 $must train --data data/pick-n-pack+multi-sequence --out "$out.scratch" --policy must --threads 2
@@ -49,9 +55,15 @@ step refine-flip --skill flip --with-progress --data data/ms-3000p+pf1500
 step refine-pack --skill pack --with-progress --data data/ms-3000p+pf1500
 mv "$from" "$out"
 $must map-sequences --model "$out" --data $ms
+$must train --data data/pick-n-pack+multi-sequence --out "$single.scratch" --policy single-head \
+    --threads 2
+rm -rf "$single.scratch.ckpt"
+$must finetune --model "$single.scratch" --skill all --data data/ms-3000p+pf1500 --steps 12000 \
+    --lr 3e-3 --out "$single"
+rm -rf "$single.scratch"
 for seed in 7000 1000 3000 11000 12000; do
     rm -rf "out/multi-sequence-$(basename "$out")-$seed"
-    $must eval --task tasks/multi-sequence.toml --policy model --model "$out" \
+    $must eval --task tasks/multi-sequence.toml --policy model --model "$out" --model "$single" \
         --episodes-per-goal 20 --seed $seed --videos 0 --plots 0 \
         --out "out/multi-sequence-$(basename "$out")-$seed"
 done

@@ -69,7 +69,7 @@ if [ -f out/open-loop/must/model.toml ]; then
 fi
 for s in 7000 1000 3000 11000 12000; do
     $m eval --task tasks/multi-sequence.toml --policy model --model models/multi-sequence \
-        --episodes-per-goal 20 --seed $s --videos 0 --plots 0 --out "$o/multi-sequence-$s" \
+        --model models/multi-sequence-single-head --episodes-per-goal 20 --seed $s --videos 0 --plots 0 --out "$o/multi-sequence-$s" \
         > "$o/multi-sequence-$s.txt" 2>&1
 done
 echo "all done: $o"

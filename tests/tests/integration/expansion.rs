@@ -401,6 +401,47 @@ fn finetuning_a_single_head_changes_only_its_head() {
 }
 
 /// The one error line of a refused run, after checking its exit status is 2.
+#[test]
+fn a_head_refined_on_a_dataset_records_the_dataset_s_task() {
+    // The model's record of where a refined head's demonstrations came from names the
+    // dataset's task, not the skill's own sampler (which `--data` does not use).
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let out = dir.path().join("tuned");
+    ok(&[
+        "collect",
+        "--task",
+        "tasks/pick-n-pack.toml",
+        "--episodes",
+        "1",
+        "--seed",
+        "3",
+        "--out",
+        data.to_str().unwrap(),
+    ]);
+    ok(&[
+        "finetune",
+        "--model",
+        "models/base",
+        "--skill",
+        "pick",
+        "--data",
+        data.to_str().unwrap(),
+        "--steps",
+        "4",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let toml = model_toml(&out);
+    let origin = &toml["heads"]["pick"]["origin"];
+    assert_eq!(origin["task"].as_str(), Some("pick-n-pack"), "{origin:?}");
+    assert_eq!(
+        origin["dataset"].as_str(),
+        Some(data.to_str().unwrap()),
+        "{origin:?}"
+    );
+}
+
 fn refused(args: &[&str]) -> String {
     let o = must(args);
     assert_eq!(o.status.code(), Some(2), "{}{}", stdout(&o), stderr(&o));

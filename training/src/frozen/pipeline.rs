@@ -278,14 +278,17 @@ pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64) + Send) -> anyhow
         .map(|path| Task::load(path, &catalogue))
         .transpose()?;
     check(req, &file, plugin, task.as_ref())?;
-    let task_note = Some(match req.task {
-        Some(path) => path.display().to_string(),
-        None => format!("{} alone", req.skill),
-    });
     let (mut model, file) = backbone::load(req.model_dir, req.device)?;
 
     let (ds, dataset_note, temp) =
         demonstrations(req, task.as_ref(), plugin, &catalogue, &mut tick)?;
+    // Where the demonstrations came from: the task file, else a dataset's own task (it may
+    // be any task that runs the skill), else the skill's own sampler.
+    let task_note = Some(match (req.task, &req.demos) {
+        (Some(path), _) => path.display().to_string(),
+        (None, Demos::Dataset(_)) => ds.manifest.task.clone(),
+        (None, Demos::Collect { .. }) => format!("{} alone", req.skill),
+    });
     let collect_secs = started.elapsed().as_secs_f64();
     let column = match plugin {
         Some(plugin) => Some(skill_column(&ds, req, plugin)?),
