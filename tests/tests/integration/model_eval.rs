@@ -224,6 +224,34 @@ fn the_shipped_must_completes_most_fixed_main_job_episodes() {
     );
 }
 
+/// The shipped multi-sequence MuST still chooses and carries out both orderings from the
+/// centre (ProGSS over its map, flip's, pick's and pack's own progress outputs): a change to
+/// the selector, the map or the outputs' reading fails here.
+#[test]
+fn the_shipped_multi_sequence_model_runs_both_orderings() {
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("eval");
+    let report = quiet_eval(
+        "tasks/multi-sequence.toml",
+        "models/multi-sequence",
+        &out,
+        &[],
+    );
+    let done = report["episode_results"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|e| e["completed"] == true)
+        .count();
+    // 8/8 on the machine the README's figures come from.
+    assert!(done >= 6, "completed {done} of 8 fixed episodes");
+    let centre = &report["sequences"]["centre"];
+    for ordering in ["flip>pick>pack", "pick>pack>flip"] {
+        let n = centre[ordering]["completed"].as_u64().unwrap_or(0);
+        assert!(n >= 1, "no centre episode completed {ordering}: {centre}");
+    }
+}
+
 /// Episodes share forward passes within their block of the run, so a run resumed from an
 /// episode log with episodes of a block missing (as a killed run leaves it) reruns that
 /// block and gives the uninterrupted run's report, episode for episode.
