@@ -400,25 +400,13 @@ fn finetuning_a_single_head_changes_only_its_head() {
     assert_eq!(file.heads["all"].skill_version, "");
 }
 
-/// The one error line of a refused run, after checking its exit status is 2.
 #[test]
 fn a_head_refined_on_a_dataset_records_the_dataset_s_task() {
     // The model's record of where a refined head's demonstrations came from names the
     // dataset's task, not the skill's own sampler (which `--data` does not use).
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("data");
+    let data = collect_dataset(dir.path(), "1", "3");
     let out = dir.path().join("tuned");
-    ok(&[
-        "collect",
-        "--task",
-        "tasks/pick-n-pack.toml",
-        "--episodes",
-        "1",
-        "--seed",
-        "3",
-        "--out",
-        data.to_str().unwrap(),
-    ]);
     ok(&[
         "finetune",
         "--model",
@@ -442,6 +430,7 @@ fn a_head_refined_on_a_dataset_records_the_dataset_s_task() {
     );
 }
 
+/// The one error line of a refused run, after checking its exit status is 2.
 fn refused(args: &[&str]) -> String {
     let o = must(args);
     assert_eq!(o.status.code(), Some(2), "{}{}", stdout(&o), stderr(&o));

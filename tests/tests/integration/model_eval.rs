@@ -203,6 +203,16 @@ fn html_references_only_files_that_exist_and_animations_decode(
     assert_eq!(animations, 4);
 }
 
+/// How many of a report's episodes completed the task.
+fn completed(report: &serde_json::Value) -> usize {
+    report["episode_results"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|e| e["completed"] == true)
+        .count()
+}
+
 /// The shipped MuST still does the main task: a few fixed episodes against a floor, so a
 /// change that breaks the closed loop fails here rather than only in the README's figures.
 #[test]
@@ -210,12 +220,7 @@ fn the_shipped_must_completes_most_fixed_main_job_episodes() {
     let d = tempfile::tempdir().unwrap();
     let out = d.path().join("eval");
     let report = quiet_eval("tasks/pick-n-pack.toml", "models/default", &out, &[]);
-    let done = report["episode_results"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .filter(|e| e["completed"] == true)
-        .count();
+    let done = completed(&report);
     // 8/8 on the machine the README's figures come from; 6 leaves room for another CPU's
     // rounding, none for a broken loop.
     assert!(
@@ -237,12 +242,7 @@ fn the_shipped_multi_sequence_model_runs_both_orderings() {
         &out,
         &[],
     );
-    let done = report["episode_results"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .filter(|e| e["completed"] == true)
-        .count();
+    let done = completed(&report);
     // 8/8 on the machine the README's figures come from.
     assert!(done >= 6, "completed {done} of 8 fixed episodes");
     let centre = &report["sequences"]["centre"];
