@@ -4,7 +4,8 @@
 # disturbed from a drawn disturbance on, so that ProGSS and the heads learn to redo and skip
 # skills), train the four-skill MuST (models/base) on both cores, then the single-head
 # baseline (models/single-head) on the same data for the same steps, refine both on
-# knock-back redos (scripts/refine-knock-back.sh), then expand
+# knock-back redos (scripts/refine-knock-back.sh), refine MuST's pick progress on drops
+# (scripts/refine-drop.sh), then expand
 # models/base with the fifth skill into models/default (scripts/expand-center.sh). Fixed
 # seeds.
 set -euo pipefail
@@ -53,6 +54,11 @@ for policy in $policies; do
     MODEL="$models/$( [ "$policy" = must ] && echo base || echo single-head )" \
         bash scripts/refine-knock-back.sh
 done
+# MuST's pick row of the progress head is then refined on drops and pre-flipped starts, its
+# head kept (the single head, given the same data, gained nothing): scripts/refine-drop.sh.
+case " $policies " in
+    *" must "*) MODEL="$models/base" bash scripts/refine-drop.sh ;;
+esac
 # The shipped MuST is the four-skill model with center added on its frozen backbone.
 case " $policies " in
     *" must "*) BASE="$models/base" OUT="$models/default" bash scripts/expand-center.sh ;;

@@ -38,6 +38,8 @@ pub struct Targets {
     pub column: usize,
     /// Train the head on every skill's samples, not the column's alone (a single head).
     pub every_skill: bool,
+    /// Train the head at all (`finetune --progress-only` keeps it bit for bit).
+    pub train_head: bool,
 }
 
 /// How a frozen run trains.
@@ -171,11 +173,18 @@ pub fn train_parts(
         let target = samples
             .skill_chunks
             .index_select(0, &idx.to_device(tch::Device::Cpu));
-        let pred = model.heads[targets.head].1.module.forward(&input);
-        let action_loss = ((pred - target.to_device(device)).abs() * &weights).mean(Kind::Float);
-        head_opt.zero_grad();
-        action_loss.backward();
-        head_opt.step(lr);
+        // A kept head is still measured, so that loss.csv says what it does on these data.
+        let action_loss = if targets.train_head {
+            let pred = model.heads[targets.head].1.module.forward(&input);
+            let loss = ((pred - target.to_device(device)).abs() * &weights).mean(Kind::Float);
+            head_opt.zero_grad();
+            loss.backward();
+            head_opt.step(lr);
+            loss
+        } else {
+            let pred = tch::no_grad(|| model.heads[targets.head].1.module.forward(&input));
+            ((pred - target.to_device(device)).abs() * &weights).mean(Kind::Float)
+        };
 
         let progress_loss = match (&targets.progress, progress_opt.as_mut()) {
             (ProgressTarget::Keep, _) | (_, None) => None,

@@ -161,6 +161,7 @@ pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64)) -> anyhow::Resul
                     progress: ProgressTarget::Keep,
                     column: column.unwrap_or(0),
                     every_skill: column.is_none(),
+                    train_head: true,
                 },
                 &req.opts,
                 // The whole trajectory runs unobserved: every row weighs the same.

@@ -30,8 +30,12 @@ pub const DEMO_PERTURBATION: Perturbation = Perturbation {
 pub enum Mode {
     /// Add a skill the model lacks (with `force`, train a skill it has afresh).
     Expand { force: bool },
-    /// Refine a skill the model has, and what of its progress output.
-    Finetune { progress: ProgressRefinement },
+    /// Refine a skill the model has, and what of its progress output; with `keep_head`,
+    /// its progress output alone (`--progress-only`).
+    Finetune {
+        progress: ProgressRefinement,
+        keep_head: bool,
+    },
 }
 
 /// What `must finetune` does to the skill's progress output.
@@ -88,6 +92,8 @@ pub struct Summary {
     pub losses: Vec<LossPoint>,
     /// Whether a progress output was trained (else its loss is not measured).
     pub trained_progress: bool,
+    /// Whether the head was trained (else its loss is measured, the head kept).
+    pub trained_head: bool,
 }
 
 /// Refuse, in one line naming the file or value, what cannot be done.
@@ -121,6 +127,7 @@ fn check(
         ),
         Mode::Finetune {
             progress: ProgressRefinement::Own,
+            ..
         } if file
             .progress
             .get(req.skill)
@@ -181,9 +188,10 @@ fn check_single_head(req: &Request, file: &ModelFile, task: Option<&Task>) -> an
         ),
         Mode::Finetune {
             progress: ProgressRefinement::Refine | ProgressRefinement::Own,
+            ..
         } => {
             anyhow::bail!(
-                "{model}: a single-head model has no progress head; drop --with-progress and --own-progress"
+                "{model}: a single-head model has no progress head; drop --with-progress, --own-progress and --progress-only"
             )
         }
         Mode::Finetune { .. } => {}
@@ -317,6 +325,13 @@ pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64) + Send) -> anyhow
         progress,
         column: column.unwrap_or(0),
         every_skill: column.is_none(),
+        train_head: !matches!(
+            req.mode,
+            Mode::Finetune {
+                keep_head: true,
+                ..
+            }
+        ),
     };
     let decay = file.training.chunk_decay;
     let losses = train_parts(
@@ -356,6 +371,7 @@ pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64) + Send) -> anyhow
         train_secs,
         losses,
         trained_progress: progress != ProgressTarget::Keep,
+        trained_head: targets.train_head,
     })
 }
 
@@ -463,9 +479,9 @@ fn parts_to_train(model: &mut Model, req: &Request) -> (usize, ProgressTarget) {
         }
         (Mode::Expand { .. }, Some(h)) => {
             model.reset_head(h);
-            (h, progress_target(&model, req.skill))
+            (h, progress_target(model, req.skill))
         }
-        (Mode::Finetune { progress }, Some(h)) => (
+        (Mode::Finetune { progress, .. }, Some(h)) => (
             h,
             match progress {
                 ProgressRefinement::Keep => ProgressTarget::Keep,
@@ -528,20 +544,30 @@ fn updated_file(
         entry.origin = Some(head_origin);
         return file;
     };
-    file.heads.insert(
-        skill.clone(),
-        HeadEntry {
-            backbone_fingerprint: source.backbone_fingerprint.clone(),
-            skill_version: plugin.version().to_string(),
-            origin: Some(head_origin),
-            reads: Some(
-                model.heads[model.head_index(&skill).expect("trained above")]
-                    .1
-                    .module
-                    .reads,
-            ),
-        },
+    // A kept head keeps its record: it is bit for bit the source's.
+    let keep_head = matches!(
+        req.mode,
+        Mode::Finetune {
+            keep_head: true,
+            ..
+        }
     );
+    if !keep_head {
+        file.heads.insert(
+            skill.clone(),
+            HeadEntry {
+                backbone_fingerprint: source.backbone_fingerprint.clone(),
+                skill_version: plugin.version().to_string(),
+                origin: Some(head_origin),
+                reads: Some(
+                    model.heads[model.head_index(&skill).expect("trained above")]
+                        .1
+                        .module
+                        .reads,
+                ),
+            },
+        );
+    }
     // Every skill gets its progress record written out, so the file says where each lives.
     for s in &model.skills {
         if file.progress.contains_key(s) {

@@ -95,6 +95,11 @@ pub struct FinetuneArgs {
     /// row cannot tell apart. The row itself is kept as it was.
     #[arg(long, conflicts_with = "with_progress")]
     pub own_progress: bool,
+    /// Refine the skill's progress output alone (as --with-progress, or the fresh output of
+    /// --own-progress), its head kept bit for bit: for a skill whose actions hold and whose
+    /// progress misreads a state (the shipped pick after a drop).
+    #[arg(long)]
+    pub progress_only: bool,
     /// Optimiser steps.
     #[arg(long, value_parser = numbers::steps, default_value_t = FINETUNE_STEPS)]
     pub steps: u64,

@@ -48,8 +48,13 @@ fn execute(req: Request, what: &str) -> anyhow::Result<ExitCode> {
     } else {
         "progress output kept".to_string()
     };
+    let head = if summary.trained_head {
+        ""
+    } else {
+        "head kept, "
+    };
     println!(
-        "{what} `{}`: {} samples from {} episodes ({} of the skill); action L1 {:.4}, {progress} (last 50 steps)",
+        "{what} `{}`: {} samples from {} episodes ({} of the skill); {head}action L1 {:.4}, {progress} (last 50 steps)",
         req.skill,
         summary.samples,
         summary.episodes,
@@ -102,11 +107,12 @@ pub fn run_finetune(args: FinetuneArgs) -> anyhow::Result<ExitCode> {
         skill: &args.skill,
         out: &args.out,
         mode: Mode::Finetune {
-            progress: match (args.with_progress, args.own_progress) {
+            progress: match (args.with_progress || args.progress_only, args.own_progress) {
                 (_, true) => ProgressRefinement::Own,
                 (true, false) => ProgressRefinement::Refine,
                 (false, false) => ProgressRefinement::Keep,
             },
+            keep_head: args.progress_only,
         },
         task: args.task.as_deref(),
         demos,
