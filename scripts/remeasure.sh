@@ -3,9 +3,12 @@
 # whatever closed-loop defaults this tree ships, into out/remeasure/ (one report folder and
 # one .txt of its printout per figure). About 6 min on two cores, no training: run it after
 # a change to the closed loop, the cell or the plugins, then copy the figures across.
-# The training draws (runs/draws/...) and the open-loop pair (out/open-loop/...) are
-# measured when present: scripts/compare.sh's and scripts/open-loop.sh's comments say how
-# they are made.
+# The training draws and the open-loop pair (out/open-loop/..., scripts/open-loop.sh) are
+# measured when present. A MuST draw S (1, 2) is the shipped recipe at another training seed:
+#   must train --data data/pick-n-pack-2000p-disturbed --out runs/draws/must-sS-kb-drop \
+#       --policy must --seed S --threads 2
+#   MODEL=runs/draws/must-sS-kb-drop bash scripts/refine-knock-back.sh   # then refine-drop.sh
+# and runs/draws/single-s1-kb the single head's (--policy single-head --seed 1, knock-back).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -33,7 +36,7 @@ ev base-1000 --task tasks/pick-n-pack.toml --model models/base --seed 1000
 echo "main job done"
 models=(models/default models/single-head)
 draws=()
-for d in runs/draws/must-s1-kb runs/draws/must-s2-kb runs/draws/single-s1-kb; do
+for d in runs/draws/must-s1-kb-drop runs/draws/must-s2-kb-drop runs/draws/single-s1-kb; do
     [ -f "$d/model.toml" ] && draws+=("$d")
 done
 OUT_PREFIX=remeasure-compare bash scripts/compare.sh "${models[@]}" "${draws[@]}" > "$o/compare.txt"
