@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Rerun every figure the README's results tables give, with the shipped models and
 # whatever closed-loop defaults this tree ships, into out/remeasure/ (one report folder and
-# one .txt of its printout per figure). About 6 min on two cores, no training: run it after
-# a change to the closed loop, the cell or the plugins, then copy the figures across.
+# one .txt of its printout per figure). About 20 min on two cores (with the draws and the
+# open-loop pair), no training: run it after a change to the closed loop, the cell or the
+# plugins, then copy the figures across.
 # The training draws and the open-loop pair (out/open-loop/..., scripts/open-loop.sh) are
 # measured when present. A MuST draw S (1, 2) is the shipped recipe at another training seed:
 #   must train --data data/pick-n-pack-2000p-disturbed --out runs/draws/must-sS-kb-drop \
