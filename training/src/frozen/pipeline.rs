@@ -38,6 +38,20 @@ pub enum Mode {
     },
 }
 
+impl Mode {
+    /// Whether the run leaves the skill's head bit for bit as the source's
+    /// (`finetune --progress-only`).
+    pub fn keeps_head(self) -> bool {
+        matches!(
+            self,
+            Mode::Finetune {
+                keep_head: true,
+                ..
+            }
+        )
+    }
+}
+
 /// What `must finetune` does to the skill's progress output.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ProgressRefinement {
@@ -325,13 +339,7 @@ pub fn run(req: &Request, mut tick: impl FnMut(&str, u64, u64) + Send) -> anyhow
         progress,
         column: column.unwrap_or(0),
         every_skill: column.is_none(),
-        train_head: !matches!(
-            req.mode,
-            Mode::Finetune {
-                keep_head: true,
-                ..
-            }
-        ),
+        train_head: !req.mode.keeps_head(),
     };
     let decay = file.training.chunk_decay;
     let losses = train_parts(
@@ -545,14 +553,7 @@ fn updated_file(
         return file;
     };
     // A kept head keeps its record: it is bit for bit the source's.
-    let keep_head = matches!(
-        req.mode,
-        Mode::Finetune {
-            keep_head: true,
-            ..
-        }
-    );
-    if !keep_head {
+    if !req.mode.keeps_head() {
         file.heads.insert(
             skill.clone(),
             HeadEntry {
